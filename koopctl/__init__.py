@@ -1,0 +1,25 @@
+"""koopctl: CasADi-based optimal control for Koopman representations of nonlinear systems."""
+from ._validation import (
+    DependencyNotInstalled,
+    KoopctlError,
+    ModelVersionError,
+    NotFittedError,
+    ShapeError,
+    SolverError,
+    TrainingDivergedError,
+    UnknownEnvironmentError,
+)
+from ._version import __version__
+from .data import Dataset
+from .dictionaries import RBF, Dictionary, Identity, Polynomial
+from .envs import EnvPreset, collect, evaluate, make_env, rollout
+from .io import load
+from .model import KoopmanModel
+
+__all__ = [
+    "__version__",
+    "Dataset", "Dictionary", "Identity", "Polynomial", "RBF", "KoopmanModel", "load",
+    "EnvPreset", "make_env", "collect", "rollout", "evaluate",
+    "KoopctlError", "ShapeError", "NotFittedError", "ModelVersionError", "UnknownEnvironmentError",
+    "SolverError", "TrainingDivergedError", "DependencyNotInstalled",
+]

@@ -1,0 +1,8 @@
+"""Lifts Ψ behind one interface: identity (DMD), polynomial and RBF (EDMD), neural (DKRC)."""
+from .base import DICTIONARY_REGISTRY, Dictionary, dictionary_from_config
+from .identity import Identity
+from .polynomial import Polynomial
+from .rbf import RBF
+
+__all__ = ["Dictionary", "Identity", "Polynomial", "RBF", "DICTIONARY_REGISTRY",
+           "dictionary_from_config"]

@@ -1,0 +1,147 @@
+"""The dictionary (lift) interface shared by DMD, EDMD and DKRC."""
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import casadi as ca
+import numpy as np
+
+from .._validation import NotFittedError, ShapeError, as_2d
+
+__all__ = ["Dictionary", "DICTIONARY_REGISTRY", "dictionary_from_config"]
+
+#: Every concrete dictionary class, by name; used to rebuild saved models.
+DICTIONARY_REGISTRY: dict[str, type["Dictionary"]] = {}
+
+
+class Dictionary:
+    """A lift Ψ: R^n -> R^N evaluated on numpy arrays and as a CasADi expression.
+
+    Subclasses implement :meth:`_fit`, :meth:`_features` (numpy, rows are samples) and
+    :meth:`_features_casadi` (one sample as an SX column), plus :meth:`get_params` and the
+    learned arrays in :meth:`get_arrays` / :meth:`_set_arrays`. The base class prepends the state
+    itself when ``include_state`` is true, validates every input once, and keeps numeric and
+    symbolic evaluation on one definition.
+
+    Attributes
+    ----------
+    n_features_in_ : int
+        The state width n, set by :meth:`fit`.
+    n_lift_ : int
+        The lifted width N, set by :meth:`fit`.
+    """
+
+    include_state: bool = True
+    name: ClassVar[str] = "dictionary"
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        DICTIONARY_REGISTRY[cls.__name__] = cls
+
+    # ------------------------------------------------------------------ contract for subclasses
+    def _fit(self, X: np.ndarray) -> None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _n_features(self) -> int:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _features(self, X: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _features_casadi(self, x: ca.SX) -> ca.SX:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def get_params(self) -> dict[str, Any]:
+        """Constructor arguments, JSON-serialisable."""
+        raise NotImplementedError  # pragma: no cover
+
+    def get_arrays(self) -> dict[str, np.ndarray]:
+        """Learned arrays (empty for a dictionary that learns nothing)."""
+        return {}
+
+    def _set_arrays(self, arrays: dict[str, np.ndarray]) -> None:
+        """Restore learned arrays written by :meth:`get_arrays`."""
+
+    # ------------------------------------------------------------------ public API
+    def fit(self, X: Any) -> "Dictionary":
+        """Learn what the lift needs from states ``X`` of shape (n_samples, n); return self."""
+        X = as_2d(X, "X", min_rows=1)
+        self.n_features_in_ = X.shape[1]
+        self._fit(X)
+        self.n_lift_ = (self.n_features_in_ if self.include_state else 0) + self._n_features()
+        if self.n_lift_ < 1:
+            raise ShapeError(f"{type(self).__name__} produces an empty lift")
+        return self
+
+    @property
+    def is_fitted(self) -> bool:
+        """Whether :meth:`fit` has run."""
+        return getattr(self, "n_lift_", None) is not None
+
+    def _check(self, X: Any) -> np.ndarray:
+        if not self.is_fitted:
+            raise NotFittedError(
+                f"this {type(self).__name__} is not fitted yet; call fit(X) before using it"
+            )
+        return as_2d(X, "X", n_cols=self.n_features_in_, allow_1d_row=False)
+
+    def transform(self, X: Any) -> np.ndarray:
+        """Evaluate Ψ on each row.
+
+        Parameters
+        ----------
+        X : array_like, (n_samples, n)
+
+        Returns
+        -------
+        ndarray, (n_samples, N)
+        """
+        X = self._check(X)
+        F = self._features(X)
+        return np.hstack([X, F]) if self.include_state else F
+
+    def casadi(self, x: ca.SX | ca.MX) -> ca.SX:
+        """Ψ(x) as a CasADi expression of a column symbol ``x`` of size (n, 1); returns (N, 1)."""
+        if not self.is_fitted:
+            raise NotFittedError(f"this {type(self).__name__} is not fitted yet")
+        if x.shape != (self.n_features_in_, 1):
+            raise ShapeError(f"x: expected a ({self.n_features_in_}, 1) symbol, found {x.shape}")
+        parts = [x] if self.include_state else []
+        if self._n_features() > 0:
+            parts.append(self._features_casadi(x))
+        return ca.vertcat(*parts)
+
+    def casadi_function(self) -> ca.Function:
+        """Ψ as a CasADi Function ``psi(x) -> psi`` built on an SX symbol."""
+        x = ca.SX.sym("x", self.n_features_in_)
+        return ca.Function("psi", [x], [self.casadi(x)], ["x"], ["psi"])
+
+    def get_config(self) -> dict[str, Any]:
+        """The JSON part of a saved dictionary: class, parameters and fitted widths."""
+        return {
+            "class": type(self).__name__,
+            "params": self.get_params(),
+            "n_features_in": int(self.n_features_in_) if self.is_fitted else None,
+            "n_lift": int(self.n_lift_) if self.is_fitted else None,
+        }
+
+    def __repr__(self) -> str:
+        args = ", ".join(f"{k}={v!r}" for k, v in self.get_params().items())
+        return f"{type(self).__name__}({args})"
+
+
+def dictionary_from_config(config: dict[str, Any], arrays: dict[str, np.ndarray]) -> Dictionary:
+    """Rebuild a fitted dictionary from :meth:`Dictionary.get_config` and its arrays."""
+    cls_name = config.get("class")
+    if cls_name not in DICTIONARY_REGISTRY:
+        raise ValueError(
+            f"unknown dictionary class {cls_name!r}; known: {', '.join(sorted(DICTIONARY_REGISTRY))}"
+        )
+    obj = DICTIONARY_REGISTRY[cls_name](**config["params"])
+    obj.n_features_in_ = int(config["n_features_in"])
+    obj._set_arrays(arrays)
+    obj.n_lift_ = int(config["n_lift"])
+    expected = (obj.n_features_in_ if obj.include_state else 0) + obj._n_features()
+    if expected != obj.n_lift_:
+        raise ValueError(f"saved {cls_name} has lift width {obj.n_lift_}, its arrays give {expected}")
+    return obj

@@ -1,0 +1,147 @@
+"""Save and load Koopman models as self-describing folders."""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ._validation import ModelVersionError
+from ._version import __version__
+
+__all__ = ["save_model", "load", "FORMAT_VERSION", "package_versions"]
+
+#: Bumped whenever the folder layout or the meaning of a stored array changes.
+FORMAT_VERSION = 1
+_MODEL_FILES = ("model.json", "arrays.npz")
+
+
+def package_versions() -> dict[str, str]:
+    """Versions of Python and of the packages whose behaviour a result depends on."""
+    from importlib import metadata
+
+    out = {"python": platform.python_version(), "koopctl": __version__}
+    for name in ("numpy", "scipy", "casadi", "gymnasium", "torch", "control", "pandas"):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            pass
+    return out
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
+
+
+def save_model(model: Any, path: str | os.PathLike) -> Path:
+    """Write a fitted :class:`~koopctl.KoopmanModel` to the folder ``path``.
+
+    The folder holds ``model.json`` (format version, koopctl and package versions, the
+    dictionary's class and parameters, sizes, dt, environment, seed and provenance) and
+    ``arrays.npz`` (A, B, C, u0, the goal, Ψ(goal) and the dictionary's learned arrays).
+    The folder is written beside its destination and renamed into place, so an interrupted save
+    leaves no half-written model; an existing model folder at ``path`` is replaced.
+    """
+    model._check_fitted()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.exists() and not (path / "model.json").exists():
+        if any(path.iterdir()):
+            raise FileExistsError(f"{path} exists and is not a koopctl model folder; not overwriting it")
+    dict_arrays = model.dictionary.get_arrays()
+    arrays = {
+        "A": model.A_, "B": model.B_, "C": model.C_, "u0": model.u0_,
+        "goal": model.goal_, "psi_goal": model.psi_goal_,
+        **{f"dictionary/{k}": np.asarray(v) for k, v in dict_arrays.items()},
+    }
+    meta = {
+        "format_version": FORMAT_VERSION,
+        "class": type(model).__name__,
+        "versions": package_versions(),
+        "dictionary": model.dictionary.get_config(),
+        "ridge": model.ridge,
+        "n_state": model.n_state_,
+        "n_input": model.n_input_,
+        "n_lift": model.n_lift_,
+        "dt": model.dt_,
+        "fit_info": {k: v for k, v in model.fit_info_.items() if k != "C_aug"},
+        "meta": model.meta_,
+        "arrays": sorted(arrays),
+    }
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+    try:
+        with open(tmp / "model.json", "w") as f:
+            json.dump(_jsonable(meta), f, indent=2, sort_keys=True)
+        np.savez(tmp / "arrays.npz", **arrays)
+        if path.exists():
+            old = path.with_name(f".{path.name}.old")
+            if old.exists():
+                shutil.rmtree(old)
+            os.replace(path, old)
+            os.replace(tmp, path)
+            shutil.rmtree(old)
+        else:
+            os.replace(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return path
+
+
+def load(path: str | os.PathLike):
+    """Load a model saved by :meth:`KoopmanModel.save`.
+
+    Needs neither torch nor gymnasium, whatever the dictionary.
+
+    Raises
+    ------
+    FileNotFoundError
+        No model folder at ``path``.
+    ModelVersionError
+        The folder was written in another format version.
+    """
+    from .dictionaries import dictionary_from_config
+    from .model import KoopmanModel
+
+    path = Path(path)
+    if not (path / "model.json").is_file():
+        raise FileNotFoundError(f"no koopctl model at {path} (expected {path / 'model.json'})")
+    with open(path / "model.json") as f:
+        meta = json.load(f)
+    fv = meta.get("format_version")
+    if fv != FORMAT_VERSION:
+        written = meta.get("versions", {}).get("koopctl", "an unknown version")
+        raise ModelVersionError(
+            f"{path} was written by koopctl {written} in model format {fv}; this koopctl "
+            f"{__version__} reads format {FORMAT_VERSION}. Re-fit or re-save the model with a "
+            f"matching koopctl."
+        )
+    with np.load(path / "arrays.npz", allow_pickle=False) as f:
+        arrays = {k: f[k] for k in f.files}
+    dict_arrays = {k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("dictionary/")}
+    dictionary = dictionary_from_config(meta["dictionary"], dict_arrays)
+    model = KoopmanModel(dictionary, ridge=meta.get("ridge", 0.0))
+    model.A_, model.B_, model.C_ = arrays["A"], arrays["B"], arrays["C"]
+    model.u0_, model.goal_, model.psi_goal_ = arrays["u0"], arrays["goal"], arrays["psi_goal"]
+    model.u0 = model.u0_
+    model.n_state_, model.n_input_, model.n_lift_ = meta["n_state"], meta["n_input"], meta["n_lift"]
+    model.dt_ = meta.get("dt")
+    model.fit_info_ = dict(meta.get("fit_info", {}))
+    model.meta_ = dict(meta.get("meta", {}))
+    model.meta_["versions_saved"] = meta.get("versions", {})
+    if model.A_.shape != (model.n_lift_, model.n_lift_) or dictionary.n_lift_ != model.n_lift_:
+        raise ValueError(f"{path}: stored arrays do not match the stored sizes")
+    return model

@@ -1,0 +1,290 @@
+"""KoopmanModel: a lift, the lifted linear system z⁺ = A z + B (u − u0) and the read-out C."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Optional
+
+import casadi as ca
+import numpy as np
+
+from ._validation import ShapeError, as_1d, as_2d, check_fitted
+from .data import Dataset
+from .dictionaries.base import Dictionary
+from .regression import controllability_rank, estimate_u0, fit_linear, fit_output
+
+__all__ = ["KoopmanModel"]
+
+
+class KoopmanModel:
+    """A Koopman model for control in the paper's goal-shifted coordinates.
+
+    With a lift Ψ and a goal x*, the model works in z = Ψ(x) − Ψ(x*) and v = u − u0:
+
+        z_{t+1} = A z_t + B v_t,        x_t ≈ x* + C z_t.
+
+    A and B come from least squares on the training transitions, u0 (the input that holds the
+    goal) is estimated from the same data unless given (the input for which the read-out of
+    the one-step drift at the goal vanishes, see :func:`koopctl.regression.estimate_u0`), and C solves the paper's constrained
+    read-out problem min Σ‖(x_t − x*) − C Ψ(x_t) − c‖ s.t. C Ψ(x*) + c = 0 (the constant c
+    lets the read-out be exact when the lift contains the state), which is the same as
+    x_t − x* ≈ C z_t.
+
+    Parameters
+    ----------
+    dictionary : Dictionary
+        The lift: ``Identity()`` (DMD), ``Polynomial(...)``, ``RBF(...)`` (EDMD) or a trained
+        neural lift (DKRC; see :class:`koopctl.DKRC`).
+    ridge : float
+        Tikhonov weight in the least squares for A and B; 0 is the pseudo-inverse.
+    u0 : array_like, optional
+        Fix u0 instead of estimating it (DKRC passes its trained constant).
+
+    Attributes
+    ----------
+    A_ : ndarray, (N, N)
+    B_ : ndarray, (N, m)
+    C_ : ndarray, (n, N)
+    u0_ : ndarray, (m,)
+    goal_ : ndarray, (n,)
+    psi_goal_ : ndarray, (N,)
+        Ψ(x*).
+    n_state_, n_input_, n_lift_ : int
+    dt_ : float or None
+        Sample time, from the data set's environment when known.
+    fit_info_ : dict
+        Training diagnostics: number of transitions, one-step residual RMS in the lift and in the
+        state, controllability rank, and the raw constrained read-out ``C_aug`` ([C, c]).
+    meta_ : dict
+        Provenance (environment, seed, data collection) carried into saved models.
+    """
+
+    def __init__(self, dictionary: Dictionary, ridge: float = 0.0, u0: Any = None) -> None:
+        self.dictionary = dictionary
+        self.ridge = ridge
+        self.u0 = u0
+
+    # ------------------------------------------------------------------ fitting
+    def fit(self, data: Dataset, goal: Any, meta: Optional[dict[str, Any]] = None) -> "KoopmanModel":
+        """Fit the lifted linear model to the transitions of ``data``.
+
+        Parameters
+        ----------
+        data : Dataset
+            Training trajectories.
+        goal : array_like, (n,)
+            The goal state x*, the origin of the lifted coordinates.
+        meta : dict, optional
+            Extra provenance stored with the model.
+
+        Returns
+        -------
+        self
+
+        Raises
+        ------
+        ShapeError
+            A goal of the wrong width, or fewer transitions than the regression needs.
+        """
+        if not isinstance(data, Dataset):
+            raise TypeError(f"data must be a koopctl.Dataset, got {type(data).__name__}")
+        if not isinstance(self.dictionary, Dictionary):
+            raise TypeError(f"dictionary must be a koopctl Dictionary, got {type(self.dictionary).__name__}")
+        if self.ridge < 0:
+            raise ValueError(f"ridge must be >= 0, got {self.ridge}")
+        n, m = data.n_state, data.n_input
+        goal = as_1d(goal, "goal", size=n)
+        X, U, Y = data.snapshots()
+        Xs = np.vstack(data.states)
+        self.dictionary.fit(Xs)
+        N = self.dictionary.n_lift_
+        if X.shape[0] < N + m + 1:
+            raise ShapeError(
+                f"too few samples for the lift size: {X.shape[0]} transitions for a lift of N={N} "
+                f"with m={m} inputs (need at least {N + m + 1}); collect more data or shrink the lift"
+            )
+        psi_goal = self.dictionary.transform(goal[None, :])[0]
+        Z = self.dictionary.transform(X) - psi_goal
+        Zn = self.dictionary.transform(Y) - psi_goal
+        # read-out on every state of the data, with an intercept (see class notes)
+        Psi = self.dictionary.transform(Xs)
+        C_aug = fit_output(np.hstack([Psi, np.ones((Psi.shape[0], 1))]), Xs - goal,
+                           np.append(psi_goal, 1.0))
+        C = C_aug[:, :N].copy()
+        if self.u0 is None:
+            u0 = estimate_u0(Z, U, Zn, self.ridge, C=C)
+        else:
+            u0 = as_1d(self.u0, "u0", size=m)
+        A, B = fit_linear(Z, U - u0, Zn, self.ridge)
+        self.A_, self.B_, self.C_ = A, B, C
+        self.u0_, self.goal_, self.psi_goal_ = u0, goal, psi_goal
+        self.n_state_, self.n_input_, self.n_lift_ = n, m, N
+        env = data.meta.get("env") or {}
+        self.dt_ = float(env["dt"]) if "dt" in env else None
+        res = Zn - (Z @ A.T + (U - u0) @ B.T)
+        res_x = Y - (goal + (Z @ A.T + (U - u0) @ B.T) @ self.C_.T)
+        self.fit_info_ = {
+            "n_transitions": int(X.shape[0]),
+            "residual_rms_lift": float(np.sqrt(np.mean(res**2))),
+            "residual_rms_state": float(np.sqrt(np.mean(res_x**2))),
+            "readout_rms": float(np.sqrt(np.mean((Xs - goal - (Psi - psi_goal) @ self.C_.T) ** 2))),
+            "controllability_rank": controllability_rank(A, B),
+            "C_aug": C_aug,
+        }
+        self.meta_ = {k: v for k, v in data.meta.items() if k in ("env", "seed", "policy", "start",
+                                                                   "episodes", "steps", "state_names",
+                                                                   "input_names")}
+        self.meta_["n_transitions"] = int(X.shape[0])
+        self.meta_.update(meta or {})
+        return self
+
+    def _check_fitted(self) -> None:
+        check_fitted(self, "A_")
+
+    # ------------------------------------------------------------------ evaluation
+    def _rows(self, X: Any, name: str, width: int) -> tuple[np.ndarray, bool]:
+        arr = np.asarray(X, dtype=float)
+        single = arr.ndim == 1
+        return as_2d(arr[None, :] if single else arr, name, n_cols=width), single
+
+    def lift(self, X: Any) -> np.ndarray:
+        """Goal-shifted lifted coordinates z = Ψ(x) − Ψ(x*).
+
+        Parameters
+        ----------
+        X : array_like, (n_samples, n) or (n,)
+
+        Returns
+        -------
+        ndarray, (n_samples, N) (or (N,) for a single state)
+        """
+        self._check_fitted()
+        Xr, single = self._rows(X, "X", self.n_state_)
+        Z = self.dictionary.transform(Xr) - self.psi_goal_
+        return Z[0] if single else Z
+
+    def output(self, Z: Any) -> np.ndarray:
+        """The state read out of lifted coordinates: x = x* + C z. (n_samples, N) -> (n_samples, n)."""
+        self._check_fitted()
+        Zr, single = self._rows(Z, "Z", self.n_lift_)
+        Xo = self.goal_ + Zr @ self.C_.T
+        return Xo[0] if single else Xo
+
+    def step_lifted(self, Z: Any, U: Any) -> np.ndarray:
+        """One lifted step z⁺ = A z + B (u − u0). Z (k, N), U (k, m) -> (k, N)."""
+        self._check_fitted()
+        Zr, single = self._rows(Z, "Z", self.n_lift_)
+        Ur, _ = self._rows(U, "U", self.n_input_)
+        if Ur.shape[0] != Zr.shape[0]:
+            raise ShapeError(f"Z has {Zr.shape[0]} rows but U has {Ur.shape[0]}")
+        Zn = Zr @ self.A_.T + (Ur - self.u0_) @ self.B_.T
+        return Zn[0] if single else Zn
+
+    def step(self, X: Any, U: Any) -> np.ndarray:
+        """One step through the lift, x⁺ = x* + C (A z(x) + B (u − u0)). X (k, n), U (k, m) -> (k, n)."""
+        return self.output(self.step_lifted(self.lift(X), U))
+
+    def predict(self, x0: Any, U: Any) -> np.ndarray:
+        """Multi-step prediction rolled forward in the lift from one state.
+
+        Parameters
+        ----------
+        x0 : array_like, (n,)
+        U : array_like, (L, m)
+
+        Returns
+        -------
+        ndarray, (L + 1, n)
+            Row 0 is ``x0``; row k is x* + C z_k with z_{k+1} = A z_k + B (u_k − u0).
+        """
+        self._check_fitted()
+        x0 = as_1d(x0, "x0", size=self.n_state_)
+        U = np.asarray(U, dtype=float)
+        if U.ndim == 1 and self.n_input_ == 1:
+            U = U[:, None]
+        U = as_2d(U, "U", n_cols=self.n_input_)
+        z = self.lift(x0)
+        Zs = np.empty((U.shape[0], self.n_lift_))
+        V = U - self.u0_
+        for k in range(U.shape[0]):
+            z = self.A_ @ z + self.B_ @ V[k]
+            Zs[k] = z
+        return np.vstack([x0, self.goal_ + Zs @ self.C_.T])
+
+    # ------------------------------------------------------------------ analysis
+    def eigen(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Eigen-decomposition of A, sorted by decreasing modulus.
+
+        Returns
+        -------
+        eigenvalues : ndarray, (N,) complex
+        right : ndarray, (N, N) complex
+            Column i is a right eigenvector: A v_i = λ_i v_i.
+        left : ndarray, (N, N) complex
+            Column i is the matching left eigenvector: w_iᴴ A = λ_i w_iᴴ, scaled so w_iᴴ v_i = 1.
+        """
+        self._check_fitted()
+        import scipy.linalg
+
+        lam, W, V = scipy.linalg.eig(self.A_, left=True, right=True)
+        order = np.argsort(-np.abs(lam), kind="stable")
+        lam, W, V = lam[order], W[:, order], V[:, order]
+        scale = np.einsum("ij,ij->j", W.conj(), V)
+        W = W / scale.conj()
+        return lam, V, W
+
+    def eigenfunctions(self, X: Any) -> np.ndarray:
+        """Koopman eigenfunctions φ_i(x) = w_iᴴ z(x) on states X, in the order of :meth:`eigen`.
+
+        For the uncontrolled part of the model, φ_i(x⁺) ≈ λ_i φ_i(x).
+
+        Returns
+        -------
+        ndarray, (n_samples, N) complex
+        """
+        _, _, W = self.eigen()
+        return self.lift(X) @ W.conj()
+
+    def controllability_rank(self) -> int:
+        """Dimension of the controllable subspace of (A, B)."""
+        self._check_fitted()
+        return controllability_rank(self.A_, self.B_)
+
+    # ------------------------------------------------------------------ CasADi
+    def to_casadi(self) -> dict[str, ca.Function]:
+        """The model as named CasADi Functions on SX (column vectors: CasADi's convention).
+
+        Returns
+        -------
+        dict
+            ``lift``: x (n) -> z (N); ``step_lifted``: (z, u) -> z_next;
+            ``output``: z -> x; ``step``: (x, u) -> x_next, the step through the lift.
+        """
+        self._check_fitted()
+        n, m, N = self.n_state_, self.n_input_, self.n_lift_
+        x = ca.SX.sym("x", n)
+        z = ca.SX.sym("z", N)
+        u = ca.SX.sym("u", m)
+        A, B, C = ca.DM(self.A_), ca.DM(self.B_), ca.DM(self.C_)
+        u0, goal, psi_goal = ca.DM(self.u0_), ca.DM(self.goal_), ca.DM(self.psi_goal_)
+        z_of_x = self.dictionary.casadi(x) - psi_goal
+        zn = ca.mtimes(A, z) + ca.mtimes(B, u - u0)
+        lift = ca.Function("lift", [x], [z_of_x], ["x"], ["z"])
+        step_lifted = ca.Function("step_lifted", [z, u], [zn], ["z", "u"], ["z_next"])
+        output = ca.Function("output", [z], [goal + ca.mtimes(C, z)], ["z"], ["x"])
+        x_next = goal + ca.mtimes(C, ca.mtimes(A, z_of_x) + ca.mtimes(B, u - u0))
+        step = ca.Function("step", [x, u], [x_next], ["x", "u"], ["x_next"])
+        return {"lift": lift, "step_lifted": step_lifted, "output": output, "step": step}
+
+    # ------------------------------------------------------------------ persistence
+    def save(self, path: str | os.PathLike) -> Path:
+        """Save as a self-describing folder (``model.json`` + ``arrays.npz``); see :func:`koopctl.load`."""
+        from .io import save_model
+
+        return save_model(self, path)
+
+    def __repr__(self) -> str:
+        if getattr(self, "A_", None) is None:
+            return f"KoopmanModel({self.dictionary!r}, not fitted)"
+        return (f"KoopmanModel({self.dictionary!r}, n={self.n_state_}, m={self.n_input_}, "
+                f"N={self.n_lift_})")

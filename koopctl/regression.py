@@ -1,0 +1,148 @@
+"""Least squares for the lifted model: A, B, u0 and the read-out C. One path for every dictionary."""
+from __future__ import annotations
+
+from typing import Optional
+
+import numpy as np
+import scipy.linalg
+
+from ._validation import ShapeError
+
+__all__ = ["fit_linear", "estimate_u0", "fit_output", "controllability_rank"]
+
+
+def _lstsq(G: np.ndarray, Y: np.ndarray, ridge: float) -> np.ndarray:
+    """argmin_W ‖G W − Y‖² + ridge ‖W‖², by the pseudo-inverse when ridge is 0."""
+    if ridge < 0:
+        raise ValueError(f"ridge must be >= 0, got {ridge}")
+    if ridge == 0:
+        W, *_ = scipy.linalg.lstsq(G, Y, lapack_driver="gelsd")
+        return W
+    k = G.shape[1]
+    return scipy.linalg.solve(G.T @ G + ridge * np.eye(k), G.T @ Y, assume_a="pos")
+
+
+def fit_linear(
+    Z: np.ndarray, V: np.ndarray, Z_next: np.ndarray, ridge: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Fit z_{t+1} ≈ A z_t + B v_t by least squares.
+
+    This is the paper's ``[A, B] = z_{t+1} [z_t; U]ᵀ ([z_t; U][z_t; U]ᵀ)†`` written with rows as
+    samples (a minimum-norm solution when the regressors are rank deficient).
+
+    Parameters
+    ----------
+    Z : ndarray, (n_samples, N)
+    V : ndarray, (n_samples, m)
+    Z_next : ndarray, (n_samples, N)
+    ridge : float
+        Tikhonov weight; 0 gives the pseudo-inverse solution.
+
+    Returns
+    -------
+    A : ndarray, (N, N)
+    B : ndarray, (N, m)
+    """
+    if not (Z.shape[0] == V.shape[0] == Z_next.shape[0]) or Z.shape[1] != Z_next.shape[1]:
+        raise ShapeError(f"fit_linear: inconsistent shapes Z {Z.shape}, V {V.shape}, Z_next {Z_next.shape}")
+    N = Z.shape[1]
+    W = _lstsq(np.hstack([Z, V]), Z_next, ridge)
+    return W[:N].T.copy(), W[N:].T.copy()
+
+
+def estimate_u0(
+    Z: np.ndarray,
+    U: np.ndarray,
+    Z_next: np.ndarray,
+    ridge: float = 0.0,
+    C: Optional[np.ndarray] = None,
+) -> np.ndarray:
+    """The constant input u0 that holds the goal z = 0 at rest.
+
+    Fits z_{t+1} ≈ A z_t + B u_t + c. Without ``C`` it returns the least-squares u0 with
+    B u0 + c ≈ 0 in the lift, ``u0 = −B† c``; with a read-out ``C`` it asks that the *state*
+    stays at the goal, C (B u0 + c) ≈ 0, i.e. ``u0 = −(C B)† C c`` — which ignores drift in
+    lifted coordinates that the read-out does not see (an RBF of a linear system, say).
+
+    Returns
+    -------
+    ndarray, (m,)
+    """
+    n = Z.shape[0]
+    N, m = Z.shape[1], U.shape[1]
+    W = _lstsq(np.hstack([Z, U, np.ones((n, 1))]), Z_next, ridge)
+    B, c = W[N: N + m].T, W[N + m]
+    if C is None:
+        return -np.linalg.pinv(B) @ c
+    return -np.linalg.pinv(C @ B) @ (C @ c)
+
+
+def fit_output(Phi: np.ndarray, E: np.ndarray, phi_goal: np.ndarray) -> np.ndarray:
+    """Equality-constrained least squares for the read-out: min ‖E − Φ Cᵀ‖ s.t. C φ* = 0.
+
+    Solved in the null space of φ*ᵀ: every row of C is written as ``N w`` with the columns of
+    ``N`` an orthonormal basis of {c : cᵀφ* = 0}, which makes the constraint hold to round-off.
+
+    Parameters
+    ----------
+    Phi : ndarray, (n_samples, K)
+        Regressors (lifted states).
+    E : ndarray, (n_samples, n)
+        Targets (states, shifted so that the goal is 0).
+    phi_goal : ndarray, (K,)
+        The lifted goal φ*.
+
+    Returns
+    -------
+    C : ndarray, (n, K)
+    """
+    phi_goal = np.asarray(phi_goal, dtype=float).reshape(-1)
+    if Phi.shape[1] != phi_goal.size or Phi.shape[0] != E.shape[0]:
+        raise ShapeError(f"fit_output: inconsistent shapes Phi {Phi.shape}, E {E.shape}, phi* {phi_goal.shape}")
+    if np.linalg.norm(phi_goal) == 0:
+        W = _lstsq(Phi, E, 0.0)
+        return W.T
+    Nb = scipy.linalg.null_space(phi_goal[None, :])
+    W = _lstsq(Phi @ Nb, E, 0.0)
+    return (Nb @ W).T
+
+
+def controllability_rank(A: np.ndarray, B: np.ndarray, tol: Optional[float] = None) -> int:
+    """Dimension of the controllable subspace of (A, B).
+
+    Built as an orthonormal Krylov basis of [B, AB, A²B, …] with re-orthogonalisation, which
+    stays well conditioned where the raw controllability matrix (powers of A up to N−1) does
+    not; equal to ``rank(ctrb(A, B))`` when that is computable.
+
+    Parameters
+    ----------
+    A : ndarray, (N, N)
+    B : ndarray, (N, m)
+    tol : float, optional
+        Relative threshold for a new direction; ``N * eps * 1e3`` by default.
+    """
+    N = A.shape[0]
+    if A.shape != (N, N) or B.shape[0] != N:
+        raise ShapeError(f"controllability_rank: A {A.shape} and B {B.shape} do not fit")
+    tol = N * np.finfo(float).eps * 1e3 if tol is None else tol
+    scale = max(np.linalg.norm(B), 1e-300)
+    basis = np.zeros((N, 0))
+    block = B / scale
+    for _ in range(N):
+        new = []
+        for v in block.T:
+            w = v - basis @ (basis.T @ v)
+            w = w - basis @ (basis.T @ w)
+            for q in new:
+                w = w - q * (q @ w)
+            nw = np.linalg.norm(w)
+            if nw > tol * max(1.0, np.linalg.norm(v)):
+                new.append(w / nw)
+        if not new:
+            break
+        Q = np.array(new).T
+        basis = np.hstack([basis, Q])
+        if basis.shape[1] >= N:
+            break
+        block = A @ Q
+    return int(min(basis.shape[1], N))

@@ -1,0 +1,37 @@
+"""Shared fixtures: small seeded systems and data sets."""
+import numpy as np
+import pytest
+
+import koopctl as kc
+
+
+def linear_dataset(A, B, n_traj=6, T=40, seed=0, u0=None, x_shift=None):
+    """Noise-free trajectories of x⁺ = A (x − s) + B (u − u0) + s with random inputs."""
+    rng = np.random.default_rng(seed)
+    n, m = B.shape
+    u0 = np.zeros(m) if u0 is None else np.asarray(u0, float)
+    s = np.zeros(n) if x_shift is None else np.asarray(x_shift, float)
+    S, U = [], []
+    for _ in range(n_traj):
+        x = s + rng.normal(size=n)
+        xs, us = [x], rng.normal(size=(T, m)) + u0
+        for u in us:
+            x = A @ (x - s) + B @ (u - u0) + s
+            xs.append(x)
+        S.append(np.array(xs))
+        U.append(us)
+    return kc.Dataset.from_trajectories(S, U)
+
+
+@pytest.fixture
+def lin2():
+    A = np.array([[0.9, 0.1], [-0.2, 0.8]])
+    B = np.array([[0.0], [0.5]])
+    return A, B, linear_dataset(A, B)
+
+
+@pytest.fixture(scope="session")
+def pendulum_data():
+    env = kc.make_env("Pendulum-v1")
+    data = kc.collect(env, episodes=40, steps=200, seed=0)
+    return env, data.split((0.7, 0.15, 0.15), seed=0)

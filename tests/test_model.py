@@ -1,0 +1,156 @@
+"""KoopmanModel: exact recovery, prediction, eigen-analysis, CasADi, persistence, bad input."""
+import json
+
+import numpy as np
+import pytest
+
+import koopctl as kc
+from conftest import linear_dataset
+
+MODELS = {
+    "dmd": lambda: kc.Identity(),
+    "poly": lambda: kc.Polynomial(2),
+    "rbf": lambda: kc.RBF(n_centers=20, random_state=0),
+}
+
+
+def test_dmd_recovers_known_system_exactly(lin2):
+    A, B, data = lin2
+    m = kc.KoopmanModel(kc.Identity()).fit(data, goal=[0.0, 0.0])
+    np.testing.assert_allclose(m.A_, A, atol=1e-12)
+    np.testing.assert_allclose(m.B_, B, atol=1e-12)
+    np.testing.assert_allclose(m.u0_, 0.0, atol=1e-12)
+    np.testing.assert_allclose(m.C_, np.eye(2), atol=1e-12)
+    assert m.controllability_rank() == 2
+
+
+def test_dmd_recovers_shifted_goal_and_holding_input():
+    A = np.array([[0.95, 0.1], [-0.1, 0.9]])
+    B = np.array([[0.2], [1.0]])
+    goal, u0 = np.array([1.0, -2.0]), np.array([0.7])
+    data = linear_dataset(A, B, u0=u0, x_shift=goal)
+    m = kc.KoopmanModel(kc.Identity()).fit(data, goal=goal)
+    np.testing.assert_allclose(m.u0_, u0, atol=1e-10)
+    np.testing.assert_allclose(m.A_, A, atol=1e-10)
+    np.testing.assert_allclose(m.step(goal, u0), goal, atol=1e-10)
+
+
+def test_predict_equals_manual_rollout(lin2):
+    A, B, data = lin2
+    m = kc.KoopmanModel(kc.RBF(n_centers=10)).fit(data, goal=[0.0, 0.0])
+    U = np.random.default_rng(1).normal(size=(6, 1))
+    x0 = np.array([0.3, -0.4])
+    z = m.lift(x0)
+    expect = [x0]
+    for u in U:
+        z = m.A_ @ z + m.B_ @ (u - m.u0_)
+        expect.append(m.goal_ + m.C_ @ z)
+    np.testing.assert_allclose(m.predict(x0, U), np.array(expect), atol=1e-12)
+    # with the state in the lift the read-out is exact: C = [I, 0]
+    np.testing.assert_allclose(m.C_[:, :2], np.eye(2), atol=1e-9)
+    np.testing.assert_allclose(m.C_[:, 2:], 0.0, atol=1e-9)
+    # and the true linear system is predicted exactly
+    xs = [x0]
+    for u in U:
+        xs.append(A @ xs[-1] + B @ u)
+    np.testing.assert_allclose(m.predict(x0, U), np.array(xs), atol=1e-8)
+
+
+def test_constrained_readout_holds(pendulum_data):
+    env, (train, _, _) = pendulum_data
+    m = kc.KoopmanModel(kc.RBF(n_centers=30, include_state=False)).fit(train, goal=env.goal)
+    C_aug = m.fit_info_["C_aug"]
+    phi_goal = np.append(m.psi_goal_, 1.0)
+    assert abs(C_aug @ phi_goal).max() < 1e-10 * max(1.0, abs(C_aug).max())
+    np.testing.assert_allclose(m.output(m.lift(env.goal)), env.goal, atol=1e-12)
+
+
+def test_eigenfunctions_of_linear_system(lin2):
+    A, B, data = lin2
+    m = kc.KoopmanModel(kc.Identity()).fit(data, goal=[0.0, 0.0])
+    lam, V, W = m.eigen()
+    np.testing.assert_allclose(np.sort_complex(lam), np.sort_complex(np.linalg.eigvals(A)), atol=1e-12)
+    np.testing.assert_allclose(A @ V, V * lam, atol=1e-12)
+    np.testing.assert_allclose(W.conj().T @ A, lam[:, None] * W.conj().T, atol=1e-12)
+    X = np.random.default_rng(0).normal(size=(8, 2))
+    phi, phi_next = m.eigenfunctions(X), m.eigenfunctions(X @ A.T)
+    np.testing.assert_allclose(phi_next, phi * lam, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", sorted(MODELS))
+def test_casadi_functions_equal_numpy(name, lin2):
+    _, _, data = lin2
+    m = kc.KoopmanModel(MODELS[name]()).fit(data, goal=[0.1, 0.0])
+    f = m.to_casadi()
+    rng = np.random.default_rng(2)
+    X, U = rng.normal(size=(7, 2)), rng.normal(size=(7, 1))
+    np.testing.assert_allclose(np.array(f["lift"].map(7)(X.T)).T, m.lift(X), atol=1e-10)
+    np.testing.assert_allclose(np.array(f["step"].map(7)(X.T, U.T)).T, m.step(X, U), atol=1e-10)
+    Z = m.lift(X)
+    np.testing.assert_allclose(np.array(f["step_lifted"].map(7)(Z.T, U.T)).T, m.step_lifted(Z, U), atol=1e-10)
+    np.testing.assert_allclose(np.array(f["output"].map(7)(Z.T)).T, m.output(Z), atol=1e-12)
+    assert f["step"].name_in() == ["x", "u"] and f["step"].name_out() == ["x_next"]
+
+
+@pytest.mark.parametrize("name", sorted(MODELS))
+def test_save_load_bit_for_bit(name, lin2, tmp_path):
+    _, _, data = lin2
+    m = kc.KoopmanModel(MODELS[name]()).fit(data, goal=[0.1, 0.0])
+    m.save(tmp_path / "m")
+    m2 = kc.load(tmp_path / "m")
+    U = np.linspace(-1, 1, 9)[:, None]
+    np.testing.assert_array_equal(m2.predict([0.2, 0.1], U), m.predict([0.2, 0.1], U))
+    np.testing.assert_array_equal(m2.A_, m.A_)
+    meta = json.loads((tmp_path / "m" / "model.json").read_text())
+    assert meta["versions"]["koopctl"] == kc.__version__ and meta["n_lift"] == m.n_lift_
+    m.save(tmp_path / "m")  # overwriting a model folder works
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
+def test_load_refuses_other_format_version(lin2, tmp_path):
+    _, _, data = lin2
+    kc.KoopmanModel(kc.Identity()).fit(data, goal=[0.0, 0.0]).save(tmp_path / "m")
+    p = tmp_path / "m" / "model.json"
+    meta = json.loads(p.read_text())
+    meta["format_version"] = 999
+    meta["versions"]["koopctl"] = "9.9.9"
+    p.write_text(json.dumps(meta))
+    with pytest.raises(kc.ModelVersionError, match="koopctl 9.9.9 in model format 999"):
+        kc.load(tmp_path / "m")
+    with pytest.raises(FileNotFoundError, match="no koopctl model"):
+        kc.load(tmp_path / "nowhere")
+
+
+def test_bad_input(lin2):
+    _, _, data = lin2
+    with pytest.raises(kc.ShapeError, match=r"goal: expected \(2,\)"):
+        kc.KoopmanModel(kc.Identity()).fit(data, goal=[0.0, 0.0, 0.0])
+    with pytest.raises(kc.ShapeError, match="too few samples"):
+        kc.KoopmanModel(kc.Polynomial(8)).fit(data.head(30), goal=[0.0, 0.0])
+    with pytest.raises(kc.NotFittedError):
+        kc.KoopmanModel(kc.Identity()).predict([0, 0], [[0.0]])
+    m = kc.KoopmanModel(kc.Identity()).fit(data, goal=[0.0, 0.0])
+    with pytest.raises(kc.ShapeError):
+        m.predict([0.0, 0.0], np.zeros((3, 2)))
+    with pytest.raises(ValueError, match="NaN"):
+        m.lift([np.nan, 0.0])
+    with pytest.raises(TypeError, match="Dataset"):
+        kc.KoopmanModel(kc.Identity()).fit(np.zeros((3, 2)), goal=[0, 0])
+
+
+def _rmse_at(model, data, horizon):
+    errs, pers = [], []
+    for x, u in zip(data.states, data.inputs):
+        for t0 in range(0, u.shape[0] - horizon, 10):
+            pred = model.predict(x[t0], u[t0: t0 + horizon])[-1]
+            errs.append(pred - x[t0 + horizon])
+            pers.append(x[t0] - x[t0 + horizon])
+    return np.sqrt(np.mean(np.square(errs))), np.sqrt(np.mean(np.square(pers)))
+
+
+def test_pendulum_edmd_beats_persistence(pendulum_data):
+    env, (train, _, test) = pendulum_data
+    m = kc.KoopmanModel(kc.RBF(n_centers=60, random_state=0)).fit(train, goal=env.goal)
+    for h in (1, 10):
+        err, persistence = _rmse_at(m, test, h)
+        assert err < 0.5 * persistence, (h, err, persistence)
