@@ -1,0 +1,116 @@
+"""Multi-step prediction accuracy of DMD, EDMD and DKRC lifts on held-out pendulum trajectories.
+
+    python studies/prediction_benchmark.py             # the README's table (a few minutes)
+    python studies/prediction_benchmark.py --quick     # seconds, for the tests
+
+Writes ``prediction.csv`` (one row per model and horizon: per-state RMSE, lift size, fit
+time) and ``prediction_error.png`` (RMSE against horizon) into ``--out``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+import koopctl as kc
+from koopctl.metrics import prediction_errors
+from koopctl.plots import plot_prediction_error
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--episodes", type=int, default=100, help="trajectories collected (default 100)")
+    p.add_argument("--steps", type=int, default=200, help="steps per trajectory (default 200)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--horizon", type=int, default=50, help="largest prediction horizon")
+    p.add_argument("--rbf", type=int, nargs="+", default=[21, 100],
+                   help="numbers of thin-plate RBF centres (lift size = centres + 3)")
+    p.add_argument("--poly", type=int, nargs="+", default=[3], help="polynomial degrees")
+    p.add_argument("--dkrc", choices=["train", "load", "off"], default="train",
+                   help="train DKRC on the same data (default), load models/pendulum_dkrc, or skip")
+    p.add_argument("--dkrc-epochs", type=int, default=None, help="override DKRC's default epochs")
+    p.add_argument("--out", type=Path, default=Path("results/prediction"))
+    p.add_argument("--quick", action="store_true", help="tiny settings, for the tests")
+    a = p.parse_args(argv)
+    if a.quick:
+        a.episodes, a.steps, a.horizon, a.rbf, a.poly = 12, 60, 20, [10], [2]
+        a.dkrc_epochs = 3 if a.dkrc_epochs is None else a.dkrc_epochs
+    return a
+
+
+def main(argv=None) -> pd.DataFrame:
+    a = parse_args(argv)
+    env = kc.make_env("Pendulum-v1")
+    data = kc.collect(env, episodes=a.episodes, steps=a.steps, seed=a.seed)
+    train, val, test = data.split((0.7, 0.15, 0.15), seed=a.seed)
+    print(f"data: {data}; train {train.n_transitions}, test {test.n_transitions} transitions")
+
+    candidates = [("persistence", None), ("DMD", kc.Identity())]
+    candidates += [(f"EDMD-poly{d}", kc.Polynomial(d)) for d in a.poly]
+    candidates += [(f"EDMD-RBF{k}", kc.RBF(n_centers=k, random_state=a.seed)) for k in a.rbf]
+    models, rows, curves = {}, [], {}
+    for label, dictionary in candidates:
+        if dictionary is None:
+            continue
+        t = time.perf_counter()
+        models[label] = kc.KoopmanModel(dictionary).fit(train, goal=env.goal)
+        models[label].fit_seconds = time.perf_counter() - t
+    if a.dkrc != "off" and hasattr(kc, "DKRC"):
+        t = time.perf_counter()
+        if a.dkrc == "load":
+            m = kc.load(Path(__file__).resolve().parents[1] / "models" / "pendulum_dkrc")
+        else:
+            kw = {"random_state": a.seed}
+            if a.dkrc_epochs is not None:
+                kw["epochs"] = a.dkrc_epochs
+            m = kc.DKRC(**kw).fit(train, val, goal=env.goal)
+        m.fit_seconds = time.perf_counter() - t
+        models[f"DKRC (N={m.n_lift_})"] = m
+        same = f"EDMD-RBF{m.n_lift_ - 3}"
+        if m.n_lift_ > 3 and same not in models:
+            t = time.perf_counter()
+            models[same] = kc.KoopmanModel(kc.RBF(n_centers=m.n_lift_ - 3, random_state=a.seed)).fit(train, goal=env.goal)
+            models[same].fit_seconds = time.perf_counter() - t
+
+    names = env.state_names
+    # persistence: predict that the state stays where it is
+    class _Persist:
+        def lift(self, X):
+            return np.asarray(X)
+        def step_lifted(self, Z, U):
+            return Z
+        def output(self, Z):
+            return Z
+    all_models = {"persistence": _Persist(), **models}
+    for label, m in all_models.items():
+        err = prediction_errors(m, test, a.horizon, stride=10)
+        with np.errstate(over="ignore", invalid="ignore"):
+            rmse = np.sqrt(np.mean(err**2, axis=1))  # (L, n)
+        curves[label] = rmse
+        for h in sorted({1, 10, a.horizon} & set(range(1, a.horizon + 1))):
+            row = {"model": label, "n_lift": getattr(m, "n_lift_", 3), "horizon": h,
+                   "fit_s": round(getattr(m, "fit_seconds", 0.0), 3)}
+            row.update({f"rmse_{s}": rmse[h - 1, i] for i, s in enumerate(names)})
+            row["rmse_mean"] = float(np.sqrt(np.mean(rmse[h - 1] ** 2)))
+            rows.append(row)
+    df = pd.DataFrame(rows)
+    a.out.mkdir(parents=True, exist_ok=True)
+    df.to_csv(a.out / "prediction.csv", index=False)
+    finite = {k: np.where(np.isfinite(v), v, np.nan) for k, v in curves.items()}
+    plot_prediction_error(finite, a.out / "prediction_error.png", state_names=names)
+    (a.out / "prediction_meta.json").write_text(json.dumps(
+        {"args": {k: str(v) for k, v in vars(a).items()}, "versions": kc.io.package_versions(),
+         "data": repr(data)}, indent=2))
+    with pd.option_context("display.width", 160, "display.float_format", "{:.4g}".format):
+        print(df.to_string(index=False))
+    print(f"wrote {a.out / 'prediction.csv'} and {a.out / 'prediction_error.png'}")
+    return df
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
