@@ -11,7 +11,7 @@ import numpy as np
 from ._validation import ShapeError, as_1d, as_2d, check_fitted
 from .data import Dataset
 from .dictionaries.base import Dictionary
-from .regression import controllability_rank, estimate_u0, fit_linear, fit_output
+from .regression import controllability_rank, estimate_u0, estimate_u0_local, fit_linear, fit_output
 
 __all__ = ["KoopmanModel"]
 
@@ -24,8 +24,8 @@ class KoopmanModel:
         z_{t+1} = A z_t + B v_t,        x_t ≈ x* + C z_t.
 
     A and B come from least squares on the training transitions, u0 (the input that holds the
-    goal) is estimated from the same data unless given (the input for which the read-out of
-    the one-step drift at the goal vanishes, see :func:`koopctl.regression.estimate_u0`), and C solves the paper's constrained
+    goal) is estimated from the same data unless given (by default from a local affine model
+    of the transitions nearest the goal, see :func:`koopctl.regression.estimate_u0_local`), and C solves the paper's constrained
     read-out problem min Σ‖(x_t − x*) − C Ψ(x_t) − c‖ s.t. C Ψ(x*) + c = 0 (the constant c
     lets the read-out be exact when the lift contains the state), which is the same as
     x_t − x* ≈ C z_t.
@@ -37,8 +37,11 @@ class KoopmanModel:
         neural lift (DKRC; see :class:`koopctl.DKRC`).
     ridge : float
         Tikhonov weight in the least squares for A and B; 0 is the pseudo-inverse.
-    u0 : array_like, optional
-        Fix u0 instead of estimating it (DKRC passes its trained constant).
+    u0 : None, "local", "lift" or array_like (m,)
+        How u0 is found: ``None``/``"local"`` (default) from the transitions nearest the goal;
+        ``"lift"`` from an intercept in the lifted regression, the one for which the read-out
+        of the drift at the goal vanishes (:func:`koopctl.regression.estimate_u0`); an array
+        fixes it (DKRC passes its trained constant).
 
     Attributes
     ----------
@@ -111,8 +114,12 @@ class KoopmanModel:
         C_aug = fit_output(np.hstack([Psi, np.ones((Psi.shape[0], 1))]), Xs - goal,
                            np.append(psi_goal, 1.0))
         C = C_aug[:, :N].copy()
-        if self.u0 is None:
+        if self.u0 is None or (isinstance(self.u0, str) and self.u0 == "local"):
+            u0 = estimate_u0_local(X, U, Y, goal)
+        elif isinstance(self.u0, str) and self.u0 == "lift":
             u0 = estimate_u0(Z, U, Zn, self.ridge, C=C)
+        elif isinstance(self.u0, str):
+            raise ValueError(f"u0 must be None, 'local', 'lift' or an array, got {self.u0!r}")
         else:
             u0 = as_1d(self.u0, "u0", size=m)
         A, B = fit_linear(Z, U - u0, Zn, self.ridge)

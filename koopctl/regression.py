@@ -8,7 +8,7 @@ import scipy.linalg
 
 from ._validation import ShapeError
 
-__all__ = ["fit_linear", "estimate_u0", "fit_output", "controllability_rank"]
+__all__ = ["fit_linear", "estimate_u0", "estimate_u0_local", "fit_output", "controllability_rank"]
 
 
 def _lstsq(G: np.ndarray, Y: np.ndarray, ridge: float) -> np.ndarray:
@@ -75,6 +75,44 @@ def estimate_u0(
     if C is None:
         return -np.linalg.pinv(B) @ c
     return -np.linalg.pinv(C @ B) @ (C @ c)
+
+
+def estimate_u0_local(
+    X: np.ndarray, U: np.ndarray, Y: np.ndarray, goal: np.ndarray, fraction: float = 0.1
+) -> np.ndarray:
+    """The input that holds the goal, from the transitions that start nearest to it.
+
+    Fits the local affine model x_{t+1} − x* ≈ F (x_t − x*) + G u_t + c on the ``fraction`` of
+    transitions whose start is nearest to the goal (distances in units of each coordinate's
+    standard deviation) and returns ``u0 = −G† c``: the input for which the goal is a fixed
+    point of that model. Unlike an intercept in the lift, it is not biased by how well the
+    lift fits far from the goal.
+
+    Parameters
+    ----------
+    X, Y : ndarray, (n_samples, n)
+        States and successor states.
+    U : ndarray, (n_samples, m)
+    goal : ndarray, (n,)
+    fraction : float
+        Share of the transitions used, in (0, 1]; at least n + m + 1 of them.
+
+    Returns
+    -------
+    ndarray, (m,)
+    """
+    if not 0 < fraction <= 1:
+        raise ValueError(f"fraction must be in (0, 1], got {fraction}")
+    n, m = X.shape[1], U.shape[1]
+    k = min(X.shape[0], max(int(np.ceil(fraction * X.shape[0])), 4 * (n + m + 1)))
+    scale = X.std(axis=0)
+    scale = np.where(scale > 0, scale, 1.0)
+    d = (((X - goal) / scale) ** 2).sum(axis=1)
+    near = np.argsort(d, kind="stable")[:k]
+    G = np.hstack([X[near] - goal, U[near], np.ones((k, 1))])
+    W = _lstsq(G, Y[near] - goal, 0.0)
+    Gu, c = W[n: n + m].T, W[n + m]
+    return -np.linalg.pinv(Gu) @ c
 
 
 def fit_output(Phi: np.ndarray, E: np.ndarray, phi_goal: np.ndarray) -> np.ndarray:

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from koopctl.regression import controllability_rank, estimate_u0, fit_linear, fit_output
+from koopctl.regression import (controllability_rank, estimate_u0, estimate_u0_local, fit_linear,
+                                fit_output)
 
 
 def test_fit_linear_recovers_exact_system():
@@ -76,3 +77,16 @@ def test_estimate_u0_in_state_ignores_unseen_lift_drift():
     C = np.array([[1.0, 0, 0], [0, 1.0, 0]])
     np.testing.assert_allclose(estimate_u0(Z, U, Zn, C=C), 0.0, atol=1e-12)
     assert abs(estimate_u0(Z, U, Zn)[0]) > 0.1
+
+
+def test_estimate_u0_local_recovers_equilibrium_input():
+    # pendulum-like: x⁺ = x + dt (sin(x) + u − 0.4) has the equilibrium x* = 0 at u0 = 0.4;
+    # far from it the dynamics are nonlinear, near it the local affine fit is close to exact
+    rng = np.random.default_rng(6)
+    X = rng.uniform(-3, 3, size=(4000, 1))
+    U = rng.uniform(-1, 1, size=(4000, 1))
+    Y = X + 0.05 * (np.sin(X) + U - 0.4)
+    u0 = estimate_u0_local(X, U, Y, goal=np.zeros(1), fraction=0.05)
+    np.testing.assert_allclose(u0, [0.4], atol=1e-3)
+    with pytest.raises(ValueError, match="fraction"):
+        estimate_u0_local(X, U, Y, np.zeros(1), fraction=0)
