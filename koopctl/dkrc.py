@@ -1,0 +1,630 @@
+"""DKRC: learn a neural Koopman lift for control (Han, Hao and Vaidya).
+
+The only module of koopctl besides the tests that imports torch, and only inside :meth:`DKRC.fit`.
+The result is a plain :class:`~koopctl.KoopmanModel` whose dictionary is a
+:class:`~koopctl.dictionaries.NeuralDictionary` (numpy weights), so it is saved, loaded,
+evaluated and turned into CasADi without torch.
+
+The paper's algorithm, and what is kept of it
+---------------------------------------------
+An MLP ψ_θ (four hidden tanh layers with biases, output width N) lifts the state;
+z = Ψ(x) − Ψ(x*) and v = u − u0 with u0 a trained constant. A (N×N) and B (N×m) start random,
+are held fixed within an epoch and are refitted at its end by the pseudo-inverse formula
+([A, B] = z_{t+1} [z_t; v]†, :func:`koopctl.regression.fit_linear` on the training set), blended
+in with rate 0.5 (``ab_update="paper"``). The loss is L = L1 + L2 with
+
+- L1 = linearity residual ‖z_{t+1} − K z_t‖, K = z_{t+1} z_t† (batch least squares), plus the
+  controlled residual ‖z_{t+1} − A z_t − B v_t‖;
+- L2 = (N − rank ctrb(A, B)) + ‖A‖₁ + ‖B‖₁, with [A, B] the batch's least-squares fit.
+
+Every residual is a mean square divided by the batch variance of each lifted coordinate, so
+shrinking the features does not lower the loss (the collapse a plain MLP lift falls into). The
+rank is an integer without a gradient: it stays in the reported loss (``rank_deficit``) and a
+differentiable surrogate (``w_rank``) pushes the Arnoldi residuals of the Krylov sequence
+B, AB, A²B, … above ``rank_tol``, which is what :func:`koopctl.regression.controllability_rank`
+counts.
+
+Beyond the paper (all parameters; the defaults are what measured best on Pendulum-v1, see
+``studies/dkrc_ablation.py``): the state in the lift (``include_state``), a k-step prediction loss
+with a horizon ramped up over the first epochs (``horizon``, ``horizon_ramp``, ``w_kstep``), and
+A, B taken from a differentiable least-squares fit on each batch (``ab_update="lstsq"``, the same
+fit :class:`~koopctl.KoopmanModel` makes at the end) or trained by gradient
+(``ab_update="gradient"``). Whatever the training mode, the returned model's A, B and C come
+from :meth:`KoopmanModel.fit`, the foundation's one regression path, with u0 the trained constant.
+"""
+from __future__ import annotations
+
+import copy
+import math
+import time
+from typing import Any, Optional, Sequence
+
+import numpy as np
+
+from ._validation import (
+    DependencyNotInstalled,
+    ShapeError,
+    TrainingDivergedError,
+    as_1d,
+    check_positive_int,
+)
+from .data import Dataset
+from .dictionaries.neural import NeuralDictionary
+from .regression import controllability_rank, fit_linear
+
+__all__ = ["DKRC"]
+
+_TORCH_HINT = 'DKRC training needs PyTorch; install it with `pip install "koopctl[torch]"`'
+_AB_MODES = ("lstsq", "paper", "gradient")
+_ACTIVATIONS = ("tanh", "relu", "sigmoid", "softplus")
+_EPS = 1e-12
+
+
+def _import_torch():
+    try:
+        import torch
+    except ImportError as exc:
+        raise DependencyNotInstalled(f"{_TORCH_HINT} ({exc})") from None
+    return torch
+
+
+class DKRC:
+    """Deep Koopman Representation for Control: trains a neural lift, returns a KoopmanModel.
+
+    Parameters
+    ----------
+    n_lift : int
+        Lifted width N (the state included when ``include_state``; the network then outputs
+        N − n features).
+    hidden : sequence of int
+        Widths of the hidden layers (the paper: four, tanh, with biases).
+    activation : {"tanh", "relu", "sigmoid", "softplus"}
+    include_state : bool
+        Ψ(x) = [x, NN(x)]: the state is read out exactly and the lift cannot collapse to zero.
+    epochs : int
+        Largest number of passes over the training windows.
+    lr : float
+        Adam learning rate.
+    batch_size : int
+        Trajectory windows per gradient step (each window has ``horizon + 1`` states).
+    horizon : int
+        Largest prediction horizon H of the k-step loss (1 = one-step training only).
+    horizon_ramp : int
+        Epochs over which the horizon grows linearly from 1 to H.
+    ab_update : {"lstsq", "paper", "gradient"}
+        Where the A, B of the controlled and k-step residuals come from: a differentiable
+        least-squares fit on each batch; the paper's matrices frozen within an epoch and
+        refitted analytically at its end with blend rate ``ab_blend``; or parameters trained
+        by gradient (initialised by least squares).
+    ab_blend : float
+        The paper's rate for blending the refitted A, B in at the end of an epoch.
+    w_linearity, w_residual, w_kstep : float
+        Weights of the autonomous linearity residual (K = z⁺ z†), the controlled one-step
+        residual and the k-step residual (mean over steps 1..h of the lifted rollout error).
+    w_l1 : float
+        Weight of ‖A‖₁ + ‖B‖₁ (mean absolute entries of the batch's least-squares A, B).
+    w_rank : float
+        Weight of the differentiable controllability surrogate; 0 switches it off.
+    rank_tol : float
+        Relative Arnoldi residual below which the surrogate counts a direction as lost.
+    ridge : float
+        Tikhonov weight of the final :class:`KoopmanModel` least squares (and, floored at a
+        tiny relative value, of the batch fits during training).
+    grad_clip : float or None
+        Largest gradient norm; None disables clipping.
+    patience : int
+        Stop after this many epochs without a better validation loss; the best weights are kept.
+    time_limit : float or None
+        Stop (keeping the best weights so far) once training has run this many seconds.
+    random_state : int
+        Seed of the weights, the initial A, B and the batch order: same seed, same model.
+    device : str
+        ``"cpu"`` (default) or a CUDA device when asked for and present.
+    dtype : {"float64", "float32"}
+        Precision of the network; the least-squares fits and rollouts always use float64.
+    num_threads : int or None
+        torch intra-op threads during ``fit`` (restored afterwards); None leaves torch's setting.
+    progress : bool
+        Show a tqdm bar over epochs with the loss terms.
+
+    Attributes
+    ----------
+    model_ : KoopmanModel
+        The fitted model (also returned by :meth:`fit`).
+    history_ : list of dict
+        Per-epoch losses: ``epoch``, ``horizon``, ``linearity``, ``residual``, ``kstep``,
+        ``l1``, ``rank_surrogate``, ``rank_deficit`` (N − rank of the epoch's least-squares A, B
+        on the training set), ``loss`` (the reported total L1 + L2), ``val`` and ``time``.
+    best_epoch_ : int
+    network_ : torch.nn.Sequential
+        The trained network (without the input standardisation).
+    u0_ : ndarray, (m,)
+    train_time_ : float
+        Seconds spent in training (the loop, without the final regression).
+    stop_reason_ : str
+    """
+
+    def __init__(
+        self,
+        n_lift: int = 24,
+        hidden: Sequence[int] = (64, 64, 64, 64),
+        activation: str = "tanh",
+        include_state: bool = True,
+        epochs: int = 60,
+        lr: float = 1e-3,
+        batch_size: int = 128,
+        horizon: int = 20,
+        horizon_ramp: int = 15,
+        ab_update: str = "lstsq",
+        ab_blend: float = 0.5,
+        w_linearity: float = 0.1,
+        w_residual: float = 1.0,
+        w_kstep: float = 1.0,
+        w_state: float = 1.0,
+        w_l1: float = 0.0,
+        w_rank: float = 0.1,
+        rank_tol: float = 1e-6,
+        ridge: float = 0.0,
+        grad_clip: Optional[float] = 1.0,
+        patience: int = 10,
+        time_limit: Optional[float] = None,
+        random_state: int = 0,
+        device: str = "cpu",
+        dtype: str = "float64",
+        num_threads: Optional[int] = None,
+        progress: bool = True,
+    ) -> None:
+        self.n_lift = n_lift
+        self.hidden = hidden
+        self.activation = activation
+        self.include_state = include_state
+        self.epochs = epochs
+        self.lr = lr
+        self.batch_size = batch_size
+        self.horizon = horizon
+        self.horizon_ramp = horizon_ramp
+        self.ab_update = ab_update
+        self.ab_blend = ab_blend
+        self.w_linearity = w_linearity
+        self.w_residual = w_residual
+        self.w_kstep = w_kstep
+        self.w_state = w_state
+        self.w_l1 = w_l1
+        self.w_rank = w_rank
+        self.rank_tol = rank_tol
+        self.ridge = ridge
+        self.grad_clip = grad_clip
+        self.patience = patience
+        self.time_limit = time_limit
+        self.random_state = random_state
+        self.device = device
+        self.dtype = dtype
+        self.num_threads = num_threads
+        self.progress = progress
+
+    def get_params(self) -> dict[str, Any]:
+        """Constructor arguments (JSON-serialisable), as stored in a trained model's metadata."""
+        p = {k: getattr(self, k) for k in (
+            "n_lift", "hidden", "activation", "include_state", "epochs", "lr", "batch_size",
+            "horizon", "horizon_ramp", "ab_update", "ab_blend", "w_linearity", "w_residual",
+            "w_kstep", "w_state", "w_l1", "w_rank", "rank_tol", "ridge", "grad_clip", "patience",
+            "time_limit", "random_state", "device", "dtype", "num_threads")}
+        p["hidden"] = [int(h) for h in p["hidden"]]
+        return p
+
+    def __repr__(self) -> str:
+        return "DKRC(" + ", ".join(f"{k}={v!r}" for k, v in self.get_params().items()) + ")"
+
+    # ------------------------------------------------------------------ validation
+    def _validate(self, train: Dataset, val: Optional[Dataset], goal: Any):
+        for name, d in (("train", train), ("val", val)):
+            if d is not None and not isinstance(d, Dataset):
+                raise TypeError(f"{name} must be a koopctl.Dataset, got {type(d).__name__}")
+        n, m = train.n_state, train.n_input
+        if val is not None and (val.n_state, val.n_input) != (n, m):
+            raise ShapeError(f"val has n={val.n_state}, m={val.n_input}; train has n={n}, m={m}")
+        for d, name in ((train, "train"), (val, "val")):
+            if d is None:
+                continue
+            for i, (x, u) in enumerate(zip(d.states, d.inputs)):
+                if not (np.all(np.isfinite(x)) and np.all(np.isfinite(u))):
+                    raise ValueError(f"{name} trajectory {i} contains NaN or inf")
+        goal = as_1d(goal, "goal", size=n)
+        N = check_positive_int(self.n_lift, "n_lift")
+        if self.include_state and N <= n:
+            raise ValueError(f"n_lift={N} leaves no learned features: with include_state it must "
+                             f"exceed the state width n={n}")
+        if train.n_transitions < N + m + 1:
+            raise ShapeError(
+                f"too few samples for the lift size: {train.n_transitions} training transitions "
+                f"for n_lift={N} with m={m} (need at least {N + m + 1}); collect more data or "
+                f"shrink n_lift")
+        hidden = [check_positive_int(h, "hidden width") for h in self.hidden]
+        if self.activation not in _ACTIVATIONS:
+            raise ValueError(f"activation must be one of {_ACTIVATIONS}, got {self.activation!r}")
+        if self.ab_update not in _AB_MODES:
+            raise ValueError(f"ab_update must be one of {_AB_MODES}, got {self.ab_update!r}")
+        if self.dtype not in ("float64", "float32"):
+            raise ValueError(f"dtype must be 'float64' or 'float32', got {self.dtype!r}")
+        check_positive_int(self.epochs, "epochs")
+        check_positive_int(self.batch_size, "batch_size")
+        H = check_positive_int(self.horizon, "horizon")
+        check_positive_int(self.horizon_ramp, "horizon_ramp")
+        check_positive_int(self.patience, "patience")
+        check_positive_int(self.random_state, "random_state", minimum=0)
+        if not self.lr > 0:
+            raise ValueError(f"lr must be positive, got {self.lr}")
+        if not 0 < self.ab_blend <= 1:
+            raise ValueError(f"ab_blend must be in (0, 1], got {self.ab_blend}")
+        for w in ("w_linearity", "w_residual", "w_kstep", "w_state", "w_l1", "w_rank", "ridge"):
+            if not getattr(self, w) >= 0:
+                raise ValueError(f"{w} must be >= 0, got {getattr(self, w)}")
+        longest = max(u.shape[0] for u in train.inputs)
+        if H > longest:
+            raise ShapeError(f"horizon={H} exceeds the longest training trajectory ({longest} steps)")
+        if val is not None and max(u.shape[0] for u in val.inputs) < H:
+            raise ShapeError(f"horizon={H} exceeds the longest validation trajectory")
+        return n, m, N, H, hidden, goal
+
+    # ------------------------------------------------------------------ fit
+    def fit(self, train: Dataset, val: Optional[Dataset] = None, goal: Any = None,
+            meta: Optional[dict[str, Any]] = None):
+        """Train the lift on ``train``, stop early on ``val``, and fit the Koopman model.
+
+        Parameters
+        ----------
+        train : Dataset
+            Training trajectories; windows of ``horizon + 1`` consecutive states are drawn from
+            them.
+        val : Dataset, optional
+            Validation trajectories for early stopping (the training set when omitted).
+        goal : array_like, (n,)
+            The goal state x*, origin of the lifted coordinates z.
+        meta : dict, optional
+            Provenance stored with the model (e.g. the command that trained it); the trainer
+            adds its own parameters, the stopping epoch and the training time.
+
+        Returns
+        -------
+        KoopmanModel
+            Fitted by :meth:`KoopmanModel.fit` on ``train`` with the trained lift and u0.
+
+        Raises
+        ------
+        ShapeError
+            Goal of the wrong width, a lift too large for the data, a horizon longer than the
+            trajectories.
+        ValueError
+            NaN or inf in the data, bad parameters.
+        TrainingDivergedError
+            The loss became NaN or infinite; nothing is returned or written.
+        DependencyNotInstalled
+            torch is missing.
+        """
+        if goal is None:
+            raise TypeError("fit() needs the goal state: fit(train, val, goal=env.goal)")
+        n, m, N, H, hidden, goal = self._validate(train, val, goal)
+        torch = _import_torch()
+        if self.device != "cpu" and not (str(self.device).startswith("cuda")
+                                         and torch.cuda.is_available()):
+            raise ValueError(f"device {self.device!r} is not available here; use device='cpu'")
+        old_threads = torch.get_num_threads()
+        if self.num_threads is not None:
+            torch.set_num_threads(check_positive_int(self.num_threads, "num_threads"))
+        try:
+            self._train(torch, train, val if val is not None else train, goal, n, m, N, H, hidden)
+        finally:
+            torch.set_num_threads(old_threads)
+        from .model import KoopmanModel
+
+        dictionary = self._dictionary()
+        info = {"trainer": "DKRC", "dkrc_params": self.get_params(),
+                "best_epoch": self.best_epoch_, "epochs_run": len(self.history_),
+                "train_time_s": round(self.train_time_, 3), "stop_reason": self.stop_reason_}
+        info.update(meta or {})
+        self.model_ = KoopmanModel(dictionary, ridge=self.ridge, u0=self.u0_).fit(train, goal, meta=info)
+        return self.model_
+
+    def _dictionary(self) -> NeuralDictionary:
+        return NeuralDictionary.from_torch(self.network_, include_state=self.include_state,
+                                           shift=self.shift_, scale=self.scale_)
+
+    # ------------------------------------------------------------------ training loop
+    def _train(self, torch, train, val, goal, n, m, N, H, hidden) -> None:
+        nn = torch.nn
+        dev = torch.device(self.device)
+        tdt = torch.float64 if self.dtype == "float64" else torch.float32
+        f64 = torch.float64
+        rng = np.random.default_rng(self.random_state)
+        n_out = N - n if self.include_state else N
+
+        Xall = np.vstack(train.states)
+        shift = Xall.mean(axis=0)
+        scale = Xall.std(axis=0)
+        self.shift_ = shift
+        self.scale_ = np.where(scale > 0, scale, 1.0)
+
+        # network, seeded independently of torch's global state
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(self.random_state)
+            act = {"tanh": nn.Tanh, "relu": nn.ReLU, "sigmoid": nn.Sigmoid,
+                   "softplus": nn.Softplus}[self.activation]
+            mods, w = [], n
+            for h in hidden:
+                mods += [nn.Linear(w, h), act()]
+                w = h
+            mods.append(nn.Linear(w, n_out))
+            net = nn.Sequential(*mods).to(device=dev, dtype=tdt)
+        u0 = torch.zeros(m, dtype=f64, device=dev, requires_grad=True)
+        shift_t = torch.as_tensor(shift, dtype=tdt, device=dev)
+        scale_t = torch.as_tensor(self.scale_, dtype=tdt, device=dev)
+        goal_t = torch.as_tensor(goal, dtype=tdt, device=dev)[None, :]
+
+        def lift(X):  # (k, n) in network dtype -> (k, N) float64
+            F = net((X - shift_t) / scale_t).to(f64)
+            return torch.cat([X.to(f64), F], dim=-1) if self.include_state else F
+
+        params = list(net.parameters()) + [u0]
+        A_p = B_p = None
+        # the paper's A, B: random at the start, then refitted each epoch
+        A_fix = torch.as_tensor(rng.standard_normal((N, N)) / math.sqrt(N), dtype=f64, device=dev)
+        B_fix = torch.as_tensor(rng.standard_normal((N, m)) / math.sqrt(N), dtype=f64, device=dev)
+        if self.ab_update == "gradient":
+            with torch.no_grad():
+                A0, B0 = self._epoch_fit(torch, lift, train, goal_t, u0, dev, tdt)
+            A_p = torch.nn.Parameter(torch.as_tensor(A0, dtype=f64, device=dev))
+            B_p = torch.nn.Parameter(torch.as_tensor(B0, dtype=f64, device=dev))
+            params += [A_p, B_p]
+        opt = torch.optim.Adam(params, lr=self.lr)
+
+        Xw, Uw = self._windows(train, H)
+        Xw_t = torch.as_tensor(Xw, dtype=tdt, device=dev)
+        Uw_t = torch.as_tensor(Uw, dtype=f64, device=dev)
+        Xv, Uv = self._windows(val, H)
+        Xv_t = torch.as_tensor(Xv, dtype=tdt, device=dev)
+        Uv_t = torch.as_tensor(Uv, dtype=f64, device=dev)
+        n_win = Xw.shape[0]
+        bs = min(self.batch_size, n_win)
+
+        self.history_ = []
+        best = (math.inf, None)
+        bad_epochs = 0
+        self.stop_reason_ = "epochs"
+        t_start = time.perf_counter()
+        bar = None
+        if self.progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=self.epochs, desc="DKRC", unit="epoch")
+        try:
+            for epoch in range(self.epochs):
+                h = min(H, 1 + (epoch * (H - 1)) // max(1, self.horizon_ramp))
+                order = rng.permutation(n_win)
+                sums: dict[str, float] = {}
+                n_batches = 0
+                net.train()
+                for start in range(0, n_win - bs + 1, bs):
+                    idx = torch.as_tensor(order[start: start + bs], device=dev)
+                    if self.ab_update == "paper":
+                        AB = (A_fix, B_fix)
+                    elif self.ab_update == "gradient":
+                        AB = (A_p, B_p)
+                    else:
+                        AB = None
+                    terms = self._loss(torch, lift, Xw_t[idx, : h + 1], Uw_t[idx, :h], goal_t, u0, h,
+                                       AB, N)
+                    loss = terms["objective"]
+                    if not torch.isfinite(loss):
+                        raise TrainingDivergedError(
+                            f"DKRC training diverged at epoch {epoch}: the loss is "
+                            f"{float(loss.detach())} ({', '.join(f'{k}={float(v.detach()):.3g}' for k, v in terms.items())}); "
+                            f"try a smaller lr (now {self.lr}), dtype='float64' or grad_clip")
+                    opt.zero_grad()
+                    loss.backward()
+                    if self.grad_clip is not None:
+                        gn = torch.nn.utils.clip_grad_norm_(params, self.grad_clip)
+                        if not torch.isfinite(gn):
+                            raise TrainingDivergedError(
+                                f"DKRC training diverged at epoch {epoch}: the gradient is not finite")
+                    opt.step()
+                    for k, v in terms.items():
+                        sums[k] = sums.get(k, 0.0) + float(v.detach())
+                    n_batches += 1
+                # end of epoch: least-squares A, B on the training set, blend (paper), validate
+                net.eval()
+                with torch.no_grad():
+                    A_ls, B_ls = self._epoch_fit(torch, lift, train, goal_t, u0, dev, tdt)
+                    if self.ab_update == "paper":
+                        A_fix = (1 - self.ab_blend) * A_fix + self.ab_blend * torch.as_tensor(A_ls, dtype=f64)
+                        B_fix = (1 - self.ab_blend) * B_fix + self.ab_blend * torch.as_tensor(B_ls, dtype=f64)
+                    val_loss = self._val_loss(torch, lift, Xv_t, Uv_t, goal_t, u0, A_ls, B_ls, n)
+                rank_def = N - controllability_rank(A_ls, B_ls)
+                rec = {k: v / max(n_batches, 1) for k, v in sums.items() if k != "objective"}
+                rec["rank_deficit"] = float(rank_def)
+                rec["loss"] = (self.w_linearity * rec["linearity"] + self.w_residual * rec["residual"]
+                               + self.w_kstep * rec["kstep"] + self.w_state * rec["state"] + rank_def + self.w_l1 * rec["l1"]
+                               + self.w_rank * rec["rank_surrogate"])
+                rec.update(epoch=epoch, horizon=h, val=val_loss,
+                           time=time.perf_counter() - t_start)
+                if not math.isfinite(val_loss):
+                    raise TrainingDivergedError(
+                        f"DKRC training diverged at epoch {epoch}: the validation loss is {val_loss}; "
+                        f"try a smaller lr (now {self.lr})")
+                self.history_.append(rec)
+                if bar is not None:
+                    bar.set_postfix(h=h, lin=f"{rec['linearity']:.2e}", res=f"{rec['residual']:.2e}",
+                                    kstep=f"{rec['kstep']:.2e}", rank_def=rank_def,
+                                    val=f"{val_loss:.3e}")
+                    bar.update(1)
+                # early stopping only once the horizon has reached H (val is measured at H)
+                if val_loss < best[0]:
+                    best = (val_loss, {"net": copy.deepcopy(net.state_dict()),
+                                       "u0": u0.detach().clone(), "epoch": epoch})
+                    bad_epochs = 0
+                elif h >= H:
+                    bad_epochs += 1
+                    if bad_epochs >= self.patience:
+                        self.stop_reason_ = f"no better validation loss in {self.patience} epochs"
+                        break
+                if self.time_limit is not None and rec["time"] >= self.time_limit:
+                    self.stop_reason_ = f"time limit {self.time_limit} s"
+                    break
+        finally:
+            if bar is not None:
+                bar.close()
+        self.train_time_ = time.perf_counter() - t_start
+        net.load_state_dict(best[1]["net"])
+        self.best_epoch_ = int(best[1]["epoch"])
+        self.network_ = net.to(torch.device("cpu")).eval()
+        self.u0_ = best[1]["u0"].cpu().numpy().astype(np.float64)
+
+    # ------------------------------------------------------------------ pieces
+    @staticmethod
+    def _windows(data: Dataset, H: int) -> tuple[np.ndarray, np.ndarray]:
+        """All windows of H + 1 states: X (k, H + 1, n), U (k, H, m)."""
+        Xs, Us = [], []
+        for x, u in zip(data.states, data.inputs):
+            T = u.shape[0]
+            if T < H:
+                continue
+            idx = np.arange(T - H + 1)[:, None] + np.arange(H + 1)[None, :]
+            Xs.append(x[idx])
+            Us.append(u[idx[:, :H]])
+        return np.concatenate(Xs), np.concatenate(Us)
+
+    def _lstsq(self, torch, G, Y):
+        """Differentiable ridge least squares W = argmin ‖G W − Y‖² (+ tiny relative ridge)."""
+        GtG = G.T @ G
+        k = GtG.shape[0]
+        lam = max(self.ridge, 0.0) + 1e-10 * torch.trace(GtG).detach() / k
+        return torch.linalg.solve(GtG + lam * torch.eye(k, dtype=G.dtype, device=G.device), G.T @ Y)
+
+    def _loss(self, torch, lift, X, U, goal_t, u0, h, AB, N):
+        """Loss terms on a batch of windows X (b, H + 1, n), U (b, H, m), horizon h."""
+        b, L1, n = X.shape
+        m = U.shape[2]
+        Psi = lift(X.reshape(-1, n)).reshape(b, L1, N)
+        Z = Psi - lift(goal_t)
+        V = U - u0
+        Z0 = Z[:, :-1].reshape(-1, N)
+        Z1 = Z[:, 1:].reshape(-1, N)
+        V0 = V.reshape(-1, m)
+        var = Z0.var(dim=0) + _EPS  # per lifted coordinate: shrinking a feature gains nothing
+
+        def nmse(E):
+            return ((E**2) / var).mean()
+
+        K = self._lstsq(torch, Z0, Z1)  # (N, N): Z1 ≈ Z0 K
+        W = self._lstsq(torch, torch.cat([Z0, V0], dim=1), Z1)
+        A_ls, B_ls = W[:N].T, W[N:].T
+        A, B = (A_ls, B_ls) if AB is None else AB
+        terms = {
+            "linearity": nmse(Z1 - Z0 @ K),
+            "residual": nmse(Z1 - Z0 @ A.T - V0 @ B.T),
+        }
+        # k-step rollout in the lift from the first state of each window, and the state read
+        # out of it (the state block of z with include_state, else a batch least-squares C)
+        Xd = X.to(Z.dtype)
+        Ex = Xd - goal_t.to(Z.dtype)
+        var_x = Ex.reshape(-1, n).var(dim=0) + _EPS
+        if self.include_state:
+            def read(z):
+                return z[:, :n]
+        else:
+            C = self._lstsq(torch, Z.reshape(-1, N), Ex.reshape(-1, n))  # (N, n)
+
+            def read(z):
+                return z @ C
+        z = Z[:, 0]
+        acc_z = acc_x = 0.0
+        for k in range(h):
+            z = z @ A.T + V[:, k] @ B.T
+            acc_z = acc_z + nmse(z - Z[:, k + 1])
+            acc_x = acc_x + (((read(z) - Ex[:, k + 1]) ** 2) / var_x).mean()
+        terms["kstep"] = acc_z / h
+        terms["state"] = acc_x / h
+        terms["l1"] = A_ls.abs().mean() + B_ls.abs().mean()
+        terms["rank_surrogate"] = (self._rank_surrogate(torch, A_ls, B_ls) if self.w_rank > 0
+                                   else torch.zeros((), dtype=Z.dtype))
+        terms["objective"] = (self.w_linearity * terms["linearity"] + self.w_residual * terms["residual"]
+                              + self.w_kstep * terms["kstep"] + self.w_state * terms["state"]
+                              + self.w_l1 * terms["l1"]
+                              + self.w_rank * terms["rank_surrogate"])
+        return terms
+
+    def _rank_surrogate(self, torch, A, B):
+        """Differentiable stand-in for N − rank ctrb(A, B), on the Arnoldi residuals.
+
+        :func:`controllability_rank` builds an orthonormal basis of the Krylov space of
+        B, AB, A²B, … and counts a new direction when the part of the next vector orthogonal to
+        the basis so far has relative size r_j above a tolerance. Here the basis Q is built the
+        same way (numpy, no gradient); the residuals r_j are then recomputed from A and B in one
+        vectorised expression with Q held fixed, which gives their gradient. The surrogate is
+        mean_j max(0, log(rank_tol / r_j)): zero when every direction is reached with a relative
+        residual above ``rank_tol``, growing (with a gradient) as directions are being lost.
+        """
+        N, m = B.shape
+        An, Bn = A.detach().cpu().numpy(), B.detach().cpu().numpy()
+        Q = np.zeros((N, 0))
+        srcs, before = [], []  # source of each candidate (-1 - j: column j of B; k: A q_k)
+        queue = [(-1 - j, Bn[:, j]) for j in range(m)]
+        while queue and Q.shape[1] < N:
+            nxt = []
+            for src, v in queue:
+                if Q.shape[1] >= N:
+                    break
+                w = v - Q @ (Q.T @ v)
+                w = w - Q @ (Q.T @ w)
+                srcs.append(src)
+                before.append(Q.shape[1])
+                nw = np.linalg.norm(w)
+                if nw > 1e-300:
+                    Q = np.hstack([Q, (w / nw)[:, None]])
+                    nxt.append((Q.shape[1] - 1, An @ Q[:, -1]))
+            queue = nxt
+        Qt = torch.as_tensor(Q, dtype=A.dtype, device=A.device)
+        cols = [B[:, -1 - s] if s < 0 else A @ Qt[:, s] for s in srcs]
+        V = torch.stack(cols, dim=1)  # (N, K) the candidate vectors
+        mask = torch.as_tensor(np.arange(Q.shape[1])[:, None] < np.array(before)[None, :],
+                               dtype=A.dtype, device=A.device)
+        R = V - Qt @ (mask * (Qt.T @ V))
+        r = R.norm(dim=0) / (V.norm(dim=0) + 1e-300)
+        return torch.relu(math.log(self.rank_tol) - torch.log(r + 1e-300)).mean()
+
+    def _epoch_fit(self, torch, lift, train, goal_t, u0, dev, tdt):
+        """A, B by :func:`fit_linear` on the lifted training set (numpy, the model's own path)."""
+        X, U, Y = train.snapshots()
+        g = lift(goal_t)
+        Z = (lift(torch.as_tensor(X, dtype=tdt, device=dev)) - g).cpu().numpy()
+        Zn = (lift(torch.as_tensor(Y, dtype=tdt, device=dev)) - g).cpu().numpy()
+        if not (np.all(np.isfinite(Z)) and np.all(np.isfinite(Zn))):
+            raise TrainingDivergedError(
+                "DKRC training diverged: the lifted training states are no longer finite (the "
+                f"weights blew up); try a smaller lr (now {self.lr}), grad_clip or dtype='float64'")
+        A, B = fit_linear(Z, U - u0.detach().cpu().numpy(), Zn, self.ridge)
+        if not self.include_state:  # read-out for the validation loss
+            self._C_val = np.linalg.lstsq(Z, X - goal_t.cpu().numpy(), rcond=None)[0]
+        return A, B
+
+    def _val_loss(self, torch, lift, X, U, goal_t, u0, A, B, n) -> float:
+        """Mean over steps 1..H of the state prediction error (per-state variance-normalised)."""
+        A = torch.as_tensor(A, dtype=torch.float64, device=X.device)
+        B = torch.as_tensor(B, dtype=torch.float64, device=X.device)
+        b, L1, _ = X.shape
+        N = A.shape[0]
+        Psi = lift(X.reshape(-1, n)).reshape(b, L1, N)
+        Z = Psi - lift(goal_t)
+        V = U - u0
+        Xs = X.to(torch.float64)
+        var_x = Xs.reshape(-1, n).var(dim=0) + _EPS
+        z = Z[:, 0]
+        acc = 0.0
+        for k in range(L1 - 1):
+            z = z @ A.T + V[:, k] @ B.T
+            if self.include_state:
+                acc += float((((z[:, :n] - Z[:, k + 1, :n]) ** 2) / var_x).mean())
+            else:
+                C = torch.as_tensor(self._C_val, dtype=torch.float64, device=X.device)
+                acc += float((((z @ C - (Xs[:, k + 1] - goal_t.to(torch.float64))) ** 2)
+                              / var_x).mean())
+        return acc / (L1 - 1)

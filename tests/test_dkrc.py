@@ -1,0 +1,285 @@
+"""NeuralDictionary (numpy, CasADi, torch agree; save/load; no torch needed) and the DKRC trainer."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import casadi as ca
+import numpy as np
+import pytest
+
+import koopctl
+from koopctl import KoopmanModel, ShapeError, TrainingDivergedError
+from koopctl.dictionaries import NeuralDictionary
+from koopctl.dictionaries.neural import LAYER_TYPES, UnknownLayerError
+
+torch = pytest.importorskip("torch")
+from koopctl.dkrc import DKRC  # noqa: E402
+
+torch.set_num_threads(1)
+
+
+# ---------------------------------------------------------------------------------- fixtures
+def _random_layers(rng, n=3, widths=(7, 5), out=4, acts=("tanh", "sigmoid")):
+    layers = [{"type": "standardize", "shift": rng.normal(size=n), "scale": rng.uniform(0.5, 2, n)}]
+    w = n
+    for i, h in enumerate(widths):
+        layers += [{"type": "linear", "W": rng.normal(size=(h, w)), "b": rng.normal(size=h)},
+                   {"type": acts[i % len(acts)]}]
+        w = h
+    layers.append({"type": "linear", "W": rng.normal(size=(out, w)), "b": rng.normal(size=out)})
+    return layers
+
+
+@pytest.fixture(scope="module")
+def pendulum_data():
+    env = koopctl.make_env("Pendulum-v1")
+    data = koopctl.collect(env, episodes=8, steps=40, seed=3)
+    train, val = data.split((0.75, 0.25), seed=0)
+    return env, train, val
+
+
+def _tiny(**kw):
+    base = dict(n_lift=8, hidden=(16, 16), epochs=3, horizon=4, horizon_ramp=2, batch_size=32,
+                progress=False, random_state=0)
+    base.update(kw)
+    return DKRC(**base)
+
+
+@pytest.fixture(scope="module")
+def tiny_model(pendulum_data):
+    env, train, val = pendulum_data
+    trainer = _tiny()
+    return trainer, trainer.fit(train, val, goal=env.goal)
+
+
+# ---------------------------------------------------------------------------------- dictionary
+@pytest.mark.parametrize("include_state", [True, False])
+@pytest.mark.parametrize("acts", [("tanh",), ("relu", "softplus"), ("sigmoid", "identity")])
+def test_numpy_equals_casadi(include_state, acts):
+    rng = np.random.default_rng(0)
+    d = NeuralDictionary(_random_layers(rng, acts=acts), include_state=include_state).fit(
+        rng.normal(size=(10, 3)))
+    assert d.n_lift_ == 4 + 3 * include_state
+    X = rng.normal(size=(25, 3)) * 2
+    f = d.casadi_function()
+    sym = np.hstack([np.asarray(f(x)) for x in X]).T
+    np.testing.assert_allclose(sym, d.transform(X), rtol=0, atol=1e-10)
+
+
+def test_casadi_matches_torch_forward_and_jacobian():
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(
+        torch.nn.Linear(3, 12), torch.nn.Tanh(), torch.nn.Linear(12, 12), torch.nn.Tanh(),
+        torch.nn.Linear(12, 12), torch.nn.ReLU(), torch.nn.Linear(12, 6),
+    ).double()
+    shift, scale = np.array([0.1, -0.2, 0.5]), np.array([0.7, 0.6, 4.0])
+    d = NeuralDictionary.from_torch(net, include_state=True, shift=shift, scale=scale).fit(np.zeros((1, 3)))
+    x = ca.SX.sym("x", 3)
+    psi = d.casadi(x)
+    f = ca.Function("f", [x], [psi, ca.jacobian(psi, x)])
+    rng = np.random.default_rng(1)
+    for xv in rng.normal(size=(8, 3)) * [1, 1, 3]:
+        xt = torch.tensor(xv, dtype=torch.float64)
+
+        def ref(t):
+            return torch.cat([t, net((t - torch.tensor(shift)) / torch.tensor(scale))])
+
+        val, jac = f(xv)
+        np.testing.assert_allclose(np.asarray(val).ravel(), ref(xt).detach().numpy(), rtol=0, atol=1e-9)
+        J = torch.autograd.functional.jacobian(ref, xt).numpy()
+        np.testing.assert_allclose(np.asarray(jac), J, rtol=0, atol=1e-8)
+
+
+def test_unknown_layer_type_raises():
+    rng = np.random.default_rng(0)
+    with pytest.raises(UnknownLayerError, match="unknown layer type 'gelu'.*known types"):
+        NeuralDictionary([{"type": "linear", "W": np.eye(3), "b": np.zeros(3)}, {"type": "gelu"}])
+    # a spec edited after construction is caught by the CasADi translation too
+    d = NeuralDictionary(_random_layers(rng)).fit(np.zeros((1, 3)))
+    d.layers[2] = {"type": "swish"}
+    with pytest.raises(UnknownLayerError, match="swish"):
+        d.casadi_function()
+
+    class Mish:  # a torch-like module of an unsupported class
+        pass
+
+    with pytest.raises(UnknownLayerError, match="Mish"):
+        NeuralDictionary.from_torch([torch.nn.Linear(3, 4), Mish()])
+    assert "linear" in LAYER_TYPES and "tanh" in LAYER_TYPES
+
+
+def test_bad_specs_raise():
+    with pytest.raises(ValueError, match="unexpected entry"):
+        NeuralDictionary([{"type": "tanh", "W": np.eye(2)}])
+    d = NeuralDictionary([{"type": "linear", "W": np.ones((2, 4)), "b": np.zeros(2)}])
+    with pytest.raises(ShapeError, match=r"layer 0.*\(out, 3\)"):
+        d.fit(np.zeros((5, 3)))
+    with pytest.raises(ValueError, match="has no W"):
+        NeuralDictionary([{"type": "linear"}]).fit(np.zeros((2, 3)))
+
+
+# ---------------------------------------------------------------------------------- trainer
+def test_fit_returns_model_from_the_regression_path(tiny_model, pendulum_data):
+    env, train, _ = pendulum_data
+    trainer, model = tiny_model
+    assert isinstance(model, KoopmanModel) and isinstance(model.dictionary, NeuralDictionary)
+    assert model.n_lift_ == 8 and model.A_.shape == (8, 8) and model.B_.shape == (8, 1)
+    np.testing.assert_array_equal(model.u0_, trainer.u0_)
+    # A, B are exactly what KoopmanModel.fit gives for this lift and u0
+    again = KoopmanModel(model.dictionary, u0=trainer.u0_).fit(train, goal=env.goal)
+    np.testing.assert_array_equal(again.A_, model.A_)
+    np.testing.assert_array_equal(again.B_, model.B_)
+    # the lift evaluated by numpy equals the torch network that was trained
+    X = np.vstack(train.states)[:50]
+    with torch.no_grad():
+        F = trainer.network_(torch.as_tensor((X - trainer.shift_) / trainer.scale_)).numpy()
+    np.testing.assert_allclose(model.dictionary.transform(X), np.hstack([X, F]), atol=1e-12)
+    h = trainer.history_
+    assert len(h) >= 1 and {"linearity", "residual", "kstep", "state", "rank_deficit",
+                            "rank_surrogate", "l1", "loss", "val"} <= set(h[0])
+    assert model.meta_["trainer"] == "DKRC" and model.meta_["dkrc_params"]["n_lift"] == 8
+
+
+def test_same_seed_same_model(tiny_model, pendulum_data):
+    env, train, val = pendulum_data
+    trainer, model = tiny_model
+    twin = _tiny().fit(train, val, goal=env.goal)
+    for key, arr in model.dictionary.get_arrays().items():
+        np.testing.assert_array_equal(twin.dictionary.get_arrays()[key], arr)
+    np.testing.assert_array_equal(twin.A_, model.A_)
+    other = _tiny(random_state=1).fit(train, val, goal=env.goal)
+    assert not np.array_equal(other.A_, model.A_)
+
+
+@pytest.mark.parametrize("kw", [dict(ab_update="paper", horizon=1, w_kstep=0, w_state=0),
+                                dict(ab_update="gradient"),
+                                dict(include_state=False, dtype="float32", w_rank=0.0)])
+def test_other_modes_train(pendulum_data, kw):
+    env, train, val = pendulum_data
+    model = _tiny(epochs=2, **kw).fit(train, val, goal=env.goal)
+    assert np.all(np.isfinite(model.predict(train.states[0][0], train.inputs[0][:10])))
+
+
+def test_rank_surrogate_has_a_gradient_that_restores_controllability():
+    from koopctl.regression import controllability_rank
+
+    g = torch.Generator().manual_seed(0)
+    A = torch.zeros(6, 6, dtype=torch.float64)
+    A[:3, :3] = torch.randn(3, 3, generator=g, dtype=torch.float64)
+    A[3:, 3:] = torch.randn(3, 3, generator=g, dtype=torch.float64)
+    A[3:, :3] = 1e-13 * torch.randn(3, 3, generator=g, dtype=torch.float64)
+    B = torch.zeros(6, 1, dtype=torch.float64)
+    B[:3, 0] = 1.0
+    assert controllability_rank(A.numpy(), B.numpy()) < 6
+    A.requires_grad_(True)
+    trainer = DKRC(rank_tol=1e-6)
+    s0 = trainer._rank_surrogate(torch, A, B)
+    s0.backward()
+    assert s0.item() > 0 and A.grad.abs().sum() > 0
+    opt = torch.optim.Adam([A], lr=1e-2)
+    for _ in range(60):
+        opt.zero_grad()
+        s = trainer._rank_surrogate(torch, A, B)
+        s.backward()
+        opt.step()
+    assert s.item() < s0.item()
+    assert controllability_rank(A.detach().numpy(), B.numpy()) == 6
+
+
+# ---------------------------------------------------------------------------------- bad input
+def test_nan_data_raises(pendulum_data):
+    env, train, val = pendulum_data
+    bad = train.subset(range(train.n_trajectories))
+    bad.states[0][3, 1] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        _tiny().fit(bad, val, goal=env.goal)
+
+
+def test_wrong_goal_width_raises(pendulum_data):
+    env, train, val = pendulum_data
+    with pytest.raises(ShapeError, match=r"goal: expected \(3,\)"):
+        _tiny().fit(train, val, goal=[1.0, 0.0])
+
+
+def test_lift_too_large_for_data_raises(pendulum_data):
+    env, train, val = pendulum_data
+    small = train.head(30)
+    with pytest.raises(ShapeError, match="too few samples"):
+        _tiny(n_lift=40, horizon=2).fit(small, val, goal=env.goal)
+    with pytest.raises(ValueError, match="n_lift=3 leaves no learned features"):
+        _tiny(n_lift=3).fit(train, val, goal=env.goal)
+
+
+def test_divergent_run_raises_and_writes_nothing(pendulum_data, tmp_path):
+    env, train, val = pendulum_data
+    trainer = _tiny(lr=1e3, ab_update="gradient", grad_clip=None, horizon=30, horizon_ramp=1,
+                    dtype="float32", epochs=5)
+    with pytest.raises(TrainingDivergedError, match="diverged"):
+        trainer.fit(train, val, goal=env.goal)
+    assert not hasattr(trainer, "model_")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_bad_parameters_raise(pendulum_data):
+    env, train, val = pendulum_data
+    with pytest.raises(ValueError, match="ab_update"):
+        _tiny(ab_update="magic").fit(train, val, goal=env.goal)
+    with pytest.raises(ValueError, match="not available"):
+        _tiny(device="cuda:7" if not torch.cuda.is_available() else "tpu").fit(train, val, goal=env.goal)
+    with pytest.raises(TypeError, match="goal"):
+        _tiny().fit(train, val)
+
+
+# ---------------------------------------------------------------------------------- persistence
+def test_save_load_round_trip_bit_for_bit(tiny_model, tmp_path, pendulum_data):
+    _, train, _ = pendulum_data
+    _, model = tiny_model
+    path = model.save(tmp_path / "dkrc")
+    back = koopctl.load(path)
+    assert isinstance(back.dictionary, NeuralDictionary)
+    a, b = model.dictionary.get_arrays(), back.dictionary.get_arrays()
+    assert a.keys() == b.keys()
+    for k in a:
+        assert a[k].dtype == b[k].dtype and np.array_equal(a[k], b[k])
+    for name in ("A_", "B_", "C_", "u0_", "psi_goal_"):
+        assert np.array_equal(getattr(model, name), getattr(back, name))
+    x0, U = train.states[0][0], train.inputs[0][:20]
+    assert np.array_equal(model.predict(x0, U), back.predict(x0, U))
+    X = np.vstack(train.states)
+    assert np.array_equal(model.lift(X), back.lift(X))
+
+
+def test_saved_model_works_without_torch(tiny_model, tmp_path, pendulum_data):
+    _, train, _ = pendulum_data
+    _, model = tiny_model
+    path = model.save(tmp_path / "dkrc")
+    x0, U = train.states[0][0], train.inputs[0][:15]
+    np.save(tmp_path / "x0.npy", x0)
+    np.save(tmp_path / "U.npy", U)
+    np.save(tmp_path / "expected.npy", model.predict(x0, U))
+    script = textwrap.dedent(f"""
+        import sys
+        sys.modules["torch"] = None  # any `import torch` now raises ImportError
+        import numpy as np, casadi as ca
+        import koopctl
+        m = koopctl.load({str(path)!r})
+        x0 = np.load({str(tmp_path / 'x0.npy')!r}); U = np.load({str(tmp_path / 'U.npy')!r})
+        P = m.predict(x0, U)
+        assert np.array_equal(P, np.load({str(tmp_path / 'expected.npy')!r}))
+        fs = m.to_casadi()
+        xn = np.asarray(fs["step"](x0, U[0])).ravel()
+        assert np.allclose(xn, m.step(x0[None], U[:1])[0], atol=1e-10)
+        J = ca.Function("J", [ca.SX.sym("x", 3)], [0])  # CasADi works
+        try:
+            import torch  # noqa: F401
+        except ImportError:
+            print("ok-no-torch")
+    """)
+    env = dict(os.environ)
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "ok-no-torch" in out.stdout
