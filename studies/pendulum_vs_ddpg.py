@@ -1,0 +1,281 @@
+"""DKRC against reinforcement learning: the DKRC paper's comparison with DDPG, on the pendulum.
+
+    python studies/pendulum_vs_ddpg.py                # the README's table (shipped policies)
+    python studies/pendulum_vs_ddpg.py --retrain      # retrain DDPG (20k steps, RL Zoo settings)
+    python studies/pendulum_vs_ddpg.py --algos ddpg td3 sac
+    python studies/pendulum_vs_ddpg.py --lander --lander-steps 50000
+    python studies/pendulum_vs_ddpg.py --quick        # seconds, for the tests
+
+Methods, each run by ``koopctl.evaluate`` in the real gymnasium environment on the same seeds
+(``--episodes`` of them, from ``--seed-offset``) and from each start in ``--starts``:
+
+- the RL policies (``--algos``, default DDPG), Stable-Baselines3 with the RL Zoo's published
+  Pendulum-v1 hyperparameters (Zoo: DDPG −152 ± 94 after 20k steps). A policy is loaded from
+  ``models/pendulum_<algo>`` when that folder holds one trained with the asked algorithm,
+  steps and seed; otherwise it is trained. A trained policy is saved there if the folder holds
+  no policy yet or ``--retrain`` is given, else into ``<out>/policies`` (never in ``--quick``);
+- DKRC + LinearMPC and DKRC + NonlinearMPC on the shipped model ``models/pendulum_dkrc``
+  (``--dkrc load``; ``--dkrc train`` fits a new one on freshly collected data);
+- the oracle: MPC on the true pendulum model (needs no training data).
+
+Samples and training time: for RL, the environment transitions SB3 trained on and the wall time
+of ``learn``; for DKRC, the transitions of its training set (``meta_["n_transitions"]``), all
+transitions collected (training, validation and test), and the trainer's wall time as recorded
+in the model.
+
+Writes into ``--out``: ``summary.csv`` (one row per method and start), ``episodes.csv`` (one row
+per episode), ``phase_<start>.png`` (the paper's figure: trajectories in (θ, θ̇) over the energy
+level lines, RL left, DKRC right) and ``comparison.json`` (arguments, versions, training
+records). With ``--lander`` the same for LunarLanderContinuous-v3 (RL steps labelled in the
+method name; DKRC trained on 5 games as in the paper unless ``models/lander_dkrc`` exists; no
+oracle, no phase figure), into ``<out>/lander``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+import koopctl as kc
+from koopctl.baselines import ALGOS, RLPolicy, train_rl
+from koopctl.plots import plot_phase_comparison
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _api(name):
+    """A public koopctl name (from the package, else from its controllers / dkrc module)."""
+    if hasattr(kc, name):
+        return getattr(kc, name)
+    import importlib
+
+    for mod in ("koopctl.controllers", "koopctl.dkrc"):
+        try:
+            obj = getattr(importlib.import_module(mod), name, None)
+        except ImportError:
+            obj = None
+        if obj is not None:
+            return obj
+    return None
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--algos", nargs="+", choices=ALGOS, default=["ddpg"], help="RL algorithms (default ddpg)")
+    p.add_argument("--steps", type=int, default=20000, help="RL training steps (default 20000, the Zoo's)")
+    p.add_argument("--seed", type=int, default=0, help="seed of RL training and of DKRC data/training")
+    p.add_argument("--retrain", action="store_true", help="train the RL policies even if a saved one matches")
+    p.add_argument("--episodes", type=int, default=50, help="evaluation episodes per method and start")
+    p.add_argument("--seeds", type=int, nargs="+", default=None, help="explicit evaluation seeds")
+    p.add_argument("--seed-offset", type=int, default=0, help="first evaluation seed (default 0)")
+    p.add_argument("--starts", nargs="+", default=["reset", "hanging"], help="pendulum starts")
+    p.add_argument("--horizon", type=int, default=20, help="horizon of the DKRC MPCs (default 20)")
+    p.add_argument("--oracle-horizon", type=int, default=60, help="horizon of the oracle MPC (default 60)")
+    p.add_argument("--nmpc-mode", choices=["rti", "converged"], default="rti")
+    p.add_argument("--methods", nargs="+", default=["rl", "mpc", "nmpc", "oracle"],
+                   choices=["rl", "mpc", "nmpc", "oracle"], help="which rows to run")
+    p.add_argument("--dkrc", choices=["auto", "load", "train"], default="auto",
+                   help="load models/pendulum_dkrc (auto: if present, else train)")
+    p.add_argument("--dkrc-model", type=Path, default=ROOT / "models" / "pendulum_dkrc")
+    p.add_argument("--dkrc-episodes", type=int, default=40, help="episodes collected for --dkrc train")
+    p.add_argument("--dkrc-epochs", type=int, default=None, help="override DKRC's default epochs")
+    p.add_argument("--policy-dir", type=Path, default=ROOT / "models",
+                   help="where RL policies are looked up and saved (<dir>/pendulum_<algo>)")
+    p.add_argument("--lander", action="store_true", help="also run the comparison on LunarLanderContinuous-v3")
+    p.add_argument("--lander-steps", type=int, default=50000,
+                   help="RL training steps on the lander (the Zoo uses 300000; default 50000)")
+    p.add_argument("--lander-episodes", type=int, default=20, help="evaluation episodes on the lander")
+    p.add_argument("--lander-dkrc-model", type=Path, default=ROOT / "models" / "lander_dkrc")
+    p.add_argument("--threads", type=int, default=1, help="torch threads for training (default 1)")
+    p.add_argument("--out", type=Path, default=Path("results/pendulum_vs_ddpg"))
+    p.add_argument("--quick", action="store_true", help="tiny settings, for the tests")
+    p.add_argument("--no-progress", action="store_true")
+    a = p.parse_args(argv)
+    a.hyperparams = None
+    a.episode_steps = None
+    if a.quick:
+        a.steps, a.episodes, a.horizon, a.oracle_horizon = 400, 2, 8, 10
+        a.hyperparams = {"learning_starts": 200, "policy_kwargs": {"net_arch": [32, 32]}}
+        a.episode_steps = 60
+        a.dkrc_episodes, a.dkrc_epochs = 12, 3 if a.dkrc_epochs is None else a.dkrc_epochs
+        a.lander_steps, a.lander_episodes = 300, 1
+    a.eval_seeds = a.seeds if a.seeds is not None else list(range(a.seed_offset, a.seed_offset + a.episodes))
+    return a
+
+
+# ---------------------------------------------------------------------------------- training
+def _matches(meta: dict, algo: str, steps: int, seed: int, env) -> bool:
+    return (meta.get("algo") == algo and meta.get("steps") == steps and meta.get("seed") == seed
+            and meta.get("env", {}).get("env_id") == env.env_id)
+
+
+def get_policy(env, tag: str, algo: str, steps: int, a) -> tuple[RLPolicy, str]:
+    """Load the saved policy if it matches the asked settings, else train (and maybe save) one."""
+    shipped = a.policy_dir / f"{tag}_{algo}"
+    if not a.quick and not a.retrain and (shipped / "policy.json").is_file():
+        pol = RLPolicy.load(shipped)
+        if _matches(pol.meta, algo, steps, a.seed, env) and "overrides" not in pol.meta.get("hyperparams_source", ""):
+            return pol, f"loaded {shipped}"
+        print(f"{shipped} holds a policy with other settings; training a new one")
+    pol = train_rl(env, algo, steps=steps, seed=a.seed, hyperparams=a.hyperparams,
+                   progress=not a.no_progress, num_threads=a.threads)
+    if a.quick or ((shipped / "policy.json").is_file() and not a.retrain):
+        dest = a.out / "policies" / f"{tag}_{algo}"
+    else:
+        dest = shipped
+    pol.save(dest)
+    return pol, f"trained ({pol.meta['train_time_s']:.0f} s), saved to {dest}"
+
+
+def get_dkrc(env, model_path: Path, a, episodes: int, steps: int):
+    """The DKRC model: loaded from ``model_path`` or trained on freshly collected data."""
+    if a.dkrc == "load" or (a.dkrc == "auto" and (model_path / "model.json").is_file()):
+        return kc.load(model_path), f"loaded {model_path}"
+    DKRC = _api("DKRC")
+    if DKRC is None:
+        return None, "DKRC is not available in this koopctl"
+    data = kc.collect(env, episodes=episodes, steps=steps, seed=a.seed)
+    train, val, _ = data.split((0.7, 0.15, 0.15), seed=a.seed)
+    kw = {"random_state": a.seed, "num_threads": a.threads, "progress": not a.no_progress}
+    if a.dkrc_epochs is not None:
+        kw["epochs"] = a.dkrc_epochs
+    t0 = time.perf_counter()
+    model = DKRC(**kw).fit(train, val, goal=env.goal)
+    model.meta_.setdefault("train_time_s", round(time.perf_counter() - t0, 3))
+    return model, f"trained on {data}"
+
+
+def _dkrc_samples(model) -> tuple[int, int | None, float | None]:
+    meta = model.meta_
+    n_train = int(meta.get("n_transitions") or model.fit_info_.get("n_transitions"))
+    collected = None
+    if meta.get("episodes") and meta.get("steps"):
+        collected = int(meta["episodes"]) * int(meta["steps"])  # every transition collected
+    t = meta.get("train_time_s")
+    return n_train, collected, None if t is None else float(t)
+
+
+# ---------------------------------------------------------------------------------- comparison
+def build_methods(env, tag: str, a, rl_steps: int, dkrc_path: Path, dkrc_episodes: int,
+                  dkrc_steps: int) -> tuple[list[dict], dict]:
+    """Every method as {name, ctrl, env_samples, train_samples, train_time_s}, plus records."""
+    methods, records = [], {}
+    if "rl" in a.methods:
+        for algo in a.algos:
+            pol, how = get_policy(env, tag, algo, rl_steps, a)
+            print(f"{algo}: {pol} — {how}")
+            name = algo.upper() if tag == "pendulum" else f"{algo.upper()} ({rl_steps} steps)"
+            methods.append({"method": name, "family": "rl", "ctrl": pol,
+                            "env_samples": pol.meta["env_samples"], "train_samples": pol.meta["env_samples"],
+                            "train_time_s": pol.meta["train_time_s"]})
+            records[name] = {k: v for k, v in pol.meta.items() if k != "env"} | {"how": how}
+    want = [m for m in ("mpc", "nmpc") if m in a.methods]
+    if want:
+        model, how = get_dkrc(env, dkrc_path, a, dkrc_episodes, dkrc_steps)
+        print(f"DKRC: {model} — {how}")
+        if model is not None:
+            n_train, collected, t = _dkrc_samples(model)
+            records["DKRC"] = {"how": how, "n_lift": model.n_lift_, "train_samples": n_train,
+                               "env_samples_collected": collected, "train_time_s": t,
+                               "meta": {k: v for k, v in model.meta_.items() if k in (
+                                   "seed", "episodes", "steps", "policy", "best_epoch", "epochs_run",
+                                   "stop_reason", "train_time_s")}}
+            Q, R, bounds = env.Q, env.R, env.action_bounds
+            ctor = {"mpc": ("DKRC + LinearMPC", lambda: _api("LinearMPC")(model, a.horizon, Q, R, bounds)),
+                    "nmpc": ("DKRC + NonlinearMPC", lambda: _api("NonlinearMPC")(
+                        model, a.horizon, Q, R, bounds, mode=a.nmpc_mode))}
+            for key in want:
+                name, make = ctor[key]
+                if _api("LinearMPC" if key == "mpc" else "NonlinearMPC") is None:
+                    print(f"{name}: the controllers are not available in this koopctl; skipped")
+                    continue
+                methods.append({"method": name, "family": "dkrc", "ctrl": make(),
+                                "env_samples": collected if collected is not None else n_train,
+                                "train_samples": n_train, "train_time_s": t})
+    if "oracle" in a.methods and getattr(env, "kind", "") == "pendulum" and _api("OracleMPC") is not None:
+        methods.append({"method": "Oracle MPC (true model)", "family": "oracle",
+                        "ctrl": _api("OracleMPC")(env, horizon=a.oracle_horizon),
+                        "env_samples": 0, "train_samples": 0, "train_time_s": 0.0})
+    return methods, records
+
+
+def run(env, tag: str, out: Path, a, rl_steps: int, seeds: list[int], starts: list[str],
+        dkrc_path: Path, dkrc_episodes: int, dkrc_steps: int) -> pd.DataFrame:
+    methods, records = build_methods(env, tag, a, rl_steps, dkrc_path, dkrc_episodes, dkrc_steps)
+    rows, episodes, trajs = [], [], {}
+    for meth in methods:
+        for start in starts:
+            t0 = time.perf_counter()
+            df, tr = kc.evaluate(env, meth["ctrl"], seeds=seeds, start=start, steps=a.episode_steps,
+                                 progress=not a.no_progress, return_trajectories=True)
+            wall = time.perf_counter() - t0
+            trajs[meth["method"], start] = tr
+            episodes.append(df.assign(method=meth["method"]))
+            succ = df["success"].astype(float)
+            rows.append({
+                "method": meth["method"], "start": start, "episodes": len(df),
+                "mean_return": df["return"].mean(), "std_return": df["return"].std(ddof=0),
+                "success_rate": succ.mean(),
+                "mean_steps_to_success": pd.to_numeric(df["steps_to_success"], errors="coerce").mean(),
+                "env_samples": meth["env_samples"], "train_samples": meth["train_samples"],
+                "train_time_s": meth["train_time_s"],
+                "median_solve_ms": df["median_solve_ms"].median(),
+                "solver_failures": int(df["solver_failures"].sum()),
+                "bound_violations": int(df["bound_violations"].sum()),
+                "eval_wall_s": round(wall, 1),
+            })
+            r = rows[-1]
+            print(f"{r['method']:<28} {start:<8} return {r['mean_return']:8.1f} ± {r['std_return']:6.1f}  "
+                  f"success {r['success_rate']:.0%}  ({wall:.0f} s)")
+    summary = pd.DataFrame(rows)
+    out.mkdir(parents=True, exist_ok=True)
+    summary.to_csv(out / "summary.csv", index=False)
+    if episodes:
+        pd.concat(episodes, ignore_index=True).to_csv(out / "episodes.csv", index=False)
+    if tag == "pendulum":
+        rl = [m["method"] for m in methods if m["family"] == "rl"]
+        dk = [m["method"] for m in methods if m["family"] == "dkrc"]
+        for start in starts:
+            panels = {}
+            for name in rl[:1] + dk[:1]:  # the paper: RL left, DKRC right
+                r = summary[(summary.method == name) & (summary.start == start)].iloc[0]
+                panels[f"{name}: return {r.mean_return:.0f}, success {r.success_rate:.0%}"] = trajs[name, start]
+            if panels:
+                plot_phase_comparison(env, panels, out / f"phase_{start}.png",
+                                      title=f"Pendulum from start '{start}': first {min(10, len(seeds))} "
+                                            f"of {len(seeds)} evaluation episodes")
+    (out / "comparison.json").write_text(json.dumps(
+        {"args": {k: str(v) for k, v in vars(a).items()}, "env": env.to_dict(), "seeds": seeds,
+         "starts": starts, "versions": kc.io.package_versions(), "training": records},
+        indent=2, default=str))
+    return summary
+
+
+def main(argv=None) -> pd.DataFrame:
+    a = parse_args(argv)
+    env = kc.make_env("Pendulum-v1")
+    summary = run(env, "pendulum", a.out, a, a.steps, a.eval_seeds, a.starts, a.dkrc_model,
+                  a.dkrc_episodes, 200 if not a.quick else 60)
+    if a.lander:
+        lander = kc.make_env("LunarLanderContinuous-v3")
+        seeds = list(range(a.seed_offset, a.seed_offset + a.lander_episodes))
+        # the paper trains DKRC on five games (1876 transitions)
+        ls = run(lander, "lander", a.out / "lander", a, a.lander_steps, seeds, ["reset"],
+                 a.lander_dkrc_model, 5, 400 if not a.quick else 60)
+        summary = pd.concat([summary.assign(env="Pendulum-v1"), ls.assign(env=lander.env_id)],
+                            ignore_index=True)
+    cols = ["method", "start", "mean_return", "std_return", "success_rate", "env_samples",
+            "train_samples", "train_time_s"]
+    with pd.option_context("display.width", 160, "display.float_format", "{:.4g}".format):
+        print(summary[[c for c in ["env", *cols] if c in summary]].to_string(index=False))
+    print(f"wrote {a.out / 'summary.csv'}")
+    return summary
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
