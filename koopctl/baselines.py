@@ -147,9 +147,10 @@ def _layers_from_torch(module, torch) -> list[dict[str, Any]]:
     for mod in mods:
         if isinstance(mod, nn.Linear):
             b = mod.bias if mod.bias is not None else torch.zeros(mod.out_features)
+            # kept in the trained float32 (exact, half the size); the forward pass is float64
             out.append({"type": "linear",
-                        "weight": mod.weight.detach().cpu().double().numpy().copy(),
-                        "bias": b.detach().cpu().double().numpy().copy()})
+                        "weight": mod.weight.detach().cpu().float().numpy().copy(),
+                        "bias": b.detach().cpu().float().numpy().copy()})
         elif isinstance(mod, nn.ReLU):
             out.append({"type": "relu"})
         elif isinstance(mod, nn.Tanh):
@@ -209,9 +210,10 @@ def _jsonable(obj: Any) -> Any:
 class RLPolicy:
     """A trained RL actor as a koopctl controller: state (n,) in, bounded input (m,) out.
 
-    Build one with :func:`train_rl` or :meth:`load`. The actor runs in numpy (float64, from the
-    trained float32 weights), so acting needs neither torch nor Stable-Baselines3; it agrees
-    with SB3's ``predict(obs, deterministic=True)`` to float32 round-off.
+    Build one with :func:`train_rl` or :meth:`load`. The actor runs in numpy (float64 arithmetic
+    on the trained float32 weights, stored as they are), so acting needs neither torch nor
+    Stable-Baselines3; it agrees with SB3's ``predict(obs, deterministic=True)`` to float32
+    round-off.
 
     The network's output a ∈ [-1, 1]^m (tanh) is mapped affinely onto the preset's bounds,
     u = low + (a + 1)(high − low)/2, as SB3 does; the final clip to the bounds only removes
@@ -335,6 +337,7 @@ class RLPolicy:
         }
         tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
         try:
+            os.chmod(tmp, 0o755)  # mkdtemp makes it 0700
             with open(tmp / "policy.json", "w") as f:
                 json.dump(_jsonable(doc), f, indent=2, sort_keys=True)
             np.savez(tmp / "actor.npz", **arrays)
@@ -444,7 +447,7 @@ def _sb3_kwargs(hp: dict[str, Any], algo_cls, m: int) -> dict[str, Any]:
 
     from stable_baselines3.common.noise import NormalActionNoise, OrnsteinUhlenbeckActionNoise
 
-    hp = dict(hp)
+    hp = copy.deepcopy(hp)  # SB3 writes into policy_kwargs (DDPG adds n_critics=1)
     hp.pop("n_timesteps", None)
     hp.pop("policy", None)
     kw: dict[str, Any] = {}
