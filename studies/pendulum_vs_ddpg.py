@@ -147,15 +147,17 @@ def get_dkrc(env, model_path: Path, a, episodes: int, steps: int):
     t0 = time.perf_counter()
     model = DKRC(**kw).fit(train, val, goal=env.goal)
     model.meta_.setdefault("train_time_s", round(time.perf_counter() - t0, 3))
+    model.meta_["n_transitions_collected"] = data.n_transitions  # training + validation + test
     return model, f"trained on {data}"
 
 
 def _dkrc_samples(model) -> tuple[int, int | None, float | None]:
     meta = model.meta_
     n_train = int(meta.get("n_transitions") or model.fit_info_.get("n_transitions"))
-    collected = None
-    if meta.get("episodes") and meta.get("steps"):
-        collected = int(meta["episodes"]) * int(meta["steps"])  # every transition collected
+    collected = meta.get("n_transitions_collected")
+    if collected is None and meta.get("episodes") and meta.get("steps"):
+        # every transition collected (exact unless episodes ended early, as lander crashes do)
+        collected = int(meta["episodes"]) * int(meta["steps"])
     t = meta.get("train_time_s")
     return n_train, collected, None if t is None else float(t)
 

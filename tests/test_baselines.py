@@ -106,6 +106,7 @@ def test_records_samples_time_and_protocol(tiny_policy):
     assert pol.meta["train_time_s"] > 0
     assert pol.meta["hyperparams"]["gamma"] == 0.98  # the Zoo's value survives the overrides
     assert "overrides" in pol.meta["hyperparams_source"]
+    assert pol.meta["hyperparams"]["policy_kwargs"] == {"net_arch": [16, 16]}  # as asked, not as SB3 left it
     pol.reset()
     u = pol(env.goal)
     assert u.shape == (1,) and pol.last_success is True and pol.last_status == "ok"
@@ -165,7 +166,8 @@ def test_shipped_policy():
         pytest.skip("no shipped DDPG policy")
     pol = RLPolicy.load(path)
     assert pol.algo == "ddpg" and pol.meta["steps"] == 20000 and pol.meta["env_samples"] == 20000
-    assert pol.meta["hyperparams"] == zoo_hyperparams(kc.make_env("Pendulum-v1"), "ddpg")[0]
+    zoo = zoo_hyperparams(kc.make_env("Pendulum-v1"), "ddpg")[0]
+    assert pol.meta["hyperparams"] == {k: v for k, v in zoo.items() if k != "n_timesteps"}
     U = pol.act(_states(500))
     assert U.min() >= -2.0 and U.max() <= 2.0
 
