@@ -117,6 +117,13 @@ def test_records_samples_time_and_protocol(tiny_policy):
         pol(np.array([np.nan, 0.0, 0.0]))
 
 
+def test_same_seed_same_policy(tiny_policy):
+    env, pol = tiny_policy
+    again = train_rl(env, "ddpg", steps=80, seed=0, hyperparams=TINY, progress=False, num_threads=1)
+    np.testing.assert_array_equal(again.act(_states()), pol.act(_states()))
+    assert again.meta["train_episode_returns"] == pol.meta["train_episode_returns"]
+
+
 def test_actions_inside_preset_bounds():
     pytest.importorskip("stable_baselines3")
     env = kc.make_env("Pendulum-v1", action_bounds=(-0.5, 1.0))
