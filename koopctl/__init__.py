@@ -11,14 +11,17 @@ from ._validation import (
 )
 from ._version import __version__
 from .data import Dataset
-from .dictionaries import RBF, Dictionary, Identity, Polynomial
+from .baselines import RLPolicy, train_rl
+from .dictionaries import RBF, Dictionary, Identity, NeuralDictionary, Polynomial
+from .dkrc import DKRC
 from .envs import EnvPreset, collect, evaluate, make_env, rollout
 from .io import load
 from .model import KoopmanModel
 
 __all__ = [
     "__version__",
-    "Dataset", "Dictionary", "Identity", "Polynomial", "RBF", "KoopmanModel", "load",
+    "Dataset", "Dictionary", "Identity", "Polynomial", "RBF", "NeuralDictionary", "KoopmanModel",
+    "load", "DKRC", "train_rl", "RLPolicy",
     "EnvPreset", "make_env", "collect", "rollout", "evaluate",
     "KoopctlError", "ShapeError", "NotFittedError", "ModelVersionError", "UnknownEnvironmentError",
     "SolverError", "TrainingDivergedError", "DependencyNotInstalled",
