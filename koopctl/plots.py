@@ -7,7 +7,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-__all__ = ["plot_prediction_error"]
+__all__ = ["plot_prediction_error", "plot_return_heatmap", "plot_phase_portrait", "plot_trajectories_3d"]
 
 
 def _plt():
@@ -54,6 +54,204 @@ def plot_prediction_error(curves: dict[str, np.ndarray], path: str | os.PathLike
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+# ---------------------------------------------------------------------------------- sweep figures
+_DICT_ORDER = ("dmd", "edmd-poly", "edmd-rbf", "dkrc")
+_CTRL_ORDER = ("lqr", "mpc", "nmpc", "oracle")
+
+
+def _save(fig, path, dpi=130) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi)
+    _plt().close(fig)
+    return path
+
+
+def plot_return_heatmap(summary, path: str | os.PathLike, value: str = "mean_return",
+                        title: Optional[str] = None) -> Path:
+    """Heat map of a summary column, dictionary (rows) × horizon (columns), one panel per controller.
+
+    Parameters
+    ----------
+    summary : pandas.DataFrame
+        Rows of a sweep's ``summary.csv`` (columns ``dictionary``, ``controller``, ``horizon``,
+        ``n_lift`` and ``value``). LQR (no horizon) gets one column "∞"; the oracle (no
+        dictionary) one row "true model". Rows that share a cell (several lift sizes, q/r scales
+        or seeds) are averaged, and the title says over what. A cell whose value is NaN (a
+        configuration that failed, e.g. a controller that could not be built) reads "failed".
+    path : path-like
+        PNG file to write.
+    value : str
+        The column to show.
+    """
+    import pandas as pd
+
+    plt = _plt()
+    df = summary.copy()
+    df["dictionary"] = df["dictionary"].fillna("true model")
+    averaged = [c for c in ("n_lift", "q_scale", "r_scale", "seed")
+                if c in df and df.groupby(["dictionary", "controller", "horizon"], dropna=False)[c]
+                .nunique(dropna=False).max() > 1]
+    ctrls = [c for c in _CTRL_ORDER if c in set(df["controller"])] + sorted(
+        set(df["controller"]) - set(_CTRL_ORDER))
+    tables = []
+    for c in ctrls:
+        part = df[df["controller"] == c]
+        cols = part["horizon"].fillna(np.inf)
+        t = part.assign(_h=cols).pivot_table(index="dictionary", columns="_h", values=value,
+                                             aggfunc="mean", dropna=False)
+        order = [d for d in (*_DICT_ORDER, "true model") if d in t.index]
+        tables.append(t.loc[order + [d for d in t.index if d not in order]])
+    vals = np.concatenate([t.to_numpy().ravel() for t in tables])
+    vals = vals[np.isfinite(vals)]
+    vmin, vmax = (float(vals.min()), float(vals.max())) if vals.size else (0.0, 1.0)
+    if vmin == vmax:
+        vmin, vmax = vmin - 1.0, vmax + 1.0
+    widths = [max(t.shape[1], 1) + 0.8 for t in tables]
+    n_rows = max(t.shape[0] for t in tables)
+    fig, axes = plt.subplots(1, len(tables), figsize=(1.15 * sum(widths) + 2.2, 0.75 * n_rows + 2.0),
+                             gridspec_kw={"width_ratios": widths}, squeeze=False)
+    axes = axes[0]
+    cmap = plt.get_cmap("viridis")
+    for ax, c, t in zip(axes, ctrls, tables):
+        data = t.to_numpy(dtype=float)
+        im = ax.imshow(np.ma.masked_invalid(data), cmap=cmap, vmin=vmin, vmax=vmax, aspect="auto")
+        ax.set_xticks(range(t.shape[1]))
+        ax.set_xticklabels(["∞" if np.isinf(h) else f"{int(h)}" for h in t.columns])
+        ax.set_yticks(range(t.shape[0]))
+        ax.set_yticklabels(list(t.index))
+        ax.set_xlabel("horizon L (steps)" if c != "lqr" else "no horizon")
+        ax.set_title(c.upper() if c != "oracle" else "oracle (true model)")
+        for i in range(t.shape[0]):
+            for j in range(t.shape[1]):
+                v = data[i, j]
+                if np.isfinite(v):
+                    dark = (v - vmin) / (vmax - vmin) < 0.55
+                    ax.text(j, i, f"{v:.0f}", ha="center", va="center", fontsize=9,
+                            color="white" if dark else "black")
+                else:
+                    ax.text(j, i, "failed", ha="center", va="center", fontsize=8, color="0.35")
+    cb = fig.colorbar(im, ax=list(axes), fraction=0.04, pad=0.02)
+    cb.set_label(value.replace("_", " "))
+    head = title or f"{value.replace('_', ' ')} by dictionary and horizon"
+    if averaged:
+        head += f"\n(cells average over {', '.join(averaged)})"
+    fig.suptitle(head, fontsize=11)
+    fig.subplots_adjust(left=0.1, right=0.86, bottom=0.2, top=0.78, wspace=0.5)
+    return _save(fig, path)
+
+
+def _phase_lines(th: np.ndarray, thd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Break a trajectory where θ wraps around ±π (insert NaN) so no line crosses the plot."""
+    jump = np.flatnonzero(np.abs(np.diff(th)) > np.pi)
+    return np.insert(th, jump + 1, np.nan), np.insert(thd, jump + 1, np.nan)
+
+
+def plot_phase_portrait(env, trajectories: Sequence[dict], path: str | os.PathLike,
+                        title: str = "Trajectories in the phase plane over energy level lines",
+                        n_levels: int = 14) -> Path:
+    """The DKRC paper's phase-portrait figure: trajectories in (θ, θ̇) over Hamiltonian level lines.
+
+    Parameters
+    ----------
+    env : EnvPreset
+        The pendulum (its ``phase`` and ``energy`` maps and ``params["max_speed"]``).
+    trajectories : sequence of dict
+        Each with ``states`` (T + 1, n).
+    path : path-like
+        PNG file to write.
+    n_levels : int
+        Number of energy level lines.
+    """
+    plt = _plt()
+    vmax = float(env.params.get("max_speed", 8.0))
+    phases = [env.phase(t["states"]) for t in trajectories]
+    peak = max([vmax * 0.5] + [float(np.nanmax(np.abs(p[:, 1]))) for p in phases])
+    lim = min(vmax, 1.1 * peak)
+    th = np.linspace(-np.pi, np.pi, 301)
+    thd = np.linspace(-lim, lim, 241)
+    TH, THD = np.meshgrid(th, thd)
+    grid = np.column_stack([np.cos(TH).ravel(), np.sin(TH).ravel(), THD.ravel()])
+    E = env.energy(grid).reshape(TH.shape)
+    fig, ax = plt.subplots(figsize=(7.5, 5.2))
+    cs = ax.contour(TH, THD, E, levels=n_levels, colors="0.6", linewidths=0.7, linestyles="solid")
+    ax.clabel(cs, fontsize=7, fmt="%.1f J", colors="0.3")
+    ax.contour(TH, THD, E, levels=[0.0], colors="0.25", linewidths=1.2, linestyles="--")
+    colours = plt.get_cmap("tab10")
+    for i, p in enumerate(phases):
+        x, y = _phase_lines(p[:, 0], p[:, 1])
+        c = colours(i % 10)
+        ax.plot(x, y, color=c, lw=1.3, alpha=0.9)
+        ax.plot(p[0, 0], p[0, 1], "o", color=c, ms=5, mec="k", mew=0.5)
+    ax.plot([0], [0], marker="*", color="k", ms=16, mfc="gold", mec="k", zorder=5, ls="none",
+            label="goal (θ = 0, θ̇ = 0)")
+    ax.plot([], [], "o", color="0.5", mec="k", mew=0.5, label="start", ls="none")
+    ax.plot([], [], "--", color="0.25", lw=1.2, label="E = 0 (separatrix through the goal)")
+    ax.set_xlim(-np.pi, np.pi)
+    ax.set_ylim(-lim, lim)
+    ax.set_xticks([-np.pi, -np.pi / 2, 0, np.pi / 2, np.pi])
+    ax.set_xticklabels(["−π", "−π/2", "0 (upright)", "π/2", "π"])
+    ax.set_xlabel("θ (rad)")
+    ax.set_ylabel("θ̇ (rad/s)")
+    ax.legend(loc="upper right", fontsize=8, framealpha=0.9)
+    ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_trajectories_3d(env, trajectories: Sequence[dict], path: str | os.PathLike,
+                         title: str = "State against time, coloured by energy") -> Path:
+    """The DKRC paper's 3-D figure: (time, θ, θ̇) of each game, coloured by the energy.
+
+    Parameters
+    ----------
+    env : EnvPreset
+        The pendulum (``phase``, ``energy``, ``dt``).
+    trajectories : sequence of dict
+        Each with ``states`` (T + 1, n); the paper shows 10 games.
+    path : path-like
+        PNG file to write.
+    """
+    plt = _plt()
+    from mpl_toolkits.mplot3d.art3d import Line3DCollection
+
+    dt = env.dt or 1.0
+    fig = plt.figure(figsize=(10, 6.2))
+    ax = fig.add_axes((0.0, 0.02, 0.86, 0.92), projection="3d")
+    energies = [env.energy(t["states"]) for t in trajectories]
+    allE = np.concatenate(energies)
+    norm = plt.Normalize(float(allE.min()), float(max(allE.max(), allE.min() + 1e-9)))
+    cmap = plt.get_cmap("plasma")
+    t_end = 0.0
+    for traj, E in zip(trajectories, energies):
+        p = env.phase(traj["states"])
+        t = dt * np.arange(p.shape[0])
+        t_end = max(t_end, t[-1])
+        pts = np.column_stack([t, p[:, 0], p[:, 1]])
+        segs = np.stack([pts[:-1], pts[1:]], axis=1)
+        keep = np.abs(np.diff(p[:, 0])) < np.pi  # no segment across the ±π wrap
+        lc = Line3DCollection(segs[keep], cmap=cmap, norm=norm, linewidths=1.4)
+        lc.set_array(0.5 * (E[:-1] + E[1:])[keep])
+        ax.add_collection3d(lc)
+        ax.scatter([t[0]], [p[0, 0]], [p[0, 1]], color="k", s=10)
+    ax.scatter([t_end], [0.0], [0.0], color="red", s=50, depthshade=False, label="goal")
+    ax.set_xlim(0, t_end)
+    ax.set_ylim(-np.pi, np.pi)
+    vm = max(1.0, max(float(np.abs(env.phase(t["states"])[:, 1]).max()) for t in trajectories))
+    ax.set_zlim(-vm, vm)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("θ (rad)")
+    ax.set_zlabel("θ̇ (rad/s)")
+    ax.view_init(elev=24, azim=-62)
+    ax.set_box_aspect((2.2, 1.0, 1.0), zoom=1.1)
+    sm = plt.cm.ScalarMappable(norm=norm, cmap=cmap)
+    cb = fig.colorbar(sm, cax=fig.add_axes((0.87, 0.22, 0.02, 0.56)))
+    cb.set_label("energy (J), 0 = upright at rest")
+    ax.legend(loc="upper left", fontsize=8)
+    fig.suptitle(title, fontsize=11, y=0.96)
+    return _save(fig, path)
 
 
 # ---------------------------------------------------------------------------------- RL comparison
