@@ -140,7 +140,9 @@ class DKRC:
         The trained network (without the input standardisation).
     u0_ : ndarray, (m,)
     train_time_ : float
-        Seconds spent in training (the loop, without the final regression).
+        Wall-clock seconds spent in training (the loop, without the final regression).
+    train_cpu_time_ : float
+        CPU seconds of this process in the same span (less sensitive to a busy machine).
     stop_reason_ : str
     """
 
@@ -150,11 +152,11 @@ class DKRC:
         hidden: Sequence[int] = (64, 64, 64, 64),
         activation: str = "tanh",
         include_state: bool = True,
-        epochs: int = 60,
+        epochs: int = 25,
         lr: float = 1e-3,
         batch_size: int = 128,
         horizon: int = 20,
-        horizon_ramp: int = 15,
+        horizon_ramp: int = 10,
         ab_update: str = "lstsq",
         ab_blend: float = 0.5,
         w_linearity: float = 0.1,
@@ -166,7 +168,7 @@ class DKRC:
         rank_tol: float = 1e-6,
         ridge: float = 0.0,
         grad_clip: Optional[float] = 1.0,
-        patience: int = 10,
+        patience: int = 6,
         time_limit: Optional[float] = None,
         random_state: int = 0,
         device: str = "cpu",
@@ -320,7 +322,8 @@ class DKRC:
         dictionary = self._dictionary()
         info = {"trainer": "DKRC", "dkrc_params": self.get_params(),
                 "best_epoch": self.best_epoch_, "epochs_run": len(self.history_),
-                "train_time_s": round(self.train_time_, 3), "stop_reason": self.stop_reason_}
+                "train_time_s": round(self.train_time_, 3),
+                "train_cpu_time_s": round(self.train_cpu_time_, 3), "stop_reason": self.stop_reason_}
         info.update(meta or {})
         self.model_ = KoopmanModel(dictionary, ridge=self.ridge, u0=self.u0_).fit(train, goal, meta=info)
         return self.model_
@@ -391,6 +394,7 @@ class DKRC:
         bad_epochs = 0
         self.stop_reason_ = "epochs"
         t_start = time.perf_counter()
+        cpu_start = time.process_time()
         bar = None
         if self.progress:
             from tqdm.auto import tqdm
@@ -473,6 +477,7 @@ class DKRC:
             if bar is not None:
                 bar.close()
         self.train_time_ = time.perf_counter() - t_start
+        self.train_cpu_time_ = time.process_time() - cpu_start
         net.load_state_dict(best[1]["net"])
         self.best_epoch_ = int(best[1]["epoch"])
         self.network_ = net.to(torch.device("cpu")).eval()

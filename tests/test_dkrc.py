@@ -283,3 +283,19 @@ def test_saved_model_works_without_torch(tiny_model, tmp_path, pendulum_data):
                          timeout=120)
     assert out.returncode == 0, out.stderr
     assert "ok-no-torch" in out.stdout
+
+
+@pytest.mark.slow
+def test_default_dkrc_beats_edmd_at_ten_steps():
+    """Default training (time-capped) predicts 10 steps better than EDMD-RBF of the same size."""
+    from koopctl.metrics import prediction_rmse
+
+    env = koopctl.make_env("Pendulum-v1")
+    data = koopctl.collect(env, episodes=60, steps=200, seed=0)
+    train, val, test = data.split((0.7, 0.15, 0.15), seed=0)
+    model = DKRC(time_limit=60, progress=False, num_threads=1).fit(train, val, goal=env.goal)
+    edmd = KoopmanModel(koopctl.RBF(n_centers=model.n_lift_ - 3)).fit(train, goal=env.goal)
+    r_dkrc = prediction_rmse(model, test, (10,))[10]
+    r_edmd = prediction_rmse(edmd, test, (10,))[10]
+    assert np.all(r_dkrc < r_edmd), (r_dkrc, r_edmd)
+    assert model.controllability_rank() == model.n_lift_

@@ -1,0 +1,142 @@
+"""DKRC ablation on Pendulum-v1: what each loss term and option changes.
+
+Every configuration is the trainer's default with one thing changed, trained on the same data
+with the same seed and time budget; EDMD with thin-plate RBFs of the same lift size is the
+reference. Writes one CSV row per configuration: per-state prediction RMSE on the test
+trajectories at 1, 10 and 50 steps, the controllability rank of (A, B), epochs and seconds.
+
+    python studies/dkrc_ablation.py --out results/dkrc_ablation          # ~15 min
+    python studies/dkrc_ablation.py --quick --out /tmp/ablation_smoke     # seconds
+"""
+from __future__ import annotations
+
+import os
+
+# a shared machine: one BLAS thread (numpy's OpenBLAS thrashes when cores are busy); set before numpy
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse
+import csv
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import koopctl
+
+try:
+    from koopctl import DKRC
+except ImportError:  # until koopctl/__init__.py exports it
+    from koopctl.dkrc import DKRC
+from koopctl.metrics import prediction_rmse
+
+#: name -> changes to the defaults
+CONFIGS = {
+    "default": {},
+    "no rank surrogate (w_rank=0)": {"w_rank": 0.0},
+    "strong rank surrogate (tol 1e-2)": {"w_rank": 1.0, "rank_tol": 1e-2},
+    "no state in lift": {"include_state": False},
+    "no k-step loss (horizon=1)": {"horizon": 1},
+    "A,B by gradient": {"ab_update": "gradient"},
+    "A,B frozen per epoch (paper)": {"ab_update": "paper"},
+    "paper algorithm": {"ab_update": "paper", "include_state": False, "horizon": 1,
+                        "w_kstep": 0.0, "w_state": 0.0, "w_rank": 0.0, "w_linearity": 1.0,
+                        "w_l1": 1.0},
+}
+HORIZONS = (1, 10, 50)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--out", default="results/dkrc_ablation", help="folder for ablation.csv")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--time-limit", type=float, default=None,
+                   help="cap on training seconds per configuration (default: the epoch budget only)")
+    p.add_argument("--only", nargs="*", help="run only these configuration names")
+    p.add_argument("--quick", action="store_true", help="tiny data and training (smoke test)")
+    args = p.parse_args(argv)
+
+    env = koopctl.make_env("Pendulum-v1")
+    episodes, steps = (10, 60) if args.quick else (100, 200)
+    data = koopctl.collect(env, episodes=episodes, steps=steps, seed=args.seed)
+    train, val, test = data.split((0.7, 0.15, 0.15), seed=args.seed)
+    base = dict(random_state=args.seed, num_threads=1, progress=False, time_limit=args.time_limit)
+    if args.quick:
+        base.update(n_lift=10, hidden=(16, 16), epochs=2, horizon=5, horizon_ramp=2, time_limit=None)
+    horizons = tuple(h for h in HORIZONS if h <= min(u.shape[0] for u in test.inputs))
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    configs = {k: v for k, v in CONFIGS.items() if not args.only or k in args.only}
+    N = None
+    for name, change in configs.items():
+        kw = {**base, **change}
+        if change.get("horizon") == 1:
+            kw["horizon_ramp"] = 1
+        trainer = DKRC(**kw)
+        t0 = time.perf_counter()
+        model = trainer.fit(train, val, goal=env.goal)
+        N = model.n_lift_
+        rows.append(_row(name, model, test, horizons, time.perf_counter() - t0,
+                         len(trainer.history_), change, trainer.train_cpu_time_))
+        print(_fmt(rows[-1], horizons), flush=True)
+    if N is not None:
+        t0 = time.perf_counter()
+        edmd = koopctl.KoopmanModel(koopctl.RBF(n_centers=N - env.n_state)).fit(train, goal=env.goal)
+        rows.append(_row(f"EDMD-RBF (N={N})", edmd, test, horizons, time.perf_counter() - t0, 0, {}))
+        print(_fmt(rows[-1], horizons), flush=True)
+    with open(out / "ablation.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    print(f"wrote {out / 'ablation.csv'}")
+    return 0
+
+
+def _row(name, model, test, horizons, seconds, epochs, change, cpu=float("nan")):
+    r = prediction_rmse(model, test, horizons)
+    row = {"config": name, "change": repr(change), "N": model.n_lift_,
+           "controllability_rank": model.controllability_rank(), "epochs": epochs,
+           "min_arnoldi_residual": float(f"{_min_arnoldi_residual(model.A_, model.B_):.3g}"),
+           "seconds": round(seconds, 1), "cpu_seconds": round(cpu, 1)}
+    for h in horizons:
+        for s, v in zip(("cos", "sin", "thetadot"), r[h]):
+            row[f"rmse{h}_{s}"] = round(float(v), 4)
+    return row
+
+
+def _min_arnoldi_residual(A, B):
+    """Smallest relative residual of a new direction in the Krylov basis of (A, B): how close the
+    pair is to losing controllability (what koopctl's controllability_rank thresholds)."""
+    N = A.shape[0]
+    Q = np.zeros((N, 0))
+    queue, worst = list(B.T), 1.0
+    while queue and Q.shape[1] < N:
+        nxt = []
+        for v in queue:
+            if Q.shape[1] >= N:
+                break
+            w = v - Q @ (Q.T @ v)
+            w = w - Q @ (Q.T @ w)
+            r = np.linalg.norm(w) / max(np.linalg.norm(v), 1e-300)
+            worst = min(worst, r)
+            if r > 1e-14:
+                Q = np.hstack([Q, (w / np.linalg.norm(w))[:, None]])
+                nxt.append(A @ Q[:, -1])
+        queue = nxt
+    return worst
+
+
+def _fmt(row, horizons):
+    parts = [f"{row['config']:<34s} rank {row['controllability_rank']:>3d} "
+             f"(min r {row['min_arnoldi_residual']:.1e})  {row['seconds']:>6.1f}s"]
+    for h in horizons:
+        parts.append(f"h{h}=[" + ", ".join(f"{row[f'rmse{h}_{s}']:.3f}" for s in ("cos", "sin", "thetadot")) + "]")
+    return "  ".join(parts)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,93 @@
+"""Train the shipped DKRC model of Pendulum-v1 with the trainer's defaults.
+
+Collects random-policy + OU data with koopctl.collect, splits it 70/15/15 by trajectory, trains
+koopctl.DKRC with its default settings (early stopping on the validation part), evaluates
+multi-step prediction on the test part against EDMD with thin-plate RBFs of the same lift size,
+and saves the model (with the exact command, seed, data and scores in its metadata).
+
+    python studies/train_pendulum_dkrc.py                 # writes models/pendulum_dkrc
+    python studies/train_pendulum_dkrc.py --quick --out /tmp/dkrc_smoke
+"""
+from __future__ import annotations
+
+import os
+
+# a shared machine: one BLAS thread (numpy's OpenBLAS thrashes when cores are busy); set before numpy
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse
+import csv
+import shlex
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import koopctl
+
+try:
+    from koopctl import DKRC
+except ImportError:  # until koopctl/__init__.py exports it
+    from koopctl.dkrc import DKRC
+from koopctl.metrics import prediction_rmse
+
+HORIZONS = (1, 10, 50)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--out", default="models/pendulum_dkrc", help="model folder to write")
+    p.add_argument("--seed", type=int, default=0, help="seed of the data, the split and the training")
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--quick", action="store_true", help="tiny data and training (smoke test)")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    command = "python " + " ".join(shlex.quote(a) for a in [sys.argv[0], *(argv if argv is not None else sys.argv[1:])])
+
+    episodes, steps = (10, 60) if args.quick else (args.episodes, args.steps)
+    env = koopctl.make_env("Pendulum-v1")
+    data = koopctl.collect(env, episodes=episodes, steps=steps, seed=args.seed)
+    train, val, test = data.split((0.7, 0.15, 0.15), seed=args.seed)
+
+    kw = dict(random_state=args.seed, num_threads=1, progress=not args.no_progress)
+    if args.quick:
+        kw.update(n_lift=10, hidden=(16, 16, 16, 16), epochs=2, horizon=5, horizon_ramp=2)
+    trainer = DKRC(**kw)
+    t0 = time.perf_counter()
+    model = trainer.fit(train, val, goal=env.goal, meta={"command": command, "study": "train_pendulum_dkrc"})
+    fit_s = time.perf_counter() - t0
+
+    horizons = tuple(h for h in HORIZONS if h <= min(u.shape[0] for u in test.inputs))
+    N = model.n_lift_
+    edmd = koopctl.KoopmanModel(koopctl.RBF(n_centers=N - env.n_state)).fit(train, goal=env.goal)
+    rows = []
+    for name, m in (("DKRC", model), (f"EDMD-RBF{N - env.n_state}+state", edmd)):
+        r = prediction_rmse(m, test, horizons)
+        for h in horizons:
+            rows.append({"model": name, "N": N, "horizon": h,
+                         **{f"rmse_{s}": float(v) for s, v in zip(("cos", "sin", "thetadot"), r[h])},
+                         "controllability_rank": m.controllability_rank()})
+    model.meta_["evaluation"] = {
+        "test_trajectories": test.n_trajectories, "split_seed": args.seed,
+        "fit_seconds": round(fit_s, 2), "train_seconds": round(trainer.train_time_, 2),
+        "rmse": [{k: v for k, v in r.items()} for r in rows],
+    }
+    out = model.save(args.out)
+    with open(out / "evaluation.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    print(f"trained in {trainer.train_time_:.1f} s ({len(trainer.history_)} epochs, best "
+          f"{trainer.best_epoch_}, {trainer.stop_reason_}); saved {out}")
+    for r in rows:
+        print(f"  {r['model']:>22s} h={r['horizon']:>2d}  rmse [cos, sin, thdot] = "
+              f"[{r['rmse_cos']:.3f}, {r['rmse_sin']:.3f}, {r['rmse_thetadot']:.3f}]  "
+              f"rank {r['controllability_rank']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
