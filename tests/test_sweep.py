@@ -1,0 +1,462 @@
+"""The sweep: spec validation, grid collapse, resume after interruption, torn lines, joblib, Dask,
+the study through runpy and the ``koopctl`` command.
+
+Most tests use a stand-in controller (energy pumping far from upright, PD near it) and no model,
+so they exercise the machinery in seconds; the study and CLI tests use the real controllers.
+"""
+import csv
+import json
+import os
+import runpy
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from koopctl import sweep as ks
+from koopctl.sweep import SpecError, SweepSpec, expand_grid, run_sweep
+
+ROOT = Path(__file__).resolve().parents[1]
+STUDY = ROOT / "studies" / "pendulum_mpc_sweep.py"
+TIMING = {"wall_s", "model_s", "build_s", "median_solve_ms", "p95_solve_ms", "max_solve_ms"}
+
+
+# ---------------------------------------------------------------------------------- stand-ins
+class EnergyShaping:
+    """Stand-in controller: pump energy towards the upright level, PD near upright."""
+
+    def __init__(self, env, gain=1.0):
+        self.env, self.gain = env, gain
+        self.last_success = True
+
+    def reset(self):
+        pass
+
+    def __call__(self, x):
+        th, thd = np.arctan2(x[1], x[0]), x[2]
+        if abs(th) < 0.6:
+            u = -(self.gain * 10.0 * th + 2.0 * thd)
+        else:
+            u = -3.0 * self.env.energy(x)[0] * thd
+        return np.clip([u], -2.0, 2.0)
+
+
+def no_model(config, settings, env):
+    return None
+
+
+def standin_factory(config, model, env, settings):
+    # q_scale changes the PD gain and the horizon a damping term, so configurations differ
+    ctrl = EnergyShaping(env, gain=(config.q_scale or 1.0) * (1.0 + 0.01 * (config.horizon or 0)))
+    return ctrl
+
+
+class _Boom(RuntimeError):
+    pass
+
+
+def exploding_factory(after):
+    calls = {"n": 0}
+
+    def factory(config, model, env, settings):
+        calls["n"] += 1
+        if calls["n"] > after:
+            raise _Boom(f"simulated interruption after {after} configurations")
+        return standin_factory(config, model, env, settings)
+
+    return factory
+
+
+def small_spec(**kw):
+    base = dict(dictionaries=["dmd", "edmd-rbf"], controllers=["lqr", "mpc", "oracle"],
+                horizons=[5, 10], n_lifts=[10], starts=["near_upright"], episodes=2, steps=30)
+    base.update(kw)
+    return SweepSpec(**base)
+
+
+def run_standin(spec, out, **kw):
+    kw.setdefault("progress", False)
+    kw.setdefault("figures", False)
+    return run_sweep(spec, out, model_factory=no_model, controller_factory=standin_factory, **kw)
+
+
+def read_rows(path):
+    with open(path, newline="") as f:
+        return list(csv.reader(f))
+
+
+def deterministic(df):
+    keep = [c for c in df.columns if c not in TIMING]
+    return df[keep].sort_values(["config_id"] + (["episode"] if "episode" in df else [])) \
+        .reset_index(drop=True)
+
+
+def check_exactly_once(out, spec):
+    configs = expand_grid(spec)
+    s = pd.read_csv(out / "summary.csv")
+    e = pd.read_csv(out / "episodes.csv")
+    assert sorted(s["config_id"]) == sorted(c.config_id for c in configs)
+    assert not s["config_id"].duplicated().any()
+    assert len(e) == len(configs) * spec.episodes
+    assert not e.duplicated(["config_id", "episode"]).any()
+    for path in (out / "summary.csv", out / "episodes.csv"):
+        assert path.read_bytes().endswith(b"\n")
+    return s, e
+
+
+# ---------------------------------------------------------------------------------- the spec
+@pytest.mark.parametrize("kw, words", [
+    ({"dictionaries": ["dmd", "koopman"]}, ["dictionary", "'koopman'"]),
+    ({"controllers": ["lqr", "mcp"]}, ["controller", "'mcp'", "did you mean 'mpc'"]),
+    ({"horizons": [10, 0]}, ["horizons", "positive", "0"]),
+    ({"horizons": [-5]}, ["horizons", "-5"]),
+    ({"q_scales": [0.0]}, ["q_scales", "> 0"]),
+    ({"r_scales": [float("nan")]}, ["r_scales", "nan"]),
+    ({"r_scales": ["big"]}, ["r_scales", "'big'"]),
+    ({"starts": ["upside_down"]}, ["start", "'upside_down'"]),
+    ({"episodes": 0}, ["episodes", "positive"]),
+    ({"n_lifts": [3], "dictionaries": ["edmd-rbf"]}, ["n_lifts", "edmd-rbf", ">= 4"]),
+    ({"horizons": []}, ["horizons", "empty"]),
+    ({"dictionaries": ["dkrc"], "dkrc_model": "/nonexistent/model"}, ["dkrc", "/nonexistent/model"]),
+])
+def test_bad_spec_names_the_problem(kw, words):
+    with pytest.raises(SpecError) as err:
+        SweepSpec(**{"dictionaries": ["dmd"], **kw})
+    for w in words:
+        assert w in str(err.value)
+
+
+@pytest.mark.parametrize("name, text, words", [
+    ("spec.json", '{"dictionaries": ["dmd"], "horizon": [10]}', ["unknown key 'horizon'", "horizons"]),
+    ("spec.yaml", "dictionaries: [dmd]\nepisdoes: 3\n", ["unknown key 'episdoes'", "episodes"]),
+    ("spec.yml", "dictionaries: [dmd]\ncontrollers: [lqr, pid]\n", ["controller", "'pid'"]),
+    ("spec.json", '{"dictionaries": ["dmd"], ', ["cannot parse spec file"]),
+    ("spec.yaml", "- just\n- a list\n", ["mapping"]),
+    ("spec.toml", "dictionaries = ['dmd']", [".json, .yaml or .yml"]),
+])
+def test_bad_spec_file_names_the_problem(tmp_path, name, text, words):
+    path = tmp_path / name
+    path.write_text(text)
+    with pytest.raises(SpecError) as err:
+        SweepSpec.from_file(path)
+    for w in words:
+        assert w in str(err.value)
+
+
+def test_unreadable_spec_file(tmp_path):
+    with pytest.raises(SpecError, match="cannot read spec file .*missing.yaml"):
+        SweepSpec.from_file(tmp_path / "missing.yaml")
+    with pytest.raises(SpecError, match="cannot read spec file"):
+        SweepSpec.from_file(tmp_path)  # a directory
+
+
+def test_spec_file_roundtrip(tmp_path):
+    spec = small_spec(q_scales=[0.5, 2.0])
+    (tmp_path / "s.json").write_text(json.dumps(spec.to_dict()))
+    (tmp_path / "s.yaml").write_text("dictionaries: dmd\nhorizons: [10, 20]\nepisodes: 3\n")
+    assert SweepSpec.from_file(tmp_path / "s.json") == spec
+    y = SweepSpec.from_file(tmp_path / "s.yaml")
+    assert y.dictionaries == ("dmd",) and y.horizons == (10, 20) and y.episodes == 3
+
+
+def test_bad_spec_fails_before_any_work(tmp_path):
+    from koopctl.cli import main
+
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"dictionaries": ["dmd"], "controllers": ["lqr"], "horizons": [-1]}')
+    out = tmp_path / "out"
+    assert main(["sweep", "--spec", str(bad), "--out", str(out), "--no-progress"]) == 2
+    assert not out.exists()
+    assert main(["sweep", "--quick", "--q-scales", "0", "--out", str(out)]) == 2
+    assert not out.exists()
+    with pytest.raises(SpecError, match="backend"):
+        run_standin(small_spec(), out, backend="spark")
+    with pytest.raises(SpecError, match="scheduler"):
+        run_standin(small_spec(), out, backend="dask")
+    with pytest.raises(SpecError, match="jobs"):
+        run_standin(small_spec(), out, jobs=0)
+    assert not out.exists()
+
+
+# ---------------------------------------------------------------------------------- the grid
+def test_grid_collapses_irrelevant_axes():
+    spec = SweepSpec(dictionaries=["dmd", "edmd-poly", "edmd-rbf"],
+                     controllers=["lqr", "mpc", "oracle"], horizons=[5, 10], n_lifts=[20, 24, 30],
+                     starts=["hanging"], episodes=1)
+    configs = expand_grid(spec)
+    ids = [c.config_id for c in configs]
+    assert len(ids) == len(set(ids)) == len(set(configs))
+    lqr = [c for c in configs if c.controller == "lqr"]
+    assert all(c.horizon is None for c in lqr)
+    # dmd: one lift (3); poly: 20, 24 -> degree 3 (19), 30 -> degree 4 (34); rbf: 20, 24, 30
+    assert sorted((c.dictionary, c.n_lift) for c in lqr) == [
+        ("dmd", 3), ("edmd-poly", 19), ("edmd-poly", 34),
+        ("edmd-rbf", 20), ("edmd-rbf", 24), ("edmd-rbf", 30)]
+    oracle = [c for c in configs if c.controller == "oracle"]
+    assert [(c.dictionary, c.n_lift, c.horizon, c.q_scale) for c in oracle] == [
+        (None, None, 5, None), (None, None, 10, None)]
+    assert len(configs) == 6 + 6 * 2 + 2
+    assert ks.poly_degree_for(9) == 2 and ks.poly_degree_for(14) == 2 and ks.poly_degree_for(15) == 3
+
+
+def test_models_built_once_per_key(tmp_path):
+    built = []
+
+    def counting_model(config, settings, env):
+        built.append(config.model_key)
+        return None
+
+    ks._CACHE.clear()
+    spec = small_spec(episodes=1, steps=5, q_scales=[1.0, 2.0])
+    run_sweep(spec, tmp_path / "o", model_factory=counting_model,
+              controller_factory=standin_factory, progress=False, figures=False)
+    keys = {c.model_key for c in expand_grid(spec) if c.model_key}
+    assert sorted(built) == sorted(keys)
+
+
+# ---------------------------------------------------------------------------------- results
+def test_schema_and_finite_numbers(tmp_path):
+    spec = small_spec()
+    s = run_standin(spec, tmp_path / "o")
+    for col in ["config_id", "dictionary", "controller", "horizon", "n_lift", "q_scale", "r_scale",
+                "start", "episodes", "mean_return", "std_return", "success_rate", "median_solve_ms",
+                "p95_solve_ms", "solver_failures", "bound_violations", "seed", "wall_s"]:
+        assert col in s.columns
+    num = ["mean_return", "std_return", "success_rate", "median_solve_ms", "p95_solve_ms",
+           "solver_failures", "bound_violations", "wall_s"]
+    assert np.isfinite(s[num].to_numpy(dtype=float)).all()
+    assert s.loc[s.controller == "lqr", "horizon"].isna().all()
+    assert s.loc[s.controller == "oracle", "dictionary"].isna().all()
+    e = pd.read_csv(tmp_path / "o" / "episodes.csv")
+    assert list(e.columns[:len(ks.EPISODE_COLUMNS)]) == ks.EPISODE_COLUMNS
+    # the summary agrees with its episodes, and episode seeds are seed, seed + 1, ...
+    g = e.groupby("config_id")
+    assert np.allclose(g["return"].mean().loc[s.config_id], s["mean_return"])
+    assert (g["episode_seed"].apply(list).apply(lambda v: v == [0, 1])).all()
+    meta = json.loads((tmp_path / "o" / "sweep.json").read_text())
+    assert meta["spec"] == spec.to_dict() and "numpy" in meta["versions"]
+    t = ks.load_trajectories(tmp_path / "o", s.config_id[0])
+    assert len(t) == 2 and t[0]["states"].shape == (31, 3)
+
+
+def test_resume_after_exception_runs_each_config_once(tmp_path):
+    spec = small_spec()
+    out = tmp_path / "o"
+    with pytest.raises(_Boom):
+        run_sweep(spec, out, model_factory=no_model, controller_factory=exploding_factory(3),
+                  progress=False, figures=False)
+    assert len(pd.read_csv(out / "summary.csv")) == 3
+    first = set(pd.read_csv(out / "summary.csv")["config_id"])
+    ran = []
+
+    def tracking(config, model, env, settings):
+        ran.append(config.config_id)
+        return standin_factory(config, model, env, settings)
+
+    run_sweep(spec, out, model_factory=no_model, controller_factory=tracking, progress=False,
+              figures=False)
+    assert not first & set(ran)
+    check_exactly_once(out, spec)
+    meta = json.loads((out / "sweep.json").read_text())
+    assert [h["skipped"] for h in meta["history"]] == [0, 3]
+
+
+def test_torn_last_lines_and_orphan_rows_are_repaired(tmp_path):
+    spec = small_spec()
+    out = tmp_path / "o"
+    ref = deterministic(run_standin(spec, tmp_path / "ref"))
+    run_standin(spec, out)
+    # simulate a kill in the middle of writing the last configuration: its summary row is torn
+    # halfway, and the episode file ends in a torn line after the (orphaned) complete rows
+    s_text = (out / "summary.csv").read_text().splitlines(keepends=True)
+    last = s_text[-1]
+    (out / "summary.csv").write_text("".join(s_text[:-1]) + last[: len(last) // 2])
+    with open(out / "episodes.csv", "a") as f:
+        f.write("abc123,dmd,lq")
+    run_standin(spec, out)
+    s, e = check_exactly_once(out, spec)
+    assert deterministic(s).drop(columns="status").equals(ref.drop(columns="status"))
+    meta = json.loads((out / "sweep.json").read_text())
+    assert meta["history"][-1]["repaired_lines"] == {"summary.csv": 1, "episodes.csv": 3}
+    # a last line with the wrong number of fields (a kill right after a comma-free newline)
+    with open(out / "summary.csv", "a") as f:
+        f.write("deadbeef,dmd\n")
+    run_standin(spec, out)
+    check_exactly_once(out, spec)
+
+
+def test_resume_refuses_other_settings(tmp_path):
+    run_standin(small_spec(), tmp_path / "o")
+    with pytest.raises(SpecError, match="steps=30.*steps=40"):
+        run_standin(small_spec(steps=40), tmp_path / "o")
+    # a larger grid with the same settings resumes and only runs the new configurations
+    s = run_standin(small_spec(horizons=[5, 10, 15]), tmp_path / "o")
+    assert len(s) == len(expand_grid(small_spec(horizons=[5, 10, 15])))
+
+
+def test_folder_lock(tmp_path):
+    store = ks._Store(tmp_path / "o", ks.EPISODE_COLUMNS)
+    store.open()
+    try:
+        with pytest.raises(SpecError, match="in use"):
+            run_standin(small_spec(), tmp_path / "o")
+    finally:
+        store.close()
+
+
+def test_on_error_record(tmp_path):
+    spec = small_spec(controllers=["lqr"], dictionaries=["dmd"])
+    s = run_sweep(spec, tmp_path / "o", model_factory=no_model,
+                  controller_factory=exploding_factory(0), progress=False, figures=False,
+                  on_error="record")
+    assert len(s) == 1 and s.status[0].startswith("error: _Boom: simulated")
+    assert len(pd.read_csv(tmp_path / "o" / "episodes.csv")) == 0
+
+
+_KILL_SCRIPT = """
+import sys, time
+import numpy as np
+sys.path.insert(0, {tests!r})
+from test_sweep import EnergyShaping, no_model, small_spec
+from koopctl.sweep import run_sweep
+
+class Slow(EnergyShaping):
+    def __call__(self, x):
+        time.sleep(0.004)
+        return super().__call__(x)
+
+def factory(config, model, env, settings):
+    return Slow(env)
+
+run_sweep(small_spec(), {out!r}, model_factory=no_model, controller_factory=factory,
+          progress=False, figures=False)
+"""
+
+
+def test_resume_after_sigkill(tmp_path):
+    out = tmp_path / "o"
+    script = tmp_path / "run.py"
+    script.write_text(_KILL_SCRIPT.format(tests=str(Path(__file__).parent), out=str(out)))
+    proc = subprocess.Popen([sys.executable, str(script)], cwd=tmp_path)
+    try:
+        deadline = time.time() + 60
+        while time.time() < deadline:
+            if (out / "summary.csv").exists() and len(read_rows(out / "summary.csv")) >= 3:
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, "the sweep finished before it could be killed"
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.wait(30)
+    n_before = len(read_rows(out / "summary.csv")) - 1
+    assert 2 <= n_before < len(expand_grid(small_spec()))
+    run_standin(small_spec(), out)
+    check_exactly_once(out, small_spec())
+
+
+# ---------------------------------------------------------------------------------- parallel
+def test_joblib_two_jobs_equal_rows(tmp_path):
+    spec = small_spec()
+    one = run_standin(spec, tmp_path / "one")
+    two = run_standin(spec, tmp_path / "two", jobs=2)
+    assert deterministic(one).equals(deterministic(two))
+    e1 = deterministic(pd.read_csv(tmp_path / "one" / "episodes.csv"))
+    e2 = deterministic(pd.read_csv(tmp_path / "two" / "episodes.csv"))
+    assert e1.equals(e2)
+
+
+def test_dask_rows_equal_local(tmp_path):
+    distributed = pytest.importorskip("dask.distributed")
+    spec = small_spec()
+    local = run_standin(spec, tmp_path / "local")
+    # threads in this process, talking TCP on loopback
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
+                                  protocol="tcp://", host="127.0.0.1",
+                                  dashboard_address=None) as cluster:
+        remote = run_standin(spec, tmp_path / "dask", backend="dask",
+                             scheduler=cluster.scheduler_address)
+    assert deterministic(local).equals(deterministic(remote))
+    e1 = deterministic(pd.read_csv(tmp_path / "local" / "episodes.csv"))
+    e2 = deterministic(pd.read_csv(tmp_path / "dask" / "episodes.csv"))
+    assert e1.equals(e2)
+    meta = json.loads((tmp_path / "dask" / "sweep.json").read_text())
+    assert meta["history"][-1]["backend"] == "dask"
+
+
+# ---------------------------------------------------------------------------------- figures
+def test_figures_from_a_sweep(tmp_path):
+    spec = small_spec(starts=["near_upright", "hanging"], steps=60)
+    run_standin(spec, tmp_path / "o", figures=True)
+    for name in ["heatmap_return_near_upright.png", "heatmap_return_hanging.png",
+                 "phase_portrait.png", "trajectories_3d.png"]:
+        assert (tmp_path / "o" / name).stat().st_size > 10_000
+
+
+# ---------------------------------------------------------------------------------- real controllers
+def _have_controllers():
+    try:
+        import koopctl.controllers as C
+
+        return all(hasattr(C, n) for n in ("LQR", "LinearMPC"))
+    except ImportError:
+        return False
+
+
+needs_controllers = pytest.mark.skipif(not _have_controllers(),
+                                       reason="koopctl.controllers has not landed yet")
+
+
+@needs_controllers
+def test_study_through_runpy_tiny(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "study"
+    monkeypatch.setattr(sys, "argv", [str(STUDY), "--quick", "--dictionaries", "dmd",
+                                      "--controllers", "lqr", "mpc", "--episodes", "1",
+                                      "--steps", "30", "--out", str(out), "--no-progress"])
+    runpy.run_path(str(STUDY), run_name="__main__")
+    printed = capsys.readouterr().out
+    assert "mean_return" in printed and "lqr" in printed
+    s = pd.read_csv(out / "summary.csv")
+    assert len(s) == 2 and (s.status == "ok").all()
+    num = ["mean_return", "std_return", "success_rate", "median_solve_ms", "p95_solve_ms",
+           "solver_failures", "bound_violations", "wall_s"]
+    assert np.isfinite(s[num].to_numpy(dtype=float)).all()
+    e = pd.read_csv(out / "episodes.csv")
+    assert len(e) == 2 and np.isfinite(e["return"]).all()
+    assert (out / "heatmap_return_near_upright.png").exists()
+
+
+@pytest.mark.slow
+@needs_controllers
+def test_study_quick_through_runpy(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "quick"
+    monkeypatch.setattr(sys, "argv", [str(STUDY), "--quick", "--out", str(out), "--no-progress"])
+    t0 = time.perf_counter()
+    runpy.run_path(str(STUDY), run_name="__main__")
+    assert time.perf_counter() - t0 < 60
+    s = pd.read_csv(out / "summary.csv")
+    assert (s.status == "ok").all() and np.isfinite(s["mean_return"]).all()
+    for name in ["phase_portrait.png", "trajectories_3d.png"]:
+        assert (out / name).exists()
+
+
+@needs_controllers
+def test_cli_collect_train_evaluate(tmp_path, capsys):
+    from koopctl.cli import main
+
+    data = tmp_path / "d.npz"
+    assert main(["collect", "--episodes", "4", "--steps", "50", "--out", str(data),
+                 "--no-progress"]) == 0
+    assert main(["train", "--data", str(data), "--dictionary", "edmd-rbf", "--n-lift", "8",
+                 "--out", str(tmp_path / "m")]) == 0
+    assert main(["evaluate", "--model", str(tmp_path / "m"), "--controller", "lqr",
+                 "--start", "near_upright", "--episodes", "1", "--steps", "20",
+                 "--out", str(tmp_path / "e.csv"), "--no-progress"]) == 0
+    e = pd.read_csv(tmp_path / "e.csv")
+    assert len(e) == 1 and np.isfinite(e["return"]).all()
+    assert "mean_return=" in capsys.readouterr().out
