@@ -1,0 +1,38 @@
+"""Closed-loop control of the pendulum: Koopman dictionary × controller × horizon × weights × start.
+
+    python studies/pendulum_mpc_sweep.py                  # the default study (≤ 10 min, 2 cores)
+    python studies/pendulum_mpc_sweep.py --quick          # a miniature, for the tests (≤ 60 s)
+    python studies/pendulum_mpc_sweep.py --jobs 2         # two worker processes
+    python studies/pendulum_mpc_sweep.py --spec grid.yaml --out results/my_sweep
+    python studies/pendulum_mpc_sweep.py --backend dask --scheduler tcp://127.0.0.1:8786
+
+Every configuration runs ``--episodes`` episodes of the real gymnasium pendulum with reset seeds
+``seed, seed + 1, ...``. Writes into ``--out``: ``episodes.csv`` (one row per configuration and
+episode), ``summary.csv`` (one row per configuration), ``sweep.json`` (package versions and the
+full parameters), ``trajectories/`` and the figures (heat map of mean return, phase portrait
+over energy level lines, state against time in 3-D). Rerunning into the same folder resumes: the
+finished configurations are skipped. Prints the summary table at the end.
+
+Grid values come from the preset (the default study or ``--quick``), then ``--spec FILE``, then
+the flags given; see ``--help`` and :mod:`koopctl.sweep` for what each axis means.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from koopctl.cli import add_sweep_arguments, run_sweep_from_args
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_sweep_arguments(p)
+    return p.parse_args(argv)
+
+
+def main(argv=None):
+    return run_sweep_from_args(parse_args(argv))
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
