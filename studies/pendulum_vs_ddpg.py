@@ -16,6 +16,8 @@ Methods, each run by ``koopctl.evaluate`` in the real gymnasium environment on t
   no policy yet or ``--retrain`` is given, else into ``<out>/policies`` (never in ``--quick``);
 - DKRC + LinearMPC and DKRC + NonlinearMPC on the shipped model ``models/pendulum_dkrc``
   (``--dkrc load``; ``--dkrc train`` fits a new one on freshly collected data);
+- with ``--dkrc-budgets 5 20``: DKRC trained in the study on 5 and 20 freshly collected games
+  (200 steps each), with the same controllers: how much data DKRC needs;
 - the oracle: MPC on the true pendulum model (needs no training data).
 
 Samples and training time: for RL, the environment transitions SB3 trained on and the wall time
@@ -84,6 +86,9 @@ def parse_args(argv=None):
     p.add_argument("--dkrc-model", type=Path, default=ROOT / "models" / "pendulum_dkrc")
     p.add_argument("--dkrc-episodes", type=int, default=40, help="episodes collected for --dkrc train")
     p.add_argument("--dkrc-epochs", type=int, default=None, help="override DKRC's default epochs")
+    p.add_argument("--dkrc-budgets", type=int, nargs="*", default=[],
+                   help="also train DKRC in the study on this many games each (e.g. 5 20), "
+                        "for the sample-efficiency question")
     p.add_argument("--policy-dir", type=Path, default=ROOT / "models",
                    help="where RL policies are looked up and saved (<dir>/pendulum_<algo>)")
     p.add_argument("--lander", action="store_true", help="also run the comparison on LunarLanderContinuous-v3")
@@ -132,10 +137,8 @@ def get_policy(env, tag: str, algo: str, steps: int, a) -> tuple[RLPolicy, str]:
     return pol, f"trained ({pol.meta['train_time_s']:.0f} s), saved to {dest}"
 
 
-def get_dkrc(env, model_path: Path, a, episodes: int, steps: int):
-    """The DKRC model: loaded from ``model_path`` or trained on freshly collected data."""
-    if a.dkrc == "load" or (a.dkrc == "auto" and (model_path / "model.json").is_file()):
-        return kc.load(model_path), f"loaded {model_path}"
+def train_dkrc(env, a, episodes: int, steps: int):
+    """A DKRC model fitted on ``episodes`` freshly collected games (70/15/15 split by game)."""
     DKRC = _api("DKRC")
     if DKRC is None:
         return None, "DKRC is not available in this koopctl"
@@ -149,6 +152,13 @@ def get_dkrc(env, model_path: Path, a, episodes: int, steps: int):
     model.meta_.setdefault("train_time_s", round(time.perf_counter() - t0, 3))
     model.meta_["n_transitions_collected"] = data.n_transitions  # training + validation + test
     return model, f"trained on {data}"
+
+
+def get_dkrc(env, model_path: Path, a, episodes: int, steps: int):
+    """The DKRC model: loaded from ``model_path`` or trained on freshly collected data."""
+    if a.dkrc == "load" or (a.dkrc == "auto" and (model_path / "model.json").is_file()):
+        return kc.load(model_path), f"loaded {model_path}"
+    return train_dkrc(env, a, episodes, steps)
 
 
 def _dkrc_samples(model) -> tuple[int, int | None, float | None]:
@@ -177,28 +187,33 @@ def build_methods(env, tag: str, a, rl_steps: int, dkrc_path: Path, dkrc_episode
                             "train_time_s": pol.meta["train_time_s"]})
             records[name] = {k: v for k, v in pol.meta.items() if k != "env"} | {"how": how}
     want = [m for m in ("mpc", "nmpc") if m in a.methods]
+    dkrcs = []
     if want:
-        model, how = get_dkrc(env, dkrc_path, a, dkrc_episodes, dkrc_steps)
-        print(f"DKRC: {model} — {how}")
-        if model is not None:
-            n_train, collected, t = _dkrc_samples(model)
-            records["DKRC"] = {"how": how, "n_lift": model.n_lift_, "train_samples": n_train,
-                               "env_samples_collected": collected, "train_time_s": t,
-                               "meta": {k: v for k, v in model.meta_.items() if k in (
-                                   "seed", "episodes", "steps", "policy", "best_epoch", "epochs_run",
-                                   "stop_reason", "train_time_s")}}
-            Q, R, bounds = env.Q, env.R, env.action_bounds
-            ctor = {"mpc": ("DKRC + LinearMPC", lambda: _api("LinearMPC")(model, a.horizon, Q, R, bounds)),
-                    "nmpc": ("DKRC + NonlinearMPC", lambda: _api("NonlinearMPC")(
-                        model, a.horizon, Q, R, bounds, mode=a.nmpc_mode))}
-            for key in want:
-                name, make = ctor[key]
-                if _api("LinearMPC" if key == "mpc" else "NonlinearMPC") is None:
-                    print(f"{name}: the controllers are not available in this koopctl; skipped")
-                    continue
-                methods.append({"method": name, "family": "dkrc", "ctrl": make(),
-                                "env_samples": collected if collected is not None else n_train,
-                                "train_samples": n_train, "train_time_s": t})
+        dkrcs.append(("DKRC", *get_dkrc(env, dkrc_path, a, dkrc_episodes, dkrc_steps)))
+        for b in a.dkrc_budgets:
+            dkrcs.append((f"DKRC[{b} games]", *train_dkrc(env, a, b, dkrc_steps)))
+    for label, model, how in dkrcs:
+        print(f"{label}: {model} — {how}")
+        if model is None:
+            continue
+        n_train, collected, t = _dkrc_samples(model)
+        records[label] = {"how": how, "n_lift": model.n_lift_, "train_samples": n_train,
+                          "env_samples_collected": collected, "train_time_s": t,
+                          "meta": {k: v for k, v in model.meta_.items() if k in (
+                              "seed", "episodes", "steps", "policy", "best_epoch", "epochs_run",
+                              "stop_reason", "train_time_s")}}
+        Q, R, bounds = env.Q, env.R, env.action_bounds
+        for key in want:
+            cls = _api("LinearMPC" if key == "mpc" else "NonlinearMPC")
+            name = f"{label} + {'LinearMPC' if key == 'mpc' else 'NonlinearMPC'}"
+            if cls is None:
+                print(f"{name}: the controllers are not available in this koopctl; skipped")
+                continue
+            extra = {} if key == "mpc" else {"mode": a.nmpc_mode}
+            methods.append({"method": name, "family": "dkrc",
+                            "ctrl": cls(model, a.horizon, Q, R, bounds, **extra),
+                            "env_samples": collected if collected is not None else n_train,
+                            "train_samples": n_train, "train_time_s": t})
     if "oracle" in a.methods and getattr(env, "kind", "") == "pendulum" and _api("OracleMPC") is not None:
         methods.append({"method": "Oracle MPC (true model)", "family": "oracle",
                         "ctrl": _api("OracleMPC")(env, horizon=a.oracle_horizon),
