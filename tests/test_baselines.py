@@ -199,3 +199,14 @@ def test_pendulum_vs_ddpg_quick(tmp_path):
     assert (tmp_path / "policies" / "pendulum_ddpg" / "policy.json").is_file()
     assert (tmp_path / "phase_hanging.png").stat().st_size > 10_000
     assert (shipped.stat().st_mtime_ns if shipped.exists() else None) == before  # --quick never writes models/
+
+
+@pytest.mark.slow
+def test_pendulum_vs_ddpg_quick_lander(tmp_path):
+    pytest.importorskip("stable_baselines3")
+    pytest.importorskip("Box2D")
+    run_study("--quick", "--no-progress", "--lander", "--methods", "rl", "mpc", "--out", tmp_path)
+    s = pd.read_csv(tmp_path / "lander" / "summary.csv")
+    assert set(s["method"]) == {"DDPG (300 steps)", "DKRC + LinearMPC"}  # the RL budget is labelled
+    assert (s["start"] == "reset").all() and (s["bound_violations"] == 0).all()
+    assert (tmp_path / "policies" / "lander_ddpg" / "policy.json").is_file()
