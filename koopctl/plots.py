@@ -77,9 +77,10 @@ def plot_return_heatmap(summary, path: str | os.PathLike, value: str = "mean_ret
     ----------
     summary : pandas.DataFrame
         Rows of a sweep's ``summary.csv`` (columns ``dictionary``, ``controller``, ``horizon``,
-        ``n_lift`` and ``value``). LQR (no horizon) gets one column "∞"; the oracle (no
-        dictionary) one row "true model". Rows that share a cell (several lift sizes, q/r scales
-        or seeds) are averaged, and the title says over what. A cell whose value is NaN (a
+        ``n_lift`` and ``value``). One row per dictionary and lift size N ("edmd-rbf (N=24)");
+        LQR (no horizon) gets one column "∞"; the oracle (no dictionary) one row "true model".
+        Rows that share a cell (several q/r scales or seeds) are averaged, and the title says
+        over what. A cell whose value is NaN (a
         configuration that failed, e.g. a controller that could not be built) reads "failed".
     path : path-like
         PNG file to write.
@@ -90,9 +91,21 @@ def plot_return_heatmap(summary, path: str | os.PathLike, value: str = "mean_ret
 
     plt = _plt()
     df = summary.copy()
-    df["dictionary"] = df["dictionary"].fillna("true model")
-    averaged = [c for c in ("n_lift", "q_scale", "r_scale", "seed")
-                if c in df and df.groupby(["dictionary", "controller", "horizon"], dropna=False)[c]
+    rank = {d: i for i, d in enumerate(_DICT_ORDER)}
+
+    def row_key(r):
+        d, n = r["dictionary"], r.get("n_lift")
+        if pd.isna(d):
+            return (len(rank) + 1, 0, "true model")
+        n_ok = n is not None and not pd.isna(n)
+        return (rank.get(d, len(rank)), int(n) if n_ok else 0,
+                f"{d} (N={int(n)})" if n_ok else str(d))
+
+    keys = df.apply(row_key, axis=1)
+    df["_row"] = [k[2] for k in keys]
+    order = [k[2] for k in sorted(set(keys))]
+    averaged = [c for c in ("q_scale", "r_scale", "seed")
+                if c in df and df.groupby(["_row", "controller", "horizon"], dropna=False)[c]
                 .nunique(dropna=False).max() > 1]
     ctrls = [c for c in _CTRL_ORDER if c in set(df["controller"])] + sorted(
         set(df["controller"]) - set(_CTRL_ORDER))
@@ -100,10 +113,10 @@ def plot_return_heatmap(summary, path: str | os.PathLike, value: str = "mean_ret
     for c in ctrls:
         part = df[df["controller"] == c]
         cols = part["horizon"].fillna(np.inf)
-        t = part.assign(_h=cols).pivot_table(index="dictionary", columns="_h", values=value,
+        t = part.assign(_h=cols).pivot_table(index="_row", columns="_h", values=value,
                                              aggfunc="mean", dropna=False)
-        order = [d for d in (*_DICT_ORDER, "true model") if d in t.index]
-        tables.append(t.loc[order + [d for d in t.index if d not in order]])
+        t = t.reindex([r for r in order if r in set(part["_row"])])
+        tables.append(t)
     vals = np.concatenate([t.to_numpy().ravel() for t in tables])
     vals = vals[np.isfinite(vals)]
     vmin, vmax = (float(vals.min()), float(vals.max())) if vals.size else (0.0, 1.0)
@@ -115,13 +128,14 @@ def plot_return_heatmap(summary, path: str | os.PathLike, value: str = "mean_ret
                              gridspec_kw={"width_ratios": widths}, squeeze=False)
     axes = axes[0]
     cmap = plt.get_cmap("viridis")
-    for ax, c, t in zip(axes, ctrls, tables):
+    for k, (ax, c, t) in enumerate(zip(axes, ctrls, tables)):
         data = t.to_numpy(dtype=float)
         im = ax.imshow(np.ma.masked_invalid(data), cmap=cmap, vmin=vmin, vmax=vmax, aspect="auto")
         ax.set_xticks(range(t.shape[1]))
         ax.set_xticklabels(["∞" if np.isinf(h) else f"{int(h)}" for h in t.columns])
         ax.set_yticks(range(t.shape[0]))
-        ax.set_yticklabels(list(t.index))
+        same_rows = k > 0 and list(tables[k - 1].index) == list(t.index)
+        ax.set_yticklabels([] if same_rows else list(t.index))
         ax.set_xlabel("horizon L (steps)" if c != "lqr" else "no horizon")
         ax.set_title(c.upper() if c != "oracle" else "oracle (true model)")
         for i in range(t.shape[0]):
