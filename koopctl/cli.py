@@ -24,16 +24,17 @@ __all__ = ["main", "add_sweep_arguments", "spec_from_args", "run_sweep_from_args
 #: The sweep study's grids. ``default``: ≤ 10 min on 2 cores with the shipped models;
 #: ``quick``: an honest miniature (every stage runs) in well under a minute.
 SWEEP_PRESETS: dict[str, dict[str, Any]] = {
-    # 4 dictionaries × (LQR + MPC and NMPC at L = 10, 25) + the oracle at L = 10, 25, from the
-    # paper's hanging start and from near upright, 10 games each: 62 configurations, 620
-    # episodes of 200 steps. Per-step costs measured on this machine: LQR ~0.04 ms, linear MPC
-    # ~0.1–0.2 ms, NMPC 1–3 ms (EDMD) and 6–10 ms (DKRC's network), the oracle 8–9 ms; about
-    # 6 minutes with --jobs 1.
+    # 4 dictionaries (two lift sizes for EDMD: N = 9 and 24, i.e. polynomial degree 2 and 3,
+    # 6 and 21 RBF centres; DMD N = 3; the shipped DKRC N = 24) × (LQR, and MPC and NMPC at
+    # L = 10, 25) + the oracle at L = 10, 25, from the paper's hanging start and from near
+    # upright, 10 games each: 64 configurations, 640 episodes of 200 steps. Per-step costs
+    # measured on this machine: LQR ~0.04 ms, linear MPC ~0.1–0.2 ms, NMPC 1–6 ms (EDMD) and
+    # 6–13 ms (DKRC's network), the oracle 8–11 ms.
     "default": {
         "dictionaries": ["dmd", "edmd-poly", "edmd-rbf", "dkrc"],
         "controllers": ["lqr", "mpc", "nmpc", "oracle"],
         "horizons": [10, 25],
-        "n_lifts": [24],
+        "n_lifts": [9, 24],
         "q_scales": [1.0],
         "r_scales": [1.0],
         "starts": ["hanging", "near_upright"],

@@ -154,7 +154,9 @@ class SweepSpec:
         Episode length; the environment's (200 for the pendulum) by default.
     data_episodes, data_steps : int
         Training data for DMD and EDMD (and DKRC when trained): :func:`koopctl.collect` with
-        these sizes and the configuration's seed.
+        these sizes and the configuration's seed. The defaults, 100 × 200 with seed 0, are the
+        collection the shipped DKRC model was trained from (it used a 70 % split of it; DMD and
+        EDMD are fitted on all of it).
     dkrc_model : str, optional
         Folder of the DKRC model; :func:`default_dkrc_path` by default.
     train_dkrc : bool
@@ -713,7 +715,8 @@ def _fmt(v: Any) -> str:
         return "" if math.isnan(v) else repr(v)
     if isinstance(v, np.integer):
         return str(int(v))
-    return str(v)
+    # one record per physical line: the torn-line repair relies on it
+    return str(v).replace("\r", " ").replace("\n", " ")
 
 
 def _csv_lines(rows: Sequence[dict], columns: Sequence[str]) -> str:
@@ -1106,10 +1109,12 @@ def make_figures(out: str | os.PathLike, env_id: str = "Pendulum-v1") -> list[Pa
 
     - ``heatmap_return_<start>.png``: mean return, dictionary × horizon, one panel per
       controller (:func:`koopctl.plots.plot_return_heatmap`), one file per start.
-    - ``phase_portrait.png`` and ``trajectories_3d.png``: the episodes of the best DKRC
-      configuration (highest mean return; the best configuration overall if there is no DKRC)
-      of the ``hanging`` start if there is one, else the first start
-      (:func:`koopctl.plots.plot_phase_portrait`, :func:`koopctl.plots.plot_trajectories_3d`).
+    - ``phase_portrait.png`` and ``trajectories_3d.png``: the episodes (the first 10 in 3-D)
+      of the Koopman configuration with the highest mean return from the ``hanging`` start
+      (else the first start), and ``phase_portrait_dkrc.png``, ``trajectories_3d_dkrc.png``
+      for the best DKRC configuration when that is another one (the paper's figures are of
+      DKRC) (:func:`koopctl.plots.plot_phase_portrait`,
+      :func:`koopctl.plots.plot_trajectories_3d`).
     """
     from . import plots
     from .envs import make_env
@@ -1132,18 +1137,28 @@ def make_figures(out: str | os.PathLike, env_id: str = "Pendulum-v1") -> list[Pa
         starts = list(summary["start"].unique())
         start = "hanging" if "hanging" in starts else starts[0]
         part = summary[summary["start"] == start]
-        pick = part[part["dictionary"] == "dkrc"]
-        pick = pick if len(pick) else part
-        best = pick.loc[pick["mean_return"].idxmax()]
-        trajs = load_trajectories(out, best["config_id"])
-        label = _label(best.to_dict())
-        written.append(plots.plot_phase_portrait(
-            env, trajs, out / "phase_portrait.png",
-            title=f"{label}, start '{start}': {len(trajs)} episode{'s' * (len(trajs) != 1)}"))
-        written.append(plots.plot_trajectories_3d(
-            env, trajs[:10], out / "trajectories_3d.png",
-            title=f"{label}, start '{start}': {min(10, len(trajs))} game"
-                  f"{'s' * (min(10, len(trajs)) != 1)}, coloured by energy"))
+        koopman = part[part["dictionary"].notna()]
+        picks = [("", koopman if len(koopman) else part)]
+        dkrc = part[part["dictionary"] == "dkrc"]
+        if len(dkrc):
+            picks.append(("_dkrc", dkrc))
+        chosen = set()
+        for suffix, pick in picks:
+            best = pick.loc[pick["mean_return"].idxmax()]
+            if best["config_id"] in chosen:
+                continue
+            chosen.add(best["config_id"])
+            trajs = load_trajectories(out, best["config_id"])
+            label = _label(best.to_dict())
+            n = len(trajs)
+            written.append(plots.plot_phase_portrait(
+                env, trajs, out / f"phase_portrait{suffix}.png",
+                title=f"{label}, start '{start}': {n} episode{'s' * (n != 1)} "
+                      f"(mean return {best['mean_return']:.0f})"))
+            k = min(10, n)
+            written.append(plots.plot_trajectories_3d(
+                env, trajs[:10], out / f"trajectories_3d{suffix}.png",
+                title=f"{label}, start '{start}': {k} game{'s' * (k != 1)}, coloured by energy"))
     finally:
         env.close()
     return written

@@ -371,16 +371,35 @@ def test_joblib_two_jobs_equal_rows(tmp_path):
     assert e1.equals(e2)
 
 
-def test_dask_rows_equal_local(tmp_path):
+def _real_controllers_available():
+    try:
+        import koopctl.controllers as C
+
+        return all(hasattr(C, n) for n in ("LQR", "LinearMPC"))
+    except ImportError:
+        return False
+
+
+@pytest.mark.parametrize("which", ["standin", "real"])
+def test_dask_rows_equal_local(tmp_path, which):
     distributed = pytest.importorskip("dask.distributed")
-    spec = small_spec()
-    local = run_standin(spec, tmp_path / "local")
+    if which == "standin":
+        spec = small_spec()
+        factories = {"model_factory": no_model, "controller_factory": standin_factory}
+    else:
+        if not _real_controllers_available():
+            pytest.skip("koopctl.controllers has not landed yet")
+        spec = small_spec(dictionaries=["dmd"], controllers=["lqr", "mpc"], horizons=[5],
+                          episodes=2, data_episodes=4, data_steps=50)
+        factories = {}
+    common = dict(progress=False, figures=False, **factories)
+    local = run_sweep(spec, tmp_path / "local", **common)
     # threads in this process, talking TCP on loopback
     with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
                                   protocol="tcp://", host="127.0.0.1",
                                   dashboard_address=None) as cluster:
-        remote = run_standin(spec, tmp_path / "dask", backend="dask",
-                             scheduler=cluster.scheduler_address)
+        remote = run_sweep(spec, tmp_path / "dask", backend="dask",
+                           scheduler=cluster.scheduler_address, **common)
     assert deterministic(local).equals(deterministic(remote))
     e1 = deterministic(pd.read_csv(tmp_path / "local" / "episodes.csv"))
     e2 = deterministic(pd.read_csv(tmp_path / "dask" / "episodes.csv"))
@@ -399,16 +418,7 @@ def test_figures_from_a_sweep(tmp_path):
 
 
 # ---------------------------------------------------------------------------------- real controllers
-def _have_controllers():
-    try:
-        import koopctl.controllers as C
-
-        return all(hasattr(C, n) for n in ("LQR", "LinearMPC"))
-    except ImportError:
-        return False
-
-
-needs_controllers = pytest.mark.skipif(not _have_controllers(),
+needs_controllers = pytest.mark.skipif(not _real_controllers_available(),
                                        reason="koopctl.controllers has not landed yet")
 
 
