@@ -233,7 +233,7 @@ class EnvPreset:
         return O.copy()
 
     def to_action(self, u: Any) -> np.ndarray:
-        """Map an input in preset coordinates to the env action (identity for every preset so far).
+        """Map an input in preset coordinates to the env action (the identity here).
 
         Parameters
         ----------
@@ -289,8 +289,8 @@ class EnvPreset:
         reward : float
         terminated, truncated : bool
         info : dict
-            The env's info, plus preset-specific entries (the lander adds ``lander_awake`` and
-            ``lander_crashed``).
+            The env's info, plus preset-specific entries (the lander adds ``lander_awake``,
+            ``lander_crashed`` and ``legs_contact``, a pair of bools).
         """
         if self._env is None or self._needs_reset:
             raise RuntimeError(f"{self.env_id}: call reset(seed) before step(u)")
@@ -371,7 +371,8 @@ class EnvPreset:
             raise ValueError(f"not a koopctl environment description (format {_DICT_FORMAT}): {d!r}")
         preset = make_env(
             d["env_id"], goal=d["goal"], Q=d["Q"], R=d["R"],
-            action_bounds=tuple(d["action_bounds"]), **d.get("gym_kwargs", {}),
+            action_bounds=tuple(d["action_bounds"]), action_map=d.get("action_map"),
+            **d.get("gym_kwargs", {}),
         )
         if d.get("dt") is not None and preset.dt is not None and not math.isclose(d["dt"], preset.dt):
             warnings.warn(f"{d['env_id']}: recorded dt={d['dt']} but the environment has dt={preset.dt}")
@@ -462,19 +463,169 @@ class _PendulumPreset(EnvPreset):
         return True, int(bad[-1] + 1) if bad.size else 0
 
 
+class _SigmaDelta:
+    """First-order sigma-delta (pulse-density) modulator for one engine of the lander.
+
+    The engine can deliver a thrust fraction of 0 or anything in [``lo``, 1] (with a sign for
+    the side engines); a requested mean fraction ``u`` with |u| < ``lo`` is produced as a
+    deterministic pulse train. Each step the carried error e is added to the request,
+    d = u + e, quantised to the nearest deliverable level q (0 for |d| < lo/2, ±lo for
+    lo/2 <= |d| < lo, d itself up to ±1 above), and e <- d − q. |e| <= lo/2 always, so the
+    running mean of q tracks u with an error that shrinks as 1/steps, and for |u| >= lo the
+    output is u itself (once any earlier error has been paid out).
+    """
+
+    def __init__(self, lo: float, signed: bool) -> None:
+        self.lo = float(lo)
+        self.signed = bool(signed)
+        self.error = 0.0
+
+    def reset(self) -> None:
+        self.error = 0.0
+
+    def __call__(self, u: float) -> float:
+        d = u + self.error
+        a = abs(d)
+        if a < 0.5 * self.lo:
+            q = 0.0
+        elif a < self.lo:
+            q = self.lo
+        else:
+            q = min(a, 1.0)
+        q = math.copysign(q, d) if self.signed else q
+        self.error = d - q
+        return q
+
+
 class _LanderPreset(EnvPreset):
     kind = "lander"
+    action_maps = ("pdm", "identity")
     # 8-D obs [x, y, vx, vy, angle, angvel, leg1, leg2] -> 6-D state [x, y, θ, vx, vy, ω]
     _obs_index = np.array([0, 1, 4, 2, 3, 5])
+    # gymnasium's LunarLander: the main engine fires for a0 > 0 at power (a0 + 1)/2 in (0.5, 1];
+    # the side engines fire for |a1| > 0.5 at power |a1| in (0.5, 1]. An action a hair above a
+    # threshold (_ON_EPS) gives power 0.5 (to float32 precision).
+    _MIN_POWER = 0.5
+    _ON_EPS = 1e-6
+
+    action_map = "pdm"
+
+    def _init_action_map(self, action_map: str) -> None:
+        if action_map not in self.action_maps:
+            raise ValueError(f"{self.env_id}: action_map must be one of {list(self.action_maps)}, "
+                             f"got {action_map!r}")
+        self.action_map = action_map
+        self._modulators = self._new_modulators()
+
+    def _new_modulators(self) -> tuple[_SigmaDelta, _SigmaDelta]:
+        # the smallest powers the env delivers for the "just on" actions of _power_to_action
+        main_lo = (1.0 + self._ON_EPS) / 2.0
+        side_lo = self._MIN_POWER + self._ON_EPS
+        return (_SigmaDelta(main_lo, signed=False), _SigmaDelta(side_lo, signed=True))
+
+    def reset_action_map(self) -> None:
+        """Reset the pulse-density modulators (done by :meth:`reset` at every episode start)."""
+        for mod in getattr(self, "_modulators", ()):
+            mod.reset()
+
+    def _reset_env(self, env, seed, start):
+        self.reset_action_map()
+        return super()._reset_env(env, seed, start)
 
     def _observe_rows(self, O):
         return O[:, self._obs_index].copy()
+
+    @classmethod
+    def _power_to_action(cls, main: float, side: float) -> np.ndarray:
+        """Engine powers (0 or [0.5, 1]; side signed) -> the env action that produces them."""
+        a0 = -1.0 if main <= 0.0 else max(2.0 * main - 1.0, cls._ON_EPS)
+        if side == 0.0:
+            a1 = 0.0
+        else:
+            a1 = math.copysign(max(abs(side), cls._MIN_POWER + cls._ON_EPS), side)
+        return np.array([a0, a1])
+
+    def to_action(self, u):
+        """Map an input ``[main, lateral]`` to the env action.
+
+        ``action_map="pdm"`` (default): u is the mean engine power, main in [0, 1], lateral in
+        [−1, 1] (sign = side), and a sigma-delta modulator (stateful, reset by :meth:`reset`)
+        turns requests below the engines' 50 % minimum into pulses of 50 %, so the power
+        averaged over a few steps is u. Inputs outside [0, 1] × [−1, 1] are clipped to it.
+        ``action_map="identity"``: u is the env action itself.
+
+        Parameters
+        ----------
+        u : array_like, (2,)
+
+        Returns
+        -------
+        ndarray, (2,), float64
+        """
+        u = as_1d(u, "u", size=2)
+        if self.action_map == "identity":
+            return u.copy()
+        main = self._modulators[0](float(np.clip(u[0], 0.0, 1.0)))
+        side = self._modulators[1](float(np.clip(u[1], -1.0, 1.0)))
+        return self._power_to_action(main, side)
+
+    @staticmethod
+    def engine_power(actions: Any) -> np.ndarray:
+        """The engine powers gymnasium applies for env actions, as in ``LunarLander.step``.
+
+        Parameters
+        ----------
+        actions : array_like, (T, 2)
+            Env actions (after :meth:`to_action`).
+
+        Returns
+        -------
+        ndarray, (T, 2)
+            Main power (0 for a0 <= 0, else (clip(a0, 0, 1) + 1)/2) and signed side power
+            (0 for |a1| <= 0.5, else sign(a1) clip(|a1|, 0.5, 1)); the env's fuel penalty per
+            step is 0.3 main + 0.03 |side|.
+        """
+        A = np.clip(as_2d(actions, "actions", n_cols=2, allow_1d_row=True), -1.0, 1.0)
+        main = np.where(A[:, 0] > 0.0, (np.clip(A[:, 0], 0.0, 1.0) + 1.0) * 0.5, 0.0)
+        side = np.where(np.abs(A[:, 1]) > 0.5, np.sign(A[:, 1]) * np.clip(np.abs(A[:, 1]), 0.5, 1.0),
+                        0.0)
+        return np.column_stack([main, side])
+
+    def replay_actions(self, inputs: Any) -> np.ndarray:
+        """The env actions an episode's inputs produced, replayed through a fresh action map.
+
+        The modulator is deterministic and reset at each episode start, so this reproduces the
+        actions sent by :meth:`step` exactly; the live modulator is not touched.
+
+        Parameters
+        ----------
+        inputs : array_like, (T, 2)
+            The episode's inputs (``rollout(...)["inputs"]``).
+
+        Returns
+        -------
+        ndarray, (T, 2)
+        """
+        U = as_2d(inputs, "inputs", n_cols=2, allow_1d_row=True)
+        if self.action_map == "identity":
+            return U.copy()
+        mods = self._new_modulators()
+        return np.array([self._power_to_action(mods[0](float(np.clip(u[0], 0.0, 1.0))),
+                                               mods[1](float(np.clip(u[1], -1.0, 1.0))))
+                         for u in U]).reshape(-1, 2)
 
     def _augment_info(self, info):
         lander = self._env.unwrapped
         info["lander_awake"] = bool(lander.lander.awake)
         info["lander_crashed"] = bool(lander.game_over)
+        info["legs_contact"] = (bool(lander.legs[0].ground_contact),
+                                bool(lander.legs[1].ground_contact))
         return info
+
+    def to_dict(self):
+        d = super().to_dict()
+        d["action_map"] = self.action_map
+        return d
 
     def success(self, states, infos=None):
         """Success: the episode ended with the lander at rest between the flags, without crashing.
@@ -557,6 +708,7 @@ def make_env(
     Q: Any = None,
     R: Any = None,
     action_bounds: Optional[tuple[Any, Any]] = None,
+    action_map: Optional[str] = None,
     **gym_kwargs: Any,
 ) -> EnvPreset:
     """Build an :class:`EnvPreset` for a gymnasium environment.
@@ -574,8 +726,12 @@ def make_env(
         Input weight (positive definite); overrides the default. Required for generic
         environments.
     action_bounds : pair of array_like, ((m,), (m,)), optional
-        Box bounds on the input; default the action space's. Must be finite and inside the
-        action space.
+        Box bounds on the input; default the action space's (the lander's default action
+        map: [0, 1] × [−1, 1]). Must be finite and inside the action space (inside
+        [0, 1] × [−1, 1] for the lander's ``"pdm"`` map).
+    action_map : {"pdm", "identity"}, optional
+        LunarLander only (an error elsewhere): how an input becomes an env action, see the
+        notes; default ``"pdm"``. Recorded by :meth:`EnvPreset.to_dict`.
     **gym_kwargs
         Passed to ``gymnasium.make`` (e.g. ``g=9.81`` for the pendulum, ``gravity=-5.0`` or
         ``enable_wind=True`` for the lander, ``max_episode_steps=500``). Unknown ones raise.
@@ -601,12 +757,46 @@ def make_env(
     0.4 rad/s, as the env reports it). Goal zeros(6): the observation puts the pad centre at
     x = 0 and subtracts the pad height plus the leg length from y, so a landed lander reads
     y ≈ 0 (measured −0.0008 ± 0.0005 over heuristic landings; the legs compress slightly).
-    Input = env action ``[main, lateral]`` (identity :meth:`EnvPreset.to_action`), bounds ±1.
-    Note that the env treats main < 0 as "off" and |lateral| < 0.5 as "off": the map from input
-    to thrust has dead zones. Default weights ``Q = I₆`` (position, velocity and angle weighted
-    equally, as in the env's reward shaping) and ``R = 0.1 I₂`` are an untuned starting point.
     dt = 1/FPS = 0.02 s, 1000 steps. ``params`` holds gravity, wind settings, dt and the flag
     positions ``helipad_x_obs`` (±0.2) in observation units.
+
+    *Inputs and the action map.* The DKRC paper's inputs are u1 ∈ [0, 1] (main engine) and
+    u2 ∈ [−1, 1] (side engines, sign = side). gymnasium fires the main engine only for
+    a0 > 0, at power (a0 + 1)/2 ∈ (0.5, 1], and a side engine only for |a1| > 0.5, at power
+    |a1| ∈ (0.5, 1]: below 50 % an engine cannot run. With ``action_map="pdm"`` (default) the
+    input is the mean engine power, bounds [0, 1] × [−1, 1], and :meth:`to_action` runs a
+    deterministic first-order sigma-delta modulator per engine (stateful, reset with each
+    episode by :meth:`reset`): a request of at least 50 % is sent as that power, a smaller one as
+    pulses of 50 % (and off) whose running sum stays within a quarter pulse of the requested
+    sum. The engines' mean force, and the env's fuel charge (0.3 per unit of main power,
+    0.03 per unit of side power, per step), are then linear in u, which is what a lifted
+    linear model assumes. With ``action_map="identity"`` the input is the env action itself,
+    bounds the action space [−1, 1]²: the force jumps from 0 to 50 % at a0 = 0 and a linear fit
+    straddles that jump. Measured on five games of random inputs each (upright flight,
+    ``studies/lunar_lander.py``): the main engine's gain on ẏ per step is 0.045 with "pdm"
+    (true 0.048 per unit of power) and 0.027 with "identity" (true 0.024 per unit of a0,
+    plus a step of 0.024 at a0 = 0), and the hover input comes out 0.58 ("pdm", true power
+    0.556) against 0.35 ("identity", true a0 0.111): the identity map's fit puts the jump
+    into the intercept, and its controllers hold the lander above the pad.
+    :meth:`engine_power` turns env actions into the powers gymnasium applies (so a pilot
+    that speaks env actions, like gymnasium's heuristic, can be fed through the map
+    unchanged), :meth:`replay_actions` the inputs of an episode into the actions sent.
+    ``action_bounds`` and ``evaluate``'s bound violations are in these input coordinates.
+
+    *Dynamics are stochastic.* gymnasium's reset ignores options and pushes the lander with
+    a random force (initial ẋ up to ±0.8); every engine firing moves the impulse point by a
+    random dispersion, so one step's main-engine impulse varies by ±50 % in size and ±25 %
+    sideways. Only seeds make episodes repeatable.
+
+    *Goal, u0 and contact.* A lifted model of free flight knows no contact forces. At the goal
+    the model's input u0 is the hover power (about 0.56), which holds a lander whose legs
+    just touch the pad; a lander resting on the pad is held by the ground for any input below
+    that, and it only counts as landed (+100, the episode ends) once Box2D puts it to sleep,
+    which any engine firing prevents. A controller that tracks the goal therefore never
+    lands by itself; ``studies/lunar_lander.py`` adds a terminal phase (engines off below a
+    touchdown height) and says how u0 is estimated. Default weights ``Q = diag(1, 1, 1, 1, 2,
+    1)`` (the vertical speed weighted twice: a slower, gentler descent; chosen with DKRC +
+    LQR on seeds 1000-1059, see the study) and ``R = 0.1 I₂``.
 
     **Other environments.** State = observation, input = action; ``goal``, ``Q`` and ``R`` are
     required; dt is the env's ``dt`` attribute if it has one, else None.
@@ -646,6 +836,13 @@ def make_env(
         make_kwargs = dict(user_kwargs)
 
     where = f"make_env({env_id!r})"
+    if action_map is not None and not is_lander:
+        raise ValueError(f"{where}: action_map is a LunarLander option (got {action_map!r})")
+    if is_lander:
+        action_map = "pdm" if action_map is None else action_map
+        if action_map not in _LanderPreset.action_maps:
+            raise ValueError(f"{where}: action_map must be one of "
+                             f"{list(_LanderPreset.action_maps)}, got {action_map!r}")
     env = _gym_make(gym_id, make_kwargs)
     try:
         hint = ""
@@ -657,8 +854,12 @@ def make_env(
         un = env.unwrapped
         max_steps = env.spec.max_episode_steps if env.spec is not None else None
         bounds_given = action_bounds is not None
-        bounds_arg = action_bounds if bounds_given else (env.action_space.low, env.action_space.high)
-        low, high = _bounds(bounds_arg, env.action_space, m, where, bounds_given)
+        space = env.action_space
+        if is_lander and action_map == "pdm":  # inputs are mean engine powers, not env actions
+            space = gym.spaces.Box(low=np.array([0.0, -1.0]), high=np.array([1.0, 1.0]),
+                                   dtype=np.float64)
+        bounds_arg = action_bounds if bounds_given else (space.low, space.high)
+        low, high = _bounds(bounds_arg, space, m, where, bounds_given)
 
         if env_id in _PENDULUM_IDS:
             cls = _PendulumPreset
@@ -676,7 +877,7 @@ def make_env(
 
             cls = _LanderPreset
             n = 6
-            defaults = (np.zeros(6), np.eye(6), 0.1 * np.eye(2))
+            defaults = (np.zeros(6), np.diag([1.0, 1.0, 1.0, 1.0, 2.0, 1.0]), 0.1 * np.eye(2))
             dt = 1.0 / ll.FPS
             env.reset(seed=0)  # the helipad is laid out in reset
             half_w = ll.VIEWPORT_W / ll.SCALE / 2
@@ -723,6 +924,8 @@ def make_env(
         max_episode_steps=None if max_steps is None else int(max_steps),
         state_names=state_names, input_names=input_names, params=params, obs_dim=obs_dim,
     )
+    if is_lander:
+        preset._init_action_map(action_map)
     preset._env = env  # reuse the inspected env as the internal one; reset() is still required
     preset._needs_reset = True
     return preset

@@ -335,15 +335,18 @@ def test_lander_preset_and_state_map(lander):
     assert (p.n_state, p.n_input, p.max_episode_steps) == (6, 2, 1000)
     assert p.dt == pytest.approx(0.02)
     np.testing.assert_array_equal(p.goal, np.zeros(6))
-    np.testing.assert_array_equal(p.action_bounds[0], [-1.0, -1.0])
+    # default action map "pdm": inputs are mean engine powers, main in [0, 1], side in [-1, 1]
+    assert p.action_map == "pdm"
+    np.testing.assert_array_equal(p.action_bounds[0], [0.0, -1.0])
     np.testing.assert_array_equal(p.action_bounds[1], [1.0, 1.0])
     ref = gym.make("LunarLander-v3", continuous=True)
     obs, _ = ref.reset(seed=11)
     x = p.reset(seed=11)
     np.testing.assert_array_equal(x, obs[[0, 1, 4, 2, 3, 5]])
-    u = np.array([0.7, -0.8])
-    np.testing.assert_array_equal(p.to_action(u), u)
-    obs, *_ = ref.step(u)
+    u = np.array([0.7, -0.8])  # above the engines' 50 % minimum: passed through as powers
+    np.testing.assert_allclose(p.to_action(u), [0.4, -0.8])  # main power (a0 + 1)/2 = 0.7
+    p.reset(seed=11)
+    obs, *_ = ref.step(np.array([0.4, -0.8]))
     x, *_ = p.step(u)
     np.testing.assert_array_equal(x, obs[[0, 1, 4, 2, 3, 5]])
     np.testing.assert_array_equal(p.observe(np.stack([obs, obs])), np.stack([x, x]))
@@ -359,11 +362,30 @@ def test_lander_preset_and_state_map(lander):
         p.energy(np.zeros((2, 6)))
 
 
+def test_lander_identity_action_map():
+    pytest.importorskip("Box2D")
+    p = make_env("LunarLanderContinuous-v3", action_map="identity")
+    np.testing.assert_array_equal(p.action_bounds[0], [-1.0, -1.0])
+    np.testing.assert_array_equal(p.action_bounds[1], [1.0, 1.0])
+    p.reset(seed=0)
+    u = np.array([0.3, -0.2])
+    np.testing.assert_array_equal(p.to_action(u), u)
+    q = EnvPreset.from_dict(p.to_dict())
+    assert q.action_map == "identity"
+    p.close()
+    q.close()
+    with pytest.raises(ValueError, match="action_map"):
+        make_env("LunarLanderContinuous-v3", action_map="pwm")
+    with pytest.raises(ValueError, match="LunarLander option"):
+        make_env("Pendulum-v1", action_map="identity")
+
+
 def test_lander_alias_and_discrete_lander():
     pytest.importorskip("Box2D")
     p = make_env("LunarLander-v3", continuous=True)
     assert p.n_state == 6 and p.gym_kwargs == {"continuous": True}
     q = EnvPreset.from_dict(p.to_dict())
+    assert q.action_map == p.action_map == "pdm"
     np.testing.assert_array_equal(q.reset(seed=1), p.reset(seed=1))
     p.close()
     q.close()
@@ -398,7 +420,8 @@ def test_lander_evaluate_detects_a_real_landing(lander):
 
     def land(x):  # the env's own heuristic pilot, fed the observation rebuilt from the state
         obs = np.array([x[0], x[1], x[3], x[4], x[2], x[5], 0.0, 0.0])
-        return heuristic(lander._env.unwrapped, obs)
+        # its env action as engine powers (preset inputs), which the modulator passes through
+        return lander.engine_power(heuristic(lander._env.unwrapped, obs))[0]
 
     df = evaluate(lander, land, seeds=[0], progress=False)
     row = df.iloc[0]
