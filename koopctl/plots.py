@@ -332,3 +332,46 @@ def plot_phase_comparison(env, panels: dict, path: str | os.PathLike,
 
 
 __all__ += ["plot_phase_comparison"]
+
+
+# ---------------------------------------------------------------------------------- lander
+def plot_lander_trajectories(env, trajectories: Sequence[dict], path: str | os.PathLike,
+                             title: str = "Lunar lander: 2-D trajectories") -> Path:
+    """The DKRC paper's lander figure: (x, y) of each game from its initial state to the pad.
+
+    Parameters
+    ----------
+    env : EnvPreset
+        The lander (``params["helipad_x_obs"]`` for the flags; states ``[x, y, θ, ẋ, ẏ, θ̇]``).
+    trajectories : sequence of dict
+        Each with ``states`` (T + 1, 6); the paper shows 10 games.
+    path : path-like
+        PNG file to write.
+    """
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7.5, 5.0))
+    x1, x2 = env.params["helipad_x_obs"]
+    ax.axhline(0.0, color="0.6", lw=0.8)
+    ax.plot([x1, x2], [0.0, 0.0], color="k", lw=3, solid_capstyle="butt", label="pad")
+    for xf in (x1, x2):
+        ax.plot([xf, xf], [0.0, 0.12], color="goldenrod", lw=1.5)
+    for i, traj in enumerate(trajectories):
+        X = np.asarray(traj["states"])
+        ax.plot(X[:, 0], X[:, 1], lw=1.2, color=plt.cm.tab10(i % 10))
+        ax.plot(X[0, 0], X[0, 1], "o", color="red", ms=5, label="initial state" if i == 0 else None)
+        ax.plot(X[-1, 0], X[-1, 1], "o", color="blue", ms=4, label="final state" if i == 0 else None)
+    ax.set_xlim(-1.0, 1.0)
+    ax.set_ylim(-0.1, max(1.6, max(float(np.max(t["states"][:, 1])) for t in trajectories) + 0.05))
+    ax.set_xlabel("x (observation units; flags at ±0.2)")
+    ax.set_ylabel("y (observation units; 0 = legs on the pad)")
+    ax.legend(loc="upper right", fontsize=8)
+    ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
+
+
+__all__ += ["plot_lander_trajectories"]
