@@ -31,6 +31,27 @@ A, B taken from a differentiable least-squares fit on each batch (``ab_update="l
 fit :class:`~koopctl.KoopmanModel` makes at the end) or trained by gradient
 (``ab_update="gradient"``). Whatever the training mode, the returned model's A, B and C come
 from :meth:`KoopmanModel.fit`, the foundation's one regression path, with u0 the trained constant.
+
+Why the defaults (Pendulum-v1, 100 × 200 random + OU steps, 70/15/15 split, seed 0, N = 24;
+per-state test RMSE of [cos θ, sin θ, θ̇] at 10 steps, ``studies/dkrc_ablation.py``):
+
+- the k-step loss is what makes DKRC better than EDMD: default [0.195, 0.176, 0.416]; one-step
+  training (``horizon=1``) [0.415, 0.298, 0.869]; EDMD-RBF of the same size [0.599, 0.315, 0.902];
+- A, B from the batch least squares beat the paper's frozen-per-epoch matrices
+  ([0.336, 0.260, 0.695]) and A, B trained by gradient ([0.304, 0.267, 0.840]), and they are the
+  matrices the returned model will have;
+- the state in the lift costs nothing at 10 steps, halves the one-step error, trains faster and
+  rules out the collapse to zero features by construction;
+- the rank surrogate at ``rank_tol=1e-6`` leaves accuracy unchanged and keeps (A, B) 20× further
+  from losing a direction (smallest Arnoldi residual 1.8e-4 against 8.2e-6 without it); a
+  stronger push (``rank_tol=1e-2``, ``w_rank=1``) costs accuracy;
+- 25 epochs (early stopping, patience 6) take about 65 CPU seconds.
+
+What limits it: with v entering through a constant B, a linear lift cannot represent the
+state-dependent effect of the torque on (cos θ, sin θ) (a bilinear term). On uncontrolled data
+the same trainer predicts 10 steps 30× better than EDMD; with inputs the sin θ error stays near
+0.18. Over 50 steps the energy-dependent frequency of the swing (a finite linear lift has fixed
+frequencies) leaves every lift, neural or RBF, close to the same error.
 """
 from __future__ import annotations
 
@@ -241,6 +262,9 @@ class DKRC:
                 f"too few samples for the lift size: {train.n_transitions} training transitions "
                 f"for n_lift={N} with m={m} (need at least {N + m + 1}); collect more data or "
                 f"shrink n_lift")
+        if isinstance(self.hidden, (int, np.integer)) or not hasattr(self.hidden, "__iter__"):
+            raise TypeError(f"hidden must be a sequence of layer widths such as (64, 64, 64, 64), "
+                            f"got {self.hidden!r}")
         hidden = [check_positive_int(h, "hidden width") for h in self.hidden]
         if self.activation not in _ACTIVATIONS:
             raise ValueError(f"activation must be one of {_ACTIVATIONS}, got {self.activation!r}")

@@ -26,10 +26,7 @@ import numpy as np
 
 import koopctl
 
-try:
-    from koopctl import DKRC
-except ImportError:  # until koopctl/__init__.py exports it
-    from koopctl.dkrc import DKRC
+from koopctl import DKRC
 from koopctl.metrics import prediction_rmse
 
 #: name -> changes to the defaults

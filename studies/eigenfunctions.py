@@ -30,10 +30,7 @@ import numpy as np
 
 import koopctl
 
-try:
-    from koopctl import DKRC
-except ImportError:  # until koopctl/__init__.py exports it
-    from koopctl.dkrc import DKRC
+from koopctl import DKRC
 
 
 def _zero_policy(state, rng):

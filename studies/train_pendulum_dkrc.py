@@ -27,10 +27,7 @@ import numpy as np
 
 import koopctl
 
-try:
-    from koopctl import DKRC
-except ImportError:  # until koopctl/__init__.py exports it
-    from koopctl.dkrc import DKRC
+from koopctl import DKRC
 from koopctl.metrics import prediction_rmse
 
 HORIZONS = (1, 10, 50)
@@ -73,6 +70,7 @@ def main(argv=None) -> int:
     model.meta_["evaluation"] = {
         "test_trajectories": test.n_trajectories, "split_seed": args.seed,
         "fit_seconds": round(fit_s, 2), "train_seconds": round(trainer.train_time_, 2),
+        "train_cpu_seconds": round(trainer.train_cpu_time_, 2),
         "rmse": [{k: v for k, v in r.items()} for r in rows],
     }
     out = model.save(args.out)
@@ -80,7 +78,8 @@ def main(argv=None) -> int:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
-    print(f"trained in {trainer.train_time_:.1f} s ({len(trainer.history_)} epochs, best "
+    print(f"trained in {trainer.train_time_:.1f} s wall, {trainer.train_cpu_time_:.1f} s CPU "
+          f"({len(trainer.history_)} epochs, best "
           f"{trainer.best_epoch_}, {trainer.stop_reason_}); saved {out}")
     for r in rows:
         print(f"  {r['model']:>22s} h={r['horizon']:>2d}  rmse [cos, sin, thdot] = "

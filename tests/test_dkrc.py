@@ -231,6 +231,8 @@ def test_bad_parameters_raise(pendulum_data):
         _tiny(device="cuda:7" if not torch.cuda.is_available() else "tpu").fit(train, val, goal=env.goal)
     with pytest.raises(TypeError, match="goal"):
         _tiny().fit(train, val)
+    with pytest.raises(TypeError, match="sequence of layer widths"):
+        _tiny(hidden=64).fit(train, val, goal=env.goal)
 
 
 # ---------------------------------------------------------------------------------- persistence
@@ -277,12 +279,19 @@ def test_saved_model_works_without_torch(tiny_model, tmp_path, pendulum_data):
             import torch  # noqa: F401
         except ImportError:
             print("ok-no-torch")
+        # training, and only training, needs torch
+        data = koopctl.Dataset.from_trajectories([x0 + 0.1 * np.arange(16)[:, None]], [U[:15]])
+        try:
+            koopctl.DKRC(n_lift=5, horizon=2).fit(data, goal=x0)
+        except koopctl.DependencyNotInstalled as exc:
+            assert "pip install" in str(exc) and "koopctl[torch]" in str(exc)
+            print("ok-hint")
     """)
     env = dict(os.environ)
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env,
                          timeout=120)
     assert out.returncode == 0, out.stderr
-    assert "ok-no-torch" in out.stdout
+    assert "ok-no-torch" in out.stdout and "ok-hint" in out.stdout
 
 
 @pytest.mark.slow
@@ -299,3 +308,37 @@ def test_default_dkrc_beats_edmd_at_ten_steps():
     r_edmd = prediction_rmse(edmd, test, (10,))[10]
     assert np.all(r_dkrc < r_edmd), (r_dkrc, r_edmd)
     assert model.controllability_rank() == model.n_lift_
+
+
+# ---------------------------------------------------------------------------------- studies
+def _study(name):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "studies" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(f"_study_{name}", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_train_study_quick(tmp_path):
+    out = tmp_path / "model"
+    assert _study("train_pendulum_dkrc").main(["--quick", "--no-progress", "--out", str(out)]) == 0
+    m = koopctl.load(out)
+    assert "--quick" in m.meta_["command"] and m.meta_["dkrc_params"]["random_state"] == 0
+    assert (out / "evaluation.csv").is_file()
+
+
+def test_ablation_study_quick(tmp_path):
+    assert _study("dkrc_ablation").main(["--quick", "--out", str(tmp_path), "--only", "default",
+                                         "no k-step loss (horizon=1)"]) == 0
+    lines = (tmp_path / "ablation.csv").read_text().splitlines()
+    assert len(lines) == 4 and lines[0].startswith("config,")
+
+
+@pytest.mark.slow
+def test_eigenfunctions_study_quick(tmp_path):
+    assert _study("eigenfunctions").main(["--quick", "--grid", "9", "--out", str(tmp_path)]) == 0
+    assert (tmp_path / "eigenfunctions.png").stat().st_size > 10_000
+    assert len((tmp_path / "eigenfunctions.csv").read_text().splitlines()) == 1 + 2 * 2 * 81
