@@ -115,7 +115,8 @@ def spec_from_args(args: argparse.Namespace):
 
     fields = dict(SWEEP_PRESETS["quick" if args.quick else "default"])
     if args.spec is not None:
-        fields.update(SweepSpec.from_file(args.spec).to_dict())
+        SweepSpec.from_file(args.spec)  # the file alone must be a valid spec
+        fields.update(SweepSpec.read_file(args.spec))  # only the fields it names override
     for _, dest, *_ in _GRID_FLAGS:
         v = getattr(args, dest)
         if v is not None:

@@ -296,11 +296,24 @@ class SweepSpec:
     def from_file(cls, path: str | os.PathLike) -> "SweepSpec":
         """Read a spec from a JSON (``.json``) or YAML (``.yaml``, ``.yml``) file.
 
+        Fields the file does not mention take their defaults.
+
         Raises
         ------
         SpecError
             The file cannot be read or parsed, is not a mapping, has an unknown key or a bad
             value; the message names the file and the problem.
+        """
+        return cls.from_dict(cls.read_file(path), where=f"spec file {path}")
+
+    @classmethod
+    def read_file(cls, path: str | os.PathLike) -> dict[str, Any]:
+        """The mapping in a spec file, with its keys checked (values are checked by the spec).
+
+        Raises
+        ------
+        SpecError
+            As :meth:`from_file`, for everything but the values.
         """
         path = Path(path)
         try:
@@ -321,7 +334,17 @@ class SweepSpec:
             raise
         except Exception as exc:  # json.JSONDecodeError, yaml.YAMLError
             raise SpecError(f"cannot parse spec file {path}: {exc}") from None
-        return cls.from_dict(d if d is not None else {}, where=f"spec file {path}")
+        d = {} if d is None else d
+        where = f"spec file {path}"
+        if not isinstance(d, dict):
+            raise SpecError(f"{where} must be a mapping of field names to values, got "
+                            f"{type(d).__name__}")
+        known = [f.name for f in dataclasses.fields(cls)]
+        for key in d:
+            if key not in known:
+                raise SpecError(f"unknown key {key!r} in {where}{_suggest(key, known)} "
+                                f"(known keys: {', '.join(known)})")
+        return d
 
 
 def _int(v: Any, name: str, minimum: int) -> int:

@@ -165,6 +165,19 @@ def test_spec_file_roundtrip(tmp_path):
     assert y.dictionaries == ("dmd",) and y.horizons == (10, 20) and y.episodes == 3
 
 
+def test_cli_precedence_preset_spec_flags(tmp_path):
+    from koopctl.cli import add_sweep_arguments, spec_from_args
+    import argparse
+
+    (tmp_path / "s.yaml").write_text("dictionaries: [dmd]\nhorizons: [7, 8]\n")
+    p = add_sweep_arguments(argparse.ArgumentParser())
+    spec = spec_from_args(p.parse_args(["--quick", "--spec", str(tmp_path / "s.yaml"),
+                                        "--horizons", "9"]))
+    assert spec.dictionaries == ("dmd",)          # from the file
+    assert spec.horizons == (9,)                  # the flag wins over the file
+    assert spec.steps == 60 and spec.episodes == 2  # the quick preset, untouched by the file
+
+
 def test_bad_spec_fails_before_any_work(tmp_path):
     from koopctl.cli import main
 
