@@ -124,10 +124,19 @@ def plot_return_heatmap(summary, path: str | os.PathLike, value: str = "mean_ret
         vmin, vmax = vmin - 1.0, vmax + 1.0
     widths = [max(t.shape[1], 1) + 0.8 for t in tables]
     n_rows = max(t.shape[0] for t in tables)
-    fig, axes = plt.subplots(1, len(tables), figsize=(1.15 * sum(widths) + 2.2, 0.75 * n_rows + 2.0),
+    # sizes in inches: row labels on the left, panels, gaps, the colour bar on the right
+    label_w, gap_w, bar_w = 1.9, 0.45, 1.2
+    panels_w = 1.15 * sum(widths)
+    fig_w = label_w + panels_w + gap_w * (len(tables) - 1) + bar_w
+    fig_h = 0.75 * n_rows + 2.0
+    fig, axes = plt.subplots(1, len(tables), figsize=(fig_w, fig_h),
                              gridspec_kw={"width_ratios": widths}, squeeze=False)
     axes = axes[0]
     cmap = plt.get_cmap("viridis")
+
+    def fmt(v):
+        return f"{v:.0f}" if abs(v) >= 99.5 else f"{v:.3g}"
+
     for k, (ax, c, t) in enumerate(zip(axes, ctrls, tables)):
         data = t.to_numpy(dtype=float)
         im = ax.imshow(np.ma.masked_invalid(data), cmap=cmap, vmin=vmin, vmax=vmax, aspect="auto")
@@ -135,25 +144,31 @@ def plot_return_heatmap(summary, path: str | os.PathLike, value: str = "mean_ret
         ax.set_xticklabels(["∞" if np.isinf(h) else f"{int(h)}" for h in t.columns])
         ax.set_yticks(range(t.shape[0]))
         same_rows = k > 0 and list(tables[k - 1].index) == list(t.index)
-        ax.set_yticklabels([] if same_rows else list(t.index))
+        only_oracle = list(t.index) == ["true model"]
+        ax.set_yticklabels([] if (same_rows or (only_oracle and k > 0)) else list(t.index))
         ax.set_xlabel("horizon L (steps)" if c != "lqr" else "no horizon")
-        ax.set_title(c.upper() if c != "oracle" else "oracle (true model)")
+        ax.set_title(c.upper() if c != "oracle" else "oracle\n(true model)", fontsize=11)
         for i in range(t.shape[0]):
             for j in range(t.shape[1]):
                 v = data[i, j]
                 if np.isfinite(v):
                     dark = (v - vmin) / (vmax - vmin) < 0.55
-                    ax.text(j, i, f"{v:.0f}", ha="center", va="center", fontsize=9,
+                    ax.text(j, i, fmt(v), ha="center", va="center", fontsize=9,
                             color="white" if dark else "black")
                 else:
                     ax.text(j, i, "failed", ha="center", va="center", fontsize=8, color="0.35")
-    cb = fig.colorbar(im, ax=list(axes), fraction=0.04, pad=0.02)
-    cb.set_label(value.replace("_", " "))
     head = title or f"{value.replace('_', ' ')} by dictionary and horizon"
     if averaged:
         head += f"\n(cells average over {', '.join(averaged)})"
     fig.suptitle(head, fontsize=11)
-    fig.subplots_adjust(left=0.1, right=0.86, bottom=0.2, top=0.78, wspace=0.5)
+    right = 1.0 - bar_w / fig_w
+    fig.subplots_adjust(left=label_w / fig_w, right=right, bottom=0.85 / fig_h,
+                        top=1.0 - (1.45 if averaged else 1.15) / fig_h,
+                        wspace=gap_w * len(tables) / panels_w)
+    pos = axes[-1].get_position()
+    cax = fig.add_axes((right + 0.2 / fig_w, pos.y0, 0.2 / fig_w, pos.height))
+    cb = fig.colorbar(im, cax=cax)
+    cb.set_label(value.replace("_", " "))
     return _save(fig, path)
 
 
