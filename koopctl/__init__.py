@@ -17,11 +17,12 @@ from .dkrc import DKRC
 from .envs import EnvPreset, collect, evaluate, make_env, rollout
 from .io import load
 from .model import KoopmanModel
+from .sweep import SpecError, SweepSpec, load_results, run_sweep
 
 __all__ = [
     "__version__",
     "Dataset", "Dictionary", "Identity", "Polynomial", "RBF", "NeuralDictionary", "KoopmanModel",
-    "load", "DKRC", "train_rl", "RLPolicy",
+    "load", "DKRC", "train_rl", "RLPolicy", "SweepSpec", "SpecError", "run_sweep", "load_results",
     "EnvPreset", "make_env", "collect", "rollout", "evaluate",
     "KoopctlError", "ShapeError", "NotFittedError", "ModelVersionError", "UnknownEnvironmentError",
     "SolverError", "TrainingDivergedError", "DependencyNotInstalled",
