@@ -1,0 +1,29 @@
+"""Controllers: one optimal control formulation (ocp.py), and LQR, linear MPC, nonlinear MPC and
+a true-model oracle built on it. Every controller maps a state to a bounded input,
+``u = ctrl(x)``, and reports its last solve in ``last_success``, ``last_status``,
+``last_iterations`` and ``last_solve_time``.
+"""
+from .base import Controller
+from .lqr import LQR
+from .mpc import LinearMPC, NonlinearMPC
+from .ocp import (
+    NLP_SOLVER_OPTIONS,
+    QP_SOLVER_OPTIONS,
+    CondensedQP,
+    DareSolution,
+    MultipleShooting,
+    OCPSolution,
+    OptimalControlProblem,
+    RealTimeIteration,
+    available_qp_solvers,
+    box_qp_residual,
+    solve_dare,
+)
+from .oracle import OracleMPC, pendulum_dynamics
+
+__all__ = [
+    "Controller", "LQR", "LinearMPC", "NonlinearMPC", "OracleMPC",
+    "OptimalControlProblem", "OCPSolution", "CondensedQP", "RealTimeIteration", "MultipleShooting",
+    "DareSolution", "solve_dare", "box_qp_residual", "available_qp_solvers", "pendulum_dynamics",
+    "QP_SOLVER_OPTIONS", "NLP_SOLVER_OPTIONS",
+]

@@ -1,0 +1,1110 @@
+"""The one optimal control formulation of koopctl, in CasADi.
+
+:class:`OptimalControlProblem` states the finite-horizon problem
+
+    minimise    Σ_{k=0}^{L-1} ( h(s_k)ᵀ Q h(s_k) + w_kᵀ R w_k ) + h_T(s_L)ᵀ P h_T(s_L)
+    subject to  s_{k+1} = f(s_k, w_k),   s_0 = ŝ,   w_lo ≤ w_k ≤ w_hi,   [s_lo ≤ s_k ≤ s_hi, k ≥ 1]
+
+for any dynamics Function ``f(s, w) -> s_next``, cost output ``h`` and terminal output ``h_T``.
+It knows nothing about Koopman models: a lifted linear step, the step through a lift, or a
+true-model step all plug in the same way. Three transcriptions are built from it, each once,
+then called every sample with a warm start:
+
+- :meth:`OptimalControlProblem.condensed_qp` — linear dynamics and affine outputs only: the
+  states are eliminated (condensing), leaving a dense box-constrained QP in the inputs solved
+  through CasADi's ``conic`` interface. The Hessian and the map s0 -> gradient are computed
+  once at build time.
+- :meth:`OptimalControlProblem.real_time_iteration` — any smooth dynamics: one Gauss–Newton SQP
+  step per call on the condensed QP of the problem linearised along a given plan (the
+  real-time iteration of Diehl et al., as in acados), gaps between plan states included.
+- :meth:`OptimalControlProblem.multiple_shooting` — states × time and inputs × time decision
+  variables, interleaved stage by stage ``[s_0, w_0, s_1, w_1, ..., s_L]``, solved by an NLP
+  plugin (IPOPT by default) or, for a linear-quadratic problem, by a QP plugin (the
+  interleaving is the layout HPIPM and FATROP expect).
+
+Every transcription exposes a CasADi Function with named inputs and outputs (``.function``)
+and a ``solve`` method that returns an :class:`OCPSolution` with rows = time steps.
+
+Box-QP answers are certified: the solution w of min ½wᵀHw + gᵀw, lo ≤ w ≤ hi is optimal iff
+w = Π_[lo,hi](w − (Hw + g)), so the residual of that fixed point (scaled) is computed after
+every QP solve and a solve whose residual exceeds ``kkt_tol`` is reported as failed, whatever
+the plugin's own status says (some plugins return wrong or loose answers quietly).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Optional, Union
+
+import casadi as ca
+import numpy as np
+import scipy.linalg
+
+from .._validation import (
+    ShapeError,
+    SolverError,
+    as_1d,
+    as_square,
+    check_bounds,
+    check_positive_int,
+    check_psd,
+)
+
+__all__ = [
+    "OptimalControlProblem",
+    "OCPSolution",
+    "CondensedQP",
+    "RealTimeIteration",
+    "MultipleShooting",
+    "DareSolution",
+    "solve_dare",
+    "QP_SOLVER_OPTIONS",
+    "NLP_SOLVER_OPTIONS",
+    "box_qp_residual",
+]
+
+#: Default options per QP plugin (merged under the user's ``solver_options``). Tolerances are
+#: tightened where the plugin's defaults are loose (OSQP 1e-3, PROXQP 1e-3 measured here).
+QP_SOLVER_OPTIONS: dict[str, dict[str, Any]] = {
+    "daqp": {},
+    "qpoases": {"printLevel": "none", "sparse": False, "hessian_type": "posdef"},
+    "osqp": {"osqp": {"verbose": False, "eps_abs": 1e-9, "eps_rel": 1e-9, "polish": True,
+                      "max_iter": 100000}},
+    "piqp": {"piqp": {"verbose": False}},
+    "proxqp": {"proxqp": {"verbose": False, "eps_abs": 1e-9}},
+    "highs": {"highs": {"output_flag": False}},
+    "qrqp": {"print_iter": False, "print_header": False, "print_info": False},
+    "ipqp": {"print_iter": False, "print_header": False, "print_info": False},
+    "superscs": {"superscs": {"verbose": 0}},
+    "hpipm": {"hpipm": {}},
+    "fatrop": {},
+}
+
+#: Default options per NLP plugin (merged under the user's ``solver_options``).
+NLP_SOLVER_OPTIONS: dict[str, dict[str, Any]] = {
+    "ipopt": {"print_time": False,
+              "ipopt": {"print_level": 0, "sb": "yes", "max_iter": 200, "tol": 1e-8}},
+    "sqpmethod": {"print_time": False, "print_header": False, "print_iteration": False,
+                  "print_status": False, "qpsol": "qrqp",
+                  "qpsol_options": {"print_iter": False, "print_header": False,
+                                    "print_info": False, "error_on_fail": False}},
+    "fatrop": {"print_time": False, "fatrop": {"print_level": 0}},
+}
+
+_DENSE_ONLY = ("hpipm", "fatrop")  # need the stage structure: multiple shooting only
+
+
+# ----------------------------------------------------------------------------------- helpers
+def _merge(defaults: dict[str, Any], user: Optional[dict[str, Any]]) -> dict[str, Any]:
+    """Merge user options over defaults, one level deep for nested plugin dictionaries."""
+    out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in defaults.items()}
+    for k, v in (user or {}).items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k].update(v)
+        else:
+            out[k] = v
+    return out
+
+
+class _Buffered:
+    """Call a CasADi Function through its zero-copy buffer (≈1 µs overhead instead of ≈50 µs).
+
+    Inputs and outputs are dense numpy vectors in CasADi's column-major order; a (rows = time)
+    C-ordered array of shape (T, n) is exactly the column-major vector of the n × T matrix.
+    """
+
+    def __init__(self, f: ca.Function) -> None:
+        for i in range(f.n_in()):
+            if f.nnz_in(i) != f.numel_in(i):
+                raise ValueError(f"{f.name()}: input {f.name_in(i)} is not dense")
+        for i in range(f.n_out()):
+            if f.nnz_out(i) != f.numel_out(i):
+                raise ValueError(f"{f.name()}: output {f.name_out(i)} is not dense")
+        self.f = f
+        self._buf, self._eval = f.buffer()
+        self.args = [np.zeros(f.nnz_in(i)) for i in range(f.n_in())]
+        self.res = [np.zeros(f.nnz_out(i)) for i in range(f.n_out())]
+        for i, a in enumerate(self.args):
+            self._buf.set_arg(i, memoryview(a))
+        for i, r in enumerate(self.res):
+            self._buf.set_res(i, memoryview(r))
+
+    def __call__(self, *args: np.ndarray) -> list[np.ndarray]:
+        for a, v in zip(self.args, args):
+            a[:] = np.ravel(v)
+        self._eval()
+        return self.res
+
+    def stats(self) -> dict[str, Any]:
+        return self._buf.stats()
+
+
+def box_qp_residual(H: np.ndarray, g: np.ndarray, w: np.ndarray, lo: np.ndarray,
+                    hi: np.ndarray) -> float:
+    """Scaled optimality residual of w for min ½wᵀHw + gᵀw s.t. lo ≤ w ≤ hi (H positive definite).
+
+    Returns ‖w − Π(w − (Hw + g))‖∞ / (1 + ‖g‖∞), zero exactly at the unique minimiser; it also
+    counts any bound violation of w.
+    """
+    r = w - np.minimum(np.maximum(w - (H @ w + g), lo), hi)
+    return float(np.abs(r).max(initial=0.0) / (1.0 + np.abs(g).max(initial=0.0)))
+
+
+@dataclass
+class DareSolution:
+    """Solution of the discrete algebraic Riccati equation.
+
+    Attributes
+    ----------
+    P : ndarray, (n, n)
+        Cost-to-go matrix.
+    K : ndarray, (m, n)
+        Optimal gain: w = −K s.
+    Q : ndarray, (n, n)
+        The state weight actually used (``Q + regularization · I``).
+    regularization : float
+        The ε added to Q's diagonal (0 unless the DARE needed it).
+    """
+
+    P: np.ndarray
+    K: np.ndarray
+    Q: np.ndarray
+    regularization: float
+
+
+def solve_dare(A: Any, B: Any, Q: Any, R: Any, max_regularization: float = 1e-6) -> DareSolution:
+    """Stabilising solution of P = AᵀPA − AᵀPB(R + BᵀPB)⁻¹BᵀPA + Q, and the gain K.
+
+    A lifted weight Q = CᵀQ_xC has rank ≤ n in a lift of width N, so a lifted mode that the cost
+    does not see and that is not stable makes the DARE unsolvable. In that case (scipy raises,
+    or the answer is not finite, not PSD, or not stabilising), ε·s·I is added to Q with
+    s = max(1, trace(Q)/n) and ε = 1e-12, 1e-11, ..., up to ``max_regularization``; the first ε
+    that works is returned in :attr:`DareSolution.regularization` (0 when none was needed).
+
+    Parameters
+    ----------
+    A : array_like, (n, n)
+    B : array_like, (n, m)
+    Q : array_like, (n, n), symmetric PSD
+    R : array_like, (m, m), symmetric positive definite
+    max_regularization : float
+        Largest ε tried.
+
+    Returns
+    -------
+    DareSolution
+
+    Raises
+    ------
+    SolverError
+        No stabilising solution even with the largest regularisation ((A, B) not stabilisable).
+    """
+    A = np.asarray(A, dtype=float)
+    n = A.shape[0]
+    A = as_square(A, "A", n)
+    B = np.asarray(B, dtype=float)
+    if B.ndim != 2 or B.shape[0] != n:
+        raise ShapeError(f"B: expected ({n}, m), found {B.shape}")
+    m = B.shape[1]
+    Q = check_psd(as_square(Q, "Q", n), "Q")
+    R = check_psd(as_square(R, "R", m), "R", definite=True)
+    scale = max(1.0, float(np.trace(Q)) / n)
+    eps_list = [0.0] + [10.0 ** e for e in range(-12, 1) if 10.0 ** e <= max_regularization]
+    last_error = "no attempt"
+    for eps in eps_list:
+        Qe = Q + eps * scale * np.eye(n)
+        try:
+            P = scipy.linalg.solve_discrete_are(A, B, Qe, R)
+        except (np.linalg.LinAlgError, ValueError) as exc:
+            last_error = str(exc)
+            continue
+        if not np.all(np.isfinite(P)):
+            last_error = "non-finite solution"
+            continue
+        P = 0.5 * (P + P.T)
+        K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+        rho = float(np.max(np.abs(np.linalg.eigvals(A - B @ K))))
+        lam_min = float(np.linalg.eigvalsh(P).min())
+        resid = A.T @ P @ A - P - A.T @ P @ B @ K + Qe
+        rel = float(np.abs(resid).max() / max(1.0, np.abs(P).max()))
+        if rho < 1.0 and lam_min > -1e-8 * max(1.0, np.abs(P).max()) and rel < 1e-6:
+            return DareSolution(P=P, K=K, Q=Qe, regularization=float(eps * scale))
+        last_error = f"spectral radius of A − BK {rho:.6g}, min eig(P) {lam_min:.3g}, residual {rel:.1e}"
+    raise SolverError(
+        "the discrete algebraic Riccati equation has no stabilising solution, even with the state "
+        f"weight regularised by {max_regularization:g}·I ({last_error}); is (A, B) stabilisable?"
+    )
+
+
+@dataclass
+class OCPSolution:
+    """The result of one solve of an :class:`OptimalControlProblem` (rows are time steps).
+
+    Attributes
+    ----------
+    W : ndarray, (L, m)
+        Planned inputs w_0 .. w_{L-1}.
+    S : ndarray, (L + 1, n)
+        Predicted states s_0 .. s_L (for a real-time iteration: the linearised prediction).
+    cost : float
+        Objective value (for a real-time iteration: the Gauss–Newton model's value).
+    success : bool
+        The solver reported success and, for QPs, the box-QP residual is within ``kkt_tol``.
+    status : str
+        The solver's return status (with the reason when koopctl rejects an answer).
+    iterations : int
+        Solver iterations (−1 when the plugin does not report them).
+    solve_time : float
+        Wall time of the solver call, seconds.
+    kkt_residual : float
+        :func:`box_qp_residual` of the QP answer (NaN for NLP solves).
+    extra : dict
+        Multipliers for warm starts and other solver-specific data.
+    """
+
+    W: np.ndarray
+    S: np.ndarray
+    cost: float
+    success: bool
+    status: str
+    iterations: int
+    solve_time: float
+    kkt_residual: float = float("nan")
+    extra: dict = field(default_factory=dict)
+
+
+def _stat_iterations(stats: dict[str, Any]) -> int:
+    it = stats.get("iter_count", -1)
+    try:
+        return int(it)
+    except (TypeError, ValueError):
+        return -1
+
+
+def _stat_status(stats: dict[str, Any]) -> str:
+    st = stats.get("return_status", "")
+    if not isinstance(st, str) or not st:
+        st = f"{stats.get('unified_return_status', 'unknown')} ({st})"
+    return st
+
+
+# ----------------------------------------------------------------------------------- the OCP
+class OptimalControlProblem:
+    """A finite-horizon optimal control problem with box input bounds.
+
+    minimise Σ_{k<L} h(s_k)ᵀQh(s_k) + w_kᵀRw_k + h_T(s_L)ᵀPh_T(s_L) subject to
+    s_{k+1} = f(s_k, w_k), s_0 = ŝ, w_lo ≤ w_k ≤ w_hi and optional state bounds on s_1..s_L.
+
+    Parameters
+    ----------
+    dynamics : casadi.Function
+        ``f(s, w) -> s_next`` with s (n, 1), w (m, 1); it must evaluate on SX symbols (plain
+        CasADi arithmetic, SX or MX, no callbacks).
+    horizon : int
+        Number of stages L ≥ 1.
+    Q : array_like, (p, p) or (p,) diagonal
+        Stage weight on the cost output, symmetric PSD.
+    R : array_like, (m, m) or (m,) diagonal
+        Input weight, symmetric positive definite.
+    cost_output : casadi.Function, optional
+        ``h(s) -> y`` (p, 1); default ``s − equilibrium``.
+    terminal_weight : {"dare", "stage", "none"} or array_like
+        ``"dare"`` (default): P solves the DARE of f linearised at (equilibrium, 0) with state
+        weight JᵀQJ, J = ∂h/∂s there, and h_T(s) = s − equilibrium (the infinite-horizon
+        cost-to-go of the linearisation; needs f(equilibrium, 0) = equilibrium and a differentiable
+        h). ``"stage"``: P = Q on h_T = h (the DKRC paper's terminal term). ``"none"``: no
+        terminal cost. An array: P itself, applied to ``terminal_output``.
+    terminal_output : casadi.Function, optional
+        ``h_T(s) -> y_T``; default ``s − equilibrium``. Only with an array ``terminal_weight``.
+    input_bounds : pair of array_like ((m,), (m,)), optional
+        ``(w_lo, w_hi)``; infinite entries leave a side free. Default unbounded.
+    state_bounds : pair of array_like ((n,), (n,)), optional
+        Bounds on s_1 .. s_L (multiple shooting only).
+    equilibrium : array_like, (n,), optional
+        The state the default outputs and the DARE refer to; default zeros.
+
+    Attributes
+    ----------
+    n_state, n_input, horizon : int
+    Q, R, P : ndarray
+    input_bounds : tuple of ndarray
+    dare : DareSolution or None
+        The DARE solution when ``terminal_weight="dare"``.
+    is_linear_quadratic : bool
+        f is affine in (s, w) and h, h_T are affine in s, so the problem is a QP.
+
+    Raises
+    ------
+    ShapeError
+        Dynamics, outputs or weights of inconsistent sizes.
+    ValueError
+        Horizon < 1, non-PSD Q or P, R not positive definite, lower bound above upper bound, or
+        a DARE terminal weight at a point that is not an equilibrium.
+    TypeError
+        ``dynamics`` or an output that is not a casadi.Function.
+    """
+
+    def __init__(
+        self,
+        dynamics: ca.Function,
+        horizon: int,
+        Q: Any,
+        R: Any,
+        cost_output: Optional[ca.Function] = None,
+        terminal_weight: Union[str, Any] = "dare",
+        terminal_output: Optional[ca.Function] = None,
+        input_bounds: Optional[tuple[Any, Any]] = None,
+        state_bounds: Optional[tuple[Any, Any]] = None,
+        equilibrium: Any = None,
+    ) -> None:
+        if not isinstance(dynamics, ca.Function):
+            raise TypeError(f"dynamics must be a casadi.Function, got {type(dynamics).__name__}")
+        if dynamics.n_in() != 2 or dynamics.n_out() != 1:
+            raise ShapeError(
+                f"dynamics must map (s, w) -> s_next; it has {dynamics.n_in()} inputs and "
+                f"{dynamics.n_out()} outputs"
+            )
+        n, m = dynamics.size1_in(0), dynamics.size1_in(1)
+        if dynamics.size2_in(0) != 1 or dynamics.size2_in(1) != 1 or dynamics.size_out(0) != (n, 1):
+            raise ShapeError(
+                f"dynamics must take column vectors s ({n}, 1), w ({m}, 1) and return ({n}, 1); "
+                f"found inputs {dynamics.size_in(0)}, {dynamics.size_in(1)} and output "
+                f"{dynamics.size_out(0)}"
+            )
+        self.dynamics = dynamics
+        self._f_buf: Optional[_Buffered] = None
+        self.n_state, self.n_input = n, m
+        self.horizon = check_positive_int(horizon, "horizon")
+        self.equilibrium = np.zeros(n) if equilibrium is None else as_1d(equilibrium, "equilibrium", n)
+
+        s = ca.SX.sym("s", n)
+        w = ca.SX.sym("w", m)
+        try:
+            self._f_expr = dynamics(s, w)
+        except RuntimeError as exc:
+            raise TypeError(f"dynamics must evaluate on SX symbols: {exc}") from None
+        self._s, self._w = s, w
+        self.cost_output = self._output(cost_output, "cost_output")
+        p = self.cost_output.size1_out(0)
+        self.Q = check_psd(as_square(Q, "Q", p), "Q")
+        self.R = check_psd(as_square(R, "R", m), "R", definite=True)
+        if input_bounds is None:
+            self.input_bounds = (np.full(m, -np.inf), np.full(m, np.inf))
+        else:
+            self.input_bounds = check_bounds(input_bounds, m, "input_bounds")
+        self.state_bounds = None if state_bounds is None else check_bounds(state_bounds, n, "state_bounds")
+
+        self.dare: Optional[DareSolution] = None
+        if isinstance(terminal_weight, str):
+            if terminal_output is not None:
+                raise ValueError("terminal_output is only used with an array terminal_weight")
+            if terminal_weight == "dare":
+                self.terminal_output = self._output(None, "terminal_output")
+                self.dare = self._dare()
+                self.P = self.dare.P
+            elif terminal_weight == "stage":
+                self.terminal_output = self.cost_output
+                self.P = self.Q.copy()
+            elif terminal_weight == "none":
+                self.terminal_output = self._output(None, "terminal_output")
+                self.P = np.zeros((n, n))
+            else:
+                raise ValueError(
+                    f"terminal_weight must be 'dare', 'stage', 'none' or a matrix, got {terminal_weight!r}"
+                )
+        else:
+            self.terminal_output = self._output(terminal_output, "terminal_output")
+            pT = self.terminal_output.size1_out(0)
+            self.P = check_psd(as_square(terminal_weight, "terminal_weight", pT), "terminal_weight")
+
+        x = ca.vertcat(s, w)
+        self.is_linear_quadratic = bool(
+            ca.is_linear(self._f_expr, x)
+            and ca.is_linear(self.cost_output(s), s)
+            and ca.is_linear(self.terminal_output(s), s)
+        )
+
+    # ------------------------------------------------------------------ internals
+    def _output(self, fun: Optional[ca.Function], name: str) -> ca.Function:
+        n = self.n_state
+        if fun is None:
+            s = ca.SX.sym("s", n)
+            return ca.Function(name, [s], [s - ca.DM(self.equilibrium)], ["s"], ["y"])
+        if not isinstance(fun, ca.Function):
+            raise TypeError(f"{name} must be a casadi.Function, got {type(fun).__name__}")
+        if fun.n_in() != 1 or fun.n_out() != 1 or fun.size_in(0) != (n, 1) or fun.size2_out(0) != 1:
+            raise ShapeError(f"{name} must map s ({n}, 1) -> y (p, 1); found {fun.size_in(0)} -> "
+                             f"{fun.size_out(0) if fun.n_out() else 'nothing'}")
+        return fun
+
+    def _dare(self) -> DareSolution:
+        s, w = self._s, self._w
+        lin = ca.Function("lin", [s, w], [self._f_expr, ca.jacobian(self._f_expr, s),
+                                          ca.jacobian(self._f_expr, w),
+                                          ca.jacobian(self.cost_output(s), s)])
+        f0, A, B, J = (np.array(v) for v in lin(self.equilibrium, np.zeros(self.n_input)))
+        gap = np.abs(f0.ravel() - self.equilibrium).max()
+        if gap > 1e-8 * max(1.0, np.abs(self.equilibrium).max()):
+            raise ValueError(
+                f"terminal_weight='dare' needs an equilibrium: f(equilibrium, 0) differs from the "
+                f"equilibrium by {gap:.3g}; give equilibrium= or an explicit terminal_weight"
+            )
+        return solve_dare(A, B, J.T @ self.Q @ J, self.R)
+
+    def _affine_data(self) -> dict[str, np.ndarray]:
+        """Constant Jacobians and offsets of an affine problem: f = A s + B w + f0, h = Jh s + h0, h_T = JT s + hT0."""
+        s, w = self._s, self._w
+        h, hT = self.cost_output(s), self.terminal_output(s)
+        fun = ca.Function("affine", [s, w], [self._f_expr, ca.jacobian(self._f_expr, s),
+                                             ca.jacobian(self._f_expr, w), h, ca.jacobian(h, s),
+                                             hT, ca.jacobian(hT, s)])
+        out = [np.array(v) for v in fun(np.zeros(self.n_state), np.zeros(self.n_input))]
+        keys = ("f0", "A", "B", "h0", "Jh", "hT0", "JT")
+        d = dict(zip(keys, out))
+        for k in ("f0", "h0", "hT0"):
+            d[k] = d[k].ravel()
+        return d
+
+    def stage_costs(self) -> ca.Function:
+        """The objective as a Function ``cost(S, W) -> J`` with S (n, L+1), W (m, L) (columns = time)."""
+        n, m, L = self.n_state, self.n_input, self.horizon
+        S = self._symbol.sym("S", n, L + 1)
+        W = self._symbol.sym("W", m, L)
+        J = 0
+        for k in range(L):
+            y = self.cost_output(S[:, k])
+            J += ca.bilin(ca.DM(self.Q), y, y) + ca.bilin(ca.DM(self.R), W[:, k], W[:, k])
+        yT = self.terminal_output(S[:, L])
+        J += ca.bilin(ca.DM(self.P), yT, yT)
+        return ca.Function("cost", [S, W], [J], ["S", "W"], ["cost"])
+
+    def rollout(self, s0: Any, W: Any) -> np.ndarray:
+        """Simulate the dynamics: s0 (n,), W (L', m) -> S (L' + 1, n)."""
+        s0 = as_1d(s0, "s0", self.n_state)
+        W = np.asarray(W, dtype=float).reshape(-1, self.n_input)
+        F = self.dynamics.mapaccum(W.shape[0])
+        S = np.array(F(s0, W.T)).T
+        return np.vstack([s0, S])
+
+    def shift(self, S: np.ndarray, W: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Shift a plan one sample forward: drop stage 0, repeat the last input, extend the states.
+
+        Parameters
+        ----------
+        S : ndarray, (L + 1, n)
+        W : ndarray, (L, m)
+
+        Returns
+        -------
+        S_next : ndarray, (L + 1, n)
+            ``[s_1, ..., s_L, f(s_L, w_{L-1})]``.
+        W_next : ndarray, (L, m)
+            ``[w_1, ..., w_{L-1}, w_{L-1}]``.
+        """
+        if self._f_buf is None:
+            self._f_buf = _Buffered(self.dynamics)
+        W_next = np.empty_like(W)
+        W_next[:-1], W_next[-1] = W[1:], W[-1]
+        S_next = np.empty_like(S)
+        S_next[:-1] = S[1:]
+        S_next[-1] = self._f_buf(S[-1], W[-1])[0]
+        return S_next, W_next
+
+    @property
+    def _symbol(self):
+        """MX when any of the user's Functions is an MX Function (kept whole: fast matrix ops), else SX."""
+        funs = (self.dynamics, self.cost_output, self.terminal_output)
+        return ca.MX if any(f.is_a("MXFunction") for f in funs) else ca.SX
+
+    def _rti_data_function(self, shooting: str = "single") -> ca.Function:
+        """Condensed Gauss–Newton QP of the problem linearised along (S_lin, W_lin).
+
+        With δs_0 = s0 − s̄_0 and δs_{k+1} = A_k δs_k + B_k δw_k + d_k (d_k the gap
+        f(s̄_k, w̄_k) − s̄_{k+1}), δS = c + Γ δW, and the objective is ½δWᵀHδW + gᵀδW + J0.
+        The stage linearisations are one Function mapped over the horizon (in the symbol type
+        of the user's Functions); the condensing is a separate SX Function of them.
+        """
+        n, m, L = self.n_state, self.n_input, self.horizon
+        p, pT = self.cost_output.size1_out(0), self.terminal_output.size1_out(0)
+        X = self._symbol
+        s, w = X.sym("s", n), X.sym("w", m)
+        f = self.dynamics(s, w)
+        h = self.cost_output(s)
+        hT = self.terminal_output(s)
+        lin = ca.Function("stage_linearisation", [s, w],
+                          [f, ca.jacobian(f, s), ca.jacobian(f, w), h, ca.jacobian(h, s)])
+        linT = ca.Function("terminal_linearisation", [s], [hT, ca.jacobian(hT, s)])
+        lin_map = lin.map(L)
+
+        Q, R, P = ca.DM(self.Q), ca.DM(self.R), ca.DM(self.P)
+        s0 = ca.SX.sym("s0", n)
+        Sb = ca.SX.sym("S_lin", n, L + 1)
+        Wb = ca.SX.sym("W_lin", m, L)
+        Fs = ca.SX.sym("F", n, L)
+        As = ca.SX.sym("A", n, n * L)
+        Bs = ca.SX.sym("B", n, m * L)
+        Hs = ca.SX.sym("h", p, L)
+        Js = ca.SX.sym("Jh", p, n * L)
+        hTs = ca.SX.sym("hT", pT)
+        JTs = ca.SX.sym("JT", pT, n)
+        Lm = L * m
+        Gam = ca.SX(n, Lm)
+        c = s0 - Sb[:, 0]
+        H = ca.SX(Lm, Lm)
+        g = ca.SX(Lm, 1)
+        J0 = ca.SX(0)
+        cs, Gams = [c], [Gam]
+        for k in range(L):
+            Jk = Js[:, k * n:(k + 1) * n]
+            yk = Hs[:, k] + ca.mtimes(Jk, c)
+            Mk = ca.mtimes(Jk, Gam)
+            QM = ca.mtimes(Q, Mk)
+            H += 2 * ca.mtimes(Mk.T, QM)
+            g += 2 * ca.mtimes(QM.T, yk)
+            J0 += ca.bilin(Q, yk, yk)
+            wk = Wb[:, k]
+            sl = slice(k * m, (k + 1) * m)
+            H[sl, sl] = H[sl, sl] + 2 * R
+            g[sl] = g[sl] + 2 * ca.mtimes(R, wk)
+            J0 += ca.bilin(R, wk, wk)
+            Ak = As[:, k * n:(k + 1) * n]
+            c = ca.mtimes(Ak, c) + Fs[:, k] - Sb[:, k + 1]
+            Gam = ca.mtimes(Ak, Gam)
+            Gam[:, sl] = Gam[:, sl] + Bs[:, sl]
+            cs.append(c)
+            Gams.append(Gam)
+        yL = hTs + ca.mtimes(JTs, c)
+        ML = ca.mtimes(JTs, Gam)
+        PM = ca.mtimes(P, ML)
+        H += 2 * ca.mtimes(ML.T, PM)
+        g += 2 * ca.mtimes(PM.T, yL)
+        J0 += ca.bilin(P, yL, yL)
+        H = 0.5 * (H + H.T)
+        condense = ca.Function(
+            "condense", [s0, Sb, Wb, Fs, As, Bs, Hs, Js, hTs, JTs],
+            [ca.densify(H), ca.densify(g), ca.densify(ca.vertcat(*Gams)), ca.densify(ca.vertcat(*cs)), J0])
+
+        s0m = ca.MX.sym("s0", n)
+        Sm = ca.MX.sym("S_lin", n, L + 1)
+        Wm = ca.MX.sym("W_lin", m, L)
+        if shooting == "single":
+            # linearise along the rollout of W_lin from s0 (no gaps): one pass that simulates
+            # and linearises, stage k's state being the accumulated output of stage k − 1
+            roll = lin.mapaccum("rollout_linearisation", L, [0], [0])
+            Fm, Am, Bm, Hm, Jm = roll(s0m, Wm)
+            Sm = ca.horzcat(s0m, Fm)
+        else:
+            Fm, Am, Bm, Hm, Jm = lin_map(Sm[:, :L], Wm)
+        hTm, JTm = linT(Sm[:, L])
+        out = condense(s0m, Sm, Wm, Fm, Am, Bm, Hm, Jm, hTm, JTm)
+        return ca.Function("rti_qp_data", [s0m, Wm], [Sm] + list(out), ["s0", "W_lin"],
+                           ["S_base", "H", "g", "Gamma", "c", "J0"]) if shooting == "single" else \
+            ca.Function("rti_qp_data", [s0m, Sm, Wm], [Sm] + list(out), ["s0", "S_lin", "W_lin"],
+                        ["S_base", "H", "g", "Gamma", "c", "J0"])
+
+    def _qp_solver(self, solver: str, solver_options: Optional[dict[str, Any]], H_sp: ca.Sparsity):
+        if not isinstance(solver, str) or not ca.has_conic(solver):
+            raise ValueError(f"unknown or unavailable QP plugin {solver!r}; available here: "
+                             f"{', '.join(available_qp_solvers())}")
+        if solver in _DENSE_ONLY:
+            raise ValueError(f"{solver} needs the stage structure of a multiple-shooting QP; use it "
+                             f"with multiple_shooting(solver={solver!r}), not with the condensed QP")
+        opts = _merge(QP_SOLVER_OPTIONS.get(solver, {}), solver_options)
+        opts.setdefault("error_on_fail", False)
+        Lm = self.horizon * self.n_input
+        return ca.conic("qp", solver, {"h": H_sp, "a": ca.Sparsity(0, Lm)}, opts)
+
+    # ------------------------------------------------------------------ transcriptions
+    def condensed_qp(self, solver: str = "daqp", solver_options: Optional[dict[str, Any]] = None,
+                     kkt_tol: float = 1e-6) -> "CondensedQP":
+        """The condensed QP (states eliminated) of a linear-quadratic problem; see :class:`CondensedQP`."""
+        return CondensedQP(self, solver, solver_options, kkt_tol)
+
+    def real_time_iteration(self, solver: str = "daqp",
+                            solver_options: Optional[dict[str, Any]] = None,
+                            kkt_tol: float = 1e-6, shooting: str = "single") -> "RealTimeIteration":
+        """One Gauss–Newton SQP step per call on the linearised condensed QP; see :class:`RealTimeIteration`."""
+        return RealTimeIteration(self, solver, solver_options, kkt_tol, shooting)
+
+    def multiple_shooting(self, solver: str = "ipopt",
+                          solver_options: Optional[dict[str, Any]] = None,
+                          bound_tol: float = 1e-6) -> "MultipleShooting":
+        """States × time decision variables solved by an NLP (or, if LQ, QP) plugin; see :class:`MultipleShooting`."""
+        return MultipleShooting(self, solver, solver_options, bound_tol)
+
+    def __repr__(self) -> str:
+        return (f"OptimalControlProblem(n_state={self.n_state}, n_input={self.n_input}, "
+                f"horizon={self.horizon}, linear_quadratic={self.is_linear_quadratic})")
+
+
+def available_qp_solvers() -> list[str]:
+    """QP plugins of :data:`QP_SOLVER_OPTIONS` that this CasADi build can load."""
+    return [p for p in QP_SOLVER_OPTIONS if ca.has_conic(p)]
+
+
+# ----------------------------------------------------------------------------------- condensed QP
+class CondensedQP:
+    """The states-eliminated QP of a linear-quadratic :class:`OptimalControlProblem`.
+
+    With S = Φ s0 + Γ W + c the objective is ½ vec(W)ᵀ H vec(W) + (G s0 + g0)ᵀ vec(W) + const,
+    where H, G and g0 are computed once here; a call computes the gradient and hands the dense
+    box QP to the ``conic`` plugin, which is the only work done per sample.
+
+    Parameters
+    ----------
+    ocp : OptimalControlProblem
+        Must be linear-quadratic.
+    solver : str
+        A CasADi QP plugin (see :data:`QP_SOLVER_OPTIONS`; ``"daqp"`` measured fastest here).
+    solver_options : dict, optional
+        Merged over :data:`QP_SOLVER_OPTIONS` ``[solver]``.
+    kkt_tol : float
+        Largest accepted :func:`box_qp_residual`.
+
+    Attributes
+    ----------
+    function : casadi.Function
+        ``condensed_qp(s0, W_guess) -> (W, g)``: s0 (n, 1), W_guess (m, L) warm start (used by
+        plugins that accept a primal start), W (m, L) the solution, g (L·m, 1) the gradient.
+    H : ndarray, (L·m, L·m)
+    G : ndarray, (L·m, n)
+    g0 : ndarray, (L·m,)
+    """
+
+    def __init__(self, ocp: OptimalControlProblem, solver: str = "daqp",
+                 solver_options: Optional[dict[str, Any]] = None, kkt_tol: float = 1e-6) -> None:
+        if not ocp.is_linear_quadratic:
+            raise ValueError("condensed_qp needs affine dynamics and affine cost outputs; use "
+                             "real_time_iteration or multiple_shooting for a nonlinear problem")
+        self.ocp = ocp
+        self.solver = solver
+        self.kkt_tol = float(kkt_tol)
+        n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
+        d = ocp._affine_data()
+        A, B, f0 = d["A"], d["B"], d["f0"]
+        Jh, h0, JT, hT0 = d["Jh"], d["h0"], d["JT"], d["hT0"]
+        Q, R, P = ocp.Q, ocp.R, ocp.P
+        Lm = L * m
+        # S_k = Φ_k s0 + Γ_k vec(W) + c_k, then the quadratic objective in vec(W) (numerically:
+        # for an affine problem every Jacobian is a constant)
+        Phi = np.zeros((L + 1, n, n))
+        Gam = np.zeros((L + 1, n, Lm))
+        cvec = np.zeros((L + 1, n))
+        Phi[0] = np.eye(n)
+        for k in range(L):
+            Phi[k + 1] = A @ Phi[k]
+            Gam[k + 1] = A @ Gam[k]
+            Gam[k + 1][:, k * m:(k + 1) * m] += B
+            cvec[k + 1] = A @ cvec[k] + f0
+        H = 2 * np.kron(np.eye(L), R)
+        G = np.zeros((Lm, n))
+        g0 = np.zeros(Lm)
+        HJ = np.zeros((n, n))
+        J0_lin = np.zeros(n)
+        J00 = 0.0
+        for k in range(L + 1):
+            J, y0, W = (Jh, h0, Q) if k < L else (JT, hT0, P)
+            r0 = J @ cvec[k] + y0            # output at s0 = 0, W = 0
+            JP, JG = J @ Phi[k], J @ Gam[k]
+            WJG = W @ JG
+            H += 2 * JG.T @ WJG
+            G += 2 * WJG.T @ JP
+            g0 += 2 * WJG.T @ r0
+            HJ += 2 * JP.T @ W @ JP
+            J0_lin += 2 * JP.T @ W @ r0
+            J00 += float(r0 @ W @ r0)
+        self.H = 0.5 * (H + H.T)
+        self.G, self.g0 = G, g0
+        self._HJ, self._J0_lin, self._J00 = HJ, J0_lin, J00
+        self._Gam = Gam.reshape((L + 1) * n, Lm)
+        self._Phi = Phi.reshape((L + 1) * n, n)
+        self._c0 = cvec.ravel()
+        lo, hi = ocp.input_bounds
+        self.lbx, self.ubx = np.tile(lo, L), np.tile(hi, L)
+        self._qp = ocp._qp_solver(solver, solver_options, ca.DM(self.H).sparsity())
+
+        s0m = ca.MX.sym("s0", n)
+        Wg = ca.MX.sym("W_guess", m, L)
+        gm = ca.mtimes(ca.DM(self.G), s0m) + ca.DM(self.g0)
+        sol = self._qp(h=ca.DM(self.H), g=gm, lbx=ca.DM(self.lbx), ubx=ca.DM(self.ubx),
+                       x0=ca.vec(Wg))
+        self.function = ca.Function(
+            "condensed_qp", [s0m, Wg], [ca.reshape(sol["x"], m, L), gm],
+            ["s0", "W_guess"], ["W", "g"],
+        )
+        self._call = _Buffered(self.function)
+
+    def _solve_vec(self, s0: np.ndarray, w_guess: np.ndarray):
+        """Fast path: (s0 (n,), vec(W) guess) -> (vec(W), success, status, iterations, residual, time)."""
+        t0 = time.perf_counter()
+        w, g = self._call(s0, w_guess)
+        elapsed = time.perf_counter() - t0
+        stats = self._call.stats()
+        resid = box_qp_residual(self.H, g, w, self.lbx, self.ubx)
+        ok = bool(stats.get("success", False)) and np.all(np.isfinite(w)) and resid <= self.kkt_tol
+        status = _stat_status(stats)
+        if bool(stats.get("success", False)) and not ok:
+            status = f"{status} (rejected: box-QP residual {resid:.1e} > kkt_tol {self.kkt_tol:.0e})"
+        return w.copy(), ok, status, _stat_iterations(stats), resid, elapsed
+
+    def solve(self, s0: Any, W_guess: Any = None) -> OCPSolution:
+        """Solve from state s0 (n,), optionally warm-started with W_guess (L, m).
+
+        Returns
+        -------
+        OCPSolution
+            The inputs are projected onto the bounds to remove the solver's round-off (at most
+            ``kkt_tol``) only when the solve succeeded.
+        """
+        ocp = self.ocp
+        s0 = as_1d(s0, "s0", ocp.n_state)
+        Wg = np.zeros((ocp.horizon, ocp.n_input)) if W_guess is None else np.asarray(W_guess, float)
+        if Wg.shape != (ocp.horizon, ocp.n_input):
+            raise ShapeError(f"W_guess: expected ({ocp.horizon}, {ocp.n_input}), found {Wg.shape}")
+        w, ok, status, it, resid, elapsed = self._solve_vec(s0, Wg.ravel())
+        if ok:
+            w = np.clip(w, self.lbx, self.ubx)
+        return OCPSolution(W=w.reshape(ocp.horizon, ocp.n_input), S=self.predict(s0, w),
+                           cost=self.cost(s0, w), success=ok, status=status, iterations=it,
+                           solve_time=elapsed, kkt_residual=resid)
+
+    def predict(self, s0: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """Predicted states (L + 1, n) for s0 (n,) and vec(W) (L·m,)."""
+        S = self._c0 + self._Phi @ s0 + self._Gam @ w
+        return S.reshape(self.ocp.horizon + 1, self.ocp.n_state)
+
+    def cost(self, s0: np.ndarray, w: np.ndarray) -> float:
+        """The objective for s0 (n,) and vec(W) (L·m,)."""
+        g = self.G @ s0 + self.g0
+        const = self._J00 + self._J0_lin @ s0 + 0.5 * s0 @ self._HJ @ s0
+        return float(0.5 * w @ self.H @ w + g @ w + const)
+
+
+# ----------------------------------------------------------------------------------- RTI
+class RealTimeIteration:
+    """One Gauss–Newton SQP iteration on the condensed QP, linearised along a given plan.
+
+    For any smooth problem and a plan W̄ (typically the previous solution shifted by
+    :meth:`OptimalControlProblem.shift`), the dynamics are linearised at each (s̄_k, w̄_k), the
+    cost outputs are linearised (Gauss–Newton Hessian 2JᵀQJ, always PSD), the states are
+    eliminated, and the box QP in δW (bounds w_lo − w̄ ≤ δw ≤ w_hi − w̄) is solved by a
+    ``conic`` plugin. The new plan is (S̄ + δS, W̄ + δW). For a linear-quadratic problem one
+    step gives the exact optimum from any plan. This is the real-time iteration of Diehl, Bock
+    and Schlöder (as in acados), in its condensed form.
+
+    Two linearisation trajectories:
+
+    - ``shooting="single"`` (default): S̄ is the rollout of W̄ from the current state, so the
+      plan never leaves the model's own trajectories. Learned models extrapolate badly off the
+      states they were trained on, and linearising there gave QP Hessians with condition
+      numbers of 1e18 for the DKRC pendulum model (the QP solver then fails); the rollout keeps
+      the linearisation where the model is meaningful.
+    - ``shooting="multiple"``: S̄ is given (the shifted predicted states), and the gaps
+      d_k = f(s̄_k, w̄_k) − s̄_{k+1} and δs_0 = s0 − s̄_0 enter the QP, as in acados.
+
+    Parameters
+    ----------
+    ocp : OptimalControlProblem
+    solver : str
+        A CasADi QP plugin.
+    solver_options : dict, optional
+    kkt_tol : float
+        Largest accepted :func:`box_qp_residual` of the QP step.
+    shooting : {"single", "multiple"}
+
+    Attributes
+    ----------
+    function : casadi.Function
+        ``rti(s0, [S_lin,] W_lin) -> (S, W, H, g, dW, cost_model)`` with s0 (n, 1), S_lin and S
+        (n, L+1), W_lin and W (m, L), H (L·m, L·m), g (L·m, 1) and dW (L·m, 1) the QP in δW and
+        its solution, cost_model the Gauss–Newton model's objective at the new plan. S_lin is
+        an input only for ``shooting="multiple"``.
+    """
+
+    def __init__(self, ocp: OptimalControlProblem, solver: str = "daqp",
+                 solver_options: Optional[dict[str, Any]] = None, kkt_tol: float = 1e-6,
+                 shooting: str = "single") -> None:
+        if shooting not in ("single", "multiple"):
+            raise ValueError(f"shooting must be 'single' or 'multiple', got {shooting!r}")
+        self.ocp = ocp
+        self.solver = solver
+        self.kkt_tol = float(kkt_tol)
+        self.shooting = shooting
+        n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
+        data = ocp._rti_data_function(shooting)
+        self._data = data
+        self._qp = ocp._qp_solver(solver, solver_options, ca.Sparsity.dense(L * m, L * m))
+        lo, hi = ocp.input_bounds
+        self.lbx, self.ubx = np.tile(lo, L), np.tile(hi, L)
+
+        s0m = ca.MX.sym("s0", n)
+        Sm = ca.MX.sym("S_lin", n, L + 1)
+        Wm = ca.MX.sym("W_lin", m, L)
+        ins = [s0m, Wm] if shooting == "single" else [s0m, Sm, Wm]
+        Sl, Hm, gm, Gm, cm, J0m = data(*ins)
+        wv = ca.vec(Wm)
+        sol = self._qp(h=Hm, g=gm, lbx=ca.DM(self.lbx) - wv, ubx=ca.DM(self.ubx) - wv,
+                       x0=ca.DM.zeros(L * m))
+        dW = sol["x"]
+        dS = cm + ca.mtimes(Gm, dW)
+        S_new = Sl + ca.reshape(dS, n, L + 1)
+        W_new = Wm + ca.reshape(dW, m, L)
+        cost_model = J0m + 0.5 * ca.bilin(Hm, dW, dW) + ca.dot(gm, dW)
+        self.function = ca.Function(
+            "rti", ins, [S_new, W_new, Hm, gm, dW, cost_model, J0m],
+            [x.name() for x in ins], ["S", "W", "H", "g", "dW", "cost_model", "cost_lin"],
+        )
+        self._call = _Buffered(self.function)
+        self._Lm = L * m
+        # the exact single-shooting objective, for the line search: (s0, W) -> (S, J)
+        Sroll = ca.horzcat(s0m, ocp.dynamics.mapaccum(L)(s0m, Wm))
+        self.objective = ca.Function("objective", [s0m, Wm], [Sroll, ocp.stage_costs()(Sroll, Wm)],
+                                     ["s0", "W"], ["S", "cost"])
+        self._objective = _Buffered(self.objective)
+
+    def step(self, s0: Any, W_lin: Any, S_lin: Any = None, line_search: bool = False,
+             armijo: float = 1e-4, min_step: float = 1.0 / 64) -> OCPSolution:
+        """One SQP step from the plan W_lin (L, m) (and S_lin (L+1, n) for multiple shooting).
+
+        Parameters
+        ----------
+        s0 : array_like, (n,)
+        W_lin : array_like, (L, m)
+        S_lin : array_like, (L + 1, n), only for ``shooting="multiple"``
+        line_search : bool
+            Single shooting only: backtrack W_lin + α δW, α = 1, ½, ¼, ... ≥ ``min_step`` until
+            the exact objective (a rollout) satisfies Armijo's condition
+            J(α) ≤ J(0) + ``armijo`` · α · gᵀδW. Every trial point lies inside the bounds (the
+            box is convex). If no α passes, the step is reported failed and the plan kept.
+
+        Returns
+        -------
+        OCPSolution
+            The new plan: S is its rollout when the line search ran, else the QP's linearised
+            prediction. ``success`` is the QP step's (plugin status and box-QP residual, and the
+            line search when used); on failure W is the linearisation plan, unchanged, and S
+            its rollout or S_lin. ``extra`` holds ``step_norm`` = α‖δW‖∞, ``alpha`` and
+            ``cost_lin``, the objective at the linearisation plan.
+        """
+        ocp = self.ocp
+        n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
+        s0 = as_1d(s0, "s0", n)
+        W_lin = np.asarray(W_lin, dtype=float)
+        if W_lin.shape != (L, m):
+            raise ShapeError(f"W_lin: expected ({L}, {m}), found {W_lin.shape}")
+        if self.shooting == "multiple":
+            if line_search:
+                raise ValueError("the line search needs shooting='single'")
+            S_lin = np.asarray(S_lin, dtype=float)
+            if S_lin.shape != (L + 1, n):
+                raise ShapeError(f"S_lin: expected ({L + 1}, {n}), found {S_lin.shape}")
+            args = (s0, S_lin, W_lin)
+        else:
+            args = (s0, W_lin)
+        t0 = time.perf_counter()
+        S, W, H, g, dW, cost, cost_lin = self._call(*args)
+        stats = self._call.stats()
+        wl = W_lin.ravel()
+        resid = box_qp_residual(H.reshape(self._Lm, self._Lm), g, dW, self.lbx - wl, self.ubx - wl)
+        finite = bool(np.all(np.isfinite(S)) and np.all(np.isfinite(W)))
+        ok = bool(stats.get("success", False)) and finite and resid <= self.kkt_tol
+        status = _stat_status(stats)
+        if bool(stats.get("success", False)) and not ok:
+            status = f"{status} (rejected: box-QP residual {resid:.1e} > kkt_tol {self.kkt_tol:.0e})"
+        alpha = 1.0
+        J_lin = float(cost_lin[0])
+        cost_out = float(cost[0])
+        Sn = Wn = None
+        if ok and line_search:
+            slope = float(g @ dW)
+            dWm = dW.reshape(L, m)
+            while True:
+                Wt = np.clip(W_lin + alpha * dWm, *ocp.input_bounds)
+                St, Jt = self._objective(s0, Wt)
+                Jt = float(Jt[0])
+                # Armijo's condition, with room for round-off between the two evaluations of J
+                if np.isfinite(Jt) and Jt <= (J_lin + armijo * alpha * min(slope, 0.0)
+                                              + 1e-9 * (1.0 + abs(J_lin))):
+                    Wn, Sn, cost_out = Wt, St.reshape(L + 1, n).copy(), Jt
+                    break
+                alpha *= 0.5
+                if alpha < min_step:
+                    ok = False
+                    status = f"{status} (rejected: no descent along the QP step, α < {min_step:g})"
+                    break
+        elapsed = time.perf_counter() - t0
+        if ok and Wn is None:
+            Wn = np.clip(W.reshape(L, m), *ocp.input_bounds)
+            Sn = S.reshape(L + 1, n).copy()
+        if not ok:
+            Wn = W_lin.copy()
+            Sn = S_lin.copy() if self.shooting == "multiple" else ocp.rollout(s0, W_lin)
+            cost_out = J_lin
+        return OCPSolution(W=Wn, S=Sn, cost=cost_out, success=ok, status=status,
+                           iterations=_stat_iterations(stats), solve_time=elapsed,
+                           kkt_residual=resid,
+                           extra={"step_norm": float(alpha * np.max(np.abs(dW), initial=0.0)),
+                                  "alpha": alpha, "cost_lin": J_lin})
+
+
+# ----------------------------------------------------------------------------------- multiple shooting
+class MultipleShooting:
+    """States × time and inputs × time decision variables, interleaved ``[s_0, w_0, ..., s_L]``.
+
+    The equality constraints are the gaps f(s_k, w_k) − s_{k+1} = 0 in stage order; s_0 is fixed
+    through its bounds (lbx = ubx = ŝ), the inputs and states carry their box bounds. An NLP
+    plugin (``"ipopt"``, ``"sqpmethod"``, ``"fatrop"``, ...) solves any problem; a QP plugin
+    (``"hpipm"``, ``"osqp"``, ...) can solve a linear-quadratic one (this sparse QP is what
+    HPIPM and FATROP are built for; for everything else the condensed QP is faster).
+
+    Parameters
+    ----------
+    ocp : OptimalControlProblem
+    solver : str
+        NLP plugin, or QP plugin for a linear-quadratic problem.
+    solver_options : dict, optional
+        Merged over :data:`NLP_SOLVER_OPTIONS` / :data:`QP_SOLVER_OPTIONS` ``[solver]``.
+    bound_tol : float
+        A solution whose inputs leave the bounds by more than ``bound_tol · (1 + max |bound|)``
+        is rejected (interior-point solvers relax bounds by about 1e-8).
+
+    Attributes
+    ----------
+    function : casadi.Function
+        ``multiple_shooting(s0, S_guess, W_guess, lam_x0, lam_g0) -> (S, W, cost, lam_x, lam_g)``
+        with S (n, L+1), W (m, L), multipliers as vectors.
+    """
+
+    def __init__(self, ocp: OptimalControlProblem, solver: str = "ipopt",
+                 solver_options: Optional[dict[str, Any]] = None, bound_tol: float = 1e-6) -> None:
+        self.ocp = ocp
+        self.solver = solver
+        self.bound_tol = float(bound_tol)
+        n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
+        X = ocp._symbol
+        Sv = [X.sym(f"s_{k}", n) for k in range(L + 1)]
+        Wv = [X.sym(f"w_{k}", m) for k in range(L)]
+        x = ca.vertcat(*[v for k in range(L) for v in (Sv[k], Wv[k])], Sv[L])
+        S = ca.horzcat(*Sv)   # states × time
+        W = ca.horzcat(*Wv)   # inputs × time
+        J = ocp.stage_costs()(S, W)
+        gaps = ca.vertcat(*[ocp.dynamics(Sv[k], Wv[k]) - Sv[k + 1] for k in range(L)])
+        prob = {"x": x, "f": J, "g": gaps}
+        if isinstance(solver, str) and ca.has_nlpsol(solver) and solver not in QP_SOLVER_OPTIONS:
+            opts = _merge(NLP_SOLVER_OPTIONS.get(solver, {}), solver_options)
+            if solver == "fatrop":
+                opts.setdefault("structure_detection", "auto")
+            opts.setdefault("error_on_fail", False)
+            self._solver = ca.nlpsol("ms", solver, prob, opts)
+            self.kind = "nlp"
+        elif isinstance(solver, str) and ca.has_conic(solver):
+            if not ocp.is_linear_quadratic:
+                raise ValueError(f"{solver} is a QP plugin but the problem is not linear-quadratic; "
+                                 "use an NLP plugin such as 'ipopt'")
+            opts = _merge(QP_SOLVER_OPTIONS.get(solver, {}), solver_options)
+            if solver == "qpoases":
+                opts["sparse"] = True
+                opts.pop("hessian_type", None)
+            if solver == "hpipm":
+                opts.setdefault("N", L)
+                opts.setdefault("nx", [n] * (L + 1))
+                opts.setdefault("nu", [m] * L + [0])
+                opts.setdefault("ng", [0] * (L + 1))
+            if solver == "fatrop":
+                opts.setdefault("N", L)
+                opts.setdefault("nx", [n] * (L + 1))
+                opts.setdefault("nu", [m] * L + [0])
+                opts.setdefault("ng", [0] * (L + 1))
+            opts.setdefault("error_on_fail", False)
+            # the QP's constant data, so the conic is called directly (its stats stay readable)
+            x_sx = x if isinstance(x, ca.SX) else None
+            if x_sx is None:
+                raise ValueError("a QP plugin needs SX-evaluable dynamics and outputs")
+            H_sx, g_sx = ca.hessian(J, x)
+            A_sx = ca.jacobian(gaps, x)
+            data = ca.Function("ms_qp_data", [x], [H_sx, g_sx, J, A_sx, gaps])
+            Hn, gn, Jn, An, bn = data(np.zeros(x.numel()))
+            self._qp_data = (ca.DM(Hn), ca.DM(gn), float(Jn), ca.DM(An), ca.DM(bn))
+            self._solver = ca.conic("ms", solver, {"h": self._qp_data[0].sparsity(),
+                                                   "a": self._qp_data[3].sparsity()}, opts)
+            self.kind = "qp"
+        else:
+            raise ValueError(f"unknown or unavailable solver plugin {solver!r}")
+        lo, hi = ocp.input_bounds
+        if ocp.state_bounds is None:
+            slo, shi = np.full(n, -np.inf), np.full(n, np.inf)
+        else:
+            slo, shi = ocp.state_bounds
+        s0 = ca.MX.sym("s0", n)
+        Sg = ca.MX.sym("S_guess", n, L + 1)
+        Wg = ca.MX.sym("W_guess", m, L)
+        nx, ng = x.numel(), gaps.numel()
+        lam_x0 = ca.MX.sym("lam_x0", nx)
+        lam_g0 = ca.MX.sym("lam_g0", ng)
+
+        x0 = ca.vertcat(ca.vec(ca.vertcat(Sg[:, :L], Wg)), Sg[:, L])
+        lb_stage = ca.vertcat(ca.DM(slo), ca.DM(lo))
+        ub_stage = ca.vertcat(ca.DM(shi), ca.DM(hi))
+        lbx = ca.vertcat(s0, ca.DM(lo), ca.repmat(lb_stage, L - 1, 1), ca.DM(slo))
+        ubx = ca.vertcat(s0, ca.DM(hi), ca.repmat(ub_stage, L - 1, 1), ca.DM(shi))
+        if self.kind == "nlp":
+            sol = self._solver(x0=x0, lbx=lbx, ubx=ubx, lbg=0, ubg=0, lam_x0=lam_x0, lam_g0=lam_g0)
+            cost, lam_g = sol["f"], sol["lam_g"]
+        else:  # gaps = A x + b = 0; objective ½xᵀHx + gᵀx + J(0), g = ∇J(0)
+            Hn, gn, Jn, An, bn = self._qp_data
+            sol = self._solver(h=Hn, g=gn, a=An, lba=-bn, uba=-bn, lbx=lbx, ubx=ubx, x0=x0,
+                               lam_x0=lam_x0, lam_a0=lam_g0)
+            cost, lam_g = sol["cost"] + Jn, sol["lam_a"]
+        xs = sol["x"]
+        SW = ca.reshape(xs[: L * (n + m)], n + m, L)
+        S_out = ca.horzcat(SW[:n, :], xs[L * (n + m):])
+        W_out = SW[n:, :]
+        self.function = ca.Function(
+            "multiple_shooting", [s0, Sg, Wg, lam_x0, lam_g0],
+            [S_out, W_out, cost, sol["lam_x"], lam_g],
+            ["s0", "S_guess", "W_guess", "lam_x0", "lam_g0"], ["S", "W", "cost", "lam_x", "lam_g"],
+        )
+        self._call = _Buffered(self.function)
+        self._nx, self._ng = nx, ng
+
+    def solve(self, s0: Any, S_guess: Any = None, W_guess: Any = None,
+              multipliers: Optional[tuple[np.ndarray, np.ndarray]] = None) -> OCPSolution:
+        """Solve from s0 (n,) with a primal guess (S (L+1, n), W (L, m)) and optional multipliers.
+
+        Without guesses, W = 0 and S is the rollout of the dynamics from s0.
+
+        Returns
+        -------
+        OCPSolution
+            ``extra["multipliers"]`` = (lam_x, lam_g) for a dual warm start.
+        """
+        ocp = self.ocp
+        n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
+        s0 = as_1d(s0, "s0", n)
+        W_guess = np.zeros((L, m)) if W_guess is None else np.asarray(W_guess, dtype=float)
+        if W_guess.shape != (L, m):
+            raise ShapeError(f"W_guess: expected ({L}, {m}), found {W_guess.shape}")
+        S_guess = ocp.rollout(s0, W_guess) if S_guess is None else np.asarray(S_guess, dtype=float)
+        if S_guess.shape != (L + 1, n):
+            raise ShapeError(f"S_guess: expected ({L + 1}, {n}), found {S_guess.shape}")
+        S_guess = S_guess.copy()
+        S_guess[0] = s0
+        lam_x, lam_g = (np.zeros(self._nx), np.zeros(self._ng)) if multipliers is None else multipliers
+        t0 = time.perf_counter()
+        S, W, cost, lx, lg = self._call(s0, S_guess, W_guess, lam_x, lam_g)
+        elapsed = time.perf_counter() - t0
+        stats = self._call.stats()
+        W = W.reshape(L, m).copy()
+        S = S.reshape(L + 1, n).copy()
+        ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(W)))
+        status = _stat_status(stats)
+        lo, hi = ocp.input_bounds
+        excess = float(max(0.0, np.max(lo - W), np.max(W - hi)))
+        if ok and excess > self.bound_tol * (1.0 + np.max(np.abs(np.r_[lo, hi][np.isfinite(np.r_[lo, hi])]), initial=0.0)):
+            ok = False
+            status = f"{status} (rejected: input bound exceeded by {excess:.1e})"
+        return OCPSolution(
+            W=W, S=S, cost=float(cost[0]),
+            success=ok, status=status, iterations=_stat_iterations(stats),
+            solve_time=elapsed, extra={"multipliers": (lx.copy(), lg.copy())},
+        )
