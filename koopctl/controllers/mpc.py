@@ -1,0 +1,410 @@
+"""Model predictive control of Koopman models: linear MPC in the lift, nonlinear MPC through it."""
+from __future__ import annotations
+
+from typing import Any, Optional, Union
+
+import casadi as ca
+import numpy as np
+
+from .._validation import SolverError, check_positive_int
+from .base import (Controller, check_model, check_on_failure, input_bounds, model_functions,
+                   state_weights)
+from .ocp import OCPSolution, OptimalControlProblem, _Buffered, solve_dare
+
+__all__ = ["LinearMPC", "NonlinearMPC"]
+
+_TERMINALS = ("dare", "stage", "none")
+
+
+def _check_terminal(terminal: Any) -> Any:
+    if isinstance(terminal, str) and terminal not in _TERMINALS:
+        raise ValueError(f"terminal must be one of {_TERMINALS} or a matrix, got {terminal!r}")
+    return terminal
+
+
+class _PlanController(Controller):
+    """Receding-horizon bookkeeping: the plan, its shift, the fallback on solver failure.
+
+    Plans are kept in the OCP's coordinates (inputs v = u − u0). On a failed solve the
+    controller applies the first input of the previous plan shifted by one sample (which lay
+    inside the bounds when it was accepted) and keeps that shifted plan; with no previous plan
+    (the first sample after :meth:`reset`) it applies v = 0 projected onto the bounds, i.e. u0
+    moved into the box. ``on_failure="raise"`` raises :class:`~koopctl.SolverError` instead.
+    """
+
+    def _setup_plan(self, ocp: OptimalControlProblem, u0: np.ndarray, on_failure: str) -> None:
+        self.ocp = ocp
+        self._u0 = u0.copy()
+        self.on_failure = check_on_failure(on_failure)
+        self._v_lo, self._v_hi = ocp.input_bounds
+        self._init_status()
+        self._plan_S: Optional[np.ndarray] = None
+        self._plan_W: Optional[np.ndarray] = None
+
+    def reset(self) -> None:
+        """Forget the plan and warm start; call at the start of each episode."""
+        self._init_status()
+        self._plan_S = None
+        self._plan_W = None
+
+    @property
+    def plan_(self) -> Optional[tuple[np.ndarray, np.ndarray]]:
+        """The current plan (S (L+1, n), U (L, m)) with U in input units u, or None before a call."""
+        if self._plan_W is None:
+            return None
+        return self._plan_S.copy(), self._plan_W + self._u0
+
+    def _accept(self, sol: OCPSolution) -> np.ndarray:
+        self._plan_S, self._plan_W = sol.S, sol.W
+        self.last_success = True
+        self.last_status = sol.status
+        return self._u0 + sol.W[0]
+
+    def _fallback(self, sol: OCPSolution, shifted: Optional[tuple[np.ndarray, np.ndarray]]
+                  ) -> np.ndarray:
+        self.last_success = False
+        self.last_status = sol.status or "solver failed"
+        if self.on_failure == "raise":
+            raise SolverError(f"{type(self).__name__}: the solver failed ({self.last_status})")
+        if shifted is not None:
+            self._plan_S, self._plan_W = shifted
+            return self._u0 + self._plan_W[0]
+        self._plan_S = self._plan_W = None
+        return self._u0 + np.clip(np.zeros_like(self._u0), self._v_lo, self._v_hi)
+
+
+def _koopman_weights(model, Q, R, Q_lift):
+    Qs, Ql, Rs = state_weights(model, Q, R, Q_lift)
+    C = model.C_
+    Qlift = C.T @ Qs @ C if Ql is None else Ql
+    return Qs, Ql, 0.5 * (Qlift + Qlift.T), Rs
+
+
+class LinearMPC(_PlanController):
+    """Linear MPC in the lift: a condensed box-constrained QP solved through CasADi's ``conic``.
+
+    Each sample solves, from z0 = Ψ(x) − Ψ(x*),
+
+        min Σ_{k<L} z_kᵀ Q_lift z_k + v_kᵀ R v_k + z_Lᵀ P z_L
+        s.t. z_{k+1} = A z_k + B v_k,  u_min − u0 ≤ v_k ≤ u_max − u0,
+
+    with Q_lift = CᵀQC, and applies u = u0 + v_0. The states are eliminated once at build
+    time (Hessian and gradient map precomputed), so a sample is one dense box QP of size L·m.
+    The default terminal weight P is the DARE solution of the same cost, so with bounds that
+    never bind the first input equals :class:`LQR`'s. Every answer is certified by the box-QP
+    optimality residual (see :func:`~koopctl.controllers.box_qp_residual`); a solve that fails
+    or exceeds ``kkt_tol`` is recorded in ``last_success``/``last_status`` and handled by the
+    fallback below, never applied as if solved.
+
+    Fallback on failure: the previous plan shifted by one sample (its first input, inside the
+    bounds); with no previous plan, u0 projected onto the bounds. ``on_failure="raise"``
+    raises :class:`~koopctl.SolverError` instead.
+
+    Parameters
+    ----------
+    model : KoopmanModel
+        A fitted model.
+    horizon : int
+        Prediction horizon L ≥ 1 (samples).
+    Q : array_like, (n, n) or (n,), or None
+        State weight (PSD); None when ``Q_lift`` is given.
+    R : array_like, (m, m) or (m,)
+        Input weight (positive definite).
+    bounds : pair of array_like ((m,), (m,)), optional
+        Input bounds ``(low, high)`` in input units u.
+    solver : str
+        CasADi QP plugin; ``"daqp"`` (default) measured fastest and exact here (see the
+        controller benchmark study). ``"qpoases"``, ``"osqp"``, ``"piqp"``, ``"proxqp"``,
+        ``"highs"``, ``"ipqp"``, ``"qrqp"`` and ``"superscs"`` also work.
+    solver_options : dict, optional
+        Merged over :data:`~koopctl.controllers.QP_SOLVER_OPTIONS`.
+    terminal : {"dare", "stage", "none"} or array_like (N, N)
+        Terminal weight: the DARE solution (default), Q_lift (the DKRC paper's), none, or a
+        matrix in the lift.
+    Q_lift : array_like, (N, N), optional
+        A weight given directly in the lift instead of Q.
+    on_failure : {"fallback", "raise"}
+    kkt_tol : float
+        Largest accepted box-QP residual.
+
+    Attributes
+    ----------
+    ocp : OptimalControlProblem
+        The formulation (in z and v).
+    qp : CondensedQP
+        Its condensed transcription.
+    bounds_ : tuple of ndarray
+        ``(low, high)`` in u.
+    plan_ : tuple of ndarray or None
+        Last plan (Z (L+1, N), U (L, m)).
+
+    Raises
+    ------
+    NotFittedError, ValueError, ShapeError, TypeError
+        Unfitted model, horizon < 1, non-PSD Q, R not positive definite, low > high, wrong
+        sizes, unknown solver.
+    SolverError
+        No stabilising DARE solution for the default terminal weight.
+    """
+
+    def __init__(
+        self,
+        model: Any,
+        horizon: int,
+        Q: Any,
+        R: Any,
+        bounds: Optional[tuple[Any, Any]] = None,
+        solver: str = "daqp",
+        solver_options: Optional[dict[str, Any]] = None,
+        terminal: Union[str, Any] = "dare",
+        Q_lift: Any = None,
+        on_failure: str = "fallback",
+        kkt_tol: float = 1e-6,
+    ) -> None:
+        self.model = check_model(model)
+        horizon = check_positive_int(horizon, "horizon")
+        _, _, Qlift, Rs = _koopman_weights(self.model, Q, R, Q_lift)
+        terminal = _check_terminal(terminal)
+        m, N = self.model.n_input_, self.model.n_lift_
+        self.n_state, self.n_input = self.model.n_state_, m
+        self.bounds_ = input_bounds(bounds, m)
+        u0 = self.model.u0_
+        fns = self.model.to_casadi()
+        z = ca.SX.sym("z", N)
+        v = ca.SX.sym("v", m)
+        f = ca.Function("dynamics", [z, v], [fns["step_lifted"](z, v + ca.DM(u0))], ["z", "v"], ["z_next"])
+        ocp = OptimalControlProblem(
+            f, horizon, Qlift, Rs, terminal_weight=terminal,
+            input_bounds=(self.bounds_[0] - u0, self.bounds_[1] - u0),
+        )
+        self.qp = ocp.condensed_qp(solver=solver, solver_options=solver_options, kkt_tol=kkt_tol)
+        self._lift = _Buffered(model_functions(self.model)["lift"])
+        self._setup_plan(ocp, u0, on_failure)
+        self._plan_z0: Optional[np.ndarray] = None
+        self._plan_w: Optional[np.ndarray] = None
+
+    # The plan is kept as (z0, vec(W)): the lifted state it starts from and its inputs; the
+    # predicted lifted states are computed only when plan_ is read.
+    def reset(self) -> None:
+        """Forget the plan and warm start; call at the start of each episode."""
+        super().reset()
+        self._plan_z0 = None
+        self._plan_w = None
+
+    @property
+    def plan_(self) -> Optional[tuple[np.ndarray, np.ndarray]]:
+        """The current plan (Z (L+1, N) predicted lifted states, U (L, m) inputs u), or None."""
+        if self._plan_w is None:
+            return None
+        return (self.qp.predict(self._plan_z0, self._plan_w),
+                self._plan_w.reshape(-1, self.n_input) + self._u0)
+
+    def _control(self, x: np.ndarray) -> np.ndarray:
+        m = self.n_input
+        z0 = self._lift(x)[0]
+        prev = self._plan_w
+        if prev is None:
+            w_guess = np.zeros(self.ocp.horizon * m)
+        else:
+            w_guess = np.concatenate((prev[m:], prev[-m:]))
+        w, ok, status, it, resid, _ = self.qp._solve_vec(z0, w_guess)
+        self.last_iterations = it
+        self.last_status = status
+        if ok:
+            np.minimum(np.maximum(w, self.qp.lbx, out=w), self.qp.ubx, out=w)  # round-off ≤ kkt_tol
+            self._plan_z0, self._plan_w = z0.copy(), w
+            self.last_success = True
+            return self._u0 + w[:m]
+        self.last_success = False
+        if self.on_failure == "raise":
+            raise SolverError(f"LinearMPC: the QP solver failed ({status})")
+        if prev is None:
+            self._plan_z0 = self._plan_w = None
+            return self._u0 + np.clip(np.zeros(m), self._v_lo, self._v_hi)
+        # the previous plan shifted: its start moves to its own predicted next lifted state
+        self._plan_z0 = self.qp.predict(self._plan_z0, prev)[1]
+        self._plan_w = w_guess
+        return self._u0 + w_guess[:m]
+
+    def __repr__(self) -> str:
+        return f"LinearMPC({self.model!r}, horizon={self.ocp.horizon}, solver={self.qp.solver!r})"
+
+
+class NonlinearMPC(_PlanController):
+    """Nonlinear MPC in the original state, with the step through the lift as dynamics.
+
+    Each sample solves, from the measured x,
+
+        min Σ_{k<L} (x_k − x*)ᵀ Q (x_k − x*) + v_kᵀ R v_k + z(x_L)ᵀ P z(x_L)
+        s.t. x_{k+1} = x* + C (A z(x_k) + B v_k),  z(x) = Ψ(x) − Ψ(x*),
+             u_min − u0 ≤ v_k ≤ u_max − u0,
+
+    (``model.to_casadi()["step"]``), with P the DARE solution of the lifted cost Cᵀ Q C, so the
+    terminal term is the lifted LQR cost-to-go and, for the identity lift (DMD), the problem is
+    exactly :class:`LinearMPC`'s.
+
+    Two modes solve it:
+
+    - ``"rti"`` (default, fast): the real-time iteration — one Gauss–Newton SQP step per sample
+      on the condensed QP linearised along the previous plan shifted by one sample (as
+      acados does), solved by a QP plugin (``solver``, default ``"daqp"``). After
+      :meth:`reset` the first sample iterates up to ``initial_iterations`` SQP steps from a
+      zero-input rollout, until the step ‖δv‖∞ is below ``tol``.
+      ``last_iterations`` is the number of SQP steps taken.
+    - ``"converged"`` (reference): multiple shooting, states × time decision variables, solved
+      to convergence by an NLP plugin (``solver``, default ``"ipopt"`` with exact Hessian),
+      warm-started with the shifted plan. ``last_iterations`` is the NLP's iteration count.
+
+    Fallback on failure (a failed QP step or NLP solve): the previous plan shifted by one
+    sample; with no previous plan, u0 projected onto the bounds. ``on_failure="raise"`` raises
+    :class:`~koopctl.SolverError`.
+
+    Parameters
+    ----------
+    model : KoopmanModel
+        A fitted model.
+    horizon : int
+        Prediction horizon L ≥ 1.
+    Q : array_like, (n, n) or (n,)
+        State weight on x − x* (PSD).
+    R : array_like, (m, m) or (m,)
+        Input weight (positive definite).
+    bounds : pair of array_like ((m,), (m,)), optional
+        Input bounds ``(low, high)`` in input units u.
+    mode : {"rti", "converged"}
+    solver : str, optional
+        QP plugin for ``"rti"`` (default ``"daqp"``), NLP plugin for ``"converged"`` (default
+        ``"ipopt"``).
+    solver_options : dict, optional
+        Merged over the plugin's defaults (:data:`~koopctl.controllers.QP_SOLVER_OPTIONS`,
+        :data:`~koopctl.controllers.NLP_SOLVER_OPTIONS`).
+    terminal : {"dare", "stage", "none"} or array_like (N, N)
+        ``"dare"``: z(x_L)ᵀ P z(x_L) with the lifted DARE solution; ``"stage"``: Q on x_L − x*;
+        a matrix: weight on z(x_L).
+    sqp_iterations : int
+        SQP steps per sample in ``"rti"`` mode (1 is the real-time iteration).
+    initial_iterations : int
+        Maximum SQP steps at the first sample after :meth:`reset` (``"rti"`` mode).
+    tol : float
+        Step size that ends the initial iterations.
+    shooting : {"single", "multiple"}
+        ``"rti"`` mode: linearise along the rollout of the shifted inputs from the measured
+        state (default; keeps a learned model where it was trained) or along the shifted
+        predicted states with gaps (acados' multiple-shooting RTI); see
+        :class:`~koopctl.controllers.RealTimeIteration`.
+    on_failure : {"fallback", "raise"}
+    kkt_tol : float
+        Largest accepted box-QP residual of an SQP step.
+
+    Attributes
+    ----------
+    ocp : OptimalControlProblem
+        The formulation (in x and v).
+    transcription : RealTimeIteration or MultipleShooting
+    P_ : ndarray, (N, N)
+        The lifted DARE solution (``terminal="dare"``).
+    bounds_ : tuple of ndarray
+    plan_ : tuple of ndarray or None
+        Last plan (X (L+1, n), U (L, m)).
+    """
+
+    def __init__(
+        self,
+        model: Any,
+        horizon: int,
+        Q: Any,
+        R: Any,
+        bounds: Optional[tuple[Any, Any]] = None,
+        mode: str = "rti",
+        solver: Optional[str] = None,
+        solver_options: Optional[dict[str, Any]] = None,
+        terminal: Union[str, Any] = "dare",
+        sqp_iterations: int = 1,
+        initial_iterations: int = 20,
+        tol: float = 1e-6,
+        shooting: str = "single",
+        line_search: bool = True,
+        on_failure: str = "fallback",
+        kkt_tol: float = 1e-6,
+    ) -> None:
+        self.model = check_model(model)
+        horizon = check_positive_int(horizon, "horizon")
+        if mode not in ("rti", "converged"):
+            raise ValueError(f"mode must be 'rti' or 'converged', got {mode!r}")
+        if shooting not in ("single", "multiple"):
+            raise ValueError(f"shooting must be 'single' or 'multiple', got {shooting!r}")
+        self.mode = mode
+        self.shooting = shooting
+        self.line_search = bool(line_search) and shooting == "single"
+        self.sqp_iterations = check_positive_int(sqp_iterations, "sqp_iterations")
+        self.initial_iterations = check_positive_int(initial_iterations, "initial_iterations")
+        self.tol = float(tol)
+        Qs, _, Qlift, Rs = _koopman_weights(self.model, Q, R, None)
+        terminal = _check_terminal(terminal)
+        n, m, N = self.model.n_state_, self.model.n_input_, self.model.n_lift_
+        self.n_state, self.n_input = n, m
+        self.bounds_ = input_bounds(bounds, m)
+        u0, goal = self.model.u0_, self.model.goal_
+        fns = model_functions(self.model)
+        x = ca.MX.sym("x", n)
+        v = ca.MX.sym("v", m)
+        f = ca.Function("dynamics", [x, v], [fns["step"](x, v + ca.DM(u0))], ["x", "v"], ["x_next"])
+        xs = ca.SX.sym("x", n)
+        h = ca.Function("state_error", [xs], [xs - ca.DM(goal)], ["x"], ["e"])
+        self.P_ = None
+        if isinstance(terminal, str) and terminal == "dare":
+            self.P_ = solve_dare(self.model.A_, self.model.B_, Qlift, Rs).P
+            term_kw = dict(terminal_weight=self.P_, terminal_output=fns["lift"])
+        elif isinstance(terminal, str):
+            term_kw = dict(terminal_weight=terminal)
+        else:
+            term_kw = dict(terminal_weight=terminal, terminal_output=fns["lift"])
+        ocp = OptimalControlProblem(
+            f, horizon, Qs, Rs, cost_output=h, equilibrium=goal,
+            input_bounds=(self.bounds_[0] - u0, self.bounds_[1] - u0), **term_kw,
+        )
+        if mode == "rti":
+            self.transcription = ocp.real_time_iteration(
+                solver=solver or "daqp", solver_options=solver_options, kkt_tol=kkt_tol,
+                shooting=shooting)
+        else:
+            self.transcription = ocp.multiple_shooting(solver=solver or "ipopt",
+                                                       solver_options=solver_options)
+        self._setup_plan(ocp, u0, on_failure)
+
+    def _control(self, x: np.ndarray) -> np.ndarray:
+        ocp = self.ocp
+        L, m = ocp.horizon, self.n_input
+        shifted = None
+        if self._plan_W is None:
+            W0 = np.zeros((L, m))
+            S0 = ocp.rollout(x, W0) if self.mode == "converged" or self.shooting == "multiple" else None
+            max_it = self.initial_iterations
+        else:
+            shifted = ocp.shift(self._plan_S, self._plan_W)
+            S0, W0 = shifted
+            max_it = self.sqp_iterations
+        if self.mode == "converged":
+            sol = self.transcription.solve(x, S0, W0)
+            self.last_iterations = sol.iterations
+            if not sol.success:
+                return self._fallback(sol, shifted)
+            sol.W = np.clip(sol.W, self._v_lo, self._v_hi)  # remove the NLP's bound round-off
+            return self._accept(sol)
+        S, W = S0, W0
+        accepted = None
+        for it in range(max_it):
+            sol = self.transcription.step(x, W, S, line_search=self.line_search)
+            if not sol.success:
+                break
+            accepted = sol
+            S, W = sol.S, sol.W
+            if self._plan_W is None and sol.extra["step_norm"] <= self.tol:
+                break
+        self.last_iterations = it + 1
+        if accepted is None:  # an earlier successful step of the initial iterations is kept
+            return self._fallback(sol, shifted)
+        return self._accept(accepted)
+
+    def __repr__(self) -> str:
+        return f"NonlinearMPC({self.model!r}, horizon={self.ocp.horizon}, mode={self.mode!r})"
