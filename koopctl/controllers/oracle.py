@@ -1,0 +1,224 @@
+"""An oracle: the same formulation with the true Pendulum-v1 dynamics and the env's own cost."""
+from __future__ import annotations
+
+import math
+from typing import Any, Optional, Union
+
+import casadi as ca
+import numpy as np
+
+from .._validation import check_positive_int
+from .mpc import _PlanController, _check_terminal
+
+__all__ = ["OracleMPC", "pendulum_dynamics"]
+
+_PARAMS = ("g", "m", "l", "max_speed", "max_torque", "dt")
+
+
+def _softplus(x: ca.SX, beta: float) -> ca.SX:
+    """(1/β) log(1 + exp(βx)), evaluated without overflow."""
+    bx = beta * x
+    return (ca.fmax(bx, 0) + ca.log1p(ca.exp(-ca.fabs(bx)))) / beta
+
+
+def pendulum_dynamics(params: dict[str, float], sharpness: float = 20.0) -> ca.Function:
+    """Pendulum-v1's step as a CasADi Function ``f(s, u) -> s_next`` with s = [θ, θ̇].
+
+    θ̇⁺ = clip(θ̇ + (3g/(2l) sin θ + 3/(m l²) u) dt, ±max_speed), θ⁺ = θ + θ̇⁺ dt (gymnasium's
+    semi-implicit Euler). The clip is replaced by the smooth
+    c(ω) = ω − sp(ω − M) + sp(−ω − M), sp(y) = log(1 + e^{βy})/β, β = ``sharpness``: it equals
+    the clip to within e^{−β·d}/β at a distance d inside the bound (2e-10 one rad/s inside for
+    β = 20) and is exactly odd, so the upright rest stays an equilibrium.
+
+    Parameters
+    ----------
+    params : dict
+        ``g, m, l, max_speed, dt`` (``EnvPreset.params`` of Pendulum-v1).
+    sharpness : float
+        β, in s/rad.
+    """
+    missing = [k for k in ("g", "m", "l", "max_speed", "dt") if k not in params]
+    if missing:
+        raise ValueError(f"pendulum parameters missing: {', '.join(missing)}")
+    g, m, l, M, dt = (float(params[k]) for k in ("g", "m", "l", "max_speed", "dt"))
+    s = ca.SX.sym("s", 2)
+    u = ca.SX.sym("u", 1)
+    th, thd = s[0], s[1]
+    w = thd + (3 * g / (2 * l) * ca.sin(th) + 3.0 / (m * l**2) * u) * dt
+    w = w - _softplus(w - M, sharpness) + _softplus(-w - M, sharpness)
+    return ca.Function("pendulum", [s, u], [ca.vertcat(th + w * dt, w)], ["s", "u"], ["s_next"])
+
+
+def _angle_normalize(th):
+    """Gymnasium's angle_normalize, ((θ + π) mod 2π) − π, in CasADi (derivative 1 between jumps)."""
+    return th - 2 * math.pi * ca.floor((th + math.pi) / (2 * math.pi))
+
+
+class OracleMPC(_PlanController):
+    """MPC with the true Pendulum-v1 model and the environment's exact cost (an upper reference).
+
+    Each sample solves, from the observed state converted to s = [θ, θ̇],
+
+        min Σ_{k<L} angle_normalize(θ_k)² + 0.1 θ̇_k² + 0.001 u_k² + terminal
+        s.t. s_{k+1} = f(s_k, u_k) (:func:`pendulum_dynamics`), −max_torque ≤ u_k ≤ max_torque,
+
+    by multiple shooting and an NLP plugin (IPOPT by default), warm-started with the previous
+    plan shifted by one sample. The stage cost is exactly the env's negative reward, so the
+    horizon-L cost is the return the plan predicts. At the first sample after :meth:`reset` the
+    problem is solved from ``n_starts`` initial guesses and the lowest-cost converged solution
+    is kept, since swing-up problems have several local minima. The guesses are rollouts of
+    simple policies on the true model: energy pumping with an upright LQR catch, the same after
+    a quarter-second push either way, zero torque, and a half-second push against the current
+    velocity. The observed angle is unwrapped to the plan's, so the warm start stays consistent
+    when the pendulum passes through θ = ±π.
+
+    Fallback on failure: the previous plan shifted; with none, zero torque.
+
+    Parameters
+    ----------
+    env : EnvPreset
+        A Pendulum-v1 preset (:func:`koopctl.make_env`); ``env.params`` gives the physics and
+        ``env.action_bounds`` the input bounds.
+    horizon : int
+        Horizon L in samples (60 = 3 s).
+    solver : str
+        NLP plugin.
+    solver_options : dict, optional
+        Merged over :data:`~koopctl.controllers.NLP_SOLVER_OPTIONS`.
+    terminal : {"dare", "none", "stage"} or array_like (2, 2)
+        ``"dare"``: the DARE cost-to-go of the dynamics linearised upright, with the stage
+        weights, applied to the wrapped output [angle_normalize(θ), θ̇]; ``"none"``: no terminal
+        cost (the env has none); ``"stage"``: the stage weight; a matrix: weight on the wrapped
+        output.
+    n_starts : int
+        Initial guesses tried at the first sample (1 to 5).
+    on_failure : {"fallback", "raise"}
+
+    Attributes
+    ----------
+    ocp : OptimalControlProblem
+    transcription : MultipleShooting
+    bounds_ : tuple of ndarray
+    plan_ : tuple of ndarray or None
+        Last plan (S (L+1, 2) with S = [θ, θ̇], U (L, 1)).
+    """
+
+    def __init__(
+        self,
+        env: Any,
+        horizon: int = 60,
+        solver: str = "ipopt",
+        solver_options: Optional[dict[str, Any]] = None,
+        terminal: Union[str, Any] = "dare",
+        n_starts: int = 5,
+        on_failure: str = "fallback",
+    ) -> None:
+        from .ocp import OptimalControlProblem
+
+        params = getattr(env, "params", None)
+        if getattr(env, "kind", None) != "pendulum" or not isinstance(params, dict) or any(
+                k not in params for k in _PARAMS):
+            raise ValueError("OracleMPC needs a Pendulum-v1 preset from koopctl.make_env "
+                             f"(with params {', '.join(_PARAMS)}); got {env!r}")
+        horizon = check_positive_int(horizon, "horizon")
+        self.n_starts = check_positive_int(n_starts, "n_starts")
+        if self.n_starts > 5:
+            raise ValueError(f"n_starts must be at most 5, got {self.n_starts}")
+        terminal = _check_terminal(terminal)
+        self.env_params = dict(params)
+        self.n_state, self.n_input = 3, 1
+        low, high = (np.asarray(b, dtype=float).reshape(1) for b in env.action_bounds)
+        self.bounds_ = (low, high)
+        f = pendulum_dynamics(params)
+        s = ca.SX.sym("s", 2)
+        h = ca.Function("env_cost_output", [s], [ca.vertcat(_angle_normalize(s[0]), s[1])],
+                        ["s"], ["y"])
+        Q, R = np.diag([1.0, 0.1]), np.array([[0.001]])
+        if isinstance(terminal, str) and terminal == "dare":
+            # the DARE weight of the upright linearisation, applied to the wrapped output h (whose
+            # Jacobian upright is I): on the raw state a plan that goes over the top the other way
+            # (θ → 2π) would pay (2π)²·P₁₁ at the end
+            P = OptimalControlProblem(f, horizon, Q, R, cost_output=h, terminal_weight="dare").P
+            term_kw = dict(terminal_weight=P, terminal_output=h)
+        elif isinstance(terminal, str):
+            term_kw = dict(terminal_weight=terminal)
+        else:
+            term_kw = dict(terminal_weight=terminal, terminal_output=h)
+        ocp = OptimalControlProblem(f, horizon, Q, R, cost_output=h, input_bounds=(low, high),
+                                    **term_kw)
+        self.transcription = ocp.multiple_shooting(solver=solver, solver_options=solver_options)
+        # upright LQR gain, used only inside the swing-up guesses of the first sample
+        self._K = OptimalControlProblem(f, 1, Q, R, cost_output=h, terminal_weight="dare").dare.K
+        self._setup_plan(ocp, np.zeros(1), on_failure)
+
+    @staticmethod
+    def to_phase(x: np.ndarray) -> np.ndarray:
+        """Observed state [cos θ, sin θ, θ̇] (3,) -> [θ, θ̇] (2,) with θ in [−π, π]."""
+        return np.array([math.atan2(x[1], x[0]), x[2]])
+
+    def _policy_rollout(self, s0: np.ndarray, push: float, n_push: int, L: int) -> np.ndarray:
+        """Inputs (L, 1) of a swing-up policy simulated on the true model (numpy, exact clip).
+
+        ``push`` · max torque for ``n_push`` steps, then energy pumping (dE/dt = u θ̇, so
+        u = ±max·sign(θ̇) drives the energy E = ½(ml²/3)θ̇² − mg(l/2)(1 − cos θ) towards 0,
+        its upright value) and, near the top, the upright LQR gain.
+        """
+        p = self.env_params
+        g, m, l, M, dt = p["g"], p["m"], p["l"], p["max_speed"], p["dt"]
+        umax = float(self.bounds_[1][0])
+        umin = float(self.bounds_[0][0])
+        th, thd = float(s0[0]), float(s0[1])
+        U = np.empty((L, 1))
+        for k in range(L):
+            thn = (th + math.pi) % (2 * math.pi) - math.pi
+            E = 0.5 * (m * l**2 / 3.0) * thd**2 - m * g * (l / 2.0) * (1.0 - math.cos(th))
+            if k < n_push:
+                u = push * (umax if push > 0 else -umin)
+            elif abs(thn) < 0.6 and abs(thd) < 4.0:
+                u = float(-(self._K @ np.array([thn, thd]))[0])
+            else:
+                u = (umax if thd >= 0 else umin) * (1.0 if E < 0 else -1.0)
+            u = min(max(u, umin), umax)
+            U[k, 0] = u
+            thd = min(max(thd + (3 * g / (2 * l) * math.sin(th) + 3.0 / (m * l**2) * u) * dt, -M), M)
+            th = th + thd * dt
+        return U
+
+    def _guesses(self, s0: np.ndarray, L: int) -> list[np.ndarray]:
+        """Initial guesses for the first sample: swing-up policies of both directions, zero torque."""
+        half = max(1, int(round(0.25 / self.env_params["dt"])))
+        cands = [self._policy_rollout(s0, 0.0, 0, L),
+                 self._policy_rollout(s0, 1.0, half, L),
+                 self._policy_rollout(s0, -1.0, half, L),
+                 np.zeros((L, 1)),
+                 self._policy_rollout(s0, 1.0, 2 * half, L) if s0[1] < 0
+                 else self._policy_rollout(s0, -1.0, 2 * half, L)]
+        return cands[: self.n_starts]
+
+    def _control(self, x: np.ndarray) -> np.ndarray:
+        ocp = self.ocp
+        s0 = self.to_phase(x)
+        if self._plan_W is None:
+            best, shifted = None, None
+            iters = 0
+            for W0 in self._guesses(s0, ocp.horizon):
+                sol = self.transcription.solve(s0, ocp.rollout(s0, W0), W0)
+                iters += max(sol.iterations, 0)
+                if sol.success and (best is None or sol.cost < best.cost):
+                    best = sol
+            sol = best if best is not None else sol
+        else:
+            shifted = ocp.shift(self._plan_S, self._plan_W)
+            S0, W0 = shifted
+            # unwrap the measured angle to the plan's branch, so the warm start is consistent
+            s0[0] += 2 * math.pi * round((S0[0, 0] - s0[0]) / (2 * math.pi))
+            sol = self.transcription.solve(s0, S0, W0)
+            iters = sol.iterations
+        self.last_iterations = int(iters)
+        if not sol.success:
+            return self._fallback(sol, shifted)
+        sol.W = np.clip(sol.W, self._v_lo, self._v_hi)  # remove IPOPT's bound relaxation (≤ 1e-6)
+        return self._accept(sol)
+
+    def __repr__(self) -> str:
+        return f"OracleMPC(horizon={self.ocp.horizon}, solver={self.transcription.solver!r})"

@@ -1,0 +1,421 @@
+"""Controllers: LQR vs python-control, linear MPC vs LQR, QP plugins against each other, nonlinear
+MPC vs linear MPC for DMD, the true-model oracle, the controller protocol and bad requests."""
+import math
+
+import casadi as ca
+import control
+import numpy as np
+import pytest
+
+import koopctl as kc
+from conftest import linear_dataset
+from koopctl.controllers import (
+    LQR,
+    LinearMPC,
+    NonlinearMPC,
+    OptimalControlProblem,
+    OracleMPC,
+    box_qp_residual,
+    pendulum_dynamics,
+    solve_dare,
+)
+
+HORIZON = 20
+
+
+# ----------------------------------------------------------------------------------- fixtures
+@pytest.fixture(scope="module")
+def env():
+    return kc.make_env("Pendulum-v1")
+
+
+@pytest.fixture(scope="module")
+def pend_data(env):
+    return kc.collect(env, episodes=12, steps=100, seed=0)
+
+
+@pytest.fixture(scope="module")
+def models(env, pend_data):
+    """Small fitted models: DMD and EDMD-RBF of the pendulum, and DMD of a known linear system."""
+    A = np.array([[0.95, 0.1], [-0.1, 0.9]])
+    B = np.array([[0.2], [1.0]])
+    lin = kc.KoopmanModel(kc.Identity()).fit(linear_dataset(A, B, u0=[0.3], x_shift=[1.0, -2.0]),
+                                             goal=[1.0, -2.0])
+    return {
+        "dmd": kc.KoopmanModel(kc.Identity()).fit(pend_data, env.goal),
+        "rbf": kc.KoopmanModel(kc.RBF(n_centers=12, random_state=0)).fit(pend_data, env.goal),
+        "lin": lin,
+    }
+
+
+def _weights(model):
+    n = model.n_state_
+    return np.diag(np.linspace(1.0, 0.1, n)), np.array([[0.01]])
+
+
+def _states(model, k, scale, seed=0):
+    rng = np.random.default_rng(seed)
+    return model.goal_ + scale * rng.standard_normal((k, model.n_state_))
+
+
+# ----------------------------------------------------------------------------------- LQR
+@pytest.mark.parametrize("name", ["dmd", "rbf", "lin"])
+def test_lqr_equals_python_control_dlqr(models, name):
+    m = models[name]
+    Q, R = _weights(m)
+    ctrl = LQR(m, Q, R)
+    K, S, _ = control.dlqr(m.A_, m.B_, ctrl.Q_lift_, R)
+    np.testing.assert_allclose(ctrl.K_, K, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(ctrl.P_, S, rtol=1e-7, atol=1e-9)
+    N = m.n_lift_
+    np.testing.assert_allclose(ctrl.Q_lift_ - m.C_.T @ Q @ m.C_,
+                               ctrl.regularization_ * np.eye(N), atol=1e-12)
+    x = _states(m, 1, 0.1)[0]
+    np.testing.assert_allclose(ctrl(x), m.u0_ - K @ m.lift(x), atol=1e-10)
+
+
+def test_lqr_saturates_inside_bounds(models):
+    m = models["lin"]
+    Q, R = _weights(m)
+    free = LQR(m, Q, R)
+    sat = LQR(m, Q, R, bounds=([-0.1], [0.2]))
+    for x in _states(m, 20, 2.0):
+        u = sat(x)
+        assert -0.1 <= u[0] <= 0.2
+        np.testing.assert_allclose(u, np.clip(free(x), -0.1, 0.2))
+    assert sat.last_status in ("optimal", "saturated")
+
+
+def test_solve_dare_regularises_an_unobservable_unit_mode():
+    A = np.diag([1.0, 0.5])
+    B = np.array([[1.0], [1.0]])
+    sol = solve_dare(A, B, np.diag([0.0, 1.0]), np.eye(1))
+    assert sol.regularization > 0
+    assert np.max(np.abs(np.linalg.eigvals(A - B @ sol.K))) < 1
+    K, _, _ = control.dlqr(A, B, sol.Q, np.eye(1))
+    np.testing.assert_allclose(sol.K, K, rtol=1e-6)
+
+
+# ----------------------------------------------------------------------------------- linear MPC
+@pytest.mark.parametrize("name", ["dmd", "rbf", "lin"])
+def test_linear_mpc_with_bounds_that_never_bind_equals_lqr(models, name):
+    m = models[name]
+    Q, R = _weights(m)
+    lqr = LQR(m, Q, R)
+    mpc = LinearMPC(m, HORIZON, Q, R, bounds=([-1e4], [1e4]))  # DARE terminal weight (default)
+    for x in _states(m, 10, 0.2):
+        u = mpc(x)
+        assert mpc.last_success, mpc.last_status
+        np.testing.assert_allclose(u, lqr(x), atol=1e-6)
+
+
+@pytest.mark.parametrize("name", ["dmd", "rbf", "lin"])
+def test_linear_mpc_inputs_stay_inside_binding_bounds(models, name):
+    m = models[name]
+    Q, R = _weights(m)
+    low, high = m.u0_ - 0.05, m.u0_ + 0.02
+    mpc = LinearMPC(m, HORIZON, Q, R, bounds=(low, high))
+    bound_hit = 0
+    for x in _states(m, 15, 1.0, seed=1):
+        u = mpc(x)
+        assert mpc.last_success, mpc.last_status
+        assert np.all(u >= low - 1e-8) and np.all(u <= high + 1e-8)
+        _, U = mpc.plan_
+        assert np.all(U >= low - 1e-8) and np.all(U <= high + 1e-8)
+        bound_hit += int(np.isclose(u, low, atol=1e-8).any() or np.isclose(u, high, atol=1e-8).any())
+    assert bound_hit >= 5  # the bounds do bind
+
+
+@pytest.mark.parametrize("second", ["qpoases", "osqp"])
+def test_default_qp_solver_agrees_with_a_second_solver(models, second):
+    m = models["rbf"]
+    Q, R = _weights(m)
+    bounds = (m.u0_ - 0.5, m.u0_ + 0.5)
+    default = LinearMPC(m, HORIZON, Q, R, bounds=bounds)
+    assert default.qp.solver == "daqp"
+    other = LinearMPC(m, HORIZON, Q, R, bounds=bounds, solver=second)
+    for x in _states(m, 10, 0.6, seed=2):
+        ud, uo = default(x), other(x)
+        assert default.last_success and other.last_success, (default.last_status, other.last_status)
+        np.testing.assert_allclose(default.plan_[1], other.plan_[1], atol=1e-6)
+        np.testing.assert_allclose(ud, uo, atol=1e-6)
+
+
+def test_box_qp_residual_certifies_the_exact_answer():
+    H = np.array([[2.0, 0.5], [0.5, 1.0]])
+    g = np.array([-4.0, 1.0])
+    lo, hi = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
+    w = np.array([1.0, -1.0])  # both bounds active: gradient (1.5, -0.5) points outwards
+    assert box_qp_residual(H, g, w, lo, hi) == 0.0
+    assert box_qp_residual(H, g, np.array([0.9, -1.0]), lo, hi) > 1e-3
+
+
+def test_linear_mpc_solver_failure_uses_the_documented_fallback(models):
+    m = models["lin"]
+    Q, R = _weights(m)
+    bounds = (m.u0_ - 0.05, m.u0_ + 0.05)
+    ok = LinearMPC(m, HORIZON, Q, R, bounds=bounds)
+    bad = LinearMPC(m, HORIZON, Q, R, bounds=bounds, solver_options={"daqp": {"iter_limit": 1}})
+    x = _states(m, 1, 1.0, seed=3)[0]
+    u = bad(x)  # no plan yet: u0 projected onto the bounds
+    assert not bad.last_success and bad.last_status
+    np.testing.assert_allclose(u, np.clip(m.u0_, *bounds))
+    # with a previous plan: its first input after the shift
+    ok(x)
+    bad._plan_z0, bad._plan_w = ok._plan_z0.copy(), ok._plan_w.copy()
+    u = bad(x)
+    assert not bad.last_success
+    np.testing.assert_allclose(u, ok.plan_[1][1])
+    raising = LinearMPC(m, HORIZON, Q, R, bounds=bounds, on_failure="raise",
+                        solver_options={"daqp": {"iter_limit": 1}})
+    with pytest.raises(kc.SolverError):
+        raising(x)
+
+
+# ----------------------------------------------------------------------------------- nonlinear MPC
+@pytest.mark.parametrize("mode, atol", [("rti", 1e-6), ("converged", 1e-5)])
+@pytest.mark.parametrize("bound", [1e4, 0.3])
+def test_nonlinear_mpc_with_identity_lift_equals_linear_mpc(models, env, mode, atol, bound):
+    m = models["dmd"]
+    bounds = (m.u0_ - bound, m.u0_ + bound)
+    lin = LinearMPC(m, HORIZON, env.Q, env.R, bounds=bounds)
+    nl = NonlinearMPC(m, HORIZON, env.Q, env.R, bounds=bounds, mode=mode)
+    for x in [env.reset(seed=s) for s in range(4)]:
+        lin.reset()
+        nl.reset()
+        ul, un = lin(x), nl(x)
+        assert nl.last_success, nl.last_status
+        np.testing.assert_allclose(un, ul, atol=atol)
+        np.testing.assert_allclose(nl.plan_[1], lin.plan_[1], atol=10 * atol)
+        # and again from the shifted plan (one SQP step suffices for a linear problem)
+        x2 = m.step(x, ul)
+        np.testing.assert_allclose(nl(x2), lin(x2), atol=atol)
+
+
+def test_nonlinear_mpc_rti_and_converged_agree_on_a_nonlinear_lift(models, env):
+    m = models["rbf"]
+    bounds = env.action_bounds
+    rti = NonlinearMPC(m, 10, env.Q, env.R, bounds=bounds, initial_iterations=50, tol=1e-9)
+    ref = NonlinearMPC(m, 10, env.Q, env.R, bounds=bounds, mode="converged")
+    x = np.array([np.cos(0.3), np.sin(0.3), 0.2])
+    u_rti, u_ref = rti(x), ref(x)
+    assert rti.last_success and ref.last_success
+    np.testing.assert_allclose(u_rti, u_ref, atol=1e-4)
+    assert np.all(u_rti >= bounds[0] - 1e-8) and np.all(u_rti <= bounds[1] + 1e-8)
+
+
+def test_nonlinear_mpc_failure_falls_back_to_the_shifted_plan(models, env):
+    m = models["rbf"]
+    good = NonlinearMPC(m, 10, env.Q, env.R, bounds=env.action_bounds)
+    bad = NonlinearMPC(m, 10, env.Q, env.R, bounds=env.action_bounds,
+                       solver_options={"daqp": {"iter_limit": 1}})
+    x = env.reset(seed=4)
+    u = bad(x)
+    assert not bad.last_success
+    np.testing.assert_allclose(u, np.clip(m.u0_, *env.action_bounds))
+    good(x)
+    bad._plan_S, bad._plan_W = good._plan_S.copy(), good._plan_W.copy()
+    u = bad(x)
+    assert not bad.last_success
+    np.testing.assert_allclose(u, good.plan_[1][1])
+
+
+# ----------------------------------------------------------------------------------- the formulation
+def _lq_ocp(horizon=8, bounds=(-0.4, 0.4)):
+    A = np.array([[1.0, 0.1], [0.0, 1.0]])
+    B = np.array([[0.005], [0.1]])
+    s, w = ca.SX.sym("s", 2), ca.SX.sym("w", 1)
+    f = ca.Function("f", [s, w], [ca.mtimes(ca.DM(A), s) + ca.mtimes(ca.DM(B), w)])
+    return OptimalControlProblem(f, horizon, np.diag([1.0, 0.1]), [[0.01]], input_bounds=bounds)
+
+
+@pytest.mark.parametrize("plugin", ["hpipm", "osqp", "ipopt"])
+def test_multiple_shooting_equals_the_condensed_qp(plugin):
+    ocp = _lq_ocp()
+    assert ocp.is_linear_quadratic
+    s0 = np.array([1.0, -0.5])
+    ref = ocp.condensed_qp().solve(s0)
+    sol = ocp.multiple_shooting(solver=plugin).solve(s0)
+    assert ref.success and sol.success, (ref.status, sol.status)
+    np.testing.assert_allclose(sol.W, ref.W, atol=1e-5)
+    np.testing.assert_allclose(sol.S, ref.S, atol=1e-5)
+    np.testing.assert_allclose(sol.cost, ref.cost, rtol=1e-6)
+    assert sol.S.shape == (9, 2) and sol.W.shape == (8, 1)  # rows are time steps
+
+
+@pytest.mark.parametrize("shooting", ["single", "multiple"])
+def test_one_real_time_iteration_solves_a_linear_quadratic_problem(shooting):
+    ocp = _lq_ocp()
+    s0 = np.array([1.0, -0.5])
+    ref = ocp.condensed_qp().solve(s0)
+    rti = ocp.real_time_iteration(shooting=shooting)
+    W = np.full((8, 1), 0.3)
+    S = ocp.rollout(s0, W) + 0.1  # gaps, for multiple shooting
+    sol = rti.step(s0, W, S if shooting == "multiple" else None)
+    assert sol.success
+    np.testing.assert_allclose(sol.W, ref.W, atol=1e-8)
+    np.testing.assert_allclose(sol.S, ref.S, atol=1e-8)
+
+
+def test_multiple_shooting_respects_state_bounds():
+    A = np.array([[1.0, 0.1], [0.0, 1.0]])
+    B = np.array([[0.005], [0.1]])
+    s, w = ca.SX.sym("s", 2), ca.SX.sym("w", 1)
+    f = ca.Function("f", [s, w], [ca.mtimes(ca.DM(A), s) + ca.mtimes(ca.DM(B), w)])
+    ocp = OptimalControlProblem(f, 15, np.diag([1.0, 0.1]), [[0.01]], input_bounds=(-5, 5),
+                                state_bounds=([-10, -0.3], [10, 10]))
+    sol = ocp.multiple_shooting().solve(np.array([1.0, 0.0]))
+    assert sol.success
+    assert sol.S[1:, 1].min() >= -0.3 - 1e-6
+    assert ocp.condensed_qp().solve(np.array([1.0, 0.0])).S[1:, 1].min() < -0.35  # it binds
+
+
+def test_the_formulation_takes_a_true_model(env):
+    f = pendulum_dynamics(env.params)
+    ocp = OptimalControlProblem(f, 10, np.diag([1.0, 0.1]), [[0.001]], input_bounds=(-2, 2))
+    assert not ocp.is_linear_quadratic
+    with pytest.raises(ValueError, match="linear"):
+        ocp.condensed_qp()
+    sol = ocp.multiple_shooting().solve(np.array([0.2, 0.0]))
+    assert sol.success and np.all(np.abs(sol.W) <= 2 + 1e-6)
+
+
+def test_pendulum_dynamics_equal_gymnasium(env):
+    import gymnasium as gym
+
+    f = pendulum_dynamics(env.params)
+    e = gym.make("Pendulum-v1")
+    e.reset(seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        th, thd, u = rng.uniform(-math.pi, math.pi), rng.uniform(-6, 6), rng.uniform(-2, 2)
+        e.unwrapped.state = np.array([th, thd])
+        e.step(np.array([u], dtype=np.float32))
+        mine = np.array(f([th, thd], float(np.float32(u)))).ravel()
+        np.testing.assert_allclose(mine, e.unwrapped.state, atol=1e-9)
+    e.close()
+
+
+# ----------------------------------------------------------------------------------- oracle
+def test_oracle_swings_up_from_hanging(env):
+    ctrl = OracleMPC(env)
+    df = kc.evaluate(env, ctrl, seeds=[0], start="hanging", progress=False)
+    row = df.iloc[0]
+    assert row["success"], row.to_dict()
+    assert row["bound_violations"] == 0 and row["solver_failures"] == 0
+    assert row["return"] > -400
+
+
+@pytest.mark.slow
+def test_oracle_matches_the_reference_returns(env):
+    ctrl = OracleMPC(env)
+    df = kc.evaluate(env, ctrl, seeds=range(20), start="hanging", progress=False)
+    assert df["success"].all()
+    assert df["return"].mean() > -310
+    df = kc.evaluate(env, ctrl, seeds=range(50), start="reset", progress=False)
+    assert df["return"].mean() > -140
+
+
+def test_oracle_rejects_an_environment_that_is_not_the_pendulum():
+    with pytest.raises(ValueError, match="Pendulum"):
+        OracleMPC(object())
+
+
+# ----------------------------------------------------------------------------------- the contract
+def _controllers(models, env):
+    m = models["rbf"]
+    b = env.action_bounds
+    return {
+        "LQR": lambda: LQR(m, env.Q, env.R, bounds=b),
+        "LinearMPC": lambda: LinearMPC(m, HORIZON, env.Q, env.R, bounds=b),
+        "NonlinearMPC": lambda: NonlinearMPC(m, 10, env.Q, env.R, bounds=b),
+        "NonlinearMPC-converged": lambda: NonlinearMPC(m, 5, env.Q, env.R, bounds=b,
+                                                       mode="converged"),
+        "OracleMPC": lambda: OracleMPC(env, horizon=10, n_starts=2),
+    }
+
+
+@pytest.mark.parametrize("kind", ["LQR", "LinearMPC", "NonlinearMPC", "NonlinearMPC-converged",
+                                  "OracleMPC"])
+def test_controller_protocol(models, env, kind):
+    ctrl = _controllers(models, env)[kind]()
+    low, high = env.action_bounds
+    for seed in range(2):
+        ctrl.reset()
+        x = env.reset(seed=seed)
+        for _ in range(3):
+            u = ctrl(x)
+            assert isinstance(u, np.ndarray) and u.shape == (1,)
+            assert np.all(u >= low - 1e-8) and np.all(u <= high + 1e-8)
+            assert isinstance(ctrl.last_success, bool) and ctrl.last_success
+            assert isinstance(ctrl.last_status, str) and ctrl.last_status
+            assert isinstance(ctrl.last_iterations, int)
+            assert 0 < ctrl.last_solve_time < 30
+            x, *_ = env.step(u)
+    with pytest.raises(kc.ShapeError):
+        ctrl(np.zeros(4))
+    with pytest.raises(ValueError):
+        ctrl(np.array([np.nan, 0.0, 0.0]))
+
+
+# ----------------------------------------------------------------------------------- bad requests
+@pytest.mark.parametrize("cls", [LQR, LinearMPC, NonlinearMPC])
+def test_bad_requests_raise_clear_errors(models, env, cls):
+    m = models["dmd"]
+    Q, R, b = env.Q, env.R, env.action_bounds
+    extra = {} if cls is LQR else {"horizon": 5}
+
+    def make(model=m, Q=Q, R=R, bounds=b, **kw):
+        return cls(model, Q=Q, R=R, bounds=bounds, **{**extra, **kw})
+
+    with pytest.raises(ValueError, match="lower bound"):
+        make(bounds=([1.0], [-1.0]))
+    with pytest.raises(ValueError, match="positive semi-definite"):
+        make(Q=np.diag([1.0, -1.0, 0.1]))
+    with pytest.raises(ValueError, match="positive definite"):
+        make(R=[[0.0]])
+    with pytest.raises(kc.ShapeError):
+        make(Q=np.eye(2))
+    with pytest.raises(kc.ShapeError):
+        make(bounds=([-1.0, -1.0], [1.0, 1.0]))
+    with pytest.raises(kc.NotFittedError):
+        make(model=kc.KoopmanModel(kc.Identity()))
+    with pytest.raises(TypeError):
+        make(model="not a model")
+    if cls is not LQR:
+        with pytest.raises(ValueError, match="horizon"):
+            make(horizon=0)
+        with pytest.raises(TypeError):
+            make(horizon=2.5)
+        with pytest.raises(ValueError):
+            make(terminal="nonsense")
+        with pytest.raises(ValueError):
+            make(solver="no-such-solver")
+        with pytest.raises(ValueError):
+            make(on_failure="ignore")
+    if cls is NonlinearMPC:
+        with pytest.raises(ValueError, match="mode"):
+            make(mode="fast")
+
+
+def test_the_formulation_rejects_bad_pieces():
+    s, w = ca.SX.sym("s", 2), ca.SX.sym("w", 1)
+    f = ca.Function("f", [s, w], [0.5 * s + w])
+    with pytest.raises(TypeError):
+        OptimalControlProblem(lambda s, w: s, 5, np.eye(2), [[1.0]])
+    with pytest.raises(kc.ShapeError):
+        OptimalControlProblem(ca.Function("g", [s], [s]), 5, np.eye(2), [[1.0]])
+    with pytest.raises(ValueError, match="horizon"):
+        OptimalControlProblem(f, 0, np.eye(2), [[1.0]])
+    with pytest.raises(ValueError, match="lower bound"):
+        OptimalControlProblem(f, 5, np.eye(2), [[1.0]], input_bounds=(1, -1))
+    g = ca.Function("g", [s, w], [0.5 * s + w + 1])
+    with pytest.raises(ValueError, match="equilibrium"):
+        OptimalControlProblem(g, 5, np.eye(2), [[1.0]])
+    unstabilisable = ca.Function("u", [s, w], [s + w])  # A = I, B = [1, 1]ᵀ: one mode is stuck at 1
+    with pytest.raises(kc.SolverError, match="stabilisable"):
+        OptimalControlProblem(unstabilisable, 5, np.eye(2), [[1.0]])
+    with pytest.raises(ValueError, match="stage structure"):
+        OptimalControlProblem(f, 5, np.eye(2), [[1.0]]).condensed_qp(solver="hpipm")
+    with pytest.raises(ValueError, match="QP plugin"):
+        OptimalControlProblem(f, 5, np.eye(2), [[1.0]]).condensed_qp(solver="gurobi-not-here")
