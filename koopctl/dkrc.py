@@ -445,8 +445,9 @@ class DKRC:
                     if not torch.isfinite(loss):
                         raise TrainingDivergedError(
                             f"DKRC training diverged at epoch {epoch}: the loss is "
-                            f"{float(loss.detach())} ({', '.join(f'{k}={float(v.detach()):.3g}' for k, v in terms.items())}); "
-                            f"try a smaller lr (now {self.lr}), dtype='float64' or grad_clip")
+                            f"{float(loss.detach())} ("
+                            + ", ".join(f"{k}={float(v.detach()):.3g}" for k, v in terms.items())
+                            + f"); try a smaller lr (now {self.lr}), dtype='float64' or grad_clip")
                     opt.zero_grad()
                     loss.backward()
                     if self.grad_clip is not None:
@@ -463,14 +464,17 @@ class DKRC:
                 with torch.no_grad():
                     A_ls, B_ls = self._epoch_fit(torch, lift, train, goal_t, u0, dev, tdt)
                     if self.ab_update == "paper":
-                        A_fix = (1 - self.ab_blend) * A_fix + self.ab_blend * torch.as_tensor(A_ls, dtype=f64)
-                        B_fix = (1 - self.ab_blend) * B_fix + self.ab_blend * torch.as_tensor(B_ls, dtype=f64)
+                        a = self.ab_blend
+                        A_fix = (1 - a) * A_fix + a * torch.as_tensor(A_ls, dtype=f64, device=dev)
+                        B_fix = (1 - a) * B_fix + a * torch.as_tensor(B_ls, dtype=f64, device=dev)
                     val_loss = self._val_loss(torch, lift, Xv_t, Uv_t, goal_t, u0, A_ls, B_ls, n)
                 rank_def = N - controllability_rank(A_ls, B_ls)
                 rec = {k: v / max(n_batches, 1) for k, v in sums.items() if k != "objective"}
                 rec["rank_deficit"] = float(rank_def)
+                # the reported L = L1 + L2, with the integer rank deficit (no gradient) in it
                 rec["loss"] = (self.w_linearity * rec["linearity"] + self.w_residual * rec["residual"]
-                               + self.w_kstep * rec["kstep"] + self.w_state * rec["state"] + rank_def + self.w_l1 * rec["l1"]
+                               + self.w_kstep * rec["kstep"] + self.w_state * rec["state"]
+                               + rank_def + self.w_l1 * rec["l1"]
                                + self.w_rank * rec["rank_surrogate"])
                 rec.update(epoch=epoch, horizon=h, val=val_loss,
                            time=time.perf_counter() - t_start)

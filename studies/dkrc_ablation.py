@@ -34,6 +34,8 @@ CONFIGS = {
     "default": {},
     "no rank surrogate (w_rank=0)": {"w_rank": 0.0},
     "strong rank surrogate (tol 1e-2)": {"w_rank": 1.0, "rank_tol": 1e-2},
+    "paper L1 weight (w_linearity=1)": {"w_linearity": 1.0},
+    "paper L2 norms (w_l1=1)": {"w_l1": 1.0},
     "no state in lift": {"include_state": False},
     "no k-step loss (horizon=1)": {"horizon": 1},
     "A,B by gradient": {"ab_update": "gradient"},

@@ -3,11 +3,12 @@
 Trains two DKRC models, one on uncontrolled data (u = 0, free swinging from random starts) and
 one on controlled data (random policy + OU noise), and plots the dominant Koopman eigenfunctions
 φ_i(x) = w_iᴴ z(x) of each model's A over a (θ, θ̇) grid as 3-D surfaces, real and imaginary
-parts side by side (rows: models; columns: Re φ₁, Im φ₁, Re φ₂, Im φ₂, where φ₂ is the next
-eigenfunction that is not φ₁'s complex conjugate). Each eigenfunction is scaled so that its
+parts side by side (rows: models; columns: Re φ₁, Im φ₁, Re φ₂, Im φ₂; φ₁ has the largest |λ|,
+φ₂ is the leading oscillatory one, the complex λ of largest modulus). Each eigenfunction is scaled so that its
 largest value on the grid is 1 and real (an eigenvector is defined up to a complex factor).
 
-Writes eigenfunctions.png and eigenfunctions.csv (every grid value) to --out.
+Writes eigenfunctions.png, eigenfunctions.csv (every grid value) and the two models
+(models/uncontrolled, models/controlled) to --out; --reuse loads those models instead of training.
 
     python studies/eigenfunctions.py --out results/eigenfunctions
     python studies/eigenfunctions.py --quick --out /tmp/eig_smoke
@@ -37,23 +38,19 @@ def _zero_policy(state, rng):
     return np.zeros(1)
 
 
-def _dominant(model, X, k=2):
-    """The k leading eigenfunctions (by |λ|), skipping complex conjugates, normalised on X."""
+def _dominant(model, X):
+    """φ₁, the eigenfunction of the largest |λ|, and φ₂, the leading oscillatory one (the
+    complex λ of largest modulus; the next real one when A has no complex eigenvalue), each
+    normalised on X so that its largest value is 1 and real."""
     lam, _, _ = model.eigen()
     Phi = model.eigenfunctions(X)
-    picked = []
-    for i, l in enumerate(lam):
-        if any(abs(l - np.conj(lam[j])) < 1e-9 * max(1.0, abs(l)) and abs(l.imag) > 1e-12
-               for j in picked):
-            continue
-        picked.append(i)
-        if len(picked) == k:
-            break
+    complex_ = [i for i in range(1, len(lam)) if lam[i].imag > 1e-9]
+    picked = [0, complex_[0] if complex_ else 1]
     out = []
     for i in picked:
         phi = Phi[:, i]
         j = int(np.argmax(np.abs(phi)))
-        phi = phi / phi[j] if abs(phi[j]) > 0 else phi  # largest value = 1, real
+        phi = phi / phi[j] if abs(phi[j]) > 0 else phi
         out.append((lam[i], phi))
     return out
 
@@ -64,6 +61,7 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--grid", type=int, default=41, help="points per axis of the (θ, θ̇) grid")
     p.add_argument("--quick", action="store_true")
+    p.add_argument("--reuse", action="store_true", help="load the models saved in --out by a previous run")
     args = p.parse_args(argv)
     command = "python " + " ".join(shlex.quote(a) for a in [sys.argv[0], *(argv if argv is not None else sys.argv[1:])])
 
@@ -89,17 +87,22 @@ def main(argv=None) -> int:
     TH, THD = np.meshgrid(th, thd)
     X = np.column_stack([np.cos(TH).ravel(), np.sin(TH).ravel(), THD.ravel()])
 
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
     results = {}
     for name, data in datasets.items():
-        train, val, _ = data.split((0.7, 0.15, 0.15), seed=args.seed)
-        # with u = 0 there is nothing to control: no controllability surrogate
-        extra = {"w_rank": 0.0} if name.startswith("uncontrolled") else {}
-        model = DKRC(**kw, **extra).fit(train, val, goal=env.goal, meta={"command": command})
+        folder = out / "models" / name.split()[0]
+        if args.reuse and (folder / "model.json").is_file():
+            model = koopctl.load(folder)
+        else:
+            train, val, _ = data.split((0.7, 0.15, 0.15), seed=args.seed)
+            # with u = 0 there is nothing to control: no controllability surrogate
+            extra = {"w_rank": 0.0} if name.startswith("uncontrolled") else {}
+            model = DKRC(**kw, **extra).fit(train, val, goal=env.goal, meta={"command": command})
+            model.save(folder)
         results[name] = _dominant(model, X)
         print(name, "eigenvalues", [f"{l:.4f}" for l, _ in results[name]], flush=True)
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     with open(out / "eigenfunctions.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["model", "eigenfunction", "lambda_re", "lambda_im", "theta", "thetadot",
