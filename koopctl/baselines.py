@@ -406,7 +406,9 @@ def _vec_env(env_preset, sb3):
 
     Observations go through ``env_preset.observe`` (also the ``terminal_observation`` SB3 uses
     to bootstrap at time limits), actions are preset inputs in ``env_preset.action_bounds``
-    mapped by ``env_preset.to_action``. The Monitor records the training episodes' returns.
+    mapped by ``env_preset.to_action`` (a stateful map, such as the lander's engine modulator, is
+    restarted with each episode through ``env_preset.reset_action_map``). The Monitor records the
+    training episodes' returns.
     """
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv, VecEnvWrapper
@@ -418,12 +420,16 @@ def _vec_env(env_preset, sb3):
     n = env_preset.n_state
     obs_space = Box(low=-np.inf, high=np.inf, shape=(n,), dtype=np.float32)
 
+    # a stateful input map (the lander's sigma-delta engines) restarts with every episode
+    restart = getattr(env_preset, "reset_action_map", None) or (lambda: None)
+
     class PresetVecEnv(VecEnvWrapper):
         def _obs(self, obs):
             return np.asarray(env_preset.observe(np.asarray(obs, dtype=np.float64)),
                               dtype=np.float32).reshape(-1, n)
 
         def reset(self):
+            restart()
             return self._obs(self.venv.reset())
 
         def step_async(self, actions):
@@ -433,6 +439,8 @@ def _vec_env(env_preset, sb3):
 
         def step_wait(self):
             obs, rewards, dones, infos = self.venv.step_wait()
+            if np.any(dones):  # DummyVecEnv has reset the env already
+                restart()
             for info in infos:
                 if "terminal_observation" in info:
                     info["terminal_observation"] = self._obs(info["terminal_observation"])[0]

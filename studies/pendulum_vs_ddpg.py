@@ -27,7 +27,7 @@ in the model.
 
 Writes into ``--out``: ``summary.csv`` (one row per method and start), ``episodes.csv`` (one row
 per episode), ``phase_<start>.png`` (the paper's figure: trajectories in (θ, θ̇) over the energy
-level lines, RL left, DKRC right) and ``comparison.json`` (arguments, versions, training
+level lines, RL left, the best DKRC row right) and ``comparison.json`` (arguments, versions, training
 records). With ``--lander`` the same for LunarLanderContinuous-v3 (RL steps labelled in the
 method name; DKRC trained on 5 games as in the paper unless ``models/lander_dkrc`` exists; no
 oracle, no phase figure), into ``<out>/lander``.
@@ -258,10 +258,15 @@ def run(env, tag: str, out: Path, a, rl_steps: int, seeds: list[int], starts: li
         rl = [m["method"] for m in methods if m["family"] == "rl"]
         dk = [m["method"] for m in methods if m["family"] == "dkrc"]
         for start in starts:
+            at = summary[summary.start == start].set_index("method")
+            # the paper: RL left, DKRC right (the DKRC row with the best mean return, so named)
+            best = [max(dk, key=lambda n: at.loc[n, "mean_return"])] if dk else []
             panels = {}
-            for name in rl[:1] + dk[:1]:  # the paper: RL left, DKRC right
-                r = summary[(summary.method == name) & (summary.start == start)].iloc[0]
-                panels[f"{name}: return {r.mean_return:.0f}, success {r.success_rate:.0%}"] = trajs[name, start]
+            for name in rl[:1] + best:
+                r = at.loc[name]
+                tag_ = " (best DKRC row)" if name in best and len(dk) > 1 else ""
+                panels[f"{name}{tag_}: return {r.mean_return:.0f}, success {r.success_rate:.0%}"] = \
+                    trajs[name, start]
             if panels:
                 plot_phase_comparison(env, panels, out / f"phase_{start}.png",
                                       title=f"Pendulum from start '{start}': first {min(10, len(seeds))} "
