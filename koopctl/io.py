@@ -83,6 +83,7 @@ def save_model(model: Any, path: str | os.PathLike) -> Path:
     }
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
     try:
+        tmp.chmod(0o755)  # mkdtemp makes it private; a model folder is an ordinary folder
         with open(tmp / "model.json", "w") as f:
             json.dump(_jsonable(meta), f, indent=2, sort_keys=True)
         np.savez(tmp / "arrays.npz", **arrays)

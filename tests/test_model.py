@@ -154,3 +154,9 @@ def test_pendulum_edmd_beats_persistence(pendulum_data):
     for h in (1, 10):
         err, persistence = _rmse_at(m, test, h)
         assert err < 0.5 * persistence, (h, err, persistence)
+
+
+def test_saved_folder_is_not_private(lin2, tmp_path):
+    _, _, data = lin2
+    p = kc.KoopmanModel(kc.Identity()).fit(data, goal=[0.0, 0.0]).save(tmp_path / "m")
+    assert p.stat().st_mode & 0o777 == 0o755
