@@ -41,6 +41,10 @@ class _PlanController(Controller):
         self._plan_S: Optional[np.ndarray] = None
         self._plan_W: Optional[np.ndarray] = None
 
+    def _init_status(self) -> None:
+        super()._init_status()
+        self.last_kkt_residual = float("nan")
+
     def reset(self) -> None:
         """Forget the plan and warm start; call at the start of each episode."""
         self._init_status()
@@ -137,6 +141,9 @@ class LinearMPC(_PlanController):
         ``(low, high)`` in u.
     plan_ : tuple of ndarray or None
         Last plan (Z (L+1, N), U (L, m)).
+    last_kkt_residual : float
+        Box-QP optimality residual of the last answer (see ``kkt_tol``), with the attributes
+        of :class:`~koopctl.controllers.Controller`.
 
     Raises
     ------
@@ -210,6 +217,7 @@ class LinearMPC(_PlanController):
         w, ok, status, it, resid, _ = self.qp._solve_vec(z0, w_guess)
         self.last_iterations = it
         self.last_status = status
+        self.last_kkt_residual = resid
         if ok:
             np.minimum(np.maximum(w, self.qp.lbx, out=w), self.qp.ubx, out=w)  # round-off ≤ kkt_tol
             self._plan_z0, self._plan_w = z0.copy(), w
@@ -235,25 +243,31 @@ class NonlinearMPC(_PlanController):
 
     Each sample solves, from the measured x,
 
-        min Σ_{k<L} (x_k − x*)ᵀ Q (x_k − x*) + v_kᵀ R v_k + z(x_L)ᵀ P z(x_L)
+        min Σ_{k<L} (x_k − x*)ᵀ Q (x_k − x*) + v_kᵀ R v_k + (terminal term at x_L)
         s.t. x_{k+1} = x* + C (A z(x_k) + B v_k),  z(x) = Ψ(x) − Ψ(x*),
              u_min − u0 ≤ v_k ≤ u_max − u0,
 
-    (``model.to_casadi()["step"]``), with P the DARE solution of the lifted cost Cᵀ Q C, so the
-    terminal term is the lifted LQR cost-to-go and, for the identity lift (DMD), the problem is
-    exactly :class:`LinearMPC`'s.
+    (``model.to_casadi()["step"]``, rebuilt on MX symbols: see
+    :func:`~koopctl.controllers.base.model_functions`). The terminal term is ``terminal``; with
+    ``terminal="dare"`` (P the DARE solution of the lifted cost Cᵀ Q C) the problem for the
+    identity lift (DMD) is exactly :class:`LinearMPC`'s.
 
     Two modes solve it:
 
     - ``"rti"`` (default, fast): the real-time iteration — one Gauss–Newton SQP step per sample
       on the condensed QP linearised along the previous plan shifted by one sample (as
-      acados does), solved by a QP plugin (``solver``, default ``"daqp"``). After
-      :meth:`reset` the first sample iterates up to ``initial_iterations`` SQP steps from a
-      zero-input rollout, until the step ‖δv‖∞ is below ``tol``.
-      ``last_iterations`` is the number of SQP steps taken.
+      acados does; by default along the rollout of its inputs from the measured state, see
+      ``shooting``), with an Armijo line search on the exact objective, solved by a QP plugin
+      (``solver``, default ``"daqp"``). After :meth:`reset` the first sample iterates up to
+      ``initial_iterations`` SQP steps from each of ``n_starts`` initial plans, until the step
+      ‖δv‖∞ is below ``tol``, and keeps the cheapest. ``last_iterations`` is the number of SQP
+      steps taken.
     - ``"converged"`` (reference): multiple shooting, states × time decision variables, solved
       to convergence by an NLP plugin (``solver``, default ``"ipopt"`` with exact Hessian),
-      warm-started with the shifted plan. ``last_iterations`` is the NLP's iteration count.
+      warm-started with the shifted plan (``n_starts`` plans at the first sample).
+      ``last_iterations`` is the NLP's iteration count. Measured on the DKRC pendulum model
+      (4×64 tanh lift, L = 30): about 0.2 s CPU and 15–19 IPOPT iterations per sample, against
+      about 7 ms for ``"rti"``.
 
     Fallback on failure (a failed QP step or NLP solve): the previous plan shifted by one
     sample; with no previous plan, u0 projected onto the bounds. ``on_failure="raise"`` raises
@@ -278,9 +292,14 @@ class NonlinearMPC(_PlanController):
     solver_options : dict, optional
         Merged over the plugin's defaults (:data:`~koopctl.controllers.QP_SOLVER_OPTIONS`,
         :data:`~koopctl.controllers.NLP_SOLVER_OPTIONS`).
-    terminal : {"dare", "stage", "none"} or array_like (N, N)
-        ``"dare"``: z(x_L)ᵀ P z(x_L) with the lifted DARE solution; ``"stage"``: Q on x_L − x*;
-        a matrix: weight on z(x_L).
+    terminal : {"stage", "dare", "none"} or array_like (N, N)
+        ``"stage"`` (default): Q on x_L − x*, the DKRC paper's z_Lᵀ CᵀQC z_L read out in the
+        state. ``"dare"``: z(x_L)ᵀ P z(x_L) with P the lifted DARE solution (the lifted LQR
+        cost-to-go; with it the identity lift gives exactly :class:`LinearMPC`). A matrix:
+        weight on z(x_L). Measured on the shipped DKRC pendulum model (L = 30, reset seeds
+        0–7): mean return −440 with ``"stage"`` against −1639 with ``"dare"``, whose P has
+        eigenvalues up to 4e8 (a weakly controllable lifted mode with |λ| > 1) and then
+        dominates the objective.
     sqp_iterations : int
         SQP steps per sample in ``"rti"`` mode (1 is the real-time iteration).
     initial_iterations : int
@@ -292,6 +311,13 @@ class NonlinearMPC(_PlanController):
         state (default; keeps a learned model where it was trained) or along the shifted
         predicted states with gaps (acados' multiple-shooting RTI); see
         :class:`~koopctl.controllers.RealTimeIteration`.
+    line_search : bool
+        ``"rti"`` with single shooting: backtrack each SQP step on the exact objective
+        (Armijo); see :meth:`~koopctl.controllers.RealTimeIteration.step`.
+    n_starts : int
+        Initial plans tried at the first sample after :meth:`reset` (1: v = 0; 2: also the
+        upper bound held over the horizon; 3 (default): also the lower bound); the lowest-cost
+        solution is kept. Measured as above: −626 with one start, −440 with three.
     on_failure : {"fallback", "raise"}
     kkt_tol : float
         Largest accepted box-QP residual of an SQP step.
@@ -306,6 +332,8 @@ class NonlinearMPC(_PlanController):
     bounds_ : tuple of ndarray
     plan_ : tuple of ndarray or None
         Last plan (X (L+1, n), U (L, m)).
+    last_kkt_residual : float
+        Box-QP residual of the last SQP step (NaN in ``"converged"`` mode).
     """
 
     def __init__(
@@ -318,12 +346,13 @@ class NonlinearMPC(_PlanController):
         mode: str = "rti",
         solver: Optional[str] = None,
         solver_options: Optional[dict[str, Any]] = None,
-        terminal: Union[str, Any] = "dare",
+        terminal: Union[str, Any] = "stage",
         sqp_iterations: int = 1,
         initial_iterations: int = 20,
         tol: float = 1e-6,
         shooting: str = "single",
         line_search: bool = True,
+        n_starts: int = 3,
         on_failure: str = "fallback",
         kkt_tol: float = 1e-6,
     ) -> None:
@@ -336,6 +365,9 @@ class NonlinearMPC(_PlanController):
         self.mode = mode
         self.shooting = shooting
         self.line_search = bool(line_search) and shooting == "single"
+        self.n_starts = check_positive_int(n_starts, "n_starts")
+        if self.n_starts > 3:
+            raise ValueError(f"n_starts must be 1, 2 or 3, got {self.n_starts}")
         self.sqp_iterations = check_positive_int(sqp_iterations, "sqp_iterations")
         self.initial_iterations = check_positive_int(initial_iterations, "initial_iterations")
         self.tol = float(tol)
@@ -372,39 +404,58 @@ class NonlinearMPC(_PlanController):
                                                        solver_options=solver_options)
         self._setup_plan(ocp, u0, on_failure)
 
-    def _control(self, x: np.ndarray) -> np.ndarray:
-        ocp = self.ocp
-        L, m = ocp.horizon, self.n_input
-        shifted = None
-        if self._plan_W is None:
-            W0 = np.zeros((L, m))
-            S0 = ocp.rollout(x, W0) if self.mode == "converged" or self.shooting == "multiple" else None
-            max_it = self.initial_iterations
-        else:
-            shifted = ocp.shift(self._plan_S, self._plan_W)
-            S0, W0 = shifted
-            max_it = self.sqp_iterations
+    def _first_guesses(self) -> list[np.ndarray]:
+        """Input plans (L, m) tried at the first sample: v = 0, then each finite bound held."""
+        L, m = self.ocp.horizon, self.n_input
+        cands = [np.zeros((L, m))]
+        for side in (self._v_hi, self._v_lo):
+            if np.all(np.isfinite(side)):
+                cands.append(np.tile(side, (L, 1)))
+        return cands[: self.n_starts]
+
+    def _solve_from(self, x: np.ndarray, W0: np.ndarray, S0: Optional[np.ndarray],
+                    max_it: int, first: bool) -> tuple[Optional[OCPSolution], OCPSolution, int]:
+        """(accepted solution or None, last solution, iterations) from one initial plan."""
         if self.mode == "converged":
+            if S0 is None:
+                S0 = self.ocp.rollout(x, W0)
             sol = self.transcription.solve(x, S0, W0)
-            self.last_iterations = sol.iterations
-            if not sol.success:
-                return self._fallback(sol, shifted)
-            sol.W = np.clip(sol.W, self._v_lo, self._v_hi)  # remove the NLP's bound round-off
-            return self._accept(sol)
+            return (sol if sol.success else None), sol, max(sol.iterations, 0)
         S, W = S0, W0
         accepted = None
-        for it in range(max_it):
+        it = 0
+        for it in range(1, max_it + 1):
             sol = self.transcription.step(x, W, S, line_search=self.line_search)
             if not sol.success:
                 break
             accepted = sol
             S, W = sol.S, sol.W
-            if self._plan_W is None and sol.extra["step_norm"] <= self.tol:
+            if first and sol.extra["step_norm"] <= self.tol:
                 break
-        self.last_iterations = it + 1
-        if accepted is None:  # an earlier successful step of the initial iterations is kept
-            return self._fallback(sol, shifted)
-        return self._accept(accepted)
+        return accepted, sol, it
+
+    def _control(self, x: np.ndarray) -> np.ndarray:
+        ocp = self.ocp
+        shifted = None
+        if self._plan_W is None:
+            best, last, iters = None, None, 0
+            for W0 in self._first_guesses():
+                S0 = ocp.rollout(x, W0) if self.shooting == "multiple" else None
+                acc, last, it = self._solve_from(x, W0, S0, self.initial_iterations, True)
+                iters += it
+                if acc is not None and (best is None or acc.cost < best.cost):
+                    best = acc
+        else:
+            shifted = ocp.shift(self._plan_S, self._plan_W)
+            S0, W0 = shifted
+            best, last, iters = self._solve_from(x, W0, S0, self.sqp_iterations, False)
+        self.last_iterations = int(iters)
+        self.last_kkt_residual = last.kkt_residual
+        if best is None:  # (an earlier successful step of the initial iterations is kept)
+            return self._fallback(last, shifted)
+        if self.mode == "converged":
+            best.W = np.clip(best.W, self._v_lo, self._v_hi)  # the NLP's bound round-off (≤ 1e-6)
+        return self._accept(best)
 
     def __repr__(self) -> str:
         return f"NonlinearMPC({self.model!r}, horizon={self.ocp.horizon}, mode={self.mode!r})"

@@ -664,8 +664,9 @@ class CondensedQP:
     Attributes
     ----------
     function : casadi.Function
-        ``condensed_qp(s0, W_guess) -> (W, g)``: s0 (n, 1), W_guess (m, L) warm start (used by
-        plugins that accept a primal start), W (m, L) the solution, g (L·m, 1) the gradient.
+        ``condensed_qp(s0, W_guess) -> (W, g, kkt_residual)``: s0 (n, 1), W_guess (m, L) warm
+        start (used by plugins that accept a primal start), W (m, L) the solution, g (L·m, 1)
+        the gradient, and :func:`box_qp_residual` of W.
     H : ndarray, (L·m, L·m)
     G : ndarray, (L·m, n)
     g0 : ndarray, (L·m,)
@@ -726,22 +727,26 @@ class CondensedQP:
         s0m = ca.MX.sym("s0", n)
         Wg = ca.MX.sym("W_guess", m, L)
         gm = ca.mtimes(ca.DM(self.G), s0m) + ca.DM(self.g0)
-        sol = self._qp(h=ca.DM(self.H), g=gm, lbx=ca.DM(self.lbx), ubx=ca.DM(self.ubx),
-                       x0=ca.vec(Wg))
+        Hd, lb, ub = ca.DM(self.H), ca.DM(self.lbx), ca.DM(self.ubx)
+        sol = self._qp(h=Hd, g=gm, lbx=lb, ubx=ub, x0=ca.vec(Wg))
+        w = sol["x"]
+        # box_qp_residual inside the Function (saves the numpy round trip every sample)
+        r = w - ca.fmin(ca.fmax(w - (ca.mtimes(Hd, w) + gm), lb), ub)
+        resid = ca.norm_inf(r) / (1 + ca.norm_inf(gm))
         self.function = ca.Function(
-            "condensed_qp", [s0m, Wg], [ca.reshape(sol["x"], m, L), gm],
-            ["s0", "W_guess"], ["W", "g"],
+            "condensed_qp", [s0m, Wg], [ca.reshape(w, m, L), gm, resid],
+            ["s0", "W_guess"], ["W", "g", "kkt_residual"],
         )
         self._call = _Buffered(self.function)
 
     def _solve_vec(self, s0: np.ndarray, w_guess: np.ndarray):
         """Fast path: (s0 (n,), vec(W) guess) -> (vec(W), success, status, iterations, residual, time)."""
         t0 = time.perf_counter()
-        w, g = self._call(s0, w_guess)
+        w, g, r = self._call(s0, w_guess)
         elapsed = time.perf_counter() - t0
         stats = self._call.stats()
-        resid = box_qp_residual(self.H, g, w, self.lbx, self.ubx)
-        ok = bool(stats.get("success", False)) and np.all(np.isfinite(w)) and resid <= self.kkt_tol
+        resid = float(r[0])
+        ok = bool(stats.get("success", False)) and resid <= self.kkt_tol  # NaN fails too
         status = _stat_status(stats)
         if bool(stats.get("success", False)) and not ok:
             status = f"{status} (rejected: box-QP residual {resid:.1e} > kkt_tol {self.kkt_tol:.0e})"
