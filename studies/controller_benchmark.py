@@ -1,0 +1,393 @@
+"""Controller benchmark on Pendulum-v1: DMD / EDMD-RBF / DKRC × LQR / LinearMPC / NonlinearMPC,
+plus the true-model oracle, all in one run on the same seeds; and the QP plugins measured.
+
+    python studies/controller_benchmark.py                  # the full benchmark (about an hour)
+    python studies/controller_benchmark.py --quick          # seconds, for the tests
+    python studies/controller_benchmark.py --out results/controller_benchmark --episodes 50
+
+Rows (``koopctl.evaluate`` in the real gymnasium environment, every row on the same seeds):
+
+- models: DMD (``Identity``) and EDMD (``RBF(21)`` + state, N = 24) fitted here on
+  ``--data-episodes`` games of 200 steps collected with ``koopctl.collect`` (seed ``--seed``),
+  and DKRC loaded from ``--dkrc`` (default ``models/pendulum_dkrc``) when that folder exists;
+- controllers: ``LQR`` (saturated), ``LinearMPC`` (condensed QP, default solver) and
+  ``NonlinearMPC`` (default mode: real-time iteration), horizon ``--horizon``, the preset's
+  Q, R and torque bounds;
+- the oracle: ``OracleMPC`` (true model, the env's cost, horizon ``--oracle-horizon``).
+
+Starts: ``reset`` (gymnasium's, seeds 0 .. episodes−1), ``hanging`` (θ = π ± 0.1 at rest, seeds
+0 .. hanging−1) and ``near_upright`` (|θ| ≤ 0.5, |θ̇| ≤ 1, seeds 0 .. episodes−1).
+
+Latency is reported twice: ``median_solve_ms`` is the controllers' own ``last_solve_time`` (wall
+time of the call, what ``evaluate`` records) and ``median_cpu_ms`` the thread CPU time of the
+same calls. On a shared machine the two differ (the CPU time is what the computation costs;
+the wall time adds waiting for a core); the load average is recorded in ``run.json``.
+
+The QP table (``qp_solvers.csv``; skip with ``--skip-solvers``) solves the DKRC (else EDMD)
+model's condensed QP at horizon ``--horizon`` from the same set of states with every QP plugin
+this CasADi build ships, and (not with ``--quick``) the sparse multiple-shooting QP of the same
+problem from five of the states with HPIPM, FATROP, OSQP (capped at 10 000 iterations), qpOASES
+and DAQP, comparing every answer with qpOASES on the condensed QP (an exact active-set method):
+median and max time, success rate, largest box-QP optimality residual and largest input
+difference.
+
+Writes into ``--out``: ``episodes.csv`` (one row per episode), ``summary.csv`` (one row per
+model × controller × start: mean return, success rate, median/max solve ms, median CPU ms, ratio
+of the median latency to the oracle's, failures and bound violations), ``targets.csv`` (the
+issue's targets, measured), ``qp_solvers.csv``, ``controller_benchmark.png`` and ``run.json``
+(arguments, seeds, models, package versions, load average).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+import koopctl as kc
+
+ROOT = Path(__file__).resolve().parents[1]
+STARTS = ("reset", "hanging", "near_upright")
+CONTROLLERS = ("LQR", "LinearMPC", "NonlinearMPC")
+
+
+class TimedController:
+    """Wrap a controller: record the thread CPU time of every call, pass everything else on."""
+
+    def __init__(self, ctrl):
+        self.ctrl = ctrl
+        self.cpu_ms: list[float] = []
+
+    def reset(self):
+        self.ctrl.reset()
+
+    def __call__(self, x):
+        t0 = time.thread_time()
+        u = self.ctrl(x)
+        self.cpu_ms.append(1e3 * (time.thread_time() - t0))
+        return u
+
+    def __getattr__(self, name):  # last_success, last_status, last_iterations, last_solve_time
+        return getattr(self.ctrl, name)
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, default=ROOT / "results" / "controller_benchmark")
+    p.add_argument("--quick", action="store_true", help="tiny settings, for the tests")
+    p.add_argument("--episodes", type=int, default=50, help="seeds for 'reset' and 'near_upright'")
+    p.add_argument("--hanging", type=int, default=20, help="seeds for 'hanging'")
+    p.add_argument("--steps", type=int, default=None, help="steps per episode (env default 200)")
+    p.add_argument("--horizon", type=int, default=30, help="horizon of LinearMPC and NonlinearMPC")
+    p.add_argument("--oracle-horizon", type=int, default=60)
+    p.add_argument("--data-episodes", type=int, default=100, help="games collected for DMD/EDMD")
+    p.add_argument("--rbf-centers", type=int, default=21)
+    p.add_argument("--seed", type=int, default=0, help="seed of the data collection and RBF centres")
+    p.add_argument("--dkrc", type=Path, default=ROOT / "models" / "pendulum_dkrc")
+    p.add_argument("--models", nargs="+", default=["DMD", "EDMD", "DKRC"])
+    p.add_argument("--controllers", nargs="+", default=list(CONTROLLERS))
+    p.add_argument("--starts", nargs="+", default=list(STARTS), choices=STARTS)
+    p.add_argument("--no-oracle", action="store_true")
+    p.add_argument("--skip-solvers", action="store_true", help="do not measure the QP plugins")
+    p.add_argument("--no-progress", action="store_true")
+    a = p.parse_args(argv)
+    if a.quick:
+        a.episodes, a.hanging, a.steps = 2, 1, 25
+        a.horizon, a.oracle_horizon = 8, 15
+        a.data_episodes, a.rbf_centers = 8, 6
+    return a
+
+
+# ----------------------------------------------------------------------------------- models
+def build_models(a, env) -> dict[str, kc.KoopmanModel]:
+    models: dict[str, kc.KoopmanModel] = {}
+    need_data = any(m in a.models for m in ("DMD", "EDMD"))
+    if need_data:
+        data = kc.collect(env, episodes=a.data_episodes, steps=200 if not a.quick else 60,
+                          seed=a.seed)
+        if "DMD" in a.models:
+            models["DMD"] = kc.KoopmanModel(kc.Identity()).fit(data, env.goal)
+        if "EDMD" in a.models:
+            models["EDMD"] = kc.KoopmanModel(
+                kc.RBF(n_centers=a.rbf_centers, random_state=a.seed)).fit(data, env.goal)
+    if "DKRC" in a.models:
+        if (a.dkrc / "model.json").exists():
+            models["DKRC"] = kc.load(a.dkrc)
+        else:
+            print(f"no DKRC model at {a.dkrc}; skipping the DKRC rows", file=sys.stderr)
+    return models
+
+
+def make_controller(kind: str, model, a, env):
+    b = env.action_bounds
+    if kind == "LQR":
+        return kc.LQR(model, env.Q, env.R, bounds=b)
+    if kind == "LinearMPC":
+        return kc.LinearMPC(model, a.horizon, env.Q, env.R, bounds=b)
+    if kind == "NonlinearMPC":
+        return kc.NonlinearMPC(model, a.horizon, env.Q, env.R, bounds=b)
+    raise ValueError(f"unknown controller {kind!r}; choose from {CONTROLLERS}")
+
+
+def seeds_for(start: str, a) -> list[int]:
+    return list(range(a.hanging if start == "hanging" else a.episodes))
+
+
+# ----------------------------------------------------------------------------------- runs
+def run_rows(a, env, models) -> pd.DataFrame:
+    rows = []
+    jobs = [(name, kind) for name in models for kind in a.controllers]
+    if not a.no_oracle:
+        jobs.append(("true model", "OracleMPC"))
+    for name, kind in jobs:
+        t0 = time.perf_counter()
+        ctrl = (kc.OracleMPC(env, horizon=a.oracle_horizon) if kind == "OracleMPC"
+                else make_controller(kind, models[name], a, env))
+        build_s = time.perf_counter() - t0
+        for start in a.starts:
+            timed = TimedController(ctrl)
+            df = kc.evaluate(env, timed, seeds=seeds_for(start, a), start=start, steps=a.steps,
+                             progress=not a.no_progress)
+            cpu = np.asarray(timed.cpu_ms)
+            df.insert(0, "model", name)
+            df.insert(1, "controller", kind)
+            df["N"] = models[name].n_lift_ if name in models else np.nan
+            df["horizon"] = a.oracle_horizon if kind == "OracleMPC" else (
+                np.nan if kind == "LQR" else a.horizon)
+            df["build_s"] = build_s
+            # per-episode CPU medians, aligned with evaluate's rows
+            lens = df["steps"].to_numpy()
+            edges = np.concatenate([[0], np.cumsum(lens)])
+            df["median_cpu_ms"] = [float(np.median(cpu[edges[i]:edges[i + 1]]))
+                                   for i in range(len(lens))]
+            df["max_cpu_ms"] = [float(np.max(cpu[edges[i]:edges[i + 1]])) for i in range(len(lens))]
+            rows.append(df)
+            print(f"{name:10s} {kind:12s} {start:12s} return {df['return'].mean():8.1f}  success "
+                  f"{df['success'].mean():.2f}  median {df['median_solve_ms'].median():7.3f} ms "
+                  f"(cpu {df['median_cpu_ms'].median():7.3f})  failures {df['solver_failures'].sum()}",
+                  flush=True)
+    return pd.concat(rows, ignore_index=True)
+
+
+def summarise(ep: pd.DataFrame) -> pd.DataFrame:
+    g = ep.groupby(["model", "controller", "start"], sort=False)
+    s = g.agg(episodes=("seed", "size"), N=("N", "first"), horizon=("horizon", "first"),
+              mean_return=("return", "mean"), std_return=("return", "std"),
+              success_rate=("success", "mean"), median_solve_ms=("median_solve_ms", "median"),
+              max_solve_ms=("max_solve_ms", "max"), median_cpu_ms=("median_cpu_ms", "median"),
+              max_cpu_ms=("max_cpu_ms", "max"), solver_failures=("solver_failures", "sum"),
+              bound_violations=("bound_violations", "sum"), build_s=("build_s", "first"))
+    s = s.reset_index()
+    oracle = s[s["controller"] == "OracleMPC"].set_index("start")
+    for col, ref in (("latency_ratio_to_oracle", "median_solve_ms"),
+                     ("cpu_ratio_to_oracle", "median_cpu_ms")):
+        s[col] = [row[ref] / oracle.loc[row["start"], ref] if row["start"] in oracle.index
+                  else np.nan for _, row in s.iterrows()]
+    return s
+
+
+def targets(s: pd.DataFrame, a) -> pd.DataFrame:
+    """The issue's targets, measured (nothing is relaxed here)."""
+
+    def get(model, ctrl, start, col):
+        r = s[(s["model"] == model) & (s["controller"] == ctrl) & (s["start"] == start)]
+        return float(r[col].iloc[0]) if len(r) else np.nan
+
+    rows = [
+        ("DKRC+NonlinearMPC mean return from reset", ">= -145",
+         get("DKRC", "NonlinearMPC", "reset", "mean_return"), lambda v: v >= -145),
+        ("DKRC+NonlinearMPC swing-up from hanging (success rate)", "1.0 (all starts)",
+         get("DKRC", "NonlinearMPC", "hanging", "success_rate"), lambda v: v >= 1.0),
+        ("DKRC+LinearMPC near-upright success rate", ">= 0.95",
+         get("DKRC", "LinearMPC", "near_upright", "success_rate"), lambda v: v >= 0.95),
+        (f"DKRC+LinearMPC median solve ms (L={a.horizon}, near_upright)", "<= 0.2",
+         get("DKRC", "LinearMPC", "near_upright", "median_solve_ms"), lambda v: v <= 0.2),
+        ("DKRC+NonlinearMPC median solve ms (reset)", "<= 10",
+         get("DKRC", "NonlinearMPC", "reset", "median_solve_ms"), lambda v: v <= 10),
+        ("DKRC+NonlinearMPC median CPU ms (reset)", "<= 10",
+         get("DKRC", "NonlinearMPC", "reset", "median_cpu_ms"), lambda v: v <= 10),
+        ("Oracle mean return from reset (reference -128.4)", "~ -128.4",
+         get("true model", "OracleMPC", "reset", "mean_return"), lambda v: v >= -135),
+        ("Oracle mean return from hanging (reference -295)", "~ -295",
+         get("true model", "OracleMPC", "hanging", "mean_return"), lambda v: v >= -300),
+    ]
+    return pd.DataFrame([{"target": t, "wanted": w, "measured": v,
+                          "met": (bool(ok(v)) if np.isfinite(v) else None)}
+                         for t, w, v, ok in rows])
+
+
+# ----------------------------------------------------------------------------------- QP plugins
+def qp_solvers(a, env, models) -> pd.DataFrame:
+    import casadi as ca
+
+    name = "DKRC" if "DKRC" in models else next(iter(models))
+    model = models[name]
+    states = [env.reset(seed=s, start=st) for st in ("reset", "near_upright")
+              for s in range(max(a.episodes, 5))]
+    b = env.action_bounds
+    plugins = [p for p in kc.available_qp_solvers() if p not in ("hpipm", "fatrop")]
+    ref_ctrl = kc.LinearMPC(model, a.horizon, env.Q, env.R, bounds=b, solver="qpoases")
+    ref = []
+    for x in states:
+        ref_ctrl.reset()
+        ref.append(ref_ctrl(x).copy())
+    ref = np.array(ref)
+    rows = []
+    for p in plugins:
+        try:
+            ctrl = kc.LinearMPC(model, a.horizon, env.Q, env.R, bounds=b, solver=p)
+        except Exception as exc:  # noqa: BLE001 - a plugin that cannot even be built is a row too
+            rows.append({"plugin": p, "formulation": "condensed", "error": str(exc).splitlines()[0]})
+            continue
+        ms, cpu, ok, du, res = [], [], [], [], []
+        for x, ur in zip(states, ref):
+            ctrl.reset()
+            t0 = time.thread_time()
+            u = ctrl(x)
+            cpu.append(1e3 * (time.thread_time() - t0))
+            ms.append(1e3 * ctrl.last_solve_time)
+            ok.append(ctrl.last_success)
+            du.append(float(np.abs(u - ur).max()))
+            res.append(ctrl.last_kkt_residual)
+        rows.append({"plugin": p, "formulation": "condensed", "model": name, "N": model.n_lift_,
+                     "horizon": a.horizon, "n_problems": len(states),
+                     "median_ms": np.median(ms), "max_ms": np.max(ms),
+                     "median_cpu_ms": np.median(cpu), "success_rate": np.mean(ok),
+                     "max_kkt_residual": np.nanmax(res), "max_du_vs_qpoases": np.max(du)})
+        print(f"QP {p:10s} condensed   median {np.median(ms):8.3f} ms  success {np.mean(ok):.2f}  "
+              f"max |du| {np.max(du):.1e}", flush=True)
+    # the sparse multiple-shooting QP (states kept), for the structure-exploiting plugins
+    fns = model.to_casadi()
+    z = ca.SX.sym("z", model.n_lift_)
+    v = ca.SX.sym("v", model.n_input_)
+    f = ca.Function("f", [z, v], [fns["step_lifted"](z, v + ca.DM(model.u0_))])
+    ocp = kc.OptimalControlProblem(f, a.horizon, model.C_.T @ env.Q @ model.C_, env.R,
+                                   input_bounds=(b[0] - model.u0_, b[1] - model.u0_))
+    lift = fns["lift"]
+    sparse = () if a.quick else ("hpipm", "fatrop", "osqp", "qpoases", "daqp")
+    for p in sparse:
+        if not ca.has_conic(p):
+            continue
+        # OSQP needs ~1e5 iterations on this ill-conditioned sparse QP; cap it so a row ends
+        opts = {"osqp": {"max_iter": 10000}} if p == "osqp" else None
+        try:
+            ms_qp = ocp.multiple_shooting(solver=p, solver_options=opts)
+        except Exception as exc:  # noqa: BLE001
+            rows.append({"plugin": p, "formulation": "multiple shooting",
+                         "error": str(exc).splitlines()[0]})
+            continue
+        ms, cpu, ok, du = [], [], [], []
+        for x, ur in zip(states[:5], ref):
+            z0 = np.array(lift(x)).ravel()
+            t0 = time.thread_time()
+            sol = ms_qp.solve(z0)
+            cpu.append(1e3 * (time.thread_time() - t0))
+            ms.append(1e3 * sol.solve_time)
+            ok.append(sol.success)
+            du.append(float(np.abs(sol.W[0] + model.u0_ - ur).max()))
+        rows.append({"plugin": p, "formulation": "multiple shooting", "model": name,
+                     "N": model.n_lift_, "horizon": a.horizon, "n_problems": len(ms),
+                     "median_ms": np.median(ms), "max_ms": np.max(ms),
+                     "median_cpu_ms": np.median(cpu), "success_rate": np.mean(ok),
+                     "max_kkt_residual": np.nan, "max_du_vs_qpoases": np.max(du)})
+        print(f"QP {p:10s} multi-shoot median {np.median(ms):8.3f} ms  success {np.mean(ok):.2f}  "
+              f"max |du| {np.max(du):.1e}", flush=True)
+    return pd.DataFrame(rows)
+
+
+# ----------------------------------------------------------------------------------- figure
+def figure(s: pd.DataFrame, out: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    starts = [st for st in STARTS if st in set(s["start"])]
+    s = s.copy()
+    s["row"] = np.where(s["controller"] == "OracleMPC", "Oracle",
+                        s["model"] + " + " + s["controller"])
+    order = list(dict.fromkeys(s["row"]))
+    fig, axes = plt.subplots(1, 2, figsize=(12, 0.45 * len(order) + 1.8),
+                             gridspec_kw={"width_ratios": [2, 1]})
+    y = np.arange(len(order))
+    h = 0.8 / len(starts)
+    for i, st in enumerate(starts):
+        d = s[s["start"] == st].set_index("row").reindex(order)
+        axes[0].barh(y + i * h, d["mean_return"], height=h, label=st)
+    axes[0].set_yticks(y + 0.4 - h / 2, order)
+    axes[0].invert_yaxis()
+    axes[0].set_xlabel("mean return (higher is better)")
+    axes[0].legend(title="start", loc="lower left", fontsize=8)
+    lat = s.groupby("row", sort=False)[["median_solve_ms", "median_cpu_ms"]].median().reindex(order)
+    axes[1].barh(y - 0.2, lat["median_solve_ms"], height=0.4, label="wall (last_solve_time)")
+    axes[1].barh(y + 0.2, lat["median_cpu_ms"], height=0.4, label="thread CPU")
+    axes[1].set_xscale("log")
+    axes[1].set_yticks(y, [""] * len(order))
+    axes[1].invert_yaxis()
+    axes[1].set_xlabel("median latency per step (ms, log)")
+    axes[1].legend(fontsize=8)
+    fig.tight_layout()
+    path = out / "controller_benchmark.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def _versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for pkg in ("koopctl", "numpy", "scipy", "casadi", "gymnasium", "control", "pandas"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = getattr(kc, "__version__", "?") if pkg == "koopctl" else "missing"
+    return out
+
+
+def main(argv=None) -> int:
+    a = parse_args(argv)
+    a.out.mkdir(parents=True, exist_ok=True)
+    load0 = os.getloadavg()
+    t0 = time.time()
+    env = kc.make_env("Pendulum-v1")
+    models = build_models(a, env)
+    ep = run_rows(a, env, models)
+    ep.to_csv(a.out / "episodes.csv", index=False)
+    s = summarise(ep)
+    s.to_csv(a.out / "summary.csv", index=False)
+    t = targets(s, a)
+    t.to_csv(a.out / "targets.csv", index=False)
+    if not a.skip_solvers and models:
+        qp_solvers(a, env, models).to_csv(a.out / "qp_solvers.csv", index=False)
+    png = figure(s, a.out)
+    run = {
+        "command": " ".join([Path(sys.argv[0]).name] + (argv if argv is not None else sys.argv[1:])),
+        "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(a).items()},
+        "seeds": {st: seeds_for(st, a) for st in a.starts},
+        "models": {k: {"dictionary": repr(m.dictionary), "N": m.n_lift_,
+                       "meta": {kk: vv for kk, vv in m.meta_.items() if kk in ("seed", "episodes", "steps")}}
+                   for k, m in models.items()},
+        "versions": _versions(),
+        "cpu_count": os.cpu_count(),
+        "loadavg_start": load0,
+        "loadavg_end": os.getloadavg(),
+        "wall_s": time.time() - t0,
+    }
+    (a.out / "run.json").write_text(json.dumps(run, indent=2, default=str))
+    with pd.option_context("display.width", 200, "display.max_columns", 30):
+        print(s[["model", "controller", "start", "mean_return", "success_rate", "median_solve_ms",
+                 "median_cpu_ms", "latency_ratio_to_oracle", "solver_failures"]].to_string(index=False))
+        print(t.to_string(index=False))
+    print(f"wrote {a.out} ({png.name})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
