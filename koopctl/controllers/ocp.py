@@ -16,14 +16,21 @@ then called every sample with a warm start:
   once at build time.
 - :meth:`OptimalControlProblem.real_time_iteration` — any smooth dynamics: one Gauss–Newton SQP
   step per call on the condensed QP of the problem linearised along a given plan (the
-  real-time iteration of Diehl et al., as in acados), gaps between plan states included.
+  real-time iteration of Diehl et al., as in acados): along the rollout of the plan's inputs
+  (single shooting, optional Armijo line search on the exact objective) or along given plan
+  states with their gaps (multiple shooting).
 - :meth:`OptimalControlProblem.multiple_shooting` — states × time and inputs × time decision
   variables, interleaved stage by stage ``[s_0, w_0, s_1, w_1, ..., s_L]``, solved by an NLP
   plugin (IPOPT by default) or, for a linear-quadratic problem, by a QP plugin (the
   interleaving is the layout HPIPM and FATROP expect).
 
 Every transcription exposes a CasADi Function with named inputs and outputs (``.function``)
-and a ``solve`` method that returns an :class:`OCPSolution` with rows = time steps.
+and a ``solve`` (``step`` for the real-time iteration) method that returns an
+:class:`OCPSolution` with rows = time steps. The Functions are called through their zero-copy
+buffers (about 1 µs of call overhead instead of about 50 µs for numpy arguments).
+
+HPIPM segfaulted on a dense condensed QP here (it needs the stage structure), so HPIPM and
+FATROP are accepted only by :meth:`OptimalControlProblem.multiple_shooting`.
 
 Box-QP answers are certified: the solution w of min ½wᵀHw + gᵀw, lo ≤ w ≤ hi is optimal iff
 w = Π_[lo,hi](w − (Hw + g)), so the residual of that fixed point (scaled) is computed after
@@ -64,12 +71,14 @@ __all__ = [
 ]
 
 #: Default options per QP plugin (merged under the user's ``solver_options``). Tolerances are
-#: tightened where the plugin's defaults are loose (OSQP 1e-3, PROXQP 1e-3 measured here).
+#: tightened where the plugin's defaults are loose, as measured here on the condensed pendulum
+#: QPs: OSQP's 1e-3 gave box-QP residuals up to 1e-3 and PROXQP's up to 3e-2; DAQP at its default
+#: primal tolerance once returned "success" with a residual of 2.5e-6 (caught by the certificate),
+#: never with 1e-9 (same speed).
 QP_SOLVER_OPTIONS: dict[str, dict[str, Any]] = {
-    "daqp": {},
+    "daqp": {"daqp": {"primal_tol": 1e-9}},
     "qpoases": {"printLevel": "none", "sparse": False, "hessian_type": "posdef"},
-    "osqp": {"osqp": {"verbose": False, "eps_abs": 1e-9, "eps_rel": 1e-9, "polish": True,
-                      "max_iter": 100000}},
+    "osqp": {"osqp": {"verbose": False, "eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 100000}},
     "piqp": {"piqp": {"verbose": False}},
     "proxqp": {"proxqp": {"verbose": False, "eps_abs": 1e-9}},
     "highs": {"highs": {"output_flag": False}},
@@ -91,7 +100,7 @@ NLP_SOLVER_OPTIONS: dict[str, dict[str, Any]] = {
     "fatrop": {"print_time": False, "fatrop": {"print_level": 0}},
 }
 
-_DENSE_ONLY = ("hpipm", "fatrop")  # need the stage structure: multiple shooting only
+_STAGEWISE_ONLY = ("hpipm", "fatrop")  # need the stage structure: multiple shooting only
 
 
 # ----------------------------------------------------------------------------------- helpers
@@ -606,7 +615,7 @@ class OptimalControlProblem:
         if not isinstance(solver, str) or not ca.has_conic(solver):
             raise ValueError(f"unknown or unavailable QP plugin {solver!r}; available here: "
                              f"{', '.join(available_qp_solvers())}")
-        if solver in _DENSE_ONLY:
+        if solver in _STAGEWISE_ONLY:
             raise ValueError(f"{solver} needs the stage structure of a multiple-shooting QP; use it "
                              f"with multiple_shooting(solver={solver!r}), not with the condensed QP")
         opts = _merge(QP_SOLVER_OPTIONS.get(solver, {}), solver_options)
