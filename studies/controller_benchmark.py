@@ -13,6 +13,10 @@ Rows (``koopctl.evaluate`` in the real gymnasium environment, every row on the s
 - controllers: ``LQR`` (saturated), ``LinearMPC`` (condensed QP, default solver) and
   ``NonlinearMPC`` (default mode: real-time iteration), horizon ``--horizon``, the preset's
   Q, R and torque bounds;
+- extra DKRC rows: ``NonlinearMPC`` at the horizons ``--extra-nmpc-horizons`` (default 60),
+  and ``NonlinearMPC`` in ``"converged"`` mode (IPOPT to convergence, the reference for the
+  real-time iteration) on the first ``--converged-episodes`` seeds of each start (default 3;
+  its ``episodes`` column says how many);
 - the oracle: ``OracleMPC`` (true model, the env's cost, horizon ``--oracle-horizon``).
 
 Starts: ``reset`` (gymnasium's, seeds 0 .. episodes−1), ``hanging`` (θ = π ± 0.1 at rest, seeds
@@ -24,8 +28,9 @@ same calls. On a shared machine the two differ (the CPU time is what the computa
 the wall time adds waiting for a core); the load average is recorded in ``run.json``.
 
 The QP table (``qp_solvers.csv``; skip with ``--skip-solvers``) solves the DKRC (else EDMD)
-model's condensed QP at horizon ``--horizon`` from the same set of states with every QP plugin
-this CasADi build ships, and (not with ``--quick``) the sparse multiple-shooting QP of the same
+model's condensed QP at horizon ``--horizon`` along ten closed-loop trajectories (five from
+``reset``, five from ``near_upright``, warm, in order) with every QP plugin this CasADi build
+ships (success = plugin status and the box-QP certificate; |du| only over successful solves), and (not with ``--quick``) the sparse multiple-shooting QP of the same
 problem from five of the states with HPIPM, FATROP, OSQP (capped at 10 000 iterations), qpOASES
 and DAQP, comparing every answer with qpOASES on the condensed QP (an exact active-set method):
 median and max time, success rate, largest box-QP optimality residual and largest input
@@ -95,6 +100,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--models", nargs="+", default=["DMD", "EDMD", "DKRC"])
     p.add_argument("--controllers", nargs="+", default=list(CONTROLLERS))
     p.add_argument("--starts", nargs="+", default=list(STARTS), choices=STARTS)
+    p.add_argument("--extra-nmpc-horizons", nargs="*", type=int, default=[60],
+                   help="extra DKRC + NonlinearMPC rows at these horizons")
+    p.add_argument("--converged-episodes", type=int, default=3,
+                   help="DKRC + NonlinearMPC in 'converged' mode (IPOPT) on the first K seeds of "
+                        "each start (0: no such row); about 0.2 s per step")
     p.add_argument("--no-oracle", action="store_true")
     p.add_argument("--skip-solvers", action="store_true", help="do not measure the QP plugins")
     p.add_argument("--no-progress", action="store_true")
@@ -103,6 +113,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         a.episodes, a.hanging, a.steps = 2, 1, 25
         a.horizon, a.oracle_horizon = 8, 15
         a.data_episodes, a.rbf_centers = 8, 6
+        a.extra_nmpc_horizons, a.converged_episodes = [12], 1
     return a
 
 
@@ -126,42 +137,66 @@ def build_models(a, env) -> dict[str, kc.KoopmanModel]:
     return models
 
 
-def make_controller(kind: str, model, a, env):
+def make_controller(kind: str, model, a, env, horizon=None, **kw):
     b = env.action_bounds
+    L = a.horizon if horizon is None else horizon
     if kind == "LQR":
         return kc.LQR(model, env.Q, env.R, bounds=b)
     if kind == "LinearMPC":
-        return kc.LinearMPC(model, a.horizon, env.Q, env.R, bounds=b)
+        return kc.LinearMPC(model, L, env.Q, env.R, bounds=b, **kw)
     if kind == "NonlinearMPC":
-        return kc.NonlinearMPC(model, a.horizon, env.Q, env.R, bounds=b)
+        return kc.NonlinearMPC(model, L, env.Q, env.R, bounds=b, **kw)
     raise ValueError(f"unknown controller {kind!r}; choose from {CONTROLLERS}")
 
 
-def seeds_for(start: str, a) -> list[int]:
-    return list(range(a.hanging if start == "hanging" else a.episodes))
+def seeds_for(start: str, a, limit=None) -> list[int]:
+    n = a.hanging if start == "hanging" else a.episodes
+    return list(range(n if limit is None else min(n, limit)))
+
+
+def jobs_for(a, models) -> list[dict]:
+    """(model, row label, controller factory, horizon, seed limit) of every row."""
+    jobs = [dict(model=name, label=kind, make=(lambda k=kind, m=models[name]:
+                                                   make_controller(k, m, a, ENV[0])),
+                 horizon=np.nan if kind == "LQR" else a.horizon, limit=None)
+            for name in models for kind in a.controllers]
+    if "DKRC" in models:
+        m = models["DKRC"]
+        for L in a.extra_nmpc_horizons:
+            jobs.append(dict(model="DKRC", label=f"NonlinearMPC (L={L})", horizon=L, limit=None,
+                             make=lambda L=L: make_controller("NonlinearMPC", m, a, ENV[0], L)))
+        if a.converged_episodes > 0:
+            jobs.append(dict(model="DKRC", label="NonlinearMPC converged (IPOPT)",
+                             horizon=a.horizon, limit=a.converged_episodes,
+                             make=lambda: make_controller("NonlinearMPC", m, a, ENV[0],
+                                                          mode="converged")))
+    if not a.no_oracle:
+        jobs.append(dict(model="true model", label="OracleMPC", horizon=a.oracle_horizon,
+                         limit=None, make=lambda: kc.OracleMPC(ENV[0], horizon=a.oracle_horizon)))
+    return jobs
+
+
+ENV: list = []  # the preset, shared by the factories above
 
 
 # ----------------------------------------------------------------------------------- runs
 def run_rows(a, env, models) -> pd.DataFrame:
+    ENV[:] = [env]
     rows = []
-    jobs = [(name, kind) for name in models for kind in a.controllers]
-    if not a.no_oracle:
-        jobs.append(("true model", "OracleMPC"))
-    for name, kind in jobs:
+    for job in jobs_for(a, models):
+        name, kind = job["model"], job["label"]
         t0 = time.perf_counter()
-        ctrl = (kc.OracleMPC(env, horizon=a.oracle_horizon) if kind == "OracleMPC"
-                else make_controller(kind, models[name], a, env))
+        ctrl = job["make"]()
         build_s = time.perf_counter() - t0
         for start in a.starts:
             timed = TimedController(ctrl)
-            df = kc.evaluate(env, timed, seeds=seeds_for(start, a), start=start, steps=a.steps,
-                             progress=not a.no_progress)
+            df = kc.evaluate(env, timed, seeds=seeds_for(start, a, job["limit"]), start=start,
+                             steps=a.steps, progress=not a.no_progress)
             cpu = np.asarray(timed.cpu_ms)
             df.insert(0, "model", name)
             df.insert(1, "controller", kind)
             df["N"] = models[name].n_lift_ if name in models else np.nan
-            df["horizon"] = a.oracle_horizon if kind == "OracleMPC" else (
-                np.nan if kind == "LQR" else a.horizon)
+            df["horizon"] = job["horizon"]
             df["build_s"] = build_s
             # per-episode CPU medians, aligned with evaluate's rows
             lens = df["steps"].to_numpy()
@@ -170,7 +205,7 @@ def run_rows(a, env, models) -> pd.DataFrame:
                                    for i in range(len(lens))]
             df["max_cpu_ms"] = [float(np.max(cpu[edges[i]:edges[i + 1]])) for i in range(len(lens))]
             rows.append(df)
-            print(f"{name:10s} {kind:12s} {start:12s} return {df['return'].mean():8.1f}  success "
+            print(f"{name:10s} {kind:30s} {start:12s} return {df['return'].mean():8.1f}  success "
                   f"{df['success'].mean():.2f}  median {df['median_solve_ms'].median():7.3f} ms "
                   f"(cpu {df['median_cpu_ms'].median():7.3f})  failures {df['solver_failures'].sum()}",
                   flush=True)
@@ -230,16 +265,26 @@ def qp_solvers(a, env, models) -> pd.DataFrame:
 
     name = "DKRC" if "DKRC" in models else next(iter(models))
     model = models[name]
-    states = [env.reset(seed=s, start=st) for st in ("reset", "near_upright")
-              for s in range(max(a.episodes, 5))]
     b = env.action_bounds
-    plugins = [p for p in kc.available_qp_solvers() if p not in ("hpipm", "fatrop")]
+    # state sequences: closed-loop trajectories of LinearMPC (qpOASES) from reset and
+    # near-upright starts; every plugin then solves them in order (warm, as in closed loop), and
+    # each answer is compared with qpOASES's from a cold start at the same state
     ref_ctrl = kc.LinearMPC(model, a.horizon, env.Q, env.R, bounds=b, solver="qpoases")
+    n_traj = 2 if a.quick else 5
+    trajs = []
+    for st in ("reset", "near_upright"):
+        _, tr = kc.evaluate(env, ref_ctrl, seeds=range(n_traj), start=st, steps=a.steps,
+                            progress=False, return_trajectories=True)
+        trajs += [t["states"][:-1] for t in tr]
     ref = []
-    for x in states:
-        ref_ctrl.reset()
-        ref.append(ref_ctrl(x).copy())
-    ref = np.array(ref)
+    for traj in trajs:
+        r = []
+        for x in traj:
+            ref_ctrl.reset()
+            r.append(ref_ctrl(x).copy())
+        ref.append(np.array(r))
+    states = [x for traj in trajs for x in traj]
+    plugins = [p for p in kc.available_qp_solvers() if p not in ("hpipm", "fatrop")]
     rows = []
     for p in plugins:
         try:
@@ -248,22 +293,25 @@ def qp_solvers(a, env, models) -> pd.DataFrame:
             rows.append({"plugin": p, "formulation": "condensed", "error": str(exc).splitlines()[0]})
             continue
         ms, cpu, ok, du, res = [], [], [], [], []
-        for x, ur in zip(states, ref):
+        for traj, rtraj in zip(trajs, ref):
             ctrl.reset()
-            t0 = time.thread_time()
-            u = ctrl(x)
-            cpu.append(1e3 * (time.thread_time() - t0))
-            ms.append(1e3 * ctrl.last_solve_time)
-            ok.append(ctrl.last_success)
-            du.append(float(np.abs(u - ur).max()))
-            res.append(ctrl.last_kkt_residual)
+            for x, ur in zip(traj, rtraj):
+                t0 = time.thread_time()
+                u = ctrl(x)
+                cpu.append(1e3 * (time.thread_time() - t0))
+                ms.append(1e3 * ctrl.last_solve_time)
+                ok.append(ctrl.last_success)
+                du.append(float(np.abs(u - ur).max()) if ctrl.last_success else np.nan)
+                res.append(ctrl.last_kkt_residual)
         rows.append({"plugin": p, "formulation": "condensed", "model": name, "N": model.n_lift_,
-                     "horizon": a.horizon, "n_problems": len(states),
+                     "horizon": a.horizon, "n_problems": len(ms),
                      "median_ms": np.median(ms), "max_ms": np.max(ms),
                      "median_cpu_ms": np.median(cpu), "success_rate": np.mean(ok),
-                     "max_kkt_residual": np.nanmax(res), "max_du_vs_qpoases": np.max(du)})
-        print(f"QP {p:10s} condensed   median {np.median(ms):8.3f} ms  success {np.mean(ok):.2f}  "
-              f"max |du| {np.max(du):.1e}", flush=True)
+                     "max_kkt_residual": np.nanmax(res),
+                     "max_du_vs_qpoases": np.nanmax(du) if np.any(np.isfinite(du)) else np.nan})
+        print(f"QP {p:10s} condensed   median {np.median(ms):8.3f} ms  success {np.mean(ok):.3f}  "
+              f"max |du| {rows[-1]['max_du_vs_qpoases']:.1e}", flush=True)
+    ref = np.vstack(ref)
     # the sparse multiple-shooting QP (states kept), for the structure-exploiting plugins
     fns = model.to_casadi()
     z = ca.SX.sym("z", model.n_lift_)
@@ -285,7 +333,7 @@ def qp_solvers(a, env, models) -> pd.DataFrame:
                          "error": str(exc).splitlines()[0]})
             continue
         ms, cpu, ok, du = [], [], [], []
-        for x, ur in zip(states[:5], ref):
+        for x, ur in zip(states[::max(1, len(states) // 5)][:5], ref[::max(1, len(states) // 5)][:5]):
             z0 = np.array(lift(x)).ravel()
             t0 = time.thread_time()
             sol = ms_qp.solve(z0)

@@ -419,3 +419,27 @@ def test_the_formulation_rejects_bad_pieces():
         OptimalControlProblem(f, 5, np.eye(2), [[1.0]]).condensed_qp(solver="hpipm")
     with pytest.raises(ValueError, match="QP plugin"):
         OptimalControlProblem(f, 5, np.eye(2), [[1.0]]).condensed_qp(solver="gurobi-not-here")
+
+
+# ----------------------------------------------------------------------------------- the study
+@pytest.mark.slow
+def test_controller_benchmark_study_runs_quick(tmp_path, monkeypatch):
+    import runpy
+    from pathlib import Path
+
+    import koopctl.controllers as C
+
+    for name in C.__all__:  # until koopctl exports the controller names itself
+        if not hasattr(kc, name):
+            monkeypatch.setattr(kc, name, getattr(C, name), raising=False)
+    study = Path(__file__).resolve().parents[1] / "studies" / "controller_benchmark.py"
+    mod = runpy.run_path(str(study))
+    assert mod["main"](["--quick", "--out", str(tmp_path), "--no-progress"]) == 0
+    import pandas as pd
+
+    s = pd.read_csv(tmp_path / "summary.csv")
+    assert {"mean_return", "success_rate", "median_solve_ms", "latency_ratio_to_oracle"} <= set(s)
+    assert (s["bound_violations"] == 0).all()
+    for f in ("episodes.csv", "targets.csv", "qp_solvers.csv", "controller_benchmark.png",
+              "run.json"):
+        assert (tmp_path / f).exists(), f
