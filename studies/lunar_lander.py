@@ -38,7 +38,8 @@ Pipeline (every number below is a parameter at the top of this file, recorded in
    EDMD (degree-2 polynomials plus the state) and DMD (the state), all with the same data, u0
    and ridge.
 5. **Controllers**: ``LQR`` (saturated), ``LinearMPC`` (horizon ``MPC_HORIZON``, daqp) and
-   ``NonlinearMPC`` through the lift (horizon ``NMPC_HORIZON``, real-time iteration), with the
+   ``NonlinearMPC`` through the lift (horizon ``NMPC_HORIZON``, real-time iteration), all
+   with the lifted LQR cost-to-go as terminal weight (``terminal="dare"``), with the
    preset's Q, R, input bounds and goal (the pad centre, y = 0). Q = diag(1, 1, 1, 1, 2, 1)
    was chosen with DKRC + LQR on seeds 1000-1059 (Q = I: 90 % landed, 245 ± 71; the
    vertical speed weighted 2: 100 %, 259 ± 18; weighted 3: 100 %, 247 ± 19, slower);
@@ -249,9 +250,12 @@ class RandomActions:
 def koopman_controllers(env, model, nmpc: bool, touchdown: bool = True) -> dict:
     Q, R, bounds = env.Q, env.R, env.action_bounds
     out = {"lqr": _api("LQR")(model, Q, R, bounds),
-           "mpc": _api("LinearMPC")(model, MPC_HORIZON, Q, R, bounds, solver="daqp")}
-    if nmpc:
-        out["nmpc"] = _api("NonlinearMPC")(model, NMPC_HORIZON, Q, R, bounds, mode="rti")
+           "mpc": _api("LinearMPC")(model, MPC_HORIZON, Q, R, bounds, solver="daqp",
+                                    terminal="dare")}
+    if nmpc:  # terminal "dare" pinned: with "stage" (NonlinearMPC's default) DKRC + NMPC landed
+        # 0 of seeds 1000-1019 (every game timed out hovering) against 20 of 20 with "dare"
+        out["nmpc"] = _api("NonlinearMPC")(model, NMPC_HORIZON, Q, R, bounds, mode="rti",
+                                           terminal="dare")
     if touchdown:
         out = {k: Touchdown(c, TOUCHDOWN_Y, np.zeros(env.n_input)) for k, c in out.items()}
     return out
