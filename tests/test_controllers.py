@@ -192,6 +192,20 @@ def test_nonlinear_mpc_with_identity_lift_equals_linear_mpc(models, env, mode, a
         np.testing.assert_allclose(nl(x2), lin(x2), atol=atol)
 
 
+def test_nonlinear_mpc_multiple_shooting_rti_equals_linear_mpc_for_dmd(models, env):
+    m = models["dmd"]
+    bounds = (m.u0_ - 0.3, m.u0_ + 0.3)
+    lin = LinearMPC(m, HORIZON, env.Q, env.R, bounds=bounds)
+    nl = NonlinearMPC(m, HORIZON, env.Q, env.R, bounds=bounds, terminal="dare",
+                      shooting="multiple")
+    x = env.reset(seed=5)
+    for _ in range(3):
+        u = nl(x)
+        assert nl.last_success, nl.last_status
+        np.testing.assert_allclose(u, lin(x), atol=1e-6)
+        x = m.step(x, u)
+
+
 def test_nonlinear_mpc_rti_and_converged_agree_on_a_nonlinear_lift(models, env):
     m = models["rbf"]
     bounds = env.action_bounds
