@@ -40,8 +40,6 @@ from __future__ import annotations
 import copy
 import json
 import os
-import shutil
-import tempfile
 import time
 from pathlib import Path
 from typing import Any, Optional
@@ -50,6 +48,7 @@ import numpy as np
 
 from ._validation import DependencyNotInstalled, as_1d, check_positive_int
 from ._version import __version__
+from .io import _jsonable, write_folder
 
 __all__ = ["RLPolicy", "train_rl", "zoo_hyperparams", "ALGOS"]
 
@@ -195,18 +194,6 @@ def _actor_layers(model, algo: str, torch) -> list[dict[str, Any]]:
     return layers
 
 
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    return obj
-
-
 class RLPolicy:
     """A trained RL actor as a koopctl controller: state (n,) in, bounded input (m,) out.
 
@@ -335,25 +322,7 @@ class RLPolicy:
             "layers": spec,
             **{k: v for k, v in self.meta.items() if k not in ("layers", "action_bounds")},
         }
-        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
-        try:
-            os.chmod(tmp, 0o755)  # mkdtemp makes it 0700
-            with open(tmp / "policy.json", "w") as f:
-                json.dump(_jsonable(doc), f, indent=2, sort_keys=True)
-            np.savez(tmp / "actor.npz", **arrays)
-            if path.exists():
-                old = path.with_name(f".{path.name}.old")
-                if old.exists():
-                    shutil.rmtree(old)
-                os.replace(path, old)
-                os.replace(tmp, path)
-                shutil.rmtree(old)
-            else:
-                os.replace(tmp, path)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-        return path
+        return write_folder(path, {"policy.json": doc}, {"actor.npz": arrays})
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "RLPolicy":

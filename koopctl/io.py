@@ -81,12 +81,24 @@ def save_model(model: Any, path: str | os.PathLike) -> Path:
         "meta": model.meta_,
         "arrays": sorted(arrays),
     }
+    return write_folder(path, {"model.json": meta}, {"arrays.npz": arrays})
+
+
+def write_folder(path: Path, json_files: dict[str, Any], npz_files: dict[str, dict]) -> Path:
+    """Write a folder of JSON documents and npz archives atomically, replacing ``path``.
+
+    The folder is written beside its destination (mode 0755) and renamed into place, so an
+    interrupted write leaves the old folder or none, never a half-written one.
+    """
+    path = Path(path)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
     try:
         tmp.chmod(0o755)  # mkdtemp makes it private; a model folder is an ordinary folder
-        with open(tmp / "model.json", "w") as f:
-            json.dump(_jsonable(meta), f, indent=2, sort_keys=True)
-        np.savez(tmp / "arrays.npz", **arrays)
+        for name, doc in json_files.items():
+            with open(tmp / name, "w") as f:
+                json.dump(_jsonable(doc), f, indent=2, sort_keys=True)
+        for name, arrays in npz_files.items():
+            np.savez(tmp / name, **arrays)
         if path.exists():
             old = path.with_name(f".{path.name}.old")
             if old.exists():
