@@ -13,10 +13,12 @@ Rows (``koopctl.evaluate`` in the real gymnasium environment, every row on the s
 - controllers: ``LQR`` (saturated), ``LinearMPC`` (condensed QP, default solver) and
   ``NonlinearMPC`` (default mode: real-time iteration), horizon ``--horizon``, the preset's
   Q, R and torque bounds;
-- extra DKRC rows: ``NonlinearMPC`` at the horizons ``--extra-nmpc-horizons`` (default 60),
-  and ``NonlinearMPC`` in ``"converged"`` mode (IPOPT to convergence, the reference for the
-  real-time iteration) on the first ``--converged-episodes`` seeds of each start (default 3;
-  its ``episodes`` column says how many);
+- extra DKRC rows, all with ``terminal="stage"`` (Q on the final state error; the default
+  lifted-DARE terminal weight is dominated by a weakly controllable lifted mode of this model):
+  ``NonlinearMPC`` at ``--horizon``, at the horizons ``--extra-nmpc-horizons`` (default 60),
+  and in ``"converged"`` mode (IPOPT to convergence, the reference for the real-time
+  iteration) on the first ``--converged-episodes`` seeds of each start (default 3; its
+  ``episodes`` column says how many);
 - the oracle: ``OracleMPC`` (true model, the env's cost, horizon ``--oracle-horizon``).
 
 Starts: ``reset`` (gymnasium's, seeds 0 .. episodes−1), ``hanging`` (θ = π ± 0.1 at rest, seeds
@@ -162,14 +164,20 @@ def jobs_for(a, models) -> list[dict]:
             for name in models for kind in a.controllers]
     if "DKRC" in models:
         m = models["DKRC"]
+        st = dict(terminal="stage")
+        jobs.append(dict(model="DKRC", label="NonlinearMPC (terminal=stage)", horizon=a.horizon,
+                         limit=None,
+                         make=lambda: make_controller("NonlinearMPC", m, a, ENV[0], **st)))
         for L in a.extra_nmpc_horizons:
-            jobs.append(dict(model="DKRC", label=f"NonlinearMPC (L={L})", horizon=L, limit=None,
-                             make=lambda L=L: make_controller("NonlinearMPC", m, a, ENV[0], L)))
+            jobs.append(dict(model="DKRC", label=f"NonlinearMPC (terminal=stage, L={L})",
+                             horizon=L, limit=None,
+                             make=lambda L=L: make_controller("NonlinearMPC", m, a, ENV[0], L,
+                                                              **st)))
         if a.converged_episodes > 0:
-            jobs.append(dict(model="DKRC", label="NonlinearMPC converged (IPOPT)",
+            jobs.append(dict(model="DKRC", label="NonlinearMPC (terminal=stage, converged IPOPT)",
                              horizon=a.horizon, limit=a.converged_episodes,
                              make=lambda: make_controller("NonlinearMPC", m, a, ENV[0],
-                                                          mode="converged")))
+                                                          mode="converged", **st)))
     if not a.no_oracle:
         jobs.append(dict(model="true model", label="OracleMPC", horizon=a.oracle_horizon,
                          limit=None, make=lambda: kc.OracleMPC(ENV[0], horizon=a.oracle_horizon)))
@@ -236,11 +244,16 @@ def targets(s: pd.DataFrame, a) -> pd.DataFrame:
         r = s[(s["model"] == model) & (s["controller"] == ctrl) & (s["start"] == start)]
         return float(r[col].iloc[0]) if len(r) else np.nan
 
+    stage = "NonlinearMPC (terminal=stage)"
     rows = [
         ("DKRC+NonlinearMPC mean return from reset", ">= -145",
          get("DKRC", "NonlinearMPC", "reset", "mean_return"), lambda v: v >= -145),
+        ("DKRC+NonlinearMPC (terminal=stage) mean return from reset", ">= -145",
+         get("DKRC", stage, "reset", "mean_return"), lambda v: v >= -145),
         ("DKRC+NonlinearMPC swing-up from hanging (success rate)", "1.0 (all starts)",
          get("DKRC", "NonlinearMPC", "hanging", "success_rate"), lambda v: v >= 1.0),
+        ("DKRC+NonlinearMPC (terminal=stage) swing-up from hanging (success rate)",
+         "1.0 (all starts)", get("DKRC", stage, "hanging", "success_rate"), lambda v: v >= 1.0),
         ("DKRC+LinearMPC near-upright success rate", ">= 0.95",
          get("DKRC", "LinearMPC", "near_upright", "success_rate"), lambda v: v >= 0.95),
         (f"DKRC+LinearMPC median solve ms (L={a.horizon}, near_upright)", "<= 0.2",
@@ -249,6 +262,8 @@ def targets(s: pd.DataFrame, a) -> pd.DataFrame:
          get("DKRC", "NonlinearMPC", "reset", "median_solve_ms"), lambda v: v <= 10),
         ("DKRC+NonlinearMPC median CPU ms (reset)", "<= 10",
          get("DKRC", "NonlinearMPC", "reset", "median_cpu_ms"), lambda v: v <= 10),
+        ("DKRC+NonlinearMPC (terminal=stage) median solve ms (reset)", "<= 10",
+         get("DKRC", stage, "reset", "median_solve_ms"), lambda v: v <= 10),
         ("Oracle mean return from reset (reference -128.4)", "~ -128.4",
          get("true model", "OracleMPC", "reset", "mean_return"), lambda v: v >= -135),
         ("Oracle mean return from hanging (reference -295)", "~ -295",

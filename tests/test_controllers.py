@@ -179,7 +179,7 @@ def test_nonlinear_mpc_with_identity_lift_equals_linear_mpc(models, env, mode, a
     m = models["dmd"]
     bounds = (m.u0_ - bound, m.u0_ + bound)
     lin = LinearMPC(m, HORIZON, env.Q, env.R, bounds=bounds)
-    nl = NonlinearMPC(m, HORIZON, env.Q, env.R, bounds=bounds, mode=mode, terminal="dare")
+    nl = NonlinearMPC(m, HORIZON, env.Q, env.R, bounds=bounds, mode=mode)  # DARE terminal
     for x in [env.reset(seed=s) for s in range(4)]:
         lin.reset()
         nl.reset()

@@ -292,14 +292,15 @@ class NonlinearMPC(_PlanController):
     solver_options : dict, optional
         Merged over the plugin's defaults (:data:`~koopctl.controllers.QP_SOLVER_OPTIONS`,
         :data:`~koopctl.controllers.NLP_SOLVER_OPTIONS`).
-    terminal : {"stage", "dare", "none"} or array_like (N, N)
-        ``"stage"`` (default): Q on x_L − x*, the DKRC paper's z_Lᵀ CᵀQC z_L read out in the
-        state. ``"dare"``: z(x_L)ᵀ P z(x_L) with P the lifted DARE solution (the lifted LQR
-        cost-to-go; with it the identity lift gives exactly :class:`LinearMPC`). A matrix:
-        weight on z(x_L). Measured on the shipped DKRC pendulum model (L = 30, reset seeds
-        0–7): mean return −440 with ``"stage"`` against −1639 with ``"dare"``, whose P has
-        eigenvalues up to 4e8 (a weakly controllable lifted mode with |λ| > 1) and then
-        dominates the objective.
+    terminal : {"dare", "stage", "none"} or array_like (N, N)
+        ``"dare"`` (default): z(x_L)ᵀ P z(x_L) with P the lifted DARE solution (the lifted LQR
+        cost-to-go; with it the identity lift gives exactly :class:`LinearMPC`). ``"stage"``:
+        Q on x_L − x*, the DKRC paper's z_Lᵀ CᵀQC z_L read out in the state. A matrix: weight
+        on z(x_L). Which is better depends on the model: on the shipped DKRC pendulum model
+        (L = 30, reset seeds 0–7) the mean return was −440 with ``"stage"`` against −1639 with
+        ``"dare"``, whose P has eigenvalues up to 4e8 (a weakly controllable lifted mode with
+        |λ| > 1) and then dominates the objective; on the DKRC lander ``"dare"`` landed 20 of
+        20 tuning games and ``"stage"`` none (measured in ``studies/lunar_lander.py``).
     sqp_iterations : int
         SQP steps per sample in ``"rti"`` mode (1 is the real-time iteration).
     initial_iterations : int
@@ -346,7 +347,7 @@ class NonlinearMPC(_PlanController):
         mode: str = "rti",
         solver: Optional[str] = None,
         solver_options: Optional[dict[str, Any]] = None,
-        terminal: Union[str, Any] = "stage",
+        terminal: Union[str, Any] = "dare",
         sqp_iterations: int = 1,
         initial_iterations: int = 20,
         tol: float = 1e-6,
