@@ -49,11 +49,7 @@ def plot_prediction_error(curves: dict[str, np.ndarray], path: str | os.PathLike
     axes[-1].legend(fontsize=8, loc="lower right")
     fig.suptitle(title)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=120)
 
 
 # ---------------------------------------------------------------------------------- sweep figures
@@ -339,11 +335,7 @@ def plot_phase_comparison(env, panels: dict, path: str | os.PathLike,
     axes[0, -1].legend(loc="upper right", fontsize=7, framealpha=0.9)
     fig.suptitle(title, fontsize=11)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=130)
 
 
 __all__ += ["plot_phase_comparison"]
@@ -382,11 +374,7 @@ def plot_lander_trajectories(env, trajectories: Sequence[dict], path: str | os.P
     ax.legend(loc="upper right", fontsize=8)
     ax.set_title(title, fontsize=10)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=130)
 
 
 __all__ += ["plot_lander_trajectories"]
