@@ -117,9 +117,13 @@ class LinearMPC(_PlanController):
     bounds : pair of array_like ((m,), (m,)), optional
         Input bounds ``(low, high)`` in input units u.
     solver : str
-        CasADi QP plugin; ``"daqp"`` (default) measured fastest and exact here (see the
-        controller benchmark study). ``"qpoases"``, ``"osqp"``, ``"piqp"``, ``"proxqp"``,
-        ``"highs"``, ``"ipqp"``, ``"qrqp"`` and ``"superscs"`` also work.
+        CasADi QP plugin. ``"daqp"`` (default): the most consistent fast plugin measured here
+        (whole controller call, L = 30, closed-loop state sequences: median 0.07–0.14 ms CPU on
+        DMD, DKRC N = 24 and a 32-wide neural lift; qpOASES 0.09–0.41 ms, faster only on the
+        DKRC model; OSQP 0.39–0.77 ms; qrqp ≥ 0.5 ms with failures; SuperSCS ~35 ms with wrong
+        answers), exact to 1e-12 against qpOASES. ``"qpoases"``, ``"osqp"``, ``"piqp"``,
+        ``"proxqp"``, ``"highs"``, ``"ipqp"``, ``"qrqp"`` and ``"superscs"`` also work; see
+        ``studies/controller_benchmark.py`` for the table.
     solver_options : dict, optional
         Merged over :data:`~koopctl.controllers.QP_SOLVER_OPTIONS`.
     terminal : {"dare", "stage", "none"} or array_like (N, N)
