@@ -17,8 +17,8 @@ Rows (``koopctl.evaluate`` in the real gymnasium environment, every row on the s
   lifted-DARE terminal weight is dominated by a weakly controllable lifted mode of this model):
   ``NonlinearMPC`` at ``--horizon``, at the horizons ``--extra-nmpc-horizons`` (default 60),
   and in ``"converged"`` mode (IPOPT to convergence, the reference for the real-time
-  iteration) on the first ``--converged-episodes`` seeds of each start (default 3; its
-  ``episodes`` column says how many);
+  iteration; single shooting, exact Hessian) on the first ``--converged-episodes`` seeds of
+  each start (default 2; its ``episodes`` column says how many);
 - the oracle: ``OracleMPC`` (true model, the env's cost, horizon ``--oracle-horizon``).
 
 Starts: ``reset`` (gymnasium's, seeds 0 .. episodes−1), ``hanging`` (θ = π ± 0.1 at rest, seeds
@@ -104,9 +104,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--starts", nargs="+", default=list(STARTS), choices=STARTS)
     p.add_argument("--extra-nmpc-horizons", nargs="*", type=int, default=[60],
                    help="extra DKRC + NonlinearMPC rows at these horizons")
-    p.add_argument("--converged-episodes", type=int, default=3,
+    p.add_argument("--converged-episodes", type=int, default=2,
                    help="DKRC + NonlinearMPC in 'converged' mode (IPOPT) on the first K seeds of "
-                        "each start (0: no such row); about 0.2 s per step")
+                        "each start (0: no such row); about 0.4 s per step")
     p.add_argument("--no-oracle", action="store_true")
     p.add_argument("--skip-solvers", action="store_true", help="do not measure the QP plugins")
     p.add_argument("--no-progress", action="store_true")

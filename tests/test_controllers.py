@@ -257,6 +257,17 @@ def test_multiple_shooting_equals_the_condensed_qp(plugin):
     assert sol.S.shape == (9, 2) and sol.W.shape == (8, 1)  # rows are time steps
 
 
+def test_single_shooting_nlp_equals_the_condensed_qp():
+    ocp = _lq_ocp()
+    s0 = np.array([1.0, -0.5])
+    ref = ocp.condensed_qp().solve(s0)
+    sol = ocp.single_shooting().solve(s0)
+    assert sol.success, sol.status
+    np.testing.assert_allclose(sol.W, ref.W, atol=1e-5)
+    np.testing.assert_allclose(sol.S, ref.S, atol=1e-5)
+    np.testing.assert_allclose(sol.cost, ref.cost, rtol=1e-6)
+
+
 @pytest.mark.parametrize("shooting", ["single", "multiple"])
 def test_one_real_time_iteration_solves_a_linear_quadratic_problem(shooting):
     ocp = _lq_ocp()

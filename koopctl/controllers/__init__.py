@@ -15,6 +15,7 @@ from .ocp import (
     OCPSolution,
     OptimalControlProblem,
     RealTimeIteration,
+    SingleShooting,
     available_qp_solvers,
     box_qp_residual,
     solve_dare,
@@ -24,6 +25,7 @@ from .oracle import OracleMPC, pendulum_dynamics
 __all__ = [
     "Controller", "LQR", "LinearMPC", "NonlinearMPC", "OracleMPC",
     "OptimalControlProblem", "OCPSolution", "CondensedQP", "RealTimeIteration", "MultipleShooting",
+    "SingleShooting",
     "DareSolution", "solve_dare", "box_qp_residual", "available_qp_solvers", "pendulum_dynamics",
     "QP_SOLVER_OPTIONS", "NLP_SOLVER_OPTIONS",
 ]

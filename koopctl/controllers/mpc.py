@@ -266,12 +266,15 @@ class NonlinearMPC(_PlanController):
       ``initial_iterations`` SQP steps from each of ``n_starts`` initial plans, until the step
       ‖δv‖∞ is below ``tol``, and keeps the cheapest. ``last_iterations`` is the number of SQP
       steps taken.
-    - ``"converged"`` (reference): multiple shooting, states × time decision variables, solved
-      to convergence by an NLP plugin (``solver``, default ``"ipopt"`` with exact Hessian),
-      warm-started with the shifted plan (``n_starts`` plans at the first sample).
-      ``last_iterations`` is the NLP's iteration count. Measured on the DKRC pendulum model
-      (4×64 tanh lift, L = 30): about 0.2 s CPU and 15–19 IPOPT iterations per sample, against
-      about 7 ms for ``"rti"``.
+    - ``"converged"`` (reference): solved to convergence by an NLP plugin (``solver``,
+      default ``"ipopt"``), warm-started with the shifted plan (``n_starts`` plans at the first
+      sample): single shooting by default (inputs × time variables;
+      :class:`~koopctl.controllers.SingleShooting`), or multiple shooting (states × time and
+      inputs × time; :class:`~koopctl.controllers.MultipleShooting`) with
+      ``shooting="multiple"``, both with the exact Hessian. ``last_iterations`` is the NLP's
+      iteration count. Measured on the DKRC pendulum model (4×64 tanh lift, L = 30): single
+      shooting 0.3–0.4 s CPU and 9–11 IPOPT iterations per sample; multiple shooting about
+      0.2 s, but IPOPT declared local infeasibility at about a third of the samples.
 
     Fallback on failure (a failed QP step or NLP solve): the previous plan shifted by one
     sample; with no previous plan, u0 projected onto the bounds. ``on_failure="raise"`` raises
@@ -315,7 +318,8 @@ class NonlinearMPC(_PlanController):
         ``"rti"`` mode: linearise along the rollout of the shifted inputs from the measured
         state (default; keeps a learned model where it was trained) or along the shifted
         predicted states with gaps (acados' multiple-shooting RTI); see
-        :class:`~koopctl.controllers.RealTimeIteration`.
+        :class:`~koopctl.controllers.RealTimeIteration`. ``"converged"`` mode: the NLP's
+        transcription (see above).
     line_search : bool
         ``"rti"`` with single shooting: backtrack each SQP step on the exact objective
         (Armijo); see :meth:`~koopctl.controllers.RealTimeIteration.step`.
@@ -404,6 +408,9 @@ class NonlinearMPC(_PlanController):
             self.transcription = ocp.real_time_iteration(
                 solver=solver or "daqp", solver_options=solver_options, kkt_tol=kkt_tol,
                 shooting=shooting)
+        elif shooting == "single":
+            self.transcription = ocp.single_shooting(solver=solver or "ipopt",
+                                                     solver_options=solver_options)
         else:
             self.transcription = ocp.multiple_shooting(solver=solver or "ipopt",
                                                        solver_options=solver_options)
