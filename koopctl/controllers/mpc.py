@@ -147,7 +147,8 @@ class LinearMPC(_PlanController):
         Last plan (Z (L+1, N), U (L, m)).
     last_kkt_residual : float
         Box-QP optimality residual of the last answer (see ``kkt_tol``), with the attributes
-        of :class:`~koopctl.controllers.Controller`.
+        of :class:`~koopctl.controllers.Controller`; ``last_iterations`` is the plugin's count,
+        −1 for plugins that report none (DAQP).
 
     Raises
     ------
