@@ -71,7 +71,7 @@ from ._validation import (
 )
 from .data import Dataset
 from .dictionaries.neural import NeuralDictionary
-from .regression import controllability_rank, fit_linear
+from .regression import controllability_rank, fit_linear, goal_weights
 
 __all__ = ["DKRC"]
 
@@ -128,6 +128,11 @@ class DKRC:
         Weight of the differentiable controllability surrogate; 0 switches it off.
     rank_tol : float
         Relative Arnoldi residual below which the surrogate counts a direction as lost.
+    goal_width, weight_floor : float
+        Weigh training towards the goal: each window (and each transition of the batch and
+        final least squares) gets :func:`koopctl.regression.goal_weights` of its first state,
+        the same weights :class:`KoopmanModel` uses with these arguments. None (default):
+        every window alike, as in the paper.
     ridge : float
         Tikhonov weight of the final :class:`KoopmanModel` least squares (and, floored at a
         tiny relative value, of the batch fits during training).
@@ -187,6 +192,8 @@ class DKRC:
         w_l1: float = 0.0,
         w_rank: float = 0.1,
         rank_tol: float = 1e-6,
+        goal_width: Optional[float] = None,
+        weight_floor: float = 1e-3,
         ridge: float = 0.0,
         grad_clip: Optional[float] = 1.0,
         patience: int = 6,
@@ -215,6 +222,8 @@ class DKRC:
         self.w_l1 = w_l1
         self.w_rank = w_rank
         self.rank_tol = rank_tol
+        self.goal_width = goal_width
+        self.weight_floor = weight_floor
         self.ridge = ridge
         self.grad_clip = grad_clip
         self.patience = patience
@@ -230,7 +239,7 @@ class DKRC:
         p = {k: getattr(self, k) for k in (
             "n_lift", "hidden", "activation", "include_state", "epochs", "lr", "batch_size",
             "horizon", "horizon_ramp", "ab_update", "ab_blend", "w_linearity", "w_residual",
-            "w_kstep", "w_state", "w_l1", "w_rank", "rank_tol", "ridge", "grad_clip", "patience",
+            "w_kstep", "w_state", "w_l1", "w_rank", "rank_tol", "goal_width", "weight_floor", "ridge", "grad_clip", "patience",
             "time_limit", "random_state", "device", "dtype", "num_threads")}
         p["hidden"] = [int(h) for h in p["hidden"]]
         return p
@@ -282,7 +291,10 @@ class DKRC:
             raise ValueError(f"lr must be positive, got {self.lr}")
         if not 0 < self.ab_blend <= 1:
             raise ValueError(f"ab_blend must be in (0, 1], got {self.ab_blend}")
-        for w in ("w_linearity", "w_residual", "w_kstep", "w_state", "w_l1", "w_rank", "ridge"):
+        if self.goal_width is not None and not self.goal_width > 0:
+            raise ValueError(f"goal_width must be positive or None, got {self.goal_width}")
+        for w in ("w_linearity", "w_residual", "w_kstep", "w_state", "w_l1", "w_rank",
+                  "weight_floor", "ridge"):
             if not getattr(self, w) >= 0:
                 raise ValueError(f"{w} must be >= 0, got {getattr(self, w)}")
         longest = max(u.shape[0] for u in train.inputs)
@@ -349,7 +361,8 @@ class DKRC:
                 "train_time_s": round(self.train_time_, 3),
                 "train_cpu_time_s": round(self.train_cpu_time_, 3), "stop_reason": self.stop_reason_}
         info.update(meta or {})
-        self.model_ = KoopmanModel(dictionary, ridge=self.ridge, u0=self.u0_).fit(train, goal, meta=info)
+        self.model_ = KoopmanModel(dictionary, ridge=self.ridge, u0=self.u0_, goal_width=self.goal_width,
+                                   weight_floor=self.weight_floor).fit(train, goal, meta=info)
         return self.model_
 
     def _dictionary(self) -> NeuralDictionary:
@@ -410,6 +423,8 @@ class DKRC:
         Xv, Uv = self._windows(val, H)
         Xv_t = torch.as_tensor(Xv, dtype=tdt, device=dev)
         Uv_t = torch.as_tensor(Uv, dtype=f64, device=dev)
+        Ww_t = torch.as_tensor(self._window_weights(Xw, goal), dtype=f64, device=dev)
+        Wv_t = torch.as_tensor(self._window_weights(Xv, goal), dtype=f64, device=dev)
         n_win = Xw.shape[0]
         bs = min(self.batch_size, n_win)
 
@@ -439,8 +454,8 @@ class DKRC:
                         AB = (A_p, B_p)
                     else:
                         AB = None
-                    terms = self._loss(torch, lift, Xw_t[idx, : h + 1], Uw_t[idx, :h], goal_t, u0, h,
-                                       AB, N)
+                    terms = self._loss(torch, lift, Xw_t[idx, : h + 1], Uw_t[idx, :h], Ww_t[idx],
+                                       goal_t, u0, h, AB, N)
                     loss = terms["objective"]
                     if not torch.isfinite(loss):
                         raise TrainingDivergedError(
@@ -467,7 +482,7 @@ class DKRC:
                         a = self.ab_blend
                         A_fix = (1 - a) * A_fix + a * torch.as_tensor(A_ls, dtype=f64, device=dev)
                         B_fix = (1 - a) * B_fix + a * torch.as_tensor(B_ls, dtype=f64, device=dev)
-                    val_loss = self._val_loss(torch, lift, Xv_t, Uv_t, goal_t, u0, A_ls, B_ls, n)
+                    val_loss = self._val_loss(torch, lift, Xv_t, Uv_t, Wv_t, goal_t, u0, A_ls, B_ls, n)
                 rank_def = N - controllability_rank(A_ls, B_ls)
                 rec = {k: v / max(n_batches, 1) for k, v in sums.items() if k != "objective"}
                 rec["rank_deficit"] = float(rank_def)
@@ -525,15 +540,27 @@ class DKRC:
             Us.append(u[idx[:, :H]])
         return np.concatenate(Xs), np.concatenate(Us)
 
-    def _lstsq(self, torch, G, Y):
-        """Differentiable ridge least squares W = argmin ‖G W − Y‖² (+ tiny relative ridge)."""
+    def _window_weights(self, Xw: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """Weight of each window: :func:`goal_weights` of its first state (1 without
+        ``goal_width``), the weights :class:`KoopmanModel` gives the same transitions."""
+        if self.goal_width is None:
+            return np.ones(Xw.shape[0])
+        return goal_weights(Xw[:, 0], goal, self.scale_, self.goal_width, self.weight_floor)
+
+    def _lstsq(self, torch, G, Y, w=None):
+        """Differentiable ridge least squares W = argmin Σ w_i ‖G_i W − Y_i‖² (+ tiny relative
+        ridge)."""
+        if w is not None:
+            sw = w.sqrt()[:, None]
+            G, Y = G * sw, Y * sw
         GtG = G.T @ G
         k = GtG.shape[0]
         lam = max(self.ridge, 0.0) + 1e-10 * torch.trace(GtG).detach() / k
         return torch.linalg.solve(GtG + lam * torch.eye(k, dtype=G.dtype, device=G.device), G.T @ Y)
 
-    def _loss(self, torch, lift, X, U, goal_t, u0, h, AB, N):
-        """Loss terms on a batch of windows X (b, H + 1, n), U (b, H, m), horizon h."""
+    def _loss(self, torch, lift, X, U, wts, goal_t, u0, h, AB, N):
+        """Loss terms on a batch of windows X (b, H + 1, n), U (b, H, m), weights wts (b,),
+        horizon h."""
         b, L1, n = X.shape
         m = U.shape[2]
         Psi = lift(X.reshape(-1, n)).reshape(b, L1, N)
@@ -543,12 +570,14 @@ class DKRC:
         Z1 = Z[:, 1:].reshape(-1, N)
         V0 = V.reshape(-1, m)
         var = Z0.var(dim=0) + _EPS  # per lifted coordinate: shrinking a feature gains nothing
+        wts = wts / wts.mean()
+        w_rows = wts.repeat_interleave(L1 - 1)  # the window's weight for each of its transitions
 
-        def nmse(E):
-            return ((E**2) / var).mean()
+        def nmse(E, w=w_rows):  # weighted mean over rows of the variance-normalised square
+            return (((E**2) / var).mean(dim=1) * w).mean()
 
-        K = self._lstsq(torch, Z0, Z1)  # (N, N): Z1 ≈ Z0 K
-        W = self._lstsq(torch, torch.cat([Z0, V0], dim=1), Z1)
+        K = self._lstsq(torch, Z0, Z1, w_rows)  # (N, N): Z1 ≈ Z0 K
+        W = self._lstsq(torch, torch.cat([Z0, V0], dim=1), Z1, w_rows)
         A_ls, B_ls = W[:N].T, W[N:].T
         A, B = (A_ls, B_ls) if AB is None else AB
         terms = {
@@ -572,8 +601,8 @@ class DKRC:
         acc_z = acc_x = 0.0
         for k in range(h):
             z = z @ A.T + V[:, k] @ B.T
-            acc_z = acc_z + nmse(z - Z[:, k + 1])
-            acc_x = acc_x + (((read(z) - Ex[:, k + 1]) ** 2) / var_x).mean()
+            acc_z = acc_z + nmse(z - Z[:, k + 1], wts)
+            acc_x = acc_x + ((((read(z) - Ex[:, k + 1]) ** 2) / var_x).mean(dim=1) * wts).mean()
         terms["kstep"] = acc_z / h
         terms["state"] = acc_x / h
         terms["l1"] = A_ls.abs().mean() + B_ls.abs().mean()
@@ -634,13 +663,17 @@ class DKRC:
             raise TrainingDivergedError(
                 "DKRC training diverged: the lifted training states are no longer finite (the "
                 f"weights blew up); try a smaller lr (now {self.lr}), grad_clip or dtype='float64'")
-        A, B = fit_linear(Z, U - u0.detach().cpu().numpy(), Zn, self.ridge)
+        w = (None if self.goal_width is None else
+             goal_weights(X, goal_t.cpu().numpy()[0], self.scale_, self.goal_width, self.weight_floor))
+        A, B = fit_linear(Z, U - u0.detach().cpu().numpy(), Zn, self.ridge, weights=w)
         if not self.include_state:  # read-out for the validation loss
             self._C_val = np.linalg.lstsq(Z, X - goal_t.cpu().numpy(), rcond=None)[0]
         return A, B
 
-    def _val_loss(self, torch, lift, X, U, goal_t, u0, A, B, n) -> float:
-        """Mean over steps 1..H of the state prediction error (per-state variance-normalised)."""
+    def _val_loss(self, torch, lift, X, U, wts, goal_t, u0, A, B, n) -> float:
+        """Mean over steps 1..H of the state prediction error (per-state variance-normalised,
+        windows weighted as in training)."""
+        wts = wts / wts.mean()
         A = torch.as_tensor(A, dtype=torch.float64, device=X.device)
         B = torch.as_tensor(B, dtype=torch.float64, device=X.device)
         b, L1, _ = X.shape
@@ -655,9 +688,9 @@ class DKRC:
         for k in range(L1 - 1):
             z = z @ A.T + V[:, k] @ B.T
             if self.include_state:
-                acc += float((((z[:, :n] - Z[:, k + 1, :n]) ** 2) / var_x).mean())
+                acc += float(((((z[:, :n] - Z[:, k + 1, :n]) ** 2) / var_x).mean(dim=1) * wts).mean())
             else:
                 C = torch.as_tensor(self._C_val, dtype=torch.float64, device=X.device)
-                acc += float((((z @ C - (Xs[:, k + 1] - goal_t.to(torch.float64))) ** 2)
-                              / var_x).mean())
+                acc += float(((((z @ C - (Xs[:, k + 1] - goal_t.to(torch.float64))) ** 2)
+                               / var_x).mean(dim=1) * wts).mean())
         return acc / (L1 - 1)

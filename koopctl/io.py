@@ -73,6 +73,8 @@ def save_model(model: Any, path: str | os.PathLike) -> Path:
         "versions": package_versions(),
         "dictionary": model.dictionary.get_config(),
         "ridge": model.ridge,
+        "goal_width": model.goal_width,
+        "weight_floor": model.weight_floor,
         "n_state": model.n_state_,
         "n_input": model.n_input_,
         "n_lift": model.n_lift_,
@@ -146,7 +148,8 @@ def load(path: str | os.PathLike):
         arrays = {k: f[k] for k in f.files}
     dict_arrays = {k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("dictionary/")}
     dictionary = dictionary_from_config(meta["dictionary"], dict_arrays)
-    model = KoopmanModel(dictionary, ridge=meta.get("ridge", 0.0))
+    model = KoopmanModel(dictionary, ridge=meta.get("ridge", 0.0), goal_width=meta.get("goal_width"),
+                         weight_floor=meta.get("weight_floor", 1e-3))
     model.A_, model.B_, model.C_ = arrays["A"], arrays["B"], arrays["C"]
     model.u0_, model.goal_, model.psi_goal_ = arrays["u0"], arrays["goal"], arrays["psi_goal"]
     model.u0 = model.u0_

@@ -11,7 +11,8 @@ import numpy as np
 from ._validation import ShapeError, as_1d, as_2d, check_fitted
 from .data import Dataset
 from .dictionaries.base import Dictionary
-from .regression import controllability_rank, estimate_u0, estimate_u0_local, fit_linear, fit_output
+from .regression import (controllability_rank, estimate_u0, estimate_u0_local, fit_linear, fit_output,
+                         goal_weights)
 
 __all__ = ["KoopmanModel"]
 
@@ -42,6 +43,16 @@ class KoopmanModel:
         ``"lift"`` from an intercept in the lifted regression, the one for which the read-out
         of the drift at the goal vanishes (:func:`koopctl.regression.estimate_u0`); an array
         fixes it (DKRC passes its trained constant).
+    goal_width : float, optional
+        Weigh the A, B least squares towards the goal: transition t gets the weight
+        ``weight_floor + exp(−½ d_t² / goal_width²)``, d_t the distance of x_t from x* in units of
+        each state coordinate's standard deviation (:func:`koopctl.regression.goal_weights`).
+        None (default) weighs every transition alike. A finite lift with a constant B is
+        right on average over the data; a linear controller needs it right near the goal (on
+        Pendulum-v1 the unweighted fit gets the sign of the torque's effect wrong at the top,
+        where the data is thin; see the README).
+    weight_floor : float
+        The weight every transition keeps when ``goal_width`` is given.
 
     Attributes
     ----------
@@ -62,10 +73,13 @@ class KoopmanModel:
         Provenance (environment, seed, data collection) carried into saved models.
     """
 
-    def __init__(self, dictionary: Dictionary, ridge: float = 0.0, u0: Any = None) -> None:
+    def __init__(self, dictionary: Dictionary, ridge: float = 0.0, u0: Any = None,
+                 goal_width: Optional[float] = None, weight_floor: float = 1e-3) -> None:
         self.dictionary = dictionary
         self.ridge = ridge
         self.u0 = u0
+        self.goal_width = goal_width
+        self.weight_floor = weight_floor
 
     # ------------------------------------------------------------------ fitting
     def fit(self, data: Dataset, goal: Any, meta: Optional[dict[str, Any]] = None) -> "KoopmanModel":
@@ -122,7 +136,12 @@ class KoopmanModel:
             raise ValueError(f"u0 must be None, 'local', 'lift' or an array, got {self.u0!r}")
         else:
             u0 = as_1d(self.u0, "u0", size=m)
-        A, B = fit_linear(Z, U - u0, Zn, self.ridge)
+        weights = None
+        if self.goal_width is not None:
+            sd = Xs.std(axis=0)
+            weights = goal_weights(X, goal, np.where(sd > 0, sd, 1.0), self.goal_width,
+                                   self.weight_floor)
+        A, B = fit_linear(Z, U - u0, Zn, self.ridge, weights=weights)
         self.A_, self.B_, self.C_ = A, B, C
         self.u0_, self.goal_, self.psi_goal_ = u0, goal, psi_goal
         self.n_state_, self.n_input_, self.n_lift_ = n, m, N
@@ -136,6 +155,10 @@ class KoopmanModel:
             "residual_rms_state": float(np.sqrt(np.mean(res_x**2))),
             "readout_rms": float(np.sqrt(np.mean((Xs - goal - (Psi - psi_goal) @ self.C_.T) ** 2))),
             "controllability_rank": controllability_rank(A, B),
+            "goal_width": self.goal_width,
+            "weight_floor": self.weight_floor if self.goal_width is not None else None,
+            "effective_samples": (None if weights is None
+                                  else float(weights.sum() ** 2 / (weights**2).sum())),
             "C_aug": C_aug,
         }
         self.meta_ = {k: v for k, v in data.meta.items() if k in ("env", "seed", "policy", "start",

@@ -8,7 +8,8 @@ import scipy.linalg
 
 from ._validation import ShapeError
 
-__all__ = ["fit_linear", "estimate_u0", "estimate_u0_local", "fit_output", "controllability_rank"]
+__all__ = ["fit_linear", "goal_weights", "estimate_u0", "estimate_u0_local", "fit_output",
+           "controllability_rank"]
 
 
 def _lstsq(G: np.ndarray, Y: np.ndarray, ridge: float) -> np.ndarray:
@@ -23,12 +24,14 @@ def _lstsq(G: np.ndarray, Y: np.ndarray, ridge: float) -> np.ndarray:
 
 
 def fit_linear(
-    Z: np.ndarray, V: np.ndarray, Z_next: np.ndarray, ridge: float = 0.0
+    Z: np.ndarray, V: np.ndarray, Z_next: np.ndarray, ridge: float = 0.0,
+    weights: Optional[np.ndarray] = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Fit z_{t+1} ≈ A z_t + B v_t by least squares.
+    """Fit z_{t+1} ≈ A z_t + B v_t by (weighted) least squares.
 
     This is the paper's ``[A, B] = z_{t+1} [z_t; U]ᵀ ([z_t; U][z_t; U]ᵀ)†`` written with rows as
-    samples (a minimum-norm solution when the regressors are rank deficient).
+    samples (a minimum-norm solution when the regressors are rank deficient). With ``weights``
+    it minimises Σ_t w_t ‖z_{t+1} − A z_t − B v_t‖² (rows scaled by √w_t).
 
     Parameters
     ----------
@@ -37,6 +40,8 @@ def fit_linear(
     Z_next : ndarray, (n_samples, N)
     ridge : float
         Tikhonov weight; 0 gives the pseudo-inverse solution.
+    weights : ndarray, (n_samples,), optional
+        Non-negative sample weights (see :func:`goal_weights`); None weighs every sample 1.
 
     Returns
     -------
@@ -46,8 +51,54 @@ def fit_linear(
     if not (Z.shape[0] == V.shape[0] == Z_next.shape[0]) or Z.shape[1] != Z_next.shape[1]:
         raise ShapeError(f"fit_linear: inconsistent shapes Z {Z.shape}, V {V.shape}, Z_next {Z_next.shape}")
     N = Z.shape[1]
-    W = _lstsq(np.hstack([Z, V]), Z_next, ridge)
+    G, Y = np.hstack([Z, V]), Z_next
+    if weights is not None:
+        w = np.asarray(weights, dtype=float).reshape(-1)
+        if w.size != Z.shape[0]:
+            raise ShapeError(f"fit_linear: {w.size} weights for {Z.shape[0]} samples")
+        if not (np.all(np.isfinite(w)) and np.all(w >= 0) and w.sum() > 0):
+            raise ValueError("fit_linear: weights must be finite, non-negative and not all zero")
+        sw = np.sqrt(w / w.mean())[:, None]
+        G, Y = G * sw, Y * sw
+    W = _lstsq(G, Y, ridge)
     return W[:N].T.copy(), W[N:].T.copy()
+
+
+def goal_weights(
+    X: np.ndarray, goal: np.ndarray, scale: np.ndarray, width: float, floor: float = 1e-3
+) -> np.ndarray:
+    """Sample weights that concentrate a fit on the states near the goal.
+
+    ``w_t = floor + exp(−½ d_t² / width²)`` with d_t the distance of x_t from the goal in units of
+    ``scale`` (each coordinate's standard deviation over the data). A finite lift with a constant
+    B cannot be right everywhere (on the pendulum the torque turns sin θ one way at the top and
+    the other way at the bottom); these weights decide where it is right: around the goal, where
+    a linear controller works.
+
+    Parameters
+    ----------
+    X : ndarray, (n_samples, n)
+    goal : ndarray, (n,)
+    scale : ndarray, (n,)
+        Positive per-coordinate scale.
+    width : float
+        Width of the Gaussian, in units of ``scale``; > 0.
+    floor : float
+        Weight every sample keeps, >= 0 (keeps the far states from being ignored entirely).
+
+    Returns
+    -------
+    ndarray, (n_samples,)
+    """
+    if not width > 0:
+        raise ValueError(f"goal width must be positive, got {width}")
+    if not floor >= 0:
+        raise ValueError(f"weight floor must be >= 0, got {floor}")
+    scale = np.asarray(scale, dtype=float)
+    if np.any(scale <= 0):
+        raise ValueError("goal_weights: scale must be positive")
+    d2 = (((np.asarray(X) - goal) / scale) ** 2).sum(axis=1)
+    return floor + np.exp(-0.5 * d2 / width**2)
 
 
 def estimate_u0(

@@ -154,6 +154,26 @@ def test_same_seed_same_model(tiny_model, pendulum_data):
     assert not np.array_equal(other.A_, model.A_)
 
 
+def test_goal_weighted_training_uses_the_model_weights(pendulum_data):
+    # with goal_width, the trainer's end-of-epoch fit and the returned model use the weights of
+    # KoopmanModel(goal_width=...), and they change the fit
+    env, train, val = pendulum_data
+    trainer = _tiny(epochs=2, goal_width=0.5, weight_floor=0.01)
+    model = trainer.fit(train, val, goal=env.goal)
+    assert model.goal_width == 0.5 and model.weight_floor == 0.01
+    again = KoopmanModel(model.dictionary, u0=trainer.u0_, goal_width=0.5, weight_floor=0.01).fit(
+        train, goal=env.goal)
+    np.testing.assert_array_equal(again.B_, model.B_)
+    plain = KoopmanModel(model.dictionary, u0=trainer.u0_).fit(train, goal=env.goal)
+    assert not np.allclose(plain.B_, model.B_)
+    w = trainer._window_weights(np.stack([np.vstack(train.states)] * 2, axis=1), env.goal)
+    from koopctl.regression import goal_weights
+    np.testing.assert_allclose(w, goal_weights(np.vstack(train.states), env.goal, trainer.scale_,
+                                               0.5, 0.01))
+    with pytest.raises(ValueError, match="goal_width"):
+        _tiny(goal_width=0.0).fit(train, val, goal=env.goal)
+
+
 @pytest.mark.parametrize("kw", [dict(ab_update="paper", horizon=1, w_kstep=0, w_state=0),
                                 dict(ab_update="gradient"),
                                 dict(include_state=False, dtype="float32", w_rank=0.0)])

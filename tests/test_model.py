@@ -160,3 +160,31 @@ def test_saved_folder_is_not_private(lin2, tmp_path):
     _, _, data = lin2
     p = kc.KoopmanModel(kc.Identity()).fit(data, goal=[0.0, 0.0]).save(tmp_path / "m")
     assert p.stat().st_mode & 0o777 == 0o755
+
+
+def test_goal_weighted_fit_recovers_the_local_system(tmp_path):
+    # x+ = a x + b u with (a, b) = (0.9, 1.0) for |x| < 1 and (0.97, -1.0) outside: the plain fit
+    # averages the two, the goal-weighted fit returns the system around the goal x* = 0
+    rng = np.random.default_rng(3)
+    trajs_x, trajs_u = [], []
+    for _ in range(40):
+        x = rng.uniform(-3, 3, size=1)
+        xs, us = [x], []
+        for _ in range(8):
+            u = rng.uniform(-0.3, 0.3, size=1)
+            a, b = (0.9, 1.0) if abs(x[0]) < 1 else (0.97, -1.0)
+            x = a * x + b * u
+            xs.append(x)
+            us.append(u)
+        trajs_x.append(np.array(xs))
+        trajs_u.append(np.array(us))
+    data = kc.Dataset.from_trajectories(trajs_x, trajs_u)
+    plain = kc.KoopmanModel(kc.Identity(), u0=np.zeros(1)).fit(data, goal=np.zeros(1))
+    local = kc.KoopmanModel(kc.Identity(), u0=np.zeros(1), goal_width=0.1, weight_floor=0.0).fit(
+        data, goal=np.zeros(1))
+    assert abs(plain.B_[0, 0] - 1.0) > 0.3
+    np.testing.assert_allclose([local.A_[0, 0], local.B_[0, 0]], [0.9, 1.0], atol=1e-3)
+    assert local.fit_info_["effective_samples"] < data.n_transitions
+    back = kc.load(local.save(tmp_path / "m"))
+    assert back.goal_width == 0.1 and back.weight_floor == 0.0
+    np.testing.assert_array_equal(back.B_, local.B_)

@@ -5,7 +5,7 @@ import pytest
 import scipy.linalg
 
 from koopctl.regression import (controllability_rank, estimate_u0, estimate_u0_local, fit_linear,
-                                fit_output)
+                                fit_output, goal_weights)
 
 
 def test_fit_linear_recovers_exact_system():
@@ -16,6 +16,30 @@ def test_fit_linear_recovers_exact_system():
     Ah, Bh = fit_linear(Z, V, Z @ A.T + V @ B.T)
     np.testing.assert_allclose(Ah, A, atol=1e-12)
     np.testing.assert_allclose(Bh, B, atol=1e-12)
+
+
+def test_weighted_fit_linear_equals_repeated_rows():
+    # integer weights are the same as repeating each row that many times
+    rng = np.random.default_rng(5)
+    Z, V, Zn = rng.normal(size=(40, 3)), rng.normal(size=(40, 1)), rng.normal(size=(40, 3))
+    w = rng.integers(1, 4, size=40)
+    rep = np.repeat(np.arange(40), w)
+    A_rep, B_rep = fit_linear(Z[rep], V[rep], Zn[rep])
+    A_w, B_w = fit_linear(Z, V, Zn, weights=w)
+    np.testing.assert_allclose(A_w, A_rep, atol=1e-12)
+    np.testing.assert_allclose(B_w, B_rep, atol=1e-12)
+    with pytest.raises(ValueError, match="non-negative"):
+        fit_linear(Z, V, Zn, weights=-np.ones(40))
+    with pytest.raises(Exception, match="weights for 40 samples"):
+        fit_linear(Z, V, Zn, weights=np.ones(39))
+
+
+def test_goal_weights_closed_form():
+    X = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 2.0]])
+    w = goal_weights(X, np.zeros(2), np.array([1.0, 2.0]), width=0.5, floor=0.1)
+    np.testing.assert_allclose(w, [1.1, 0.1 + np.exp(-2.0), 0.1 + np.exp(-2.0)], atol=1e-15)
+    with pytest.raises(ValueError, match="width"):
+        goal_weights(X, np.zeros(2), np.ones(2), width=0.0)
 
 
 def test_fit_linear_matches_paper_formula_and_ridge():
