@@ -10,7 +10,8 @@ from ._validation import (
     UnknownEnvironmentError,
 )
 from ._version import __version__
-from .controllers import LQR, Controller, LinearMPC, NonlinearMPC, OptimalControlProblem, OracleMPC
+from .controllers import (LQR, Controller, LinearMPC, NonlinearMPC, OptimalControlProblem, OracleMPC,
+                          available_qp_solvers)
 from .data import Dataset
 from .baselines import RLPolicy, train_rl
 from .dictionaries import RBF, Dictionary, Identity, NeuralDictionary, Polynomial
@@ -25,6 +26,7 @@ __all__ = [
     "Dataset", "Dictionary", "Identity", "Polynomial", "RBF", "NeuralDictionary", "KoopmanModel",
     "load", "DKRC", "train_rl", "RLPolicy", "SweepSpec", "SpecError", "run_sweep", "load_results",
     "Controller", "LQR", "LinearMPC", "NonlinearMPC", "OracleMPC", "OptimalControlProblem",
+    "available_qp_solvers",
     "EnvPreset", "make_env", "collect", "rollout", "evaluate",
     "KoopctlError", "ShapeError", "NotFittedError", "ModelVersionError", "UnknownEnvironmentError",
     "SolverError", "TrainingDivergedError", "DependencyNotInstalled",

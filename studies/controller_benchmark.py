@@ -19,6 +19,14 @@ Rows (``koopctl.evaluate`` in the real gymnasium environment, every row on the s
   and in ``"converged"`` mode (IPOPT to convergence, the reference for the real-time
   iteration; single shooting, exact Hessian) on the first ``--converged-episodes`` seeds of
   each start (default 2; its ``episodes`` column says how many);
+- goal-weighted rows (``--goal-widths``; none with ``--goal-widths`` and no value): each model
+  refitted by ``KoopmanModel(..., goal_width=w)`` (the same lift and u0, A and B by least
+  squares weighted towards the goal), with ``LQR`` and ``LinearMPC``. The width is chosen per
+  model among ``--goal-widths`` by the LQR success rate (then mean return) on near-upright
+  starts with the seeds ``--select-seeds`` (1000 .. 1049, disjoint from the evaluation seeds);
+  the choice and every candidate's score are in ``run.json``;
+- the linear reference: the exact linearisation of Pendulum-v1 at the top in (θ, θ̇), with
+  ``LQR`` and ``LinearMPC`` on the same Q, R and bounds: what a perfect linear predictor can do;
 - the oracle: ``OracleMPC`` (true model, the env's cost, horizon ``--oracle-horizon``).
 
 Starts: ``reset`` (gymnasium's, seeds 0 .. episodes−1), ``hanging`` (θ = π ± 0.1 at rest, seeds
@@ -107,6 +115,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--converged-episodes", type=int, default=2,
                    help="DKRC + NonlinearMPC in 'converged' mode (IPOPT) on the first K seeds of "
                         "each start (0: no such row); about 0.4 s per step")
+    p.add_argument("--goal-widths", nargs="*", type=float, default=[0.3, 0.5, 0.7, 1.0, 1.5],
+                   help="candidate goal_width of the goal-weighted rows (none: no such rows)")
+    p.add_argument("--select-seeds", type=int, default=50,
+                   help="near-upright seeds 1000 .. 1000+K-1 that choose the goal width")
+    p.add_argument("--no-linear-reference", action="store_true")
     p.add_argument("--no-oracle", action="store_true")
     p.add_argument("--skip-solvers", action="store_true", help="do not measure the QP plugins")
     p.add_argument("--no-progress", action="store_true")
@@ -116,6 +129,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         a.horizon, a.oracle_horizon = 8, 15
         a.data_episodes, a.rbf_centers = 8, 6
         a.extra_nmpc_horizons, a.converged_episodes = [12], 1
+        a.goal_widths, a.select_seeds = a.goal_widths[-2:], 2
     return a
 
 
@@ -123,7 +137,8 @@ def parse_args(argv=None) -> argparse.Namespace:
 def build_models(a, env) -> dict[str, kc.KoopmanModel]:
     models: dict[str, kc.KoopmanModel] = {}
     need_data = any(m in a.models for m in ("DMD", "EDMD"))
-    if need_data:
+    data = None
+    if need_data or a.goal_widths:
         data = kc.collect(env, episodes=a.data_episodes, steps=200 if not a.quick else 60,
                           seed=a.seed)
         if "DMD" in a.models:
@@ -136,7 +151,73 @@ def build_models(a, env) -> dict[str, kc.KoopmanModel]:
             models["DKRC"] = kc.load(a.dkrc)
         else:
             print(f"no DKRC model at {a.dkrc}; skipping the DKRC rows", file=sys.stderr)
+    SELECTION.clear()
+    if a.goal_widths:
+        for name in [n for n in models if n in ("DMD", "EDMD", "DKRC")]:
+            models[f"{name} (goal-weighted)"] = goal_weighted(models[name], data, a, env, name)
     return models
+
+
+SELECTION: dict = {}  # model -> the goal-width candidates and their scores (into run.json)
+
+
+def goal_weighted(model, data, a, env, name):
+    """The model's lift and u0 refitted with goal weights; the width chosen on other seeds.
+
+    DKRC was trained on its own split of the paper's data (``models/pendulum_dkrc``); the refit
+    uses the same collection as DMD and EDMD (seed ``--seed``), which for the shipped DKRC
+    model is the data it was trained on (seed 0, 100 games) when ``--data-episodes`` is 100.
+    """
+    scores = []
+    for w in a.goal_widths:
+        m = kc.KoopmanModel(model.dictionary, u0=model.u0_, goal_width=w).fit(data, env.goal)
+        try:
+            df = kc.evaluate(env, kc.LQR(m, env.Q, env.R, bounds=env.action_bounds),
+                             seeds=range(1000, 1000 + a.select_seeds), start="near_upright",
+                             steps=a.steps, progress=False)
+            scores.append({"goal_width": w, "success_rate": float(df["success"].mean()),
+                           "mean_return": float(df["return"].mean())})
+        except kc.SolverError as exc:  # no stabilising Riccati solution for this width
+            scores.append({"goal_width": w, "success_rate": -1.0, "mean_return": -np.inf,
+                           "error": str(exc).splitlines()[0]})
+    best = max(scores, key=lambda r: (r["success_rate"], r["mean_return"]))
+    SELECTION[name] = {"chosen_goal_width": best["goal_width"], "candidates": scores}
+    print(f"{name}: goal_width {best['goal_width']} chosen on near-upright seeds 1000+ "
+          f"(LQR success {best['success_rate']:.2f})", flush=True)
+    return kc.KoopmanModel(model.dictionary, u0=model.u0_, goal_width=best["goal_width"]).fit(
+        data, env.goal)
+
+
+class LinearReference:
+    """The exact linearisation of Pendulum-v1 at the top, in (θ, θ̇), as a 2-state model, and a
+    controller on it that reads θ = atan2(sin θ, cos θ) from the observation."""
+
+    def __init__(self, env, kind, a):
+        dt, g, l, mass = env.dt, 10.0, 1.0, 1.0  # Pendulum-v1's constants
+        a_ = 3 * g / (2 * l) * dt
+        b_ = 3 / (mass * l**2) * dt
+        A = np.array([[1 + a_ * dt, dt], [a_, 1.0]])  # semi-implicit Euler, as the env steps
+        B = np.array([[b_ * dt], [b_]])
+        rng = np.random.default_rng(0)
+        X = rng.normal(size=(40, 2))
+        U = rng.normal(size=(40, 1))
+        data = kc.Dataset.from_trajectories([np.vstack([x, A @ x + B @ u]) for x, u in zip(X, U)],
+                                            [u[None, :] for u in U])
+        self.model = kc.KoopmanModel(kc.Identity(), u0=np.zeros(1)).fit(data, np.zeros(2))
+        Q = np.diag([env.Q[1, 1], env.Q[2, 2]])  # θ² ≈ (1 − cos θ)² + sin² θ near the top
+        b = env.action_bounds
+        self.ctrl = (kc.LQR(self.model, Q, env.R, bounds=b) if kind == "LQR" else
+                     kc.LinearMPC(self.model, a.horizon, Q, env.R, bounds=b))
+        self.n_lift_ = 2
+
+    def reset(self):
+        self.ctrl.reset()
+
+    def __call__(self, x):
+        return self.ctrl(np.array([np.arctan2(x[1], x[0]), x[2]]))
+
+    def __getattr__(self, name):
+        return getattr(self.ctrl, name)
 
 
 def make_controller(kind: str, model, a, env, horizon=None, **kw):
@@ -161,7 +242,13 @@ def jobs_for(a, models) -> list[dict]:
     jobs = [dict(model=name, label=kind, make=(lambda k=kind, m=models[name]:
                                                    make_controller(k, m, a, ENV[0])),
                  horizon=np.nan if kind == "LQR" else a.horizon, limit=None)
-            for name in models for kind in a.controllers]
+            for name in models for kind in a.controllers
+            if not (name.endswith("(goal-weighted)") and kind == "NonlinearMPC")]
+    if not a.no_linear_reference:
+        jobs += [dict(model="exact linearisation", label=kind, limit=None,
+                      horizon=np.nan if kind == "LQR" else a.horizon,
+                      make=lambda k=kind: LinearReference(ENV[0], k, a))
+                 for kind in ("LQR", "LinearMPC")]
     if "DKRC" in models:
         m = models["DKRC"]
         st = dict(terminal="stage")
@@ -256,6 +343,12 @@ def targets(s: pd.DataFrame, a) -> pd.DataFrame:
          "1.0 (all starts)", get("DKRC", stage, "hanging", "success_rate"), lambda v: v >= 1.0),
         ("DKRC+LinearMPC near-upright success rate", ">= 0.95",
          get("DKRC", "LinearMPC", "near_upright", "success_rate"), lambda v: v >= 0.95),
+        ("DKRC (goal-weighted)+LinearMPC near-upright success rate", ">= 0.95",
+         get("DKRC (goal-weighted)", "LinearMPC", "near_upright", "success_rate"),
+         lambda v: v >= 0.95),
+        ("exact linearisation+LinearMPC near-upright success rate (the linear ceiling)",
+         "reference", get("exact linearisation", "LinearMPC", "near_upright", "success_rate"),
+         lambda v: True),
         (f"DKRC+LinearMPC median solve ms (L={a.horizon}, near_upright)", "<= 0.2",
          get("DKRC", "LinearMPC", "near_upright", "median_solve_ms"), lambda v: v <= 0.2),
         ("DKRC+NonlinearMPC median solve ms (reset)", "<= 10",
@@ -437,6 +530,7 @@ def main(argv=None) -> int:
         "models": {k: {"dictionary": repr(m.dictionary), "N": m.n_lift_,
                        "meta": {kk: vv for kk, vv in m.meta_.items() if kk in ("seed", "episodes", "steps")}}
                    for k, m in models.items()},
+        "goal_width_selection": SELECTION,
         "versions": _versions(),
         "cpu_count": os.cpu_count(),
         "loadavg_start": load0,

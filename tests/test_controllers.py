@@ -448,15 +448,10 @@ def test_the_formulation_rejects_bad_pieces():
 
 # ----------------------------------------------------------------------------------- the study
 @pytest.mark.slow
-def test_controller_benchmark_study_runs_quick(tmp_path, monkeypatch):
+def test_controller_benchmark_study_runs_quick(tmp_path):
     import runpy
     from pathlib import Path
 
-    import koopctl.controllers as C
-
-    for name in C.__all__:  # until koopctl exports the controller names itself
-        if not hasattr(kc, name):
-            monkeypatch.setattr(kc, name, getattr(C, name), raising=False)
     study = Path(__file__).resolve().parents[1] / "studies" / "controller_benchmark.py"
     mod = runpy.run_path(str(study))
     assert mod["main"](["--quick", "--out", str(tmp_path), "--no-progress"]) == 0
@@ -465,6 +460,12 @@ def test_controller_benchmark_study_runs_quick(tmp_path, monkeypatch):
     s = pd.read_csv(tmp_path / "summary.csv")
     assert {"mean_return", "success_rate", "median_solve_ms", "latency_ratio_to_oracle"} <= set(s)
     assert (s["bound_violations"] == 0).all()
+    assert {"DMD (goal-weighted)", "DKRC (goal-weighted)", "exact linearisation"} <= set(s["model"])
+    # the linear reference is the exact linearisation of the env's semi-implicit Euler step
+    ref = mod["LinearReference"](kc.make_env("Pendulum-v1"), "LQR", mod["parse_args"](["--quick"]))
+    dt = 0.05
+    np.testing.assert_allclose(ref.model.A_, [[1 + 15 * dt**2, dt], [15 * dt, 1]], atol=1e-12)
+    np.testing.assert_allclose(ref.model.B_, [[3 * dt**2], [3 * dt]], atol=1e-12)
     for f in ("episodes.csv", "targets.csv", "qp_solvers.csv", "controller_benchmark.png",
               "run.json"):
         assert (tmp_path / f).exists(), f
