@@ -29,3 +29,27 @@ def test_prediction_benchmark_quick(tmp_path):
     one = df[df.horizon == 1].set_index("model")["rmse_mean"]
     assert (one.drop("persistence") < one["persistence"]).all()
     assert (tmp_path / "prediction_error.png").stat().st_size > 10_000
+
+
+def test_local_response_quick(tmp_path):
+    run_study("local_response.py", "--quick", "--out", tmp_path)
+    df = pd.read_csv(tmp_path / "local_response.csv")
+    assert {"exact linearisation", "DMD", "EDMD-RBF21"} <= set(df["model"])
+    assert (tmp_path / "local_response.png").stat().st_size > 10_000
+    # the exact linearisation's impulse response in closed form: h_0 = 3 dt², h_1 = (1+15dt²)3dt² + 3dt²
+    ex = df[df["model"] == "exact linearisation"]["impulse"].to_numpy()
+    dt = 0.05
+    np.testing.assert_allclose(ex[:2], [3 * dt**2, (1 + 15 * dt**2) * 3 * dt**2 + dt * 3 * dt],
+                               rtol=1e-12)
+    # a model's impulse response equals the difference of two of its own rollouts
+    import koopctl as kc
+    mod = runpy.run_path(str(STUDIES / "local_response.py"))
+    env = kc.make_env("Pendulum-v1")
+    data = kc.collect(env, episodes=8, steps=60, seed=0)
+    m = kc.KoopmanModel(kc.Identity(), goal_width=1.0).fit(data, env.goal)
+    imp, _ = mod["responses"](m, env.goal, 6)
+    U0 = np.tile(m.u0_, (6, 1))
+    U1 = U0.copy()
+    U1[0] += 1.0
+    diff = m.predict(env.goal, U1)[1:, 1] - m.predict(env.goal, U0)[1:, 1]
+    np.testing.assert_allclose(imp, diff, atol=1e-10)
