@@ -47,6 +47,17 @@ per-state test RMSE of [cos θ, sin θ, θ̇] at 10 steps, ``studies/dkrc_ablati
   stronger push (``rank_tol=1e-2``, ``w_rank=1``) costs accuracy;
 - 25 epochs (early stopping, patience 6) take about 65 CPU seconds.
 
+Control near the goal (``goal_width``, off by default): trained on the paper's random-policy
+data, the lift predicts well on that data's distribution, but a linear controller on it does not
+hold the pendulum at the top: the data sits mostly near the bottom, where the torque turns sin θ
+the other way, and the fitted C A^k B for sin θ is negative where the exact linearisation's is
+positive (``studies/local_response.py``). Weighting the final least squares towards the goal
+(``KoopmanModel(goal_width=...)``) turns that response positive but leaves it far too small,
+and the LQR success from near-upright starts jumps between 0 and 92 % as the width moves from
+0.3 to 1.5 (DMD, with the same weights, holds 98 %); weighting the training as well
+(``DKRC(goal_width=...)``) measured no better (LQR 0–5 % of 20 starts at widths 0.5 and 1.0).
+See the README's controller benchmark.
+
 What limits it: with v entering through a constant B, a linear lift cannot represent the
 state-dependent effect of the torque on (cos θ, sin θ) (a bilinear term). On uncontrolled data
 the same trainer predicts 10 steps 30× better than EDMD; with inputs the sin θ error stays near
