@@ -150,6 +150,19 @@ def hover_input(data: kc.Dataset, max_tilt: float = MAX_TILT) -> np.ndarray:
     return -np.linalg.pinv(W[2: 2 + m].T) @ W[2 + m]
 
 
+def lander_data(env, games: int = GAMES) -> tuple[kc.Dataset, kc.Dataset, np.ndarray, dict]:
+    """Step 1-3 of the pipeline: ``games`` collected games, their upright free flight, u0, provenance.
+
+    Returns ``(raw, flight, u0, prov)``: the collected games, :func:`flight_data` of them, the
+    :func:`hover_input` of the flight data (m,), and the record :func:`train_dkrc` keeps.
+    """
+    raw = kc.collect(env, episodes=games, **COLLECT)
+    data = flight_data(raw)
+    prov = {"games": games, "pairs_collected": raw.n_transitions, "pairs": data.n_transitions,
+            "collect": COLLECT, "max_tilt": MAX_TILT, "end_trim": END_TRIM}
+    return raw, data, hover_input(data), prov
+
+
 def _centred(data: kc.Dataset, u0: np.ndarray) -> kc.Dataset:
     return kc.Dataset.from_trajectories(data.states, [u - u0 for u in data.inputs], meta=data.meta)
 
@@ -340,14 +353,10 @@ def main(argv=None) -> pd.DataFrame:
     progress = not a.no_progress
     seeds = list(range(a.seeds))
     env = kc.make_env(ENV_ID)
-    raw = kc.collect(env, episodes=a.games, **COLLECT)
-    data = flight_data(raw)
-    u0 = hover_input(data)
+    raw, data, u0, prov = lander_data(env, a.games)
     label = f"{a.games} games"
     print(f"data: {a.games} games, {raw.n_transitions} pairs collected, {data.n_transitions} in "
           f"upright free flight; hover input u0 = {np.round(u0, 4).tolist()}")
-    prov = {"games": a.games, "pairs_collected": raw.n_transitions, "pairs": data.n_transitions,
-            "collect": COLLECT, "max_tilt": MAX_TILT, "end_trim": END_TRIM}
     if a.train:
         dkrc = train_dkrc(env, data, u0, a.dkrc_params, prov)
         source = "trained"
@@ -385,9 +394,7 @@ def main(argv=None) -> pd.DataFrame:
         run(mpc, "dkrc + mpc, no touchdown", "dkrc", "mpc (no touchdown)")
         # the identity action map, same pipeline
         env_id = kc.make_env(ENV_ID, action_map="identity")
-        raw_i = kc.collect(env_id, episodes=a.games, **COLLECT)
-        data_i = flight_data(raw_i)
-        u0_i = hover_input(data_i)
+        _, data_i, u0_i, _ = lander_data(env_id, a.games)
         print(f"identity map: {data_i.n_transitions} pairs, hover input u0 = "
               f"{np.round(u0_i, 4).tolist()} (true hover action 0.111)")
         dkrc_i = train_dkrc(env_id, data_i, u0_i, a.dkrc_params, {"action_map": "identity"})

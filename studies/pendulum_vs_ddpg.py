@@ -4,6 +4,7 @@
     python studies/pendulum_vs_ddpg.py --retrain      # retrain DDPG (20k steps, RL Zoo settings)
     python studies/pendulum_vs_ddpg.py --algos ddpg td3 sac
     python studies/pendulum_vs_ddpg.py --lander --lander-steps 50000
+    python studies/pendulum_vs_ddpg.py --lander-only --methods rl lqr mpc nmpc   # the lander table
     python studies/pendulum_vs_ddpg.py --quick        # seconds, for the tests
 
 Methods, each run by ``koopctl.evaluate`` in the real gymnasium environment on the same seeds
@@ -28,13 +29,28 @@ in the model.
 Writes into ``--out``: ``summary.csv`` (one row per method and start), ``episodes.csv`` (one row
 per episode), ``phase_<start>.png`` (the paper's figure: trajectories in (θ, θ̇) over the energy
 level lines, RL left, the best DKRC row right) and ``comparison.json`` (arguments, versions, training
-records). With ``--lander`` the same for LunarLanderContinuous-v3 (RL steps labelled in the
-method name; DKRC trained on 5 games as in the paper unless ``models/lander_dkrc`` exists; no
-oracle, no phase figure), into ``<out>/lander``.
+records). With ``--lander`` the same for LunarLanderContinuous-v3, into ``<out>/lander``
+(``--lander-only``: the lander alone), on seeds ``--seed-offset`` … ``+ --lander-episodes``:
+
+- DDPG as above with the Zoo's LunarLanderContinuous settings but ``--lander-steps`` (default
+  50000; the Zoo trains 300000), the step count in the method name, e.g. "DDPG (50000 steps)";
+  policy in ``models/lander_ddpg``;
+- the DKRC rows exactly as ``studies/lunar_lander.py`` makes them (imported from that study, one
+  copy): the model ``models/lander_dkrc`` (``--dkrc train`` and ``--dkrc-budgets``: its
+  pipeline, five games of uniform inputs cut to upright free flight, u0 = the hover input), and
+  its ``koopman_controllers``: LQR (``--methods lqr``, lander only), LinearMPC (its horizon 30,
+  daqp) and NonlinearMPC (its horizon 20, real-time iteration), all with ``terminal="dare"`` and
+  wrapped in its ``Touchdown`` phase (engines off below y = 0.02), without which a lifted model
+  of free flight hovers over the pad and never lands. ``--horizon`` and ``--nmpc-mode`` are the
+  pendulum's; there is no oracle and no phase figure. DKRC's environment samples are the
+  transitions of the five collected games (``pairs_collected``), its training samples the
+  upright free-flight pairs the model is fitted on.
 """
 from __future__ import annotations
 
 import argparse
+import functools
+import importlib.util
 import json
 import sys
 import time
@@ -66,6 +82,19 @@ def _api(name):
     return None
 
 
+@functools.lru_cache(maxsize=None)
+def lander_study():
+    """``studies/lunar_lander.py`` as a module: the lander's DKRC pipeline and controllers live there."""
+    spec = importlib.util.spec_from_file_location("koopctl_study_lunar_lander",
+                                                  ROOT / "studies" / "lunar_lander.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+_CONTROLLER_NAMES = {"lqr": "LQR", "mpc": "LinearMPC", "nmpc": "NonlinearMPC"}
+
+
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--algos", nargs="+", choices=ALGOS, default=["ddpg"], help="RL algorithms (default ddpg)")
@@ -80,7 +109,8 @@ def parse_args(argv=None):
     p.add_argument("--oracle-horizon", type=int, default=60, help="horizon of the oracle MPC (default 60)")
     p.add_argument("--nmpc-mode", choices=["rti", "converged"], default="rti")
     p.add_argument("--methods", nargs="+", default=["rl", "mpc", "nmpc", "oracle"],
-                   choices=["rl", "mpc", "nmpc", "oracle"], help="which rows to run")
+                   choices=["rl", "lqr", "mpc", "nmpc", "oracle"],
+                   help="which rows to run (lqr: the lander only)")
     p.add_argument("--dkrc", choices=["auto", "load", "train"], default="auto",
                    help="load models/pendulum_dkrc (auto: if present, else train)")
     p.add_argument("--dkrc-model", type=Path, default=ROOT / "models" / "pendulum_dkrc")
@@ -90,17 +120,19 @@ def parse_args(argv=None):
                    help="also train DKRC in the study on this many games each (e.g. 5 20), "
                         "for the sample-efficiency question")
     p.add_argument("--policy-dir", type=Path, default=ROOT / "models",
-                   help="where RL policies are looked up and saved (<dir>/pendulum_<algo>)")
+                   help="where RL policies are looked up and saved (<dir>/pendulum_<algo>, <dir>/lander_<algo>)")
     p.add_argument("--lander", action="store_true", help="also run the comparison on LunarLanderContinuous-v3")
+    p.add_argument("--lander-only", action="store_true", help="run the lander comparison alone")
     p.add_argument("--lander-steps", type=int, default=50000,
                    help="RL training steps on the lander (the Zoo uses 300000; default 50000)")
-    p.add_argument("--lander-episodes", type=int, default=20, help="evaluation episodes on the lander")
+    p.add_argument("--lander-episodes", type=int, default=50, help="evaluation episodes on the lander (50)")
     p.add_argument("--lander-dkrc-model", type=Path, default=ROOT / "models" / "lander_dkrc")
     p.add_argument("--threads", type=int, default=1, help="torch threads for training (default 1)")
     p.add_argument("--out", type=Path, default=Path("results/pendulum_vs_ddpg"))
     p.add_argument("--quick", action="store_true", help="tiny settings, for the tests")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
+    a.lander = a.lander or a.lander_only
     a.hyperparams = None
     a.episode_steps = None
     if a.quick:
@@ -138,7 +170,12 @@ def get_policy(env, tag: str, algo: str, steps: int, a) -> tuple[RLPolicy, str]:
 
 
 def train_dkrc(env, a, episodes: int, steps: int):
-    """A DKRC model fitted on ``episodes`` freshly collected games (70/15/15 split by game)."""
+    """A DKRC model fitted on ``episodes`` freshly collected games (70/15/15 split by game).
+
+    On the lander: ``studies/lunar_lander.py``'s pipeline (``steps`` is its ``COLLECT``'s).
+    """
+    if getattr(env, "kind", "") == "lander":
+        return train_lander_dkrc(env, a, episodes)
     DKRC = _api("DKRC")
     if DKRC is None:
         return None, "DKRC is not available in this koopctl"
@@ -154,6 +191,18 @@ def train_dkrc(env, a, episodes: int, steps: int):
     return model, f"trained on {data}"
 
 
+def train_lander_dkrc(env, a, games: int):
+    """A lander DKRC model made as ``studies/lunar_lander.py --train`` makes it, on ``games`` games."""
+    ll = lander_study()
+    raw, data, u0, prov = ll.lander_data(env, games)
+    params = dict(ll.DKRC_PARAMS, random_state=a.seed, num_threads=a.threads, progress=not a.no_progress)
+    if a.dkrc_epochs is not None:
+        params["epochs"] = a.dkrc_epochs
+    model = ll.train_dkrc(env, data, u0, params, prov)
+    return model, (f"trained as studies/lunar_lander.py does on {games} games ({data.n_transitions} "
+                   f"of {raw.n_transitions} pairs in upright free flight)")
+
+
 def get_dkrc(env, model_path: Path, a, episodes: int, steps: int):
     """The DKRC model: loaded from ``model_path`` or trained on freshly collected data."""
     if a.dkrc == "load" or (a.dkrc == "auto" and (model_path / "model.json").is_file()):
@@ -164,7 +213,7 @@ def get_dkrc(env, model_path: Path, a, episodes: int, steps: int):
 def _dkrc_samples(model) -> tuple[int, int | None, float | None]:
     meta = model.meta_
     n_train = int(meta.get("n_transitions") or model.fit_info_.get("n_transitions"))
-    collected = meta.get("n_transitions_collected")
+    collected = meta.get("n_transitions_collected", meta.get("pairs_collected"))  # pendulum, lander
     if collected is None and meta.get("episodes") and meta.get("steps"):
         # every transition collected (exact unless episodes ended early, as lander crashes do)
         collected = int(meta["episodes"]) * int(meta["steps"])
@@ -186,7 +235,11 @@ def build_methods(env, tag: str, a, rl_steps: int, dkrc_path: Path, dkrc_episode
                             "env_samples": pol.meta["env_samples"], "train_samples": pol.meta["env_samples"],
                             "train_time_s": pol.meta["train_time_s"]})
             records[name] = {k: v for k, v in pol.meta.items() if k != "env"} | {"how": how}
-    want = [m for m in ("mpc", "nmpc") if m in a.methods]
+    lander = tag == "lander"
+    want = [m for m in ("lqr", "mpc", "nmpc") if m in a.methods]
+    if "lqr" in want and not lander:
+        print("lqr: a DKRC + LQR row is run on the lander only; skipped on the pendulum")
+        want.remove("lqr")
     dkrcs = []
     if want:
         dkrcs.append(("DKRC", *get_dkrc(env, dkrc_path, a, dkrc_episodes, dkrc_steps)))
@@ -201,17 +254,28 @@ def build_methods(env, tag: str, a, rl_steps: int, dkrc_path: Path, dkrc_episode
                           "env_samples_collected": collected, "train_time_s": t,
                           "meta": {k: v for k, v in model.meta_.items() if k in (
                               "seed", "episodes", "steps", "policy", "best_epoch", "epochs_run",
-                              "stop_reason", "train_time_s")}}
+                              "stop_reason", "train_time_s", "games", "pairs", "pairs_collected",
+                              "u0", "train_wall_s")}}
         Q, R, bounds = env.Q, env.R, env.action_bounds
+        if lander:  # the lunar-lander study's controllers, Touchdown phase included
+            ll = lander_study()
+            built = ll.koopman_controllers(env, model, nmpc="nmpc" in want)
+            records[label]["controllers"] = (
+                f"studies/lunar_lander.py koopman_controllers: LQR, LinearMPC (horizon "
+                f"{ll.MPC_HORIZON}, daqp), NonlinearMPC (horizon {ll.NMPC_HORIZON}, rti), "
+                f"terminal 'dare', each in Touchdown (engines off at y <= {ll.TOUCHDOWN_Y})")
         for key in want:
-            cls = _api("LinearMPC" if key == "mpc" else "NonlinearMPC")
-            name = f"{label} + {'LinearMPC' if key == 'mpc' else 'NonlinearMPC'}"
-            if cls is None:
-                print(f"{name}: the controllers are not available in this koopctl; skipped")
-                continue
-            extra = {} if key == "mpc" else {"mode": a.nmpc_mode}
-            methods.append({"method": name, "family": "dkrc",
-                            "ctrl": cls(model, a.horizon, Q, R, bounds, **extra),
+            name = f"{label} + {_CONTROLLER_NAMES[key]}"
+            if lander:
+                ctrl = built[key]
+            else:
+                cls = _api(_CONTROLLER_NAMES[key])
+                if cls is None:
+                    print(f"{name}: the controllers are not available in this koopctl; skipped")
+                    continue
+                extra = {} if key == "mpc" else {"mode": a.nmpc_mode}
+                ctrl = cls(model, a.horizon, Q, R, bounds, **extra)
+            methods.append({"method": name, "family": "dkrc", "ctrl": ctrl,
                             "env_samples": collected if collected is not None else n_train,
                             "train_samples": n_train, "train_time_s": t})
     if "oracle" in a.methods and getattr(env, "kind", "") == "pendulum" and _api("OracleMPC") is not None:
@@ -280,22 +344,25 @@ def run(env, tag: str, out: Path, a, rl_steps: int, seeds: list[int], starts: li
 
 def main(argv=None) -> pd.DataFrame:
     a = parse_args(argv)
-    env = kc.make_env("Pendulum-v1")
-    summary = run(env, "pendulum", a.out, a, a.steps, a.eval_seeds, a.starts, a.dkrc_model,
-                  a.dkrc_episodes, 200 if not a.quick else 60)
+    parts, written = [], []
+    if not a.lander_only:
+        env = kc.make_env("Pendulum-v1")
+        parts.append(run(env, "pendulum", a.out, a, a.steps, a.eval_seeds, a.starts, a.dkrc_model,
+                         a.dkrc_episodes, 200 if not a.quick else 60).assign(env=env.env_id))
+        written.append(a.out / "summary.csv")
     if a.lander:
         lander = kc.make_env("LunarLanderContinuous-v3")
         seeds = list(range(a.seed_offset, a.seed_offset + a.lander_episodes))
-        # the paper trains DKRC on five games (1876 transitions)
-        ls = run(lander, "lander", a.out / "lander", a, a.lander_steps, seeds, ["reset"],
-                 a.lander_dkrc_model, 5, 400 if not a.quick else 60)
-        summary = pd.concat([summary.assign(env="Pendulum-v1"), ls.assign(env=lander.env_id)],
-                            ignore_index=True)
+        ll = lander_study()  # the paper's five games, collected and filtered as that study does
+        parts.append(run(lander, "lander", a.out / "lander", a, a.lander_steps, seeds, ["reset"],
+                         a.lander_dkrc_model, ll.GAMES, ll.COLLECT["steps"]).assign(env=lander.env_id))
+        written.append(a.out / "lander" / "summary.csv")
+    summary = pd.concat(parts, ignore_index=True)
     cols = ["method", "start", "mean_return", "std_return", "success_rate", "env_samples",
             "train_samples", "train_time_s"]
     with pd.option_context("display.width", 160, "display.float_format", "{:.4g}".format):
         print(summary[[c for c in ["env", *cols] if c in summary]].to_string(index=False))
-    print(f"wrote {a.out / 'summary.csv'}")
+    print("wrote " + ", ".join(map(str, written)))
     return summary
 
 

@@ -210,3 +210,38 @@ def test_pendulum_vs_ddpg_quick_lander(tmp_path):
     assert set(s["method"]) == {"DDPG (300 steps)", "DKRC + LinearMPC"}  # the RL budget is labelled
     assert (s["start"] == "reset").all() and (s["bound_violations"] == 0).all()
     assert (tmp_path / "policies" / "lander_ddpg" / "policy.json").is_file()
+
+
+def test_pendulum_vs_ddpg_lander_controllers_are_the_lander_study_s(tmp_path):
+    """The lander's DKRC rows are studies/lunar_lander.py's controllers, Touchdown phase included."""
+    study = runpy.run_path(str(STUDY))
+    a = study["parse_args"](["--quick", "--no-progress", "--lander-only", "--methods", "lqr", "mpc",
+                             "--out", str(tmp_path)])
+    ll = study["lander_study"]()
+    env = kc.make_env("LunarLanderContinuous-v3")
+    methods, records = study["build_methods"](env, "lander", a, a.lander_steps,
+                                              ROOT / "models" / "lander_dkrc", ll.GAMES, 1000)
+    assert [m["method"] for m in methods] == ["DKRC + LQR", "DKRC + LinearMPC"]
+    model = kc.load(ROOT / "models" / "lander_dkrc")
+    for m in methods:
+        ctrl = m["ctrl"]
+        assert isinstance(ctrl, ll.Touchdown) and ctrl.height == ll.TOUCHDOWN_Y
+        ctrl.reset()
+        assert np.array_equal(ctrl(np.array([0.1, ll.TOUCHDOWN_Y / 2, 0, 0, -0.1, 0])), np.zeros(2))
+        # samples: the five collected games' transitions, of which the model is fitted on the upright ones
+        assert m["env_samples"] == model.meta_["pairs_collected"] and m["train_samples"] == model.meta_["n_transitions"]
+    assert isinstance(methods[1]["ctrl"].ctrl, kc.LinearMPC) and "Touchdown" in records["DKRC"]["controllers"]
+
+
+@pytest.mark.slow
+def test_pendulum_vs_ddpg_quick_lander_only(tmp_path):
+    pytest.importorskip("stable_baselines3")
+    pytest.importorskip("Box2D")
+    run_study("--quick", "--no-progress", "--lander-only", "--methods", "rl", "lqr", "mpc", "nmpc",
+              "--out", tmp_path)
+    assert not (tmp_path / "summary.csv").exists()  # no pendulum rows
+    s = pd.read_csv(tmp_path / "lander" / "summary.csv")
+    assert list(s["method"]) == ["DDPG (300 steps)", "DKRC + LQR", "DKRC + LinearMPC", "DKRC + NonlinearMPC"]
+    assert {"mean_return", "std_return", "success_rate", "env_samples", "train_samples",
+            "train_time_s"} <= set(s.columns)
+    assert len(pd.read_csv(tmp_path / "lander" / "episodes.csv")) == len(s)  # --quick: one seed
