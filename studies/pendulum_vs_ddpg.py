@@ -15,8 +15,11 @@ Methods, each run by ``koopctl.evaluate`` in the real gymnasium environment on t
   ``models/pendulum_<algo>`` when that folder holds one trained with the asked algorithm,
   steps and seed; otherwise it is trained. A trained policy is saved there if the folder holds
   no policy yet or ``--retrain`` is given, else into ``<out>/policies`` (never in ``--quick``);
-- DKRC + LinearMPC and DKRC + NonlinearMPC on the shipped model ``models/pendulum_dkrc``
-  (``--dkrc load``; ``--dkrc train`` fits a new one on freshly collected data);
+- DKRC + LinearMPC (horizon ``--horizon``) and DKRC + NonlinearMPC (horizon
+  ``--nmpc-horizon``, default 60, terminal ``--nmpc-terminal``, default "stage": the best DKRC
+  configuration of ``studies/controller_benchmark.py``) on the shipped model
+  ``models/pendulum_dkrc`` (``--dkrc load``; ``--dkrc train`` fits a new one on freshly
+  collected data);
 - with ``--dkrc-budgets 5 20``: DKRC trained in the study on 5 and 20 freshly collected games
   (200 steps each), with the same controllers: how much data DKRC needs;
 - the oracle: MPC on the true pendulum model (needs no training data).
@@ -108,6 +111,11 @@ def parse_args(argv=None):
     p.add_argument("--horizon", type=int, default=20, help="horizon of the DKRC MPCs (default 20)")
     p.add_argument("--oracle-horizon", type=int, default=60, help="horizon of the oracle MPC (default 60)")
     p.add_argument("--nmpc-mode", choices=["rti", "converged"], default="rti")
+    p.add_argument("--nmpc-horizon", type=int, default=60,
+                   help="horizon of the DKRC NonlinearMPC (default 60)")
+    p.add_argument("--nmpc-terminal", choices=["stage", "dare"], default="stage",
+                   help="terminal weight of the DKRC NonlinearMPC (default 'stage': Q on the "
+                        "final state; the best DKRC row of studies/controller_benchmark.py)")
     p.add_argument("--methods", nargs="+", default=["rl", "mpc", "nmpc", "oracle"],
                    choices=["rl", "lqr", "mpc", "nmpc", "oracle"],
                    help="which rows to run (lqr: the lander only)")
@@ -137,6 +145,7 @@ def parse_args(argv=None):
     a.episode_steps = None
     if a.quick:
         a.steps, a.episodes, a.horizon, a.oracle_horizon = 400, 2, 8, 10
+        a.nmpc_horizon = 8
         a.hyperparams = {"learning_starts": 200, "policy_kwargs": {"net_arch": [32, 32]}}
         a.episode_steps = 60
         a.dkrc_episodes, a.dkrc_epochs = 12, 3 if a.dkrc_epochs is None else a.dkrc_epochs
@@ -273,8 +282,11 @@ def build_methods(env, tag: str, a, rl_steps: int, dkrc_path: Path, dkrc_episode
                 if cls is None:
                     print(f"{name}: the controllers are not available in this koopctl; skipped")
                     continue
-                extra = {} if key == "mpc" else {"mode": a.nmpc_mode}
-                ctrl = cls(model, a.horizon, Q, R, bounds, **extra)
+                if key == "mpc":
+                    ctrl = cls(model, a.horizon, Q, R, bounds)
+                else:
+                    ctrl = cls(model, a.nmpc_horizon, Q, R, bounds, mode=a.nmpc_mode,
+                               terminal=a.nmpc_terminal)
             methods.append({"method": name, "family": "dkrc", "ctrl": ctrl,
                             "env_samples": collected if collected is not None else n_train,
                             "train_samples": n_train, "train_time_s": t})
