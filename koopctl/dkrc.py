@@ -587,8 +587,9 @@ class DKRC:
         def nmse(E, w=w_rows):  # weighted mean over rows of the variance-normalised square
             return (((E**2) / var).mean(dim=1) * w).mean()
 
-        K = self._lstsq(torch, Z0, Z1, w_rows)  # (N, N): Z1 ≈ Z0 K
-        W = self._lstsq(torch, torch.cat([Z0, V0], dim=1), Z1, w_rows)
+        w_fit = w_rows if self.goal_width is not None else None  # (unweighted: the paper's fits)
+        K = self._lstsq(torch, Z0, Z1, w_fit)  # (N, N): Z1 ≈ Z0 K
+        W = self._lstsq(torch, torch.cat([Z0, V0], dim=1), Z1, w_fit)
         A_ls, B_ls = W[:N].T, W[N:].T
         A, B = (A_ls, B_ls) if AB is None else AB
         terms = {
