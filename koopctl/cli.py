@@ -78,6 +78,8 @@ _GRID_FLAGS = (
     ("--dkrc-epochs", "dkrc_epochs", int, None, "epochs when --train-dkrc"),
     ("--mpc-solver", "mpc_solver", str, None, "solver= of LinearMPC (its default otherwise)"),
     ("--nmpc-mode", "nmpc_mode", str, None, "mode= of NonlinearMPC (its default otherwise)"),
+    ("--goal-width", "goal_width", float, None,
+     "fit A, B weighted towards the goal (KoopmanModel(goal_width=...)); default: plain fit"),
 )
 
 

@@ -111,7 +111,7 @@ _LIST_FIELDS = ("dictionaries", "controllers", "horizons", "n_lifts", "q_scales"
                 "starts", "seeds")
 #: Fields that must match when a sweep resumes into an existing folder (everything but the grid).
 _SETTING_FIELDS = ("env_id", "steps", "data_episodes", "data_steps", "dkrc_model", "train_dkrc",
-                   "dkrc_epochs", "mpc_solver", "nmpc_mode")
+                   "dkrc_epochs", "mpc_solver", "nmpc_mode", "goal_width")
 
 
 def default_dkrc_path() -> Path:
@@ -167,6 +167,10 @@ class SweepSpec:
         ``solver=`` of :class:`koopctl.LinearMPC` (its default otherwise).
     nmpc_mode : str, optional
         ``mode=`` of :class:`koopctl.NonlinearMPC` (its default otherwise).
+    goal_width : float, optional
+        Fit every model's A and B by least squares weighted towards the goal
+        (``KoopmanModel(goal_width=...)``; a loaded or trained DKRC lift is refitted that way on
+        the sweep's training data, its u0 kept). None (default): the plain fit.
     """
 
     dictionaries: tuple[str, ...] = ("dmd", "edmd-rbf", "dkrc")
@@ -187,6 +191,7 @@ class SweepSpec:
     dkrc_epochs: Optional[int] = None
     mpc_solver: Optional[str] = None
     nmpc_mode: Optional[str] = None
+    goal_width: Optional[float] = None
 
     def __post_init__(self) -> None:
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
@@ -221,6 +226,8 @@ class SweepSpec:
             set_("steps", _int(self.steps, "steps", 1))
         if self.dkrc_epochs is not None:
             set_("dkrc_epochs", _int(self.dkrc_epochs, "dkrc_epochs", 1))
+        if self.goal_width is not None:
+            set_("goal_width", _scale(self.goal_width, "goal_width"))
         if not isinstance(self.env_id, str) or not self.env_id:
             raise SpecError(f"env_id must be a gymnasium id string, got {self.env_id!r}")
         if not isinstance(self.train_dkrc, bool):
@@ -257,6 +264,8 @@ class SweepSpec:
         """The fixed (non-grid) settings; a resume must use the same ones."""
         out = {k: getattr(self, k) for k in _SETTING_FIELDS}
         out["dkrc_model"] = str(self.dkrc_path.resolve())
+        if out["goal_width"] is None:  # (absent, so sweeps written before the field resume)
+            del out["goal_width"]
         return out
 
     def dkrc_fingerprint(self) -> Optional[str]:
@@ -467,7 +476,7 @@ def expand_grid(spec: SweepSpec, n_state: int = 3) -> list[Config]:
 # ---------------------------------------------------------------------------------- building
 def build_model(dictionary: str, n_lift: Optional[int], data, goal, seed: int = 0,
                 dkrc_model: Optional[str | os.PathLike] = None, train_dkrc: bool = False,
-                dkrc_epochs: Optional[int] = None):
+                dkrc_epochs: Optional[int] = None, goal_width: Optional[float] = None):
     """Fit (or load) one Koopman model of a sweep.
 
     Parameters
@@ -482,6 +491,8 @@ def build_model(dictionary: str, n_lift: Optional[int], data, goal, seed: int = 
         ``random_state`` of the RBF centres and of DKRC training.
     dkrc_model : path, optional
         DKRC folder to load (default :func:`default_dkrc_path`) unless ``train_dkrc``.
+    goal_width : float, optional
+        Goal-weighted A, B (see :class:`SweepSpec`); a DKRC lift is refitted on ``data``.
 
     Returns
     -------
@@ -492,7 +503,12 @@ def build_model(dictionary: str, n_lift: Optional[int], data, goal, seed: int = 
     from .model import KoopmanModel
 
     if dictionary == "dkrc" and not train_dkrc:
-        return load(dkrc_model if dkrc_model is not None else default_dkrc_path())
+        model = load(dkrc_model if dkrc_model is not None else default_dkrc_path())
+        if goal_width is None:
+            return model
+        if data is None:
+            raise ValueError("goal_width refits the DKRC model and needs training data")
+        return KoopmanModel(model.dictionary, u0=model.u0_, goal_width=goal_width).fit(data, goal)
     if data is None:
         raise ValueError(f"dictionary {dictionary!r} needs training data")
     n = data.n_state
@@ -515,10 +531,13 @@ def build_model(dictionary: str, n_lift: Optional[int], data, goal, seed: int = 
             kw["n_lift"] = n_lift
         if dkrc_epochs is not None:
             kw["epochs"] = dkrc_epochs
-        return koopctl.DKRC(**kw).fit(train, val, goal=goal)
+        model = koopctl.DKRC(**kw).fit(train, val, goal=goal)
+        if goal_width is None:
+            return model
+        return KoopmanModel(model.dictionary, u0=model.u0_, goal_width=goal_width).fit(train, goal)
     else:
         raise SpecError(f"unknown dictionary {dictionary!r}{_suggest(dictionary, DICTIONARIES)}")
-    return KoopmanModel(lift).fit(data, goal=goal)
+    return KoopmanModel(lift, goal_width=goal_width).fit(data, goal=goal)
 
 
 def make_controller(controller: str, model, env, horizon: Optional[int] = None,
@@ -570,12 +589,13 @@ def _default_model_factory(config: Config, settings: dict[str, Any], env):
     from .envs import collect
 
     data = None
-    if not (config.dictionary == "dkrc" and not settings["train_dkrc"]):
+    goal_width = settings.get("goal_width")
+    if not (config.dictionary == "dkrc" and not settings["train_dkrc"] and goal_width is None):
         data, _ = _cached(("data", _settings_key(settings), config.seed), lambda: collect(
             env, episodes=settings["data_episodes"], steps=settings["data_steps"], seed=config.seed))
     return build_model(config.dictionary, config.n_lift, data, env.goal, seed=config.seed,
                        dkrc_model=settings["dkrc_model"], train_dkrc=settings["train_dkrc"],
-                       dkrc_epochs=settings["dkrc_epochs"])
+                       dkrc_epochs=settings["dkrc_epochs"], goal_width=goal_width)
 
 
 def _default_controller_factory(config: Config, model, env, settings: dict[str, Any]):

@@ -124,6 +124,7 @@ def check_exactly_once(out, spec):
     ({"n_lifts": [3], "dictionaries": ["edmd-rbf"]}, ["n_lifts", "edmd-rbf", ">= 4"]),
     ({"horizons": []}, ["horizons", "empty"]),
     ({"dictionaries": ["dkrc"], "dkrc_model": "/nonexistent/model"}, ["dkrc", "/nonexistent/model"]),
+    ({"goal_width": -1.0}, ["goal_width", "> 0"]),
 ])
 def test_bad_spec_names_the_problem(kw, words):
     with pytest.raises(SpecError) as err:
@@ -483,3 +484,27 @@ def test_cli_collect_train_evaluate(tmp_path, capsys):
     e = pd.read_csv(tmp_path / "e.csv")
     assert len(e) == 1 and np.isfinite(e["return"]).all()
     assert "mean_return=" in capsys.readouterr().out
+
+
+def test_goal_width_setting_refits_every_model(tmp_path):
+    import koopctl as kc
+    from koopctl.sweep import build_model
+
+    assert "goal_width" not in SweepSpec(dictionaries=["dmd"]).settings()  # old sweeps resume
+    assert SweepSpec(dictionaries=["dmd"], goal_width=1).settings()["goal_width"] == 1.0
+    env = kc.make_env("Pendulum-v1")
+    data = kc.collect(env, episodes=6, steps=40, seed=0)
+    plain = build_model("dmd", None, data, env.goal)
+    weighted = build_model("dmd", None, data, env.goal, goal_width=0.5)
+    same = kc.KoopmanModel(kc.Identity(), goal_width=0.5).fit(data, env.goal)
+    assert weighted.goal_width == 0.5 and not np.allclose(weighted.B_, plain.B_)
+    np.testing.assert_array_equal(weighted.B_, same.B_)
+    # a saved DKRC-like model: the lift and u0 kept, A and B refitted with the weights
+    saved = kc.KoopmanModel(kc.RBF(n_centers=4, random_state=0), u0=np.array([0.1])).fit(data, env.goal)
+    folder = saved.save(tmp_path / "m")
+    refit = build_model("dkrc", None, data, env.goal, dkrc_model=folder, goal_width=0.5)
+    np.testing.assert_array_equal(refit.u0_, saved.u0_)
+    ref = kc.KoopmanModel(saved.dictionary, u0=saved.u0_, goal_width=0.5).fit(data, env.goal)
+    np.testing.assert_allclose(refit.B_, ref.B_, atol=1e-12)
+    with pytest.raises(ValueError, match="needs training data"):
+        build_model("dkrc", None, None, env.goal, dkrc_model=folder, goal_width=0.5)
