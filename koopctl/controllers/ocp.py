@@ -291,6 +291,26 @@ def _stat_iterations(stats: dict[str, Any]) -> int:
         return -1
 
 
+def _input_guess(W_guess: Any, ocp: "OptimalControlProblem") -> np.ndarray:
+    """W_guess (L, m) as a float array (zeros when None), its shape checked."""
+    L, m = ocp.horizon, ocp.n_input
+    W = np.zeros((L, m)) if W_guess is None else np.asarray(W_guess, dtype=float)
+    if W.shape != (L, m):
+        raise ShapeError(f"W_guess: expected ({L}, {m}), found {W.shape}")
+    return W
+
+
+def _check_input_bounds(W: np.ndarray, ocp: "OptimalControlProblem", ok: bool, status: str,
+                        bound_tol: float) -> tuple[bool, str]:
+    """Reject an NLP answer whose inputs leave the box by more than ``bound_tol`` (relative)."""
+    lo, hi = ocp.input_bounds
+    excess = float(max(0.0, np.max(lo - W), np.max(W - hi)))
+    scale = 1.0 + np.max(np.abs(np.r_[lo, hi][np.isfinite(np.r_[lo, hi])]), initial=0.0)
+    if ok and excess > bound_tol * scale:
+        return False, f"{status} (rejected: input bound exceeded by {excess:.1e})"
+    return ok, status
+
+
 def _stat_status(stats: dict[str, Any]) -> str:
     st = stats.get("return_status", "")
     if not isinstance(st, str) or not st:
@@ -779,9 +799,7 @@ class CondensedQP:
         """
         ocp = self.ocp
         s0 = as_1d(s0, "s0", ocp.n_state)
-        Wg = np.zeros((ocp.horizon, ocp.n_input)) if W_guess is None else np.asarray(W_guess, float)
-        if Wg.shape != (ocp.horizon, ocp.n_input):
-            raise ShapeError(f"W_guess: expected ({ocp.horizon}, {ocp.n_input}), found {Wg.shape}")
+        Wg = _input_guess(W_guess, ocp)
         w, ok, status, it, resid, elapsed = self._solve_vec(s0, Wg.ravel())
         if ok:
             w = np.clip(w, self.lbx, self.ubx)
@@ -1102,9 +1120,7 @@ class MultipleShooting:
         ocp = self.ocp
         n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
         s0 = as_1d(s0, "s0", n)
-        W_guess = np.zeros((L, m)) if W_guess is None else np.asarray(W_guess, dtype=float)
-        if W_guess.shape != (L, m):
-            raise ShapeError(f"W_guess: expected ({L}, {m}), found {W_guess.shape}")
+        W_guess = _input_guess(W_guess, ocp)
         S_guess = ocp.rollout(s0, W_guess) if S_guess is None else np.asarray(S_guess, dtype=float)
         if S_guess.shape != (L + 1, n):
             raise ShapeError(f"S_guess: expected ({L + 1}, {n}), found {S_guess.shape}")
@@ -1117,13 +1133,9 @@ class MultipleShooting:
         stats = self._call.stats()
         W = W.reshape(L, m).copy()
         S = S.reshape(L + 1, n).copy()
-        ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(W)))
-        status = _stat_status(stats)
-        lo, hi = ocp.input_bounds
-        excess = float(max(0.0, np.max(lo - W), np.max(W - hi)))
-        if ok and excess > self.bound_tol * (1.0 + np.max(np.abs(np.r_[lo, hi][np.isfinite(np.r_[lo, hi])]), initial=0.0)):
-            ok = False
-            status = f"{status} (rejected: input bound exceeded by {excess:.1e})"
+        ok, status = _check_input_bounds(
+            W, ocp, bool(stats.get("success", False)) and bool(np.all(np.isfinite(W))),
+            _stat_status(stats), self.bound_tol)
         return OCPSolution(
             W=W, S=S, cost=float(cost[0]),
             success=ok, status=status, iterations=_stat_iterations(stats),
@@ -1198,23 +1210,16 @@ class SingleShooting:
         ocp = self.ocp
         n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
         s0 = as_1d(s0, "s0", n)
-        W_guess = np.zeros((L, m)) if W_guess is None else np.asarray(W_guess, dtype=float)
-        if W_guess.shape != (L, m):
-            raise ShapeError(f"W_guess: expected ({L}, {m}), found {W_guess.shape}")
         lo, hi = ocp.input_bounds
-        W_guess = np.clip(W_guess, lo, hi)
+        W_guess = np.clip(_input_guess(W_guess, ocp), lo, hi)
         t0 = time.perf_counter()
         S, W, cost = self._call(s0, W_guess)
         elapsed = time.perf_counter() - t0
         stats = self._call.stats()
         W = W.reshape(L, m).copy()
         S = S.reshape(L + 1, n).copy()
-        ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(W)))
-        status = _stat_status(stats)
-        excess = float(max(0.0, np.max(lo - W), np.max(W - hi)))
-        scale = 1.0 + np.max(np.abs(np.r_[lo, hi][np.isfinite(np.r_[lo, hi])]), initial=0.0)
-        if ok and excess > self.bound_tol * scale:
-            ok = False
-            status = f"{status} (rejected: input bound exceeded by {excess:.1e})"
+        ok, status = _check_input_bounds(
+            W, ocp, bool(stats.get("success", False)) and bool(np.all(np.isfinite(W))),
+            _stat_status(stats), self.bound_tol)
         return OCPSolution(W=W, S=S, cost=float(cost[0]), success=ok, status=status,
                            iterations=_stat_iterations(stats), solve_time=elapsed)
