@@ -92,6 +92,11 @@ _ACTIVATIONS = ("tanh", "relu", "sigmoid", "softplus")
 _EPS = 1e-12
 
 
+def _weighted_nmse(E, var, w):
+    """Mean over rows, weighted by w (mean 1), of the square error E (rows, k) divided by var (k,)."""
+    return (((E**2) / var).mean(dim=1) * w).mean()
+
+
 def _import_torch():
     try:
         import torch
@@ -250,8 +255,8 @@ class DKRC:
         p = {k: getattr(self, k) for k in (
             "n_lift", "hidden", "activation", "include_state", "epochs", "lr", "batch_size",
             "horizon", "horizon_ramp", "ab_update", "ab_blend", "w_linearity", "w_residual",
-            "w_kstep", "w_state", "w_l1", "w_rank", "rank_tol", "goal_width", "weight_floor", "ridge", "grad_clip", "patience",
-            "time_limit", "random_state", "device", "dtype", "num_threads")}
+            "w_kstep", "w_state", "w_l1", "w_rank", "rank_tol", "goal_width", "weight_floor",
+            "ridge", "grad_clip", "patience", "time_limit", "random_state", "device", "dtype", "num_threads")}
         p["hidden"] = [int(h) for h in p["hidden"]]
         return p
 
@@ -584,17 +589,14 @@ class DKRC:
         wts = wts / wts.mean()
         w_rows = wts.repeat_interleave(L1 - 1)  # the window's weight for each of its transitions
 
-        def nmse(E, w=w_rows):  # weighted mean over rows of the variance-normalised square
-            return (((E**2) / var).mean(dim=1) * w).mean()
-
         w_fit = w_rows if self.goal_width is not None else None  # (unweighted: the paper's fits)
         K = self._lstsq(torch, Z0, Z1, w_fit)  # (N, N): Z1 ≈ Z0 K
         W = self._lstsq(torch, torch.cat([Z0, V0], dim=1), Z1, w_fit)
         A_ls, B_ls = W[:N].T, W[N:].T
         A, B = (A_ls, B_ls) if AB is None else AB
         terms = {
-            "linearity": nmse(Z1 - Z0 @ K),
-            "residual": nmse(Z1 - Z0 @ A.T - V0 @ B.T),
+            "linearity": _weighted_nmse(Z1 - Z0 @ K, var, w_rows),
+            "residual": _weighted_nmse(Z1 - Z0 @ A.T - V0 @ B.T, var, w_rows),
         }
         # k-step rollout in the lift from the first state of each window, and the state read
         # out of it (the state block of z with include_state, else a batch least-squares C)
@@ -613,8 +615,8 @@ class DKRC:
         acc_z = acc_x = 0.0
         for k in range(h):
             z = z @ A.T + V[:, k] @ B.T
-            acc_z = acc_z + nmse(z - Z[:, k + 1], wts)
-            acc_x = acc_x + ((((read(z) - Ex[:, k + 1]) ** 2) / var_x).mean(dim=1) * wts).mean()
+            acc_z = acc_z + _weighted_nmse(z - Z[:, k + 1], var, wts)
+            acc_x = acc_x + _weighted_nmse(read(z) - Ex[:, k + 1], var_x, wts)
         terms["kstep"] = acc_z / h
         terms["state"] = acc_x / h
         terms["l1"] = A_ls.abs().mean() + B_ls.abs().mean()
@@ -700,9 +702,9 @@ class DKRC:
         for k in range(L1 - 1):
             z = z @ A.T + V[:, k] @ B.T
             if self.include_state:
-                acc += float(((((z[:, :n] - Z[:, k + 1, :n]) ** 2) / var_x).mean(dim=1) * wts).mean())
+                acc += float(_weighted_nmse(z[:, :n] - Z[:, k + 1, :n], var_x, wts))
             else:
                 C = torch.as_tensor(self._C_val, dtype=torch.float64, device=X.device)
-                acc += float(((((z @ C - (Xs[:, k + 1] - goal_t.to(torch.float64))) ** 2)
-                               / var_x).mean(dim=1) * wts).mean())
+                acc += float(_weighted_nmse(z @ C - (Xs[:, k + 1] - goal_t.to(torch.float64)),
+                                            var_x, wts))
         return acc / (L1 - 1)

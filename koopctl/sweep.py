@@ -502,13 +502,15 @@ def build_model(dictionary: str, n_lift: Optional[int], data, goal, seed: int = 
     from .io import load
     from .model import KoopmanModel
 
-    if dictionary == "dkrc" and not train_dkrc:
-        model = load(dkrc_model if dkrc_model is not None else default_dkrc_path())
+    def refit(model, fit_data):  # a DKRC lift and its u0 kept, A and B goal-weighted
         if goal_width is None:
             return model
-        if data is None:
+        if fit_data is None:
             raise ValueError("goal_width refits the DKRC model and needs training data")
-        return KoopmanModel(model.dictionary, u0=model.u0_, goal_width=goal_width).fit(data, goal)
+        return KoopmanModel(model.dictionary, u0=model.u0_, goal_width=goal_width).fit(fit_data, goal)
+
+    if dictionary == "dkrc" and not train_dkrc:
+        return refit(load(dkrc_model if dkrc_model is not None else default_dkrc_path()), data)
     if data is None:
         raise ValueError(f"dictionary {dictionary!r} needs training data")
     n = data.n_state
@@ -531,10 +533,7 @@ def build_model(dictionary: str, n_lift: Optional[int], data, goal, seed: int = 
             kw["n_lift"] = n_lift
         if dkrc_epochs is not None:
             kw["epochs"] = dkrc_epochs
-        model = koopctl.DKRC(**kw).fit(train, val, goal=goal)
-        if goal_width is None:
-            return model
-        return KoopmanModel(model.dictionary, u0=model.u0_, goal_width=goal_width).fit(train, goal)
+        return refit(koopctl.DKRC(**kw).fit(train, val, goal=goal), train)
     else:
         raise SpecError(f"unknown dictionary {dictionary!r}{_suggest(dictionary, DICTIONARIES)}")
     return KoopmanModel(lift, goal_width=goal_width).fit(data, goal=goal)
