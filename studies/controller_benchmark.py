@@ -168,9 +168,10 @@ def goal_weighted(model, data, a, env, name):
     uses the same collection as DMD and EDMD (seed ``--seed``), which for the shipped DKRC
     model is the data it was trained on (seed 0, 100 games) when ``--data-episodes`` is 100.
     """
-    scores = []
+    scores, fitted = [], {}
     for w in a.goal_widths:
-        m = kc.KoopmanModel(model.dictionary, u0=model.u0_, goal_width=w).fit(data, env.goal)
+        m = fitted[w] = kc.KoopmanModel(model.dictionary, u0=model.u0_, goal_width=w).fit(
+            data, env.goal)
         try:
             df = kc.evaluate(env, kc.LQR(m, env.Q, env.R, bounds=env.action_bounds),
                              seeds=range(1000, 1000 + a.select_seeds), start="near_upright",
@@ -184,8 +185,7 @@ def goal_weighted(model, data, a, env, name):
     SELECTION[name] = {"chosen_goal_width": best["goal_width"], "candidates": scores}
     print(f"{name}: goal_width {best['goal_width']} chosen on near-upright seeds 1000+ "
           f"(LQR success {best['success_rate']:.2f})", flush=True)
-    return kc.KoopmanModel(model.dictionary, u0=model.u0_, goal_width=best["goal_width"]).fit(
-        data, env.goal)
+    return fitted[best["goal_width"]]
 
 
 class LinearReference:
