@@ -193,11 +193,7 @@ class LinearReference:
     controller on it that reads θ = atan2(sin θ, cos θ) from the observation."""
 
     def __init__(self, env, kind, a):
-        dt, g, l, mass = env.dt, 10.0, 1.0, 1.0  # Pendulum-v1's constants
-        a_ = 3 * g / (2 * l) * dt
-        b_ = 3 / (mass * l**2) * dt
-        A = np.array([[1 + a_ * dt, dt], [a_, 1.0]])  # semi-implicit Euler, as the env steps
-        B = np.array([[b_ * dt], [b_]])
+        A, B = kc.controllers.pendulum_linearisation(env.params)
         rng = np.random.default_rng(0)
         X = rng.normal(size=(40, 2))
         U = rng.normal(size=(40, 1))

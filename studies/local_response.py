@@ -27,12 +27,6 @@ import koopctl as kc
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def exact_linearisation(dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """Pendulum-v1 at the top in (θ, θ̇): θ̈ = 3g/(2l) sin θ + 3/(m l²) u, g = 10, l = m = 1."""
-    a, b = 15.0 * dt, 3.0 * dt
-    return np.array([[1 + a * dt, dt], [a, 1.0]]), np.array([[b * dt], [b]])
-
-
 def responses(model: kc.KoopmanModel, x0: np.ndarray, K: int) -> tuple[np.ndarray, np.ndarray]:
     """Impulse response [C A^k B]_sin and free response [C A^k z(x0)]_sin for k < K."""
     A, B, C = model.A_, model.B_, model.C_
@@ -69,7 +63,7 @@ def main(argv=None) -> pd.DataFrame:
         dkrc = kc.load(a.dkrc)
         lifts["DKRC"] = (dkrc.dictionary, dkrc.u0_)
     x0 = np.array([np.cos(a.theta0), np.sin(a.theta0), 0.0])
-    A, B = exact_linearisation(env.dt)
+    A, B = kc.controllers.pendulum_linearisation(env.params)  # in (θ, θ̇)
     k = np.arange(a.steps)
     rows = [pd.DataFrame({"model": "exact linearisation", "weighting": "-", "k": k,
                           "impulse": [float((np.linalg.matrix_power(A, i) @ B)[0, 0]) for i in k],

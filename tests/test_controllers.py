@@ -17,6 +17,7 @@ from koopctl.controllers import (
     OracleMPC,
     box_qp_residual,
     pendulum_dynamics,
+    pendulum_linearisation,
     solve_dare,
 )
 
@@ -303,6 +304,15 @@ def test_the_formulation_takes_a_true_model(env):
         ocp.condensed_qp()
     sol = ocp.multiple_shooting().solve(np.array([0.2, 0.0]))
     assert sol.success and np.all(np.abs(sol.W) <= 2 + 1e-6)
+
+
+def test_pendulum_linearisation_closed_form():
+    # θ̈ = 3g/(2l) sin θ + 3/(m l²) u, semi-implicit Euler; a non-default g and l to see them used
+    g, m, l, dt = 9.81, 1.3, 0.8, 0.05
+    A, B = pendulum_linearisation({"g": g, "m": m, "l": l, "max_speed": 8.0, "dt": dt})
+    a, b = 3 * g / (2 * l) * dt, 3 / (m * l**2) * dt
+    np.testing.assert_allclose(A, [[1 + a * dt, dt], [a, 1]], atol=1e-12)
+    np.testing.assert_allclose(B, [[b * dt], [b]], atol=1e-12)
 
 
 def test_pendulum_dynamics_equal_gymnasium(env):

@@ -20,12 +20,13 @@ from .ocp import (
     box_qp_residual,
     solve_dare,
 )
-from .oracle import OracleMPC, pendulum_dynamics
+from .oracle import OracleMPC, pendulum_dynamics, pendulum_linearisation
 
 __all__ = [
     "Controller", "LQR", "LinearMPC", "NonlinearMPC", "OracleMPC",
     "OptimalControlProblem", "OCPSolution", "CondensedQP", "RealTimeIteration", "MultipleShooting",
     "SingleShooting",
     "DareSolution", "solve_dare", "box_qp_residual", "available_qp_solvers", "pendulum_dynamics",
+    "pendulum_linearisation",
     "QP_SOLVER_OPTIONS", "NLP_SOLVER_OPTIONS",
 ]

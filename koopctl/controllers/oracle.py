@@ -49,6 +49,24 @@ def pendulum_dynamics(params: dict[str, float], sharpness: float = 20.0) -> ca.F
     return ca.Function("pendulum", [s, u], [ca.vertcat(th + w * dt, w)], ["s", "u"], ["s_next"])
 
 
+def pendulum_linearisation(params: dict[str, float]) -> tuple[np.ndarray, np.ndarray]:
+    """The Jacobians (A (2, 2), B (2, 1)) of :func:`pendulum_dynamics` at the upright rest.
+
+    s = [θ, θ̇] and u: A = [[1 + a·dt, dt], [a, 1]], B = [[b·dt], [b]] with a = 3g/(2l)·dt and
+    b = 3/(m l²)·dt (the smooth speed clip has slope 1 to within e^{−β·max_speed} there).
+
+    Parameters
+    ----------
+    params : dict
+        As for :func:`pendulum_dynamics`.
+    """
+    f = pendulum_dynamics(params)
+    s, u = ca.SX.sym("s", 2), ca.SX.sym("u", 1)
+    jac = ca.Function("linearisation", [s, u], [ca.jacobian(f(s, u), s), ca.jacobian(f(s, u), u)])
+    A, B = jac(np.zeros(2), np.zeros(1))
+    return np.array(A), np.array(B)
+
+
 def _angle_normalize(th):
     """Gymnasium's angle_normalize, ((θ + π) mod 2π) − π, in CasADi (derivative 1 between jumps)."""
     return th - 2 * math.pi * ca.floor((th + math.pi) / (2 * math.pi))
