@@ -74,7 +74,7 @@ import argparse
 import json
 import time
 from pathlib import Path
-from typing import Any, Optional
+from typing import Optional
 
 import numpy as np
 import pandas as pd
@@ -105,15 +105,6 @@ NMPC_HORIZON = 20
 TOUCHDOWN_Y = 0.02
 CURVE_GAMES = 40
 CURVE_PAIRS = (100, 200, 300, 400, None, 1000, 2000)  # None: all five games (40 games hold ~3000)
-
-
-def _api(name: str):
-    """A public koopctl name: from the package, else from koopctl.controllers."""
-    if hasattr(kc, name):
-        return getattr(kc, name)
-    import koopctl.controllers as ctrl
-
-    return getattr(ctrl, name)
 
 
 # ---------------------------------------------------------------------------------- data
@@ -170,12 +161,11 @@ def _centred(data: kc.Dataset, u0: np.ndarray) -> kc.Dataset:
 # ---------------------------------------------------------------------------------- models
 def train_dkrc(env, data: kc.Dataset, u0: np.ndarray, params: dict, meta: dict) -> kc.KoopmanModel:
     """DKRC lift trained on inputs centred at u0 (4/5 train, 1/5 validation), A, B, C refitted."""
-    DKRC = _api("DKRC")
     if data.n_trajectories >= 2:
         train, val = data.split((0.8, 0.2), seed=0)
     else:
         train, val = data, None
-    trainer = DKRC(**params)
+    trainer = kc.DKRC(**params)
     t0 = time.perf_counter()
     raw = trainer.fit(_centred(train, u0), None if val is None else _centred(val, u0), env.goal)
     info = {k: raw.meta_.get(k) for k in ("best_epoch", "epochs_run", "stop_reason", "train_time_s")}
@@ -262,12 +252,12 @@ class RandomActions:
 
 def koopman_controllers(env, model, nmpc: bool, touchdown: bool = True) -> dict:
     Q, R, bounds = env.Q, env.R, env.action_bounds
-    out = {"lqr": _api("LQR")(model, Q, R, bounds),
-           "mpc": _api("LinearMPC")(model, MPC_HORIZON, Q, R, bounds, solver="daqp",
+    out = {"lqr": kc.LQR(model, Q, R, bounds),
+           "mpc": kc.LinearMPC(model, MPC_HORIZON, Q, R, bounds, solver="daqp",
                                     terminal="dare")}
     if nmpc:  # terminal "dare" pinned: with "stage" (NonlinearMPC's default) DKRC + NMPC landed
         # 0 of seeds 1000-1019 (every game timed out hovering) against 20 of 20 with "dare"
-        out["nmpc"] = _api("NonlinearMPC")(model, NMPC_HORIZON, Q, R, bounds, mode="rti",
+        out["nmpc"] = kc.NonlinearMPC(model, NMPC_HORIZON, Q, R, bounds, mode="rti",
                                            terminal="dare")
     if touchdown:
         out = {k: Touchdown(c, TOUCHDOWN_Y, np.zeros(env.n_input)) for k, c in out.items()}

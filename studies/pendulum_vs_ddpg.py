@@ -59,7 +59,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 
 import koopctl as kc
@@ -67,22 +66,6 @@ from koopctl.baselines import ALGOS, RLPolicy, train_rl
 from koopctl.plots import plot_phase_comparison
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _api(name):
-    """A public koopctl name (from the package, else from its controllers / dkrc module)."""
-    if hasattr(kc, name):
-        return getattr(kc, name)
-    import importlib
-
-    for mod in ("koopctl.controllers", "koopctl.dkrc"):
-        try:
-            obj = getattr(importlib.import_module(mod), name, None)
-        except ImportError:
-            obj = None
-        if obj is not None:
-            return obj
-    return None
 
 
 @functools.lru_cache(maxsize=None)
@@ -185,16 +168,13 @@ def train_dkrc(env, a, episodes: int, steps: int):
     """
     if getattr(env, "kind", "") == "lander":
         return train_lander_dkrc(env, a, episodes)
-    DKRC = _api("DKRC")
-    if DKRC is None:
-        return None, "DKRC is not available in this koopctl"
     data = kc.collect(env, episodes=episodes, steps=steps, seed=a.seed)
     train, val, _ = data.split((0.7, 0.15, 0.15), seed=a.seed)
     kw = {"random_state": a.seed, "num_threads": a.threads, "progress": not a.no_progress}
     if a.dkrc_epochs is not None:
         kw["epochs"] = a.dkrc_epochs
     t0 = time.perf_counter()
-    model = DKRC(**kw).fit(train, val, goal=env.goal)
+    model = kc.DKRC(**kw).fit(train, val, goal=env.goal)
     model.meta_.setdefault("train_time_s", round(time.perf_counter() - t0, 3))
     model.meta_["n_transitions_collected"] = data.n_transitions  # training + validation + test
     return model, f"trained on {data}"
@@ -278,10 +258,7 @@ def build_methods(env, tag: str, a, rl_steps: int, dkrc_path: Path, dkrc_episode
             if lander:
                 ctrl = built[key]
             else:
-                cls = _api(_CONTROLLER_NAMES[key])
-                if cls is None:
-                    print(f"{name}: the controllers are not available in this koopctl; skipped")
-                    continue
+                cls = getattr(kc, _CONTROLLER_NAMES[key])
                 if key == "mpc":
                     ctrl = cls(model, a.horizon, Q, R, bounds)
                 else:
@@ -290,9 +267,9 @@ def build_methods(env, tag: str, a, rl_steps: int, dkrc_path: Path, dkrc_episode
             methods.append({"method": name, "family": "dkrc", "ctrl": ctrl,
                             "env_samples": collected if collected is not None else n_train,
                             "train_samples": n_train, "train_time_s": t})
-    if "oracle" in a.methods and getattr(env, "kind", "") == "pendulum" and _api("OracleMPC") is not None:
+    if "oracle" in a.methods and getattr(env, "kind", "") == "pendulum":
         methods.append({"method": "Oracle MPC (true model)", "family": "oracle",
-                        "ctrl": _api("OracleMPC")(env, horizon=a.oracle_horizon),
+                        "ctrl": kc.OracleMPC(env, horizon=a.oracle_horizon),
                         "env_samples": 0, "train_samples": 0, "train_time_s": 0.0})
     return methods, records
 

@@ -383,7 +383,7 @@ class NonlinearMPC(_PlanController):
         self.tol = float(tol)
         Qs, _, Qlift, Rs = _koopman_weights(self.model, Q, R, None)
         terminal = _check_terminal(terminal)
-        n, m, N = self.model.n_state_, self.model.n_input_, self.model.n_lift_
+        n, m = self.model.n_state_, self.model.n_input_
         self.n_state, self.n_input = n, m
         self.bounds_ = input_bounds(bounds, m)
         u0, goal = self.model.u0_, self.model.goal_
