@@ -283,17 +283,30 @@ def test_one_real_time_iteration_solves_a_linear_quadratic_problem(shooting):
     np.testing.assert_allclose(sol.S, ref.S, atol=1e-8)
 
 
-def test_multiple_shooting_respects_state_bounds():
+def _double_integrator_ocp(state_bounds=None):
     A = np.array([[1.0, 0.1], [0.0, 1.0]])
     B = np.array([[0.005], [0.1]])
     s, w = ca.SX.sym("s", 2), ca.SX.sym("w", 1)
     f = ca.Function("f", [s, w], [ca.mtimes(ca.DM(A), s) + ca.mtimes(ca.DM(B), w)])
-    ocp = OptimalControlProblem(f, 15, np.diag([1.0, 0.1]), [[0.01]], input_bounds=(-5, 5),
-                                state_bounds=([-10, -0.3], [10, 10]))
-    sol = ocp.multiple_shooting().solve(np.array([1.0, 0.0]))
+    return OptimalControlProblem(f, 15, np.diag([1.0, 0.1]), [[0.01]], input_bounds=(-5, 5),
+                                 state_bounds=state_bounds)
+
+
+def test_multiple_shooting_respects_state_bounds():
+    s0 = np.array([1.0, 0.0])
+    sol = _double_integrator_ocp(([-10, -0.3], [10, 10])).multiple_shooting().solve(s0)
     assert sol.success
     assert sol.S[1:, 1].min() >= -0.3 - 1e-6
-    assert ocp.condensed_qp().solve(np.array([1.0, 0.0])).S[1:, 1].min() < -0.35  # it binds
+    free = _double_integrator_ocp().multiple_shooting().solve(s0)  # same transcription, no bound
+    assert free.success and free.S[1:, 1].min() < -0.35  # so the bound binds
+
+
+@pytest.mark.parametrize("transcription", ["condensed_qp", "real_time_iteration", "single_shooting"])
+def test_transcriptions_without_state_constraints_refuse_state_bounds(transcription):
+    ocp = _double_integrator_ocp(([-10, -0.3], [10, 10]))
+    with pytest.raises(ValueError, match=f"{transcription} cannot impose state_bounds"):
+        getattr(ocp, transcription)()
+    getattr(_double_integrator_ocp(), transcription)()  # the same problem without them builds
 
 
 def test_the_formulation_takes_a_true_model(env):

@@ -311,6 +311,15 @@ def _check_input_bounds(W: np.ndarray, ocp: "OptimalControlProblem", ok: bool, s
     return ok, status
 
 
+def _refuse_state_bounds(ocp: "OptimalControlProblem", transcription: str) -> None:
+    """Raise if ``ocp`` has state bounds, which ``transcription`` cannot impose."""
+    if ocp.state_bounds is not None:
+        raise ValueError(
+            f"{transcription} cannot impose state_bounds (only input bounds are enforced there); "
+            "use multiple_shooting for a problem with state bounds, or drop state_bounds"
+        )
+
+
 def _stat_status(stats: dict[str, Any]) -> str:
     st = stats.get("return_status", "")
     if not isinstance(st, str) or not st:
@@ -349,7 +358,9 @@ class OptimalControlProblem:
     input_bounds : pair of array_like ((m,), (m,)), optional
         ``(w_lo, w_hi)``; infinite entries leave a side free. Default unbounded.
     state_bounds : pair of array_like ((n,), (n,)), optional
-        Bounds on s_1 .. s_L (multiple shooting only).
+        Bounds on s_1 .. s_L. Only :meth:`multiple_shooting` imposes them; the condensed QP,
+        the real-time iteration and single shooting refuse a problem that has them
+        (``ValueError`` naming the transcription) rather than ignore them.
     equilibrium : array_like, (n,), optional
         The state the default outputs and the DARE refer to; default zeros.
 
@@ -713,6 +724,7 @@ class CondensedQP:
         if not ocp.is_linear_quadratic:
             raise ValueError("condensed_qp needs affine dynamics and affine cost outputs; use "
                              "real_time_iteration or multiple_shooting for a nonlinear problem")
+        _refuse_state_bounds(ocp, "condensed_qp")
         self.ocp = ocp
         self.solver = solver
         self.kkt_tol = float(kkt_tol)
@@ -865,6 +877,7 @@ class RealTimeIteration:
                  shooting: str = "single") -> None:
         if shooting not in ("single", "multiple"):
             raise ValueError(f"shooting must be 'single' or 'multiple', got {shooting!r}")
+        _refuse_state_bounds(ocp, "real_time_iteration")
         self.ocp = ocp
         self.solver = solver
         self.kkt_tol = float(kkt_tol)
@@ -1176,6 +1189,7 @@ class SingleShooting:
                  solver_options: Optional[dict[str, Any]] = None, bound_tol: float = 1e-6) -> None:
         if not (isinstance(solver, str) and ca.has_nlpsol(solver)):
             raise ValueError(f"unknown or unavailable NLP plugin {solver!r}")
+        _refuse_state_bounds(ocp, "single_shooting")
         self.ocp = ocp
         self.solver = solver
         self.bound_tol = float(bound_tol)
