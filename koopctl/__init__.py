@@ -16,6 +16,7 @@ from .data import Dataset
 from .baselines import RLPolicy, train_rl
 from .dictionaries import RBF, Dictionary, Identity, NeuralDictionary, Polynomial
 from .dkrc import DKRC
+from .forms import FORM_REGISTRY, ModelForm
 from .envs import EnvPreset, collect, evaluate, make_env, rollout
 from .io import load
 from .model import KoopmanModel
@@ -23,7 +24,7 @@ from .sweep import SpecError, SweepSpec, load_results, run_sweep
 
 __all__ = [
     "__version__",
-    "Dataset", "Dictionary", "Identity", "Polynomial", "RBF", "NeuralDictionary", "KoopmanModel",
+    "Dataset", "ModelForm", "FORM_REGISTRY", "Dictionary", "Identity", "Polynomial", "RBF", "NeuralDictionary", "KoopmanModel",
     "load", "DKRC", "train_rl", "RLPolicy", "SweepSpec", "SpecError", "run_sweep", "load_results",
     "Controller", "LQR", "LinearMPC", "NonlinearMPC", "OracleMPC", "OptimalControlProblem",
     "available_qp_solvers",

@@ -82,7 +82,8 @@ from ._validation import (
 )
 from .data import Dataset
 from .dictionaries.neural import NeuralDictionary
-from .regression import controllability_rank, fit_linear, goal_weights
+from .forms import FORM_REGISTRY, make_form
+from .regression import controllability_rank, fit_form, goal_weights
 
 __all__ = ["DKRC"]
 
@@ -95,6 +96,11 @@ _EPS = 1e-12
 def _weighted_nmse(E, var, w):
     """Mean over rows, weighted by w (mean 1), of the square error E (rows, k) divided by var (k,)."""
     return (((E**2) / var).mean(dim=1) * w).mean()
+
+
+def _torch_cat(torch):
+    """Column concatenation of torch blocks, for :meth:`ModelForm.regressors`."""
+    return lambda blocks: torch.cat(list(blocks), dim=1)
 
 
 def _import_torch():
@@ -144,6 +150,11 @@ class DKRC:
         Weight of the differentiable controllability surrogate; 0 switches it off.
     rank_tol : float
         Relative Arnoldi residual below which the surrogate counts a direction as lost.
+    form : str
+        The model form trained for and returned (:mod:`koopctl.forms`): ``"linear"`` (the
+        paper's z⁺ = A z + B v) or ``"bilinear"`` (z⁺ = A z + B v + Σᵢ vᵢ Hᵢ z). Every batch fit,
+        the k-step rollouts, the epoch refits and the final :class:`KoopmanModel` use it, so the
+        lift is trained for the form it will be controlled with.
     goal_width, weight_floor : float
         Weigh training towards the goal: each window (and each transition of the batch and
         final least squares) gets :func:`koopctl.regression.goal_weights` of its first state,
@@ -219,6 +230,7 @@ class DKRC:
         dtype: str = "float64",
         num_threads: Optional[int] = None,
         progress: bool = True,
+        form: str = "linear",
     ) -> None:
         self.n_lift = n_lift
         self.hidden = hidden
@@ -249,6 +261,7 @@ class DKRC:
         self.dtype = dtype
         self.num_threads = num_threads
         self.progress = progress
+        self.form = form
 
     def get_params(self) -> dict[str, Any]:
         """Constructor arguments (JSON-serialisable), as stored in a trained model's metadata."""
@@ -256,7 +269,7 @@ class DKRC:
             "n_lift", "hidden", "activation", "include_state", "epochs", "lr", "batch_size",
             "horizon", "horizon_ramp", "ab_update", "ab_blend", "w_linearity", "w_residual",
             "w_kstep", "w_state", "w_l1", "w_rank", "rank_tol", "goal_width", "weight_floor",
-            "ridge", "grad_clip", "patience", "time_limit", "random_state", "device", "dtype", "num_threads")}
+            "ridge", "grad_clip", "patience", "time_limit", "random_state", "device", "dtype", "num_threads", "form")}
         p["hidden"] = [int(h) for h in p["hidden"]]
         return p
 
@@ -278,15 +291,19 @@ class DKRC:
                 if not (np.all(np.isfinite(x)) and np.all(np.isfinite(u))):
                     raise ValueError(f"{name} trajectory {i} contains NaN or inf")
         goal = as_1d(goal, "goal", size=n)
+        if not isinstance(self.form, str) or self.form not in FORM_REGISTRY:
+            raise ValueError(f"unknown model form {self.form!r}; known forms: "
+                             f"{', '.join(sorted(FORM_REGISTRY))}")
         N = check_positive_int(self.n_lift, "n_lift")
         if self.include_state and N <= n:
             raise ValueError(f"n_lift={N} leaves no learned features: with include_state it must "
                              f"exceed the state width n={n}")
-        if train.n_transitions < N + m + 1:
+        need = make_form(self.form, N, m).n_regressors + 1
+        if train.n_transitions < need:
             raise ShapeError(
                 f"too few samples for the lift size: {train.n_transitions} training transitions "
-                f"for n_lift={N} with m={m} (need at least {N + m + 1}); collect more data or "
-                f"shrink n_lift")
+                f"for a {self.form} model with n_lift={N} and m={m} (need at least {need}); "
+                f"collect more data or shrink n_lift")
         if isinstance(self.hidden, (int, np.integer)) or not hasattr(self.hidden, "__iter__"):
             raise TypeError(f"hidden must be a sequence of layer widths such as (64, 64, 64, 64), "
                             f"got {self.hidden!r}")
@@ -371,14 +388,15 @@ class DKRC:
             torch.set_num_threads(old_threads)
         from .model import KoopmanModel
 
-        dictionary = self._dictionary()
+        dictionary = self._dictionary().fit(np.vstack(train.states))
         info = {"trainer": "DKRC", "dkrc_params": self.get_params(),
                 "best_epoch": self.best_epoch_, "epochs_run": len(self.history_),
                 "train_time_s": round(self.train_time_, 3),
                 "train_cpu_time_s": round(self.train_cpu_time_, 3), "stop_reason": self.stop_reason_}
         info.update(meta or {})
         self.model_ = KoopmanModel(dictionary, ridge=self.ridge, u0=self.u0_, goal_width=self.goal_width,
-                                   weight_floor=self.weight_floor).fit(train, goal, meta=info)
+                                   weight_floor=self.weight_floor, form=self.form).fit(
+                                       train, goal, meta=info)
         return self.model_
 
     def _dictionary(self) -> NeuralDictionary:
@@ -393,6 +411,7 @@ class DKRC:
         f64 = torch.float64
         rng = np.random.default_rng(self.random_state)
         n_out = N - n if self.include_state else N
+        form = self._form = make_form(self.form, N, m)
 
         Xall = np.vstack(train.states)
         shift = Xall.mean(axis=0)
@@ -421,16 +440,19 @@ class DKRC:
             return torch.cat([X.to(f64), F], dim=-1) if self.include_state else F
 
         params = list(net.parameters()) + [u0]
-        A_p = B_p = None
-        # the paper's A, B: random at the start, then refitted each epoch
-        A_fix = torch.as_tensor(rng.standard_normal((N, N)) / math.sqrt(N), dtype=f64, device=dev)
-        B_fix = torch.as_tensor(rng.standard_normal((N, m)) / math.sqrt(N), dtype=f64, device=dev)
+        W_p = None
+        # the paper's A, B (and H): random at the start, then refitted each epoch; they are held
+        # as the form's stacked parameter matrix W (p, N), z⁺ = g(z, v) W row by row
+        init = {"A": rng.standard_normal((N, N)) / math.sqrt(N),
+                "B": rng.standard_normal((N, m)) / math.sqrt(N)}
+        if "H" in dict(form.param_layout()):
+            init["H"] = rng.standard_normal((m, N, N)) / (N * math.sqrt(m))
+        W_fix = torch.as_tensor(form.stack(init), dtype=f64, device=dev)
         if self.ab_update == "gradient":
             with torch.no_grad():
-                A0, B0 = self._epoch_fit(torch, lift, train, goal_t, u0, dev, tdt)
-            A_p = torch.nn.Parameter(torch.as_tensor(A0, dtype=f64, device=dev))
-            B_p = torch.nn.Parameter(torch.as_tensor(B0, dtype=f64, device=dev))
-            params += [A_p, B_p]
+                W0 = self._epoch_fit(torch, lift, train, goal_t, u0, dev, tdt)
+            W_p = torch.nn.Parameter(torch.as_tensor(W0, dtype=f64, device=dev))
+            params += [W_p]
         opt = torch.optim.Adam(params, lr=self.lr)
 
         Xw, Uw = self._windows(train, H)
@@ -465,9 +487,9 @@ class DKRC:
                 for start in range(0, n_win - bs + 1, bs):
                     idx = torch.as_tensor(order[start: start + bs], device=dev)
                     if self.ab_update == "paper":
-                        AB = (A_fix, B_fix)
+                        AB = W_fix
                     elif self.ab_update == "gradient":
-                        AB = (A_p, B_p)
+                        AB = W_p
                     else:
                         AB = None
                     terms = self._loss(torch, lift, Xw_t[idx, : h + 1], Uw_t[idx, :h], Ww_t[idx],
@@ -493,13 +515,13 @@ class DKRC:
                 # end of epoch: least-squares A, B on the training set, blend (paper), validate
                 net.eval()
                 with torch.no_grad():
-                    A_ls, B_ls = self._epoch_fit(torch, lift, train, goal_t, u0, dev, tdt)
+                    W_ls = self._epoch_fit(torch, lift, train, goal_t, u0, dev, tdt)
                     if self.ab_update == "paper":
                         a = self.ab_blend
-                        A_fix = (1 - a) * A_fix + a * torch.as_tensor(A_ls, dtype=f64, device=dev)
-                        B_fix = (1 - a) * B_fix + a * torch.as_tensor(B_ls, dtype=f64, device=dev)
-                    val_loss = self._val_loss(torch, lift, Xv_t, Uv_t, Wv_t, goal_t, u0, A_ls, B_ls, n)
-                rank_def = N - controllability_rank(A_ls, B_ls)
+                        W_fix = (1 - a) * W_fix + a * torch.as_tensor(W_ls, dtype=f64, device=dev)
+                    val_loss = self._val_loss(torch, lift, Xv_t, Uv_t, Wv_t, goal_t, u0, W_ls, n)
+                P_ls = form.split(W_ls)
+                rank_def = N - controllability_rank(P_ls["A"], P_ls["B"])
                 rec = {k: v / max(n_batches, 1) for k, v in sums.items() if k != "objective"}
                 rec["rank_deficit"] = float(rank_def)
                 # the reported L = L1 + L2, with the integer rank deficit (no gradient) in it
@@ -590,13 +612,18 @@ class DKRC:
         w_rows = wts.repeat_interleave(L1 - 1)  # the window's weight for each of its transitions
 
         w_fit = w_rows if self.goal_width is not None else None  # (unweighted: the paper's fits)
+        form = self._form
         K = self._lstsq(torch, Z0, Z1, w_fit)  # (N, N): Z1 ≈ Z0 K
-        W = self._lstsq(torch, torch.cat([Z0, V0], dim=1), Z1, w_fit)
-        A_ls, B_ls = W[:N].T, W[N:].T
-        A, B = (A_ls, B_ls) if AB is None else AB
+        W_ls = self._lstsq(torch, form.regressors(Z0, V0, _torch_cat(torch)), Z1, w_fit)
+        P_ls = form.split(W_ls)
+        A_ls, B_ls = P_ls["A"], P_ls["B"]
+        W = W_ls if AB is None else AB
+        res = Z1
+        for part in self._products(Z0, V0, W):
+            res = res - part
         terms = {
             "linearity": _weighted_nmse(Z1 - Z0 @ K, var, w_rows),
-            "residual": _weighted_nmse(Z1 - Z0 @ A.T - V0 @ B.T, var, w_rows),
+            "residual": _weighted_nmse(res, var, w_rows),
         }
         # k-step rollout in the lift from the first state of each window, and the state read
         # out of it (the state block of z with include_state, else a batch least-squares C)
@@ -614,12 +641,12 @@ class DKRC:
         z = Z[:, 0]
         acc_z = acc_x = 0.0
         for k in range(h):
-            z = z @ A.T + V[:, k] @ B.T
+            z = self._step(z, V[:, k], W)
             acc_z = acc_z + _weighted_nmse(z - Z[:, k + 1], var, wts)
             acc_x = acc_x + _weighted_nmse(read(z) - Ex[:, k + 1], var_x, wts)
         terms["kstep"] = acc_z / h
         terms["state"] = acc_x / h
-        terms["l1"] = A_ls.abs().mean() + B_ls.abs().mean()
+        terms["l1"] = sum(P.abs().mean() for P in P_ls.values())
         terms["rank_surrogate"] = (self._rank_surrogate(torch, A_ls, B_ls) if self.w_rank > 0
                                    else torch.zeros((), dtype=Z.dtype))
         terms["objective"] = (self.w_linearity * terms["linearity"] + self.w_residual * terms["residual"]
@@ -627,6 +654,23 @@ class DKRC:
                               + self.w_l1 * terms["l1"]
                               + self.w_rank * terms["rank_surrogate"])
         return terms
+
+    def _products(self, Z, V, W):
+        """The form's step split by regressor block: [Z @ W_A, V @ W_B, (v ⊗ z) @ W_H], rows."""
+        out, row = [], 0
+        for block in self._form.regressor_blocks(Z, V):
+            k = block.shape[1]
+            out.append(block @ W[row: row + k])
+            row += k
+        return out
+
+    def _step(self, Z, V, W):
+        """z⁺ = g(z, v) W for rows Z (b, N), V (b, m): the form's step (torch or numpy)."""
+        parts = self._products(Z, V, W)
+        out = parts[0]
+        for p in parts[1:]:
+            out = out + p
+        return out
 
     def _rank_surrogate(self, torch, A, B):
         """Differentiable stand-in for N − rank ctrb(A, B), on the Arnoldi residuals.
@@ -668,7 +712,8 @@ class DKRC:
         return torch.relu(math.log(self.rank_tol) - torch.log(r + 1e-300)).mean()
 
     def _epoch_fit(self, torch, lift, train, goal_t, u0, dev, tdt):
-        """A, B by :func:`fit_linear` on the lifted training set (numpy, the model's own path)."""
+        """The form's stacked parameters W (p, N) by :func:`fit_form` on the lifted training set
+        (numpy, the model's own path)."""
         X, U, Y = train.snapshots()
         g = lift(goal_t)
         Z = (lift(torch.as_tensor(X, dtype=tdt, device=dev)) - g).cpu().numpy()
@@ -679,19 +724,18 @@ class DKRC:
                 f"weights blew up); try a smaller lr (now {self.lr}), grad_clip or dtype='float64'")
         w = (None if self.goal_width is None else
              goal_weights(X, goal_t.cpu().numpy()[0], self.scale_, self.goal_width, self.weight_floor))
-        A, B = fit_linear(Z, U - u0.detach().cpu().numpy(), Zn, self.ridge, weights=w)
+        params = fit_form(self._form, Z, U - u0.detach().cpu().numpy(), Zn, self.ridge, weights=w)
         if not self.include_state:  # read-out for the validation loss
             self._C_val = np.linalg.lstsq(Z, X - goal_t.cpu().numpy(), rcond=None)[0]
-        return A, B
+        return self._form.stack(params)
 
-    def _val_loss(self, torch, lift, X, U, wts, goal_t, u0, A, B, n) -> float:
+    def _val_loss(self, torch, lift, X, U, wts, goal_t, u0, W, n) -> float:
         """Mean over steps 1..H of the state prediction error (per-state variance-normalised,
         windows weighted as in training)."""
         wts = wts / wts.mean()
-        A = torch.as_tensor(A, dtype=torch.float64, device=X.device)
-        B = torch.as_tensor(B, dtype=torch.float64, device=X.device)
+        W = torch.as_tensor(W, dtype=torch.float64, device=X.device)
         b, L1, _ = X.shape
-        N = A.shape[0]
+        N = W.shape[1]
         Psi = lift(X.reshape(-1, n)).reshape(b, L1, N)
         Z = Psi - lift(goal_t)
         V = U - u0
@@ -700,7 +744,7 @@ class DKRC:
         z = Z[:, 0]
         acc = 0.0
         for k in range(L1 - 1):
-            z = z @ A.T + V[:, k] @ B.T
+            z = self._step(z, V[:, k], W)
             if self.include_state:
                 acc += float(_weighted_nmse(z[:, :n] - Z[:, k + 1, :n], var_x, wts))
             else:

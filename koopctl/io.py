@@ -1,6 +1,7 @@
 """Save and load Koopman models as self-describing folders."""
 from __future__ import annotations
 
+import copy
 import json
 import os
 import platform
@@ -16,8 +17,11 @@ from ._version import __version__
 
 __all__ = ["save_model", "load", "FORMAT_VERSION", "package_versions"]
 
-#: Bumped whenever the folder layout or the meaning of a stored array changes.
-FORMAT_VERSION = 1
+#: Bumped whenever the folder layout or the meaning of a stored array changes. Format 2 (koopctl
+#: 0.3) stores the model form and its parameters as ``form/<name>``; format 1 (linear models
+#: only, A and B at the top level) still loads.
+FORMAT_VERSION = 2
+_READABLE_FORMATS = (1, 2)
 _MODEL_FILES = ("model.json", "arrays.npz")
 
 
@@ -50,8 +54,9 @@ def save_model(model: Any, path: str | os.PathLike) -> Path:
     """Write a fitted :class:`~koopctl.KoopmanModel` to the folder ``path``.
 
     The folder holds ``model.json`` (format version, koopctl and package versions, the
-    dictionary's class and parameters, sizes, dt, environment, seed and provenance) and
-    ``arrays.npz`` (A, B, C, u0, the goal, Ψ(goal) and the dictionary's learned arrays).
+    dictionary's class and parameters, the model form, sizes, dt, environment, seed and
+    provenance) and ``arrays.npz`` (the form's parameters as ``form/A``, ``form/B`` (and
+    ``form/H``), C, u0, the goal, Ψ(goal) and the dictionary's learned arrays).
     The folder is written beside its destination and renamed into place, so an interrupted save
     leaves no half-written model; an existing model folder at ``path`` is replaced.
     """
@@ -61,17 +66,18 @@ def save_model(model: Any, path: str | os.PathLike) -> Path:
     if path.exists() and not (path / "model.json").exists():
         if any(path.iterdir()):
             raise FileExistsError(f"{path} exists and is not a koopctl model folder; not overwriting it")
-    dict_arrays = model.dictionary.get_arrays()
+    dict_arrays = model.dictionary_.get_arrays()
     arrays = {
-        "A": model.A_, "B": model.B_, "C": model.C_, "u0": model.u0_,
-        "goal": model.goal_, "psi_goal": model.psi_goal_,
+        "C": model.C_, "u0": model.u0_, "goal": model.goal_, "psi_goal": model.psi_goal_,
+        **{f"form/{k}": np.asarray(v) for k, v in model.form_.params_.items()},
         **{f"dictionary/{k}": np.asarray(v) for k, v in dict_arrays.items()},
     }
     meta = {
         "format_version": FORMAT_VERSION,
         "class": type(model).__name__,
         "versions": package_versions(),
-        "dictionary": model.dictionary.get_config(),
+        "form": model.form_.name,
+        "dictionary": model.dictionary_.get_config(),
         "ridge": model.ridge,
         "goal_width": model.goal_width,
         "weight_floor": model.weight_floor,
@@ -126,9 +132,12 @@ def load(path: str | os.PathLike):
     FileNotFoundError
         No model folder at ``path``.
     ModelVersionError
-        The folder was written in another format version.
+        The folder was written in a format version this koopctl does not read.
+    ValueError
+        An unknown model form, or stored arrays that do not match the stored sizes.
     """
     from .dictionaries import dictionary_from_config
+    from .forms import make_form
     from .model import KoopmanModel
 
     path = Path(path)
@@ -137,27 +146,40 @@ def load(path: str | os.PathLike):
     with open(path / "model.json") as f:
         meta = json.load(f)
     fv = meta.get("format_version")
-    if fv != FORMAT_VERSION:
+    if fv not in _READABLE_FORMATS:
         written = meta.get("versions", {}).get("koopctl", "an unknown version")
         raise ModelVersionError(
             f"{path} was written by koopctl {written} in model format {fv}; this koopctl "
-            f"{__version__} reads format {FORMAT_VERSION}. Re-fit or re-save the model with a "
-            f"matching koopctl."
+            f"{__version__} reads formats {', '.join(map(str, _READABLE_FORMATS))}. Re-fit or "
+            f"re-save the model with a matching koopctl."
         )
     with np.load(path / "arrays.npz", allow_pickle=False) as f:
         arrays = {k: f[k] for k in f.files}
     dict_arrays = {k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("dictionary/")}
     dictionary = dictionary_from_config(meta["dictionary"], dict_arrays)
+    n, m, N = int(meta["n_state"]), int(meta["n_input"]), int(meta["n_lift"])
+    if fv == 1:  # linear models, A and B at the top level
+        form_name, params = "linear", {"A": arrays["A"], "B": arrays["B"]}
+    else:
+        form_name = meta.get("form")
+        params = {k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("form/")}
+    try:
+        form = make_form(form_name, N, m)
+        form.set_params(params)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
+    if dictionary.n_lift_ != N or arrays["C"].shape != (n, N):
+        raise ValueError(f"{path}: stored arrays do not match the stored sizes")
     model = KoopmanModel(dictionary, ridge=meta.get("ridge", 0.0), goal_width=meta.get("goal_width"),
-                         weight_floor=meta.get("weight_floor", 1e-3))
-    model.A_, model.B_, model.C_ = arrays["A"], arrays["B"], arrays["C"]
+                         weight_floor=meta.get("weight_floor", 1e-3), form=form_name)
+    model.dictionary_, model.form_ = copy.deepcopy(dictionary), form
+    model.C_ = arrays["C"]
     model.u0_, model.goal_, model.psi_goal_ = arrays["u0"], arrays["goal"], arrays["psi_goal"]
     model.u0 = model.u0_
-    model.n_state_, model.n_input_, model.n_lift_ = meta["n_state"], meta["n_input"], meta["n_lift"]
+    model.n_state_, model.n_input_, model.n_lift_ = n, m, N
     model.dt_ = meta.get("dt")
     model.fit_info_ = dict(meta.get("fit_info", {}))
     model.meta_ = dict(meta.get("meta", {}))
     model.meta_["versions_saved"] = meta.get("versions", {})
-    if model.A_.shape != (model.n_lift_, model.n_lift_) or dictionary.n_lift_ != model.n_lift_:
-        raise ValueError(f"{path}: stored arrays do not match the stored sizes")
+    model.meta_["format_version_saved"] = fv
     return model

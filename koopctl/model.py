@@ -1,6 +1,7 @@
-"""KoopmanModel: a lift, the lifted linear system z⁺ = A z + B (u − u0) and the read-out C."""
+"""KoopmanModel: a lift, the lifted step z⁺ = F(z, u − u0) of a model form, and the read-out C."""
 from __future__ import annotations
 
+import copy
 import os
 from pathlib import Path
 from typing import Any, Optional
@@ -11,7 +12,8 @@ import numpy as np
 from ._validation import ShapeError, as_1d, as_2d, check_fitted
 from .data import Dataset
 from .dictionaries.base import Dictionary
-from .regression import (controllability_rank, estimate_u0, estimate_u0_local, fit_linear, fit_output,
+from .forms import FORM_REGISTRY, make_form
+from .regression import (controllability_rank, estimate_u0, estimate_u0_local, fit_form, fit_output,
                          goal_weights)
 
 __all__ = ["KoopmanModel"]
@@ -22,9 +24,13 @@ class KoopmanModel:
 
     With a lift Ψ and a goal x*, the model works in z = Ψ(x) − Ψ(x*) and v = u − u0:
 
-        z_{t+1} = A z_t + B v_t,        x_t ≈ x* + C z_t.
+        z_{t+1} = F(z_t, v_t),        x_t ≈ x* + C z_t,
 
-    A and B come from least squares on the training transitions, u0 (the input that holds the
+    with F given by the model form (:mod:`koopctl.forms`): ``"linear"`` (the paper's
+    F = A z + B v) or ``"bilinear"`` (F = A z + B v + Σᵢ vᵢ Hᵢ z, the Koopman form of a
+    control-affine system, whose input matrix B + [H₁z, …, H_m z] depends on the state; at the
+    goal it is B). The form's parameters come from one least-squares fit on the training
+    transitions (:func:`koopctl.regression.fit_form`), u0 (the input that holds the
     goal) is estimated from the same data unless given (by default from a local affine model
     of the transitions nearest the goal, see :func:`koopctl.regression.estimate_u0_local`), and C solves the paper's constrained
     read-out problem min Σ‖(x_t − x*) − C Ψ(x_t) − c‖ s.t. C Ψ(x*) + c = 0 (the constant c
@@ -35,9 +41,12 @@ class KoopmanModel:
     ----------
     dictionary : Dictionary
         The lift: ``Identity()`` (DMD), ``Polynomial(...)``, ``RBF(...)`` (EDMD) or a trained
-        neural lift (DKRC; see :class:`koopctl.DKRC`).
+        neural lift (DKRC; see :class:`koopctl.DKRC`). :meth:`fit` fits a copy
+        (:attr:`dictionary_`) and leaves this object as it was given, so two models built from
+        one dictionary object stay independent.
     ridge : float
-        Tikhonov weight in the least squares for A and B; 0 is the pseudo-inverse.
+        Tikhonov weight in the least squares for the form's parameters; 0 is the pseudo-inverse
+        with the rank tolerance :data:`koopctl.regression.RCOND`.
     u0 : None, "local", "lift" or array_like (m,)
         How u0 is found: ``None``/``"local"`` (default) from the transitions nearest the goal;
         ``"lift"`` from an intercept in the lifted regression, the one for which the read-out
@@ -53,11 +62,22 @@ class KoopmanModel:
         where the data is thin; see the README).
     weight_floor : float
         The weight every transition keeps when ``goal_width`` is given.
+    form : str
+        The model form, a name of :data:`koopctl.forms.FORM_REGISTRY`: ``"linear"`` (default)
+        or ``"bilinear"``.
 
     Attributes
     ----------
+    form_ : koopctl.forms.ModelForm
+        The fitted form: the lifted step as a CasADi expression, its numpy evaluation and its
+        Jacobians (controllers use these, never A_ and B_ by name).
+    dictionary_ : Dictionary
+        The fitted copy of ``dictionary``.
     A_ : ndarray, (N, N)
     B_ : ndarray, (N, m)
+        ∂z⁺/∂z and ∂z⁺/∂v at the goal (z = 0, v = 0), for every form.
+    H_ : ndarray, (m, N, N) or None
+        The bilinear terms (None for the linear form).
     C_ : ndarray, (n, N)
     u0_ : ndarray, (m,)
     goal_ : ndarray, (n,)
@@ -74,12 +94,14 @@ class KoopmanModel:
     """
 
     def __init__(self, dictionary: Dictionary, ridge: float = 0.0, u0: Any = None,
-                 goal_width: Optional[float] = None, weight_floor: float = 1e-3) -> None:
+                 goal_width: Optional[float] = None, weight_floor: float = 1e-3,
+                 form: str = "linear") -> None:
         self.dictionary = dictionary
         self.ridge = ridge
         self.u0 = u0
         self.goal_width = goal_width
         self.weight_floor = weight_floor
+        self.form = form
 
     # ------------------------------------------------------------------ fitting
     def fit(self, data: Dataset, goal: Any, meta: Optional[dict[str, Any]] = None) -> "KoopmanModel":
@@ -109,22 +131,28 @@ class KoopmanModel:
             raise TypeError(f"dictionary must be a koopctl Dictionary, got {type(self.dictionary).__name__}")
         if self.ridge < 0:
             raise ValueError(f"ridge must be >= 0, got {self.ridge}")
+        if not isinstance(self.form, str) or self.form not in FORM_REGISTRY:
+            raise ValueError(f"unknown model form {self.form!r}; known forms: "
+                             f"{', '.join(sorted(FORM_REGISTRY))}")
         n, m = data.n_state, data.n_input
         goal = as_1d(goal, "goal", size=n)
         X, U, Y = data.snapshots()
         Xs = np.vstack(data.states)
-        self.dictionary.fit(Xs)
-        N = self.dictionary.n_lift_
-        if X.shape[0] < N + m + 1:
+        dictionary = copy.deepcopy(self.dictionary)  # scikit-learn's clone: the given one stays as is
+        dictionary.fit(Xs)
+        N = dictionary.n_lift_
+        form = make_form(self.form, N, m)
+        if X.shape[0] < form.n_regressors + 1:
             raise ShapeError(
-                f"too few samples for the lift size: {X.shape[0]} transitions for a lift of N={N} "
-                f"with m={m} inputs (need at least {N + m + 1}); collect more data or shrink the lift"
+                f"too few samples for the lift size: {X.shape[0]} transitions for a {self.form} "
+                f"model of N={N} with m={m} inputs (need at least {form.n_regressors + 1}); "
+                f"collect more data or shrink the lift"
             )
-        psi_goal = self.dictionary.transform(goal[None, :])[0]
-        Z = self.dictionary.transform(X) - psi_goal
-        Zn = self.dictionary.transform(Y) - psi_goal
+        psi_goal = dictionary.transform(goal[None, :])[0]
+        Z = dictionary.transform(X) - psi_goal
+        Zn = dictionary.transform(Y) - psi_goal
         # read-out on every state of the data, with an intercept (see class notes)
-        Psi = self.dictionary.transform(Xs)
+        Psi = dictionary.transform(Xs)
         C_aug = fit_output(np.hstack([Psi, np.ones((Psi.shape[0], 1))]), Xs - goal,
                            np.append(psi_goal, 1.0))
         C = C_aug[:, :N].copy()
@@ -141,20 +169,25 @@ class KoopmanModel:
             sd = Xs.std(axis=0)
             weights = goal_weights(X, goal, np.where(sd > 0, sd, 1.0), self.goal_width,
                                    self.weight_floor)
-        A, B = fit_linear(Z, U - u0, Zn, self.ridge, weights=weights)
-        self.A_, self.B_, self.C_ = A, B, C
+        form.set_params(fit_form(form, Z, U - u0, Zn, self.ridge, weights=weights))
+        self.dictionary_, self.form_ = dictionary, form
+        self.C_ = C
         self.u0_, self.goal_, self.psi_goal_ = u0, goal, psi_goal
         self.n_state_, self.n_input_, self.n_lift_ = n, m, N
         env = data.meta.get("env") or {}
-        self.dt_ = float(env["dt"]) if "dt" in env else None
-        res = Zn - (Z @ A.T + (U - u0) @ B.T)
-        res_x = Y - (goal + (Z @ A.T + (U - u0) @ B.T) @ self.C_.T)
+        self.dt_ = None if env.get("dt") is None else float(env["dt"])
+        A, B = self.A_, self.B_
+        Zp = form.step(Z, U - u0)
+        res = Zn - Zp
+        res_x = Y - (goal + Zp @ self.C_.T)
         self.fit_info_ = {
             "n_transitions": int(X.shape[0]),
             "residual_rms_lift": float(np.sqrt(np.mean(res**2))),
             "residual_rms_state": float(np.sqrt(np.mean(res_x**2))),
             "readout_rms": float(np.sqrt(np.mean((Xs - goal - (Psi - psi_goal) @ self.C_.T) ** 2))),
             "controllability_rank": controllability_rank(A, B),
+            "form": self.form,
+            "n_regressors": form.n_regressors,
             "goal_width": self.goal_width,
             "weight_floor": self.weight_floor if self.goal_width is not None else None,
             "effective_samples": (None if weights is None
@@ -169,7 +202,61 @@ class KoopmanModel:
         return self
 
     def _check_fitted(self) -> None:
-        check_fitted(self, "A_")
+        check_fitted(self, "form_")
+
+    # ------------------------------------------------------------------ the form's parameters
+    @property
+    def A_(self) -> np.ndarray:
+        """∂z⁺/∂z at the goal, (N, N): the form's A."""
+        return self._form_param("A")
+
+    @property
+    def B_(self) -> np.ndarray:
+        """∂z⁺/∂v at the goal, (N, m): the form's B."""
+        return self._form_param("B")
+
+    @property
+    def H_(self) -> Optional[np.ndarray]:
+        """The bilinear terms (m, N, N), or None for a form without them."""
+        self._check_fitted()
+        return self.form_.params_.get("H")
+
+    def _form_param(self, name: str) -> np.ndarray:
+        form = self.__dict__.get("form_")
+        if form is None:
+            from ._validation import NotFittedError
+
+            raise NotFittedError(f"this {type(self).__name__} is not fitted yet; call fit(...) first")
+        return form.params_[name]
+
+    @property
+    def is_linear(self) -> bool:
+        """Whether the lifted step is linear in (z, v), so that linear MPC on it is exact."""
+        self._check_fitted()
+        return self.form_.is_linear
+
+    def linearise(self, Z: Any, U: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Jacobians of the lifted step along rows (z_k, u_k): A_k = ∂z⁺/∂z, B_k = ∂z⁺/∂u.
+
+        Parameters
+        ----------
+        Z : array_like, (k, N)
+            Lifted states (goal-shifted).
+        U : array_like, (k, m)
+            Inputs u (not v).
+
+        Returns
+        -------
+        A_k : ndarray, (k, N, N)
+        B_k : ndarray, (k, N, m)
+            For the bilinear form A_k = A + Σᵢ vᵢ Hᵢ and B_k = B + [H₁z_k, …, H_m z_k].
+        """
+        self._check_fitted()
+        Zr, _ = self._rows(Z, "Z", self.n_lift_)
+        Ur, _ = self._rows(U, "U", self.n_input_)
+        if Ur.shape[0] != Zr.shape[0]:
+            raise ShapeError(f"Z has {Zr.shape[0]} rows but U has {Ur.shape[0]}")
+        return self.form_.linearise(Zr, Ur - self.u0_)
 
     # ------------------------------------------------------------------ evaluation
     def _rows(self, X: Any, name: str, width: int) -> tuple[np.ndarray, bool]:
@@ -190,7 +277,7 @@ class KoopmanModel:
         """
         self._check_fitted()
         Xr, single = self._rows(X, "X", self.n_state_)
-        Z = self.dictionary.transform(Xr) - self.psi_goal_
+        Z = self.dictionary_.transform(Xr) - self.psi_goal_
         return Z[0] if single else Z
 
     def output(self, Z: Any) -> np.ndarray:
@@ -201,17 +288,17 @@ class KoopmanModel:
         return Xo[0] if single else Xo
 
     def step_lifted(self, Z: Any, U: Any) -> np.ndarray:
-        """One lifted step z⁺ = A z + B (u − u0). Z (k, N), U (k, m) -> (k, N)."""
+        """One lifted step z⁺ = F(z, u − u0) (the form's). Z (k, N), U (k, m) -> (k, N)."""
         self._check_fitted()
         Zr, single = self._rows(Z, "Z", self.n_lift_)
         Ur, _ = self._rows(U, "U", self.n_input_)
         if Ur.shape[0] != Zr.shape[0]:
             raise ShapeError(f"Z has {Zr.shape[0]} rows but U has {Ur.shape[0]}")
-        Zn = Zr @ self.A_.T + (Ur - self.u0_) @ self.B_.T
+        Zn = self.form_.step(Zr, Ur - self.u0_)
         return Zn[0] if single else Zn
 
     def step(self, X: Any, U: Any) -> np.ndarray:
-        """One step through the lift, x⁺ = x* + C (A z(x) + B (u − u0)). X (k, n), U (k, m) -> (k, n)."""
+        """One step through the lift, x⁺ = x* + C F(z(x), u − u0). X (k, n), U (k, m) -> (k, n)."""
         return self.output(self.step_lifted(self.lift(X), U))
 
     def predict(self, x0: Any, U: Any) -> np.ndarray:
@@ -225,7 +312,7 @@ class KoopmanModel:
         Returns
         -------
         ndarray, (L + 1, n)
-            Row 0 is ``x0``; row k is x* + C z_k with z_{k+1} = A z_k + B (u_k − u0).
+            Row 0 is ``x0``; row k is x* + C z_k with z_{k+1} = F(z_k, u_k − u0).
         """
         self._check_fitted()
         x0 = as_1d(x0, "x0", size=self.n_state_)
@@ -233,17 +320,12 @@ class KoopmanModel:
         if U.ndim == 1 and self.n_input_ == 1:
             U = U[:, None]
         U = as_2d(U, "U", n_cols=self.n_input_)
-        z = self.lift(x0)
-        Zs = np.empty((U.shape[0], self.n_lift_))
-        V = U - self.u0_
-        for k in range(U.shape[0]):
-            z = self.A_ @ z + self.B_ @ V[k]
-            Zs[k] = z
+        Zs = self.form_.rollout(self.lift(x0), U - self.u0_)
         return np.vstack([x0, self.goal_ + Zs @ self.C_.T])
 
     # ------------------------------------------------------------------ analysis
     def eigen(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Eigen-decomposition of A, sorted by decreasing modulus.
+        """Eigen-decomposition of A (the drift, ∂z⁺/∂z at the goal), sorted by decreasing modulus.
 
         Returns
         -------
@@ -276,33 +358,39 @@ class KoopmanModel:
         return self.lift(X) @ W.conj()
 
     def controllability_rank(self) -> int:
-        """Dimension of the controllable subspace of (A, B)."""
+        """Dimension of the controllable subspace of (A, B), the linearisation at the goal."""
         self._check_fitted()
         return controllability_rank(self.A_, self.B_)
 
     # ------------------------------------------------------------------ CasADi
-    def to_casadi(self) -> dict[str, ca.Function]:
-        """The model as named CasADi Functions on SX (column vectors: CasADi's convention).
+    def to_casadi(self, symbol: Any = ca.SX) -> dict[str, ca.Function]:
+        """The model as named CasADi Functions (column vectors: CasADi's convention).
+
+        Parameters
+        ----------
+        symbol : casadi.SX or casadi.MX
+            The symbol type. MX keeps a network's layers whole matrix operations, which evaluate
+            and differentiate several times faster than the scalar SX graph.
 
         Returns
         -------
         dict
-            ``lift``: x (n) -> z (N); ``step_lifted``: (z, u) -> z_next;
+            ``lift``: x (n) -> z (N); ``step_lifted``: (z, u) -> z_next, the form's step;
             ``output``: z -> x; ``step``: (x, u) -> x_next, the step through the lift.
         """
         self._check_fitted()
         n, m, N = self.n_state_, self.n_input_, self.n_lift_
-        x = ca.SX.sym("x", n)
-        z = ca.SX.sym("z", N)
-        u = ca.SX.sym("u", m)
-        A, B, C = ca.DM(self.A_), ca.DM(self.B_), ca.DM(self.C_)
+        x = symbol.sym("x", n)
+        z = symbol.sym("z", N)
+        u = symbol.sym("u", m)
+        C = ca.DM(self.C_)
         u0, goal, psi_goal = ca.DM(self.u0_), ca.DM(self.goal_), ca.DM(self.psi_goal_)
-        z_of_x = self.dictionary.casadi(x) - psi_goal
-        zn = ca.mtimes(A, z) + ca.mtimes(B, u - u0)
+        z_of_x = self.dictionary_.casadi(x) - psi_goal
         lift = ca.Function("lift", [x], [z_of_x], ["x"], ["z"])
-        step_lifted = ca.Function("step_lifted", [z, u], [zn], ["z", "u"], ["z_next"])
+        step_lifted = ca.Function("step_lifted", [z, u], [self.form_.casadi_step(z, u - u0)],
+                                  ["z", "u"], ["z_next"])
         output = ca.Function("output", [z], [goal + ca.mtimes(C, z)], ["z"], ["x"])
-        x_next = goal + ca.mtimes(C, ca.mtimes(A, z_of_x) + ca.mtimes(B, u - u0))
+        x_next = goal + ca.mtimes(C, self.form_.casadi_step(z_of_x, u - u0))
         step = ca.Function("step", [x, u], [x_next], ["x", "u"], ["x_next"])
         return {"lift": lift, "step_lifted": step_lifted, "output": output, "step": step}
 
@@ -314,7 +402,8 @@ class KoopmanModel:
         return save_model(self, path)
 
     def __repr__(self) -> str:
-        if getattr(self, "A_", None) is None:
-            return f"KoopmanModel({self.dictionary!r}, not fitted)"
-        return (f"KoopmanModel({self.dictionary!r}, n={self.n_state_}, m={self.n_input_}, "
+        form = "" if self.form == "linear" else f", form={self.form!r}"
+        if self.__dict__.get("form_") is None:
+            return f"KoopmanModel({self.dictionary!r}{form}, not fitted)"
+        return (f"KoopmanModel({self.dictionary!r}{form}, n={self.n_state_}, m={self.n_input_}, "
                 f"N={self.n_lift_})")

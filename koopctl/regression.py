@@ -1,67 +1,110 @@
 """Least squares for the lifted model: A, B, u0 and the read-out C. One path for every dictionary."""
 from __future__ import annotations
 
-from typing import Optional
+from typing import Any, Optional
 
 import numpy as np
 import scipy.linalg
 
 from ._validation import ShapeError
 
-__all__ = ["fit_linear", "goal_weights", "estimate_u0", "estimate_u0_local", "fit_output",
+__all__ = ["fit_form", "fit_linear", "goal_weights", "RCOND", "estimate_u0", "estimate_u0_local", "fit_output",
            "controllability_rank"]
 
 
-def _lstsq(G: np.ndarray, Y: np.ndarray, ridge: float) -> np.ndarray:
-    """argmin_W ‖G W − Y‖² + ridge ‖W‖², by the pseudo-inverse when ridge is 0."""
+#: Rank tolerance of the pseudo-inverse: singular values of the regressors below RCOND times the
+#: largest are treated as zero. Gymnasium's observations are float32 (relative resolution 6e-8),
+#: so a direction that small is rounding, not data. The case that needs it: a Polynomial(2) lift
+#: of the pendulum's (cos θ, sin θ) holds the identity cos² + sin² = 1, so in goal coordinates
+#: z_cos² + z_sin² ≈ 0 up to float32 rounding (relative singular value 8e-10 on the README's data,
+#: against 3e-5 for the weakest genuine direction of an RBF lift). Kept, that direction gave
+#: max |A| ≈ 5e5, and a predicted state 1 % off the unit circle stepped to [42, −18, −999].
+RCOND = 1e-7
+
+
+def _lstsq(G: np.ndarray, Y: np.ndarray, ridge: float, rcond: Optional[float] = RCOND) -> np.ndarray:
+    """argmin_W ‖G W − Y‖² + ridge ‖W‖²: the truncated pseudo-inverse (relative cutoff ``rcond``)
+    when ridge is 0, the regularised normal equations otherwise."""
     if ridge < 0:
         raise ValueError(f"ridge must be >= 0, got {ridge}")
     if ridge == 0:
-        W, *_ = scipy.linalg.lstsq(G, Y, lapack_driver="gelsd")
+        W, *_ = scipy.linalg.lstsq(G, Y, cond=rcond, lapack_driver="gelsd")
         return W
     k = G.shape[1]
     return scipy.linalg.solve(G.T @ G + ridge * np.eye(k), G.T @ Y, assume_a="pos")
 
 
-def fit_linear(
-    Z: np.ndarray, V: np.ndarray, Z_next: np.ndarray, ridge: float = 0.0,
-    weights: Optional[np.ndarray] = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Fit z_{t+1} ≈ A z_t + B v_t by (weighted) least squares.
+def fit_form(
+    form: Any, Z: np.ndarray, V: np.ndarray, Z_next: np.ndarray, ridge: float = 0.0,
+    weights: Optional[np.ndarray] = None, rcond: Optional[float] = RCOND,
+) -> dict[str, np.ndarray]:
+    """Fit a model form's parameters to z_{t+1} ≈ F(z_t, v_t) by (weighted) least squares.
 
-    This is the paper's ``[A, B] = z_{t+1} [z_t; U]ᵀ ([z_t; U][z_t; U]ᵀ)†`` written with rows as
-    samples (a minimum-norm solution when the regressors are rank deficient). With ``weights``
-    it minimises Σ_t w_t ‖z_{t+1} − A z_t − B v_t‖² (rows scaled by √w_t).
+    Every form is linear in its parameters, z⁺ = Wᵀ g(z, v), so this is one least-squares
+    problem on the form's regressors G = g(Z, V) (``[z, v]`` linear, ``[z, v, v ⊗ z]``
+    bilinear): the paper's ``[A, B] = z_{t+1} [z_t; U]ᵀ ([z_t; U][z_t; U]ᵀ)†`` for the linear
+    form, a minimum-norm solution when the regressors are rank deficient. With ``weights`` it
+    minimises Σ_t w_t ‖z_{t+1} − F(z_t, v_t)‖² (rows scaled by √w_t).
 
     Parameters
     ----------
+    form : koopctl.forms.ModelForm
+        The form (its sizes must match Z and V); its parameters are not changed.
     Z : ndarray, (n_samples, N)
     V : ndarray, (n_samples, m)
     Z_next : ndarray, (n_samples, N)
     ridge : float
-        Tikhonov weight; 0 gives the pseudo-inverse solution.
+        Tikhonov weight; 0 gives the (truncated) pseudo-inverse solution.
     weights : ndarray, (n_samples,), optional
         Non-negative sample weights (see :func:`goal_weights`); None weighs every sample 1.
+    rcond : float, optional
+        Relative singular-value cutoff of the pseudo-inverse (ridge 0); see :data:`RCOND`.
+        None uses LAPACK's machine-precision default.
+
+    Returns
+    -------
+    dict of ndarray
+        The form's named parameters (``A``, ``B`` and, bilinear, ``H`` (m, N, N)).
+    """
+    if not (Z.shape[0] == V.shape[0] == Z_next.shape[0]) or Z.shape[1] != Z_next.shape[1]:
+        raise ShapeError(f"fit_form: inconsistent shapes Z {Z.shape}, V {V.shape}, Z_next {Z_next.shape}")
+    if Z.shape[1] != form.n_lift or V.shape[1] != form.n_input:
+        raise ShapeError(f"fit_form: the {form.name} form is for N={form.n_lift}, m={form.n_input}; "
+                         f"found Z {Z.shape}, V {V.shape}")
+    G, Y = form.regressors(Z, V), Z_next
+    if weights is not None:
+        w = np.asarray(weights, dtype=float).reshape(-1)
+        if w.size != Z.shape[0]:
+            raise ShapeError(f"fit_form: {w.size} weights for {Z.shape[0]} samples")
+        if not (np.all(np.isfinite(w)) and np.all(w >= 0) and w.sum() > 0):
+            raise ValueError("fit_form: weights must be finite, non-negative and not all zero")
+        sw = np.sqrt(w / w.mean())[:, None]
+        G, Y = G * sw, Y * sw
+    return form.split(_lstsq(G, Y, ridge, rcond))
+
+
+def fit_linear(
+    Z: np.ndarray, V: np.ndarray, Z_next: np.ndarray, ridge: float = 0.0,
+    weights: Optional[np.ndarray] = None, rcond: Optional[float] = RCOND,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Fit z_{t+1} ≈ A z_t + B v_t: :func:`fit_form` with the linear form.
+
+    Parameters
+    ----------
+    Z, V, Z_next, ridge, weights, rcond
+        As for :func:`fit_form`.
 
     Returns
     -------
     A : ndarray, (N, N)
     B : ndarray, (N, m)
     """
-    if not (Z.shape[0] == V.shape[0] == Z_next.shape[0]) or Z.shape[1] != Z_next.shape[1]:
-        raise ShapeError(f"fit_linear: inconsistent shapes Z {Z.shape}, V {V.shape}, Z_next {Z_next.shape}")
-    N = Z.shape[1]
-    G, Y = np.hstack([Z, V]), Z_next
-    if weights is not None:
-        w = np.asarray(weights, dtype=float).reshape(-1)
-        if w.size != Z.shape[0]:
-            raise ShapeError(f"fit_linear: {w.size} weights for {Z.shape[0]} samples")
-        if not (np.all(np.isfinite(w)) and np.all(w >= 0) and w.sum() > 0):
-            raise ValueError("fit_linear: weights must be finite, non-negative and not all zero")
-        sw = np.sqrt(w / w.mean())[:, None]
-        G, Y = G * sw, Y * sw
-    W = _lstsq(G, Y, ridge)
-    return W[:N].T.copy(), W[N:].T.copy()
+    from .forms import LinearForm
+
+    if Z.ndim != 2 or V.ndim != 2:
+        raise ShapeError(f"fit_linear: Z and V must be 2-D, found {Z.shape}, {V.shape}")
+    p = fit_form(LinearForm(Z.shape[1], V.shape[1]), Z, V, Z_next, ridge, weights, rcond)
+    return p["A"], p["B"]
 
 
 def goal_weights(

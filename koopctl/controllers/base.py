@@ -79,7 +79,7 @@ def check_model(model: Any) -> KoopmanModel:
     """A fitted :class:`~koopctl.KoopmanModel`, or a clear error."""
     if not isinstance(model, KoopmanModel):
         raise TypeError(f"model must be a fitted koopctl.KoopmanModel, got {type(model).__name__}")
-    check_fitted(model, "A_")
+    check_fitted(model, "form_")
     return model
 
 
@@ -118,38 +118,33 @@ def check_dim(x: np.ndarray, size: int, name: str) -> np.ndarray:
 
 
 def model_functions(model: KoopmanModel) -> dict[str, Any]:
-    """The model's CasADi Functions ``lift`` (x -> z) and ``step`` ((x, u) -> x_next), on MX.
+    """The model's CasADi Functions ``lift`` (x -> z), ``step`` ((x, u) -> x_next) and
+    ``step_lifted`` ((z, u) -> z_next), on MX.
 
-    These are the expressions of ``model.to_casadi()`` (z = Ψ(x) − Ψ(x*),
-    x⁺ = x* + C (A z + B (u − u0))) built on MX symbols from ``model.dictionary.casadi`` and the
-    model's arrays, so a network's layers stay whole matrix operations: measured here, the step
-    of a 4×64 tanh lift takes 34 µs on MX against 206 µs as the scalar SX graph, and its
-    Jacobian 89 µs against 646 µs. They are checked against ``model.to_casadi()`` at the goal and
-    at states around it; a dictionary that cannot be written on MX falls back to the SX
-    Functions of ``model.to_casadi()`` unchanged.
+    These are ``model.to_casadi(ca.MX)``: the same expressions as the SX ``model.to_casadi()``
+    (z = Ψ(x) − Ψ(x*), x⁺ = x* + C F(z, u − u0) with F the model form's step), built on MX
+    symbols so a network's layers stay whole matrix operations: measured here, the step of a
+    4×64 tanh lift takes 34 µs on MX against 206 µs as the scalar SX graph, and its Jacobian
+    89 µs against 646 µs. They are checked against the SX Functions at the goal and at states
+    around it; a dictionary that cannot be written on MX falls back to the SX Functions
+    unchanged.
     """
     import casadi as ca
 
     ref = model.to_casadi()
     n, m = model.n_state_, model.n_input_
     try:
-        x = ca.MX.sym("x", n)
-        u = ca.MX.sym("u", m)
-        z = model.dictionary.casadi(x) - ca.DM(model.psi_goal_)
-        lift = ca.Function("lift", [x], [z], ["x"], ["z"])
-        xn = ca.DM(model.goal_) + ca.mtimes(ca.DM(model.C_), ca.mtimes(ca.DM(model.A_), z)
-                                            + ca.mtimes(ca.DM(model.B_), u - ca.DM(model.u0_)))
-        step = ca.Function("step", [x, u], [xn], ["x", "u"], ["x_next"])
+        fns = model.to_casadi(ca.MX)
         rng = np.random.default_rng(0)
         scale = max(1.0, float(np.abs(model.goal_).max()))
         for k in range(4):
             xt = model.goal_ + (0.0 if k == 0 else 0.3 * scale) * rng.standard_normal(n)
             ut = model.u0_ + (0.0 if k == 0 else 0.3) * rng.standard_normal(m)
-            a, b = np.array(step(xt, ut)), np.array(ref["step"](xt, ut))
-            za, zb = np.array(lift(xt)), np.array(ref["lift"](xt))
+            a, b = np.array(fns["step"](xt, ut)), np.array(ref["step"](xt, ut))
+            za, zb = np.array(fns["lift"](xt)), np.array(ref["lift"](xt))
             tol = 1e-9 * (1.0 + np.abs(b).max() + np.abs(zb).max())
             if np.abs(a - b).max() > tol or np.abs(za - zb).max() > tol:
                 raise ValueError("MX and SX model functions disagree")
-        return {"lift": lift, "step": step}
+        return fns
     except Exception:  # noqa: BLE001 - any failure: use the model's own SX Functions
-        return {"lift": ref["lift"], "step": ref["step"]}
+        return ref
