@@ -6,6 +6,13 @@
                                                      # model and the README's table were made
     python studies/lunar_lander.py --seeds 20 --no-curve --no-nmpc
     python studies/lunar_lander.py --quick           # seconds, for the tests
+    python studies/lunar_lander.py --snippet 2000 3000   # the README snippet (library defaults,
+                                                     # shipped model) on seeds 2000-2019, 3000-3019
+
+The study is a thin caller: what makes the lander land lives in the library's lander preset
+(``koopctl/envs/lander.py``): the input map, the flight-data cut (``env.prepare_data``), the
+hover input (``env.equilibrium_input``, the model's u0) and the touchdown phase (engines off
+below ``env.touchdown_y``, applied by ``kc.evaluate``).
 
 Pipeline (every number below is a parameter at the top of this file, recorded in ``study.json``):
 
@@ -16,17 +23,17 @@ Pipeline (every number below is a parameter at the top of this file, recorded in
    engine on, the lander tumbles after about 30 steps (|θ| > 0.5 rad) and a game holds about
    80 transitions; uniform inputs average out, games last about 130 steps and about 80 of
    them are upright.
-2. **Free flight only**: each game is cut before its first |θ| > ``MAX_TILT`` (0.5 rad) and
-   before its last ``END_TRIM`` (5) steps, where legs and hull hit the ground (crash impulses
+2. **Free flight only** (``env.prepare_data``): each game is cut before its first |θ| > ``env.max_tilt`` (0.5 rad)
+   and before its last ``env.end_trim`` (5) steps, where legs and hull hit the ground (crash impulses
    are 30 times a normal step's velocity change). A Koopman model here has a constant input
    matrix, but the main engine's force turns with the hull (ẍ ∝ −sin θ·u1, ÿ ∝ cos θ·u1 − g),
    so a model fitted on a tumbling lander averages thrust over all directions: the vertical
    gain of u1 comes out 0.038 per step on the whole games instead of 0.045 on upright flight
    (true 0.048), and 0.016 on games of the untrained actor. Measured while developing (DMD +
    LQR, seeds 100-109, Q = I): 60 % landed when fitted on the whole games, 100 % on the cut ones.
-3. **u0 = hover input**: free flight does not depend on x and y, so the input that holds the
+3. **u0 = hover input** (``env.equilibrium_input``): free flight does not depend on x and y, so the input that holds the
    goal is the one that cancels the mean acceleration of upright flight: a least-squares fit of
-   Δ(ẋ, ẏ, θ̇) on (θ, θ̇, u, 1) over the transitions with |θ| < ``MAX_TILT``, u0 = −G⁺c (0.58
+   Δ(ẋ, ẏ, θ̇) on (θ, θ̇, u, 1) over the transitions with |θ| < ``env.max_tilt``, u0 = −G⁺c (0.58
    from five games; the true hover power is 0.556). koopctl's default local estimate
    (``u0="local"``, the transitions nearest the goal in all six coordinates) gives
    u0 = (6.7, 0.7) here: the few transitions near the pad are fast descents and crashes.
@@ -44,18 +51,19 @@ Pipeline (every number below is a parameter at the top of this file, recorded in
    was chosen with DKRC + LQR on seeds 1000-1059 (Q = I: 90 % landed, 245 ± 71; the
    vertical speed weighted 2: 100 %, 259 ± 18; weighted 3: 100 %, 247 ± 19, slower);
    the table uses seeds 0-99.
-6. **Touchdown**: a lifted model of free flight knows nothing of contact. At the goal it holds
-   hover thrust, so a lander whose legs rest on the pad keeps firing, Box2D never puts it to
-   sleep and the game is never won (the "no touchdown" row). Every
-   Koopman controller is therefore wrapped in a terminal phase: when y ≤ ``TOUCHDOWN_Y`` (0.02,
-   13 cm above the pad) the engines are off; above it the controller acts. The controller is
-   still called in the terminal phase (its warm start stays current and its solve time is the
-   one reported). One row runs DKRC + MPC without it.
+6. **Touchdown** (the preset's phase ``"touchdown"``): a lifted model of free flight knows
+   nothing of contact. At the goal it holds hover thrust, so a lander whose legs rest on the
+   pad keeps firing, Box2D never puts it to sleep and the game is never won (the "no
+   touchdown" row, ``kc.evaluate(..., phases=False)``). The preset therefore cuts the engines
+   when y ≤ ``env.touchdown_y`` (0.02, 13 cm above the pad); above it the controller acts. The
+   controller is still called in the terminal phase (its warm start stays current and its
+   solve time is the one reported). The heuristic and random rows run without the phase.
 
-Reference rows, on the same seeds: gymnasium's heuristic pilot (``heuristic`` from
-``gymnasium.envs.box2d.lunar_lander``, fed the 6-D state with legs unknown, its action turned
-into preset inputs by ``env.engine_power``, which the modulator passes through unchanged) and
-random actions (uniform in the env's action space, mapped the same way). Published RL (RL Zoo,
+Reference rows, on the same seeds: gymnasium's heuristic pilot (``kc.envs.HeuristicPilot``:
+``heuristic`` from ``gymnasium.envs.box2d.lunar_lander``, fed the 6-D state with legs unknown,
+its action turned into preset inputs by ``env.engine_power``, which the modulator passes
+through unchanged) and random actions (``kc.envs.RandomPilot``: uniform in the env's action
+space, mapped the same way). Published RL (RL Zoo,
 LunarLanderContinuous-v2): DDPG 230 ± 92 after 300k steps, SAC 260 ± 66 after 500k.
 
 Also: the identity action map (``action_map="identity"``) with the same pipeline; the learning
@@ -66,7 +74,8 @@ are labelled so).
 Writes into ``--out``: ``episodes.csv`` (one row per game: score, landed, fuel, steps, solve
 times, solver failures), ``summary.csv`` (one row per method), ``learning_curve.csv``,
 ``trajectories.png`` (the paper's figure: 10 DKRC + MPC games from their initial states to the
-pad) and ``study.json`` (arguments, parameters, versions, model provenance).
+pad) and ``study.json`` (arguments, parameters, versions, model provenance). ``--snippet``
+writes ``snippet.csv`` (one row per seed block and controller) and ``snippet_episodes.csv``.
 """
 from __future__ import annotations
 
@@ -89,8 +98,6 @@ SHIPPED = ROOT / "models" / "lander_dkrc"
 ENV_ID = "LunarLanderContinuous-v3"
 GAMES = 5
 COLLECT = {"steps": 1000, "seed": 0, "policy": "uniform", "ou_theta": 0.15, "ou_sigma": 0.2}
-MAX_TILT = 0.5  # rad: the free-flight envelope the models are fitted in
-END_TRIM = 5  # steps dropped at the end of each game (ground contact)
 RIDGE = 1e-2
 DKRC_PARAMS = {
     "n_lift": 8, "hidden": [64, 64, 64, 64], "activation": "tanh", "include_state": True,
@@ -102,56 +109,22 @@ DKRC_PARAMS = {
 EDMD_DEGREE = 2
 MPC_HORIZON = 30
 NMPC_HORIZON = 20
-TOUCHDOWN_Y = 0.02
 CURVE_GAMES = 40
 CURVE_PAIRS = (100, 200, 300, 400, None, 1000, 2000)  # None: all five games (40 games hold ~3000)
 
 
 # ---------------------------------------------------------------------------------- data
-def flight_data(data: kc.Dataset, max_tilt: float = MAX_TILT, end_trim: int = END_TRIM) -> kc.Dataset:
-    """Each game cut before its first |θ| > max_tilt and before its last ``end_trim`` steps."""
-    S, U = [], []
-    for x, u in zip(data.states, data.inputs):
-        T = u.shape[0] - end_trim if u.shape[0] > end_trim + 5 else u.shape[0]
-        tilted = np.flatnonzero(np.abs(x[: T + 1, 2]) > max_tilt)
-        k = int(tilted[0]) if tilted.size else T + 1  # states kept
-        if k > 5:
-            S.append(x[:k])
-            U.append(u[: k - 1])
-    if not S:
-        raise ValueError("no game keeps more than 5 upright free-flight states")
-    meta = dict(data.meta)
-    meta["flight_filter"] = {"max_tilt": max_tilt, "end_trim": end_trim}
-    return kc.Dataset.from_trajectories(S, U, meta=meta)
-
-
-def hover_input(data: kc.Dataset, max_tilt: float = MAX_TILT) -> np.ndarray:
-    """The input that cancels the mean acceleration of upright free flight, (m,).
-
-    Least squares Δ(ẋ, ẏ, θ̇) ≈ F (θ, θ̇) + G u + c over the transitions with |θ| < max_tilt
-    (free flight does not depend on x, y), u0 = −G⁺ c.
-    """
-    X, U, Y = data.snapshots()
-    sel = np.abs(X[:, 2]) < max_tilt
-    if sel.sum() < 10:
-        raise ValueError(f"only {int(sel.sum())} upright transitions; cannot estimate the hover input")
-    G = np.hstack([X[sel][:, [2, 5]], U[sel], np.ones((int(sel.sum()), 1))])
-    W = np.linalg.lstsq(G, (Y - X)[sel][:, 3:], rcond=None)[0]
-    m = U.shape[1]
-    return -np.linalg.pinv(W[2: 2 + m].T) @ W[2 + m]
-
-
 def lander_data(env, games: int = GAMES) -> tuple[kc.Dataset, kc.Dataset, np.ndarray, dict]:
     """Step 1-3 of the pipeline: ``games`` collected games, their upright free flight, u0, provenance.
 
-    Returns ``(raw, flight, u0, prov)``: the collected games, :func:`flight_data` of them, the
-    :func:`hover_input` of the flight data (m,), and the record :func:`train_dkrc` keeps.
+    Returns ``(raw, flight, u0, prov)``: the collected games, ``env.prepare_data`` of them, the
+    ``env.equilibrium_input`` of the flight data (m,), and the record :func:`train_dkrc` keeps.
     """
     raw = kc.collect(env, episodes=games, **COLLECT)
-    data = flight_data(raw)
+    data = env.prepare_data(raw)
     prov = {"games": games, "pairs_collected": raw.n_transitions, "pairs": data.n_transitions,
-            "collect": COLLECT, "max_tilt": MAX_TILT, "end_trim": END_TRIM}
-    return raw, data, hover_input(data), prov
+            "collect": COLLECT, "max_tilt": env.max_tilt, "end_trim": env.end_trim}
+    return raw, data, env.equilibrium_input(data), prov
 
 
 def _centred(data: kc.Dataset, u0: np.ndarray) -> kc.Dataset:
@@ -171,7 +144,7 @@ def train_dkrc(env, data: kc.Dataset, u0: np.ndarray, params: dict, meta: dict) 
     info = {k: raw.meta_.get(k) for k in ("best_epoch", "epochs_run", "stop_reason", "train_time_s")}
     info.update(meta)
     info.update({"dkrc_params": params, "trained_u0": raw.u0_.tolist(), "u0": u0.tolist(),
-                 "u0_source": "hover_input of the flight data", "ridge": RIDGE,
+                 "u0_source": "env.equilibrium_input (hover input) of the flight data", "ridge": RIDGE,
                  "train_wall_s": round(time.perf_counter() - t0, 2)})
     return kc.KoopmanModel(raw.dictionary, ridge=RIDGE, u0=u0).fit(data, env.goal, meta=info)
 
@@ -185,72 +158,8 @@ def fit_models(env, data, u0, dkrc_model, edmd: bool = True) -> dict:
 
 
 # ---------------------------------------------------------------------------------- controllers
-class Touchdown:
-    """Terminal phase around any controller: engines off once y <= ``height``.
-
-    The inner controller is called every step (its warm start stays current and its solve time
-    and status are the ones reported); below ``height`` its input is replaced by ``off``.
-    """
-
-    def __init__(self, ctrl, height: float, off) -> None:
-        self.ctrl = ctrl
-        self.height = float(height)
-        self.off = np.asarray(off, dtype=float)
-        self.reset()
-
-    def reset(self) -> None:
-        if callable(getattr(self.ctrl, "reset", None)):
-            self.ctrl.reset()
-        self.last_success, self.last_status = True, "not called"
-        self.last_iterations, self.last_solve_time = 0, 0.0
-
-    def __call__(self, x):
-        u = self.ctrl(x)
-        for k in ("last_success", "last_status", "last_iterations", "last_solve_time"):
-            setattr(self, k, getattr(self.ctrl, k, None))
-        if x[1] <= self.height:
-            return self.off.copy()
-        return u
-
-
-class Heuristic:
-    """gymnasium's heuristic pilot on the 6-D state (legs unknown), as preset inputs."""
-
-    def __init__(self, env) -> None:
-        from gymnasium.envs.box2d.lunar_lander import heuristic
-
-        self._heuristic = heuristic
-        self._env = env
-        self._gym = env.make()  # the heuristic reads only env.unwrapped.continuous
-
-    def reset(self) -> None:
-        pass
-
-    def __call__(self, x):
-        obs = np.array([x[0], x[1], x[3], x[4], x[2], x[5], 0.0, 0.0])
-        a = self._heuristic(self._gym, obs)
-        return self._env.engine_power(a)[0] if self._env.action_map == "pdm" else np.asarray(a, float)
-
-
-class RandomActions:
-    """Uniform random env actions (as ``action_space.sample()``), as preset inputs; seeded per game."""
-
-    def __init__(self, env, seed: int = 0) -> None:
-        self._env = env
-        self._seed = seed
-        self._episode = -1
-        self.reset()
-
-    def reset(self) -> None:
-        self._episode += 1
-        self._rng = np.random.default_rng([self._seed, self._episode])
-
-    def __call__(self, x):
-        a = self._rng.uniform(-1.0, 1.0, size=2)
-        return self._env.engine_power(a)[0] if self._env.action_map == "pdm" else a
-
-
-def koopman_controllers(env, model, nmpc: bool, touchdown: bool = True) -> dict:
+def koopman_controllers(env, model, nmpc: bool) -> dict:
+    """LQR, LinearMPC and (with ``nmpc``) NonlinearMPC of the table; touchdown is the preset's."""
     Q, R, bounds = env.Q, env.R, env.action_bounds
     out = {"lqr": kc.LQR(model, Q, R, bounds),
            "mpc": kc.LinearMPC(model, MPC_HORIZON, Q, R, bounds, solver="daqp",
@@ -259,18 +168,16 @@ def koopman_controllers(env, model, nmpc: bool, touchdown: bool = True) -> dict:
         # 0 of seeds 1000-1019 (every game timed out hovering) against 20 of 20 with "dare"
         out["nmpc"] = kc.NonlinearMPC(model, NMPC_HORIZON, Q, R, bounds, mode="rti",
                                            terminal="dare")
-    if touchdown:
-        out = {k: Touchdown(c, TOUCHDOWN_Y, np.zeros(env.n_input)) for k, c in out.items()}
     return out
 
 
 # ---------------------------------------------------------------------------------- evaluation
 def play(env, ctrl, seeds, method: str, model: str, controller: str, data_label: str,
-         pairs: Optional[int], progress: bool, steps: Optional[int]):
+         pairs: Optional[int], progress: bool, steps: Optional[int], phases: bool = True):
     """Episodes of one method: evaluate's columns plus fuel, method labels and per-step solve times."""
     t0 = time.perf_counter()
     df, trajs = kc.evaluate(env, ctrl, seeds=seeds, progress=progress, steps=steps,
-                            return_trajectories=True)
+                            return_trajectories=True, phases=phases)
     fuel_main, fuel_side = [], []
     for tr in trajs:
         P = env.engine_power(env.replay_actions(tr["inputs"]))
@@ -324,6 +231,10 @@ def parse(argv=None):
     p.add_argument("--save-model", type=Path, default=None,
                    help="with --train: also save the model here (e.g. models/lander_dkrc)")
     p.add_argument("--out", type=Path, default=Path("results/lunar_lander"))
+    p.add_argument("--snippet", type=int, nargs="+", default=None, metavar="FIRST_SEED",
+                   help="only run the README snippet (library defaults, the model of --load or "
+                        "the shipped one) on --snippet-seeds seeds from each FIRST_SEED")
+    p.add_argument("--snippet-seeds", type=int, default=20, help="seeds per --snippet block (20)")
     p.add_argument("--quick", action="store_true", help="tiny settings, for the tests")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
@@ -337,9 +248,54 @@ def parse(argv=None):
     return a
 
 
+SNIPPET_CONTROLLERS = {
+    # exactly what the README shows: the preset's Q, R and bounds, library defaults otherwise
+    "LQR": lambda m, env: kc.LQR(m, env.Q, env.R, env.action_bounds),
+    "LinearMPC(30)": lambda m, env: kc.LinearMPC(m, 30, env.Q, env.R, env.action_bounds),
+    "NonlinearMPC(30)": lambda m, env: kc.NonlinearMPC(m, 30, env.Q, env.R, env.action_bounds),
+    "NonlinearMPC(20)": lambda m, env: kc.NonlinearMPC(m, 20, env.Q, env.R, env.action_bounds),
+}
+
+
+def snippet(a) -> pd.DataFrame:
+    """The README snippet on unseen seeds: ``kc.evaluate(env, kc.LinearMPC(model, 30, env.Q, ...))``."""
+    env = kc.make_env(ENV_ID)
+    path = a.load or SHIPPED
+    model = kc.load(path)
+    rows, episodes = [], []
+    for first in a.snippet:
+        seeds = list(range(first, first + a.snippet_seeds))
+        for name, build in SNIPPET_CONTROLLERS.items():
+            if a.no_nmpc and name.startswith("Nonlinear"):
+                continue
+            t0 = time.perf_counter()
+            df = kc.evaluate(env, build(model, env), seeds=seeds, progress=not a.no_progress,
+                             steps=a.steps)
+            df.insert(0, "controller", name)
+            episodes.append(df)
+            rows.append({"controller": name, "seeds": f"{seeds[0]}-{seeds[-1]}", "model": str(path),
+                         "episodes": len(df), "mean_return": df["return"].mean(),
+                         "std_return": df["return"].std(), "landed_pct": 100 * df["success"].mean(),
+                         "mean_steps": df["steps"].mean(),
+                         "median_solve_ms": float(df["median_solve_ms"].median()),
+                         "solver_failures": int(df["solver_failures"].sum()),
+                         "bound_violations": int(df["bound_violations"].sum()),
+                         "wall_s": round(time.perf_counter() - t0, 1)})
+            print(f"{name:18s} seeds {rows[-1]['seeds']}: {rows[-1]['mean_return']:7.1f} ± "
+                  f"{rows[-1]['std_return']:5.1f}, landed {rows[-1]['landed_pct']:5.1f} %", flush=True)
+    env.close()
+    summary = pd.DataFrame(rows)
+    summary.to_csv(a.out / "snippet.csv", index=False)
+    pd.concat(episodes, ignore_index=True).to_csv(a.out / "snippet_episodes.csv", index=False)
+    print(summary.round(2).to_string(index=False))
+    return summary
+
+
 def main(argv=None) -> pd.DataFrame:
     a = parse(argv)
     a.out.mkdir(parents=True, exist_ok=True)
+    if a.snippet:
+        return snippet(a)
     progress = not a.no_progress
     seeds = list(range(a.seeds))
     env = kc.make_env(ENV_ID)
@@ -363,15 +319,17 @@ def main(argv=None) -> pd.DataFrame:
     rows, episodes, figure_trajs = [], [], None
 
     def run(ctrl, method, model, controller, env_=env, data_label=label, pairs=data.n_transitions,
-            seeds_=seeds):
+            seeds_=seeds, phases=True):
         df, trajs, ms = play(env_, ctrl, seeds_, method, model, controller, data_label, pairs,
-                             progress, a.steps)
+                             progress, a.steps, phases)
         episodes.append(df)
         rows.append(summarize(df, ms))
         return trajs
 
-    run(Heuristic(env), "heuristic (gymnasium)", "-", "heuristic", data_label="-", pairs=0)
-    run(RandomActions(env), "random actions", "-", "random", data_label="-", pairs=0)
+    run(kc.envs.HeuristicPilot(env), "heuristic (gymnasium)", "-", "heuristic", data_label="-",
+        pairs=0, phases=False)
+    run(kc.envs.RandomPilot(env), "random actions", "-", "random", data_label="-", pairs=0,
+        phases=False)
     models = fit_models(env, data, u0, dkrc)
     for name, model in models.items():
         for cname, ctrl in koopman_controllers(env, model, nmpc=not a.no_nmpc).items():
@@ -380,8 +338,8 @@ def main(argv=None) -> pd.DataFrame:
                 figure_trajs = trajs
 
     if not a.no_extras:
-        mpc = koopman_controllers(env, dkrc, nmpc=False, touchdown=False)["mpc"]
-        run(mpc, "dkrc + mpc, no touchdown", "dkrc", "mpc (no touchdown)")
+        mpc = koopman_controllers(env, dkrc, nmpc=False)["mpc"]
+        run(mpc, "dkrc + mpc, no touchdown", "dkrc", "mpc (no touchdown)", phases=False)
         # the identity action map, same pipeline
         env_id = kc.make_env(ENV_ID, action_map="identity")
         _, data_i, u0_i, _ = lander_data(env_id, a.games)
@@ -410,9 +368,9 @@ def main(argv=None) -> pd.DataFrame:
     meta = {"argv": vars(a), "env": env.to_dict(), "versions": package_versions(),
             "dkrc_source": source, "dkrc_meta": dkrc.meta_,
             "u0": u0.tolist(), "parameters": {
-                "COLLECT": COLLECT, "MAX_TILT": MAX_TILT, "END_TRIM": END_TRIM, "RIDGE": RIDGE,
-                "EDMD_DEGREE": EDMD_DEGREE, "MPC_HORIZON": MPC_HORIZON,
-                "NMPC_HORIZON": NMPC_HORIZON, "TOUCHDOWN_Y": TOUCHDOWN_Y}}
+                "COLLECT": COLLECT, "MAX_TILT": env.max_tilt, "END_TRIM": env.end_trim,
+                "RIDGE": RIDGE, "EDMD_DEGREE": EDMD_DEGREE, "MPC_HORIZON": MPC_HORIZON,
+                "NMPC_HORIZON": NMPC_HORIZON, "TOUCHDOWN_Y": env.touchdown_y}}
     (a.out / "study.json").write_text(json.dumps(meta, indent=2, default=str))
     with pd.option_context("display.width", 200, "display.max_columns", 30):
         print(summary[["method", "mean_return", "std_return", "landed_pct", "mean_steps",
@@ -426,9 +384,9 @@ def main(argv=None) -> pd.DataFrame:
 def learning_curve(env, a, progress: bool) -> pd.DataFrame:
     """DKRC + MPC and DMD + MPC against the number of upright free-flight training pairs."""
     pool_raw = kc.collect(env, episodes=a.curve_games, **COLLECT)  # its first games are the main data
-    pool = flight_data(pool_raw)
-    five = flight_data(kc.Dataset.from_trajectories(pool_raw.states[: a.games],
-                                                    pool_raw.inputs[: a.games], meta=pool_raw.meta))
+    pool = env.prepare_data(pool_raw)
+    five = env.prepare_data(kc.Dataset.from_trajectories(pool_raw.states[: a.games],
+                                                         pool_raw.inputs[: a.games], meta=pool_raw.meta))
     seeds = list(range(a.curve_seeds))
     rows = []
     for n in a.curve_pairs:
@@ -438,7 +396,7 @@ def learning_curve(env, a, progress: bool) -> pd.DataFrame:
         d = pool.head(n)
         games = len({int(e) for e in d.episode_ids})
         tag = f"{games} games" + (" (beyond five games)" if games > GAMES else "")
-        u0 = hover_input(d)
+        u0 = env.equilibrium_input(d)
         dkrc = train_dkrc(env, d, u0, a.dkrc_params, {"learning_curve_pairs": n})
         dmd = kc.KoopmanModel(kc.Identity(), ridge=RIDGE, u0=u0).fit(d, env.goal)
         for name, model in (("dkrc", dkrc), ("dmd", dmd)):

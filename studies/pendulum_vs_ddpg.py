@@ -38,13 +38,14 @@ records). With ``--lander`` the same for LunarLanderContinuous-v3, into ``<out>/
 - DDPG as above with the Zoo's LunarLanderContinuous settings but ``--lander-steps`` (default
   50000; the Zoo trains 300000), the step count in the method name, e.g. "DDPG (50000 steps)";
   policy in ``models/lander_ddpg``;
-- the DKRC rows exactly as ``studies/lunar_lander.py`` makes them (imported from that study, one
-  copy): the model ``models/lander_dkrc`` (``--dkrc train`` and ``--dkrc-budgets``: its
-  pipeline, five games of uniform inputs cut to upright free flight, u0 = the hover input), and
-  its ``koopman_controllers``: LQR (``--methods lqr``, lander only), LinearMPC (its horizon 30,
-  daqp) and NonlinearMPC (its horizon 20, real-time iteration), all with ``terminal="dare"`` and
-  wrapped in its ``Touchdown`` phase (engines off below y = 0.02), without which a lifted model
-  of free flight hovers over the pad and never lands. ``--horizon`` and ``--nmpc-mode`` are the
+- the DKRC rows as ``studies/lunar_lander.py`` makes them, from the library's lander preset:
+  the model ``models/lander_dkrc`` (``--dkrc train`` and ``--dkrc-budgets``: the recipe that
+  model records in its metadata, i.e. games of uniform inputs cut to upright free flight by
+  ``env.prepare_data``, u0 = ``env.equilibrium_input``, the hover input), and the controllers
+  LQR (``--methods lqr``, lander only), LinearMPC (horizon 30, daqp) and NonlinearMPC (horizon
+  20, real-time iteration), all with ``terminal="dare"``; ``kc.evaluate`` applies the preset's
+  touchdown phase (engines off below y = 0.02), without which a lifted model of free flight
+  hovers over the pad and never lands. ``--horizon`` and ``--nmpc-mode`` are the
   pendulum's; there is no oracle and no phase figure. DKRC's environment samples are the
   transitions of the five collected games (``pairs_collected``), its training samples the
   upright free-flight pairs the model is fitted on.
@@ -52,8 +53,6 @@ records). With ``--lander`` the same for LunarLanderContinuous-v3, into ``<out>/
 from __future__ import annotations
 
 import argparse
-import functools
-import importlib.util
 import json
 import sys
 import time
@@ -68,14 +67,8 @@ from koopctl.plots import plot_phase_comparison
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@functools.lru_cache(maxsize=None)
-def lander_study():
-    """``studies/lunar_lander.py`` as a module: the lander's DKRC pipeline and controllers live there."""
-    spec = importlib.util.spec_from_file_location("koopctl_study_lunar_lander",
-                                                  ROOT / "studies" / "lunar_lander.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+LANDER_MPC_HORIZON = 30  # studies/lunar_lander.py's MPC_HORIZON and NMPC_HORIZON
+LANDER_NMPC_HORIZON = 20
 
 
 _CONTROLLER_NAMES = {"lqr": "LQR", "mpc": "LinearMPC", "nmpc": "NonlinearMPC"}
@@ -181,15 +174,35 @@ def train_dkrc(env, a, episodes: int, steps: int):
 
 
 def train_lander_dkrc(env, a, games: int):
-    """A lander DKRC model made as ``studies/lunar_lander.py --train`` makes it, on ``games`` games."""
-    ll = lander_study()
-    raw, data, u0, prov = ll.lander_data(env, games)
-    params = dict(ll.DKRC_PARAMS, random_state=a.seed, num_threads=a.threads, progress=not a.no_progress)
+    """A lander DKRC model made with the recipe the shipped model records, on ``games`` games.
+
+    That recipe is ``studies/lunar_lander.py --train``'s: games collected with its settings
+    (``meta["collect"]``), cut to upright free flight (``env.prepare_data``), u0 = the hover
+    input (``env.equilibrium_input``); the DKRC lift (``meta["dkrc_params"]``) trained on the
+    inputs centred at u0 (4/5 of the games, 1/5 validation), then A, B, C refitted with that u0.
+    """
+    recipe = kc.load(a.lander_dkrc_model).meta_
+    raw = kc.collect(env, episodes=games, **recipe["collect"])
+    data = env.prepare_data(raw)
+    u0 = env.equilibrium_input(data)
+    params = dict(recipe["dkrc_params"], random_state=a.seed, num_threads=a.threads,
+                  progress=not a.no_progress)
     if a.dkrc_epochs is not None:
         params["epochs"] = a.dkrc_epochs
-    model = ll.train_dkrc(env, data, u0, params, prov)
-    return model, (f"trained as studies/lunar_lander.py does on {games} games ({data.n_transitions} "
-                   f"of {raw.n_transitions} pairs in upright free flight)")
+
+    def centred(d):
+        return kc.Dataset.from_trajectories(d.states, [u - u0 for u in d.inputs], meta=d.meta)
+
+    train, val = data.split((0.8, 0.2), seed=0) if data.n_trajectories >= 2 else (data, None)
+    t0 = time.perf_counter()
+    lift = kc.DKRC(**params).fit(centred(train), None if val is None else centred(val), env.goal)
+    info = {"games": games, "pairs_collected": raw.n_transitions, "pairs": data.n_transitions,
+            "collect": recipe["collect"], "dkrc_params": params, "u0": u0.tolist(),
+            **{k: lift.meta_.get(k) for k in ("best_epoch", "epochs_run", "stop_reason", "train_time_s")},
+            "train_wall_s": round(time.perf_counter() - t0, 2)}
+    model = kc.KoopmanModel(lift.dictionary, ridge=recipe["ridge"], u0=u0).fit(data, env.goal, meta=info)
+    return model, (f"trained with {a.lander_dkrc_model}'s recipe on {games} games "
+                   f"({data.n_transitions} of {raw.n_transitions} pairs in upright free flight)")
 
 
 def get_dkrc(env, model_path: Path, a, episodes: int, steps: int):
@@ -246,13 +259,16 @@ def build_methods(env, tag: str, a, rl_steps: int, dkrc_path: Path, dkrc_episode
                               "stop_reason", "train_time_s", "games", "pairs", "pairs_collected",
                               "u0", "train_wall_s")}}
         Q, R, bounds = env.Q, env.R, env.action_bounds
-        if lander:  # the lunar-lander study's controllers, Touchdown phase included
-            ll = lander_study()
-            built = ll.koopman_controllers(env, model, nmpc="nmpc" in want)
+        if lander:  # studies/lunar_lander.py's controllers; the preset adds the touchdown phase
+            built = {"lqr": kc.LQR(model, Q, R, bounds),
+                     "mpc": kc.LinearMPC(model, LANDER_MPC_HORIZON, Q, R, bounds, solver="daqp",
+                                         terminal="dare"),
+                     "nmpc": kc.NonlinearMPC(model, LANDER_NMPC_HORIZON, Q, R, bounds, mode="rti",
+                                             terminal="dare")}
             records[label]["controllers"] = (
-                f"studies/lunar_lander.py koopman_controllers: LQR, LinearMPC (horizon "
-                f"{ll.MPC_HORIZON}, daqp), NonlinearMPC (horizon {ll.NMPC_HORIZON}, rti), "
-                f"terminal 'dare', each in Touchdown (engines off at y <= {ll.TOUCHDOWN_Y})")
+                f"LQR, LinearMPC (horizon {LANDER_MPC_HORIZON}, daqp), NonlinearMPC (horizon "
+                f"{LANDER_NMPC_HORIZON}, rti), terminal 'dare'; the preset's touchdown phase "
+                f"(engines off at y <= {env.touchdown_y})")
         for key in want:
             name = f"{label} + {_CONTROLLER_NAMES[key]}"
             if lander:
@@ -342,9 +358,10 @@ def main(argv=None) -> pd.DataFrame:
     if a.lander:
         lander = kc.make_env("LunarLanderContinuous-v3")
         seeds = list(range(a.seed_offset, a.seed_offset + a.lander_episodes))
-        ll = lander_study()  # the paper's five games, collected and filtered as that study does
+        recipe = kc.load(a.lander_dkrc_model).meta_  # the paper's five games, as the model was made
         parts.append(run(lander, "lander", a.out / "lander", a, a.lander_steps, seeds, ["reset"],
-                         a.lander_dkrc_model, ll.GAMES, ll.COLLECT["steps"]).assign(env=lander.env_id))
+                         a.lander_dkrc_model, int(recipe["games"]),
+                         int(recipe["collect"]["steps"])).assign(env=lander.env_id))
         written.append(a.out / "lander" / "summary.csv")
     summary = pd.concat(parts, ignore_index=True)
     cols = ["method", "start", "mean_return", "std_return", "success_rate", "env_samples",

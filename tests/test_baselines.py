@@ -213,24 +213,25 @@ def test_pendulum_vs_ddpg_quick_lander(tmp_path):
 
 
 def test_pendulum_vs_ddpg_lander_controllers_are_the_lander_study_s(tmp_path):
-    """The lander's DKRC rows are studies/lunar_lander.py's controllers, Touchdown phase included."""
+    """The lander's DKRC rows: the lunar-lander study's controllers; touchdown is the preset's."""
     study = runpy.run_path(str(STUDY))
     a = study["parse_args"](["--quick", "--no-progress", "--lander-only", "--methods", "lqr", "mpc",
                              "--out", str(tmp_path)])
-    ll = study["lander_study"]()
     env = kc.make_env("LunarLanderContinuous-v3")
     methods, records = study["build_methods"](env, "lander", a, a.lander_steps,
-                                              ROOT / "models" / "lander_dkrc", ll.GAMES, 1000)
+                                              ROOT / "models" / "lander_dkrc", 5, 1000)
     assert [m["method"] for m in methods] == ["DKRC + LQR", "DKRC + LinearMPC"]
     model = kc.load(ROOT / "models" / "lander_dkrc")
+    assert isinstance(methods[0]["ctrl"], kc.LQR) and isinstance(methods[1]["ctrl"], kc.LinearMPC)
+    assert methods[1]["ctrl"].ocp.horizon == 30
     for m in methods:
-        ctrl = m["ctrl"]
-        assert isinstance(ctrl, ll.Touchdown) and ctrl.height == ll.TOUCHDOWN_Y
-        ctrl.reset()
-        assert np.array_equal(ctrl(np.array([0.1, ll.TOUCHDOWN_Y / 2, 0, 0, -0.1, 0])), np.zeros(2))
         # samples: the five collected games' transitions, of which the model is fitted on the upright ones
         assert m["env_samples"] == model.meta_["pairs_collected"] and m["train_samples"] == model.meta_["n_transitions"]
-    assert isinstance(methods[1]["ctrl"].ctrl, kc.LinearMPC) and "Touchdown" in records["DKRC"]["controllers"]
+    assert "touchdown" in records["DKRC"]["controllers"]
+    # the touchdown the rows are evaluated with is the preset's: engines off at y <= 0.02
+    x = np.array([0.1, env.touchdown_y / 2, 0, 0, -0.1, 0])
+    assert np.array_equal(env.apply_phases(x, np.array([0.7, 0.2]))[0], np.zeros(2))
+    env.close()
 
 
 @pytest.mark.slow

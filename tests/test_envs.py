@@ -376,7 +376,7 @@ def test_lander_identity_action_map():
     q.close()
     with pytest.raises(ValueError, match="action_map"):
         make_env("LunarLanderContinuous-v3", action_map="pwm")
-    with pytest.raises(ValueError, match="LunarLander option"):
+    with pytest.raises(ValueError, match="action_map.*option of LanderPreset"):
         make_env("Pendulum-v1", action_map="identity")
 
 

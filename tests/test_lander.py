@@ -1,4 +1,4 @@
-"""Tests of the LunarLander preset's maps and of studies/lunar_lander.py."""
+"""Tests of the LunarLander preset: maps, flight-data cut, hover input, touchdown, landing."""
 import runpy
 import sys
 from pathlib import Path
@@ -20,11 +20,6 @@ def lander():
     p = kc.make_env("LunarLanderContinuous-v3")
     yield p
     p.close()
-
-
-@pytest.fixture(scope="module")
-def study():
-    return runpy.run_path(str(STUDY), run_name="lunar_lander_study")
 
 
 # ------------------------------------------------------------------ state and action maps
@@ -130,24 +125,120 @@ def test_engine_power_round_trip_reproduces_heuristic_powers(lander):
     np.testing.assert_allclose(lander.engine_power(back), P, atol=1e-6)
 
 
-# ------------------------------------------------------------------ controllers and the study
-def test_study_helpers(study, lander):
+# ------------------------------------------------------------------ training data
+def _games(states, inputs):
+    return kc.Dataset.from_trajectories(states, inputs)
+
+
+def test_prepare_data_cuts_at_the_first_tilt_and_trims_the_end(lander):
+    rng = np.random.default_rng(0)
+    X1 = rng.normal(0, 0.1, size=(31, 6))  # 30 steps, upright throughout
+    X2 = rng.normal(0, 0.1, size=(31, 6))
+    X2[12, 2] = 0.6  # tilts past 0.5 rad at state 12
+    X3 = rng.normal(0, 0.1, size=(31, 6))
+    X3[4, 2] = -0.7  # tilts at state 4: keeps 4 states, dropped
+    U = [rng.uniform(0, 1, size=(30, 2)) for _ in range(3)]
+    out = lander.prepare_data(_games([X1, X2, X3], U))
+    assert out.n_trajectories == 2
+    np.testing.assert_array_equal(out.states[0], X1[:26])  # 30 - 5 trimmed steps: 26 states
+    np.testing.assert_array_equal(out.inputs[0], U[0][:25])
+    np.testing.assert_array_equal(out.states[1], X2[:12])  # cut before the tilted state
+    np.testing.assert_array_equal(out.inputs[1], U[1][:11])
+    assert out.meta["flight_filter"] == {"max_tilt": 0.5, "end_trim": 5}
+    looser = lander.prepare_data(_games([X2], U[1:2]), max_tilt=0.65, end_trim=0)
+    np.testing.assert_array_equal(looser.states[0], X2)
+    with pytest.raises(ValueError, match="upright free-flight"):
+        lander.prepare_data(_games([X3], U[2:3]))
+
+
+def test_equilibrium_input_recovers_a_known_hover_input(lander):
+    """Velocity changes Δv = F (θ, ω) + G u + c exactly: u0 = −G⁺c, the input that cancels c."""
+    rng = np.random.default_rng(1)
+    F = rng.normal(0, 0.01, size=(3, 2))
+    G = np.array([[0.0, 0.02], [0.048, 0.0], [0.0, 0.05]])
+    u_hover = np.array([0.556, 0.01])
+    c = -G @ u_hover
+    S, U = [], []
+    for _ in range(4):
+        x = np.zeros(6)
+        X, Us = [x], rng.uniform(0, 1, size=(40, 2)) * [1, 2] - [0, 1]
+        for u in Us:
+            x = x.copy()
+            x[2] = rng.uniform(-0.4, 0.4)  # any θ inside the envelope
+            x_next = x.copy()
+            x_next[3:] += F @ x[[2, 5]] + G @ u + c
+            X[-1] = x
+            X.append(x_next)
+            x = x_next
+        S.append(np.array(X))
+        U.append(Us)
+    u0 = lander.equilibrium_input(_games(S, U))
+    np.testing.assert_allclose(u0, u_hover, atol=1e-10)
+
+
+def test_prepare_data_and_hover_input_on_real_games(lander):
     data = kc.collect(lander, episodes=3, steps=1000, seed=0, policy="uniform")
-    flight = study["flight_data"](data)
+    flight = lander.prepare_data(data)
     assert flight.n_transitions < data.n_transitions
-    assert max(np.abs(x[:, 2]).max() for x in flight.states) <= study["MAX_TILT"]
-    u0 = study["hover_input"](flight)
+    assert max(np.abs(x[:, 2]).max() for x in flight.states) <= lander.max_tilt
+    u0 = lander.equilibrium_input(flight)
     assert 0.45 < u0[0] < 0.75 and abs(u0[1]) < 0.1  # the true hover power is 0.556
 
 
-def test_controllers_never_leave_the_action_space(study, lander):
-    data = study["flight_data"](kc.collect(lander, episodes=3, steps=1000, seed=0, policy="uniform"))
-    u0 = study["hover_input"](data)
-    model = kc.KoopmanModel(kc.Identity(), ridge=study["RIDGE"], u0=u0).fit(data, lander.goal)
-    ctrls = study["koopman_controllers"](lander, model, nmpc=False)
-    ctrls["heuristic"] = study["Heuristic"](lander)
-    ctrls["random"] = study["RandomActions"](lander)
-    low, high = lander.action_bounds
+# ------------------------------------------------------------------ touchdown phase
+def test_touchdown_phase_cuts_the_engines_near_the_pad(lander):
+    (ph,) = lander.phases
+    assert ph.name == "touchdown" and lander.touchdown_y == 0.02
+    u = np.array([0.7, 0.3])
+    x = np.zeros(6)
+    x[1] = 0.021
+    np.testing.assert_array_equal(lander.apply_phases(x, u)[0], u)
+    x[1] = 0.02
+    out, name = lander.apply_phases(x, u)
+    np.testing.assert_array_equal(out, [0.0, 0.0])
+    assert name == "touchdown"
+
+
+def test_rollout_applies_the_phase_and_calls_the_policy_every_step(lander):
+    calls = []
+    pilot = kc.envs.HeuristicPilot(lander)  # lands: its last steps are below the touchdown height
+
+    def policy(x):
+        calls.append(x[1])
+        return pilot(x)
+
+    on = kc.rollout(lander, policy, seed=0)
+    T = on["inputs"].shape[0]
+    assert len(calls) == T  # the policy is called in the phase as well
+    low = on["states"][:-1, 1] <= 0.02
+    assert 0 < low.sum() < T and [p == "touchdown" for p in on["phases"]] == low.tolist()
+    np.testing.assert_array_equal(on["inputs"][low], 0.0)
+    np.testing.assert_array_equal(on["inputs"][~low], np.clip(on["raw_inputs"][~low], *lander.action_bounds))
+    assert np.abs(on["raw_inputs"][low]).max() > 0  # what the pilot asked for there was replaced
+    off = kc.rollout(lander, pilot, seed=0, phases=False)
+    assert not any(off["phases"])
+    np.testing.assert_array_equal(off["inputs"], np.clip(off["raw_inputs"], *lander.action_bounds))
+    # no phases for a preset built with phases=()
+    bare = kc.make_env("LunarLanderContinuous-v3", phases=())
+    assert bare.phases == () and "phases" not in bare.to_dict()
+    assert kc.EnvPreset.from_dict(bare.to_dict()).phases == ()
+    assert [p.name for p in kc.EnvPreset.from_dict(lander.to_dict()).phases] == ["touchdown"]
+    bare.close()
+
+
+# ------------------------------------------------------------------ controllers
+def _dmd(lander):
+    data = lander.prepare_data(kc.collect(lander, episodes=3, steps=1000, seed=0, policy="uniform"))
+    u0 = lander.equilibrium_input(data)
+    return kc.KoopmanModel(kc.Identity(), ridge=1e-2, u0=u0).fit(data, lander.goal)
+
+
+def test_controllers_never_leave_the_action_space(lander):
+    model = _dmd(lander)
+    Q, R, b = lander.Q, lander.R, lander.action_bounds
+    ctrls = {"lqr": kc.LQR(model, Q, R, b), "mpc": kc.LinearMPC(model, 30, Q, R, b),
+             "heuristic": kc.envs.HeuristicPilot(lander), "random": kc.envs.RandomPilot(lander)}
+    low, high = b
     for name, ctrl in ctrls.items():
         df, trajs = kc.evaluate(lander, ctrl, seeds=[0, 1], steps=150, progress=False,
                                 return_trajectories=True)
@@ -157,6 +248,19 @@ def test_controllers_never_leave_the_action_space(study, lander):
             assert np.all(U >= low - 1e-9) and np.all(U <= high + 1e-9), name
             A = lander.replay_actions(tr["inputs"])
             assert np.all(np.abs(A) <= 1.0), name
+    with pytest.raises(TypeError, match="lander preset"):
+        kc.envs.HeuristicPilot(kc.make_env("Pendulum-v1"))
+
+
+def test_the_library_alone_lands_the_lander(lander):
+    """The README snippet: shipped model, LinearMPC with the preset's weights; touchdown lands it."""
+    model = kc.load(Path(__file__).resolve().parents[1] / "models" / "lander_dkrc")
+    mpc = kc.LinearMPC(model, 30, lander.Q, lander.R, lander.action_bounds)
+    df = kc.evaluate(lander, mpc, seeds=[2000], progress=False)
+    assert df["success"].iloc[0] and df["return"].iloc[0] > 200 and df["phase_steps"].iloc[0] > 0
+    # without the touchdown phase the same controller hovers over the pad until the time limit
+    df = kc.evaluate(lander, mpc, seeds=[2000], progress=False, phases=False)
+    assert not df["success"].iloc[0] and df["truncated"].iloc[0]
 
 
 @pytest.mark.slow
