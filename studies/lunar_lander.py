@@ -55,7 +55,11 @@ Pipeline (every number below is a parameter at the top of this file, recorded in
    nothing of contact. At the goal it holds hover thrust, so a lander whose legs rest on the
    pad keeps firing, Box2D never puts it to sleep and the game is never won (the "no
    touchdown" row, ``kc.evaluate(..., phases=False)``). The preset therefore cuts the engines
-   when y ≤ ``env.touchdown_y`` (0.02, 13 cm above the pad); above it the controller acts. The
+   when y ≤ a touchdown height; above it the controller acts. This study uses
+   ``TOUCHDOWN_Y`` = 0.02 (13 cm above the pad; ``--touchdown-y``), the height its table was
+   made with; the preset's default is 0.015 (``env.touchdown_y``), chosen later on seeds
+   1100-1399 (100 % landed there against 98.7-99 % with 0.02). ``--snippet`` uses the preset's
+   default. The
    controller is still called in the terminal phase (its warm start stays current and its
    solve time is the one reported). The heuristic and random rows run without the phase.
 
@@ -109,6 +113,8 @@ DKRC_PARAMS = {
 EDMD_DEGREE = 2
 MPC_HORIZON = 30
 NMPC_HORIZON = 20
+TOUCHDOWN_Y = 0.02  # this study's touchdown height, kept for its published table (the preset's
+# default, 0.015, was chosen later on seeds 1100-1399 and lands more reliably; --touchdown-y)
 CURVE_GAMES = 40
 CURVE_PAIRS = (100, 200, 300, 400, None, 1000, 2000)  # None: all five games (40 games hold ~3000)
 
@@ -235,6 +241,8 @@ def parse(argv=None):
                    help="only run the README snippet (library defaults, the model of --load or "
                         "the shipped one) on --snippet-seeds seeds from each FIRST_SEED")
     p.add_argument("--snippet-seeds", type=int, default=20, help="seeds per --snippet block (20)")
+    p.add_argument("--touchdown-y", type=float, default=TOUCHDOWN_Y,
+                   help=f"touchdown height of the table's rows (default {TOUCHDOWN_Y})")
     p.add_argument("--quick", action="store_true", help="tiny settings, for the tests")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
@@ -298,7 +306,7 @@ def main(argv=None) -> pd.DataFrame:
         return snippet(a)
     progress = not a.no_progress
     seeds = list(range(a.seeds))
-    env = kc.make_env(ENV_ID)
+    env = kc.make_env(ENV_ID, phases=[kc.envs.LanderPreset.touchdown_phase(a.touchdown_y)])
     raw, data, u0, prov = lander_data(env, a.games)
     label = f"{a.games} games"
     print(f"data: {a.games} games, {raw.n_transitions} pairs collected, {data.n_transitions} in "
@@ -341,7 +349,8 @@ def main(argv=None) -> pd.DataFrame:
         mpc = koopman_controllers(env, dkrc, nmpc=False)["mpc"]
         run(mpc, "dkrc + mpc, no touchdown", "dkrc", "mpc (no touchdown)", phases=False)
         # the identity action map, same pipeline
-        env_id = kc.make_env(ENV_ID, action_map="identity")
+        env_id = kc.make_env(ENV_ID, action_map="identity",
+                             phases=[kc.envs.LanderPreset.touchdown_phase(a.touchdown_y)])
         _, data_i, u0_i, _ = lander_data(env_id, a.games)
         print(f"identity map: {data_i.n_transitions} pairs, hover input u0 = "
               f"{np.round(u0_i, 4).tolist()} (true hover action 0.111)")
@@ -370,7 +379,7 @@ def main(argv=None) -> pd.DataFrame:
             "u0": u0.tolist(), "parameters": {
                 "COLLECT": COLLECT, "MAX_TILT": env.max_tilt, "END_TRIM": env.end_trim,
                 "RIDGE": RIDGE, "EDMD_DEGREE": EDMD_DEGREE, "MPC_HORIZON": MPC_HORIZON,
-                "NMPC_HORIZON": NMPC_HORIZON, "TOUCHDOWN_Y": env.touchdown_y}}
+                "NMPC_HORIZON": NMPC_HORIZON, "TOUCHDOWN_Y": a.touchdown_y}}
     (a.out / "study.json").write_text(json.dumps(meta, indent=2, default=str))
     with pd.option_context("display.width", 200, "display.max_columns", 30):
         print(summary[["method", "mean_return", "std_return", "landed_pct", "mean_steps",

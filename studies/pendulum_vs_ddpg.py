@@ -44,7 +44,8 @@ records). With ``--lander`` the same for LunarLanderContinuous-v3, into ``<out>/
   ``env.prepare_data``, u0 = ``env.equilibrium_input``, the hover input), and the controllers
   LQR (``--methods lqr``, lander only), LinearMPC (horizon 30, daqp) and NonlinearMPC (horizon
   20, real-time iteration), all with ``terminal="dare"``; ``kc.evaluate`` applies the preset's
-  touchdown phase (engines off below y = 0.02), without which a lifted model of free flight
+  touchdown phase, at the table's height ``LANDER_TOUCHDOWN_Y`` (engines off below y = 0.02),
+  without which a lifted model of free flight
   hovers over the pad and never lands. ``--horizon`` and ``--nmpc-mode`` are the
   pendulum's; there is no oracle and no phase figure. DKRC's environment samples are the
   transitions of the five collected games (``pairs_collected``), its training samples the
@@ -69,6 +70,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 LANDER_MPC_HORIZON = 30  # studies/lunar_lander.py's MPC_HORIZON and NMPC_HORIZON
 LANDER_NMPC_HORIZON = 20
+LANDER_TOUCHDOWN_Y = 0.02  # the lander table's touchdown height (the preset's default is 0.015)
 
 
 _CONTROLLER_NAMES = {"lqr": "LQR", "mpc": "LinearMPC", "nmpc": "NonlinearMPC"}
@@ -268,7 +270,7 @@ def build_methods(env, tag: str, a, rl_steps: int, dkrc_path: Path, dkrc_episode
             records[label]["controllers"] = (
                 f"LQR, LinearMPC (horizon {LANDER_MPC_HORIZON}, daqp), NonlinearMPC (horizon "
                 f"{LANDER_NMPC_HORIZON}, rti), terminal 'dare'; the preset's touchdown phase "
-                f"(engines off at y <= {env.touchdown_y})")
+                f"(engines off at y <= {env.phases[0].when.threshold})")
         for key in want:
             name = f"{label} + {_CONTROLLER_NAMES[key]}"
             if lander:
@@ -356,7 +358,8 @@ def main(argv=None) -> pd.DataFrame:
                          a.dkrc_episodes, 200 if not a.quick else 60).assign(env=env.env_id))
         written.append(a.out / "summary.csv")
     if a.lander:
-        lander = kc.make_env("LunarLanderContinuous-v3")
+        lander = kc.make_env("LunarLanderContinuous-v3",
+                             phases=[kc.envs.LanderPreset.touchdown_phase(LANDER_TOUCHDOWN_Y)])
         seeds = list(range(a.seed_offset, a.seed_offset + a.lander_episodes))
         recipe = kc.load(a.lander_dkrc_model).meta_  # the paper's five games, as the model was made
         parts.append(run(lander, "lander", a.out / "lander", a, a.lander_steps, seeds, ["reset"],

@@ -188,12 +188,12 @@ def test_prepare_data_and_hover_input_on_real_games(lander):
 # ------------------------------------------------------------------ touchdown phase
 def test_touchdown_phase_cuts_the_engines_near_the_pad(lander):
     (ph,) = lander.phases
-    assert ph.name == "touchdown" and lander.touchdown_y == 0.02
+    assert ph.name == "touchdown" and lander.touchdown_y == 0.015
     u = np.array([0.7, 0.3])
     x = np.zeros(6)
-    x[1] = 0.021
+    x[1] = 0.0151
     np.testing.assert_array_equal(lander.apply_phases(x, u)[0], u)
-    x[1] = 0.02
+    x[1] = 0.015
     out, name = lander.apply_phases(x, u)
     np.testing.assert_array_equal(out, [0.0, 0.0])
     assert name == "touchdown"
@@ -210,7 +210,7 @@ def test_rollout_applies_the_phase_and_calls_the_policy_every_step(lander):
     on = kc.rollout(lander, policy, seed=0)
     T = on["inputs"].shape[0]
     assert len(calls) == T  # the policy is called in the phase as well
-    low = on["states"][:-1, 1] <= 0.02
+    low = on["states"][:-1, 1] <= lander.touchdown_y
     assert 0 < low.sum() < T and [p == "touchdown" for p in on["phases"]] == low.tolist()
     np.testing.assert_array_equal(on["inputs"][low], 0.0)
     np.testing.assert_array_equal(on["inputs"][~low], np.clip(on["raw_inputs"][~low], *lander.action_bounds))

@@ -6,7 +6,7 @@ env.action_bounds))``):
 
 - **the input map** (:meth:`LanderPreset.to_action`): inputs are mean engine powers, produced
   below the engines' 50 % minimum by a sigma-delta modulator, so force and fuel are linear in u;
-- **the touchdown phase** (:meth:`LanderPreset.default_phases`): engines off below y = 0.02;
+- **the touchdown phase** (:meth:`LanderPreset.default_phases`): engines off below y = 0.015;
 - **the flight-data cut** (:meth:`LanderPreset.prepare_data`): games cut to upright free flight;
 - **the hover input** (:meth:`LanderPreset.equilibrium_input`): the model's u0.
 
@@ -108,7 +108,7 @@ class LanderPreset(EnvPreset):
     just touch the pad; a lander resting on the pad is held by the ground for any input below
     that, and it only counts as landed (+100, the episode ends) once Box2D puts it to sleep,
     which any engine firing prevents. A controller that tracks the goal therefore never
-    lands by itself: the preset's phase ``"touchdown"`` cuts the engines once y <= 0.02 (13 cm
+    lands by itself: the preset's phase ``"touchdown"`` cuts the engines once y <= 0.015 (10 cm
     above the pad; :attr:`touchdown_y`), in every :func:`koopctl.rollout` and
     :func:`koopctl.evaluate` (``phases=()`` in make_env, or ``phases=False`` in evaluate, turns
     it off: then every Koopman controller hovers above the pad). u0 is the hover input of
@@ -142,8 +142,11 @@ class LanderPreset(EnvPreset):
     default_Q = tuple(tuple(float(v) for v in row) for row in np.diag([1.0, 1.0, 1.0, 1.0, 2.0, 1.0]))
     default_R = ((0.1, 0.0), (0.0, 0.1))
     options = {"action_map": "pdm"}
-    #: height (observation units, 0.02 = 13 cm above the pad) below which the engines are cut
-    touchdown_y = 0.02
+    #: height (observation units; 0.015 is 10 cm above the pad) below which the engines are cut.
+    #: Chosen with the shipped DKRC model on seeds 1100-1399 (LQR and LinearMPC(30)): 0.01 landed
+    #: 100 % at 246, 0.015 100 % at 251, 0.02 (studies/lunar_lander.py's) 98.7-99 % at 252-253
+    #: (the lander falls further, touches down on one leg and tips onto its hull), 0.03: 43 %.
+    touchdown_y = 0.015
     #: the free-flight envelope models are fitted in (rad), and steps trimmed at each game's end
     max_tilt = 0.5
     end_trim = 5

@@ -63,10 +63,10 @@ class Phase:
 
     Examples
     --------
-    The lander's touchdown: engines off once the height y = x[1] is at most 0.02.
+    The lander's touchdown: engines off once the height y = x[1] is at most 0.015.
 
-    >>> Phase.below("touchdown", index=1, threshold=0.02, input=[0.0, 0.0])
-    Phase('touchdown', when=x[1] <= 0.02, input=[0.0, 0.0])
+    >>> Phase.below("touchdown", index=1, threshold=0.015, input=[0.0, 0.0])
+    Phase('touchdown', when=x[1] <= 0.015, input=[0.0, 0.0])
     """
 
     def __init__(self, name: str, when: Callable[[np.ndarray], bool],
