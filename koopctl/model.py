@@ -235,6 +235,15 @@ class KoopmanModel:
         self._check_fitted()
         return self.form_.is_linear
 
+    def equilibrium_linearisation(self) -> tuple[np.ndarray, np.ndarray]:
+        """(A (N, N), B (N, m)): the lifted step's Jacobians at the goal (z = 0, u = u0).
+
+        What LQR and the DARE terminal weights use; for the linear and bilinear forms these are
+        the fitted A and B.
+        """
+        self._check_fitted()
+        return self.form_.equilibrium_linearisation()
+
     def linearise(self, Z: Any, U: Any) -> tuple[np.ndarray, np.ndarray]:
         """Jacobians of the lifted step along rows (z_k, u_k): A_k = ∂z⁺/∂z, B_k = ∂z⁺/∂u.
 

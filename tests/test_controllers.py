@@ -163,7 +163,7 @@ def test_linear_mpc_solver_failure_uses_the_documented_fallback(models):
     np.testing.assert_allclose(u, np.clip(m.u0_, *bounds))
     # with a previous plan: its first input after the shift
     ok(x)
-    bad._plan_z0, bad._plan_w = ok._plan_z0.copy(), ok._plan_w.copy()
+    bad._plan_S, bad._plan_W = ok._plan_S.copy(), ok._plan_W.copy()
     u = bad(x)
     assert not bad.last_success
     np.testing.assert_allclose(u, ok.plan_[1][1])
@@ -492,3 +492,113 @@ def test_controller_benchmark_study_runs_quick(tmp_path):
     for f in ("episodes.csv", "targets.csv", "qp_solvers.csv", "controller_benchmark.png",
               "run.json"):
         assert (tmp_path / f).exists(), f
+
+
+# ----------------------------------------------------------------------------------- bilinear models
+@pytest.fixture(scope="module")
+def bilinear(env, pend_data):
+    """A bilinear EDMD model of the pendulum and a bilinear fit of a known linear system."""
+    A = np.array([[0.95, 0.1], [-0.1, 0.9]])
+    B = np.array([[0.2], [1.0]])
+    data = linear_dataset(A, B, u0=[0.3], x_shift=[1.0, -2.0])
+    return {
+        "rbf": kc.KoopmanModel(kc.RBF(n_centers=12, random_state=0), form="bilinear").fit(
+            pend_data, env.goal),
+        "lin": kc.KoopmanModel(kc.Identity(), form="bilinear", u0=[0.3]).fit(data, goal=[1.0, -2.0]),
+        "lin_linear": kc.KoopmanModel(kc.Identity(), u0=[0.3]).fit(data, goal=[1.0, -2.0]),
+    }
+
+
+def test_bilinear_lqr_is_the_riccati_gain_of_the_goal_linearisation(bilinear):
+    m = bilinear["rbf"]
+    Q, R = _weights(m)
+    ctrl = LQR(m, Q, R)
+    A, B = m.equilibrium_linearisation()
+    np.testing.assert_array_equal(A, m.A_)
+    np.testing.assert_array_equal(B, m.B_)
+    K, _, _ = control.dlqr(A, B, ctrl.Q_lift_, R)
+    np.testing.assert_allclose(ctrl.K_, K, rtol=1e-8, atol=1e-10)
+
+
+def test_scheduled_qp_equals_the_multiple_shooting_rti_at_zero_input(bilinear, env):
+    """Two transcriptions of the same LTV problem: the scheduled QP and the RTI linearised at w = 0."""
+    m = bilinear["rbf"]
+    mpc = LinearMPC(m, 15, env.Q, env.R, env.action_bounds)
+    assert mpc.time_varying and isinstance(mpc.qp, kc.controllers.ScheduledQP)
+    rti = mpc.ocp.real_time_iteration(shooting="multiple")
+    rng = np.random.default_rng(0)
+    z0 = m.lift(env.reset(seed=1))
+    sched = z0 + 0.2 * rng.standard_normal((15, m.n_lift_))
+    a = mpc.qp.solve(z0, sched)
+    b = rti.step(z0, np.zeros((15, 1)), np.vstack([sched, sched[-1]]))
+    assert a.success and b.success
+    np.testing.assert_allclose(a.W, b.W, atol=1e-8)
+    # the prediction follows z⁺ = A z + B(z̄_k) v, B(z̄) = B + H z̄ (closed form of the form)
+    z = z0
+    for k in range(15):
+        z = m.A_ @ z + (m.B_[:, 0] + m.H_[0] @ sched[k]) * a.W[k, 0]
+        np.testing.assert_allclose(a.S[k + 1], z, atol=1e-9)
+    assert abs(a.cost - b.cost) < 1e-6 * (1 + abs(b.cost))
+
+
+def test_bilinear_linear_mpc_of_a_linear_system_equals_linear_mpc(bilinear):
+    """A bilinear fit of linear data has H = 0: the time-varying QP is the condensed one."""
+    m, ml = bilinear["lin"], bilinear["lin_linear"]
+    np.testing.assert_allclose(m.H_, 0.0, atol=1e-10)
+    Q, R = _weights(m)
+    bounds = ([0.0], [0.6])
+    for schedule in ("plan", "frozen"):
+        tv = LinearMPC(m, HORIZON, Q, R, bounds=bounds, schedule=schedule)
+        ref = LinearMPC(ml, HORIZON, Q, R, bounds=bounds)
+        assert tv.time_varying and not ref.time_varying
+        x = np.array([1.5, -2.5])
+        for _ in range(4):
+            u = tv(x)
+            assert tv.last_success, tv.last_status
+            np.testing.assert_allclose(u, ref(x), atol=1e-7)
+            np.testing.assert_allclose(tv.plan_[1], ref.plan_[1], atol=1e-7)
+            x = ml.step(x, u)
+
+
+def test_bilinear_nonlinear_mpc_rti_iterated_equals_the_converged_nlp(bilinear, env):
+    m = bilinear["rbf"]
+    rti = NonlinearMPC(m, 10, env.Q, env.R, bounds=env.action_bounds, initial_iterations=400,
+                       tol=1e-10)
+    ref = NonlinearMPC(m, 10, env.Q, env.R, bounds=env.action_bounds, mode="converged")
+    assert rti.prediction == ref.prediction == "lifted"
+    x = np.array([np.cos(0.4), np.sin(0.4), -0.3])
+    u_rti, u_ref = rti(x), ref(x)
+    assert rti.last_success and ref.last_success
+    np.testing.assert_allclose(u_rti, u_ref, atol=1e-4)  # Gauss–Newton converges slowly here
+    # the lifted plan is the form's own rollout, read out through C
+    X, U = rti.plan_
+    Z = m.form_.rollout(m.lift(x), U - m.u0_)
+    np.testing.assert_allclose(X[1:], m.goal_ + Z @ m.C_.T, atol=1e-8)
+
+
+def test_lifted_prediction_of_a_linear_model_equals_linear_mpc(models, env):
+    m = models["rbf"]
+    bounds = (m.u0_ - 0.5, m.u0_ + 0.5)
+    lin = LinearMPC(m, HORIZON, env.Q, env.R, bounds=bounds)
+    nl = NonlinearMPC(m, HORIZON, env.Q, env.R, bounds=bounds, prediction="lifted")
+    assert NonlinearMPC(m, 5, env.Q, env.R).prediction == "relift"
+    for s in range(3):
+        x = env.reset(seed=s)
+        lin.reset()
+        nl.reset()
+        np.testing.assert_allclose(nl(x), lin(x), atol=1e-6)
+
+
+def test_bad_bilinear_requests_are_refused(bilinear, env):
+    m = bilinear["rbf"]
+    with pytest.raises(ValueError, match="schedule must be one of"):
+        LinearMPC(m, 5, env.Q, env.R, schedule="future")
+    with pytest.raises(ValueError, match="prediction must be None or one of"):
+        NonlinearMPC(m, 5, env.Q, env.R, prediction="both")
+    f = pendulum_dynamics(env.params)
+    ocp = OptimalControlProblem(f, 5, np.eye(2), np.eye(1), terminal_weight="none")
+    with pytest.raises(ValueError, match="scheduled_qp needs dynamics"):
+        ocp.scheduled_qp()
+    with pytest.raises(ValueError, match="condensed_qp needs affine dynamics"):
+        OptimalControlProblem(m.form_.function(), 5, np.eye(m.n_lift_), np.eye(1),
+                              terminal_weight="none").condensed_qp()

@@ -15,6 +15,7 @@ from .ocp import (
     OCPSolution,
     OptimalControlProblem,
     RealTimeIteration,
+    ScheduledQP,
     SingleShooting,
     available_qp_solvers,
     box_qp_residual,
@@ -25,7 +26,7 @@ from .oracle import OracleMPC, pendulum_dynamics, pendulum_linearisation
 __all__ = [
     "Controller", "LQR", "LinearMPC", "NonlinearMPC", "OracleMPC",
     "OptimalControlProblem", "OCPSolution", "CondensedQP", "RealTimeIteration", "MultipleShooting",
-    "SingleShooting",
+    "SingleShooting", "ScheduledQP",
     "DareSolution", "solve_dare", "box_qp_residual", "available_qp_solvers", "pendulum_dynamics",
     "pendulum_linearisation",
     "QP_SOLVER_OPTIONS", "NLP_SOLVER_OPTIONS",

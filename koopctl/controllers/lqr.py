@@ -14,7 +14,9 @@ __all__ = ["LQR"]
 class LQR(Controller):
     """Infinite-horizon LQR of a Koopman model, u = u0 − K z(x), saturated to the bounds.
 
-    K is the Riccati gain of z⁺ = A z + B v for the cost Σ zᵀ Q_lift z + vᵀ R v with
+    K is the Riccati gain of z⁺ = A z + B v — the model's step linearised at the goal
+    (:meth:`KoopmanModel.equilibrium_linearisation`; for a bilinear model the Hᵢ vanish there,
+    since z = 0) — for the cost Σ zᵀ Q_lift z + vᵀ R v with
     Q_lift = Cᵀ Q C (the state error read out of the lift and weighted by Q), the same cost as
     :class:`LinearMPC` without horizon and bounds. Q_lift has rank ≤ n < N, so the DARE can lack
     a stabilising solution; :func:`~koopctl.controllers.solve_dare` then adds the smallest
@@ -28,7 +30,7 @@ class LQR(Controller):
     Parameters
     ----------
     model : KoopmanModel
-        A fitted model (any dictionary: DMD, EDMD, DKRC).
+        A fitted model (any dictionary: DMD, EDMD, DKRC; any form).
     Q : array_like, (n, n) or (n,) diagonal, or None
         State weight (PSD); None when ``Q_lift`` is given.
     R : array_like, (m, m) or (m,) diagonal
@@ -70,7 +72,8 @@ class LQR(Controller):
         C = self.model.C_
         Qlift = C.T @ Qs @ C if Ql is None else Ql
         Qlift = 0.5 * (Qlift + Qlift.T)
-        dare = solve_dare(self.model.A_, self.model.B_, Qlift, Rs)
+        A, B = self.model.equilibrium_linearisation()
+        dare = solve_dare(A, B, Qlift, Rs)
         self.K_, self.P_, self.Q_lift_, self.regularization_ = dare.K, dare.P, dare.Q, dare.regularization
         self.R_ = Rs
         self.n_state, self.n_input = self.model.n_state_, self.model.n_input_

@@ -23,13 +23,16 @@ def _check_terminal(terminal: Any) -> Any:
 
 
 class _PlanController(Controller):
-    """Receding-horizon bookkeeping: the plan, its shift, the fallback on solver failure.
+    """Receding-horizon bookkeeping for every MPC: the plan, its shift, the fallback on failure.
 
-    Plans are kept in the OCP's coordinates (inputs v = u − u0). On a failed solve the
-    controller applies the first input of the previous plan shifted by one sample (which lay
-    inside the bounds when it was accepted) and keeps that shifted plan; with no previous plan
-    (the first sample after :meth:`reset`) it applies v = 0 projected onto the bounds, i.e. u0
-    moved into the box. ``on_failure="raise"`` raises :class:`~koopctl.SolverError` instead.
+    :class:`LinearMPC`, :class:`NonlinearMPC` and :class:`~koopctl.controllers.OracleMPC` keep
+    their plan here, in the OCP's coordinates (states S (L+1, ·) and inputs W (L, m) with
+    w = u − u0). :meth:`_shifted` gives the plan moved one sample forward (the warm start),
+    :meth:`_accept` stores a solved plan, :meth:`_fallback` handles a failed solve: the first
+    input of the previous plan shifted by one sample (which lay inside the bounds when it was
+    accepted), keeping that shifted plan; with no previous plan (the first sample after
+    :meth:`reset`) v = 0 projected onto the bounds, i.e. u0 moved into the box.
+    ``on_failure="raise"`` raises :class:`~koopctl.SolverError` instead.
     """
 
     def _setup_plan(self, ocp: OptimalControlProblem, u0: np.ndarray, on_failure: str) -> None:
@@ -53,10 +56,16 @@ class _PlanController(Controller):
 
     @property
     def plan_(self) -> Optional[tuple[np.ndarray, np.ndarray]]:
-        """The current plan (S (L+1, n), U (L, m)) with U in input units u, or None before a call."""
+        """The current plan (S (L+1, ·) predicted states, U (L, m) inputs u), or None before a call."""
         if self._plan_W is None:
             return None
         return self._plan_S.copy(), self._plan_W + self._u0
+
+    def _shifted(self) -> Optional[tuple[np.ndarray, np.ndarray]]:
+        """The plan moved one sample forward (:meth:`OptimalControlProblem.shift`), or None."""
+        if self._plan_W is None:
+            return None
+        return self.ocp.shift(self._plan_S, self._plan_W)
 
     def _accept(self, sol: OCPSolution) -> np.ndarray:
         self._plan_S, self._plan_W = sol.S, sol.W
@@ -64,10 +73,10 @@ class _PlanController(Controller):
         self.last_status = sol.status
         return self._u0 + sol.W[0]
 
-    def _fallback(self, sol: OCPSolution, shifted: Optional[tuple[np.ndarray, np.ndarray]]
+    def _fallback(self, status: str, shifted: Optional[tuple[np.ndarray, np.ndarray]]
                   ) -> np.ndarray:
         self.last_success = False
-        self.last_status = sol.status or "solver failed"
+        self.last_status = status or "solver failed"
         if self.on_failure == "raise":
             raise SolverError(f"{type(self).__name__}: the solver failed ({self.last_status})")
         if shifted is not None:
@@ -84,18 +93,41 @@ def _koopman_weights(model, Q, R, Q_lift):
     return Qs, Ql, 0.5 * (Qlift + Qlift.T), Rs
 
 
+def _lifted_dynamics(model) -> ca.Function:
+    """The model form's step in OCP coordinates, (z, v) -> z_next, on SX (z goal-shifted, v = u − u0)."""
+    return model.form_.function("dynamics")
+
+
+_SCHEDULES = ("plan", "frozen")
+_PREDICTIONS = ("relift", "lifted")
+
+
 class LinearMPC(_PlanController):
-    """Linear MPC in the lift: a condensed box-constrained QP solved through CasADi's ``conic``.
+    """Linear MPC in the lift: one box-constrained QP per sample, solved through CasADi's ``conic``.
 
     Each sample solves, from z0 = Ψ(x) − Ψ(x*),
 
         min Σ_{k<L} z_kᵀ Q_lift z_k + v_kᵀ R v_k + z_Lᵀ P z_L
-        s.t. z_{k+1} = A z_k + B v_k,  u_min − u0 ≤ v_k ≤ u_max − u0,
+        s.t. z_{k+1} = A z_k + B_k v_k,  u_min − u0 ≤ v_k ≤ u_max − u0,
 
-    with Q_lift = CᵀQC, and applies u = u0 + v_0. The states are eliminated once at build
-    time (Hessian and gradient map precomputed), so a sample is one dense box QP of size L·m.
-    The default terminal weight P is the DARE solution of the same cost, so with bounds that
-    never bind the first input equals :class:`LQR`'s. Every answer is certified by the box-QP
+    with Q_lift = CᵀQC, and applies u = u0 + v_0.
+
+    - On a **linear** model (B_k = B) the states are eliminated once at build time (Hessian and
+      gradient map precomputed), so a sample is one dense box QP of size L·m
+      (:class:`~koopctl.controllers.CondensedQP`).
+    - On a **bilinear** model (z⁺ = A z + B v + Σᵢ vᵢ Hᵢ z) the QP is linear time-varying:
+      B_k = B + [H₁ z̄_k, …, H_m z̄_k] along a schedule z̄ — the previous plan shifted by one
+      sample with z̄_0 the measured z0 (``schedule="plan"``, default), or z̄_k = z0 frozen over
+      the horizon (``schedule="frozen"``). This is the model linearised at (z̄_k, v = 0)
+      (there ∂z⁺/∂z = A and ∂z⁺/∂v = B_k), built as
+      :meth:`~koopctl.controllers.OptimalControlProblem.scheduled_qp` and condensed every
+      sample from precomputed output Markov parameters. At the first sample after
+      :meth:`reset` (no plan yet) the schedule starts frozen and is replaced by the QP's own
+      plan up to ``initial_iterations`` times. Still one QP with box input bounds per solve.
+
+    The default terminal weight P is the DARE solution of the same cost for (A, B) at the goal,
+    so with bounds that never bind the first input equals :class:`LQR`'s (exactly for a
+    linear model, at z0 = 0 for a bilinear one). Every answer is certified by the box-QP
     optimality residual (see :func:`~koopctl.controllers.box_qp_residual`); a solve that fails
     or exceeds ``kkt_tol`` is recorded in ``last_success``/``last_status`` and handled by the
     fallback below, never applied as if solved.
@@ -107,7 +139,7 @@ class LinearMPC(_PlanController):
     Parameters
     ----------
     model : KoopmanModel
-        A fitted model.
+        A fitted model, linear or bilinear form.
     horizon : int
         Prediction horizon L ≥ 1 (samples).
     Q : array_like, (n, n) or (n,), or None
@@ -134,13 +166,20 @@ class LinearMPC(_PlanController):
     on_failure : {"fallback", "raise"}
     kkt_tol : float
         Largest accepted box-QP residual.
+    schedule : {"plan", "frozen"}
+        Bilinear models only: where B_k is evaluated (see above).
+    initial_iterations : int
+        Bilinear models, ``schedule="plan"``: most QPs solved at the first sample after
+        :meth:`reset`, each rescheduled along the previous one's plan (stops early once the
+        inputs change by less than 1e-8).
 
     Attributes
     ----------
     ocp : OptimalControlProblem
         The formulation (in z and v).
-    qp : CondensedQP
-        Its condensed transcription.
+    qp : CondensedQP or ScheduledQP
+        Its transcription: the condensed QP (linear model) or the scheduled linear
+        time-varying QP (bilinear model).
     bounds_ : tuple of ndarray
         ``(low, high)`` in u.
     plan_ : tuple of ndarray or None
@@ -154,7 +193,7 @@ class LinearMPC(_PlanController):
     ------
     NotFittedError, ValueError, ShapeError, TypeError
         Unfitted model, horizon < 1, non-PSD Q, R not positive definite, low > high, wrong
-        sizes, unknown solver.
+        sizes, unknown solver or schedule.
     SolverError
         No stabilising DARE solution for the default terminal weight.
     """
@@ -172,90 +211,121 @@ class LinearMPC(_PlanController):
         Q_lift: Any = None,
         on_failure: str = "fallback",
         kkt_tol: float = 1e-6,
+        schedule: str = "plan",
+        initial_iterations: int = 5,
     ) -> None:
         self.model = check_model(model)
         horizon = check_positive_int(horizon, "horizon")
+        if schedule not in _SCHEDULES:
+            raise ValueError(f"schedule must be one of {_SCHEDULES}, got {schedule!r}")
+        self.schedule = schedule
+        self.initial_iterations = check_positive_int(initial_iterations, "initial_iterations")
         _, _, Qlift, Rs = _koopman_weights(self.model, Q, R, Q_lift)
         terminal = _check_terminal(terminal)
         m, N = self.model.n_input_, self.model.n_lift_
         self.n_state, self.n_input = self.model.n_state_, m
         self.bounds_ = input_bounds(bounds, m)
         u0 = self.model.u0_
-        fns = self.model.to_casadi()
-        z = ca.SX.sym("z", N)
-        v = ca.SX.sym("v", m)
-        f = ca.Function("dynamics", [z, v], [fns["step_lifted"](z, v + ca.DM(u0))], ["z", "v"], ["z_next"])
-        ocp = OptimalControlProblem(
-            f, horizon, Qlift, Rs, terminal_weight=terminal,
-            input_bounds=(self.bounds_[0] - u0, self.bounds_[1] - u0),
-        )
-        self.qp = ocp.condensed_qp(solver=solver, solver_options=solver_options, kkt_tol=kkt_tol)
+        self.time_varying = not self.model.is_linear
+        v_bounds = (self.bounds_[0] - u0, self.bounds_[1] - u0)
+        if self.time_varying and Q_lift is None:
+            # the same cost zᵀ CᵀQC z written on the output C z: a p = n output instead of N
+            # makes the per-sample condensing several times cheaper
+            Qs, _, _, _ = _koopman_weights(self.model, Q, R, None)
+            zs = ca.SX.sym("z", N)
+            h = ca.Function("state_error", [zs], [ca.mtimes(ca.DM(self.model.C_), zs)], ["z"], ["e"])
+            if isinstance(terminal, str) and terminal == "stage":
+                terminal = Qlift
+            ocp = OptimalControlProblem(_lifted_dynamics(self.model), horizon, Qs, Rs, cost_output=h,
+                                        terminal_weight=terminal, input_bounds=v_bounds)
+        else:
+            ocp = OptimalControlProblem(_lifted_dynamics(self.model), horizon, Qlift, Rs,
+                                        terminal_weight=terminal, input_bounds=v_bounds)
+        if self.time_varying:
+            self.qp = ocp.scheduled_qp(solver=solver, solver_options=solver_options, kkt_tol=kkt_tol)
+        else:
+            self.qp = ocp.condensed_qp(solver=solver, solver_options=solver_options, kkt_tol=kkt_tol)
         self._lift = _Buffered(model_functions(self.model)["lift"])
         self._setup_plan(ocp, u0, on_failure)
-        self._plan_z0: Optional[np.ndarray] = None
-        self._plan_w: Optional[np.ndarray] = None
-
-    # The plan is kept as (z0, vec(W)): the lifted state it starts from and its inputs; the
-    # predicted lifted states are computed only when plan_ is read.
-    def reset(self) -> None:
-        """Forget the plan and warm start; call at the start of each episode."""
-        super().reset()
-        self._plan_z0 = None
-        self._plan_w = None
-
-    @property
-    def plan_(self) -> Optional[tuple[np.ndarray, np.ndarray]]:
-        """The current plan (Z (L+1, N) predicted lifted states, U (L, m) inputs u), or None."""
-        if self._plan_w is None:
-            return None
-        return (self.qp.predict(self._plan_z0, self._plan_w),
-                self._plan_w.reshape(-1, self.n_input) + self._u0)
 
     def _control(self, x: np.ndarray) -> np.ndarray:
-        m = self.n_input
-        z0 = self._lift(x)[0]
-        prev = self._plan_w
-        if prev is None:
-            w_guess = np.zeros(self.ocp.horizon * m)
-        else:
-            w_guess = np.concatenate((prev[m:], prev[-m:]))
+        z0 = self._lift(x)[0].copy()
+        if self.time_varying:
+            return self._control_ltv(z0)
+        m, L = self.n_input, self.ocp.horizon
+        prev = self._plan_W
+        w_guess = np.zeros(L * m) if prev is None else np.concatenate((prev.ravel()[m:], prev[-1]))
         w, ok, status, it, resid, _ = self.qp._solve_vec(z0, w_guess)
         self.last_iterations = it
         self.last_status = status
         self.last_kkt_residual = resid
         if ok:
             np.minimum(np.maximum(w, self.qp.lbx, out=w), self.qp.ubx, out=w)  # round-off ≤ kkt_tol
-            self._plan_z0, self._plan_w = z0.copy(), w
+            self._plan_W = w.reshape(L, m)
+            self._plan_S = self.qp.predict(z0, w)
             self.last_success = True
-            return self._u0 + w[:m]
-        self.last_success = False
-        if self.on_failure == "raise":
-            raise SolverError(f"LinearMPC: the QP solver failed ({status})")
-        if prev is None:
-            self._plan_z0 = self._plan_w = None
-            return self._u0 + np.clip(np.zeros(m), self._v_lo, self._v_hi)
-        # the previous plan shifted: its start moves to its own predicted next lifted state
-        self._plan_z0 = self.qp.predict(self._plan_z0, prev)[1]
-        self._plan_w = w_guess
-        return self._u0 + w_guess[:m]
+            return self._u0 + self._plan_W[0]
+        return self._fallback(status, self._shifted())
+
+    def _control_ltv(self, z0: np.ndarray) -> np.ndarray:
+        """One LTV QP (more at the first sample) along the schedule of the bilinear model's B_k."""
+        L = self.ocp.horizon
+        shifted = self._shifted()
+        if self.schedule == "frozen" or shifted is None:
+            sched = np.tile(z0, (L, 1))
+        else:
+            sched = shifted[0][:L].copy()
+            sched[0] = z0
+        W_guess = None if shifted is None else shifted[1]
+        n_solves = self.initial_iterations if (shifted is None and self.schedule == "plan") else 1
+        best, iters, sol = None, 0, None
+        for _ in range(n_solves):
+            sol = self.qp.solve(z0, sched, W_guess)
+            iters += max(sol.iterations, 0)
+            if not sol.success:
+                break
+            change = np.inf if best is None else float(np.max(np.abs(sol.W - best.W)))
+            best = sol
+            if change < 1e-8:
+                break
+            sched, W_guess = sol.S[:L].copy(), sol.W
+        self.last_iterations = iters
+        self.last_kkt_residual = sol.kkt_residual
+        if best is None:
+            return self._fallback(sol.status, shifted)
+        return self._accept(best)
 
     def __repr__(self) -> str:
         return f"LinearMPC({self.model!r}, horizon={self.ocp.horizon}, solver={self.qp.solver!r})"
 
 
 class NonlinearMPC(_PlanController):
-    """Nonlinear MPC in the original state, with the step through the lift as dynamics.
+    """Nonlinear MPC with the model's own nonlinear step, in one of two predictions.
 
-    Each sample solves, from the measured x,
+    ``prediction="relift"`` (the state re-lifted every stage): from the measured x,
 
         min Σ_{k<L} (x_k − x*)ᵀ Q (x_k − x*) + v_kᵀ R v_k + (terminal term at x_L)
-        s.t. x_{k+1} = x* + C (A z(x_k) + B v_k),  z(x) = Ψ(x) − Ψ(x*),
+        s.t. x_{k+1} = x* + C F(z(x_k), v_k),  z(x) = Ψ(x) − Ψ(x*),
              u_min − u0 ≤ v_k ≤ u_max − u0,
 
-    (``model.to_casadi()["step"]``, rebuilt on MX symbols: see
-    :func:`~koopctl.controllers.base.model_functions`). The terminal term is ``terminal``; with
-    ``terminal="dare"`` (P the DARE solution of the lifted cost Cᵀ Q C) the problem for the
-    identity lift (DMD) is exactly :class:`LinearMPC`'s.
+    (``model.to_casadi(ca.MX)["step"]``: see :func:`~koopctl.controllers.base.model_functions`),
+    with F the model form's lifted step. ``prediction="lifted"`` (the state lifted once and
+    rolled forward in z): from z_0 = z(x),
+
+        min Σ_{k<L} (C z_k)ᵀ Q (C z_k) + v_kᵀ R v_k + (terminal term at z_L)
+        s.t. z_{k+1} = F(z_k, v_k),  u_min − u0 ≤ v_k ≤ u_max − u0,
+
+    the Koopman NMPC of Folkestad and Burdick for a bilinear F. For a linear F it is the
+    problem :class:`LinearMPC` solves; for a bilinear F it is a smooth NLP in z that the
+    real-time iteration below solves. The default, ``prediction=None``, is ``"lifted"`` for a
+    model whose step is not linear (bilinear) and ``"relift"`` for a linear one: the lift of
+    a predicted state is only meaningful near the data, and re-lifting each stage gave a
+    bilinear model a fragile swing-up (see the README's bilinear section), while a linear
+    lift rolled forward in z is plain linear MPC.
+
+    The terminal term is ``terminal``; with ``terminal="dare"`` (P the DARE solution of the
+    lifted cost Cᵀ Q C for (A, B) at the goal) the relift problem for the identity lift (DMD)
+    is exactly :class:`LinearMPC`'s.
 
     Two modes solve it:
 
@@ -284,7 +354,7 @@ class NonlinearMPC(_PlanController):
     Parameters
     ----------
     model : KoopmanModel
-        A fitted model.
+        A fitted model, linear or bilinear form.
     horizon : int
         Prediction horizon L ≥ 1.
     Q : array_like, (n, n) or (n,)
@@ -331,17 +401,22 @@ class NonlinearMPC(_PlanController):
     on_failure : {"fallback", "raise"}
     kkt_tol : float
         Largest accepted box-QP residual of an SQP step.
+    prediction : {None, "relift", "lifted"}
+        How the horizon is predicted (see above); None chooses by the model's form.
 
     Attributes
     ----------
+    prediction : str
+        The prediction in use.
     ocp : OptimalControlProblem
-        The formulation (in x and v).
+        The formulation (in x and v for ``"relift"``, in z and v for ``"lifted"``).
     transcription : RealTimeIteration or MultipleShooting
     P_ : ndarray, (N, N)
         The lifted DARE solution (``terminal="dare"``).
     bounds_ : tuple of ndarray
     plan_ : tuple of ndarray or None
-        Last plan (X (L+1, n), U (L, m)).
+        Last plan (X (L+1, n), U (L, m)); for ``"lifted"`` the states are read out of the
+        predicted z, x = x* + C z.
     last_kkt_residual : float
         Box-QP residual of the last SQP step (NaN in ``"converged"`` mode).
     """
@@ -365,9 +440,15 @@ class NonlinearMPC(_PlanController):
         n_starts: int = 3,
         on_failure: str = "fallback",
         kkt_tol: float = 1e-6,
+        prediction: Optional[str] = None,
     ) -> None:
         self.model = check_model(model)
         horizon = check_positive_int(horizon, "horizon")
+        if prediction is None:
+            prediction = "relift" if self.model.is_linear else "lifted"
+        if prediction not in _PREDICTIONS:
+            raise ValueError(f"prediction must be None or one of {_PREDICTIONS}, got {prediction!r}")
+        self.prediction = prediction
         if mode not in ("rti", "converged"):
             raise ValueError(f"mode must be 'rti' or 'converged', got {mode!r}")
         if shooting not in ("single", "multiple"):
@@ -388,23 +469,37 @@ class NonlinearMPC(_PlanController):
         self.bounds_ = input_bounds(bounds, m)
         u0, goal = self.model.u0_, self.model.goal_
         fns = model_functions(self.model)
-        x = ca.MX.sym("x", n)
-        v = ca.MX.sym("v", m)
-        f = ca.Function("dynamics", [x, v], [fns["step"](x, v + ca.DM(u0))], ["x", "v"], ["x_next"])
-        xs = ca.SX.sym("x", n)
-        h = ca.Function("state_error", [xs], [xs - ca.DM(goal)], ["x"], ["e"])
+        self._lift = _Buffered(fns["lift"])
+        A, B = self.model.equilibrium_linearisation()
         self.P_ = None
-        if isinstance(terminal, str) and terminal == "dare":
-            self.P_ = solve_dare(self.model.A_, self.model.B_, Qlift, Rs).P
-            term_kw = dict(terminal_weight=self.P_, terminal_output=fns["lift"])
-        elif isinstance(terminal, str):
-            term_kw = dict(terminal_weight=terminal)
+        v_bounds = (self.bounds_[0] - u0, self.bounds_[1] - u0)
+        if prediction == "relift":
+            x = ca.MX.sym("x", n)
+            v = ca.MX.sym("v", m)
+            f = ca.Function("dynamics", [x, v], [fns["step"](x, v + ca.DM(u0))], ["x", "v"],
+                            ["x_next"])
+            xs = ca.SX.sym("x", n)
+            h = ca.Function("state_error", [xs], [xs - ca.DM(goal)], ["x"], ["e"])
+            if isinstance(terminal, str) and terminal == "dare":
+                self.P_ = solve_dare(A, B, Qlift, Rs).P
+                term_kw = dict(terminal_weight=self.P_, terminal_output=fns["lift"])
+            elif isinstance(terminal, str):
+                term_kw = dict(terminal_weight=terminal)
+            else:
+                term_kw = dict(terminal_weight=terminal, terminal_output=fns["lift"])
+            ocp = OptimalControlProblem(f, horizon, Qs, Rs, cost_output=h, equilibrium=goal,
+                                        input_bounds=v_bounds, **term_kw)
         else:
-            term_kw = dict(terminal_weight=terminal, terminal_output=fns["lift"])
-        ocp = OptimalControlProblem(
-            f, horizon, Qs, Rs, cost_output=h, equilibrium=goal,
-            input_bounds=(self.bounds_[0] - u0, self.bounds_[1] - u0), **term_kw,
-        )
+            N = self.model.n_lift_
+            zs = ca.SX.sym("z", N)
+            h = ca.Function("state_error", [zs], [ca.mtimes(ca.DM(self.model.C_), zs)], ["z"], ["e"])
+            if isinstance(terminal, str) and terminal == "dare":
+                self.P_ = solve_dare(A, B, Qlift, Rs).P
+                term_kw = dict(terminal_weight=self.P_)
+            else:
+                term_kw = dict(terminal_weight=terminal)
+            ocp = OptimalControlProblem(_lifted_dynamics(self.model), horizon, Qs, Rs,
+                                        cost_output=h, input_bounds=v_bounds, **term_kw)
         if mode == "rti":
             self.transcription = ocp.real_time_iteration(
                 solver=solver or "daqp", solver_options=solver_options, kkt_tol=kkt_tol,
@@ -449,6 +544,8 @@ class NonlinearMPC(_PlanController):
 
     def _control(self, x: np.ndarray) -> np.ndarray:
         ocp = self.ocp
+        if self.prediction == "lifted":
+            x = self._lift(x)[0].copy()  # the OCP's state is z
         shifted = None
         if self._plan_W is None:
             best, last, iters = None, None, 0
@@ -459,16 +556,25 @@ class NonlinearMPC(_PlanController):
                 if acc is not None and (best is None or acc.cost < best.cost):
                     best = acc
         else:
-            shifted = ocp.shift(self._plan_S, self._plan_W)
+            shifted = self._shifted()
             S0, W0 = shifted
             best, last, iters = self._solve_from(x, W0, S0, self.sqp_iterations, False)
         self.last_iterations = int(iters)
         self.last_kkt_residual = last.kkt_residual
         if best is None:  # (an earlier successful step of the initial iterations is kept)
-            return self._fallback(last, shifted)
+            return self._fallback(last.status, shifted)
         if self.mode == "converged":
             best.W = np.clip(best.W, self._v_lo, self._v_hi)  # the NLP's bound round-off (≤ 1e-6)
         return self._accept(best)
 
+    @property
+    def plan_(self) -> Optional[tuple[np.ndarray, np.ndarray]]:
+        """The current plan (X (L+1, n) predicted states, U (L, m) inputs u), or None."""
+        plan = super().plan_
+        if plan is None or self.prediction == "relift":
+            return plan
+        return self.model.goal_ + plan[0] @ self.model.C_.T, plan[1]
+
     def __repr__(self) -> str:
-        return f"NonlinearMPC({self.model!r}, horizon={self.ocp.horizon}, mode={self.mode!r})"
+        return (f"NonlinearMPC({self.model!r}, horizon={self.ocp.horizon}, mode={self.mode!r}, "
+                f"prediction={self.prediction!r})")

@@ -14,6 +14,10 @@ then called every sample with a warm start:
   states are eliminated (condensing), leaving a dense box-constrained QP in the inputs solved
   through CasADi's ``conic`` interface. The Hessian and the map s0 -> gradient are computed
   once at build time.
+- :meth:`OptimalControlProblem.scheduled_qp` — dynamics s⁺ = A s + B(s) w + f0 (a linear drift
+  and an input matrix that depends on the state, such as a bilinear model): the input matrix is
+  evaluated along a given state schedule, which makes the problem a linear time-varying QP,
+  condensed every sample from precomputed powers of A (output Markov parameters).
 - :meth:`OptimalControlProblem.real_time_iteration` — any smooth dynamics: one Gauss–Newton SQP
   step per call on the condensed QP of the problem linearised along a given plan (the
   real-time iteration of Diehl et al., as in acados): along the rollout of the plan's inputs
@@ -64,6 +68,7 @@ __all__ = [
     "RealTimeIteration",
     "MultipleShooting",
     "SingleShooting",
+    "ScheduledQP",
     "DareSolution",
     "solve_dare",
     "QP_SOLVER_OPTIONS",
@@ -661,6 +666,11 @@ class OptimalControlProblem:
         """The condensed QP (states eliminated) of a linear-quadratic problem; see :class:`CondensedQP`."""
         return CondensedQP(self, solver, solver_options, kkt_tol)
 
+    def scheduled_qp(self, solver: str = "daqp", solver_options: Optional[dict[str, Any]] = None,
+                     kkt_tol: float = 1e-6) -> "ScheduledQP":
+        """The linear time-varying QP with B_k = ∂f/∂w at a state schedule; see :class:`ScheduledQP`."""
+        return ScheduledQP(self, solver, solver_options, kkt_tol)
+
     def real_time_iteration(self, solver: str = "daqp",
                             solver_options: Optional[dict[str, Any]] = None,
                             kkt_tol: float = 1e-6, shooting: str = "single") -> "RealTimeIteration":
@@ -829,6 +839,167 @@ class CondensedQP:
         g = self.G @ s0 + self.g0
         const = self._J00 + self._J0_lin @ s0 + 0.5 * s0 @ self._HJ @ s0
         return float(0.5 * w @ self.H @ w + g @ w + const)
+
+
+# ----------------------------------------------------------------------------------- scheduled QP
+class ScheduledQP:
+    """The linear time-varying QP of input-affine dynamics with a linear drift, along a schedule.
+
+    For dynamics s⁺ = f(s, w) = A s + B(s) w + f0 (f(s, 0) affine in s and f affine in w for
+    fixed s, as for a bilinear Koopman model s⁺ = A s + B w + Σᵢ wᵢ Hᵢ s) and affine cost
+    outputs, each call takes a state schedule s̄_0 .. s̄_{L−1} and solves
+
+        min J  s.t. s_{k+1} = A s_k + B_k w_k + f0,  B_k = ∂f/∂w (s̄_k),  w_lo ≤ w_k ≤ w_hi,
+
+    exactly the problem linearised at (s̄_k, w = 0) (for such f, ∂f/∂s there is A and the gap
+    is zero). The states are eliminated with the output Markov parameters J A^p B_k, with the
+    powers of A and their products with the output Jacobians computed once at build time; per
+    call only the B_k, the condensed Hessian and gradient and one dense box QP of size L·m are
+    computed, all inside one CasADi Function. The answer is certified with
+    :func:`box_qp_residual` as for :class:`CondensedQP`.
+
+    Parameters
+    ----------
+    ocp : OptimalControlProblem
+        Dynamics of the form above, affine cost outputs, no state bounds.
+    solver : str
+        A CasADi QP plugin.
+    solver_options : dict, optional
+        Merged over :data:`QP_SOLVER_OPTIONS` ``[solver]``.
+    kkt_tol : float
+        Largest accepted :func:`box_qp_residual`.
+
+    Attributes
+    ----------
+    function : casadi.Function
+        ``scheduled_qp(s0, S_schedule, W_guess) -> (W, S, cost, kkt_residual)`` with s0 (n, 1),
+        S_schedule (n, L) the schedule s̄_0 .. s̄_{L−1}, W_guess and W (m, L), S (n, L+1) the
+        predicted states of the time-varying model, cost the objective.
+
+    Raises
+    ------
+    ValueError
+        f(s, 0) is not affine in s, f is not affine in w, a cost output is not affine, or the
+        problem has state bounds.
+    """
+
+    def __init__(self, ocp: OptimalControlProblem, solver: str = "daqp",
+                 solver_options: Optional[dict[str, Any]] = None, kkt_tol: float = 1e-6) -> None:
+        _refuse_state_bounds(ocp, "scheduled_qp")
+        s, w = ocp._s, ocp._w
+        f = ocp._f_expr
+        Bs = ca.jacobian(f, w)
+        f_free = ca.substitute(f, w, ca.DM.zeros(ocp.n_input))
+        h, hT = ocp.cost_output(s), ocp.terminal_output(s)
+        if (ca.depends_on(Bs, w) or ca.depends_on(ca.jacobian(f_free, s), s)
+                or not ca.is_linear(h, s) and ca.depends_on(ca.jacobian(h, s), s)
+                or not ca.is_linear(hT, s) and ca.depends_on(ca.jacobian(hT, s), s)):
+            raise ValueError("scheduled_qp needs dynamics s⁺ = A s + B(s) w + f0 (affine drift, "
+                             "affine in w) and affine cost outputs; use real_time_iteration or "
+                             "multiple_shooting for other problems")
+        self.ocp = ocp
+        self.solver = solver
+        self.kkt_tol = float(kkt_tol)
+        n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
+        zero_n, zero_m = np.zeros(n), np.zeros(m)
+        consts = ca.Function("scheduled_consts", [s], [ca.jacobian(f_free, s), f_free, ca.jacobian(h, s), h,
+                                                       ca.jacobian(hT, s), hT])
+        A, f0, Jh, h0, JT, hT0 = (np.array(v) for v in consts(zero_n))
+        f0, h0, hT0 = f0.ravel(), h0.ravel(), hT0.ravel()
+        Q, R, P = ocp.Q, ocp.R, ocp.P
+        p, pT = Jh.shape[0], JT.shape[0]
+        # free response c_k (w = 0 from s0 = 0) and the powers of A
+        Apow = [np.eye(n)]
+        for _ in range(L):
+            Apow.append(A @ Apow[-1])
+        c = [np.zeros(n)]
+        for _ in range(L):
+            c.append(A @ c[-1] + f0)
+        self._A, self._f0 = A, f0
+
+        s0 = ca.SX.sym("s0", n)
+        Sb = ca.SX.sym("S_schedule", n, L)
+        Bfun = ca.Function("input_matrix", [s], [Bs]).map(L)
+        Bk = Bfun(Sb)  # n × (L m)
+        Lm = L * m
+        # outputs y_k = Jh s_k + h0 (k = 1..L−1) and y_L = JT s_L + hT0, s_k = A^k s0 + c_k + Σ Γ_kj w_j
+        rows = []
+        for k in range(1, L):
+            blocks = [ca.mtimes(ca.DM(Jh @ Apow[k - 1 - j]), Bk[:, j * m:(j + 1) * m]) if j < k
+                      else ca.SX(p, m) for j in range(L)]
+            rows.append(ca.horzcat(*blocks))
+        Y = ca.vertcat(*rows) if rows else ca.SX(0, Lm)
+        GL = ca.horzcat(*[ca.mtimes(ca.DM(Apow[L - 1 - j]), Bk[:, j * m:(j + 1) * m]) for j in range(L)])
+        YT = ca.mtimes(ca.DM(JT), GL)
+        y_free = ca.vertcat(*[ca.mtimes(ca.DM(Jh @ Apow[k]), s0) + ca.DM(Jh @ c[k] + h0)
+                              for k in range(1, L)]) if L > 1 else ca.SX(0, 1)
+        yT_free = ca.mtimes(ca.DM(JT @ Apow[L]), s0) + ca.DM(JT @ c[L] + hT0)
+        y0 = ca.mtimes(ca.DM(Jh), s0) + ca.DM(h0)
+        Qb = ca.DM(np.kron(np.eye(L - 1), Q)) if L > 1 else ca.DM(0, 0)
+        QY = ca.mtimes(Qb, Y)
+        PYT = ca.mtimes(ca.DM(P), YT)
+        H = 2 * (ca.mtimes(Y.T, QY) + ca.mtimes(YT.T, PYT)) + ca.DM(2 * np.kron(np.eye(L), R))
+        H = ca.densify(0.5 * (H + H.T))
+        g = ca.densify(2 * (ca.mtimes(QY.T, y_free) + ca.mtimes(PYT.T, yT_free)))
+        const = ca.bilin(ca.DM(Q), y0, y0) + ca.bilin(Qb, y_free, y_free) + ca.bilin(ca.DM(P), yT_free, yT_free)
+        data = ca.Function("scheduled_qp_data", [s0, Sb], [H, g, const, Bk])
+        self._data = data
+
+        self._qp = ocp._qp_solver(solver, solver_options, ca.Sparsity.dense(Lm, Lm))
+        lo, hi = ocp.input_bounds
+        self.lbx, self.ubx = np.tile(lo, L), np.tile(hi, L)
+        s0m = ca.MX.sym("s0", n)
+        Sm = ca.MX.sym("S_schedule", n, L)
+        Wg = ca.MX.sym("W_guess", m, L)
+        Hm, gm, cm, Bm = data(s0m, Sm)
+        lb, ub = ca.DM(self.lbx), ca.DM(self.ubx)
+        sol = self._qp(h=Hm, g=gm, lbx=lb, ubx=ub, x0=ca.vec(Wg))
+        wv = sol["x"]
+        r = wv - ca.fmin(ca.fmax(wv - (ca.mtimes(Hm, wv) + gm), lb), ub)
+        resid = ca.norm_inf(r) / (1 + ca.norm_inf(gm))
+        cost = 0.5 * ca.bilin(Hm, wv, wv) + ca.dot(gm, wv) + cm
+        # the time-varying model's prediction of the planned inputs
+        sk, S_cols = s0m, [s0m]
+        Wm = ca.reshape(wv, m, L)
+        for k in range(L):
+            sk = ca.mtimes(ca.DM(A), sk) + ca.mtimes(Bm[:, k * m:(k + 1) * m], Wm[:, k]) + ca.DM(f0)
+            S_cols.append(sk)
+        self.function = ca.Function(
+            "scheduled_qp", [s0m, Sm, Wg], [Wm, ca.horzcat(*S_cols), cost, resid],
+            ["s0", "S_schedule", "W_guess"], ["W", "S", "cost", "kkt_residual"])
+        self._call = _Buffered(self.function)
+
+    def solve(self, s0: Any, S_schedule: Any, W_guess: Any = None) -> OCPSolution:
+        """Solve from s0 (n,) with input matrices at the schedule S_schedule (L, n), rows s̄_0 .. s̄_{L−1}.
+
+        Returns
+        -------
+        OCPSolution
+            W (L, m) projected onto the bounds (round-off ≤ ``kkt_tol``) when successful, S
+            (L + 1, n) the time-varying model's prediction.
+        """
+        ocp = self.ocp
+        n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
+        s0 = as_1d(s0, "s0", n)
+        Sb = np.asarray(S_schedule, dtype=float)
+        if Sb.shape != (L, n):
+            raise ShapeError(f"S_schedule: expected ({L}, {n}), found {Sb.shape}")
+        Wg = _input_guess(W_guess, ocp)
+        t0 = time.perf_counter()
+        W, S, cost, r = self._call(s0, Sb, Wg)
+        elapsed = time.perf_counter() - t0
+        stats = self._call.stats()
+        resid = float(r[0])
+        ok = bool(stats.get("success", False)) and resid <= self.kkt_tol and bool(np.all(np.isfinite(S)))
+        status = _stat_status(stats)
+        if bool(stats.get("success", False)) and not ok:
+            status = f"{status} (rejected: box-QP residual {resid:.1e} > kkt_tol {self.kkt_tol:.0e})"
+        W = W.reshape(L, m).copy()
+        if ok:
+            W = np.clip(W, *ocp.input_bounds)
+        return OCPSolution(W=W, S=S.reshape(L + 1, n).copy(), cost=float(cost[0]), success=ok,
+                           status=status, iterations=_stat_iterations(stats), solve_time=elapsed,
+                           kkt_residual=resid)
 
 
 # ----------------------------------------------------------------------------------- RTI

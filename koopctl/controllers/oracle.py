@@ -226,7 +226,7 @@ class OracleMPC(_PlanController):
                     best = sol
             sol = best if best is not None else sol
         else:
-            shifted = ocp.shift(self._plan_S, self._plan_W)
+            shifted = self._shifted()
             S0, W0 = shifted
             # unwrap the measured angle to the plan's branch, so the warm start is consistent
             s0[0] += 2 * math.pi * round((S0[0, 0] - s0[0]) / (2 * math.pi))
@@ -234,7 +234,7 @@ class OracleMPC(_PlanController):
             iters = sol.iterations
         self.last_iterations = int(iters)
         if not sol.success:
-            return self._fallback(sol, shifted)
+            return self._fallback(sol.status, shifted)
         sol.W = np.clip(sol.W, self._v_lo, self._v_hi)  # remove IPOPT's bound relaxation (≤ 1e-6)
         return self._accept(sol)
 
