@@ -18,6 +18,7 @@ from .dictionaries import RBF, Dictionary, Identity, NeuralDictionary, Polynomia
 from .dkrc import DKRC
 from .forms import FORM_REGISTRY, ModelForm
 from .envs import EnvPreset, collect, evaluate, make_env, rollout
+from .envs import Phase, register_preset  # noqa: F401  (kc.envs holds the rest of the registry)
 from .io import load
 from .model import KoopmanModel
 from .sweep import SpecError, SweepSpec, load_results, run_sweep
