@@ -427,3 +427,136 @@ def test_lander_evaluate_detects_a_real_landing(lander):
     row = df.iloc[0]
     assert row["success"] and row["terminated"] and row["steps_to_success"] == row["steps"]
     assert abs(row["final_y"]) < 0.01  # the landed height is the goal's y = 0
+
+
+# ------------------------------------------------------------------ registry and the generic path
+import koopctl as kc  # noqa: E402,I001
+
+_A = np.array([[1.0, 0.1], [0.0, 1.0]])  # a double integrator, one step
+_B = np.array([[0.005], [0.1]])
+
+
+class _DoubleIntegrator(gym.Env):
+    """x⁺ = A x + B u with Box spaces and no dt attribute; reward −xᵀx − 0.1u²."""
+
+    def __init__(self):
+        self.observation_space = gym.spaces.Box(-10.0, 10.0, shape=(2,), dtype=np.float64)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float64)
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        lim = (options or {}).get("spread", 1.0)
+        self.x = self.np_random.uniform(-lim, lim, size=2)
+        return self.x.copy(), {}
+
+    def step(self, action):
+        u = np.clip(np.asarray(action, dtype=float), -1.0, 1.0)
+        r = -float(self.x @ self.x) - 0.1 * float(u @ u)
+        self.x = _A @ self.x + _B @ u
+        return self.x.copy(), r, False, False, {}
+
+
+class _DoubleIntegratorPreset(kc.EnvPreset):
+    kind = "double_integrator"
+    starts = ("reset", "near")
+    default_goal = (0.0, 0.0)
+    default_Q = ((1.0, 0.0), (0.0, 1.0))
+    default_R = ((0.1,),)
+
+    def setup(self, env):
+        super().setup(env)
+        self.state_names, self.input_names = ["position", "velocity"], ["force"]
+
+    def reset_env(self, env, seed, start):
+        return env.reset(seed=seed, options={"spread": 0.1 if start == "near" else 1.0})[0]
+
+    def success(self, states, infos=None):
+        ok = np.abs(np.asarray(states)[:, 0]) < 0.05
+        bad = np.flatnonzero(~ok)
+        if ok[-1]:
+            return True, int(bad[-1] + 1) if bad.size else 0
+        return False, None
+
+    def default_phases(self):
+        return (kc.Phase.below("parked", index=0, threshold=-5.0, input=[0.0]),)
+
+
+@pytest.fixture
+def double_integrator():
+    gym.register("KoopctlTestDoubleIntegrator-v0", entry_point=_DoubleIntegrator,
+                 max_episode_steps=80)
+    kc.envs.register_preset("KoopctlTestDoubleIntegrator-v0", _DoubleIntegratorPreset)
+    yield "KoopctlTestDoubleIntegrator-v0"
+    kc.envs.unregister_preset("KoopctlTestDoubleIntegrator-v0")
+    del gym.registry["KoopctlTestDoubleIntegrator-v0"]
+
+
+def test_a_user_registered_env_and_preset_run_the_whole_path(double_integrator):
+    env = kc.make_env(double_integrator)
+    assert isinstance(env, _DoubleIntegratorPreset) and env.dt is None
+    assert env.state_names == ["position", "velocity"] and [p.name for p in env.phases] == ["parked"]
+    assert kc.envs.registered_presets()[double_integrator] == "_DoubleIntegratorPreset"
+    data = kc.collect(env, episodes=6, steps=40, seed=0)
+    assert data.meta["env"]["dt"] is None
+    model = kc.KoopmanModel(kc.Identity()).fit(data, goal=env.goal)
+    assert model.dt_ is None
+    # DMD of a linear system recovers it exactly (goal 0 and u0 = 0 here)
+    np.testing.assert_allclose(model.A_, _A, atol=1e-8)
+    np.testing.assert_allclose(model.B_, _B, atol=1e-8)
+    np.testing.assert_allclose(model.u0_, [0.0], atol=1e-8)
+    # the LQR return against an independent closed-loop simulation with scipy's Riccati gain
+    from scipy.linalg import solve_discrete_are
+
+    P = solve_discrete_are(_A, _B, env.Q, env.R)
+    K = np.linalg.solve(env.R + _B.T @ P @ _B, _B.T @ P @ _A)
+    lqr = kc.LQR(model, env.Q, env.R, env.action_bounds)
+    df = kc.evaluate(env, lqr, seeds=[3], start="near", progress=False)
+    x = env.reset(seed=3, start="near")
+    ret = 0.0
+    for _ in range(80):
+        u = np.clip(-K @ x, -1.0, 1.0)
+        ret += -float(x @ x) - 0.1 * float(u @ u)
+        x = _A @ x + _B @ u
+    assert df["return"].iloc[0] == pytest.approx(ret, rel=1e-6)
+    assert df["success"].iloc[0] and df["phase_steps"].iloc[0] == 0
+    for ctrl in (kc.LinearMPC(model, 10, env.Q, env.R, env.action_bounds),
+                 kc.NonlinearMPC(model, 10, env.Q, env.R, env.action_bounds)):
+        df = kc.evaluate(env, ctrl, seeds=[3], start="near", progress=False)
+        assert df["return"].iloc[0] == pytest.approx(ret, rel=1e-3)  # the bounds do not bind here
+    # the phase replaces the input where it is active
+    assert env.apply_phases(np.array([-6.0, 0.0]), np.array([0.7]))[1] == "parked"
+    env.close()
+
+
+def test_register_preset_checks_its_arguments(double_integrator):
+    with pytest.raises(ValueError, match="already has the preset"):
+        kc.envs.register_preset(double_integrator, kc.envs.GenericPreset)
+    with pytest.raises(TypeError, match="subclass of koopctl.EnvPreset"):
+        kc.envs.register_preset("Other-v0", object)
+    with pytest.raises(KeyError, match="Nope-v0"):
+        kc.envs.unregister_preset("Nope-v0")
+    assert kc.envs.preset_class("MountainCarContinuous-v0") is kc.envs.GenericPreset
+    with pytest.raises(ValueError, match="unknown start 'far'"):
+        kc.make_env(double_integrator).reset(seed=0, start="far")
+    with pytest.raises(TypeError, match="Phase objects"):
+        kc.make_env(double_integrator, phases=[lambda x: True])
+    with pytest.raises(ShapeError):
+        kc.make_env(double_integrator, phases=[kc.Phase.below("p", 0, 0.0, [0.0, 0.0])])
+
+
+def test_generic_path_mountain_car_end_to_end():
+    """make_env → collect → fit → LQR / LinearMPC / NonlinearMPC → evaluate, dt unknown."""
+    env = kc.make_env("MountainCarContinuous-v0", goal=np.array([0.45, 0.0]),
+                      Q=np.diag([10.0, 1.0]), R=np.array([[0.1]]))
+    data = kc.collect(env, episodes=4, steps=60, seed=0)
+    model = kc.KoopmanModel(kc.RBF(n_centers=10, random_state=0)).fit(data, goal=env.goal)
+    assert model.dt_ is None and model.n_lift_ == 12
+    for ctrl in (kc.LQR(model, env.Q, env.R, env.action_bounds),
+                 kc.LinearMPC(model, 5, env.Q, env.R, env.action_bounds),
+                 kc.NonlinearMPC(model, 5, env.Q, env.R, env.action_bounds)):
+        df, tr = kc.evaluate(env, ctrl, seeds=[0], steps=20, progress=False,
+                             return_trajectories=True)
+        assert df["steps"].iloc[0] == 20 and df["bound_violations"].iloc[0] == 0
+        # the return is the env's: −0.1 u² per step (no flag reached in 20 steps)
+        assert df["return"].iloc[0] == pytest.approx(-0.1 * float(np.sum(tr[0]["inputs"] ** 2)))
+    env.close()
