@@ -60,21 +60,25 @@ SWEEP_PRESETS: dict[str, dict[str, Any]] = {
 
 # flag -> (spec field, type, nargs, help)
 _GRID_FLAGS = (
+    ("--env", "env_id", str, None,
+     "gymnasium id of a preset with default weights (default Pendulum-v1; its starts apply)"),
     ("--dictionaries", "dictionaries", str, "+", "dmd edmd-poly edmd-rbf dkrc"),
     ("--controllers", "controllers", str, "+", "lqr mpc nmpc oracle"),
     ("--horizons", "horizons", int, "+", "MPC horizons (steps); LQR has none"),
     ("--n-lifts", "n_lifts", int, "+",
-     "lift sizes: edmd-rbf uses n_lift-3 centres, edmd-poly the closest degree, dmd/dkrc their own"),
+     "lift sizes: edmd-rbf uses n_lift-n centres, edmd-poly the closest degree, dmd/dkrc their own"),
     ("--q-scales", "q_scales", float, "+", "multipliers of the env's state weight Q"),
     ("--r-scales", "r_scales", float, "+", "multipliers of the env's input weight R"),
-    ("--starts", "starts", str, "+", "reset hanging near_upright"),
+    ("--starts", "starts", str, "+", "the preset's starts (pendulum: reset hanging near_upright)"),
     ("--episodes", "episodes", int, None, "episodes per configuration (seeds seed, seed+1, ...)"),
     ("--seed", "seeds", int, "+", "master seed(s): training data, RBF centres, first episode"),
-    ("--steps", "steps", int, None, "episode length (default: the env's, 200)"),
+    ("--steps", "steps", int, None, "episode length (default: the env's time limit)"),
     ("--data-episodes", "data_episodes", int, None,
      "training episodes for DMD/EDMD (default 100, the data the shipped DKRC was trained from)"),
     ("--data-steps", "data_steps", int, None, "steps per training episode (default 200)"),
-    ("--dkrc-model", "dkrc_model", str, None, "DKRC model folder (default models/pendulum_dkrc)"),
+    ("--dkrc-model", "dkrc_model", str, None,
+     "saved DKRC model folder, required for the dkrc dictionary unless --train-dkrc "
+     "(the sweep study passes the repository's models/pendulum_dkrc)"),
     ("--dkrc-epochs", "dkrc_epochs", int, None, "epochs when --train-dkrc"),
     ("--mpc-solver", "mpc_solver", str, None, "solver= of LinearMPC (its default otherwise)"),
     ("--nmpc-mode", "nmpc_mode", str, None, "mode= of NonlinearMPC (its default otherwise)"),
@@ -111,11 +115,16 @@ def add_sweep_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     return p
 
 
-def spec_from_args(args: argparse.Namespace):
-    """The :class:`koopctl.sweep.SweepSpec` of parsed sweep flags (preset < --spec < flags)."""
+def spec_from_args(args: argparse.Namespace, defaults: Optional[dict[str, Any]] = None):
+    """The :class:`koopctl.sweep.SweepSpec` of parsed sweep flags.
+
+    Precedence: the preset (``--quick`` or the default study) < ``defaults`` (a caller's, e.g. the
+    sweep study's DKRC model folder) < ``--spec FILE`` < the flags given.
+    """
     from .sweep import SweepSpec
 
     fields = dict(SWEEP_PRESETS["quick" if args.quick else "default"])
+    fields.update(defaults or {})
     if args.spec is not None:
         SweepSpec.from_file(args.spec)  # the file alone must be a valid spec
         fields.update(SweepSpec.read_file(args.spec))  # only the fields it names override
@@ -169,11 +178,14 @@ def format_summary(summary) -> str:
     return text
 
 
-def run_sweep_from_args(args: argparse.Namespace):
-    """Run the sweep of parsed flags, print the summary table, return the summary DataFrame."""
+def run_sweep_from_args(args: argparse.Namespace, defaults: Optional[dict[str, Any]] = None):
+    """Run the sweep of parsed flags, print the summary table, return the summary DataFrame.
+
+    ``defaults``: spec fields below ``--spec`` and the flags (see :func:`spec_from_args`).
+    """
     from .sweep import run_sweep
 
-    spec = spec_from_args(args)
+    spec = spec_from_args(args, defaults)
     out = args.out or Path("results") / ("pendulum_mpc_sweep_quick" if args.quick
                                           else "pendulum_mpc_sweep")
     t0 = time.perf_counter()
@@ -258,7 +270,7 @@ def _cmd_evaluate(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .sweep import CONTROLLERS, DICTIONARIES, STARTS
+    from .sweep import CONTROLLERS, DICTIONARIES
 
     p = argparse.ArgumentParser(prog="koopctl", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -274,7 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--steps", type=int, default=200)
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--policy", choices=["random", "uniform"], default="random")
-    c.add_argument("--start", choices=list(STARTS), default="reset")
+    c.add_argument("--start", default="reset", help="one of the preset's starts")
     c.add_argument("--out", type=Path, required=True, help=".npz file")
     c.add_argument("--no-progress", action="store_true")
     c.set_defaults(func=_cmd_collect)
@@ -298,7 +310,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--horizon", type=int, default=20)
     e.add_argument("--q-scale", type=float, default=1.0)
     e.add_argument("--r-scale", type=float, default=1.0)
-    e.add_argument("--start", choices=list(STARTS), default="hanging")
+    e.add_argument("--start", default="hanging", help="one of the preset's starts")
     e.add_argument("--episodes", type=int, default=10)
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--steps", type=int, default=None)

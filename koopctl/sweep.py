@@ -15,20 +15,26 @@ output folder:
 ``trajectories/``  one ``<config_id>.npz`` per configuration (states and inputs per episode)
 ``*.png``          the heat map of mean return, the phase portrait and the 3-D figure
 
+**Any preset.** ``env_id`` is any id :func:`koopctl.make_env` builds without extra arguments
+(a preset with default goal, Q and R: Pendulum-v1, LunarLanderContinuous-v3, or one registered
+with :func:`koopctl.envs.register_preset`); ``starts`` are that preset's (``EnvPreset.starts``),
+and ``dkrc_model`` is an explicit folder (no default: the shipped models live in the
+repository, not in the installed package). The oracle is the pendulum's true model only.
+
 **Which axes matter to whom.** LQR has no horizon and the oracle (an MPC on the true pendulum
 model with the env's own cost) has no dictionary, no lift and no weight scales; those fields are left empty (NaN in pandas) and the
 configurations that differ only in them collapse into one. The lift size ``n_lift`` is resolved
 to the size that is actually used, which is what the CSV reports:
 
-- ``dmd``: the state itself, n_lift = n (3 for the pendulum); the requested sizes are ignored.
-- ``edmd-rbf``: the state plus ``n_lift − n`` thin-plate RBFs (n_centers = n_lift − 3 for the
-  pendulum), centres drawn with ``random_state=seed``. Needs n_lift > n.
+- ``dmd``: the state itself, n_lift = n (the preset's state width); the requested sizes are
+  ignored.
+- ``edmd-rbf``: the state plus ``n_lift − n`` thin-plate RBFs, centres drawn with
+  ``random_state=seed``. Needs n_lift > n.
 - ``edmd-poly``: the state plus all monomials of degree 2..d; the degree d ≥ 2 is the one whose
   lift size C(n + d, d) − 1 is closest to the request (ties go to the lower degree). For the
   pendulum the sizes are 9, 19, 34, 55, 83, ... (d = 2, 3, 4, 5, 6), so a request of 24 gives
   d = 3 and n_lift = 19; two requests that give the same degree collapse.
-- ``dkrc``: the size of the shipped model (``dkrc_model``, default ``models/pendulum_dkrc``),
-  unless ``train_dkrc`` is set, in which case a DKRC lift of each requested size is trained on
+- ``dkrc``: the size of the saved model in ``dkrc_model`` (required), unless ``train_dkrc`` is set, in which case a DKRC lift of each requested size is trained on
   the sweep's data.
 
 DMD and EDMD are fitted on ``data_episodes`` × ``data_steps`` transitions collected by
@@ -75,11 +81,12 @@ __all__ = [
     "build_model", "make_controller", "summarize_episodes", "load_results",
     "load_trajectories", "make_figures",
     "DICTIONARIES", "CONTROLLERS", "STARTS", "EPISODE_COLUMNS", "SUMMARY_COLUMNS",
-    "default_dkrc_path", "poly_degree_for",
+    "poly_degree_for",
 ]
 
 DICTIONARIES = ("dmd", "edmd-poly", "edmd-rbf", "dkrc")
 CONTROLLERS = ("lqr", "mpc", "nmpc", "oracle")
+#: The pendulum preset's starts (kept for reference; a spec is checked against its env's starts).
 STARTS = ("reset", "hanging", "near_upright")
 _NO_HORIZON = frozenset({"lqr"})
 _NO_DICTIONARY = frozenset({"oracle"})
@@ -114,11 +121,6 @@ _SETTING_FIELDS = ("env_id", "steps", "data_episodes", "data_steps", "dkrc_model
                    "dkrc_epochs", "mpc_solver", "nmpc_mode", "goal_width")
 
 
-def default_dkrc_path() -> Path:
-    """The shipped DKRC pendulum model, ``models/pendulum_dkrc`` next to the koopctl package."""
-    return Path(__file__).resolve().parents[1] / "models" / "pendulum_dkrc"
-
-
 def _suggest(word: str, choices: Iterable[str]) -> str:
     close = difflib.get_close_matches(str(word), list(choices), n=1, cutoff=0.5)
     return f"; did you mean {close[0]!r}?" if close else ""
@@ -142,23 +144,25 @@ class SweepSpec:
         Requested lift sizes (see the module notes for how each dictionary resolves them).
     q_scales, r_scales : sequence of float > 0
         The controllers use ``q_scale * env.Q`` and ``r_scale * env.R``.
-    starts : sequence of {"reset", "hanging", "near_upright"}
-        Start distributions of :meth:`koopctl.EnvPreset.reset`.
+    starts : sequence of str
+        Start distributions of :meth:`koopctl.EnvPreset.reset`, among the preset's ``starts``
+        (the pendulum's: "reset", "hanging", "near_upright"; every preset has "reset").
     episodes : int >= 1
         Episodes per configuration, with reset seeds ``seed, seed + 1, ...``.
     seeds : sequence of int >= 0
         Master seeds: the seed of the training data, the RBF centres and the first episode.
     env_id : str
-        The gymnasium environment (the pendulum; the starts and the oracle are pendulum ones).
+        The gymnasium environment; a preset with default goal, Q and R (see the module notes).
     steps : int, optional
-        Episode length; the environment's (200 for the pendulum) by default.
+        Episode length; the environment's time limit by default.
     data_episodes, data_steps : int
         Training data for DMD and EDMD (and DKRC when trained): :func:`koopctl.collect` with
         these sizes and the configuration's seed. The defaults, 100 × 200 with seed 0, are the
         collection the shipped DKRC model was trained from (it used a 70 % split of it; DMD and
         EDMD are fitted on all of it).
     dkrc_model : str, optional
-        Folder of the DKRC model; :func:`default_dkrc_path` by default.
+        Folder of the saved DKRC model; required when ``dictionaries`` has "dkrc" and
+        ``train_dkrc`` is not set (e.g. ``models/pendulum_dkrc`` of the repository).
     train_dkrc : bool
         Train a DKRC lift of each requested size instead of loading ``dkrc_model``.
     dkrc_epochs : int, optional
@@ -206,13 +210,18 @@ class SweepSpec:
             if not value:
                 raise SpecError(f"{name} is empty; give at least one value")
             set_(name, tuple(dict.fromkeys(value)))  # drop repeats, keep order
+        if not isinstance(self.env_id, str) or not self.env_id:
+            raise SpecError(f"env_id must be a gymnasium id string, got {self.env_id!r}")
+        from .envs import preset_class
+
         for name, allowed in (("dictionaries", DICTIONARIES), ("controllers", CONTROLLERS),
-                              ("starts", STARTS)):
+                              ("starts", preset_class(self.env_id).starts)):
             for v in getattr(self, name):
                 if v not in allowed:
+                    where = f" of {self.env_id}" if name == "starts" else ""
                     raise SpecError(
                         f"unknown {name[:-1] if name != 'dictionaries' else 'dictionary'} {v!r} "
-                        f"in {name}{_suggest(v, allowed)} (expected one of {list(allowed)})"
+                        f"in {name}{_suggest(v, allowed)} (expected one of {list(allowed)}{where})"
                     )
         set_("horizons", tuple(_int(v, "horizons", 1) for v in self.horizons))
         set_("n_lifts", tuple(_int(v, "n_lifts", 1) for v in self.n_lifts))
@@ -228,8 +237,6 @@ class SweepSpec:
             set_("dkrc_epochs", _int(self.dkrc_epochs, "dkrc_epochs", 1))
         if self.goal_width is not None:
             set_("goal_width", _scale(self.goal_width, "goal_width"))
-        if not isinstance(self.env_id, str) or not self.env_id:
-            raise SpecError(f"env_id must be a gymnasium id string, got {self.env_id!r}")
         if not isinstance(self.train_dkrc, bool):
             raise SpecError(f"train_dkrc must be true or false, got {self.train_dkrc!r}")
         for name in ("mpc_solver", "nmpc_mode"):
@@ -239,14 +246,20 @@ class SweepSpec:
         if self.dkrc_model is not None:
             set_("dkrc_model", str(self.dkrc_model))
         if "edmd-rbf" in self.dictionaries:
-            small = [v for v in self.n_lifts if v < 4]
+            small = [v for v in self.n_lifts if v < 2]
             if small:
                 raise SpecError(
-                    f"n_lifts {small} too small for edmd-rbf: the lift is the state (3 for the "
-                    f"pendulum) plus n_lift - 3 RBF centres, so n_lift must be >= 4"
+                    f"n_lifts {small} too small for edmd-rbf: the lift is the state (n) plus "
+                    f"n_lift - n RBF centres, so n_lift must be >= n + 1 (>= 2)"
                 )
         uses_dkrc_file = "dkrc" in self.dictionaries and not self.train_dkrc
         if uses_dkrc_file:
+            if self.dkrc_model is None:
+                raise SpecError(
+                    "dictionary 'dkrc' needs dkrc_model=FOLDER, a saved DKRC model for "
+                    f"{self.env_id} (e.g. models/pendulum_dkrc of the repository), or set "
+                    "train_dkrc, or leave 'dkrc' out of dictionaries"
+                )
             path = self.dkrc_path
             if not (path / "model.json").is_file():
                 raise SpecError(
@@ -256,21 +269,21 @@ class SweepSpec:
 
     # ------------------------------------------------------------------ views
     @property
-    def dkrc_path(self) -> Path:
-        """The DKRC model folder this spec uses."""
-        return Path(self.dkrc_model) if self.dkrc_model is not None else default_dkrc_path()
+    def dkrc_path(self) -> Optional[Path]:
+        """The DKRC model folder this spec uses (None if it names none)."""
+        return None if self.dkrc_model is None else Path(self.dkrc_model)
 
     def settings(self) -> dict[str, Any]:
         """The fixed (non-grid) settings; a resume must use the same ones."""
         out = {k: getattr(self, k) for k in _SETTING_FIELDS}
-        out["dkrc_model"] = str(self.dkrc_path.resolve())
+        out["dkrc_model"] = None if self.dkrc_path is None else str(self.dkrc_path.resolve())
         if out["goal_width"] is None:  # (absent, so sweeps written before the field resume)
             del out["goal_width"]
         return out
 
     def dkrc_fingerprint(self) -> Optional[str]:
         """SHA-1 of the DKRC model's files when the grid loads it (else None)."""
-        if "dkrc" not in self.dictionaries or self.train_dkrc:
+        if "dkrc" not in self.dictionaries or self.train_dkrc or self.dkrc_path is None:
             return None
         h = hashlib.sha1()
         for name in ("model.json", "arrays.npz"):
@@ -418,7 +431,7 @@ def _n_poly(n: int, d: int) -> int:
     return math.comb(n + d, d) - 1
 
 
-def poly_degree_for(n_lift: int, n_state: int = 3) -> int:
+def poly_degree_for(n_lift: int, n_state: int) -> int:
     """The polynomial degree d >= 2 whose lift size C(n + d, d) − 1 is closest to ``n_lift``."""
     best, d = 2, 2
     while _n_poly(n_state, d) < n_lift:
@@ -433,12 +446,26 @@ def _dkrc_size(spec: SweepSpec) -> int:
         return int(json.load(f)["n_lift"])
 
 
-def expand_grid(spec: SweepSpec, n_state: int = 3) -> list[Config]:
+def expand_grid(spec: SweepSpec, n_state: int) -> list[Config]:
     """All distinct configurations of ``spec``, irrelevant axes collapsed, in a stable order.
 
     The order groups configurations that share a model (seed, dictionary, n_lift), so a worker's
-    cache is used well.
+    cache is used well. ``n_state`` is the environment's state width n (``env.n_state``).
+
+    Raises
+    ------
+    SpecError
+        An edmd-rbf lift size that is not larger than n.
     """
+    n_state = _int(n_state, "n_state", 1)
+    if "edmd-rbf" in spec.dictionaries:
+        small = [v for v in spec.n_lifts if v <= n_state]
+        if small:
+            raise SpecError(
+                f"n_lifts {small} too small for edmd-rbf: the lift is the state (n = {n_state} "
+                f"for {spec.env_id}) plus n_lift - {n_state} RBF centres, so n_lift must be "
+                f">= {n_state + 1}"
+            )
     dkrc_n = _dkrc_size(spec) if ("dkrc" in spec.dictionaries and not spec.train_dkrc) else None
     out = []
     for seed in spec.seeds:
@@ -490,7 +517,7 @@ def build_model(dictionary: str, n_lift: Optional[int], data, goal, seed: int = 
     seed : int
         ``random_state`` of the RBF centres and of DKRC training.
     dkrc_model : path, optional
-        DKRC folder to load (default :func:`default_dkrc_path`) unless ``train_dkrc``.
+        DKRC folder to load; required for ``"dkrc"`` unless ``train_dkrc``.
     goal_width : float, optional
         Goal-weighted A, B (see :class:`SweepSpec`); a DKRC lift is refitted on ``data``.
 
@@ -510,7 +537,9 @@ def build_model(dictionary: str, n_lift: Optional[int], data, goal, seed: int = 
         return KoopmanModel(model.dictionary, u0=model.u0_, goal_width=goal_width).fit(fit_data, goal)
 
     if dictionary == "dkrc" and not train_dkrc:
-        return refit(load(dkrc_model if dkrc_model is not None else default_dkrc_path()), data)
+        if dkrc_model is None:
+            raise ValueError("dictionary 'dkrc' without train_dkrc needs dkrc_model=FOLDER")
+        return refit(load(dkrc_model), data)
     if data is None:
         raise ValueError(f"dictionary {dictionary!r} needs training data")
     n = data.n_state

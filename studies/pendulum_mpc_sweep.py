@@ -14,14 +14,19 @@ over energy level lines, state against time in 3-D). Rerunning into the same fol
 finished configurations are skipped. Prints the summary table at the end.
 
 Grid values come from the preset (the default study or ``--quick``), then ``--spec FILE``, then
-the flags given; see ``--help`` and :mod:`koopctl.sweep` for what each axis means.
+the flags given; the DKRC model is the repository's ``models/pendulum_dkrc`` unless a spec file or
+``--dkrc-model`` names another. See ``--help`` and :mod:`koopctl.sweep` for what each axis means.
 """
 from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from koopctl.cli import add_sweep_arguments, run_sweep_from_args
+
+#: the repository's shipped DKRC pendulum model (a --spec file or --dkrc-model overrides it)
+DKRC_MODEL = Path(__file__).resolve().parents[1] / "models" / "pendulum_dkrc"
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -31,7 +36,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def main(argv=None):
-    return run_sweep_from_args(parse_args(argv))
+    return run_sweep_from_args(parse_args(argv), defaults={"dkrc_model": str(DKRC_MODEL)})
 
 
 if __name__ == "__main__":

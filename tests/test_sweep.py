@@ -98,7 +98,7 @@ def deterministic(df):
 
 
 def check_exactly_once(out, spec):
-    configs = expand_grid(spec)
+    configs = expand_grid(spec, 3)
     s = pd.read_csv(out / "summary.csv")
     e = pd.read_csv(out / "episodes.csv")
     assert sorted(s["config_id"]) == sorted(c.config_id for c in configs)
@@ -121,7 +121,10 @@ def check_exactly_once(out, spec):
     ({"r_scales": ["big"]}, ["r_scales", "'big'"]),
     ({"starts": ["upside_down"]}, ["start", "'upside_down'"]),
     ({"episodes": 0}, ["episodes", "positive"]),
-    ({"n_lifts": [3], "dictionaries": ["edmd-rbf"]}, ["n_lifts", "edmd-rbf", ">= 4"]),
+    ({"n_lifts": [1], "dictionaries": ["edmd-rbf"]}, ["n_lifts", "edmd-rbf", ">= n + 1"]),
+    ({"dictionaries": ["dkrc"]}, ["dkrc", "dkrc_model=FOLDER"]),  # no default reaching into models/
+    ({"starts": ["hanging"], "env_id": "MountainCarContinuous-v0"},
+     ["'hanging'", "MountainCarContinuous-v0", "'reset'"]),
     ({"horizons": []}, ["horizons", "empty"]),
     ({"dictionaries": ["dkrc"], "dkrc_model": "/nonexistent/model"}, ["dkrc", "/nonexistent/model"]),
     ({"goal_width": -1.0}, ["goal_width", "> 0"]),
@@ -203,7 +206,7 @@ def test_grid_collapses_irrelevant_axes():
     spec = SweepSpec(dictionaries=["dmd", "edmd-poly", "edmd-rbf"],
                      controllers=["lqr", "mpc", "oracle"], horizons=[5, 10], n_lifts=[20, 24, 30],
                      starts=["hanging"], episodes=1)
-    configs = expand_grid(spec)
+    configs = expand_grid(spec, 3)
     ids = [c.config_id for c in configs]
     assert len(ids) == len(set(ids)) == len(set(configs))
     lqr = [c for c in configs if c.controller == "lqr"]
@@ -216,7 +219,8 @@ def test_grid_collapses_irrelevant_axes():
     assert [(c.dictionary, c.n_lift, c.horizon, c.q_scale) for c in oracle] == [
         (None, None, 5, None), (None, None, 10, None)]
     assert len(configs) == 6 + 6 * 2 + 2
-    assert ks.poly_degree_for(9) == 2 and ks.poly_degree_for(14) == 2 and ks.poly_degree_for(15) == 3
+    assert ks.poly_degree_for(9, 3) == 2 and ks.poly_degree_for(14, 3) == 2 and ks.poly_degree_for(15, 3) == 3
+    assert ks.poly_degree_for(27, 6) == 2 and ks.poly_degree_for(60, 6) == 3  # C(8,2)-1, C(9,3)-1 = 83
 
 
 def test_models_built_once_per_key(tmp_path):
@@ -230,7 +234,7 @@ def test_models_built_once_per_key(tmp_path):
     spec = small_spec(episodes=1, steps=5, q_scales=[1.0, 2.0])
     run_sweep(spec, tmp_path / "o", model_factory=counting_model,
               controller_factory=standin_factory, progress=False, figures=False)
-    keys = {c.model_key for c in expand_grid(spec) if c.model_key}
+    keys = {c.model_key for c in expand_grid(spec, 3) if c.model_key}
     assert sorted(built) == sorted(keys)
 
 
@@ -311,7 +315,7 @@ def test_resume_refuses_other_settings(tmp_path):
         run_standin(small_spec(steps=40), tmp_path / "o")
     # a larger grid with the same settings resumes and only runs the new configurations
     s = run_standin(small_spec(horizons=[5, 10, 15]), tmp_path / "o")
-    assert len(s) == len(expand_grid(small_spec(horizons=[5, 10, 15])))
+    assert len(s) == len(expand_grid(small_spec(horizons=[5, 10, 15]), 3))
 
 
 def test_folder_lock(tmp_path):
@@ -369,7 +373,7 @@ def test_resume_after_sigkill(tmp_path):
     finally:
         proc.wait(30)
     n_before = len(read_rows(out / "summary.csv")) - 1
-    assert 2 <= n_before < len(expand_grid(small_spec()))
+    assert 2 <= n_before < len(expand_grid(small_spec(), 3))
     run_standin(small_spec(), out)
     check_exactly_once(out, small_spec())
 
@@ -508,3 +512,21 @@ def test_goal_width_setting_refits_every_model(tmp_path):
     np.testing.assert_allclose(refit.B_, ref.B_, atol=1e-12)
     with pytest.raises(ValueError, match="needs training data"):
         build_model("dkrc", None, None, env.goal, dkrc_model=folder, goal_width=0.5)
+
+
+def test_edmd_rbf_size_is_checked_against_the_env_state_width():
+    spec = SweepSpec(dictionaries=["edmd-rbf"], controllers=["lqr"], n_lifts=[6])
+    assert [c.n_lift for c in expand_grid(spec, 3)] == [6]
+    with pytest.raises(SpecError, match="n = 6.*>= 7"):
+        expand_grid(spec, 6)
+
+
+def test_a_sweep_runs_on_the_lander_preset(tmp_path):
+    """Not pendulum-only: DMD + LQR on LunarLanderContinuous-v3 with its own start and state."""
+    pytest.importorskip("Box2D")
+    spec = SweepSpec(env_id="LunarLanderContinuous-v3", dictionaries=["dmd"], controllers=["lqr"],
+                     starts=["reset"], episodes=1, steps=20, data_episodes=2, data_steps=50)
+    s = run_sweep(spec, tmp_path / "o", progress=False, figures=False)
+    assert list(s["status"]) == ["ok"] and list(s["n_lift"]) == [6]
+    e = pd.read_csv(tmp_path / "o" / "episodes.csv")
+    assert {"final_x", "final_y", "final_omega"} <= set(e.columns) and e["steps"].iloc[0] == 20
