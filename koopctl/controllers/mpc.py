@@ -116,9 +116,12 @@ class LinearMPC(_PlanController):
       gradient map precomputed), so a sample is one dense box QP of size L·m
       (:class:`~koopctl.controllers.CondensedQP`).
     - On a **bilinear** model (z⁺ = A z + B v + Σᵢ vᵢ Hᵢ z) the QP is linear time-varying:
-      B_k = B + [H₁ z̄_k, …, H_m z̄_k] along a schedule z̄ — the previous plan shifted by one
-      sample with z̄_0 the measured z0 (``schedule="plan"``, default), or z̄_k = z0 frozen over
-      the horizon (``schedule="frozen"``). This is the model linearised at (z̄_k, v = 0)
+      B_k = B + [H₁ z̄_k, …, H_m z̄_k] along a schedule z̄ — the model's own rollout, from the
+      measured z0, of the previous plan's inputs shifted by one sample (``schedule="plan"``,
+      default), or z̄_k = z0 frozen over the horizon (``schedule="frozen"``). Rolling the
+      shifted inputs out from z0, rather than shifting the previous QP's predicted states,
+      keeps the schedule a trajectory of the model from where the system is: on Pendulum-v1
+      (Polynomial(2) lift, hanging seeds 0–19) it swung up 20 of 20 starts against 15 of 20. This is the model linearised at (z̄_k, v = 0)
       (there ∂z⁺/∂z = A and ∂z⁺/∂v = B_k), built as
       :meth:`~koopctl.controllers.OptimalControlProblem.scheduled_qp` and condensed every
       sample from precomputed output Markov parameters. At the first sample after
@@ -246,6 +249,8 @@ class LinearMPC(_PlanController):
         else:
             self.qp = ocp.condensed_qp(solver=solver, solver_options=solver_options, kkt_tol=kkt_tol)
         self._lift = _Buffered(model_functions(self.model)["lift"])
+        self._rollout = (_Buffered(ocp.dynamics.mapaccum(horizon - 1)) if self.time_varying
+                         and horizon > 1 else None)
         self._setup_plan(ocp, u0, on_failure)
 
     def _control(self, x: np.ndarray) -> np.ndarray:
@@ -274,8 +279,7 @@ class LinearMPC(_PlanController):
         if self.schedule == "frozen" or shifted is None:
             sched = np.tile(z0, (L, 1))
         else:
-            sched = shifted[0][:L].copy()
-            sched[0] = z0
+            sched = self._schedule(z0, shifted[1])
         W_guess = None if shifted is None else shifted[1]
         n_solves = self.initial_iterations if (shifted is None and self.schedule == "plan") else 1
         best, iters, sol = None, 0, None
@@ -288,12 +292,19 @@ class LinearMPC(_PlanController):
             best = sol
             if change < 1e-8:
                 break
-            sched, W_guess = sol.S[:L].copy(), sol.W
+            sched, W_guess = self._schedule(z0, sol.W), sol.W
         self.last_iterations = iters
         self.last_kkt_residual = sol.kkt_residual
         if best is None:
             return self._fallback(sol.status, shifted)
         return self._accept(best)
+
+    def _schedule(self, z0: np.ndarray, W: np.ndarray) -> np.ndarray:
+        """z̄_0 .. z̄_{L−1}: the model's rollout of the inputs W (L, m) from z0."""
+        if self._rollout is None:
+            return z0[None, :].copy()
+        Z = self._rollout(z0, W[:-1])[0].reshape(-1, z0.size)
+        return np.vstack([z0, Z])
 
     def __repr__(self) -> str:
         return f"LinearMPC({self.model!r}, horizon={self.ocp.horizon}, solver={self.qp.solver!r})"

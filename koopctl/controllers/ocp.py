@@ -568,7 +568,8 @@ class OptimalControlProblem:
         With δs_0 = s0 − s̄_0 and δs_{k+1} = A_k δs_k + B_k δw_k + d_k (d_k the gap
         f(s̄_k, w̄_k) − s̄_{k+1}), δS = c + Γ δW, and the objective is ½δWᵀHδW + gᵀδW + J0.
         The stage linearisations are one Function mapped over the horizon (in the symbol type
-        of the user's Functions); the condensing is a separate SX Function of them.
+        of the user's Functions); the condensing is a separate MX Function of them
+        (:meth:`_condense_function`).
         """
         n, m, L = self.n_state, self.n_input, self.horizon
         p, pT = self.cost_output.size1_out(0), self.terminal_output.size1_out(0)
@@ -582,54 +583,7 @@ class OptimalControlProblem:
         linT = ca.Function("terminal_linearisation", [s], [hT, ca.jacobian(hT, s)])
         lin_map = lin.map(L)
 
-        Q, R, P = ca.DM(self.Q), ca.DM(self.R), ca.DM(self.P)
-        s0 = ca.SX.sym("s0", n)
-        Sb = ca.SX.sym("S_lin", n, L + 1)
-        Wb = ca.SX.sym("W_lin", m, L)
-        Fs = ca.SX.sym("F", n, L)
-        As = ca.SX.sym("A", n, n * L)
-        Bs = ca.SX.sym("B", n, m * L)
-        Hs = ca.SX.sym("h", p, L)
-        Js = ca.SX.sym("Jh", p, n * L)
-        hTs = ca.SX.sym("hT", pT)
-        JTs = ca.SX.sym("JT", pT, n)
-        Lm = L * m
-        Gam = ca.SX(n, Lm)
-        c = s0 - Sb[:, 0]
-        H = ca.SX(Lm, Lm)
-        g = ca.SX(Lm, 1)
-        J0 = ca.SX(0)
-        cs, Gams = [c], [Gam]
-        for k in range(L):
-            Jk = Js[:, k * n:(k + 1) * n]
-            yk = Hs[:, k] + ca.mtimes(Jk, c)
-            Mk = ca.mtimes(Jk, Gam)
-            QM = ca.mtimes(Q, Mk)
-            H += 2 * ca.mtimes(Mk.T, QM)
-            g += 2 * ca.mtimes(QM.T, yk)
-            J0 += ca.bilin(Q, yk, yk)
-            wk = Wb[:, k]
-            sl = slice(k * m, (k + 1) * m)
-            H[sl, sl] = H[sl, sl] + 2 * R
-            g[sl] = g[sl] + 2 * ca.mtimes(R, wk)
-            J0 += ca.bilin(R, wk, wk)
-            Ak = As[:, k * n:(k + 1) * n]
-            c = ca.mtimes(Ak, c) + Fs[:, k] - Sb[:, k + 1]
-            Gam = ca.mtimes(Ak, Gam)
-            Gam[:, sl] = Gam[:, sl] + Bs[:, sl]
-            cs.append(c)
-            Gams.append(Gam)
-        yL = hTs + ca.mtimes(JTs, c)
-        ML = ca.mtimes(JTs, Gam)
-        PM = ca.mtimes(P, ML)
-        H += 2 * ca.mtimes(ML.T, PM)
-        g += 2 * ca.mtimes(PM.T, yL)
-        J0 += ca.bilin(P, yL, yL)
-        H = 0.5 * (H + H.T)
-        condense = ca.Function(
-            "condense", [s0, Sb, Wb, Fs, As, Bs, Hs, Js, hTs, JTs],
-            [ca.densify(H), ca.densify(g), ca.densify(ca.vertcat(*Gams)), ca.densify(ca.vertcat(*cs)), J0])
-
+        condense = self._condense_function(p, pT)
         s0m = ca.MX.sym("s0", n)
         Sm = ca.MX.sym("S_lin", n, L + 1)
         Wm = ca.MX.sym("W_lin", m, L)
@@ -647,6 +601,65 @@ class OptimalControlProblem:
                            ["S_base", "H", "g", "Gamma", "c", "J0"]) if shooting == "single" else \
             ca.Function("rti_qp_data", [s0m, Sm, Wm], [Sm] + list(out), ["s0", "S_lin", "W_lin"],
                         ["S_base", "H", "g", "Gamma", "c", "J0"])
+
+    def _condense_function(self, p: int, pT: int) -> ca.Function:
+        """The condensing of the linearised problem, on MX (whole-matrix operations).
+
+        ``condense(s0, S_lin, W_lin, F, A, B, h, Jh, hT, JT) -> (H, g, Gamma, c, J0)``: with the
+        stage Jacobians A_k, B_k, the gaps F_k − s̄_{k+1}, the outputs h_k and their Jacobians,
+        δS = c + Γ δW (Γ block lower triangular) and the Gauss–Newton objective
+        ½δWᵀHδW + gᵀδW + J0. Γ is built stage by stage from its non-zero blocks only
+        (Γ_{k+1} = A_k Γ_k with B_k appended: L²N²m/2 multiply-adds), then H = 2(YᵀQ̄Y +
+        Γ_Lᵀ J_TᵀPJ_T Γ_L) + 2R̄ with Y the stacked output blocks J_k Γ_k. As MX this is a few
+        hundred dense matrix operations; the same algebra as a scalar SX graph had about 8e5
+        instructions for N = 24, L = 30 and took 10–20 ms to evaluate (1.5 ms at N = 16).
+        """
+        n, m, L = self.n_state, self.n_input, self.horizon
+        Q, R, P = ca.DM(self.Q), ca.DM(self.R), ca.DM(self.P)
+        s0 = ca.MX.sym("s0", n)
+        Sb = ca.MX.sym("S_lin", n, L + 1)
+        Wb = ca.MX.sym("W_lin", m, L)
+        Fs = ca.MX.sym("F", n, L)
+        As = ca.MX.sym("A", n, n * L)
+        Bs = ca.MX.sym("B", n, m * L)
+        Hs = ca.MX.sym("h", p, L)
+        Js = ca.MX.sym("Jh", p, n * L)
+        hTs = ca.MX.sym("hT", pT)
+        JTs = ca.MX.sym("JT", pT, n)
+        Lm = L * m
+        A_k = ca.horzsplit(As, n)
+        B_k = ca.horzsplit(Bs, m)
+        J_k = ca.horzsplit(Js, n)
+        c = s0 - Sb[:, 0]
+        G = None  # the non-zero column blocks of Γ_k, n × (k m)
+        cs, Gams, rows, y_free = [c], [ca.MX.zeros(n, Lm)], [], []
+        J0 = 0
+        for k in range(L):
+            yk = Hs[:, k] + ca.mtimes(J_k[k], c)
+            y_free.append(yk)
+            J0 = J0 + ca.bilin(Q, yk, yk) + ca.bilin(R, Wb[:, k], Wb[:, k])
+            if k > 0:
+                rows.append(ca.horzcat(ca.mtimes(J_k[k], G), ca.MX.zeros(p, (L - k) * m)))
+            c = ca.mtimes(A_k[k], c) + Fs[:, k] - Sb[:, k + 1]
+            G = B_k[k] if G is None else ca.horzcat(ca.mtimes(A_k[k], G), B_k[k])
+            cs.append(c)
+            Gams.append(ca.horzcat(G, ca.MX.zeros(n, (L - k - 1) * m)) if k < L - 1 else G)
+        yL = hTs + ca.mtimes(JTs, c)
+        ML = ca.mtimes(JTs, G)
+        PM = ca.mtimes(P, ML)
+        H = 2 * ca.mtimes(ML.T, PM) + ca.DM(2 * np.kron(np.eye(L), self.R))
+        g = 2 * ca.mtimes(PM.T, yL) + 2 * ca.vec(ca.mtimes(R, Wb))
+        if rows:
+            Y = ca.vertcat(*rows)
+            Qb = ca.DM(np.kron(np.eye(L - 1), self.Q))
+            QY = ca.mtimes(Qb, Y)
+            H = H + 2 * ca.mtimes(Y.T, QY)
+            g = g + 2 * ca.mtimes(QY.T, ca.vertcat(*y_free[1:]))
+        J0 = J0 + ca.bilin(P, yL, yL)
+        H = 0.5 * (H + H.T)
+        return ca.Function(
+            "condense", [s0, Sb, Wb, Fs, As, Bs, Hs, Js, hTs, JTs],
+            [H, g, ca.vertcat(*Gams), ca.vertcat(*cs), J0])
 
     def _qp_solver(self, solver: str, solver_options: Optional[dict[str, Any]], H_sp: ca.Sparsity):
         if not isinstance(solver, str) or not ca.has_conic(solver):

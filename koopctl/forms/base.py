@@ -147,6 +147,14 @@ class ModelForm:
                                                 ["z", "v"], ["z_next"])
         return self._functions[name]
 
+    def _cached(self, key: str, build: Callable[[], ca.Function]) -> ca.Function:
+        if key not in self._functions:
+            if len(self._functions) > 64:  # many different batch sizes: keep the cache small
+                self._functions = {k: v for k, v in self._functions.items()
+                                   if k in ("step", "jac", "dynamics")}
+            self._functions[key] = build()
+        return self._functions[key]
+
     def jacobian_function(self) -> ca.Function:
         """``jac(z, v) -> (z_next, ∂z⁺/∂z (N, N), ∂z⁺/∂v (N, m))`` on SX, built once."""
         if "jac" not in self._functions:
@@ -164,19 +172,19 @@ class ModelForm:
         k = Z.shape[0]
         if k == 0:
             return np.zeros((0, self.n_lift))
-        return np.array(self.function().map(k)(Z.T, V.T)).T
+        return np.array(self._cached(f"map{k}", lambda: self.function().map(k))(Z.T, V.T)).T
 
     def rollout(self, z0: np.ndarray, V: np.ndarray) -> np.ndarray:
         """z_1 .. z_L (L, N) from z0 (N,) under inputs V (L, m) (one mapaccum call)."""
         L = V.shape[0]
         if L == 0:
             return np.zeros((0, self.n_lift))
-        return np.array(self.function().mapaccum(L)(z0, V.T)).T
+        return np.array(self._cached(f"accum{L}", lambda: self.function().mapaccum(L))(z0, V.T)).T
 
     def linearise(self, Z: np.ndarray, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Jacobians along rows: (A_k (k, N, N), B_k (k, N, m)) of z⁺ at each (z_k, v_k)."""
         k = Z.shape[0]
-        F = self.jacobian_function().map(k)
+        F = self._cached(f"jacmap{k}", lambda: self.jacobian_function().map(k))
         _, Jz, Jv = F(Z.T, V.T)
         N, m = self.n_lift, self.n_input
         Jz = np.array(Jz).reshape(N, k, N).transpose(1, 0, 2)
