@@ -7,12 +7,18 @@ plus the true-model oracle, all in one run on the same seeds; and the QP plugins
 
 Rows (``koopctl.evaluate`` in the real gymnasium environment, every row on the same seeds):
 
-- models: DMD (``Identity``) and EDMD (``RBF(21)`` + state, N = 24) fitted here on
-  ``--data-episodes`` games of 200 steps collected with ``koopctl.collect`` (seed ``--seed``),
-  and DKRC loaded from ``--dkrc`` (default ``models/pendulum_dkrc``) when that folder exists;
-- controllers: ``LQR`` (saturated), ``LinearMPC`` (condensed QP, default solver) and
-  ``NonlinearMPC`` (default mode: real-time iteration), horizon ``--horizon``, the preset's
-  Q, R and torque bounds;
+- models: DMD (``Identity``), EDMD (``RBF(21)`` + state, N = 24) and EDMD-poly
+  (``Polynomial(2)``, N = 9) fitted here on ``--data-episodes`` games of 200 steps collected
+  with ``koopctl.collect`` (seed ``--seed``), in each model form of ``--forms`` (linear rows are
+  named ``DMD``, bilinear rows ``DMD bilinear``), and DKRC loaded from ``--dkrc`` (default
+  ``models/pendulum_dkrc``) and, bilinear, from ``--dkrc-bilinear`` (default
+  ``models/pendulum_dkrc_bilinear``) when those folders exist;
+- controllers: ``LQR`` (saturated), ``LinearMPC`` (condensed QP, default solver; one
+  time-varying QP per sample on a bilinear model) and ``NonlinearMPC`` (default mode:
+  real-time iteration; on a bilinear model the default lifted prediction), horizon
+  ``--horizon``, the preset's Q, R and torque bounds, each with its defaults;
+- extra bilinear rows: ``LinearMPC (schedule=frozen)`` for every bilinear model, and
+  ``NonlinearMPC (prediction=relift)`` for bilinear DKRC (the state re-lifted every stage);
 - extra DKRC rows, all with ``terminal="stage"`` (Q on the final state error; the default
   lifted-DARE terminal weight is dominated by a weakly controllable lifted mode of this model):
   ``NonlinearMPC`` at ``--horizon``, at the horizons ``--extra-nmpc-horizons`` (default 60),
@@ -30,7 +36,8 @@ Rows (``koopctl.evaluate`` in the real gymnasium environment, every row on the s
 - the oracle: ``OracleMPC`` (true model, the env's cost, horizon ``--oracle-horizon``).
 
 Starts: ``reset`` (gymnasium's, seeds 0 .. episodes−1), ``hanging`` (θ = π ± 0.1 at rest, seeds
-0 .. hanging−1) and ``near_upright`` (|θ| ≤ 0.5, |θ̇| ≤ 1, seeds 0 .. episodes−1).
+0 .. hanging−1) and ``near_upright`` (|θ| ≤ 0.5, |θ̇| ≤ 1, seeds 0 .. episodes−1), each shifted
+by ``--seed-offset`` (100: a second seed set, 100 .. 149 and 100 .. 119).
 
 Latency is reported twice: ``median_solve_ms`` is the controllers' own ``last_solve_time`` (wall
 time of the call, what ``evaluate`` records) and ``median_cpu_ms`` the thread CPU time of the
@@ -107,7 +114,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--rbf-centers", type=int, default=21)
     p.add_argument("--seed", type=int, default=0, help="seed of the data collection and RBF centres")
     p.add_argument("--dkrc", type=Path, default=ROOT / "models" / "pendulum_dkrc")
-    p.add_argument("--models", nargs="+", default=["DMD", "EDMD", "DKRC"])
+    p.add_argument("--dkrc-bilinear", type=Path, default=ROOT / "models" / "pendulum_dkrc_bilinear")
+    p.add_argument("--models", nargs="+", default=["DMD", "EDMD", "EDMD-poly", "DKRC"],
+                   choices=["DMD", "EDMD", "EDMD-poly", "DKRC"])
+    p.add_argument("--forms", nargs="+", default=["linear", "bilinear"],
+                   choices=sorted(kc.FORM_REGISTRY), help="model forms of every model")
+    p.add_argument("--seed-offset", type=int, default=0,
+                   help="first evaluation seed of every start (100: the second seed set)")
     p.add_argument("--controllers", nargs="+", default=list(CONTROLLERS))
     p.add_argument("--starts", nargs="+", default=list(STARTS), choices=STARTS)
     p.add_argument("--extra-nmpc-horizons", nargs="*", type=int, default=[60],
@@ -134,23 +147,33 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 # ----------------------------------------------------------------------------------- models
+def form_name(name: str, form: str) -> str:
+    """Row name of a model in a form: 'DMD' (linear), 'DMD bilinear'."""
+    return name if form == "linear" else f"{name} {form}"
+
+
 def build_models(a, env) -> dict[str, kc.KoopmanModel]:
     models: dict[str, kc.KoopmanModel] = {}
-    need_data = any(m in a.models for m in ("DMD", "EDMD"))
+    lifts = {"DMD": lambda: kc.Identity(),
+             "EDMD": lambda: kc.RBF(n_centers=a.rbf_centers, random_state=a.seed),
+             "EDMD-poly": lambda: kc.Polynomial(2)}
+    need_data = any(m in a.models for m in lifts)
     data = None
     if need_data or a.goal_widths:
         data = kc.collect(env, episodes=a.data_episodes, steps=200 if not a.quick else 60,
                           seed=a.seed)
-        if "DMD" in a.models:
-            models["DMD"] = kc.KoopmanModel(kc.Identity()).fit(data, env.goal)
-        if "EDMD" in a.models:
-            models["EDMD"] = kc.KoopmanModel(
-                kc.RBF(n_centers=a.rbf_centers, random_state=a.seed)).fit(data, env.goal)
+    for name in [n for n in a.models if n in lifts]:
+        for form in a.forms:
+            models[form_name(name, form)] = kc.KoopmanModel(lifts[name](), form=form).fit(
+                data, env.goal)
     if "DKRC" in a.models:
-        if (a.dkrc / "model.json").exists():
-            models["DKRC"] = kc.load(a.dkrc)
-        else:
-            print(f"no DKRC model at {a.dkrc}; skipping the DKRC rows", file=sys.stderr)
+        for form, path in (("linear", a.dkrc), ("bilinear", a.dkrc_bilinear)):
+            if form not in a.forms:
+                continue
+            if (path / "model.json").exists():
+                models[form_name("DKRC", form)] = kc.load(path)
+            else:
+                print(f"no DKRC model at {path}; skipping the {form} DKRC rows", file=sys.stderr)
     SELECTION.clear()
     if a.goal_widths:
         for name in [n for n in models if n in ("DMD", "EDMD", "DKRC")]:
@@ -230,7 +253,7 @@ def make_controller(kind: str, model, a, env, horizon=None, **kw):
 
 def seeds_for(start: str, a, limit=None) -> list[int]:
     n = a.hanging if start == "hanging" else a.episodes
-    return list(range(n if limit is None else min(n, limit)))
+    return list(range(a.seed_offset, a.seed_offset + (n if limit is None else min(n, limit))))
 
 
 def jobs_for(a, models) -> list[dict]:
@@ -240,6 +263,16 @@ def jobs_for(a, models) -> list[dict]:
                  horizon=np.nan if kind == "LQR" else a.horizon, limit=None)
             for name in models for kind in a.controllers
             if not (name.endswith("(goal-weighted)") and kind == "NonlinearMPC")]
+    for name, model in models.items():
+        if model.is_linear or "LinearMPC" not in a.controllers:
+            continue
+        jobs.append(dict(model=name, label="LinearMPC (schedule=frozen)", horizon=a.horizon,
+                         limit=None, make=lambda m=model: make_controller(
+                             "LinearMPC", m, a, ENV[0], schedule="frozen")))
+        if name.startswith("DKRC") and "NonlinearMPC" in a.controllers:
+            jobs.append(dict(model=name, label="NonlinearMPC (prediction=relift)",
+                             horizon=a.horizon, limit=None, make=lambda m=model: make_controller(
+                                 "NonlinearMPC", m, a, ENV[0], prediction="relift")))
     if not a.no_linear_reference:
         jobs += [dict(model="exact linearisation", label=kind, limit=None,
                       horizon=np.nan if kind == "LQR" else a.horizon,
@@ -358,6 +391,31 @@ def targets(s: pd.DataFrame, a) -> pd.DataFrame:
         ("Oracle mean return from hanging (reference -295)", "~ -295",
          get("true model", "OracleMPC", "hanging", "mean_return"), lambda v: v >= -300),
     ]
+    # the bilinear form (model-form issue): every bilinear model's rows
+    oracle_hang = get("true model", "OracleMPC", "hanging", "mean_return")
+    for name in dict.fromkeys(s["model"]):
+        if not name.endswith(" bilinear"):
+            continue
+        lm, nm = "LinearMPC", "NonlinearMPC"
+        rows += [
+            (f"{name}+LinearMPC swing-up from hanging (success rate)", "1.0",
+             get(name, lm, "hanging", "success_rate"), lambda v: v >= 1.0),
+            (f"{name}+LinearMPC near-upright success rate", ">= 0.98",
+             get(name, lm, "near_upright", "success_rate"), lambda v: v >= 0.98),
+            (f"{name}+LinearMPC median solve ms (hanging)", "<= 1",
+             get(name, lm, "hanging", "median_solve_ms"), lambda v: v <= 1.0),
+            (f"{name}+NonlinearMPC mean return from reset", ">= -145",
+             get(name, nm, "reset", "mean_return"), lambda v: v >= -145),
+            (f"{name}+NonlinearMPC swing-up from hanging (success rate)", "1.0",
+             get(name, nm, "hanging", "success_rate"), lambda v: v >= 1.0),
+            (f"{name}+NonlinearMPC mean return from hanging", ">= 1.15 x oracle "
+             f"({1.15 * oracle_hang:.0f})", get(name, nm, "hanging", "mean_return"),
+             lambda v, o=oracle_hang: np.isfinite(o) and v >= 1.15 * o),
+            (f"{name}+NonlinearMPC median solve ms (reset, L={a.horizon})", "<= 5",
+             get(name, nm, "reset", "median_solve_ms"), lambda v: v <= 5.0),
+            (f"{name}+LQR near-upright success rate", ">= 0.90",
+             get(name, "LQR", "near_upright", "success_rate"), lambda v: v >= 0.90),
+        ]
     return pd.DataFrame([{"target": t, "wanted": w, "measured": v,
                           "met": (bool(ok(v)) if np.isfinite(v) else None)}
                          for t, w, v, ok in rows])
@@ -367,7 +425,10 @@ def targets(s: pd.DataFrame, a) -> pd.DataFrame:
 def qp_solvers(a, env, models) -> pd.DataFrame:
     import casadi as ca
 
-    name = "DKRC" if "DKRC" in models else next(iter(models))
+    linear = [n for n, m in models.items() if m.is_linear]
+    if not linear:
+        return pd.DataFrame()
+    name = "DKRC" if "DKRC" in models else linear[0]
     model = models[name]
     b = env.action_bounds
     # state sequences: closed-loop trajectories of LinearMPC (qpOASES) from reset and
@@ -523,7 +584,7 @@ def main(argv=None) -> int:
         "command": " ".join([Path(sys.argv[0]).name] + (argv if argv is not None else sys.argv[1:])),
         "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(a).items()},
         "seeds": {st: seeds_for(st, a) for st in a.starts},
-        "models": {k: {"dictionary": repr(m.dictionary), "N": m.n_lift_,
+        "models": {k: {"dictionary": repr(m.dictionary), "form": m.form, "N": m.n_lift_,
                        "meta": {kk: vv for kk, vv in m.meta_.items() if kk in ("seed", "episodes", "steps")}}
                    for k, m in models.items()},
         "goal_width_selection": SELECTION,
