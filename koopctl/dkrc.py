@@ -617,9 +617,12 @@ class DKRC:
         W_ls = self._lstsq(torch, form.regressors(Z0, V0, _torch_cat(torch)), Z1, w_fit)
         P_ls = form.split(W_ls)
         A_ls, B_ls = P_ls["A"], P_ls["B"]
-        W = W_ls if AB is None else AB
+        # the named parameters are split out of W once and shared by every term below: the
+        # graph then sums their gradients in the order the linear trainer always has (one more
+        # slice of W per use changes the float rounding, and models/pendulum_dkrc with it)
+        P = P_ls if AB is None else form.split(AB)
         res = Z1
-        for part in self._products(Z0, V0, W):
+        for part in self._products(Z0, V0, P):
             res = res - part
         terms = {
             "linearity": _weighted_nmse(Z1 - Z0 @ K, var, w_rows),
@@ -641,12 +644,15 @@ class DKRC:
         z = Z[:, 0]
         acc_z = acc_x = 0.0
         for k in range(h):
-            z = self._step(z, V[:, k], W)
+            z = self._step(z, V[:, k], P)
             acc_z = acc_z + _weighted_nmse(z - Z[:, k + 1], var, wts)
             acc_x = acc_x + _weighted_nmse(read(z) - Ex[:, k + 1], var_x, wts)
         terms["kstep"] = acc_z / h
         terms["state"] = acc_x / h
-        terms["l1"] = sum(P.abs().mean() for P in P_ls.values())
+        l1 = [Pk.abs().mean() for Pk in P_ls.values()]
+        terms["l1"] = l1[0]
+        for x in l1[1:]:
+            terms["l1"] = terms["l1"] + x
         terms["rank_surrogate"] = (self._rank_surrogate(torch, A_ls, B_ls) if self.w_rank > 0
                                    else torch.zeros((), dtype=Z.dtype))
         terms["objective"] = (self.w_linearity * terms["linearity"] + self.w_residual * terms["residual"]
@@ -655,18 +661,27 @@ class DKRC:
                               + self.w_rank * terms["rank_surrogate"])
         return terms
 
-    def _products(self, Z, V, W):
-        """The form's step split by regressor block: [Z @ W_A, V @ W_B, (v ⊗ z) @ W_H], rows."""
-        out, row = [], 0
-        for block in self._form.regressor_blocks(Z, V):
-            k = block.shape[1]
-            out.append(block @ W[row: row + k])
-            row += k
+    def _products(self, Z, V, P):
+        """The form's step split by regressor block, rows: [Z Aᵀ, V Bᵀ, (v ⊗ z) W_H] for the
+        named parameters P (:meth:`ModelForm.split`; torch or numpy)."""
+        out = []
+        N = self._form.n_lift
+        for block, (name, shape) in zip(self._form.regressor_blocks(Z, V), self._form.param_layout()):
+            Pk = P[name]
+            if len(shape) == 2:
+                out.append(block @ Pk.T)
+            else:  # (k, N, N) -> the (k N, N) rows of W that multiply v ⊗ z
+                out.append(block @ Pk.swapaxes(1, 2).reshape(-1, N))
         return out
 
     def _step(self, Z, V, W):
-        """z⁺ = g(z, v) W for rows Z (b, N), V (b, m): the form's step (torch or numpy)."""
-        parts = self._products(Z, V, W)
+        """z⁺ = g(z, v) W for rows Z (b, N), V (b, m): the form's step (torch or numpy).
+
+        ``W`` is the stacked parameter matrix (p, N) or the form's named parameters (a dict from
+        :meth:`ModelForm.split`, shared across steps in training).
+        """
+        P = W if isinstance(W, dict) else self._form.split(W)
+        parts = self._products(Z, V, P)
         out = parts[0]
         for p in parts[1:]:
             out = out + p
@@ -733,7 +748,8 @@ class DKRC:
         """Mean over steps 1..H of the state prediction error (per-state variance-normalised,
         windows weighted as in training)."""
         wts = wts / wts.mean()
-        W = torch.as_tensor(W, dtype=torch.float64, device=X.device)
+        P = {k: torch.as_tensor(v, dtype=torch.float64, device=X.device)
+             for k, v in self._form.split(W).items()}
         b, L1, _ = X.shape
         N = W.shape[1]
         Psi = lift(X.reshape(-1, n)).reshape(b, L1, N)
@@ -744,7 +760,7 @@ class DKRC:
         z = Z[:, 0]
         acc = 0.0
         for k in range(L1 - 1):
-            z = self._step(z, V[:, k], W)
+            z = self._step(z, V[:, k], P)
             if self.include_state:
                 acc += float(_weighted_nmse(z[:, :n] - Z[:, k + 1, :n], var_x, wts))
             else:
