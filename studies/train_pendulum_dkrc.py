@@ -6,6 +6,7 @@ multi-step prediction on the test part against EDMD with thin-plate RBFs of the 
 and saves the model (with the exact command, seed, data and scores in its metadata).
 
     python studies/train_pendulum_dkrc.py                 # writes models/pendulum_dkrc
+    python studies/train_pendulum_dkrc.py --form bilinear # writes models/pendulum_dkrc_bilinear
     python studies/train_pendulum_dkrc.py --quick --out /tmp/dkrc_smoke
 """
 from __future__ import annotations
@@ -35,13 +36,19 @@ HORIZONS = (1, 10, 50)
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--out", default="models/pendulum_dkrc", help="model folder to write")
+    p.add_argument("--out", default=None,
+                   help="model folder to write (default models/pendulum_dkrc, with --form bilinear "
+                        "models/pendulum_dkrc_bilinear)")
+    p.add_argument("--form", choices=["linear", "bilinear"], default="linear",
+                   help="model form the lift is trained for and fitted with (default linear)")
     p.add_argument("--seed", type=int, default=0, help="seed of the data, the split and the training")
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--quick", action="store_true", help="tiny data and training (smoke test)")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
+    if args.out is None:
+        args.out = "models/pendulum_dkrc" + ("" if args.form == "linear" else f"_{args.form}")
     command = "python " + " ".join(shlex.quote(a) for a in [sys.argv[0], *(argv if argv is not None else sys.argv[1:])])
 
     episodes, steps = (10, 60) if args.quick else (args.episodes, args.steps)
@@ -50,6 +57,8 @@ def main(argv=None) -> int:
     train, val, test = data.split((0.7, 0.15, 0.15), seed=args.seed)
 
     kw = dict(random_state=args.seed, num_threads=1, progress=not args.no_progress)
+    if args.form != "linear":  # only passed when not the default, so the linear run is as before
+        kw["form"] = args.form
     if args.quick:
         kw.update(n_lift=10, hidden=(16, 16, 16, 16), epochs=2, horizon=5, horizon_ramp=2)
     trainer = DKRC(**kw)
@@ -60,11 +69,17 @@ def main(argv=None) -> int:
     horizons = tuple(h for h in HORIZONS if h <= min(u.shape[0] for u in test.inputs))
     N = model.n_lift_
     edmd = koopctl.KoopmanModel(koopctl.RBF(n_centers=N - env.n_state)).fit(train, goal=env.goal)
+    references = [("DKRC" if args.form == "linear" else f"DKRC-{args.form}", model),
+                  (f"EDMD-RBF{N - env.n_state}+state", edmd)]
+    if args.form != "linear":  # the same RBF lift fitted with the same form
+        references.append((f"EDMD-RBF{N - env.n_state}+state-{args.form}",
+                           koopctl.KoopmanModel(koopctl.RBF(n_centers=N - env.n_state),
+                                                form=args.form).fit(train, goal=env.goal)))
     rows = []
-    for name, m in (("DKRC", model), (f"EDMD-RBF{N - env.n_state}+state", edmd)):
+    for name, m in references:
         r = prediction_rmse(m, test, horizons)
         for h in horizons:
-            rows.append({"model": name, "N": N, "horizon": h,
+            rows.append({"model": name, "form": m.form, "N": N, "horizon": h,
                          **{f"rmse_{s}": float(v) for s, v in zip(("cos", "sin", "thetadot"), r[h])},
                          "controllability_rank": m.controllability_rank()})
     model.meta_["evaluation"] = {
@@ -85,6 +100,11 @@ def main(argv=None) -> int:
         print(f"  {r['model']:>22s} h={r['horizon']:>2d}  rmse [cos, sin, thdot] = "
               f"[{r['rmse_cos']:.3f}, {r['rmse_sin']:.3f}, {r['rmse_thetadot']:.3f}]  "
               f"rank {r['controllability_rank']}")
+    by = {(r["model"], r["horizon"]): r for r in rows}
+    for h in horizons:  # the issue's target: at most half of linear EDMD-RBF's error at the same N
+        d, e = by[(references[0][0], h)], by[(references[1][0], h)]
+        print(f"  {references[0][0]} / {references[1][0]} at h={h}: " + ", ".join(
+            f"{d[f'rmse_{s}'] / e[f'rmse_{s}']:.2f}" for s in ("cos", "sin", "thetadot")))
     return 0
 
 
