@@ -484,11 +484,8 @@ def test_controller_benchmark_study_runs_quick(tmp_path):
     assert {"mean_return", "success_rate", "median_solve_ms", "latency_ratio_to_oracle"} <= set(s)
     assert (s["bound_violations"] == 0).all()
     assert {"DMD (goal-weighted)", "DKRC (goal-weighted)", "exact linearisation"} <= set(s["model"])
-    # the linear reference is the exact linearisation of the env's semi-implicit Euler step
-    ref = mod["LinearReference"](kc.make_env("Pendulum-v1"), "LQR", mod["parse_args"](["--quick"]))
-    dt = 0.05
-    np.testing.assert_allclose(ref.model.A_, [[1 + 15 * dt**2, dt], [15 * dt, 1]], atol=1e-12)
-    np.testing.assert_allclose(ref.model.B_, [[3 * dt**2], [3 * dt]], atol=1e-12)
+    # (the exact linearisation behind its reference rows is library code, checked in
+    # test_pendulum_linearisation_closed_form, not through the study)
     for f in ("episodes.csv", "targets.csv", "qp_solvers.csv", "controller_benchmark.png",
               "run.json"):
         assert (tmp_path / f).exists(), f
