@@ -1,4 +1,8 @@
-"""Studies smoke-tested end to end with tiny settings (through runpy, as a user runs them)."""
+"""Studies smoke-tested end to end with tiny settings (through runpy, as a user runs them).
+
+A test checks a study's output files, never a function inside a study: library behaviour is
+reached through ``koopctl`` only.
+"""
 import runpy
 import sys
 from pathlib import Path
@@ -41,15 +45,19 @@ def test_local_response_quick(tmp_path):
     dt = 0.05
     np.testing.assert_allclose(ex[:2], [3 * dt**2, (1 + 15 * dt**2) * 3 * dt**2 + dt * 3 * dt],
                                rtol=1e-12)
-    # a model's impulse response equals the difference of two of its own rollouts
+    # the CSV's impulse response of each model equals the difference of two of that model's own
+    # rollouts (library code only: the study's quick data and fits, redone here)
     import koopctl as kc
-    mod = runpy.run_path(str(STUDIES / "local_response.py"))
+
     env = kc.make_env("Pendulum-v1")
     data = kc.collect(env, episodes=8, steps=60, seed=0)
-    m = kc.KoopmanModel(kc.Identity(), goal_width=1.0).fit(data, env.goal)
-    imp, _ = mod["responses"](m, env.goal, 6)
-    U0 = np.tile(m.u0_, (6, 1))
-    U1 = U0.copy()
-    U1[0] += 1.0
-    diff = m.predict(env.goal, U1)[1:, 1] - m.predict(env.goal, U0)[1:, 1]
-    np.testing.assert_allclose(imp, diff, atol=1e-10)
+    train, _, _ = data.split((0.7, 0.15, 0.15), seed=0)
+    K = int(df["k"].max()) + 1
+    for weighting, gw in (("plain", None), ("goal_width=1", 1.0)):
+        m = kc.KoopmanModel(kc.Identity(), goal_width=gw).fit(train, env.goal)
+        U0 = np.tile(m.u0_, (K, 1))
+        U1 = U0.copy()
+        U1[0] += 1.0
+        diff = m.predict(env.goal, U1)[1:, 1] - m.predict(env.goal, U0)[1:, 1]
+        row = df[(df["model"] == "DMD") & (df["weighting"] == weighting)]
+        np.testing.assert_allclose(row["impulse"].to_numpy(), diff, atol=1e-10)
