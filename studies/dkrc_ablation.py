@@ -1,11 +1,14 @@
-"""DKRC ablation on Pendulum-v1: what each loss term and option changes.
+"""DKRC ablation on Pendulum-v1: what each loss term and option changes, in each model form.
 
 Every configuration is the trainer's default with one thing changed, trained on the same data
-with the same seed and time budget; EDMD with thin-plate RBFs of the same lift size is the
-reference. Writes one CSV row per configuration: per-state prediction RMSE on the test
-trajectories at 1, 10 and 50 steps, the controllability rank of (A, B), epochs and seconds.
+with the same seed and time budget, once per model form (``--forms``: the lift trained for and
+fitted with z⁺ = Az + Bv, or z⁺ = Az + Bv + Σ vᵢHᵢz); EDMD with thin-plate RBFs of the same lift
+size, in each form, is the reference. Writes one CSV row per configuration and form: per-state
+prediction RMSE on the test trajectories at 1, 10 and 50 steps, the controllability rank of
+(A, B) (the linearisation at the goal), epochs and seconds.
 
-    python studies/dkrc_ablation.py --out results/dkrc_ablation          # ~15 min
+    python studies/dkrc_ablation.py --out results/dkrc_ablation          # ~30 min (both forms)
+    python studies/dkrc_ablation.py --forms bilinear --only default "no k-step loss (horizon=1)"
     python studies/dkrc_ablation.py --quick --out /tmp/ablation_smoke     # seconds
 """
 from __future__ import annotations
@@ -54,6 +57,8 @@ def main(argv=None) -> int:
     p.add_argument("--time-limit", type=float, default=None,
                    help="cap on training seconds per configuration (default: the epoch budget only)")
     p.add_argument("--only", nargs="*", help="run only these configuration names")
+    p.add_argument("--forms", nargs="+", choices=sorted(koopctl.FORM_REGISTRY),
+                   default=["linear", "bilinear"], help="model forms (default linear bilinear)")
     p.add_argument("--quick", action="store_true", help="tiny data and training (smoke test)")
     args = p.parse_args(argv)
 
@@ -71,22 +76,27 @@ def main(argv=None) -> int:
     rows = []
     configs = {k: v for k, v in CONFIGS.items() if not args.only or k in args.only}
     N = None
-    for name, change in configs.items():
-        kw = {**base, **change}
-        if change.get("horizon") == 1:
-            kw["horizon_ramp"] = 1
-        trainer = DKRC(**kw)
-        t0 = time.perf_counter()
-        model = trainer.fit(train, val, goal=env.goal)
-        N = model.n_lift_
-        rows.append(_row(name, model, test, horizons, time.perf_counter() - t0,
-                         len(trainer.history_), change, trainer.train_cpu_time_))
-        print(_fmt(rows[-1], horizons), flush=True)
+    for form in args.forms:
+        for name, change in configs.items():
+            kw = {**base, **change}
+            if form != "linear":
+                kw["form"] = form
+            if change.get("horizon") == 1:
+                kw["horizon_ramp"] = 1
+            trainer = DKRC(**kw)
+            t0 = time.perf_counter()
+            model = trainer.fit(train, val, goal=env.goal)
+            N = model.n_lift_
+            rows.append(_row(name, model, test, horizons, time.perf_counter() - t0,
+                             len(trainer.history_), change, trainer.train_cpu_time_))
+            print(_fmt(rows[-1], horizons), flush=True)
     if N is not None:
-        t0 = time.perf_counter()
-        edmd = koopctl.KoopmanModel(koopctl.RBF(n_centers=N - env.n_state)).fit(train, goal=env.goal)
-        rows.append(_row(f"EDMD-RBF (N={N})", edmd, test, horizons, time.perf_counter() - t0, 0, {}))
-        print(_fmt(rows[-1], horizons), flush=True)
+        for form in dict.fromkeys(["linear", *args.forms]):  # linear EDMD-RBF: the target's reference
+            t0 = time.perf_counter()
+            edmd = koopctl.KoopmanModel(koopctl.RBF(n_centers=N - env.n_state), form=form).fit(
+                train, goal=env.goal)
+            rows.append(_row(f"EDMD-RBF (N={N})", edmd, test, horizons, time.perf_counter() - t0, 0, {}))
+            print(_fmt(rows[-1], horizons), flush=True)
     with open(out / "ablation.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
@@ -97,7 +107,7 @@ def main(argv=None) -> int:
 
 def _row(name, model, test, horizons, seconds, epochs, change, cpu=float("nan")):
     r = prediction_rmse(model, test, horizons)
-    row = {"config": name, "change": repr(change), "N": model.n_lift_,
+    row = {"config": name, "form": model.form, "change": repr(change), "N": model.n_lift_,
            "controllability_rank": model.controllability_rank(), "epochs": epochs,
            "min_arnoldi_residual": float(f"{_min_arnoldi_residual(model.A_, model.B_):.3g}"),
            "seconds": round(seconds, 1), "cpu_seconds": round(cpu, 1)}
@@ -130,7 +140,7 @@ def _min_arnoldi_residual(A, B):
 
 
 def _fmt(row, horizons):
-    parts = [f"{row['config']:<34s} rank {row['controllability_rank']:>3d} "
+    parts = [f"{row['config']:<34s} {row['form']:<8s} rank {row['controllability_rank']:>3d} "
              f"(min r {row['min_arnoldi_residual']:.1e})  {row['seconds']:>6.1f}s"]
     for h in horizons:
         parts.append(f"h{h}=[" + ", ".join(f"{row[f'rmse{h}_{s}']:.3f}" for s in ("cos", "sin", "thetadot")) + "]")

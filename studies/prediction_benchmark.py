@@ -1,10 +1,16 @@
 """Multi-step prediction accuracy of DMD, EDMD and DKRC lifts on held-out pendulum trajectories.
 
-    python studies/prediction_benchmark.py             # the README's table (a few minutes)
-    python studies/prediction_benchmark.py --quick     # seconds, for the tests
+Every lift is fitted in each model form of ``--forms`` (linear z⁺ = Az + Bv and bilinear
+z⁺ = Az + Bv + Σ vᵢHᵢz by default); DKRC is trained (or loaded) for each form.
 
-Writes ``prediction.csv`` (one row per model and horizon: per-state RMSE, lift size, fit
-time) and ``prediction_error.png`` (RMSE against horizon) into ``--out``.
+    python studies/prediction_benchmark.py --dkrc load   # the README's table (shipped DKRC models)
+    python studies/prediction_benchmark.py               # the same with DKRC retrained (minutes)
+    python studies/prediction_benchmark.py --quick       # seconds, for the tests
+
+Writes ``prediction.csv`` (one row per model and horizon: form, per-state RMSE, lift size, fit
+time, and for DKRC the ratio of its RMSE to linear EDMD-RBF's at the same lift size) and
+``prediction_error.png`` (RMSE against horizon; linear models) and
+``prediction_error_<form>.png`` for every other form into ``--out``.
 """
 from __future__ import annotations
 
@@ -31,8 +37,11 @@ def parse_args(argv=None):
     p.add_argument("--rbf", type=int, nargs="+", default=[21, 100],
                    help="numbers of thin-plate RBF centres (lift size = centres + 3)")
     p.add_argument("--poly", type=int, nargs="+", default=[3], help="polynomial degrees")
+    p.add_argument("--forms", nargs="+", choices=sorted(kc.FORM_REGISTRY), default=["linear", "bilinear"],
+                   help="model forms every lift is fitted in (default linear bilinear)")
     p.add_argument("--dkrc", choices=["train", "load", "off"], default="train",
-                   help="train DKRC on the same data (default), load models/pendulum_dkrc, or skip")
+                   help="train DKRC on the same data (default), load the shipped models "
+                        "(models/pendulum_dkrc, models/pendulum_dkrc_<form>), or skip")
     p.add_argument("--dkrc-epochs", type=int, default=None, help="override DKRC's default epochs")
     p.add_argument("--out", type=Path, default=Path("results/prediction"))
     p.add_argument("--quick", action="store_true", help="tiny settings, for the tests")
@@ -50,32 +59,43 @@ def main(argv=None) -> pd.DataFrame:
     train, val, test = data.split((0.7, 0.15, 0.15), seed=a.seed)
     print(f"data: {data}; train {train.n_transitions}, test {test.n_transitions} transitions")
 
-    candidates = [("persistence", None), ("DMD", kc.Identity())]
-    candidates += [(f"EDMD-poly{d}", kc.Polynomial(d)) for d in a.poly]
-    candidates += [(f"EDMD-RBF{k}", kc.RBF(n_centers=k, random_state=a.seed)) for k in a.rbf]
+    candidates = [("DMD", kc.Identity)]
+    candidates += [(f"EDMD-poly{d}", lambda d=d: kc.Polynomial(d)) for d in a.poly]
+    candidates += [(f"EDMD-RBF{k}", lambda k=k: kc.RBF(n_centers=k, random_state=a.seed)) for k in a.rbf]
     models, rows, curves = {}, [], {}
-    for label, dictionary in candidates:
-        if dictionary is None:
-            continue
+
+    def fit(label, dictionary, form):
         t = time.perf_counter()
-        models[label] = kc.KoopmanModel(dictionary).fit(train, goal=env.goal)
+        models[label] = kc.KoopmanModel(dictionary, form=form).fit(train, goal=env.goal)
         models[label].fit_seconds = time.perf_counter() - t
-    if a.dkrc != "off" and hasattr(kc, "DKRC"):
+
+    for form in a.forms:
+        for label, make in candidates:
+            fit(_label(label, form), make(), form)
+    dkrc_same = {}  # DKRC label -> the linear EDMD-RBF label of the same lift size
+    for form in (a.forms if a.dkrc != "off" and hasattr(kc, "DKRC") else []):
         t = time.perf_counter()
         if a.dkrc == "load":
-            m = kc.load(Path(__file__).resolve().parents[1] / "models" / "pendulum_dkrc")
+            name = "pendulum_dkrc" + ("" if form == "linear" else f"_{form}")
+            m = kc.load(Path(__file__).resolve().parents[1] / "models" / name)
+            if m.form != form:
+                raise ValueError(f"models/{name} is a {m.form} model, expected {form}")
         else:
-            kw = {"random_state": a.seed}
+            kw = {"random_state": a.seed, "num_threads": 1, "progress": False}
+            if form != "linear":
+                kw["form"] = form
             if a.dkrc_epochs is not None:
                 kw["epochs"] = a.dkrc_epochs
             m = kc.DKRC(**kw).fit(train, val, goal=env.goal)
         m.fit_seconds = time.perf_counter() - t
-        models[f"DKRC (N={m.n_lift_})"] = m
+        label = _label(f"DKRC (N={m.n_lift_})", form)
+        models[label] = m
         same = f"EDMD-RBF{m.n_lift_ - 3}"
-        if m.n_lift_ > 3 and same not in models:
-            t = time.perf_counter()
-            models[same] = kc.KoopmanModel(kc.RBF(n_centers=m.n_lift_ - 3, random_state=a.seed)).fit(train, goal=env.goal)
-            models[same].fit_seconds = time.perf_counter() - t
+        if m.n_lift_ > 3:
+            for f in {"linear", *a.forms}:
+                if _label(same, f) not in models:
+                    fit(_label(same, f), kc.RBF(n_centers=m.n_lift_ - 3, random_state=a.seed), f)
+            dkrc_same[label] = same
 
     names = env.state_names
     # persistence: predict that the state stays where it is
@@ -87,29 +107,50 @@ def main(argv=None) -> pd.DataFrame:
         def output(self, Z):
             return Z
     all_models = {"persistence": _Persist(), **models}
+    horizons = sorted({1, 10, a.horizon} & set(range(1, a.horizon + 1)))
     for label, m in all_models.items():
         err = prediction_errors(m, test, a.horizon, stride=10)
         with np.errstate(over="ignore", invalid="ignore"):
             rmse = np.sqrt(np.mean(err**2, axis=1))  # (L, n)
         curves[label] = rmse
-        for h in sorted({1, 10, a.horizon} & set(range(1, a.horizon + 1))):
-            row = {"model": label, "n_lift": getattr(m, "n_lift_", 3), "horizon": h,
+        for h in horizons:
+            row = {"model": label, "form": getattr(m, "form", ""),
+                   "n_lift": getattr(m, "n_lift_", 3), "horizon": h,
                    "fit_s": round(getattr(m, "fit_seconds", 0.0), 3)}
             row.update({f"rmse_{s}": rmse[h - 1, i] for i, s in enumerate(names)})
             row["rmse_mean"] = float(np.sqrt(np.mean(rmse[h - 1] ** 2)))
             rows.append(row)
+    # DKRC's error as a fraction of linear EDMD-RBF's at the same lift size (the issue's target)
+    for row in rows:
+        ref = dkrc_same.get(row["model"])
+        if ref is None:
+            continue
+        rmse_ref = curves[ref][row["horizon"] - 1]
+        row["ratio_reference"] = ref
+        for i, s in enumerate(names):
+            row[f"ratio_{s}"] = row[f"rmse_{s}"] / rmse_ref[i]
     df = pd.DataFrame(rows)
     a.out.mkdir(parents=True, exist_ok=True)
     df.to_csv(a.out / "prediction.csv", index=False)
     finite = {k: np.where(np.isfinite(v), v, np.nan) for k, v in curves.items()}
-    plot_prediction_error(finite, a.out / "prediction_error.png", state_names=names)
+    for form in a.forms:
+        keep = {k: v for k, v in finite.items()
+                if k == "persistence" or getattr(all_models[k], "form", None) == form}
+        png = "prediction_error.png" if form == "linear" else f"prediction_error_{form}.png"
+        plot_prediction_error(keep, a.out / png, state_names=names,
+                              title=f"Multi-step prediction error on held-out trajectories ({form} form)")
     (a.out / "prediction_meta.json").write_text(json.dumps(
         {"args": {k: str(v) for k, v in vars(a).items()}, "versions": kc.io.package_versions(),
          "data": repr(data)}, indent=2))
     with pd.option_context("display.width", 160, "display.float_format", "{:.4g}".format):
         print(df.to_string(index=False))
-    print(f"wrote {a.out / 'prediction.csv'} and {a.out / 'prediction_error.png'}")
+    print(f"wrote {a.out / 'prediction.csv'} and the prediction_error PNGs in {a.out}")
     return df
+
+
+def _label(name: str, form: str) -> str:
+    """A model's row label: the lift's name, with the form appended unless it is linear."""
+    return name if form == "linear" else f"{name} {form}"
 
 
 if __name__ == "__main__":
