@@ -209,6 +209,76 @@ def test_rank_surrogate_has_a_gradient_that_restores_controllability():
     assert controllability_rank(A.detach().numpy(), B.numpy()) == 6
 
 
+# ---------------------------------------------------------------------------------- bilinear form
+@pytest.fixture(scope="module")
+def tiny_bilinear(pendulum_data):
+    env, train, val = pendulum_data
+    trainer = _tiny(form="bilinear", epochs=2)
+    return trainer, trainer.fit(train, val, goal=env.goal)
+
+
+def test_bilinear_training_returns_the_bilinear_regression_of_its_lift(tiny_bilinear, pendulum_data):
+    env, train, _ = pendulum_data
+    trainer, model = tiny_bilinear
+    assert model.form == "bilinear" and model.H_.shape == (1, 8, 8)
+    assert model.meta_["dkrc_params"]["form"] == "bilinear"
+    again = KoopmanModel(model.dictionary, u0=trainer.u0_, form="bilinear").fit(train, goal=env.goal)
+    for name in ("A_", "B_", "H_", "C_", "u0_"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(model, name))
+    # and that fit is the least squares of z⁺ on [z, v, v z], written out here by hand
+    X, U, Y = train.snapshots()
+    Z, Zn = model.lift(X), model.lift(Y)
+    V = U - model.u0_
+    G = np.hstack([Z, V, V * Z])
+    Wref = np.linalg.lstsq(G, Zn, rcond=None)[0]
+    np.testing.assert_allclose(G @ np.vstack([model.A_.T, model.B_.T, model.H_[0].T]), G @ Wref,
+                               atol=1e-8)
+    # the bilinear terms are used: the one-step residual is below the linear fit's on this lift
+    lin = KoopmanModel(model.dictionary, u0=trainer.u0_).fit(train, goal=env.goal)
+    assert model.fit_info_["residual_rms_lift"] < lin.fit_info_["residual_rms_lift"]
+
+
+def test_training_step_equals_the_forms_casadi_step(tiny_bilinear):
+    trainer, model = tiny_bilinear
+    rng = np.random.default_rng(5)
+    Z, V = rng.standard_normal((9, 8)), rng.standard_normal((9, 1))
+    W = model.form_.stack()
+    with torch.no_grad():
+        step_t = trainer._step(torch.as_tensor(Z), torch.as_tensor(V), torch.as_tensor(W)).numpy()
+    np.testing.assert_allclose(step_t, model.form_.step(Z, V), rtol=0, atol=1e-12)
+    expect = Z @ model.A_.T + V @ model.B_.T + V[:, :1] * (Z @ model.H_[0].T)
+    np.testing.assert_allclose(step_t, expect, rtol=0, atol=1e-12)
+    # named parameters (as shared across the k-step rollout in training) give the same step
+    P = model.form_.split(torch.as_tensor(W))
+    np.testing.assert_array_equal(trainer._step(torch.as_tensor(Z), torch.as_tensor(V), P).numpy(),
+                                  step_t)
+    # the differentiable batch least squares is the model's fit (up to its tiny relative ridge)
+    Zb, Vb = rng.standard_normal((200, 8)), rng.uniform(-2, 2, (200, 1))
+    Znb = model.form_.step(Zb, Vb) + 1e-3 * rng.standard_normal((200, 8))
+    G = model.form_.regressors(torch.as_tensor(Zb), torch.as_tensor(Vb), lambda b: torch.cat(b, dim=1))
+    W_t = trainer._lstsq(torch, G, torch.as_tensor(Znb)).numpy()
+    from koopctl.regression import fit_form
+    W_np = model.form_.stack(fit_form(model.form_, Zb, Vb, Znb))
+    np.testing.assert_allclose(W_t, W_np, atol=1e-7)
+    np.testing.assert_allclose(W_np, W, atol=0.05)  # noise 1e-3: close to the generating W
+
+
+def test_bilinear_model_saves_and_loads(tiny_bilinear, tmp_path, pendulum_data):
+    _, train, _ = pendulum_data
+    _, model = tiny_bilinear
+    back = koopctl.load(model.save(tmp_path / "dkrc_bilinear"))
+    assert back.form == "bilinear" and isinstance(back.dictionary, NeuralDictionary)
+    for name in ("A_", "B_", "H_", "C_", "u0_", "psi_goal_"):
+        assert np.array_equal(getattr(model, name), getattr(back, name)), name
+    x0, U = train.states[0][0], train.inputs[0][:20]
+    assert np.array_equal(model.predict(x0, U), back.predict(x0, U))
+    # through CasADi as well: the step through the lift has the bilinear term
+    xn = np.asarray(back.to_casadi()["step"](x0, U[0])).ravel()
+    z, v = model.lift(x0), U[0] - model.u0_
+    expect = model.goal_ + model.C_ @ (model.A_ @ z + model.B_ @ v + v[0] * model.H_[0] @ z)
+    np.testing.assert_allclose(xn, expect, atol=1e-10)
+
+
 # ---------------------------------------------------------------------------------- bad input
 def test_nan_data_raises(pendulum_data):
     env, train, val = pendulum_data
@@ -348,13 +418,28 @@ def test_train_study_quick(tmp_path):
     m = koopctl.load(out)
     assert "--quick" in m.meta_["command"] and m.meta_["dkrc_params"]["random_state"] == 0
     assert (out / "evaluation.csv").is_file()
+    assert m.form == "linear" and "form" not in m.meta_["command"]
+
+
+def test_train_study_quick_bilinear(tmp_path):
+    out = tmp_path / "model"
+    assert _study("train_pendulum_dkrc").main(["--quick", "--no-progress", "--form", "bilinear",
+                                               "--out", str(out)]) == 0
+    m = koopctl.load(out)
+    assert m.form == "bilinear" and m.meta_["dkrc_params"]["form"] == "bilinear"
+    assert "--form bilinear" in m.meta_["command"]
+    rows = (out / "evaluation.csv").read_text().splitlines()
+    assert rows[0].startswith("model,form,") and any(r.startswith("DKRC-bilinear,bilinear,") for r in rows)
 
 
 def test_ablation_study_quick(tmp_path):
     assert _study("dkrc_ablation").main(["--quick", "--out", str(tmp_path), "--only", "default",
                                          "no k-step loss (horizon=1)"]) == 0
     lines = (tmp_path / "ablation.csv").read_text().splitlines()
-    assert len(lines) == 4 and lines[0].startswith("config,")
+    # two configurations in each of the two forms, and EDMD-RBF in each form
+    assert len(lines) == 7 and lines[0].startswith("config,form,")
+    forms = [line.split(",")[1] for line in lines[1:]]
+    assert forms == ["linear", "linear", "bilinear", "bilinear", "linear", "bilinear"]
 
 
 @pytest.mark.slow
