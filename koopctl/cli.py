@@ -4,7 +4,8 @@
     koopctl sweep --spec sweep.yaml --jobs 2             # a grid from a file, two processes
     koopctl collect --episodes 40 --out data/pendulum.npz
     koopctl train --data data/pendulum.npz --dictionary edmd-rbf --n-lift 24 --out models/rbf24
-    koopctl evaluate --model models/rbf24 --controller mpc --horizon 20 --start hanging
+    koopctl train --data data/pendulum.npz --dictionary edmd-poly --n-lift 9 --form bilinear --out m9
+    koopctl evaluate --model m9 --controller mpc --horizon 30 --start hanging
 
 Each subcommand wraps the library (:mod:`koopctl.sweep`, :func:`koopctl.collect`,
 :func:`koopctl.sweep.build_model`, :func:`koopctl.sweep.make_controller`,
@@ -25,13 +26,16 @@ __all__ = ["main", "add_sweep_arguments", "spec_from_args", "run_sweep_from_args
 #: ``quick``: an honest miniature (every stage runs) in well under a minute.
 SWEEP_PRESETS: dict[str, dict[str, Any]] = {
     # 4 dictionaries (two lift sizes for EDMD: N = 9 and 24, i.e. polynomial degree 2 and 3,
-    # 6 and 21 RBF centres; DMD N = 3; the shipped DKRC N = 24) × (LQR, and MPC and NMPC at
-    # L = 10, 25) + the oracle at L = 10, 25, from the paper's hanging start and from near
-    # upright, 10 games each: 64 configurations, 640 episodes of 200 steps. Per-step costs
-    # measured on this machine: LQR ~0.04 ms, linear MPC ~0.1–0.2 ms, NMPC 1–6 ms (EDMD) and
-    # 6–13 ms (DKRC's network), the oracle 8–11 ms.
+    # 6 and 21 RBF centres; DMD N = 3; the shipped DKRC N = 24) × 2 forms (linear, bilinear;
+    # the bilinear DKRC rows refit the shipped lift unless --dkrc-bilinear-model) × (LQR, and
+    # MPC and NMPC at L = 10, 25) + the oracle at L = 10, 25, from the paper's hanging start
+    # and from near upright, 10 games each: 124 configurations, 1240 episodes of 200 steps.
+    # Per-step costs measured on this machine: LQR ~0.04 ms, linear MPC ~0.1–0.2 ms, NMPC 1–6 ms
+    # (EDMD) and 6–13 ms (DKRC's network), the oracle 8–11 ms; on the bilinear models MPC
+    # (one LTV QP per sample) 0.1–0.9 ms and NMPC (z rolled in the bilinear step) 0.1–0.9 ms.
     "default": {
         "dictionaries": ["dmd", "edmd-poly", "edmd-rbf", "dkrc"],
+        "forms": ["linear", "bilinear"],
         "controllers": ["lqr", "mpc", "nmpc", "oracle"],
         "horizons": [10, 25],
         "n_lifts": [9, 24],
@@ -41,9 +45,11 @@ SWEEP_PRESETS: dict[str, dict[str, Any]] = {
         "episodes": 10,
         "seeds": [0],
     },
-    # every dictionary but the polynomial one, every controller, short episodes and little data
+    # every dictionary but the polynomial one, both forms, every controller, short episodes
+    # and little data
     "quick": {
         "dictionaries": ["dmd", "edmd-rbf", "dkrc"],
+        "forms": ["linear", "bilinear"],
         "controllers": ["lqr", "mpc", "nmpc", "oracle"],
         "horizons": [10],
         "n_lifts": [12],
@@ -63,6 +69,8 @@ _GRID_FLAGS = (
     ("--env", "env_id", str, None,
      "gymnasium id of a preset with default weights (default Pendulum-v1; its starts apply)"),
     ("--dictionaries", "dictionaries", str, "+", "dmd edmd-poly edmd-rbf dkrc"),
+    ("--forms", "forms", str, "+",
+     "model forms of koopctl.FORM_REGISTRY: linear bilinear (every dictionary in each)"),
     ("--controllers", "controllers", str, "+", "lqr mpc nmpc oracle"),
     ("--horizons", "horizons", int, "+", "MPC horizons (steps); LQR has none"),
     ("--n-lifts", "n_lifts", int, "+",
@@ -79,6 +87,9 @@ _GRID_FLAGS = (
     ("--dkrc-model", "dkrc_model", str, None,
      "saved DKRC model folder, required for the dkrc dictionary unless --train-dkrc "
      "(the sweep study passes the repository's models/pendulum_dkrc)"),
+    ("--dkrc-bilinear-model", "dkrc_bilinear_model", str, None,
+     "saved bilinear DKRC model folder for the dkrc rows of form bilinear; without it they "
+     "refit the --dkrc-model lift (its u0 kept) in bilinear form on the sweep's training data"),
     ("--dkrc-epochs", "dkrc_epochs", int, None, "epochs when --train-dkrc"),
     ("--mpc-solver", "mpc_solver", str, None, "solver= of LinearMPC (its default otherwise)"),
     ("--nmpc-mode", "nmpc_mode", str, None, "mode= of NonlinearMPC (its default otherwise)"),
@@ -137,7 +148,7 @@ def spec_from_args(args: argparse.Namespace, defaults: Optional[dict[str, Any]] 
     return SweepSpec.from_dict(fields, where="the sweep flags")
 
 
-_SHOW = ["dictionary", "controller", "horizon", "n_lift", "q_scale", "r_scale", "start",
+_SHOW = ["dictionary", "form", "controller", "horizon", "n_lift", "q_scale", "r_scale", "start",
          "episodes", "mean_return", "std_return", "success_rate", "median_solve_ms",
          "p95_solve_ms", "solver_failures", "bound_violations", "wall_s"]
 
@@ -159,6 +170,8 @@ def format_summary(summary) -> str:
     df = df.sort_values(["start", "mean_return"], ascending=[True, False], na_position="last")
     shown = df[cols].copy()
     shown["dictionary"] = shown["dictionary"].fillna("(true)")
+    if "form" in shown:
+        shown["form"] = shown["form"].fillna("-")
     for c in ("horizon", "n_lift"):
         shown[c] = shown[c].map(lambda v: "-" if pd.isna(v) else str(int(v)))
     for c in ("q_scale", "r_scale"):
@@ -170,7 +183,10 @@ def format_summary(summary) -> str:
     if len(failed):
         lines = [f"{len(failed)} configuration(s) failed:"]
         for _, r in failed.iterrows():
-            label = f"{'(true)' if pd.isna(r['dictionary']) else r['dictionary']}/{r['controller']}"
+            label = "(true)" if pd.isna(r["dictionary"]) else r["dictionary"]
+            if "form" in r and not pd.isna(r["form"]) and r["form"] != "linear":
+                label += f" {r['form']}"
+            label += f"/{r['controller']}"
             if not pd.isna(r["horizon"]):
                 label += f" L={int(r['horizon'])}"
             lines.append(f"  {label} start={r['start']}: {r['status']}")
@@ -231,7 +247,8 @@ def _cmd_train(args) -> int:
     env = kc.make_env(env_id)
     t0 = time.perf_counter()
     model = build_model(args.dictionary, args.n_lift, data, env.goal, seed=args.seed,
-                        train_dkrc=args.dictionary == "dkrc", dkrc_epochs=args.epochs)
+                        train_dkrc=args.dictionary == "dkrc", dkrc_epochs=args.epochs,
+                        form=args.form)
     fit_s = time.perf_counter() - t0
     path = model.save(args.out)
     print(f"{model} fitted in {fit_s:.1f} s on {data.n_transitions} transitions -> {path}")
@@ -270,6 +287,7 @@ def _cmd_evaluate(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .forms import FORM_REGISTRY
     from .sweep import CONTROLLERS, DICTIONARIES
 
     p = argparse.ArgumentParser(prog="koopctl", description=__doc__,
@@ -299,6 +317,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--steps", type=int, default=200)
     t.add_argument("--dictionary", choices=list(DICTIONARIES), required=True)
     t.add_argument("--n-lift", type=int, default=24)
+    t.add_argument("--form", choices=list(FORM_REGISTRY), default="linear",
+                   help="model form: linear z+ = Az + Bv, bilinear adds the sum of v_i H_i z")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--epochs", type=int, default=None, help="DKRC training epochs")
     t.add_argument("--out", type=Path, required=True, help="model folder")
@@ -310,7 +330,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--horizon", type=int, default=20)
     e.add_argument("--q-scale", type=float, default=1.0)
     e.add_argument("--r-scale", type=float, default=1.0)
-    e.add_argument("--start", default="hanging", help="one of the preset's starts")
+    e.add_argument("--start", default="reset",
+                   help="one of the preset's starts (default 'reset', which every preset has; "
+                        "the pendulum's: reset hanging near_upright)")
     e.add_argument("--episodes", type=int, default=10)
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--steps", type=int, default=None)

@@ -73,7 +73,8 @@ def plot_return_heatmap(summary, path: str | os.PathLike, value: str = "mean_ret
     ----------
     summary : pandas.DataFrame
         Rows of a sweep's ``summary.csv`` (columns ``dictionary``, ``controller``, ``horizon``,
-        ``n_lift`` and ``value``). One row per dictionary and lift size N ("edmd-rbf (N=24)");
+        ``n_lift`` and ``value``; ``form`` if present). One row per dictionary, model form and
+        lift size N ("edmd-rbf (N=24)" for a linear model, "edmd-rbf bilinear (N=24)");
         LQR (no horizon) gets one column "∞"; the oracle (no dictionary) one row "true model".
         Rows that share a cell (several q/r scales or seeds) are averaged, and the title says
         over what. A cell whose value is NaN (a
@@ -90,16 +91,18 @@ def plot_return_heatmap(summary, path: str | os.PathLike, value: str = "mean_ret
     rank = {d: i for i, d in enumerate(_DICT_ORDER)}
 
     def row_key(r):
-        d, n = r["dictionary"], r.get("n_lift")
+        d, n, f = r["dictionary"], r.get("n_lift"), r.get("form")
         if pd.isna(d):
-            return (len(rank) + 1, 0, "true model")
+            return (len(rank) + 1, "", 0, "true model")
         n_ok = n is not None and not pd.isna(n)
-        return (rank.get(d, len(rank)), int(n) if n_ok else 0,
-                f"{d} (N={int(n)})" if n_ok else str(d))
+        f = "" if f is None or pd.isna(f) or f == "linear" else str(f)  # linear first
+        name = f"{d} {f}" if f else str(d)
+        return (rank.get(d, len(rank)), f, int(n) if n_ok else 0,
+                f"{name} (N={int(n)})" if n_ok else name)
 
     keys = df.apply(row_key, axis=1)
-    df["_row"] = [k[2] for k in keys]
-    order = [k[2] for k in sorted(set(keys))]
+    df["_row"] = [k[-1] for k in keys]
+    order = [k[-1] for k in sorted(set(keys))]
     averaged = [c for c in ("q_scale", "r_scale", "seed")
                 if c in df and df.groupby(["_row", "controller", "horizon"], dropna=False)[c]
                 .nunique(dropna=False).max() > 1]
@@ -121,7 +124,7 @@ def plot_return_heatmap(summary, path: str | os.PathLike, value: str = "mean_ret
     widths = [max(t.shape[1], 1) + 0.8 for t in tables]
     n_rows = max(t.shape[0] for t in tables)
     # sizes in inches: row labels on the left, panels, gaps, the colour bar on the right
-    label_w, gap_w, bar_w = 1.9, 0.45, 1.2
+    label_w, gap_w, bar_w = max(1.9, 0.075 * max(map(len, order)) + 0.3), 0.45, 1.2
     panels_w = 1.15 * sum(widths)
     fig_w = label_w + panels_w + gap_w * (len(tables) - 1) + bar_w
     fig_h = 0.75 * n_rows + 2.0

@@ -1,7 +1,7 @@
 """Parameter sweeps of Koopman model × controller: the grid, the runners (joblib, Dask), the CSV.
 
 A :class:`SweepSpec` names the grid: dictionaries (``dmd``, ``edmd-poly``, ``edmd-rbf``,
-``dkrc``), controllers (``lqr``, ``mpc``, ``nmpc``, ``oracle``), horizons, lift sizes, scales of
+``dkrc``), model forms (``linear``, ``bilinear``: :data:`koopctl.FORM_REGISTRY`), controllers (``lqr``, ``mpc``, ``nmpc``, ``oracle``), horizons, lift sizes, scales of
 the env's weights Q and R, start distributions, the number of episodes and the seeds.
 :func:`run_sweep` expands it into :class:`Config` objects, runs each one as
 :func:`koopctl.evaluate` on ``episodes`` seeds ``seed, seed + 1, ...`` and writes, into one
@@ -39,7 +39,18 @@ to the size that is actually used, which is what the CSV reports:
 
 DMD and EDMD are fitted on ``data_episodes`` × ``data_steps`` transitions collected by
 :func:`koopctl.collect` with the configuration's seed. Models are built once per
-(dictionary, n_lift, seed) and cached in each worker process.
+(dictionary, form, n_lift, seed) and cached in each worker process.
+
+**Model forms.** Every dictionary is fitted in every form of ``forms``: DMD and EDMD as
+``KoopmanModel(lift, form=form)``, a trained DKRC as ``DKRC(form=form)`` (the lift is trained
+for the form). A loaded DKRC: the linear rows use ``dkrc_model`` as saved; the bilinear rows
+load ``dkrc_bilinear_model`` when it is given, and otherwise refit the lift of ``dkrc_model``
+(its u0 kept) in bilinear form on the sweep's training data,
+``KoopmanModel(model.dictionary, u0=model.u0_, form="bilinear").fit(data, goal)`` (the lift
+was trained for the linear form; a lift trained for the bilinear one may do better). With
+``goal_width`` every model, in either form, is fitted goal-weighted. The oracle has no form
+(the column is empty). The controllers take either form (``LinearMPC`` solves one
+time-varying QP per sample on a bilinear model).
 
 **Resume guarantee.** The two CSV files are append-only. When a configuration finishes, the
 driver (the only writer) appends its trajectories file (written to a temporary name and renamed,
@@ -55,6 +66,13 @@ therefore loses at most the configurations that were running, each of which then
 exactly once. A lock file (``fcntl.flock``, released by the OS when the process dies) keeps two
 drivers out of one folder, and a resume with different fixed settings (environment, episode
 length, training data, DKRC model, solver options) is refused, naming the setting.
+
+**Folders written before the form axis** (``sweep.json`` format 1, no ``form`` column)
+resume: a linear configuration's id does not depend on the form (it enters the hash only when
+it is not "linear"), so on open both CSVs get the column, "linear" in every Koopman row (empty
+for the oracle), each rewritten through a temporary file and an atomic rename; the finished
+configurations are skipped as before, and only the new (bilinear) ones run. A folder of a
+format newer than this koopctl's is refused.
 """
 from __future__ import annotations
 
@@ -91,10 +109,13 @@ STARTS = ("reset", "hanging", "near_upright")
 _NO_HORIZON = frozenset({"lqr"})
 _NO_DICTIONARY = frozenset({"oracle"})
 _BACKENDS = ("local", "dask")
-_FORMAT = 1
+#: sweep.json's format: 2 added the ``form`` column (a folder of format 1 is migrated on resume).
+_FORMAT = 2
+#: The model form of configurations written before the ``form`` axis existed.
+_OLD_FORM = "linear"
 
-CONFIG_COLUMNS = ["config_id", "dictionary", "controller", "horizon", "n_lift", "q_scale",
-                  "r_scale", "start", "episodes", "seed"]
+CONFIG_COLUMNS = ["config_id", "dictionary", "form", "controller", "horizon", "n_lift",
+                  "q_scale", "r_scale", "start", "episodes", "seed"]
 #: Columns of ``episodes.csv`` before the ``final_<state>`` columns of the environment.
 EPISODE_COLUMNS = CONFIG_COLUMNS + [
     "episode", "episode_seed", "return", "success", "steps_to_success", "steps", "terminated",
@@ -114,11 +135,14 @@ class SpecError(KoopctlError, ValueError):
 
 
 # ---------------------------------------------------------------------------------- the spec
-_LIST_FIELDS = ("dictionaries", "controllers", "horizons", "n_lifts", "q_scales", "r_scales",
-                "starts", "seeds")
+_LIST_FIELDS = ("dictionaries", "forms", "controllers", "horizons", "n_lifts", "q_scales",
+                "r_scales", "starts", "seeds")
 #: Fields that must match when a sweep resumes into an existing folder (everything but the grid).
 _SETTING_FIELDS = ("env_id", "steps", "data_episodes", "data_steps", "dkrc_model", "train_dkrc",
-                   "dkrc_epochs", "mpc_solver", "nmpc_mode", "goal_width")
+                   "dkrc_epochs", "mpc_solver", "nmpc_mode", "goal_width", "dkrc_bilinear_model")
+#: Settings left out of :meth:`SweepSpec.settings` while unset, so sweeps written before they
+#: existed resume.
+_OPTIONAL_SETTINGS = ("goal_width", "dkrc_bilinear_model")
 
 
 def _suggest(word: str, choices: Iterable[str]) -> str:
@@ -137,6 +161,10 @@ class SweepSpec:
     Parameters
     ----------
     dictionaries : sequence of {"dmd", "edmd-poly", "edmd-rbf", "dkrc"}
+    forms : sequence of str
+        Model forms, names of :data:`koopctl.FORM_REGISTRY` (``"linear"``: z⁺ = A z + B v,
+        ``"bilinear"``: z⁺ = A z + B v + Σᵢ vᵢ Hᵢ z); every dictionary is fitted in each form
+        (see the module notes for DKRC). Default: linear only.
     controllers : sequence of {"lqr", "mpc", "nmpc", "oracle"}
     horizons : sequence of int >= 1
         MPC horizons L (steps); not used by LQR.
@@ -162,7 +190,12 @@ class SweepSpec:
         EDMD are fitted on all of it).
     dkrc_model : str, optional
         Folder of the saved DKRC model; required when ``dictionaries`` has "dkrc" and
-        ``train_dkrc`` is not set (e.g. ``models/pendulum_dkrc`` of the repository).
+        ``train_dkrc`` is not set (e.g. ``models/pendulum_dkrc`` of the repository), unless
+        the only form is bilinear and ``dkrc_bilinear_model`` is given.
+    dkrc_bilinear_model : str, optional
+        Folder of a saved *bilinear* DKRC model, used for the "dkrc" rows of form "bilinear".
+        Without it those rows refit the lift of ``dkrc_model`` (its u0 kept) in bilinear form
+        on the sweep's training data.
     train_dkrc : bool
         Train a DKRC lift of each requested size instead of loading ``dkrc_model``.
     dkrc_epochs : int, optional
@@ -178,6 +211,7 @@ class SweepSpec:
     """
 
     dictionaries: tuple[str, ...] = ("dmd", "edmd-rbf", "dkrc")
+    forms: tuple[str, ...] = ("linear",)
     controllers: tuple[str, ...] = ("lqr", "mpc")
     horizons: tuple[int, ...] = (20,)
     n_lifts: tuple[int, ...] = (24,)
@@ -196,6 +230,7 @@ class SweepSpec:
     mpc_solver: Optional[str] = None
     nmpc_mode: Optional[str] = None
     goal_width: Optional[float] = None
+    dkrc_bilinear_model: Optional[str] = None
 
     def __post_init__(self) -> None:
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
@@ -213,12 +248,15 @@ class SweepSpec:
         if not isinstance(self.env_id, str) or not self.env_id:
             raise SpecError(f"env_id must be a gymnasium id string, got {self.env_id!r}")
         from .envs import preset_class
+        from .forms import FORM_REGISTRY
 
-        for name, allowed in (("dictionaries", DICTIONARIES), ("controllers", CONTROLLERS),
+        for name, allowed in (("dictionaries", DICTIONARIES), ("forms", tuple(FORM_REGISTRY)),
+                              ("controllers", CONTROLLERS),
                               ("starts", preset_class(self.env_id).starts)):
             for v in getattr(self, name):
                 if v not in allowed:
-                    where = f" of {self.env_id}" if name == "starts" else ""
+                    where = (f" of {self.env_id}" if name == "starts" else
+                             " (koopctl.FORM_REGISTRY)" if name == "forms" else "")
                     raise SpecError(
                         f"unknown {name[:-1] if name != 'dictionaries' else 'dictionary'} {v!r} "
                         f"in {name}{_suggest(v, allowed)} (expected one of {list(allowed)}{where})"
@@ -243,8 +281,9 @@ class SweepSpec:
             v = getattr(self, name)
             if v is not None and (not isinstance(v, str) or not v):
                 raise SpecError(f"{name} must be a string, got {v!r}")
-        if self.dkrc_model is not None:
-            set_("dkrc_model", str(self.dkrc_model))
+        for name in ("dkrc_model", "dkrc_bilinear_model"):
+            if getattr(self, name) is not None:
+                set_(name, str(getattr(self, name)))
         if "edmd-rbf" in self.dictionaries:
             small = [v for v in self.n_lifts if v < 2]
             if small:
@@ -253,7 +292,17 @@ class SweepSpec:
                     f"n_lift - n RBF centres, so n_lift must be >= n + 1 (>= 2)"
                 )
         uses_dkrc_file = "dkrc" in self.dictionaries and not self.train_dkrc
-        if uses_dkrc_file:
+        only_own_bilinear = (self.forms == ("bilinear",) and self.dkrc_bilinear_model is not None)
+        if uses_dkrc_file and self.dkrc_bilinear_model is not None:
+            path = Path(self.dkrc_bilinear_model)
+            try:
+                form = json.loads((path / "model.json").read_text()).get("form", "linear")
+            except (OSError, ValueError) as exc:
+                raise SpecError(f"dkrc_bilinear_model={path} is not a saved model: {exc}") from None
+            if form != "bilinear":
+                raise SpecError(f"dkrc_bilinear_model={path} holds a {form!r} model, not a "
+                                f"bilinear one")
+        if uses_dkrc_file and not only_own_bilinear:
             if self.dkrc_model is None:
                 raise SpecError(
                     "dictionary 'dkrc' needs dkrc_model=FOLDER, a saved DKRC model for "
@@ -277,17 +326,24 @@ class SweepSpec:
         """The fixed (non-grid) settings; a resume must use the same ones."""
         out = {k: getattr(self, k) for k in _SETTING_FIELDS}
         out["dkrc_model"] = None if self.dkrc_path is None else str(self.dkrc_path.resolve())
-        if out["goal_width"] is None:  # (absent, so sweeps written before the field resume)
-            del out["goal_width"]
+        if self.dkrc_bilinear_model is not None:
+            out["dkrc_bilinear_model"] = str(Path(self.dkrc_bilinear_model).resolve())
+        for k in _OPTIONAL_SETTINGS:  # absent while unset, so sweeps written before them resume
+            if out[k] is None:
+                del out[k]
         return out
 
-    def dkrc_fingerprint(self) -> Optional[str]:
-        """SHA-1 of the DKRC model's files when the grid loads it (else None)."""
-        if "dkrc" not in self.dictionaries or self.train_dkrc or self.dkrc_path is None:
+    def dkrc_fingerprint(self, which: str = "dkrc_model") -> Optional[str]:
+        """SHA-1 of a DKRC model's files when the grid loads it (else None).
+
+        ``which``: ``"dkrc_model"`` or ``"dkrc_bilinear_model"``.
+        """
+        folder = getattr(self, which)
+        if "dkrc" not in self.dictionaries or self.train_dkrc or folder is None:
             return None
         h = hashlib.sha1()
         for name in ("model.json", "arrays.npz"):
-            path = self.dkrc_path / name
+            path = Path(folder) / name
             if path.is_file():
                 h.update(path.read_bytes())
         return h.hexdigest()[:16]
@@ -395,9 +451,10 @@ def _scale(v: Any, name: str) -> float:
 class Config:
     """One configuration of a sweep (one row of ``summary.csv``).
 
-    ``dictionary``, ``n_lift``, ``q_scale`` and ``r_scale`` are None for the oracle (which uses
-    the true model and the env's own cost), ``horizon`` is None for LQR; ``n_lift`` is the lift
-    size actually used.
+    ``dictionary``, ``form``, ``n_lift``, ``q_scale`` and ``r_scale`` are None for the oracle
+    (which uses the true model and the env's own cost), ``horizon`` is None for LQR; ``n_lift``
+    is the lift size actually used; ``form`` is the model form (a name of
+    :data:`koopctl.FORM_REGISTRY`).
     """
 
     dictionary: Optional[str]
@@ -409,22 +466,34 @@ class Config:
     start: str
     episodes: int
     seed: int
+    form: Optional[str] = "linear"
 
     @property
     def config_id(self) -> str:
-        """A stable 12-hex-digit hash of the fields."""
-        blob = json.dumps(dataclasses.asdict(self), sort_keys=True)
+        """A stable 12-hex-digit hash of the fields.
+
+        ``form`` enters the hash only when it is not "linear" (or None, the oracle's), so a
+        linear configuration keeps the id it had before the form axis existed and a sweep
+        folder written then resumes without running it again.
+        """
+        fields = dataclasses.asdict(self)
+        if fields["form"] in (None, _OLD_FORM):
+            del fields["form"]
+        blob = json.dumps(fields, sort_keys=True)
         return hashlib.sha1(blob.encode()).hexdigest()[:12]
 
     @property
     def model_key(self) -> Optional[tuple]:
-        """(dictionary, n_lift, seed): the model this configuration needs (None for the oracle)."""
-        return None if self.dictionary is None else (self.dictionary, self.n_lift, self.seed)
+        """(dictionary, form, n_lift, seed): the model this configuration needs (None for the
+        oracle)."""
+        return None if self.dictionary is None else (self.dictionary, self.form, self.n_lift,
+                                                     self.seed)
 
     def label(self) -> str:
         d = self.dictionary or "true"
+        f = "" if self.form in (None, _OLD_FORM) else f" {self.form}"
         h = "" if self.horizon is None else f" L={self.horizon}"
-        return f"{d}/{self.controller}{h}"
+        return f"{d}{f}/{self.controller}{h}"
 
 
 def _n_poly(n: int, d: int) -> int:
@@ -441,16 +510,23 @@ def poly_degree_for(n_lift: int, n_state: int) -> int:
     return best
 
 
-def _dkrc_size(spec: SweepSpec) -> int:
-    with open(spec.dkrc_path / "model.json") as f:
+def _dkrc_folder(spec: SweepSpec, form: str) -> Optional[str]:
+    """The saved DKRC model a loaded-DKRC configuration of ``form`` uses (before any refit)."""
+    if form == "bilinear" and spec.dkrc_bilinear_model is not None:
+        return spec.dkrc_bilinear_model
+    return spec.dkrc_model
+
+
+def _dkrc_size(spec: SweepSpec, form: str) -> int:
+    with open(Path(_dkrc_folder(spec, form)) / "model.json") as f:
         return int(json.load(f)["n_lift"])
 
 
 def expand_grid(spec: SweepSpec, n_state: int) -> list[Config]:
     """All distinct configurations of ``spec``, irrelevant axes collapsed, in a stable order.
 
-    The order groups configurations that share a model (seed, dictionary, n_lift), so a worker's
-    cache is used well. ``n_state`` is the environment's state width n (``env.n_state``).
+    The order groups configurations that share a model (seed, dictionary, form, n_lift), so a
+    worker's cache is used well. ``n_state`` is the environment's state width n (``env.n_state``).
 
     Raises
     ------
@@ -466,29 +542,30 @@ def expand_grid(spec: SweepSpec, n_state: int) -> list[Config]:
                 f"for {spec.env_id}) plus n_lift - {n_state} RBF centres, so n_lift must be "
                 f">= {n_state + 1}"
             )
-    dkrc_n = _dkrc_size(spec) if ("dkrc" in spec.dictionaries and not spec.train_dkrc) else None
+    loaded = "dkrc" in spec.dictionaries and not spec.train_dkrc
+    dkrc_n = {f: _dkrc_size(spec, f) for f in spec.forms} if loaded else {}
     out = []
     for seed in spec.seeds:
-        for dictionary in spec.dictionaries:
-            for n_lift in spec.n_lifts:
-                if dictionary == "dmd":
-                    n = n_state
-                elif dictionary == "edmd-rbf":
-                    n = n_lift
-                elif dictionary == "edmd-poly":
-                    n = _n_poly(n_state, poly_degree_for(n_lift, n_state))
-                else:
-                    n = n_lift if spec.train_dkrc else dkrc_n
-                for controller in spec.controllers:
-                    if controller in _NO_DICTIONARY:
-                        continue
-                    for horizon in spec.horizons:
-                        for q in spec.q_scales:
-                            for r in spec.r_scales:
-                                for start in spec.starts:
-                                    out.append(Config(dictionary, controller,
-                                                      None if controller in _NO_HORIZON else horizon,
-                                                      n, q, r, start, spec.episodes, seed))
+        for dictionary, form, n_lift in ((d, f, n) for d in spec.dictionaries
+                                         for f in spec.forms for n in spec.n_lifts):
+            if dictionary == "dmd":
+                n = n_state
+            elif dictionary == "edmd-rbf":
+                n = n_lift
+            elif dictionary == "edmd-poly":
+                n = _n_poly(n_state, poly_degree_for(n_lift, n_state))
+            else:
+                n = n_lift if spec.train_dkrc else dkrc_n[form]
+            for controller in spec.controllers:
+                if controller in _NO_DICTIONARY:
+                    continue
+                for horizon in spec.horizons:
+                    for q in spec.q_scales:
+                        for r in spec.r_scales:
+                            for start in spec.starts:
+                                out.append(Config(dictionary, controller,
+                                                  None if controller in _NO_HORIZON else horizon,
+                                                  n, q, r, start, spec.episodes, seed, form))
         for controller in spec.controllers:
             if controller not in _NO_DICTIONARY:
                 continue
@@ -496,14 +573,16 @@ def expand_grid(spec: SweepSpec, n_state: int) -> list[Config]:
                 for start in spec.starts:
                     # the oracle's cost is the env's own: no dictionary, lift, or weight scales
                     out.append(Config(None, controller, horizon, None, None, None, start,
-                                      spec.episodes, seed))
+                                      spec.episodes, seed, None))
     return list(dict.fromkeys(out))
 
 
 # ---------------------------------------------------------------------------------- building
 def build_model(dictionary: str, n_lift: Optional[int], data, goal, seed: int = 0,
                 dkrc_model: Optional[str | os.PathLike] = None, train_dkrc: bool = False,
-                dkrc_epochs: Optional[int] = None, goal_width: Optional[float] = None):
+                dkrc_epochs: Optional[int] = None, goal_width: Optional[float] = None,
+                form: str = "linear",
+                dkrc_bilinear_model: Optional[str | os.PathLike] = None):
     """Fit (or load) one Koopman model of a sweep.
 
     Parameters
@@ -512,14 +591,23 @@ def build_model(dictionary: str, n_lift: Optional[int], data, goal, seed: int = 
     n_lift : int or None
         The resolved lift size (see the module notes); ignored by ``dmd`` and a loaded DKRC.
     data : Dataset or None
-        Training data (unused, may be None, for a loaded DKRC model).
+        Training data (unused, may be None, for a loaded DKRC model used as saved).
     goal : array_like, (n,)
     seed : int
         ``random_state`` of the RBF centres and of DKRC training.
     dkrc_model : path, optional
-        DKRC folder to load; required for ``"dkrc"`` unless ``train_dkrc``.
+        DKRC folder to load; required for ``"dkrc"`` unless ``train_dkrc`` (or ``form`` is
+        "bilinear" and ``dkrc_bilinear_model`` is given).
     goal_width : float, optional
         Goal-weighted A, B (see :class:`SweepSpec`); a DKRC lift is refitted on ``data``.
+    form : str
+        The model form (a name of :data:`koopctl.FORM_REGISTRY`): DMD and EDMD are fitted as
+        ``KoopmanModel(lift, form=form)``, a trained DKRC as ``DKRC(form=form)``. A loaded DKRC
+        model is used as saved when its form is ``form``; otherwise its lift (and u0) is
+        refitted in ``form`` on ``data``: ``KoopmanModel(model.dictionary, u0=model.u0_,
+        form=form).fit(data, goal)``.
+    dkrc_bilinear_model : path, optional
+        A saved bilinear DKRC model, loaded instead of ``dkrc_model`` when ``form="bilinear"``.
 
     Returns
     -------
@@ -529,17 +617,22 @@ def build_model(dictionary: str, n_lift: Optional[int], data, goal, seed: int = 
     from .io import load
     from .model import KoopmanModel
 
-    def refit(model, fit_data):  # a DKRC lift and its u0 kept, A and B goal-weighted
-        if goal_width is None:
+    def refit(model, fit_data):  # a DKRC lift and its u0 kept; A, B (H) in `form`, goal-weighted
+        if goal_width is None and model.form == form:
             return model
         if fit_data is None:
-            raise ValueError("goal_width refits the DKRC model and needs training data")
-        return KoopmanModel(model.dictionary, u0=model.u0_, goal_width=goal_width).fit(fit_data, goal)
+            why = ("goal_width refits" if goal_width is not None else
+                   f"a {model.form} DKRC model used in form {form!r} is refitted, which refits")
+            raise ValueError(f"{why} the DKRC model and needs training data")
+        return KoopmanModel(model.dictionary, u0=model.u0_, goal_width=goal_width,
+                            form=form).fit(fit_data, goal)
 
     if dictionary == "dkrc" and not train_dkrc:
-        if dkrc_model is None:
+        folder = dkrc_bilinear_model if (form == "bilinear" and dkrc_bilinear_model is not None) \
+            else dkrc_model
+        if folder is None:
             raise ValueError("dictionary 'dkrc' without train_dkrc needs dkrc_model=FOLDER")
-        return refit(load(dkrc_model), data)
+        return refit(load(folder), data)
     if data is None:
         raise ValueError(f"dictionary {dictionary!r} needs training data")
     n = data.n_state
@@ -557,7 +650,7 @@ def build_model(dictionary: str, n_lift: Optional[int], data, goal, seed: int = 
         if not hasattr(koopctl, "DKRC"):
             raise SpecError("train_dkrc needs koopctl.DKRC, which this koopctl does not have")
         train, val = data.split((0.8, 0.2), seed=seed)
-        kw: dict[str, Any] = {"random_state": seed}
+        kw: dict[str, Any] = {"random_state": seed, "form": form}
         if n_lift is not None:
             kw["n_lift"] = n_lift
         if dkrc_epochs is not None:
@@ -565,7 +658,7 @@ def build_model(dictionary: str, n_lift: Optional[int], data, goal, seed: int = 
         return refit(koopctl.DKRC(**kw).fit(train, val, goal=goal), train)
     else:
         raise SpecError(f"unknown dictionary {dictionary!r}{_suggest(dictionary, DICTIONARIES)}")
-    return KoopmanModel(lift, goal_width=goal_width).fit(data, goal=goal)
+    return KoopmanModel(lift, goal_width=goal_width, form=form).fit(data, goal=goal)
 
 
 def make_controller(controller: str, model, env, horizon: Optional[int] = None,
@@ -618,12 +711,16 @@ def _default_model_factory(config: Config, settings: dict[str, Any], env):
 
     data = None
     goal_width = settings.get("goal_width")
-    if not (config.dictionary == "dkrc" and not settings["train_dkrc"] and goal_width is None):
+    bilinear_model = settings.get("dkrc_bilinear_model")
+    as_saved = (config.form == "linear" or (config.form == "bilinear" and bilinear_model))
+    if not (config.dictionary == "dkrc" and not settings["train_dkrc"] and goal_width is None
+            and as_saved):
         data, _ = _cached(("data", _settings_key(settings), config.seed), lambda: collect(
             env, episodes=settings["data_episodes"], steps=settings["data_steps"], seed=config.seed))
     return build_model(config.dictionary, config.n_lift, data, env.goal, seed=config.seed,
                        dkrc_model=settings["dkrc_model"], train_dkrc=settings["train_dkrc"],
-                       dkrc_epochs=settings["dkrc_epochs"], goal_width=goal_width)
+                       dkrc_epochs=settings["dkrc_epochs"], goal_width=goal_width,
+                       form=config.form, dkrc_bilinear_model=bilinear_model)
 
 
 def _default_controller_factory(config: Config, model, env, settings: dict[str, Any]):
@@ -654,7 +751,7 @@ def run_config(config: Config, settings: dict[str, Any],
         :meth:`SweepSpec.settings`.
     model_factory : callable, optional
         ``(config, settings, env) -> model``; default: :func:`build_model` on data from
-        :func:`koopctl.collect`. Its result is cached per (dictionary, n_lift, seed).
+        :func:`koopctl.collect`. Its result is cached per (dictionary, form, n_lift, seed).
     controller_factory : callable, optional
         ``(config, model, env, settings) -> controller``; default :func:`make_controller`.
     progress : bool
@@ -821,12 +918,21 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-def _repair_csv(path: Path, columns: Sequence[str]) -> tuple[list[list[str]], int]:
-    """Read a CSV written by :class:`_Store`, cutting a torn tail. Returns (rows, lines dropped).
+def _old_columns(columns: Sequence[str]) -> list[str]:
+    """The columns a sweep wrote before the ``form`` axis (format 1 of ``sweep.json``)."""
+    return [c for c in columns if c != "form"]
 
-    A file that does not end in a newline is cut back to its last newline; a last line whose
-    number of fields differs from the header is dropped too. The file is rewritten atomically
-    only if something was dropped. A header that differs from ``columns`` raises SpecError.
+
+def _repair_csv(path: Path, columns: Sequence[str]) -> tuple[list[list[str]], int, bool]:
+    """Read a CSV written by :class:`_Store`, cutting a torn tail.
+
+    Returns (rows, lines dropped, migrated). A file that does not end in a newline is cut back
+    to its last newline; a last line whose number of fields differs from the header is dropped
+    too. A file written before the ``form`` column (its header is ``columns`` without "form")
+    is migrated: every row gets form "linear" (empty for the oracle's rows, which have no
+    dictionary), the only form there was, and keeps its config_id (a linear configuration's
+    id does not depend on the form). The file is rewritten atomically only if something was
+    dropped or migrated. Any other header raises SpecError.
     """
     raw = path.read_bytes()
     dropped = 0
@@ -835,27 +941,31 @@ def _repair_csv(path: Path, columns: Sequence[str]) -> tuple[list[list[str]], in
         dropped += 1
     text = raw.decode("utf-8", errors="replace")
     rows = list(csv.reader(io.StringIO(text)))
-    if not rows:
-        header_ok = False
-    else:
+    header_ok = migrate = False
+    if rows:
         header_ok = rows[0] == list(columns)
-        if not header_ok:
+        migrate = not header_ok and rows[0] == _old_columns(columns)
+        if not (header_ok or migrate):
             raise SpecError(
                 f"{path} has columns {rows[0]} but this sweep writes {list(columns)}; use a new "
                 f"output folder"
             )
-    body = rows[1:] if header_ok else []
-    while body and len(body[-1]) != len(columns):
+    header = rows[0] if rows else list(columns)
+    body = rows[1:] if (header_ok or migrate) else []
+    while body and len(body[-1]) != len(header):
         body.pop()
         dropped += 1
-    bad = [i for i, r in enumerate(body) if len(r) != len(columns)]
+    bad = [i for i, r in enumerate(body) if len(r) != len(header)]
     if bad:
         raise SpecError(f"{path}: line {bad[0] + 2} has {len(body[bad[0]])} fields, expected "
-                        f"{len(columns)}; the file was edited by hand or by another program")
-    if dropped or not header_ok:
+                        f"{len(header)}; the file was edited by hand or by another program")
+    if migrate:
+        at, d = list(columns).index("form"), header.index("dictionary")
+        body = [r[:at] + [_OLD_FORM if r[d] else ""] + r[at:] for r in body]
+    if dropped or migrate or not header_ok:
         _atomic_write(path, (_csv_lines([dict(zip(columns, columns))], columns)
                              + _csv_lines([dict(zip(columns, r)) for r in body], columns)).encode())
-    return body, dropped
+    return body, dropped, migrate
 
 
 class _Store:
@@ -869,6 +979,7 @@ class _Store:
         self.traj_dir = out / "trajectories"
         self._lock_file = None
         self.repaired: dict[str, int] = {}
+        self.migrated: list[str] = []  # files given the form column on open
 
     def open(self) -> set[str]:
         """Lock the folder, repair the CSVs and return the ids of finished configurations."""
@@ -887,14 +998,18 @@ class _Store:
             raise SpecError(f"{self.out} is in use by another sweep (it holds {self.out / '.lock'})")
         done: set[str] = set()
         if self.summary_path.exists():
-            body, dropped = _repair_csv(self.summary_path, SUMMARY_COLUMNS)
+            body, dropped, migrated = _repair_csv(self.summary_path, SUMMARY_COLUMNS)
             self.repaired["summary.csv"] = dropped
+            if migrated:
+                self.migrated.append("summary.csv")
             done = {r[0] for r in body}
         else:
             _atomic_write(self.summary_path, _csv_lines([dict(zip(SUMMARY_COLUMNS, SUMMARY_COLUMNS))],
                                                         SUMMARY_COLUMNS).encode())
         if self.episodes_path.exists():
-            body, dropped = _repair_csv(self.episodes_path, self.episode_columns)
+            body, dropped, migrated = _repair_csv(self.episodes_path, self.episode_columns)
+            if migrated:
+                self.migrated.append("episodes.csv")
             keep = [r for r in body if r[0] in done]
             orphans = len(body) - len(keep)
             if orphans:
@@ -942,15 +1057,21 @@ def _check_meta(out: Path, spec: SweepSpec) -> dict[str, Any]:
         meta = json.loads(path.read_text())
     except (OSError, ValueError) as exc:
         raise SpecError(f"cannot read {path}: {exc}; use a new output folder") from None
+    fmt = meta.get("format", 1)
+    if not isinstance(fmt, int) or fmt > _FORMAT:
+        raise SpecError(f"{path} is in sweep format {fmt!r}; this koopctl reads formats up to "
+                        f"{_FORMAT}; use a new output folder or a newer koopctl")
     old = meta.get("settings", {})
     new = json.loads(json.dumps(spec.settings()))
     diff = [k for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
-    fp_old, fp_new = meta.get("dkrc_fingerprint"), spec.dkrc_fingerprint()
-    if fp_old and fp_new and fp_old != fp_new:
-        raise SpecError(
-            f"{out} holds results of another DKRC model (fingerprint {fp_old}) than the one in "
-            f"{spec.dkrc_path} now ({fp_new}); use a new output folder"
-        )
+    for which, key in (("dkrc_model", "dkrc_fingerprint"),
+                       ("dkrc_bilinear_model", "dkrc_bilinear_fingerprint")):
+        fp_old, fp_new = meta.get(key), spec.dkrc_fingerprint(which)
+        if fp_old and fp_new and fp_old != fp_new:
+            raise SpecError(
+                f"{out} holds results of another DKRC model (fingerprint {fp_old}) than the one "
+                f"in {getattr(spec, which)} now ({fp_new}); use a new output folder"
+            )
     if diff:
         k = diff[0]
         raise SpecError(
@@ -972,6 +1093,8 @@ def _write_meta(out: Path, spec: SweepSpec, old: dict[str, Any], configs: list[C
         "settings": spec.settings(),
         "spec": spec.to_dict(),
         "dkrc_fingerprint": spec.dkrc_fingerprint() or old.get("dkrc_fingerprint"),
+        "dkrc_bilinear_fingerprint": (spec.dkrc_fingerprint("dkrc_bilinear_model")
+                                      or old.get("dkrc_bilinear_fingerprint")),
         "versions": package_versions(),
         "n_configs": len(configs),
         "episode_seeds": "seed, seed + 1, ..., seed + episodes - 1",
@@ -1110,6 +1233,8 @@ def run_sweep(
                     "jobs": jobs, "scheduler": None if scheduler is None else str(scheduler),
                     "configs": len(configs), "skipped": len(configs) - len(pending),
                     "repaired_lines": dict(store.repaired)}
+        if store.migrated:
+            run_info["migrated"] = f"form column added to {', '.join(store.migrated)} (format 1)"
         _write_meta(out, spec, old_meta, configs, run_info)
         t0 = time.perf_counter()
         bar = tqdm(total=len(configs), initial=len(configs) - len(pending), desc="sweep",
@@ -1146,12 +1271,15 @@ def _missing(v: Any) -> bool:
 
 
 def _label(s: dict) -> str:
-    """``dictionary/controller L=horizon`` of a summary row (``true`` for the oracle's model)."""
+    """``dictionary(n_lift) form/controller L=horizon`` of a summary row (``true`` for the
+    oracle's model; the form only when it is not linear)."""
     d = "true" if _missing(s.get("dictionary")) else s["dictionary"]
     h = s.get("horizon")
     n = s.get("n_lift")
+    f = s.get("form")
     lift = "" if _missing(n) or d in ("true", "dmd") else f"({int(n)})"
-    return f"{d}{lift}/{s['controller']}" + ("" if _missing(h) else f" L={int(h)}")
+    form = "" if _missing(f) or f == _OLD_FORM else f" {f}"
+    return f"{d}{lift}{form}/{s['controller']}" + ("" if _missing(h) else f" L={int(h)}")
 
 
 def load_results(out: str | os.PathLike) -> dict[str, Any]:
@@ -1178,8 +1306,9 @@ def load_trajectories(out: str | os.PathLike, config_id: str) -> list[dict[str, 
 def make_figures(out: str | os.PathLike, env_id: str = "Pendulum-v1") -> list[Path]:
     """Write the sweep's figures into ``out``.
 
-    - ``heatmap_return_<start>.png``: mean return, dictionary × horizon, one panel per
-      controller (:func:`koopctl.plots.plot_return_heatmap`), one file per start.
+    - ``heatmap_return_<start>.png``: mean return, dictionary and form × horizon, one panel
+      per controller (:func:`koopctl.plots.plot_return_heatmap`; rows "edmd-rbf (N=24)" for
+      the linear form, "edmd-rbf bilinear (N=24)"), one file per start.
     - ``phase_portrait.png`` and ``trajectories_3d.png``: the episodes (the first 10 in 3-D)
       of the Koopman configuration with the highest mean return from the ``hanging`` start
       (else the first start), and ``phase_portrait_dkrc.png``, ``trajectories_3d_dkrc.png``

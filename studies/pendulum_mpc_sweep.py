@@ -1,8 +1,11 @@
-"""Closed-loop control of the pendulum: Koopman dictionary × controller × horizon × weights × start.
+"""Closed-loop control of the pendulum: Koopman dictionary × model form × controller × horizon ×
+weights × start.
 
     python studies/pendulum_mpc_sweep.py                  # the default study (≤ 10 min, 2 cores)
     python studies/pendulum_mpc_sweep.py --quick          # a miniature, for the tests (≤ 60 s)
     python studies/pendulum_mpc_sweep.py --jobs 2         # two worker processes
+    python studies/pendulum_mpc_sweep.py --forms bilinear --controllers mpc --horizons 30
+    python studies/pendulum_mpc_sweep.py --dkrc-bilinear-model models/pendulum_dkrc_bilinear
     python studies/pendulum_mpc_sweep.py --spec grid.yaml --out results/my_sweep
     python studies/pendulum_mpc_sweep.py --backend dask --scheduler tcp://127.0.0.1:8786
 
@@ -15,7 +18,10 @@ finished configurations are skipped. Prints the summary table at the end.
 
 Grid values come from the preset (the default study or ``--quick``), then ``--spec FILE``, then
 the flags given; the DKRC model is the repository's ``models/pendulum_dkrc`` unless a spec file or
-``--dkrc-model`` names another. See ``--help`` and :mod:`koopctl.sweep` for what each axis means.
+``--dkrc-model`` names another. The default grid has both model forms (``--forms linear
+bilinear``); its bilinear DKRC rows refit the shipped lift in bilinear form on the sweep's
+training data unless ``--dkrc-bilinear-model FOLDER`` names a saved bilinear DKRC model (none is
+used unless named). See ``--help`` and :mod:`koopctl.sweep` for what each axis means.
 """
 from __future__ import annotations
 

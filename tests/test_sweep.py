@@ -128,6 +128,9 @@ def check_exactly_once(out, spec):
     ({"horizons": []}, ["horizons", "empty"]),
     ({"dictionaries": ["dkrc"], "dkrc_model": "/nonexistent/model"}, ["dkrc", "/nonexistent/model"]),
     ({"goal_width": -1.0}, ["goal_width", "> 0"]),
+    ({"forms": ["linear", "bilnear"]},
+     ["form", "'bilnear'", "did you mean 'bilinear'", "FORM_REGISTRY"]),
+    ({"forms": []}, ["forms", "empty"]),
 ])
 def test_bad_spec_names_the_problem(kw, words):
     with pytest.raises(SpecError) as err:
@@ -231,18 +234,19 @@ def test_models_built_once_per_key(tmp_path):
         return None
 
     ks._CACHE.clear()
-    spec = small_spec(episodes=1, steps=5, q_scales=[1.0, 2.0])
+    spec = small_spec(episodes=1, steps=5, q_scales=[1.0, 2.0], forms=["linear", "bilinear"])
     run_sweep(spec, tmp_path / "o", model_factory=counting_model,
               controller_factory=standin_factory, progress=False, figures=False)
     keys = {c.model_key for c in expand_grid(spec, 3) if c.model_key}
     assert sorted(built) == sorted(keys)
+    assert {k[1] for k in keys} == {"linear", "bilinear"}  # the form is part of the cache key
 
 
 # ---------------------------------------------------------------------------------- results
 def test_schema_and_finite_numbers(tmp_path):
     spec = small_spec()
     s = run_standin(spec, tmp_path / "o")
-    for col in ["config_id", "dictionary", "controller", "horizon", "n_lift", "q_scale", "r_scale",
+    for col in ["config_id", "dictionary", "form", "controller", "horizon", "n_lift", "q_scale", "r_scale",
                 "start", "episodes", "mean_return", "std_return", "success_rate", "median_solve_ms",
                 "p95_solve_ms", "solver_failures", "bound_violations", "seed", "wall_s"]:
         assert col in s.columns
@@ -448,14 +452,15 @@ def test_study_through_runpy_tiny(tmp_path, monkeypatch, capsys):
                                       "--steps", "30", "--out", str(out), "--no-progress"])
     runpy.run_path(str(STUDY), run_name="__main__")
     printed = capsys.readouterr().out
-    assert "mean_return" in printed and "lqr" in printed
+    assert "mean_return" in printed and "lqr" in printed and "bilinear" in printed
     s = pd.read_csv(out / "summary.csv")
-    assert len(s) == 2 and (s.status == "ok").all()
+    assert len(s) == 4 and (s.status == "ok").all()  # the quick preset has both forms
+    assert sorted(s["form"]) == ["bilinear", "bilinear", "linear", "linear"]
     num = ["mean_return", "std_return", "success_rate", "median_solve_ms", "p95_solve_ms",
            "solver_failures", "bound_violations", "wall_s"]
     assert np.isfinite(s[num].to_numpy(dtype=float)).all()
     e = pd.read_csv(out / "episodes.csv")
-    assert len(e) == 2 and np.isfinite(e["return"]).all()
+    assert len(e) == 4 and np.isfinite(e["return"]).all()
     assert (out / "heatmap_return_near_upright.png").exists()
 
 
@@ -530,3 +535,202 @@ def test_a_sweep_runs_on_the_lander_preset(tmp_path):
     assert list(s["status"]) == ["ok"] and list(s["n_lift"]) == [6]
     e = pd.read_csv(tmp_path / "o" / "episodes.csv")
     assert {"final_x", "final_y", "final_omega"} <= set(e.columns) and e["steps"].iloc[0] == 20
+
+
+# ---------------------------------------------------------------------------------- model forms
+def test_grid_expands_over_forms():
+    linear = small_spec(forms=["linear"])
+    both = small_spec(forms=["linear", "bilinear"])
+    assert SweepSpec(dictionaries=["dmd"]).forms == ("linear",)  # the default: linear only
+    a, b = expand_grid(linear, 3), expand_grid(both, 3)
+    koop = [c for c in a if c.dictionary is not None]
+    assert len(b) == len(a) + len(koop)  # every Koopman configuration once per form
+    assert {c.form for c in koop} == {"linear"}
+    assert sorted((c.dictionary, c.controller, c.horizon, c.n_lift) for c in b if c.form == "bilinear") \
+        == sorted((c.dictionary, c.controller, c.horizon, c.n_lift) for c in koop)
+    oracle = [c for c in b if c.controller == "oracle"]
+    assert len(oracle) == 2 and all(c.form is None for c in oracle)  # no model, no form
+    # linear and oracle ids are the ones written before the form axis; bilinear ids differ
+    assert {c.config_id for c in b if c.form != "bilinear"} == {c.config_id for c in a}
+    assert len({c.config_id for c in b}) == len(b)
+    old = ks.Config("dmd", "lqr", None, 3, 1.0, 1.0, "hanging", 5, 0)  # id pinned from koopctl 0.3
+    assert old.config_id == "6d1602b8f8f3"
+    assert ks.Config("dmd", "lqr", None, 3, 1.0, 1.0, "hanging", 5, 0, "bilinear").config_id \
+        != old.config_id
+    assert "bilinear" in ks.Config("edmd-rbf", "mpc", 10, 10, 1.0, 1.0, "hanging", 1, 0,
+                                   "bilinear").label()
+
+
+def test_cli_forms_flag_and_evaluate_start_default():
+    import argparse
+
+    from koopctl.cli import SWEEP_PRESETS, add_sweep_arguments, build_parser, spec_from_args
+
+    assert SWEEP_PRESETS["default"]["forms"] == ["linear", "bilinear"]
+    p = add_sweep_arguments(argparse.ArgumentParser())
+    spec = spec_from_args(p.parse_args(["--quick", "--dictionaries", "dmd", "--forms", "bilinear"]))
+    assert spec.forms == ("bilinear",)
+    with pytest.raises(SpecError, match="'quadratic'"):
+        spec_from_args(p.parse_args(["--quick", "--dictionaries", "dmd", "--forms", "quadratic"]))
+    args = build_parser().parse_args(["evaluate", "--controller", "lqr", "--model", "m"])
+    assert args.start == "reset"  # every preset has it
+
+
+def test_a_bilinear_sweep_row_fits_a_bilinear_model(tmp_path):
+    import koopctl as kc
+
+    seen = {}
+
+    def recording(config, model, env, settings):
+        seen[config.config_id] = model
+        return ks.make_controller(config.controller, model, env, config.horizon)
+
+    ks._CACHE.clear()
+    spec = SweepSpec(dictionaries=["edmd-rbf"], forms=["linear", "bilinear"], controllers=["lqr"],
+                     n_lifts=[6], starts=["near_upright"], episodes=1, steps=10,
+                     data_episodes=4, data_steps=50)
+    s = run_sweep(spec, tmp_path / "o", controller_factory=recording, progress=False,
+                  figures=False)
+    assert sorted(s["form"]) == ["bilinear", "linear"] and (s["status"] == "ok").all()
+    env = kc.make_env("Pendulum-v1")
+    data = kc.collect(env, episodes=4, steps=50, seed=0)
+    direct = kc.KoopmanModel(kc.RBF(n_centers=3, random_state=0), form="bilinear").fit(data, env.goal)
+    row = s[s["form"] == "bilinear"].iloc[0]
+    model = seen[row["config_id"]]
+    assert model.form == "bilinear" and model.H_.shape == (1, 6, 6)
+    np.testing.assert_array_equal(model.H_, direct.H_)
+    np.testing.assert_array_equal(model.B_, direct.B_)
+    assert seen[s[s["form"] == "linear"].iloc[0]["config_id"]].H_ is None
+    e = pd.read_csv(tmp_path / "o" / "episodes.csv")
+    assert sorted(e["form"]) == ["bilinear", "linear"]
+
+
+def test_dkrc_forms_loaded_refitted_or_own_bilinear_model(tmp_path):
+    """A loaded DKRC: linear as saved; bilinear refits its lift (u0 kept) or loads its own model."""
+    import koopctl as kc
+    from koopctl.sweep import build_model
+
+    env = kc.make_env("Pendulum-v1")
+    data = kc.collect(env, episodes=6, steps=40, seed=0)
+    saved = kc.KoopmanModel(kc.RBF(n_centers=4, random_state=0), u0=np.array([0.1])).fit(data, env.goal)
+    lin = saved.save(tmp_path / "lin")
+    own = kc.KoopmanModel(kc.RBF(n_centers=5, random_state=1), u0=np.array([0.2]),
+                          form="bilinear").fit(data, env.goal).save(tmp_path / "bil")
+    as_saved = build_model("dkrc", None, None, env.goal, dkrc_model=lin)
+    assert as_saved.form == "linear"
+    refit = build_model("dkrc", None, data, env.goal, dkrc_model=lin, form="bilinear")
+    ref = kc.KoopmanModel(saved.dictionary, u0=saved.u0_, form="bilinear").fit(data, env.goal)
+    assert refit.form == "bilinear"
+    np.testing.assert_array_equal(refit.u0_, saved.u0_)
+    np.testing.assert_allclose(refit.H_, ref.H_, atol=1e-12)
+    with pytest.raises(ValueError, match="needs training data"):
+        build_model("dkrc", None, None, env.goal, dkrc_model=lin, form="bilinear")
+    loaded = build_model("dkrc", None, None, env.goal, dkrc_model=lin, form="bilinear",
+                         dkrc_bilinear_model=own)
+    np.testing.assert_array_equal(loaded.H_, kc.load(own).H_)
+    weighted = build_model("dkrc", None, data, env.goal, dkrc_model=lin, form="bilinear",
+                           dkrc_bilinear_model=own, goal_width=0.5)
+    ref = kc.KoopmanModel(kc.load(own).dictionary, u0=kc.load(own).u0_, form="bilinear",
+                          goal_width=0.5).fit(data, env.goal)
+    np.testing.assert_allclose(weighted.H_, ref.H_, atol=1e-12)
+    # the spec: a bilinear model that is not bilinear is refused; sizes come from each folder
+    with pytest.raises(SpecError, match="not a bilinear one"):
+        SweepSpec(dictionaries=["dkrc"], forms=["bilinear"], dkrc_bilinear_model=str(lin))
+    spec = SweepSpec(dictionaries=["dkrc"], forms=["linear", "bilinear"], controllers=["lqr"],
+                     dkrc_model=str(lin), dkrc_bilinear_model=str(own))
+    assert sorted((c.form, c.n_lift) for c in expand_grid(spec, 3)) == [("bilinear", 8),
+                                                                         ("linear", 7)]
+    assert SweepSpec(dictionaries=["dkrc"], forms=["bilinear"], dkrc_bilinear_model=str(own)) \
+        .dkrc_model is None  # no linear rows: no linear model needed
+    assert "dkrc_bilinear_model" in spec.settings()
+    assert "dkrc_bilinear_model" not in SweepSpec(dictionaries=["dmd"]).settings()  # old sweeps resume
+
+
+def _make_pre_form_folder(out):
+    """Turn a linear-only sweep folder into what koopctl wrote before the form axis (format 1)."""
+    for name in ("summary.csv", "episodes.csv"):
+        rows = read_rows(out / name)
+        i = rows[0].index("form")
+        with open(out / name, "w", newline="") as f:
+            csv.writer(f, lineterminator="\n").writerows([r[:i] + r[i + 1:] for r in rows])
+    meta = json.loads((out / "sweep.json").read_text())
+    meta["format"] = 1
+    meta["spec"].pop("forms")
+    (out / "sweep.json").write_text(json.dumps(meta))
+
+
+def test_resume_of_a_folder_written_before_the_form_axis(tmp_path):
+    old_spec, new_spec = small_spec(), small_spec(forms=["linear", "bilinear"])
+    out = tmp_path / "o"
+    ref = deterministic(run_standin(new_spec, tmp_path / "ref"))
+    run_standin(old_spec, out)
+    _make_pre_form_folder(out)
+    assert "form" not in read_rows(out / "summary.csv")[0]
+    # a kill in the middle of the old sweep's last append: a torn summary line
+    text = (out / "summary.csv").read_text()
+    (out / "summary.csv").write_text(text[: len(text) - 20])
+    n_old = len(read_rows(out / "summary.csv")) - 2  # the header and the torn row
+    ran = []
+
+    def tracking(config, model, env, settings):
+        if len(ran) == 3 and not interrupted:
+            interrupted.append(True)
+            raise _Boom("interrupted during the resume")
+        ran.append(config.config_id)
+        return standin_factory(config, model, env, settings)
+
+    interrupted = []
+    with pytest.raises(_Boom):
+        run_sweep(new_spec, out, model_factory=no_model, controller_factory=tracking,
+                  progress=False, figures=False)
+    s = pd.read_csv(out / "summary.csv")
+    assert len(s) == n_old + 3  # every finished row kept, old and new
+    assert list(read_rows(out / "summary.csv")[0]) == ks.SUMMARY_COLUMNS
+    assert list(read_rows(out / "episodes.csv")[0][:len(ks.EPISODE_COLUMNS)]) == ks.EPISODE_COLUMNS
+    # the old rows are linear (the oracle's have no form)
+    old_ids = {c.config_id for c in expand_grid(old_spec, 3)}
+    migrated = s[s["config_id"].isin(old_ids)]
+    assert (migrated.loc[migrated.dictionary.notna(), "form"] == "linear").all()
+    assert migrated.loc[migrated.dictionary.isna(), "form"].isna().all()
+    meta = json.loads((out / "sweep.json").read_text())
+    assert meta["format"] == 2 and "form column" in meta["history"][-1]["migrated"]
+    run_sweep(new_spec, out, model_factory=no_model, controller_factory=tracking, progress=False,
+              figures=False)
+    s, e = check_exactly_once(out, new_spec)
+    # each configuration ran once over the two resumes: the new ones and the torn old one
+    assert len(ran) == len(set(ran)) == len(expand_grid(new_spec, 3)) - n_old
+    assert len(old_ids & set(ran)) == 1
+    assert deterministic(s).drop(columns="status").equals(ref.drop(columns="status"))
+    assert (e.loc[e.dictionary.notna(), "form"].isin(["linear", "bilinear"])).all()
+
+
+def test_a_folder_of_a_newer_format_is_refused(tmp_path):
+    out = tmp_path / "o"
+    run_standin(small_spec(), out)
+    meta = json.loads((out / "sweep.json").read_text())
+    meta["format"] = 99
+    (out / "sweep.json").write_text(json.dumps(meta))
+    with pytest.raises(SpecError, match="format 99"):
+        run_standin(small_spec(), out)
+
+
+def test_figures_label_the_forms(tmp_path):
+    from koopctl import plots
+
+    spec = small_spec(forms=["linear", "bilinear"], controllers=["lqr", "mpc"], horizons=[5])
+    s = run_standin(spec, tmp_path / "o", figures=True)
+    assert (tmp_path / "o" / "heatmap_return_near_upright.png").stat().st_size > 10_000
+    labels = {}
+    real = plots._save
+
+    def capture(fig, path, dpi=130):
+        labels[Path(path).name] = [t.get_text() for t in fig.axes[0].get_yticklabels()]
+        return real(fig, path, dpi)
+
+    import unittest.mock as mock
+    with mock.patch.object(plots, "_save", capture):
+        plots.plot_return_heatmap(s, tmp_path / "h.png")
+    assert labels["h.png"] == ["dmd (N=3)", "dmd bilinear (N=3)", "edmd-rbf (N=10)",
+                               "edmd-rbf bilinear (N=10)"]
+    assert ks._label({"dictionary": "edmd-rbf", "form": "bilinear", "n_lift": 10,
+                      "controller": "mpc", "horizon": 5}) == "edmd-rbf(10) bilinear/mpc L=5"
