@@ -599,3 +599,26 @@ def test_bad_bilinear_requests_are_refused(bilinear, env):
     with pytest.raises(ValueError, match="condensed_qp needs affine dynamics"):
         OptimalControlProblem(m.form_.function(), 5, np.eye(m.n_lift_), np.eye(1),
                               terminal_weight="none").condensed_qp()
+
+
+def test_bilinear_linear_mpc_schedules_along_the_rollout_of_the_shifted_plan(bilinear, env):
+    m = bilinear["rbf"]
+    mpc = LinearMPC(m, 12, env.Q, env.R, env.action_bounds)
+    x = env.reset(seed=2)
+    mpc(x)
+    _, U = mpc.plan_
+    x2 = m.step(x, U[0])
+    z2 = m.lift(x2)
+    shifted = np.vstack([U[1:], U[-1:]]) - m.u0_
+    seen = {}
+    orig = mpc.qp.solve
+
+    def spy(s0, sched, W_guess=None):
+        seen["sched"], seen["W"] = np.array(sched), np.array(W_guess)
+        return orig(s0, sched, W_guess)
+
+    mpc.qp.solve = spy
+    mpc(x2)
+    expect = np.vstack([z2, m.form_.rollout(z2, shifted[:-1])])  # z̄_0 = z0, then the rollout
+    np.testing.assert_allclose(seen["sched"], expect, atol=1e-10)
+    np.testing.assert_allclose(seen["W"], shifted, atol=1e-12)
