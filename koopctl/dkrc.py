@@ -179,6 +179,11 @@ class DKRC:
         torch intra-op threads during ``fit`` (restored afterwards); None leaves torch's setting.
     progress : bool
         Show a tqdm bar over epochs with the loss terms.
+    warm_start : bool
+        When this trainer has been fitted before, start the next :meth:`fit` from its trained
+        network, input standardisation and u0 (scikit-learn's ``warm_start``) instead of new
+        random weights; the architecture must match. Used by :func:`koopctl.learn` to refit
+        after every closed-loop iteration. False (default): every fit starts afresh.
 
     Attributes
     ----------
@@ -231,6 +236,7 @@ class DKRC:
         num_threads: Optional[int] = None,
         progress: bool = True,
         form: str = "linear",
+        warm_start: bool = False,
     ) -> None:
         self.n_lift = n_lift
         self.hidden = hidden
@@ -261,6 +267,7 @@ class DKRC:
         self.dtype = dtype
         self.num_threads = num_threads
         self.progress = progress
+        self.warm_start = warm_start
         self.form = form
 
     def get_params(self) -> dict[str, Any]:
@@ -269,7 +276,8 @@ class DKRC:
             "n_lift", "hidden", "activation", "include_state", "epochs", "lr", "batch_size",
             "horizon", "horizon_ramp", "ab_update", "ab_blend", "w_linearity", "w_residual",
             "w_kstep", "w_state", "w_l1", "w_rank", "rank_tol", "goal_width", "weight_floor",
-            "ridge", "grad_clip", "patience", "time_limit", "random_state", "device", "dtype", "num_threads", "form")}
+            "ridge", "grad_clip", "patience", "time_limit", "random_state", "device", "dtype", "num_threads", "form",
+            "warm_start")}
         p["hidden"] = [int(h) for h in p["hidden"]]
         return p
 
@@ -413,11 +421,15 @@ class DKRC:
         n_out = N - n if self.include_state else N
         form = self._form = make_form(self.form, N, m)
 
-        Xall = np.vstack(train.states)
-        shift = Xall.mean(axis=0)
-        scale = Xall.std(axis=0)
-        self.shift_ = shift
-        self.scale_ = np.where(scale > 0, scale, 1.0)
+        warm = self.warm_start and getattr(self, "network_", None) is not None
+        if warm:  # the previous fit's network sees its own standardisation
+            shift = self.shift_
+        else:
+            Xall = np.vstack(train.states)
+            shift = Xall.mean(axis=0)
+            scale = Xall.std(axis=0)
+            self.shift_ = shift
+            self.scale_ = np.where(scale > 0, scale, 1.0)
 
         # network, seeded independently of torch's global state
         with torch.random.fork_rng(devices=[]):
@@ -430,7 +442,10 @@ class DKRC:
                 w = h
             mods.append(nn.Linear(w, n_out))
             net = nn.Sequential(*mods).to(device=dev, dtype=tdt)
-        u0 = torch.zeros(m, dtype=f64, device=dev, requires_grad=True)
+        if warm:
+            net.load_state_dict(self.network_.state_dict())  # raises on another architecture
+        u0 = torch.tensor(self.u0_ if warm else np.zeros(m), dtype=f64, device=dev,
+                          requires_grad=True)
         shift_t = torch.as_tensor(shift, dtype=tdt, device=dev)
         scale_t = torch.as_tensor(self.scale_, dtype=tdt, device=dev)
         goal_t = torch.as_tensor(goal, dtype=tdt, device=dev)[None, :]
