@@ -1,4 +1,4 @@
-"""The ``koopctl`` command: ``koopctl sweep | collect | train | evaluate``.
+"""The ``koopctl`` command: ``koopctl sweep | collect | train | evaluate | learn``.
 
     koopctl sweep --quick --out results/sweep_quick      # the sweep study, tiny
     koopctl sweep --spec sweep.yaml --jobs 2             # a grid from a file, two processes
@@ -286,6 +286,96 @@ def _cmd_evaluate(args) -> int:
     return 0
 
 
+def _learn_model(args, n_state: int):
+    """The unfitted model of ``koopctl learn``: a KoopmanModel template or a DKRC trainer."""
+    import koopctl as kc
+
+    from .sweep import poly_degree_for
+
+    if args.dictionary == "dkrc":
+        kw = {"n_lift": args.n_lift, "form": args.form, "random_state": args.seed,
+              "num_threads": args.threads, "progress": False}
+        if args.dkrc_epochs is not None:
+            kw["epochs"] = args.dkrc_epochs
+        return kc.DKRC(**kw)
+    if args.dictionary == "dmd":
+        lift = kc.Identity()
+    elif args.dictionary == "edmd-poly":
+        lift = kc.Polynomial(poly_degree_for(args.n_lift, n_state))
+    else:
+        if args.n_lift <= n_state:
+            raise SystemExit(f"koopctl learn: --n-lift must exceed the state width {n_state} for edmd-rbf")
+        lift = kc.RBF(n_centers=args.n_lift - n_state, random_state=args.seed)
+    return kc.KoopmanModel(lift, form=args.form)
+
+
+def _cmd_learn(args) -> int:
+    import pandas as pd
+
+    import koopctl as kc
+
+    env = kc.make_env(args.env)
+    model = _learn_model(args, env.n_state)
+    Q, R, bounds, L = env.Q, env.R, env.action_bounds, args.horizon
+    if args.controller == "mpc":
+        def controller(m):
+            return kc.LinearMPC(m, L, Q, R, bounds)
+    else:
+        def controller(m):
+            return kc.NonlinearMPC(m, L, Q, R, bounds)
+    controller.__qualname__ = f"{_CTRL_CLASS[args.controller]}(model, {L}, env.Q, env.R, env.action_bounds)"
+    evaluation = {"reset": list(range(args.eval_reset))}
+    if "hanging" in env.starts and args.eval_hanging > 0:
+        evaluation["hanging"] = list(range(args.eval_hanging))
+    res = kc.learn(env, model=model, controller=controller, initial_episodes=args.initial_episodes,
+                   iterations=args.iterations, episodes_per_iteration=args.episodes_per_iteration,
+                   steps=args.steps, seed=args.seed, start=args.start, ou_theta=args.ou_theta,
+                   ou_sigma=args.ou_sigma, evaluation=evaluation, evaluation_steps=args.eval_steps,
+                   out=args.out, progress=not args.no_progress, figure=not args.no_figures)
+    cols = [c for c in res.history if not c.startswith("std_")]
+    with pd.option_context("display.width", 250, "display.max_columns", 30,
+                           "display.float_format", "{:.4g}".format):
+        print(res.history[cols].to_string(index=False))
+    print(f"wrote {args.out}/history.csv (evaluations.csv, data.npz, model/, learning_curve.png alongside)")
+    return 0
+
+
+_CTRL_CLASS = {"mpc": "LinearMPC", "nmpc": "NonlinearMPC"}
+
+
+def _add_learn_parser(sub) -> None:
+    from .sweep import DICTIONARIES
+
+    g = sub.add_parser("learn", help="learn a model in closed loop: collect with the controller, "
+                                     "refit, evaluate, repeat (resumable)")
+    g.add_argument("--env", default="Pendulum-v1")
+    g.add_argument("--dictionary", choices=list(DICTIONARIES), default="edmd-poly")
+    g.add_argument("--n-lift", type=int, default=9,
+                   help="lift size (edmd-poly: the closest degree, 9 = degree 2 on the pendulum)")
+    g.add_argument("--form", default="bilinear", help="model form (default bilinear)")
+    g.add_argument("--controller", choices=list(_CTRL_CLASS), default="mpc")
+    g.add_argument("--horizon", type=int, default=30)
+    g.add_argument("--initial-episodes", type=int, default=10)
+    g.add_argument("--iterations", type=int, default=4)
+    g.add_argument("--episodes-per-iteration", type=int, default=5)
+    g.add_argument("--steps", type=int, default=None, help="steps per training episode")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--start", default="reset", help="start of the training episodes")
+    g.add_argument("--ou-theta", type=float, default=0.15)
+    g.add_argument("--ou-sigma", type=float, default=0.2)
+    g.add_argument("--eval-reset", type=int, default=50, help="evaluation reset seeds 0..K-1")
+    g.add_argument("--eval-hanging", type=int, default=20,
+                   help="evaluation hanging seeds 0..K-1 (presets with that start)")
+    g.add_argument("--eval-steps", type=int, default=None)
+    g.add_argument("--dkrc-epochs", type=int, default=None)
+    g.add_argument("--threads", type=int, default=1, help="torch threads for DKRC (default 1)")
+    g.add_argument("--out", type=Path, default=Path("results/learn"),
+                   help="output folder; rerunning into it resumes (default results/learn)")
+    g.add_argument("--no-figures", action="store_true")
+    g.add_argument("--no-progress", action="store_true")
+    g.set_defaults(func=_cmd_learn)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .forms import FORM_REGISTRY
     from .sweep import CONTROLLERS, DICTIONARIES
@@ -340,6 +430,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--out", type=Path, default=None, help="CSV of the episodes")
     e.add_argument("--no-progress", action="store_true")
     e.set_defaults(func=_cmd_evaluate)
+
+    _add_learn_parser(sub)
     return p
 
 

@@ -1,0 +1,615 @@
+"""Learning in closed loop: collect with the current controller, refit, evaluate, repeat.
+
+:func:`learn` is the model-based learner's loop against a real gymnasium environment:
+
+1. **initial data**: ``initial_episodes`` episodes of the random actor plus Ornstein–Uhlenbeck
+   noise (the data :func:`koopctl.collect` gathers), and a first fit;
+2. each **iteration**: ``episodes_per_iteration`` episodes of the current controller with OU
+   exploration noise added to its input, ``u_t = clip(ctrl(x_t) + h ε_t, low, high)`` (h the
+   half-width of the bounds, ε_{t+1} = ε_t − θ ε_t + σ ξ_t, ξ_t ~ N(0, I), ε_0 = 0; the
+   input applied, after clipping, is the one recorded); the transitions are added to the data
+   and the model is refitted on all of it (a DKRC lift warm-started from its previous weights,
+   ``DKRC(warm_start=True)``);
+3. after the first fit and after every iteration, an **evaluation** of the controller without
+   noise, by :func:`koopctl.evaluate`, on fixed evaluation seeds that are never trained on.
+
+``env_samples`` in the history is the number of transitions the model was fitted on, every one
+of them collected by the learner (evaluation episodes are not counted, as the RL Zoo does not
+count its evaluation episodes).
+
+**Seeds.** Training episode ``k`` of iteration ``i`` (iteration 0: the initial episodes) draws
+everything from ``numpy.random.SeedSequence((seed, i, k))``: the env seed (32 bits, skipping any
+evaluation seed of the same start, so the two sets are disjoint by construction), the random
+actor's weights and the noise. The same arguments give the same run.
+
+**Resumable folder** (``out=``), the pattern of :mod:`koopctl.sweep`: ``learn.json`` (settings,
+versions, run history), ``data.npz`` (every training transition), ``evaluations.csv`` (one row
+per evaluation episode and iteration), ``history.csv`` (one row per finished iteration: the
+commit record, rewritten atomically after the other files), ``model/`` (the latest model,
+:func:`koopctl.load` reads it), ``learning_curve.png``, and for DKRC ``dkrc_warm.pt`` (the
+trainer's weights, for the next warm start). Rerunning into the folder resumes after the last
+finished iteration (an iteration interrupted half-way runs again, its episodes and evaluation
+rows cut away), and gives the rows an uninterrupted run gives; a larger ``iterations`` extends a
+finished run. A resume with other settings is refused, naming the setting; a lock file keeps two
+learners out of one folder.
+"""
+from __future__ import annotations
+
+import copy
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Mapping, Optional, Sequence, Union
+
+import numpy as np
+
+from ._validation import KoopctlError, check_positive_int
+from .data import Dataset
+
+__all__ = ["learn", "LearningResult", "LearnError", "default_evaluation", "plot_learning_curves",
+           "HISTORY_COLUMNS"]
+
+_FORMAT = 1
+#: History columns before the per-start ``return_<start>``, ``std_<start>``, ``success_<start>``.
+HISTORY_COLUMNS = ["iteration", "episodes", "env_samples", "new_samples", "train_return",
+                   "collect_s", "fit_s", "eval_s", "wall_s", "n_lift", "solver_failures"]
+
+
+class LearnError(KoopctlError, ValueError):
+    """Arguments or an output folder that :func:`learn` cannot run with; raised before any work."""
+
+
+@dataclass
+class LearningResult:
+    """What :func:`learn` returns.
+
+    Attributes
+    ----------
+    model : KoopmanModel
+        The model after the last iteration.
+    data : Dataset
+        Every training transition, in the order collected (``episode_ids`` count from 0;
+        ``meta["env_seeds"]``, ``meta["iterations"]`` give each episode's env seed and iteration).
+    history : pandas.DataFrame
+        One row per iteration (0: the initial fit): ``iteration``, ``episodes`` (training
+        episodes so far), ``env_samples`` (transitions fitted on), ``new_samples``,
+        ``train_return`` (mean return of this iteration's training episodes, noise included),
+        ``collect_s``, ``fit_s``, ``eval_s``, ``wall_s`` (seconds; wall_s cumulative over
+        iterations), ``n_lift``, ``solver_failures`` (evaluation steps), and per evaluation
+        start ``return_<start>`` (mean), ``std_<start>``, ``success_<start>`` (rate).
+    evaluations : pandas.DataFrame
+        :func:`koopctl.evaluate`'s rows for every iteration and start, with ``iteration``.
+    controller : callable
+        The controller built on :attr:`model`.
+    out : Path or None
+        The output folder.
+    """
+
+    model: Any
+    data: Dataset
+    history: Any
+    evaluations: Any
+    controller: Any
+    out: Optional[Path] = None
+
+
+# ---------------------------------------------------------------------------------- defaults
+def default_evaluation(env) -> dict[str, list[int]]:
+    """The evaluation seeds: reset seeds 0–49, and hanging seeds 0–19 where the preset has that start.
+
+    ``"hanging"`` is the DKRC paper's swing-up start (the pendulum's); other presets get the
+    50 reset seeds only.
+    """
+    ev = {"reset": list(range(50))}
+    if "hanging" in env.starts:
+        ev["hanging"] = list(range(20))
+    return ev
+
+
+def _default_model():
+    from .dictionaries import Polynomial
+    from .model import KoopmanModel
+
+    return KoopmanModel(Polynomial(2), form="bilinear")
+
+
+def _default_controller(env) -> Callable[[Any], Any]:
+    from .controllers import LinearMPC
+
+    def controller(model):
+        return LinearMPC(model, 30, env.Q, env.R, env.action_bounds)
+
+    controller.__qualname__ = "LinearMPC(model, 30, env.Q, env.R, env.action_bounds)"
+    return controller
+
+
+# ---------------------------------------------------------------------------------- episodes
+def _episode_seed(seed: int, iteration: int, k: int, forbidden: frozenset) -> tuple[int, Any]:
+    """(env seed, numpy Generator) of training episode k of ``iteration``; env seed not in ``forbidden``."""
+    ss = np.random.SeedSequence((seed, iteration, k))
+    words = ss.generate_state(8, dtype=np.uint32)
+    env_seed = next((int(w) for w in words if int(w) not in forbidden), None)
+    if env_seed is None:  # pragma: no cover - 8 draws from 2**32 all among the evaluation seeds
+        raise LearnError(f"no training env seed outside the evaluation seeds for {(seed, iteration, k)}")
+    return env_seed, np.random.default_rng(ss)
+
+
+def _noisy(ctrl: Callable, env, rng, theta: float, sigma: float) -> Callable:
+    """``clip(ctrl(x) + h ε, low, high)`` with OU noise ε (in half-widths h of the bounds)."""
+    from ._validation import as_1d
+
+    low, high = env.action_bounds
+    half = 0.5 * (high - low)
+    m = env.n_input
+    eps = np.zeros(m)
+
+    def policy(x):
+        nonlocal eps
+        u = as_1d(ctrl(x), "controller output", size=m) + half * eps
+        eps = eps - theta * eps + sigma * rng.standard_normal(m)
+        return np.clip(u, low, high)
+
+    return policy
+
+
+def _collect(env, ctrl, iteration: int, episodes: int, steps: int, seed: int, start: str,
+             forbidden: frozenset, theta: float, sigma: float):
+    """Training episodes of one iteration: (states, inputs, env seeds, returns)."""
+    from .envs import rollout
+    from .envs.episodes import _episode_policy
+
+    S, U, seeds, returns = [], [], [], []
+    for k in range(episodes):
+        env_seed, rng = _episode_seed(seed, iteration, k, forbidden)
+        if ctrl is None:  # the initial episodes: kc.collect's random actor and OU noise
+            pol = _episode_policy("random", rng, env, theta, sigma)
+        else:
+            if callable(getattr(ctrl, "reset", None)):
+                ctrl.reset()
+            pol = _noisy(ctrl, env, rng, theta, sigma)
+        out = rollout(env, pol, env_seed, steps=steps, start=start, phases=False)
+        S.append(out["states"])
+        U.append(out["inputs"])
+        seeds.append(env_seed)
+        returns.append(float(out["rewards"].sum()))
+    return S, U, seeds, returns
+
+
+# ---------------------------------------------------------------------------------- fitting
+def _is_dkrc(model) -> bool:
+    from .dkrc import DKRC
+
+    return isinstance(model, DKRC)
+
+
+def _fit(template, trainer, data: Dataset, goal):
+    """Fit a fresh copy of a KoopmanModel template, or the (warm-started) DKRC trainer."""
+    if trainer is not None:
+        return trainer.fit(data, None, goal=goal)
+    return copy.deepcopy(template).fit(data, goal=goal)
+
+
+def _describe_model(model) -> str:
+    if _is_dkrc(model):
+        p = model.get_params()
+        p.pop("num_threads", None)
+        return "DKRC(" + json.dumps(p, sort_keys=True) + ")"
+    return repr(model)
+
+
+def _describe_controller(controller) -> str:
+    return getattr(controller, "__qualname__", None) or repr(controller)
+
+
+# ---------------------------------------------------------------------------------- the folder
+def _atomic_write(path: Path, data: bytes) -> None:
+    from .sweep import _atomic_write as write
+
+    write(path, data)
+
+
+class _Folder:
+    def __init__(self, out: Path):
+        self.out = out
+        self._lock = None
+
+    def open(self) -> None:
+        self.out.mkdir(parents=True, exist_ok=True)
+        self._lock = open(self.out / ".lock", "w")
+        try:
+            import fcntl
+
+            fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except ImportError:  # pragma: no cover - not POSIX
+            pass
+        except OSError:
+            self._lock.close()
+            self._lock = None
+            raise LearnError(f"{self.out} is in use by another learner (it holds {self.out / '.lock'})")
+
+    def close(self) -> None:
+        if self._lock is not None:
+            self._lock.close()
+            self._lock = None
+
+    def read_meta(self) -> dict:
+        path = self.out / "learn.json"
+        if not path.exists():
+            return {}
+        try:
+            return json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise LearnError(f"cannot read {path}: {exc}; use a new output folder") from None
+
+    def write_meta(self, meta: dict) -> None:
+        _atomic_write(self.out / "learn.json", (json.dumps(meta, indent=2, default=str) + "\n").encode())
+
+
+def _check_settings(old: dict, new: dict, out: Path) -> None:
+    old = old.get("settings")
+    if old is None:
+        return
+    new = json.loads(json.dumps(new, default=str))
+    diff = [k for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
+    if diff:
+        k = diff[0]
+        raise LearnError(f"{out} holds a run with {k}={old.get(k)!r}, this one has {k}={new.get(k)!r} "
+                         f"(differing settings: {', '.join(diff)}); resume only with the same "
+                         f"settings, or use a new output folder")
+
+
+def _csv_bytes(df) -> bytes:
+    return df.to_csv(index=False, lineterminator="\n").encode()
+
+
+# ---------------------------------------------------------------------------------- learn
+def learn(
+    env: Any,
+    model: Any = None,
+    controller: Optional[Callable[[Any], Any]] = None,
+    initial_episodes: int = 10,
+    iterations: int = 4,
+    episodes_per_iteration: int = 5,
+    steps: Optional[int] = None,
+    seed: int = 0,
+    start: str = "reset",
+    ou_theta: float = 0.15,
+    ou_sigma: float = 0.2,
+    initial_ou_theta: float = 0.15,
+    initial_ou_sigma: float = 0.2,
+    evaluation: Optional[Mapping[str, Sequence[int]]] = None,
+    evaluation_steps: Optional[int] = None,
+    out: Optional[Union[str, os.PathLike]] = None,
+    progress: bool = True,
+    figure: bool = True,
+) -> LearningResult:
+    """Learn a Koopman model and its controller in closed loop with the real environment.
+
+    See the module notes for the loop, the seeds and the output folder.
+
+    Parameters
+    ----------
+    env : EnvPreset
+        From :func:`koopctl.make_env`.
+    model : KoopmanModel or DKRC, optional
+        The model to learn, unfitted: a :class:`~koopctl.KoopmanModel` template (a fresh copy is
+        fitted on all the data every iteration) or a :class:`~koopctl.DKRC` trainer (a copy with
+        ``warm_start=True`` is refitted every iteration, starting from its previous weights; it
+        trains on all the data and stops early on it). Default
+        ``KoopmanModel(Polynomial(2), form="bilinear")``.
+    controller : callable, optional
+        ``controller(model) -> ctrl``, the controller built on each fitted model. Default
+        ``LinearMPC(model, 30, env.Q, env.R, env.action_bounds)``.
+    initial_episodes : int
+        Episodes of the random actor (with OU noise) before the first fit.
+    iterations : int
+        Closed-loop iterations after the first fit (0: the initial fit only).
+    episodes_per_iteration : int
+        Training episodes of the noisy controller per iteration.
+    steps : int, optional
+        Steps per training episode; default the env's time limit (Pendulum-v1: 200). An
+        episode that terminates earlier (a lander crash) is kept as it is.
+    seed : int
+        Seed of the learner: every training episode's env seed, actor and noise (see module notes).
+    start : str
+        Start of the training episodes, one of ``env.starts``.
+    ou_theta, ou_sigma : float
+        OU exploration noise added to the controller's input (θ mean reversion per step, σ
+        per-step scale in half-widths of the bounds; stationary std σ / sqrt(1 − (1 − θ)²),
+        0.38 half-widths at the defaults).
+    initial_ou_theta, initial_ou_sigma : float
+        The same for the initial random episodes (:func:`koopctl.collect`'s defaults).
+    evaluation : mapping of start -> seeds, optional
+        Evaluation episodes after every fit, run without noise by :func:`koopctl.evaluate`;
+        default :func:`default_evaluation` (pendulum: reset seeds 0–49 and hanging 0–19).
+        Never used for training (training env seeds skip them).
+    evaluation_steps : int, optional
+        Steps per evaluation episode; default the env's time limit.
+    out : path, optional
+        Output folder: written after every iteration, resumed from when it exists.
+    progress : bool
+        A tqdm bar over iterations.
+    figure : bool
+        Write ``learning_curve.png`` into ``out`` at the end (needs ``out``).
+
+    Returns
+    -------
+    LearningResult
+
+    Raises
+    ------
+    LearnError
+        Bad arguments, an output folder written with other settings or in use.
+    """
+    import pandas as pd
+    from tqdm.auto import tqdm
+
+    from .envs import evaluate
+    from .envs.episodes import _check_preset
+
+    env = _check_preset(env)
+    template = _default_model() if model is None else model
+    from .model import KoopmanModel
+
+    if not (isinstance(template, KoopmanModel) or _is_dkrc(template)):
+        raise LearnError(f"model must be an unfitted koopctl.KoopmanModel or koopctl.DKRC, got "
+                         f"{type(template).__name__}")
+    make_ctrl = _default_controller(env) if controller is None else controller
+    if not callable(make_ctrl):
+        raise LearnError(f"controller must be callable as controller(model), got {type(make_ctrl).__name__}")
+    try:
+        initial_episodes = check_positive_int(initial_episodes, "initial_episodes")
+        iterations = check_positive_int(iterations, "iterations", minimum=0)
+        episodes_per_iteration = check_positive_int(episodes_per_iteration, "episodes_per_iteration")
+        seed = check_positive_int(seed, "seed", minimum=0)
+        steps = env._episode_steps(steps)
+        evaluation_steps = env._episode_steps(evaluation_steps)
+        env._check_start(start)
+    except (TypeError, ValueError) as exc:
+        raise LearnError(str(exc)) from None
+    for name, v in (("ou_theta", ou_theta), ("initial_ou_theta", initial_ou_theta)):
+        if not 0.0 <= float(v) < 2.0:
+            raise LearnError(f"{name} must be in [0, 2), got {v}")
+    for name, v in (("ou_sigma", ou_sigma), ("initial_ou_sigma", initial_ou_sigma)):
+        if not (math.isfinite(float(v)) and float(v) >= 0.0):
+            raise LearnError(f"{name} must be finite and >= 0, got {v}")
+    ev = default_evaluation(env) if evaluation is None else {
+        str(k): [check_positive_int(s, "evaluation seed", minimum=0) for s in v]
+        for k, v in evaluation.items()}
+    for s, seeds in ev.items():
+        env._check_start(s)
+        if not seeds:
+            raise LearnError(f"evaluation start {s!r} has no seeds")
+    forbidden = frozenset(ev.get(start, ()))
+    settings = {
+        "env": env.to_dict(), "model": _describe_model(template),
+        "controller": _describe_controller(make_ctrl), "initial_episodes": initial_episodes,
+        "episodes_per_iteration": episodes_per_iteration, "steps": steps, "seed": seed,
+        "start": start, "ou_theta": float(ou_theta), "ou_sigma": float(ou_sigma),
+        "initial_ou_theta": float(initial_ou_theta), "initial_ou_sigma": float(initial_ou_sigma),
+        "evaluation": ev, "evaluation_steps": evaluation_steps,
+    }
+    trainer = None
+    if _is_dkrc(template):
+        trainer = copy.deepcopy(template)
+        trainer.warm_start = True
+        trainer.progress = False
+
+    folder = None if out is None else _Folder(Path(out))
+    S: list = []
+    U: list = []
+    env_seeds: list[int] = []
+    ep_iter: list[int] = []
+    rows: list[dict] = []
+    evals: list = []
+    fitted = None
+    if folder is not None:
+        folder.open()
+    try:
+        meta = {} if folder is None else folder.read_meta()
+        if folder is not None:
+            _check_settings(meta, settings, folder.out)
+            rows, evals, S, U, env_seeds, ep_iter, fitted = _resume(folder.out, trainer)
+            if rows and fitted is None:  # a KoopmanModel template: refit on the data (deterministic)
+                fitted = _fit(template, None, _dataset(S, U, env_seeds, ep_iter, env, settings),
+                              env.goal)
+            run = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "resumed_after": len(rows) - 1
+                   if rows else None, "iterations": iterations}
+            meta = {"format": _FORMAT, "settings": settings,
+                    "versions": _versions(), "runs": list(meta.get("runs", [])) + [run]}
+            folder.write_meta(meta)
+        wall0 = rows[-1]["wall_s"] if rows else 0.0
+        bar = tqdm(total=iterations + 1, initial=len(rows), desc=f"learn {env.env_id}",
+                   unit="iter", disable=not progress)
+        try:
+            for it in range(len(rows), iterations + 1):
+                t0 = time.perf_counter()
+                ctrl = None if it == 0 else make_ctrl(fitted)
+                n_ep = initial_episodes if it == 0 else episodes_per_iteration
+                th, sg = ((initial_ou_theta, initial_ou_sigma) if it == 0 else (ou_theta, ou_sigma))
+                s_, u_, seeds_, rets = _collect(env, ctrl, it, n_ep, steps, seed, start, forbidden,
+                                                float(th), float(sg))
+                S += s_
+                U += u_
+                env_seeds += seeds_
+                ep_iter += [it] * n_ep
+                data = _dataset(S, U, env_seeds, ep_iter, env, settings)
+                t1 = time.perf_counter()
+                fitted = _fit(template, trainer, data, env.goal)
+                t2 = time.perf_counter()
+                ctrl = make_ctrl(fitted)
+                row_ev, frames = {}, []
+                fails = 0
+                for s, seeds in ev.items():
+                    df = evaluate(env, ctrl, seeds=seeds, start=s, steps=evaluation_steps, progress=False)
+                    frames.append(df.assign(iteration=it))
+                    row_ev[f"return_{s}"] = float(df["return"].mean())
+                    row_ev[f"std_{s}"] = float(df["return"].std(ddof=0))
+                    succ = df["success"]
+                    row_ev[f"success_{s}"] = (float(succ.astype(float).mean())
+                                              if succ.notna().all() else float("nan"))
+                    fails += int(df["solver_failures"].sum())
+                t3 = time.perf_counter()
+                row = {"iteration": it, "episodes": len(S), "env_samples": data.n_transitions,
+                       "new_samples": int(sum(u.shape[0] for u in u_)),
+                       "train_return": float(np.mean(rets)), "collect_s": round(t1 - t0, 3),
+                       "fit_s": round(t2 - t1, 3), "eval_s": round(t3 - t2, 3),
+                       "wall_s": round(wall0 + (t3 - t0), 3), "n_lift": int(fitted.n_lift_),
+                       "solver_failures": fails, **row_ev}
+                wall0 = row["wall_s"]
+                rows.append(row)
+                evals += frames
+                if folder is not None:
+                    _commit(folder.out, data, fitted, trainer, rows, evals)
+                bar.set_postfix_str(f"samples {row['env_samples']}, "
+                                    + ", ".join(f"{s} {row_ev[f'return_{s}']:.0f}" for s in ev))
+                bar.update(1)
+        finally:
+            bar.close()
+        if folder is not None:
+            meta["runs"][-1]["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S")
+            folder.write_meta(meta)
+    finally:
+        if folder is not None:
+            folder.close()
+    history = pd.DataFrame(rows)
+    history = history[[c for c in HISTORY_COLUMNS if c in history] +
+                       [c for c in history if c not in HISTORY_COLUMNS]]
+    evaluations = pd.concat(evals, ignore_index=True) if evals else pd.DataFrame()
+    data = _dataset(S, U, env_seeds, ep_iter, env, settings)
+    if folder is not None and figure:
+        plot_learning_curves({"learner": history}, folder.out / "learning_curve.png",
+                             starts=list(ev), title=f"Closed-loop learning on {env.env_id}")
+    return LearningResult(fitted, data, history, evaluations, make_ctrl(fitted),
+                          None if folder is None else folder.out)
+
+
+def _dataset(S, U, env_seeds, ep_iter, env, settings) -> Dataset:
+    meta = {"env": env.to_dict(), "seed": settings["seed"], "policy": "closed-loop learner",
+            "start": settings["start"], "episodes": len(S), "steps": settings["steps"],
+            "state_names": list(env.state_names), "input_names": list(env.input_names),
+            "env_seeds": list(env_seeds), "iterations": list(ep_iter)}
+    return Dataset.from_trajectories(S, U, meta=meta)
+
+
+def _versions() -> dict:
+    from .io import package_versions
+
+    return package_versions()
+
+
+def _commit(out: Path, data: Dataset, model, trainer, rows, evals) -> None:
+    """Write one finished iteration: data, model, warm-start weights, evaluations, then history."""
+    import pandas as pd
+
+    data.save(out / "data.npz")
+    model.save(out / "model")
+    if trainer is not None:
+        import torch
+
+        tmp = out / ".dkrc_warm.pt.tmp"
+        torch.save({"network": trainer.network_, "shift": trainer.shift_, "scale": trainer.scale_,
+                    "u0": trainer.u0_}, tmp)
+        os.replace(tmp, out / "dkrc_warm.pt")
+    _atomic_write(out / "evaluations.csv", _csv_bytes(pd.concat(evals, ignore_index=True)))
+    _atomic_write(out / "history.csv", _csv_bytes(pd.DataFrame(rows)))  # the commit record
+
+
+def _resume(out: Path, trainer):
+    """Finished iterations of a folder: (rows, evaluation frames, S, U, env seeds, iterations, model)."""
+    import pandas as pd
+
+    hist = out / "history.csv"
+    if not hist.exists():
+        return [], [], [], [], [], [], None
+    history = pd.read_csv(hist)
+    if history.empty:
+        return [], [], [], [], [], [], None
+    rows = history.to_dict("records")
+    last = rows[-1]
+    if not (out / "data.npz").exists():
+        raise LearnError(f"{out}: history.csv has iterations but data.npz is missing")
+    data = Dataset.load(out / "data.npz")
+    n_ep = int(last["episodes"])
+    if data.n_trajectories < n_ep:
+        raise LearnError(f"{out}: data.npz holds {data.n_trajectories} episodes, history.csv "
+                         f"{n_ep}; use a new output folder")
+    # episodes of an interrupted iteration (written before its history row) are cut away
+    S = [x for x in data.states[:n_ep]]
+    U = [u for u in data.inputs[:n_ep]]
+    env_seeds = list(data.meta["env_seeds"][:n_ep])
+    ep_iter = list(data.meta["iterations"][:n_ep])
+    evals = []
+    if (out / "evaluations.csv").exists():
+        ev = pd.read_csv(out / "evaluations.csv")
+        ev = ev[ev["iteration"] <= int(last["iteration"])]
+        evals = [g for _, g in ev.groupby("iteration", sort=True)]
+    fitted = None
+    if trainer is not None:
+        import torch
+
+        from .io import load
+
+        warm = torch.load(out / "dkrc_warm.pt", weights_only=False)
+        trainer.network_, trainer.shift_, trainer.scale_, trainer.u0_ = (
+            warm["network"], warm["shift"], warm["scale"], warm["u0"])
+        fitted = load(out / "model")
+    return rows, evals, S, U, env_seeds, ep_iter, fitted
+
+
+# ---------------------------------------------------------------------------------- figure
+def plot_learning_curves(curves: Mapping[str, Any], path: Union[str, os.PathLike],
+                         starts: Optional[Sequence[str]] = None, title: Optional[str] = None,
+                         references: Optional[Mapping[str, float]] = None) -> Path:
+    """Return (and success rate) against environment samples, one panel per evaluation start.
+
+    Parameters
+    ----------
+    curves : mapping of label -> DataFrame
+        Histories with ``env_samples`` and ``return_<start>`` (and optionally
+        ``success_<start>``) columns: :attr:`LearningResult.history`, or an RL learner's
+        evaluation during training in the same columns.
+    path : path-like
+        PNG to write.
+    starts : sequence of str, optional
+        The starts to plot (default: every ``return_<start>`` column of the first curve).
+    references : mapping of label -> float, optional
+        Horizontal reference lines (e.g. a target return) drawn on the first panel.
+    """
+    from .plots import _plt, _save
+
+    plt = _plt()
+    first = next(iter(curves.values()))
+    if starts is None:
+        starts = [c[len("return_"):] for c in first.columns if c.startswith("return_")]
+    fig, axes = plt.subplots(2, len(starts), figsize=(5.2 * len(starts), 6.4), sharex=True,
+                             squeeze=False)
+    for j, s in enumerate(starts):
+        ax, ax2 = axes[0, j], axes[1, j]
+        for label, h in curves.items():
+            if f"return_{s}" not in h:
+                continue
+            line, = ax.plot(h["env_samples"], h[f"return_{s}"], marker="o", ms=3.5, lw=1.6,
+                            label=label)
+            if f"success_{s}" in h:
+                ax2.plot(h["env_samples"], 100 * h[f"success_{s}"], marker="o", ms=3.5, lw=1.6,
+                         color=line.get_color(), label=label)
+        if j == 0:
+            for name, v in (references or {}).items():
+                ax.axhline(v, color="k", ls="--", lw=1.0)
+                ax.annotate(name, (ax.get_xlim()[0], v), fontsize=7, va="bottom")
+        ax.set_title(f"start '{s}'")
+        ax.set_ylabel("mean evaluation return")
+        ax2.set_ylabel("success rate (%)")
+        ax2.set_xlabel("environment samples (training transitions)")
+        ax2.set_ylim(-5, 105)
+        for a in (ax, ax2):
+            a.grid(True, alpha=0.3)
+    axes[0, -1].legend(fontsize=8, loc="lower right")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return _save(fig, path)

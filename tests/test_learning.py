@@ -1,0 +1,202 @@
+"""kc.learn: the closed-loop learner (collect with the controller, refit, evaluate, repeat)."""
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import koopctl as kc
+from koopctl.learning import LearnError, _episode_seed
+
+TIMING = ["collect_s", "fit_s", "eval_s", "wall_s"]
+EVAL = {"reset": [0, 1], "hanging": [0]}
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = kc.make_env("Pendulum-v1")
+    yield e
+    e.close()
+
+
+def _ctrl(env):
+    return lambda m: kc.LinearMPC(m, 5, env.Q, env.R, env.action_bounds)
+
+
+def _tiny(env, **kw):
+    args = dict(model=kc.KoopmanModel(kc.Polynomial(2), form="bilinear"), controller=_ctrl(env),
+                initial_episodes=2, iterations=1, episodes_per_iteration=2, steps=40, seed=3,
+                evaluation=EVAL, evaluation_steps=30, progress=False)
+    args.update(kw)
+    return kc.learn(env, **args)
+
+
+@pytest.fixture(scope="module")
+def result(env):
+    return _tiny(env)
+
+
+def test_env_samples_count_the_collected_episodes(result):
+    h, data = result.history, result.data
+    lengths = [u.shape[0] for u in data.inputs]
+    assert len(h) == 2 and list(h["iteration"]) == [0, 1]
+    assert list(h["episodes"]) == [2, 4]
+    assert list(h["env_samples"]) == [sum(lengths[:2]), sum(lengths)]
+    assert h["env_samples"].iloc[-1] == data.n_transitions == 4 * 40
+    assert list(h["new_samples"].cumsum()) == list(h["env_samples"])
+    assert data.meta["iterations"] == [0, 0, 1, 1]
+    # evaluation episodes are run but not counted
+    ev = result.evaluations
+    assert len(ev) == 2 * 3 and set(ev["iteration"]) == {0, 1}
+    assert (ev["steps"] == 30).all()
+
+
+def test_evaluation_columns_are_the_evaluate_means(result):
+    ev, h = result.evaluations, result.history.set_index("iteration")
+    for (it, start), g in ev.groupby(["iteration", "start"]):
+        assert h.loc[it, f"return_{start}"] == pytest.approx(g["return"].mean(), abs=1e-12)
+        assert h.loc[it, f"success_{start}"] == pytest.approx(g["success"].astype(float).mean())
+
+
+def test_evaluation_seeds_are_never_trained_on(result, env):
+    seeds = result.data.meta["env_seeds"]
+    assert len(seeds) == 4 and len(set(seeds)) == 4
+    assert not set(seeds) & set(EVAL["reset"])
+    # the seed scheme skips a forbidden seed: forbid the first draw and get the second
+    first, _ = _episode_seed(3, 0, 0, frozenset())
+    again, _ = _episode_seed(3, 0, 0, frozenset({first}))
+    assert again != first
+    assert first == int(np.random.SeedSequence((3, 0, 0)).generate_state(8, dtype=np.uint32)[0])
+    # the recorded starts are those env seeds: the first state is gymnasium's reset of that seed
+    for s, x in zip(seeds, result.data.states):
+        assert np.allclose(env.reset(s, start="reset"), x[0])
+
+
+def test_refit_equals_a_direct_fit_on_the_data(result, env):
+    direct = kc.KoopmanModel(kc.Polynomial(2), form="bilinear").fit(result.data, goal=env.goal)
+    for a in ("A_", "B_", "H_", "C_", "u0_"):
+        np.testing.assert_array_equal(getattr(result.model, a), getattr(direct, a))
+
+
+def test_exploration_is_the_documented_ou_noise(result, env):
+    """Replay a closed-loop training episode: u_t = clip(ctrl(x_t) + h ε_t), ε the seeded OU process."""
+    data, h = result.data, result.history
+    model0 = kc.KoopmanModel(kc.Polynomial(2), form="bilinear").fit(data.subset([0, 1]), goal=env.goal)
+    ctrl = _ctrl(env)(model0)
+    k = 2  # first episode of iteration 1
+    ss = np.random.SeedSequence((3, 1, 0))
+    rng = np.random.default_rng(ss)
+    X, U = data.states[k], data.inputs[k]
+    low, high = env.action_bounds
+    half = 0.5 * (high - low)
+    eps = np.zeros(1)
+    ctrl.reset()
+    for t in range(U.shape[0]):
+        u = np.clip(ctrl(X[t]) + half * eps, low, high)
+        eps = eps - 0.15 * eps + 0.2 * rng.standard_normal(1)
+        np.testing.assert_allclose(U[t], u, atol=1e-12)
+    assert h["train_return"].notna().all()
+
+
+def test_resume_equals_uninterrupted(env, tmp_path):
+    full = _tiny(env, iterations=2, out=tmp_path / "full", figure=False)
+    part = _tiny(env, iterations=1, out=tmp_path / "part", figure=False)
+    assert len(part.history) == 2
+    # an interrupted iteration: episodes appended to data.npz but no history row
+    data = kc.Dataset.load(tmp_path / "part" / "data.npz")
+    kc.Dataset.concatenate([data, data.subset([0])]).save(tmp_path / "part" / "data.npz")
+    resumed = _tiny(env, iterations=2, out=tmp_path / "part")
+    drop = lambda h: h.drop(columns=TIMING)  # noqa: E731
+    pd.testing.assert_frame_equal(drop(full.history), drop(resumed.history))
+    cols = ["iteration", "seed", "start", "return", "success", "steps"]
+    pd.testing.assert_frame_equal(full.evaluations[cols].reset_index(drop=True),
+                                  resumed.evaluations[cols].reset_index(drop=True), check_dtype=False)
+    assert full.data.meta["env_seeds"] == resumed.data.meta["env_seeds"]
+    for a, b in zip(full.data.states, resumed.data.states):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(full.model.H_, resumed.model.H_)
+    # the folder: files, a model that loads, the figure
+    out = tmp_path / "part"
+    for f in ("learn.json", "data.npz", "history.csv", "evaluations.csv", "learning_curve.png"):
+        assert (out / f).is_file(), f
+    np.testing.assert_array_equal(kc.load(out / "model").H_, resumed.model.H_)
+    assert len(pd.read_csv(out / "history.csv")) == 3
+    # a finished run rerun: nothing new
+    again = _tiny(env, iterations=2, out=out, figure=False)
+    pd.testing.assert_frame_equal(drop(again.history), drop(resumed.history), check_dtype=False)
+
+
+def test_resume_with_other_settings_is_refused(env, tmp_path):
+    _tiny(env, iterations=0, out=tmp_path / "r", figure=False)
+    with pytest.raises(LearnError, match="seed"):
+        _tiny(env, iterations=0, out=tmp_path / "r", seed=4)
+
+
+@pytest.mark.parametrize("kw, match", [
+    ({"initial_episodes": 0}, "initial_episodes"),
+    ({"ou_sigma": -1.0}, "ou_sigma"),
+    ({"start": "upside"}, "unknown start"),
+    ({"evaluation": {"reset": []}}, "no seeds"),
+    ({"model": "poly"}, "model must be"),
+])
+def test_bad_arguments(env, kw, match):
+    with pytest.raises((LearnError, ValueError), match=match):
+        _tiny(env, **kw)
+
+
+def test_plot_learning_curves(result, tmp_path):
+    from koopctl.learning import plot_learning_curves
+
+    p = plot_learning_curves({"a": result.history, "b": result.history}, tmp_path / "c.png",
+                             references={"target": -150.0})
+    assert p.is_file() and p.stat().st_size > 1000
+
+
+def test_cli_learn(tmp_path, capsys):
+    from koopctl.cli import main
+
+    out = tmp_path / "cli"
+    rc = main(["learn", "--dictionary", "edmd-poly", "--n-lift", "9", "--horizon", "5",
+               "--initial-episodes", "2", "--iterations", "1", "--episodes-per-iteration", "1",
+               "--steps", "30", "--eval-reset", "2", "--eval-hanging", "1", "--eval-steps", "20",
+               "--seed", "1", "--out", str(out), "--no-progress"])
+    assert rc == 0
+    h = pd.read_csv(out / "history.csv")
+    assert list(h["env_samples"]) == [60, 90]
+    assert "env_samples" in capsys.readouterr().out
+
+
+def test_dkrc_warm_start_continues_from_the_previous_weights(env):
+    torch = pytest.importorskip("torch")
+    data = kc.collect(env, episodes=3, steps=30, seed=0)
+    kw = dict(n_lift=6, hidden=(8,), epochs=2, horizon=3, horizon_ramp=1, batch_size=16,
+              random_state=0, progress=False, num_threads=1, form="bilinear")
+    tr = kc.DKRC(warm_start=True, **kw)
+    tr.fit(data, goal=env.goal)
+    before = {k: v.clone() for k, v in tr.network_.state_dict().items()}
+    shift = tr.shift_.copy()
+    tr.lr = 1e-14  # a refit that cannot move the weights: it must start where the last one ended
+    tr.fit(kc.collect(env, episodes=3, steps=30, seed=1), goal=env.goal)
+    for k, v in tr.network_.state_dict().items():
+        torch.testing.assert_close(v, before[k], rtol=0, atol=1e-10)
+    np.testing.assert_array_equal(tr.shift_, shift)  # the network keeps its standardisation
+    cold = kc.DKRC(**kw)
+    cold.fit(data, goal=env.goal)
+    cold.lr = 1e-14
+    cold.fit(kc.collect(env, episodes=3, steps=30, seed=1), goal=env.goal)
+    diff = max(float((v - before[k]).abs().max()) for k, v in cold.network_.state_dict().items())
+    assert diff > 1e-3  # without warm_start the refit starts from fresh random weights
+    assert kc.DKRC(**kw).get_params()["warm_start"] is False
+
+
+@pytest.mark.slow
+def test_learn_with_dkrc_resumes(env, tmp_path):
+    pytest.importorskip("torch")
+    kw = dict(model=kc.DKRC(n_lift=6, hidden=(8,), epochs=2, horizon=3, horizon_ramp=1,
+                            batch_size=16, num_threads=1, form="bilinear"), figure=False)
+    full = _tiny(env, iterations=2, out=tmp_path / "a", **kw)
+    _tiny(env, iterations=1, out=tmp_path / "b", **kw)
+    resumed = _tiny(env, iterations=2, out=tmp_path / "b", **kw)
+    cols = ["iteration", "episodes", "env_samples", "return_reset", "return_hanging"]
+    pd.testing.assert_frame_equal(full.history[cols], resumed.history[cols])
+    assert (tmp_path / "b" / "dkrc_warm.pt").is_file()
