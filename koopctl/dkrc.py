@@ -58,11 +58,17 @@ and the LQR success from near-upright starts jumps between 0 and 92 % as the wid
 (``DKRC(goal_width=...)``) measured no better (LQR 0–5 % of 20 starts at widths 0.5 and 1.0).
 See the README's controller benchmark.
 
-What limits it: with v entering through a constant B, a linear lift cannot represent the
-state-dependent effect of the torque on (cos θ, sin θ) (a bilinear term). On uncontrolled data
-the same trainer predicts 10 steps 30× better than EDMD; with inputs the sin θ error stays near
-0.18. Over 50 steps the energy-dependent frequency of the swing (a finite linear lift has fixed
-frequencies) leaves every lift, neural or RBF, close to the same error.
+What limits the linear form: with v entering through a constant B, a linear lift cannot
+represent the state-dependent effect of the torque on (cos θ, sin θ) (a bilinear term). On
+uncontrolled data the same trainer predicts 10 steps 30× better than EDMD; with inputs the sin θ
+error stays near 0.18. Over 50 steps the energy-dependent frequency of the swing (a finite linear
+lift has fixed frequencies) leaves every lift, neural or RBF, close to the same error.
+
+``form="bilinear"`` (same defaults; ``models/pendulum_dkrc_bilinear``) removes that floor: 10-step
+RMSE [0.019, 0.023, 0.118] on the same test split, 0.03, 0.07 and 0.13 of linear EDMD-RBF's
+(bilinear EDMD-RBF of the same size: [0.337, 0.261, 0.631]); on a second data seed
+[0.027, 0.025, 0.111], 0.04, 0.06 and 0.08 of EDMD-RBF's. Training ran all 25 epochs (best 22)
+in about 70 CPU seconds.
 """
 from __future__ import annotations
 
