@@ -249,8 +249,11 @@ class LinearMPC(_PlanController):
         else:
             self.qp = ocp.condensed_qp(solver=solver, solver_options=solver_options, kkt_tol=kkt_tol)
         self._lift = _Buffered(model_functions(self.model)["lift"])
-        self._rollout = (_Buffered(ocp.dynamics.mapaccum(horizon - 1)) if self.time_varying
-                         and horizon > 1 else None)
+        self._rollout = None
+        if self.time_varying and horizon > 1:  # the schedule's rollout, on MX (whole matrices)
+            zm, vm = ca.MX.sym("z", N), ca.MX.sym("v", m)
+            step = ca.Function("dynamics", [zm, vm], [self.model.form_.casadi_step(zm, vm)])
+            self._rollout = _Buffered(step.mapaccum(horizon - 1))
         self._setup_plan(ocp, u0, on_failure)
 
     def _control(self, x: np.ndarray) -> np.ndarray:
@@ -283,7 +286,9 @@ class LinearMPC(_PlanController):
         W_guess = None if shifted is None else shifted[1]
         n_solves = self.initial_iterations if (shifted is None and self.schedule == "plan") else 1
         best, iters, sol = None, 0, None
-        for _ in range(n_solves):
+        for i in range(n_solves):
+            if i > 0:
+                sched, W_guess = self._schedule(z0, best.W), best.W
             sol = self.qp.solve(z0, sched, W_guess)
             iters += max(sol.iterations, 0)
             if not sol.success:
@@ -292,7 +297,6 @@ class LinearMPC(_PlanController):
             best = sol
             if change < 1e-8:
                 break
-            sched, W_guess = self._schedule(z0, sol.W), sol.W
         self.last_iterations = iters
         self.last_kkt_residual = sol.kkt_residual
         if best is None:

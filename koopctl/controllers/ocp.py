@@ -930,30 +930,48 @@ class ScheduledQP:
             c.append(A @ c[-1] + f0)
         self._A, self._f0 = A, f0
 
-        s0 = ca.SX.sym("s0", n)
-        Sb = ca.SX.sym("S_schedule", n, L)
+        # on MX: a few dense matrix operations (the scalar SX graph of the same algebra was
+        # several times slower to evaluate for N = 24, L = 30)
+        s0 = ca.MX.sym("s0", n)
+        Sb = ca.MX.sym("S_schedule", n, L)
         Bfun = ca.Function("input_matrix", [s], [Bs]).map(L)
         Bk = Bfun(Sb)  # n × (L m)
         Lm = L * m
-        # outputs y_k = Jh s_k + h0 (k = 1..L−1) and y_L = JT s_L + hT0, s_k = A^k s0 + c_k + Σ Γ_kj w_j
-        rows = []
-        for k in range(1, L):
-            blocks = [ca.mtimes(ca.DM(Jh @ Apow[k - 1 - j]), Bk[:, j * m:(j + 1) * m]) if j < k
-                      else ca.SX(p, m) for j in range(L)]
-            rows.append(ca.horzcat(*blocks))
-        Y = ca.vertcat(*rows) if rows else ca.SX(0, Lm)
+        # outputs y_k = Jh s_k + h0 (k = 1..L−1) and y_L = JT s_L + hT0, s_k = A^k s0 + c_k + Σ Γ_kj w_j;
+        # every Markov block Jh A^q B_j at once, then Y_kj = (Jh A^(k−1−j)) B_j picked out of it
+        if L > 1:
+            Mstack = np.vstack([Jh @ Apow[q] for q in range(L - 1)])  # (L−1) p × n
+            MB = ca.mtimes(ca.DM(Mstack), Bk)                        # (L−1) p × L m
+            rows_mb = (L - 1) * p
+            zero = rows_mb * Lm  # index of an appended zero
+            idx = np.full(((L - 1) * p, Lm), zero, dtype=np.int64)
+            for k in range(1, L):
+                for j in range(k):
+                    q = k - 1 - j
+                    for r in range(p):
+                        for cc in range(m):
+                            # column-major position of MB[q p + r, j m + cc]
+                            idx[(k - 1) * p + r, j * m + cc] = (j * m + cc) * rows_mb + q * p + r
+            flat = ca.vertcat(ca.vec(MB), ca.MX.zeros(1, 1))
+            Y = ca.reshape(flat[idx.ravel(order="F").tolist()], (L - 1) * p, Lm)
+        else:
+            Y = ca.MX(0, Lm)
         GL = ca.horzcat(*[ca.mtimes(ca.DM(Apow[L - 1 - j]), Bk[:, j * m:(j + 1) * m]) for j in range(L)])
         YT = ca.mtimes(ca.DM(JT), GL)
-        y_free = ca.vertcat(*[ca.mtimes(ca.DM(Jh @ Apow[k]), s0) + ca.DM(Jh @ c[k] + h0)
-                              for k in range(1, L)]) if L > 1 else ca.SX(0, 1)
+        if L > 1:
+            Fstack = np.vstack([Jh @ Apow[k] for k in range(1, L)])
+            fstack = np.concatenate([Jh @ c[k] + h0 for k in range(1, L)])
+            y_free = ca.mtimes(ca.DM(Fstack), s0) + ca.DM(fstack)
+        else:
+            y_free = ca.MX(0, 1)
         yT_free = ca.mtimes(ca.DM(JT @ Apow[L]), s0) + ca.DM(JT @ c[L] + hT0)
         y0 = ca.mtimes(ca.DM(Jh), s0) + ca.DM(h0)
         Qb = ca.DM(np.kron(np.eye(L - 1), Q)) if L > 1 else ca.DM(0, 0)
         QY = ca.mtimes(Qb, Y)
         PYT = ca.mtimes(ca.DM(P), YT)
         H = 2 * (ca.mtimes(Y.T, QY) + ca.mtimes(YT.T, PYT)) + ca.DM(2 * np.kron(np.eye(L), R))
-        H = ca.densify(0.5 * (H + H.T))
-        g = ca.densify(2 * (ca.mtimes(QY.T, y_free) + ca.mtimes(PYT.T, yT_free)))
+        H = 0.5 * (H + H.T)
+        g = 2 * (ca.mtimes(QY.T, y_free) + ca.mtimes(PYT.T, yT_free))
         const = ca.bilin(ca.DM(Q), y0, y0) + ca.bilin(Qb, y_free, y_free) + ca.bilin(ca.DM(P), yT_free, yT_free)
         data = ca.Function("scheduled_qp_data", [s0, Sb], [H, g, const, Bk])
         self._data = data
