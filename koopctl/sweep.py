@@ -1315,6 +1315,9 @@ def make_figures(out: str | os.PathLike, env_id: str = "Pendulum-v1") -> list[Pa
       for the best DKRC configuration when that is another one (the paper's figures are of
       DKRC) (:func:`koopctl.plots.plot_phase_portrait`,
       :func:`koopctl.plots.plot_trajectories_3d`).
+    - ``phase_comparison.png``: that best Koopman configuration beside the best oracle one,
+      over the same level lines (:func:`koopctl.plots.plot_phase_comparison`), when the sweep
+      has an oracle row.
     """
     from . import plots
     from .envs import make_env
@@ -1342,6 +1345,17 @@ def make_figures(out: str | os.PathLike, env_id: str = "Pendulum-v1") -> list[Pa
         dkrc = part[part["dictionary"] == "dkrc"]
         if len(dkrc):
             picks.append(("_dkrc", dkrc))
+        oracle = part[part["dictionary"].isna()]
+        if len(koopman) and len(oracle):
+            panels = {}
+            for pick in (koopman, oracle):
+                best = pick.loc[pick["mean_return"].idxmax()]
+                panels[f"{_label(best.to_dict())}: mean return {best['mean_return']:.0f}, "
+                       f"success {100 * best['success_rate']:.0f} %"] = load_trajectories(
+                           out, best["config_id"])
+            written.append(plots.plot_phase_comparison(
+                env, panels, out / "phase_comparison.png",
+                title=f"The best Koopman configuration and the oracle, start '{start}'"))
         chosen = set()
         for suffix, pick in picks:
             best = pick.loc[pick["mean_return"].idxmax()]

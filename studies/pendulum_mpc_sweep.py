@@ -17,8 +17,9 @@ over energy level lines, state against time in 3-D). Rerunning into the same fol
 finished configurations are skipped. Prints the summary table at the end.
 
 Grid values come from the preset (the default study or ``--quick``), then ``--spec FILE``, then
-the flags given; the DKRC model is the repository's ``models/pendulum_dkrc`` unless a spec file or
-``--dkrc-model`` names another. The default grid has both model forms (``--forms linear
+the flags given; the DKRC models are the repository's ``models/pendulum_dkrc`` (linear rows) and
+``models/pendulum_dkrc_bilinear`` (bilinear rows) unless a spec file, ``--dkrc-model`` or
+``--dkrc-bilinear-model`` names another. The default grid has both model forms (``--forms linear
 bilinear``); its bilinear DKRC rows refit the shipped lift in bilinear form on the sweep's
 training data unless ``--dkrc-bilinear-model FOLDER`` names a saved bilinear DKRC model (none is
 used unless named). See ``--help`` and :mod:`koopctl.sweep` for what each axis means.
@@ -31,8 +32,10 @@ from pathlib import Path
 
 from koopctl.cli import add_sweep_arguments, run_sweep_from_args
 
-#: the repository's shipped DKRC pendulum model (a --spec file or --dkrc-model overrides it)
+#: the repository's shipped DKRC pendulum models, linear and bilinear (a --spec file,
+#: --dkrc-model or --dkrc-bilinear-model overrides them)
 DKRC_MODEL = Path(__file__).resolve().parents[1] / "models" / "pendulum_dkrc"
+DKRC_BILINEAR_MODEL = Path(__file__).resolve().parents[1] / "models" / "pendulum_dkrc_bilinear"
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -42,7 +45,8 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def main(argv=None):
-    return run_sweep_from_args(parse_args(argv), defaults={"dkrc_model": str(DKRC_MODEL)})
+    return run_sweep_from_args(parse_args(argv), defaults={
+        "dkrc_model": str(DKRC_MODEL), "dkrc_bilinear_model": str(DKRC_BILINEAR_MODEL)})
 
 
 if __name__ == "__main__":

@@ -435,7 +435,7 @@ def test_figures_from_a_sweep(tmp_path):
     spec = small_spec(starts=["near_upright", "hanging"], steps=60)
     run_standin(spec, tmp_path / "o", figures=True)
     for name in ["heatmap_return_near_upright.png", "heatmap_return_hanging.png",
-                 "phase_portrait.png", "trajectories_3d.png"]:
+                 "phase_portrait.png", "trajectories_3d.png", "phase_comparison.png"]:
         assert (tmp_path / "o" / name).stat().st_size > 10_000
 
 
