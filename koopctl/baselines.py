@@ -42,7 +42,7 @@ import json
 import os
 import time
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, Optional, Sequence
 
 import numpy as np
 
@@ -242,6 +242,7 @@ class RLPolicy:
         if low.shape != (self.n_input,) or high.shape != (self.n_input,):
             raise ValueError(f"action_bounds must be two ({self.n_input},) vectors")
         self.sb3_model = None
+        self.checkpoints: list = []  # (environment steps, RLPolicy) from train_rl(checkpoints=...)
         self.reset()
 
     def __repr__(self) -> str:
@@ -475,6 +476,34 @@ def _progress_callback(total: int, desc: str):
     return TqdmCallback()
 
 
+def _checkpoint_callback(marks: list, snaps: list, algo: str, torch):
+    """Copy the actor (as numpy layers) into ``snaps`` once the step count has reached each mark.
+
+    Taken at the start of a rollout (after the training on the steps so far) and at the end of
+    training, so a checkpoint at k steps is the actor trained on the first k' ≥ k steps (k' = k
+    when k is a multiple of the training frequency, as 200-step episodes are for the pendulum).
+    """
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class CheckpointCallback(BaseCallback):
+        # at the start of a rollout the actor has been trained on every step collected so far
+        def _snap(self):
+            while marks and self.num_timesteps >= marks[0]:
+                snaps.append((int(self.num_timesteps), _actor_layers(self.model, algo, torch)))
+                marks.pop(0)
+
+        def _on_rollout_start(self):
+            self._snap()
+
+        def _on_training_end(self):
+            self._snap()
+
+        def _on_step(self):
+            return True
+
+    return CheckpointCallback()
+
+
 def train_rl(
     env_preset: Any,
     algo: str = "ddpg",
@@ -483,6 +512,7 @@ def train_rl(
     hyperparams: Optional[dict[str, Any]] = None,
     progress: bool = True,
     num_threads: Optional[int] = None,
+    checkpoints: Sequence[int] = (),
 ) -> RLPolicy:
     """Train DDPG, TD3 or SAC with Stable-Baselines3 on a preset; return the policy.
 
@@ -504,13 +534,18 @@ def train_rl(
         Show a tqdm bar over environment steps.
     num_threads : int, optional
         torch intra-op threads during training (restored afterwards); None leaves torch's setting.
+    checkpoints : sequence of int
+        Environment-step counts at which a copy of the actor is kept (for a learning curve:
+        evaluate each with :func:`koopctl.evaluate`); they read nothing random, so the trained
+        policy is the same with or without them.
 
     Returns
     -------
     RLPolicy
         With ``meta["env_samples"]`` (transitions collected, = ``steps``) and
         ``meta["train_time_s"]`` (wall time of ``learn``); the SB3 model is kept in
-        ``sb3_model``.
+        ``sb3_model``, and ``checkpoints`` is a list of (environment steps, RLPolicy), one per
+        reached entry of ``checkpoints``.
 
     Raises
     ------
@@ -539,9 +574,14 @@ def train_rl(
     if num_threads is not None:
         torch.set_num_threads(check_positive_int(num_threads, "num_threads"))
     venv, raw = _vec_env(env_preset, sb3)
+    marks = sorted({check_positive_int(c, "checkpoint") for c in checkpoints})
+    snaps: list = []
     try:
         model = algo_cls("MlpPolicy", venv, seed=seed, device="cpu", verbose=0, **kwargs)
-        cb = _progress_callback(steps, f"{algo} {env_preset.env_id}") if progress else None
+        cbs = [_progress_callback(steps, f"{algo} {env_preset.env_id}")] if progress else []
+        if marks:
+            cbs.append(_checkpoint_callback(marks, snaps, algo, torch))
+        cb = None if not cbs else (cbs[0] if len(cbs) == 1 else sb3.common.callbacks.CallbackList(cbs))
         t0 = time.perf_counter()
         model.learn(total_timesteps=steps, callback=cb, progress_bar=False)
         train_time = time.perf_counter() - t0
@@ -566,4 +606,7 @@ def train_rl(
     }
     policy = RLPolicy(layers, env_preset.action_bounds, _jsonable(meta))
     policy.sb3_model = model
+    policy.checkpoints = [(k, RLPolicy(ls, env_preset.action_bounds,
+                                       _jsonable({**meta, "env_samples": k, "checkpoint": k})))
+                          for k, ls in snaps]
     return policy

@@ -22,7 +22,18 @@ Methods, each run by ``koopctl.evaluate`` in the real gymnasium environment on t
   collected data);
 - with ``--dkrc-budgets 5 20``: DKRC trained in the study on 5 and 20 freshly collected games
   (200 steps each), with the same controllers: how much data DKRC needs;
-- the oracle: MPC on the true pendulum model (needs no training data).
+- the oracle: MPC on the true pendulum model (needs no training data);
+- with ``--methods learn`` (in the default): the closed-loop Koopman learners of
+  :func:`koopctl.learn` (``--learners edmd dkrc``: EDMD ``Polynomial(2)`` and DKRC, both
+  bilinear, with LinearMPC L = 30; the learner's defaults, 6000 environment samples), once per
+  learner seed in ``--learn-seeds`` (default 0 1), each into its resumable folder
+  ``<out>/learn/<learner>_seed<s>``, evaluated on reset seeds = the evaluation seeds and hanging
+  seeds = the first 20 of them; the summary gets each learner's last iteration;
+- DDPG's learning curve: the policy after every ``--curve-every`` steps of the same training
+  (``train_rl(checkpoints=...)``), evaluated on the learners' evaluation seeds. It is kept next
+  to the shipped policy (``models/pendulum_ddpg/learning_curve.csv``) and recomputed (a DDPG
+  retraining) only when missing or made with other seeds; ``learning_curves.png`` puts it and
+  the learners' curves on the same axes (return against environment samples).
 
 Samples and training time: for RL, the environment transitions SB3 trained on and the wall time
 of ``learn``; for DKRC, the transitions of its training set (``meta_["n_transitions"]``), all
@@ -94,8 +105,8 @@ def parse_args(argv=None):
     p.add_argument("--nmpc-terminal", choices=["stage", "dare"], default="stage",
                    help="terminal weight of the DKRC NonlinearMPC (default 'stage': Q on the "
                         "final state; the best DKRC row of studies/controller_benchmark.py)")
-    p.add_argument("--methods", nargs="+", default=["rl", "mpc", "nmpc", "oracle"],
-                   choices=["rl", "lqr", "mpc", "nmpc", "oracle"],
+    p.add_argument("--methods", nargs="+", default=["rl", "mpc", "nmpc", "oracle", "learn"],
+                   choices=["rl", "lqr", "mpc", "nmpc", "oracle", "learn"],
                    help="which rows to run (lqr: the lander only)")
     p.add_argument("--dkrc", choices=["auto", "load", "train"], default="auto",
                    help="load models/pendulum_dkrc (auto: if present, else train)")
@@ -113,6 +124,12 @@ def parse_args(argv=None):
                    help="RL training steps on the lander (the Zoo uses 300000; default 50000)")
     p.add_argument("--lander-episodes", type=int, default=50, help="evaluation episodes on the lander (50)")
     p.add_argument("--lander-dkrc-model", type=Path, default=ROOT / "models" / "lander_dkrc")
+    p.add_argument("--learners", nargs="+", choices=["edmd", "dkrc"], default=["edmd", "dkrc"],
+                   help="closed-loop learners (pendulum, --methods learn)")
+    p.add_argument("--learn-seeds", type=int, nargs="+", default=[0, 1], help="learner seeds")
+    p.add_argument("--learn-iterations", type=int, default=None, help="default: kc.learn's")
+    p.add_argument("--curve-every", type=int, default=2000,
+                   help="DDPG learning curve: a checkpoint every this many steps (default 2000)")
     p.add_argument("--threads", type=int, default=1, help="torch threads for training (default 1)")
     p.add_argument("--out", type=Path, default=Path("results/pendulum_vs_ddpg"))
     p.add_argument("--quick", action="store_true", help="tiny settings, for the tests")
@@ -128,6 +145,13 @@ def parse_args(argv=None):
         a.episode_steps = 60
         a.dkrc_episodes, a.dkrc_epochs = 12, 3 if a.dkrc_epochs is None else a.dkrc_epochs
         a.lander_steps, a.lander_episodes = 300, 1
+        a.curve_every = 200
+        a.learn_kw = {"initial_episodes": 2, "iterations": 1, "episodes_per_iteration": 1,
+                      "steps": 60, "evaluation_steps": 60}
+    else:
+        a.learn_kw = {}
+    if a.learn_iterations is not None:
+        a.learn_kw["iterations"] = a.learn_iterations
     a.eval_seeds = a.seeds if a.seeds is not None else list(range(a.seed_offset, a.seed_offset + a.episodes))
     return a
 
@@ -349,13 +373,129 @@ def run(env, tag: str, out: Path, a, rl_steps: int, seeds: list[int], starts: li
     return summary
 
 
+# ---------------------------------------------------------------------------------- closed loop
+def learner_evaluation(seeds: list[int]) -> dict[str, list[int]]:
+    """The learners' evaluation seeds: reset = the study's seeds, hanging = the first 20 of them."""
+    return {"reset": list(seeds), "hanging": list(seeds)[:20]}
+
+
+def run_learners(env, a) -> tuple[list[dict], dict]:
+    """The closed-loop learners: summary rows (last iteration) and their histories, by label."""
+    ev = learner_evaluation(a.eval_seeds)
+    Q, R, bounds = env.Q, env.R, env.action_bounds
+
+    def controller(m):
+        return kc.LinearMPC(m, 30, Q, R, bounds)
+
+    controller.__qualname__ = "LinearMPC(model, 30, env.Q, env.R, env.action_bounds)"
+    rows, curves = [], {}
+    for name in a.learners:
+        for s in a.learn_seeds:
+            if name == "edmd":
+                model = kc.KoopmanModel(kc.Polynomial(2), form="bilinear")
+                label = f"EDMD closed loop (seed {s})"
+            else:
+                kw = {"form": "bilinear", "random_state": s, "num_threads": a.threads}
+                if a.dkrc_epochs is not None:
+                    kw["epochs"] = a.dkrc_epochs
+                model = kc.DKRC(**kw)
+                label = f"DKRC closed loop (seed {s})"
+            t0 = time.perf_counter()
+            res = kc.learn(env, model=model, controller=controller, seed=s, evaluation=ev,
+                           out=a.out / "learn" / f"{name}_seed{s}", progress=not a.no_progress,
+                           **a.learn_kw)
+            h = res.history
+            curves[label] = h
+            last = h.iloc[-1]
+            print(f"{label}: {int(last.env_samples)} samples, " + ", ".join(
+                f"{st} {last[f'return_{st}']:.1f} / {last[f'success_{st}']:.0%}" for st in ev)
+                + f" ({time.perf_counter() - t0:.0f} s this run)")
+            for st, seeds in ev.items():
+                g = res.evaluations[(res.evaluations.iteration == last.iteration)
+                                    & (res.evaluations.start == st)]
+                rows.append({
+                    "method": f"{label} + LinearMPC", "start": st, "episodes": len(seeds),
+                    "mean_return": last[f"return_{st}"], "std_return": last[f"std_{st}"],
+                    "success_rate": last[f"success_{st}"],
+                    "mean_steps_to_success": pd.to_numeric(g["steps_to_success"], errors="coerce").mean(),
+                    "env_samples": int(last.env_samples), "train_samples": int(last.env_samples),
+                    "train_time_s": round(float(h["fit_s"].sum()), 1),
+                    "median_solve_ms": g["median_solve_ms"].median(),
+                    "solver_failures": int(g["solver_failures"].sum()),
+                    "bound_violations": int(g["bound_violations"].sum()),
+                    "eval_wall_s": round(float(h["eval_s"].iloc[-1]), 1),
+                })
+    return rows, curves
+
+
+def ddpg_curve(env, a) -> pd.DataFrame:
+    """DDPG's return against environment samples on the learners' evaluation seeds.
+
+    Read from ``<policy-dir>/pendulum_ddpg/learning_curve.csv`` when it was made with these seeds,
+    steps and checkpoints; otherwise DDPG is retrained with checkpoints (the same training as the
+    shipped policy: the checkpoints read nothing random) and each checkpoint evaluated.
+    """
+    ev = learner_evaluation(a.eval_seeds)
+    marks = list(range(a.curve_every, a.steps + 1, a.curve_every))
+    tag = json.dumps({"evaluation": ev, "steps": a.steps, "seed": a.seed, "checkpoints": marks},
+                     sort_keys=True)
+    shipped = a.policy_dir / "pendulum_ddpg"
+    path = shipped / "learning_curve.csv"
+    if not a.quick and path.is_file():
+        df = pd.read_csv(path)
+        if "settings" in df and df["settings"].iloc[0] == tag:
+            print(f"DDPG learning curve: loaded {path}")
+            return df
+    t0 = time.perf_counter()
+    pol = train_rl(env, "ddpg", steps=a.steps, seed=a.seed, hyperparams=a.hyperparams,
+                   progress=not a.no_progress, num_threads=a.threads, checkpoints=marks)
+    train_s = time.perf_counter() - t0
+    rows = []
+    for k, p in pol.checkpoints:
+        row = {"env_samples": k}
+        for st, seeds in ev.items():
+            df = kc.evaluate(env, p, seeds=seeds, start=st, steps=a.episode_steps, progress=False)
+            row[f"return_{st}"] = df["return"].mean()
+            row[f"std_{st}"] = df["return"].std(ddof=0)
+            row[f"success_{st}"] = df["success"].astype(float).mean()
+        rows.append(row)
+    df = pd.DataFrame(rows).assign(train_time_s=round(train_s, 1), settings=tag)
+    same = False
+    if not a.quick and (shipped / "policy.json").is_file():
+        import numpy as np
+
+        X = np.random.default_rng(0).normal(size=(256, env.n_state))
+        same = bool(np.array_equal(RLPolicy.load(shipped).act(X), pol.act(X)))
+    dest = path if same else a.out / "ddpg_learning_curve.csv"
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    df.to_csv(dest, index=False)
+    print(f"DDPG learning curve: retrained in {train_s:.0f} s, final policy "
+          f"{'equals' if same else 'differs from'} the shipped one; wrote {dest}")
+    return df
+
+
 def main(argv=None) -> pd.DataFrame:
     a = parse_args(argv)
     parts, written = [], []
     if not a.lander_only:
         env = kc.make_env("Pendulum-v1")
-        parts.append(run(env, "pendulum", a.out, a, a.steps, a.eval_seeds, a.starts, a.dkrc_model,
-                         a.dkrc_episodes, 200 if not a.quick else 60).assign(env=env.env_id))
+        summary = run(env, "pendulum", a.out, a, a.steps, a.eval_seeds, a.starts, a.dkrc_model,
+                      a.dkrc_episodes, 200 if not a.quick else 60)
+        if "learn" in a.methods:
+            rows, curves = run_learners(env, a)
+            summary = pd.concat([summary, pd.DataFrame(rows)], ignore_index=True)
+            summary.to_csv(a.out / "summary.csv", index=False)
+            if "rl" in a.methods:
+                curves = {"DDPG (SB3, RL Zoo settings)": ddpg_curve(env, a), **curves}
+            from koopctl.learning import plot_learning_curves
+
+            plot_learning_curves(curves, a.out / "learning_curves.png",
+                                 references={"target −150": -150.0},
+                                 title="Pendulum-v1: evaluation return against environment samples")
+            pd.concat([h.assign(method=k) for k, h in curves.items()], ignore_index=True).to_csv(
+                a.out / "learning_curves.csv", index=False)
+            written.append(a.out / "learning_curves.png")
+        parts.append(summary.assign(env=env.env_id))
         written.append(a.out / "summary.csv")
     if a.lander:
         lander = kc.make_env("LunarLanderContinuous-v3",
