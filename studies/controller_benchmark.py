@@ -33,7 +33,11 @@ Rows (``koopctl.evaluate`` in the real gymnasium environment, every row on the s
   the choice and every candidate's score are in ``run.json``;
 - the linear reference: the exact linearisation of Pendulum-v1 at the top in (θ, θ̇), with
   ``LQR`` and ``LinearMPC`` on the same Q, R and bounds: what a perfect linear predictor can do;
-- the oracle: ``OracleMPC`` (true model, the env's cost, horizon ``--oracle-horizon``).
+- the oracle: ``OracleMPC`` (true model, the env's cost, horizon ``--oracle-horizon``), and
+  reference rows ``OracleMPC (cost=..., L=...)`` for every other combination of
+  ``--oracle-costs`` (``env``: the env's exact cost; ``preset``: the Koopman controllers' own
+  cost, the preset's Q and R on the state error) and ``--oracle-horizons``: what a perfect model
+  does with that cost and horizon.
 
 Starts: ``reset`` (gymnasium's, seeds 0 .. episodes−1), ``hanging`` (θ = π ± 0.1 at rest, seeds
 0 .. hanging−1) and ``near_upright`` (|θ| ≤ 0.5, |θ̇| ≤ 1, seeds 0 .. episodes−1), each shifted
@@ -110,6 +114,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--steps", type=int, default=None, help="steps per episode (env default 200)")
     p.add_argument("--horizon", type=int, default=30, help="horizon of LinearMPC and NonlinearMPC")
     p.add_argument("--oracle-horizon", type=int, default=60)
+    p.add_argument("--oracle-horizons", nargs="*", type=int, default=[],
+                   help="extra oracle rows at these horizons (each cost of --oracle-costs)")
+    p.add_argument("--oracle-costs", nargs="+", default=["env"], choices=["env", "preset"],
+                   help="costs of the extra oracle rows")
     p.add_argument("--data-episodes", type=int, default=100, help="games collected for DMD/EDMD")
     p.add_argument("--rbf-centers", type=int, default=21)
     p.add_argument("--seed", type=int, default=0, help="seed of the data collection and RBF centres")
@@ -297,6 +305,13 @@ def jobs_for(a, models) -> list[dict]:
     if not a.no_oracle:
         jobs.append(dict(model="true model", label="OracleMPC", horizon=a.oracle_horizon,
                          limit=None, make=lambda: kc.OracleMPC(ENV[0], horizon=a.oracle_horizon)))
+        for cost in a.oracle_costs:
+            for L in sorted(set(a.oracle_horizons) | ({a.oracle_horizon} if cost != "env" else set())):
+                if cost == "env" and L == a.oracle_horizon:
+                    continue
+                jobs.append(dict(model="true model", label=f"OracleMPC (cost={cost}, L={L})",
+                                 horizon=L, limit=None,
+                                 make=lambda L=L, c=cost: kc.OracleMPC(ENV[0], horizon=L, cost=c)))
     return jobs
 
 

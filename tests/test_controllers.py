@@ -622,3 +622,17 @@ def test_bilinear_linear_mpc_schedules_along_the_rollout_of_the_shifted_plan(bil
     expect = np.vstack([z2, m.form_.rollout(z2, shifted[:-1])])  # z̄_0 = z0, then the rollout
     np.testing.assert_allclose(seen["sched"], expect, atol=1e-10)
     np.testing.assert_allclose(seen["W"], shifted, atol=1e-12)
+
+
+def test_oracle_with_the_preset_cost_minimises_the_koopman_controllers_cost(env):
+    o = OracleMPC(env, horizon=10, cost="preset", n_starts=1)
+    np.testing.assert_array_equal(o.ocp.Q, env.Q)
+    np.testing.assert_array_equal(o.ocp.R, env.R)
+    th, thd = 2.5, -0.7
+    y = np.array(o.ocp.cost_output([th, thd])).ravel()
+    x = np.array([np.cos(th), np.sin(th), thd])
+    np.testing.assert_allclose(y, x - env.goal, atol=1e-15)  # the preset's state error
+    u = o(x)
+    assert o.last_success and -2.0 <= u[0] <= 2.0
+    with pytest.raises(ValueError, match="cost must be 'env' or 'preset'"):
+        OracleMPC(env, cost="reward")

@@ -111,6 +111,11 @@ class OracleMPC(_PlanController):
     n_starts : int
         Initial guesses tried at the first sample (1 to 5).
     on_failure : {"fallback", "raise"}
+    cost : {"env", "preset"}
+        ``"env"`` (default): the env's exact cost above. ``"preset"``: the preset's Q and R on
+        its state error [cos θ − 1, sin θ, θ̇] and the input, the cost every Koopman controller
+        minimises; with it the oracle measures what a perfect model achieves with that cost
+        and horizon (``studies/controller_benchmark.py``, ``--oracle-costs``).
 
     Attributes
     ----------
@@ -130,6 +135,7 @@ class OracleMPC(_PlanController):
         terminal: Union[str, Any] = "dare",
         n_starts: int = 5,
         on_failure: str = "fallback",
+        cost: str = "env",
     ) -> None:
         from .ocp import OptimalControlProblem
 
@@ -147,21 +153,31 @@ class OracleMPC(_PlanController):
         self.n_state, self.n_input = 3, 1
         low, high = (np.asarray(b, dtype=float).reshape(1) for b in env.action_bounds)
         self.bounds_ = (low, high)
+        if cost not in ("env", "preset"):
+            raise ValueError(f"cost must be 'env' or 'preset', got {cost!r}")
+        self.cost = cost
         f = pendulum_dynamics(params)
         s = ca.SX.sym("s", 2)
-        h = ca.Function("env_cost_output", [s], [ca.vertcat(_angle_normalize(s[0]), s[1])],
-                        ["s"], ["y"])
-        Q, R = np.diag([1.0, 0.1]), np.array([[0.001]])
+        wrapped = ca.Function("wrapped_state", [s], [ca.vertcat(_angle_normalize(s[0]), s[1])],
+                              ["s"], ["y"])
+        if cost == "env":
+            h = wrapped
+            Q, R = np.diag([1.0, 0.1]), np.array([[0.001]])
+        else:  # the preset's weights on its state error [cos θ − 1, sin θ, θ̇] (the Koopman cost)
+            h = ca.Function("preset_cost_output", [s], [ca.vertcat(ca.cos(s[0]) - 1, ca.sin(s[0]),
+                                                                   s[1])], ["s"], ["y"])
+            Q = np.asarray(env.Q, dtype=float)
+            R = np.asarray(env.R, dtype=float)
         if isinstance(terminal, str) and terminal == "dare":
-            # the DARE weight of the upright linearisation, applied to the wrapped output h (whose
+            # the DARE weight of the upright linearisation, applied to the wrapped output (whose
             # Jacobian upright is I): on the raw state a plan that goes over the top the other way
             # (θ → 2π) would pay (2π)²·P₁₁ at the end
             P = OptimalControlProblem(f, horizon, Q, R, cost_output=h, terminal_weight="dare").P
-            term_kw = dict(terminal_weight=P, terminal_output=h)
+            term_kw = dict(terminal_weight=P, terminal_output=wrapped)
         elif isinstance(terminal, str):
             term_kw = dict(terminal_weight=terminal)
         else:
-            term_kw = dict(terminal_weight=terminal, terminal_output=h)
+            term_kw = dict(terminal_weight=terminal, terminal_output=wrapped)
         ocp = OptimalControlProblem(f, horizon, Q, R, cost_output=h, input_bounds=(low, high),
                                     **term_kw)
         self.transcription = ocp.multiple_shooting(solver=solver, solver_options=solver_options)
