@@ -200,3 +200,20 @@ def test_learn_with_dkrc_resumes(env, tmp_path):
     cols = ["iteration", "episodes", "env_samples", "return_reset", "return_hanging"]
     pd.testing.assert_frame_equal(full.history[cols], resumed.history[cols])
     assert (tmp_path / "b" / "dkrc_warm.pt").is_file()
+
+
+def test_train_rl_checkpoints_do_not_change_the_training(env):
+    """DDPG's learning curve: checkpoints read nothing random; the last one is the final policy."""
+    pytest.importorskip("stable_baselines3")
+    from koopctl.baselines import train_rl
+
+    hp = {"learning_starts": 100, "policy_kwargs": {"net_arch": [16, 16]}}
+    a = train_rl(env, steps=400, seed=0, hyperparams=hp, progress=False, num_threads=1,
+                 checkpoints=[200, 400])
+    b = train_rl(env, steps=400, seed=0, hyperparams=hp, progress=False, num_threads=1)
+    X = np.random.default_rng(0).normal(size=(20, 3))
+    assert [k for k, _ in a.checkpoints] == [200, 400]
+    np.testing.assert_array_equal(a.act(X), b.act(X))
+    np.testing.assert_array_equal(a.checkpoints[-1][1].act(X), a.act(X))
+    assert not np.array_equal(a.checkpoints[0][1].act(X), a.act(X))  # trained between the two
+    assert a.checkpoints[0][1].meta["env_samples"] == 200
