@@ -325,6 +325,25 @@ def _refuse_state_bounds(ocp: "OptimalControlProblem", transcription: str) -> No
         )
 
 
+def _certify(stats: dict[str, Any], resid: float, kkt_tol: float, finite: bool = True
+             ) -> tuple[bool, str]:
+    """(success, status) of a box QP: the plugin's success, a finite answer and the box-QP
+    residual within ``kkt_tol`` (NaN fails too); the status says why an answer was rejected."""
+    solved = bool(stats.get("success", False))
+    ok = solved and finite and resid <= kkt_tol
+    status = _stat_status(stats)
+    if solved and not ok:
+        status = (f"{status} (rejected: box-QP residual {resid:.1e} > kkt_tol {kkt_tol:.0e})"
+                  if finite else f"{status} (rejected: non-finite answer)")
+    return ok, status
+
+
+def _box_residual_mx(w: ca.MX, H: Any, g: ca.MX, lb: Any, ub: Any) -> ca.MX:
+    """:func:`box_qp_residual` as a CasADi expression (evaluated inside a QP's Function)."""
+    r = w - ca.fmin(ca.fmax(w - (ca.mtimes(H, w) + g), lb), ub)
+    return ca.norm_inf(r) / (1 + ca.norm_inf(g))
+
+
 def _stat_status(stats: dict[str, Any]) -> str:
     st = stats.get("return_status", "")
     if not isinstance(st, str) or not st:
@@ -802,8 +821,7 @@ class CondensedQP:
         sol = self._qp(h=Hd, g=gm, lbx=lb, ubx=ub, x0=ca.vec(Wg))
         w = sol["x"]
         # box_qp_residual inside the Function (saves the numpy round trip every sample)
-        r = w - ca.fmin(ca.fmax(w - (ca.mtimes(Hd, w) + gm), lb), ub)
-        resid = ca.norm_inf(r) / (1 + ca.norm_inf(gm))
+        resid = _box_residual_mx(w, Hd, gm, lb, ub)
         self.function = ca.Function(
             "condensed_qp", [s0m, Wg], [ca.reshape(w, m, L), gm, resid],
             ["s0", "W_guess"], ["W", "g", "kkt_residual"],
@@ -817,10 +835,7 @@ class CondensedQP:
         elapsed = time.perf_counter() - t0
         stats = self._call.stats()
         resid = float(r[0])
-        ok = bool(stats.get("success", False)) and resid <= self.kkt_tol  # NaN fails too
-        status = _stat_status(stats)
-        if bool(stats.get("success", False)) and not ok:
-            status = f"{status} (rejected: box-QP residual {resid:.1e} > kkt_tol {self.kkt_tol:.0e})"
+        ok, status = _certify(stats, resid, self.kkt_tol)
         return w.copy(), ok, status, _stat_iterations(stats), resid, elapsed
 
     def solve(self, s0: Any, W_guess: Any = None) -> OCPSolution:
@@ -986,8 +1001,7 @@ class ScheduledQP:
         lb, ub = ca.DM(self.lbx), ca.DM(self.ubx)
         sol = self._qp(h=Hm, g=gm, lbx=lb, ubx=ub, x0=ca.vec(Wg))
         wv = sol["x"]
-        r = wv - ca.fmin(ca.fmax(wv - (ca.mtimes(Hm, wv) + gm), lb), ub)
-        resid = ca.norm_inf(r) / (1 + ca.norm_inf(gm))
+        resid = _box_residual_mx(wv, Hm, gm, lb, ub)
         cost = 0.5 * ca.bilin(Hm, wv, wv) + ca.dot(gm, wv) + cm
         # the time-varying model's prediction of the planned inputs
         sk, S_cols = s0m, [s0m]
@@ -1021,10 +1035,7 @@ class ScheduledQP:
         elapsed = time.perf_counter() - t0
         stats = self._call.stats()
         resid = float(r[0])
-        ok = bool(stats.get("success", False)) and resid <= self.kkt_tol and bool(np.all(np.isfinite(S)))
-        status = _stat_status(stats)
-        if bool(stats.get("success", False)) and not ok:
-            status = f"{status} (rejected: box-QP residual {resid:.1e} > kkt_tol {self.kkt_tol:.0e})"
+        ok, status = _certify(stats, resid, self.kkt_tol, bool(np.all(np.isfinite(S))))
         W = W.reshape(L, m).copy()
         if ok:
             W = np.clip(W, *ocp.input_bounds)
@@ -1161,10 +1172,7 @@ class RealTimeIteration:
         wl = W_lin.ravel()
         resid = box_qp_residual(H.reshape(self._Lm, self._Lm), g, dW, self.lbx - wl, self.ubx - wl)
         finite = bool(np.all(np.isfinite(S)) and np.all(np.isfinite(W)))
-        ok = bool(stats.get("success", False)) and finite and resid <= self.kkt_tol
-        status = _stat_status(stats)
-        if bool(stats.get("success", False)) and not ok:
-            status = f"{status} (rejected: box-QP residual {resid:.1e} > kkt_tol {self.kkt_tol:.0e})"
+        ok, status = _certify(stats, resid, self.kkt_tol, finite)
         alpha = 1.0
         J_lin = float(cost_lin[0])
         cost_out = float(cost[0])
