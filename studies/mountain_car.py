@@ -26,16 +26,20 @@ def main(argv=None) -> pd.DataFrame:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--seeds", type=int, default=10, help="evaluation games, seeds 1000.. (10)")
     p.add_argument("--out", type=Path, default=Path("results/mountain_car"))
+    p.add_argument("--horizon", type=int, default=30, help="horizon of the MPCs (30)")
+    p.add_argument("--form", default="linear", choices=sorted(kc.FORM_REGISTRY),
+                   help="model form (linear)")
     p.add_argument("--quick", action="store_true")
     a = p.parse_args(argv)
-    episodes, steps, centers, horizon, ev_steps = 40, 200, 40, 30, None
+    episodes, steps, centers, horizon, ev_steps = 40, 200, 40, a.horizon, None
     if a.quick:
         episodes, steps, centers, horizon, ev_steps, a.seeds = 4, 60, 10, 5, 30, 1
     a.out.mkdir(parents=True, exist_ok=True)
     env = kc.make_env("MountainCarContinuous-v0", goal=np.array([0.45, 0.0]),
                       Q=np.diag([10.0, 1.0]), R=np.array([[0.1]]))
     train = kc.collect(env, episodes=episodes, steps=steps, seed=0)
-    model = kc.KoopmanModel(kc.RBF(n_centers=centers, random_state=0)).fit(train, goal=env.goal)
+    model = kc.KoopmanModel(kc.RBF(n_centers=centers, random_state=0), form=a.form).fit(
+        train, goal=env.goal)
     print(f"{train}; model N = {model.n_lift_}, u0 = {np.round(model.u0_, 4).tolist()}, dt = {model.dt_}")
     ctrls = {"LQR": kc.LQR(model, env.Q, env.R, env.action_bounds),
              f"LinearMPC({horizon})": kc.LinearMPC(model, horizon, env.Q, env.R, env.action_bounds),
@@ -50,7 +54,8 @@ def main(argv=None) -> pd.DataFrame:
                                                    progress=False)
         df.insert(0, "controller", name)
         eps.append(df)
-        rows.append({"controller": name, "episodes": len(df), "mean_return": df["return"].mean(),
+        rows.append({"controller": name, "form": a.form, "episodes": len(df),
+                     "mean_return": df["return"].mean(),
                      "std_return": df["return"].std(),
                      "flag_pct": 100 * df["terminated"].mean(),
                      "mean_steps": df["steps"].mean(),
