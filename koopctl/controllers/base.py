@@ -30,10 +30,16 @@ class Controller:
     last_status : str
     last_iterations : int
     last_solve_time : float
+    compiled_ : bool
+        The per-step work runs as compiled C (``compile=True``).
     """
 
     n_state: int
     n_input: int
+    #: True when the per-step work runs as compiled C (``compile=True``; see
+    #: :mod:`koopctl.controllers.codegen`), and the names of the compiled parts.
+    compiled_: bool = False
+    compiled_parts_: tuple = ()
 
     def _init_status(self) -> None:
         self.last_success = True
@@ -72,6 +78,15 @@ class Controller:
 
     def _control(self, x: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
         raise NotImplementedError
+
+    def export(self, folder: Any, name: str = "koopctl_step") -> Any:
+        """Write one control step as self-contained C (source, header, ``main.c``, Makefile, README).
+
+        See :func:`koopctl.controllers.codegen.export_controller`; returns the folder (a Path).
+        """
+        from .codegen import export_controller
+
+        return export_controller(self, folder, name)
 
 
 # ----------------------------------------------------------------------------------- shared checks

@@ -39,6 +39,10 @@ class LQR(Controller):
         Input bounds ``(low, high)`` in the model's input units u (not v = u − u0).
     Q_lift : array_like, (N, N), optional
         A weight given directly in the lift instead of Q (then Q must be None).
+    compile : bool
+        Generate the lift as C, compile it with the system compiler and call the compiled
+        library (cached on disk; see :mod:`koopctl.controllers.codegen`). Without a compiler
+        a warning says so and the controller runs interpreted (``compiled_`` False).
 
     Attributes
     ----------
@@ -66,7 +70,7 @@ class LQR(Controller):
     """
 
     def __init__(self, model: Any, Q: Any, R: Any, bounds: Optional[tuple[Any, Any]] = None,
-                 Q_lift: Any = None) -> None:
+                 Q_lift: Any = None, compile: bool = False) -> None:
         self.model = check_model(model)
         Qs, Ql, Rs = state_weights(self.model, Q, R, Q_lift)
         C = self.model.C_
@@ -81,6 +85,10 @@ class LQR(Controller):
         self._lift = _Buffered(model_functions(self.model)["lift"])
         self._u0 = self.model.u0_.copy()
         self._init_status()
+        if compile:
+            from .codegen import compile_controller
+
+            compile_controller(self)
 
     def _control(self, x: np.ndarray) -> np.ndarray:
         z = self._lift(x)[0]

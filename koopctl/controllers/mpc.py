@@ -175,6 +175,12 @@ class LinearMPC(_PlanController):
         Bilinear models, ``schedule="plan"``: most QPs solved at the first sample after
         :meth:`reset`, each rescheduled along the previous one's plan (stops early once the
         inputs change by less than 1e-8).
+    compile : bool
+        Generate the per-sample Functions (lift, rollouts, the QP transcription with its
+        solver when the plugin generates code: ``"daqp"`` and ``"qrqp"`` do) as C, compile
+        them with the system compiler and call the compiled libraries (cached on disk; see
+        :mod:`koopctl.controllers.codegen`). Without a compiler, or for a plugin CasADi cannot
+        generate, a warning says so and that part runs interpreted (``compiled_`` False).
 
     Attributes
     ----------
@@ -216,6 +222,7 @@ class LinearMPC(_PlanController):
         kkt_tol: float = 1e-6,
         schedule: str = "plan",
         initial_iterations: int = 5,
+        compile: bool = False,
     ) -> None:
         self.model = check_model(model)
         horizon = check_positive_int(horizon, "horizon")
@@ -255,6 +262,10 @@ class LinearMPC(_PlanController):
             step = ca.Function("dynamics", [zm, vm], [self.model.form_.casadi_step(zm, vm)])
             self._rollout = _Buffered(step.mapaccum(horizon - 1))
         self._setup_plan(ocp, u0, on_failure)
+        if compile:
+            from .codegen import compile_controller
+
+            compile_controller(self)
 
     def _control(self, x: np.ndarray) -> np.ndarray:
         z0 = self._lift(x)[0].copy()
@@ -418,6 +429,12 @@ class NonlinearMPC(_PlanController):
         Largest accepted box-QP residual of an SQP step.
     prediction : {None, "relift", "lifted"}
         How the horizon is predicted (see above); None chooses by the model's form.
+    compile : bool
+        Generate the per-sample Functions (lift, dynamics, line-search objective, the real-time iteration with its
+        QP when the plugin generates code: ``"daqp"`` and ``"qrqp"`` do) as C, compile
+        them with the system compiler and call the compiled libraries (cached on disk; see
+        :mod:`koopctl.controllers.codegen`). Without a compiler, or for a plugin CasADi cannot
+        generate, a warning says so and that part runs interpreted (``compiled_`` False).
 
     Attributes
     ----------
@@ -456,6 +473,7 @@ class NonlinearMPC(_PlanController):
         on_failure: str = "fallback",
         kkt_tol: float = 1e-6,
         prediction: Optional[str] = None,
+        compile: bool = False,
     ) -> None:
         self.model = check_model(model)
         horizon = check_positive_int(horizon, "horizon")
@@ -526,6 +544,10 @@ class NonlinearMPC(_PlanController):
             self.transcription = ocp.multiple_shooting(solver=solver or "ipopt",
                                                        solver_options=solver_options)
         self._setup_plan(ocp, u0, on_failure)
+        if compile:
+            from .codegen import compile_controller
+
+            compile_controller(self)
 
     def _first_guesses(self) -> list[np.ndarray]:
         """Input plans (L, m) tried at the first sample: v = 0, then each finite bound held."""
