@@ -295,6 +295,8 @@ def _learn_model(args, n_state: int):
     if args.dictionary == "dkrc":
         kw = {"n_lift": args.n_lift, "form": args.form, "random_state": args.seed,
               "num_threads": args.threads, "progress": False}
+        if args.ridge is not None:
+            kw["ridge"] = args.ridge
         if args.dkrc_epochs is not None:
             kw["epochs"] = args.dkrc_epochs
         return kc.DKRC(**kw)
@@ -306,7 +308,7 @@ def _learn_model(args, n_state: int):
         if args.n_lift <= n_state:
             raise SystemExit(f"koopctl learn: --n-lift must exceed the state width {n_state} for edmd-rbf")
         lift = kc.RBF(n_centers=args.n_lift - n_state, random_state=args.seed)
-    return kc.KoopmanModel(lift, form=args.form)
+    return kc.KoopmanModel(lift, form=args.form, ridge=0.0 if args.ridge is None else args.ridge)
 
 
 def _cmd_learn(args) -> int:
@@ -330,7 +332,7 @@ def _cmd_learn(args) -> int:
     res = kc.learn(env, model=model, controller=controller, initial_episodes=args.initial_episodes,
                    iterations=args.iterations, episodes_per_iteration=args.episodes_per_iteration,
                    steps=args.steps, seed=args.seed, start=args.start, ou_theta=args.ou_theta,
-                   ou_sigma=args.ou_sigma, evaluation=evaluation, evaluation_steps=args.eval_steps,
+                   ou_sigma=args.ou_sigma, initial_policy=args.initial_policy, evaluation=evaluation, evaluation_steps=args.eval_steps,
                    out=args.out, progress=not args.no_progress, figure=not args.no_figures)
     cols = [c for c in res.history if not c.startswith("std_")]
     with pd.option_context("display.width", 250, "display.max_columns", 30,
@@ -356,6 +358,10 @@ def _add_learn_parser(sub) -> None:
     g.add_argument("--controller", choices=list(_CTRL_CLASS), default="mpc")
     g.add_argument("--horizon", type=int, default=30)
     g.add_argument("--initial-episodes", type=int, default=20)
+    g.add_argument("--initial-policy", choices=["random", "uniform"], default="random",
+                   help="base policy of the initial episodes (kc.collect's; default random)")
+    g.add_argument("--ridge", type=float, default=None,
+                   help="ridge of the least squares (default: the model's, 0 for DMD/EDMD)")
     g.add_argument("--iterations", type=int, default=4)
     g.add_argument("--episodes-per-iteration", type=int, default=10)
     g.add_argument("--steps", type=int, default=100, help="steps per training episode (default 100)")

@@ -3,19 +3,29 @@
 :func:`learn` is the model-based learner's loop against a real gymnasium environment:
 
 1. **initial data**: ``initial_episodes`` episodes of the random actor plus Ornstein–Uhlenbeck
-   noise (the data :func:`koopctl.collect` gathers), and a first fit;
+   noise (the data :func:`koopctl.collect` gathers; ``initial_policy="uniform"`` for its
+   uniform random inputs), and a first fit;
 2. each **iteration**: ``episodes_per_iteration`` episodes of the current controller with OU
    exploration noise added to its input, ``u_t = clip(ctrl(x_t) + h ε_t, low, high)`` (h the
    half-width of the bounds, ε_{t+1} = ε_t − θ ε_t + σ ξ_t, ξ_t ~ N(0, I), ε_0 = 0; the
-   input applied, after clipping, is the one recorded); the transitions are added to the data
-   and the model is refitted on all of it (a DKRC lift warm-started from its previous weights,
-   ``DKRC(warm_start=True)``);
+   input applied, after clipping, is the one recorded; the preset's phases are not applied, as
+   in :func:`koopctl.collect`); the transitions are added to the data and the model is refitted
+   on all of it (a DKRC lift warm-started from its previous weights, ``DKRC(warm_start=True)``);
 3. after the first fit and after every iteration, an **evaluation** of the controller without
    noise, by :func:`koopctl.evaluate`, on fixed evaluation seeds that are never trained on.
 
-``env_samples`` in the history is the number of transitions the model was fitted on, every one
-of them collected by the learner (evaluation episodes are not counted, as the RL Zoo does not
-count its evaluation episodes).
+**Fitting through the preset.** Every fit is on ``env.prepare_data(data)``, the part of the data
+the preset says a model should be fitted on, with u0 = ``env.equilibrium_input`` of that part
+where the preset has an estimate: the lander's recipe (upright free flight, the hover input;
+the data its random-data model lands with). For presets without these hooks (the pendulum, the
+generic preset) that is all the data and the model's own u0. A ``KoopmanModel`` template given
+an explicit ``u0`` keeps it. A DKRC trainer with a preset u0 trains its lift on the inputs
+centred at u0 and the model is refitted with that u0 (``studies/lunar_lander.py``'s recipe).
+
+``env_samples`` in the history is the number of transitions the learner collected for training,
+all of them (evaluation episodes are not counted, as the RL Zoo does not count its evaluation
+episodes); ``fit_samples`` is the part ``env.prepare_data`` keeps, the transitions the model was
+fitted on (equal to ``env_samples`` for presets without the hook).
 
 **Seeds.** Training episode ``k`` of iteration ``i`` (iteration 0: the initial episodes) draws
 everything from ``numpy.random.SeedSequence((seed, i, k))``: the env seed (32 bits, skipping any
@@ -54,7 +64,7 @@ __all__ = ["learn", "LearningResult", "LearnError", "default_evaluation", "plot_
 
 _FORMAT = 1
 #: History columns before the per-start ``return_<start>``, ``std_<start>``, ``success_<start>``.
-HISTORY_COLUMNS = ["iteration", "episodes", "env_samples", "new_samples", "train_return",
+HISTORY_COLUMNS = ["iteration", "episodes", "env_samples", "fit_samples", "new_samples", "train_return",
                    "collect_s", "fit_s", "eval_s", "wall_s", "n_lift", "solver_failures"]
 
 
@@ -75,7 +85,8 @@ class LearningResult:
         ``meta["env_seeds"]``, ``meta["iterations"]`` give each episode's env seed and iteration).
     history : pandas.DataFrame
         One row per iteration (0: the initial fit): ``iteration``, ``episodes`` (training
-        episodes so far), ``env_samples`` (transitions fitted on), ``new_samples``,
+        episodes so far), ``env_samples`` (training transitions collected), ``fit_samples``
+        (those ``env.prepare_data`` keeps, fitted on), ``new_samples``,
         ``train_return`` (mean return of this iteration's training episodes, noise included),
         ``collect_s``, ``fit_s``, ``eval_s``, ``wall_s`` (seconds; wall_s cumulative over
         iterations), ``n_lift``, ``solver_failures`` (evaluation steps), and per evaluation
@@ -156,7 +167,7 @@ def _noisy(ctrl: Callable, env, rng, theta: float, sigma: float) -> Callable:
 
 
 def _collect(env, ctrl, iteration: int, episodes: int, steps: int, seed: int, start: str,
-             forbidden: frozenset, theta: float, sigma: float):
+             forbidden: frozenset, theta: float, sigma: float, initial_policy: str = "random"):
     """Training episodes of one iteration: (states, inputs, env seeds, returns)."""
     from .envs import rollout
     from .envs.episodes import _episode_policy
@@ -165,7 +176,7 @@ def _collect(env, ctrl, iteration: int, episodes: int, steps: int, seed: int, st
     for k in range(episodes):
         env_seed, rng = _episode_seed(seed, iteration, k, forbidden)
         if ctrl is None:  # the initial episodes: kc.collect's random actor and OU noise
-            pol = _episode_policy("random", rng, env, theta, sigma)
+            pol = _episode_policy(initial_policy, rng, env, theta, sigma)
         else:
             if callable(getattr(ctrl, "reset", None)):
                 ctrl.reset()
@@ -185,11 +196,33 @@ def _is_dkrc(model) -> bool:
     return isinstance(model, DKRC)
 
 
-def _fit(template, trainer, data: Dataset, goal):
-    """Fit a fresh copy of a KoopmanModel template, or the (warm-started) DKRC trainer."""
+def _fit(template, trainer, data: Dataset, env):
+    """Fit a fresh copy of a KoopmanModel template, or the (warm-started) DKRC trainer.
+
+    On ``env.prepare_data(data)``, with u0 = ``env.equilibrium_input`` of it where the preset
+    has one (see the module notes). Returns (model, the data it was fitted on).
+    """
+    from .model import KoopmanModel
+
+    fit_data = env.prepare_data(data)
+    u0 = env.equilibrium_input(fit_data)
     if trainer is not None:
-        return trainer.fit(data, None, goal=goal)
-    return copy.deepcopy(template).fit(data, goal=goal)
+        if u0 is None:
+            return trainer.fit(fit_data, None, goal=env.goal), fit_data
+        u0 = np.asarray(u0, dtype=np.float64)
+        centred = Dataset.from_trajectories(fit_data.states, [u - u0 for u in fit_data.inputs],
+                                            meta=fit_data.meta)
+        lift = trainer.fit(centred, None, goal=env.goal)
+        meta = {**lift.meta_, "u0_source": "env.equilibrium_input of env.prepare_data(data)",
+                "trained_u0": np.asarray(trainer.u0_).tolist()}
+        model = KoopmanModel(lift.dictionary, ridge=trainer.ridge, u0=u0,
+                             goal_width=trainer.goal_width, weight_floor=trainer.weight_floor,
+                             form=trainer.form).fit(fit_data, env.goal, meta=meta)
+        return model, fit_data
+    model = copy.deepcopy(template)
+    if u0 is not None and model.u0 is None:
+        model.u0 = np.asarray(u0, dtype=np.float64)
+    return model.fit(fit_data, goal=env.goal), fit_data
 
 
 def _describe_model(model) -> str:
@@ -248,10 +281,15 @@ class _Folder:
         _atomic_write(self.out / "learn.json", (json.dumps(meta, indent=2, default=str) + "\n").encode())
 
 
+#: settings added after a folder format was first written, with the value older folders ran with
+_ADDED_SETTINGS = {"initial_policy": "random"}
+
+
 def _check_settings(old: dict, new: dict, out: Path) -> None:
     old = old.get("settings")
     if old is None:
         return
+    old = {**_ADDED_SETTINGS, **old}
     new = json.loads(json.dumps(new, default=str))
     diff = [k for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
     if diff:
@@ -280,6 +318,7 @@ def learn(
     ou_sigma: float = 0.2,
     initial_ou_theta: float = 0.15,
     initial_ou_sigma: float = 0.2,
+    initial_policy: str = "random",
     evaluation: Optional[Mapping[str, Sequence[int]]] = None,
     evaluation_steps: Optional[int] = None,
     out: Optional[Union[str, os.PathLike]] = None,
@@ -327,6 +366,9 @@ def learn(
         0.38 half-widths at the defaults).
     initial_ou_theta, initial_ou_sigma : float
         The same for the initial random episodes (:func:`koopctl.collect`'s defaults).
+    initial_policy : {"random", "uniform"}
+        The initial episodes' base policy, as in :func:`koopctl.collect`: an untrained random
+        actor (default) or uniform random inputs (the lander recipe's).
     evaluation : mapping of start -> seeds, optional
         Evaluation episodes after every fit, run without noise by :func:`koopctl.evaluate`;
         default :func:`default_evaluation` (pendulum: reset seeds 0–49 and hanging 0–19).
@@ -381,6 +423,8 @@ def learn(
     for name, v in (("ou_sigma", ou_sigma), ("initial_ou_sigma", initial_ou_sigma)):
         if not (math.isfinite(float(v)) and float(v) >= 0.0):
             raise LearnError(f"{name} must be finite and >= 0, got {v}")
+    if initial_policy not in ("random", "uniform"):
+        raise LearnError(f"initial_policy must be 'random' or 'uniform', got {initial_policy!r}")
     ev = default_evaluation(env) if evaluation is None else {
         str(k): [check_positive_int(s, "evaluation seed", minimum=0) for s in v]
         for k, v in evaluation.items()}
@@ -395,7 +439,7 @@ def learn(
         "episodes_per_iteration": episodes_per_iteration, "steps": steps, "seed": seed,
         "start": start, "ou_theta": float(ou_theta), "ou_sigma": float(ou_sigma),
         "initial_ou_theta": float(initial_ou_theta), "initial_ou_sigma": float(initial_ou_sigma),
-        "evaluation": ev, "evaluation_steps": evaluation_steps,
+        "initial_policy": initial_policy, "evaluation": ev, "evaluation_steps": evaluation_steps,
     }
     trainer = None
     if _is_dkrc(template):
@@ -419,8 +463,8 @@ def learn(
             _check_settings(meta, settings, folder.out)
             rows, evals, S, U, env_seeds, ep_iter, fitted = _resume(folder.out, trainer)
             if rows and fitted is None:  # a KoopmanModel template: refit on the data (deterministic)
-                fitted = _fit(template, None, _dataset(S, U, env_seeds, ep_iter, env, settings),
-                              env.goal)
+                fitted, _ = _fit(template, None, _dataset(S, U, env_seeds, ep_iter, env, settings),
+                                 env)
             run = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "resumed_after": len(rows) - 1
                    if rows else None, "iterations": iterations}
             meta = {"format": _FORMAT, "settings": settings,
@@ -436,14 +480,14 @@ def learn(
                 n_ep = initial_episodes if it == 0 else episodes_per_iteration
                 th, sg = ((initial_ou_theta, initial_ou_sigma) if it == 0 else (ou_theta, ou_sigma))
                 s_, u_, seeds_, rets = _collect(env, ctrl, it, n_ep, steps, seed, start, forbidden,
-                                                float(th), float(sg))
+                                                float(th), float(sg), initial_policy)
                 S += s_
                 U += u_
                 env_seeds += seeds_
                 ep_iter += [it] * n_ep
                 data = _dataset(S, U, env_seeds, ep_iter, env, settings)
                 t1 = time.perf_counter()
-                fitted = _fit(template, trainer, data, env.goal)
+                fitted, fit_data = _fit(template, trainer, data, env)
                 t2 = time.perf_counter()
                 ctrl = make_ctrl(fitted)
                 row_ev, frames = {}, []
@@ -459,6 +503,7 @@ def learn(
                     fails += int(df["solver_failures"].sum())
                 t3 = time.perf_counter()
                 row = {"iteration": it, "episodes": len(S), "env_samples": data.n_transitions,
+                       "fit_samples": fit_data.n_transitions,
                        "new_samples": int(sum(u.shape[0] for u in u_)),
                        "train_return": float(np.mean(rets)), "collect_s": round(t1 - t0, 3),
                        "fit_s": round(t2 - t1, 3), "eval_s": round(t3 - t2, 3),

@@ -217,3 +217,81 @@ def test_train_rl_checkpoints_do_not_change_the_training(env):
     np.testing.assert_array_equal(a.checkpoints[-1][1].act(X), a.act(X))
     assert not np.array_equal(a.checkpoints[0][1].act(X), a.act(X))  # trained between the two
     assert a.checkpoints[0][1].meta["env_samples"] == 200
+
+
+# ---------------------------------------------------------------------------------- preset hooks
+def test_presets_without_data_hooks_fit_on_everything(result, env):
+    assert env.prepare_data(result.data) is result.data and env.equilibrium_input(result.data) is None
+    assert list(result.history["fit_samples"]) == list(result.history["env_samples"])
+
+
+def test_fits_go_through_the_preset_data_hooks(tmp_path):
+    """Every fit is on env.prepare_data(data) with u0 = env.equilibrium_input of it; env_samples counts all."""
+    env = kc.make_env("Pendulum-v1")
+    env.prepare_data = lambda d: d.subset(list(range(1, d.n_trajectories)))  # drop the first episode
+    env.equilibrium_input = lambda d: np.array([0.25 + 1e-3 * d.n_trajectories])
+    res = _tiny(env, out=tmp_path / "hooks", figure=False)
+    h, data = res.history, res.data
+    assert list(h["env_samples"]) == [80, 160] and data.n_transitions == 160
+    assert list(h["fit_samples"]) == [40, 120]
+    fit_data = data.subset([1, 2, 3])
+    direct = kc.KoopmanModel(kc.Polynomial(2), form="bilinear", u0=np.array([0.253])).fit(fit_data, goal=env.goal)
+    np.testing.assert_array_equal(res.model.u0_, [0.253])
+    for a in ("A_", "B_", "H_", "C_"):
+        np.testing.assert_array_equal(getattr(res.model, a), getattr(direct, a))
+    # a template's own u0 wins over the preset's estimate
+    mine = _tiny(env, model=kc.KoopmanModel(kc.Polynomial(2), form="bilinear", u0="lift"),
+                 iterations=0)
+    lift_u0 = kc.KoopmanModel(kc.Polynomial(2), form="bilinear", u0="lift").fit(
+        mine.data.subset([1]), goal=env.goal).u0_
+    np.testing.assert_array_equal(mine.model.u0_, lift_u0)
+    assert abs(float(lift_u0[0]) - 0.251) > 1e-6
+    # a resumed KoopmanModel run refits the same way
+    again = _tiny(env, out=tmp_path / "hooks", figure=False)
+    np.testing.assert_array_equal(again.model.u0_, [0.253])
+    np.testing.assert_array_equal(again.model.H_, res.model.H_)
+
+
+@pytest.mark.slow
+def test_dkrc_with_a_preset_u0_keeps_it(env):
+    pytest.importorskip("torch")
+    e = kc.make_env("Pendulum-v1")
+    e.equilibrium_input = lambda d: np.array([0.1])
+    res = _tiny(e, model=kc.DKRC(n_lift=6, hidden=(8,), epochs=2, horizon=3, horizon_ramp=1,
+                                 batch_size=16, num_threads=1, form="bilinear"), iterations=1)
+    np.testing.assert_array_equal(res.model.u0_, [0.1])
+    assert res.model.meta_["u0_source"].startswith("env.equilibrium_input")
+    assert res.model.form == "bilinear"
+
+
+def test_lander_learner_uses_the_lander_recipe():
+    """On the lander: fitted on the upright free flight with the hover input, as models/lander_dkrc."""
+    pytest.importorskip("Box2D")
+    env = kc.make_env("LunarLanderContinuous-v3")
+    res = kc.learn(env, model=kc.KoopmanModel(kc.Identity(), ridge=1e-2), initial_episodes=3,
+                   initial_policy="uniform", iterations=0, steps=None, evaluation={"reset": [0]},
+                   evaluation_steps=50, progress=False)
+    flight = env.prepare_data(res.data)
+    assert res.history["env_samples"].iloc[0] == res.data.n_transitions > flight.n_transitions
+    assert res.history["fit_samples"].iloc[0] == flight.n_transitions
+    np.testing.assert_allclose(res.model.u0_, env.equilibrium_input(flight), rtol=0, atol=1e-12)
+    assert 0.4 < res.model.u0_[0] < 0.75  # the hover power (true 0.556)
+    # uniform random inputs in the initial episodes: not the random actor's smooth inputs
+    U = res.data.inputs[0]
+    assert np.abs(np.diff(U[:, 0])).mean() > 0.1
+    env.close()
+
+
+def test_initial_policy_and_old_folders(env, tmp_path):
+    import json
+
+    with pytest.raises(LearnError, match="initial_policy"):
+        _tiny(env, initial_policy="heuristic")
+    # a folder written before initial_policy existed ran the random actor: it resumes as such
+    _tiny(env, iterations=0, out=tmp_path / "old", figure=False)
+    meta = json.loads((tmp_path / "old" / "learn.json").read_text())
+    del meta["settings"]["initial_policy"]
+    (tmp_path / "old" / "learn.json").write_text(json.dumps(meta))
+    assert len(_tiny(env, iterations=1, out=tmp_path / "old", figure=False).history) == 2
+    with pytest.raises(LearnError, match="initial_policy"):
+        _tiny(env, iterations=1, out=tmp_path / "old", initial_policy="uniform")

@@ -135,9 +135,9 @@ class EnvPreset:
         The phases applied when make_env is not given ``phases``; default none.
     prepare_data(data) -> Dataset
         Cut collected data to the part a model should be fitted on; default unchanged.
-    equilibrium_input(data) -> ndarray (m,)
+    equilibrium_input(data) -> ndarray (m,) or None
         The input that holds the goal, estimated from data, for ``KoopmanModel(..., u0=...)``;
-        default ``NotImplementedError`` (then the model's own estimate is the one to use).
+        default None (no preset estimate: the model's own, ``u0=None``, is the one to use).
 
     Attributes
     ----------
@@ -428,18 +428,18 @@ class EnvPreset:
         """
         return data
 
-    def equilibrium_input(self, data: Dataset) -> np.ndarray:
+    def equilibrium_input(self, data: Dataset) -> Optional[np.ndarray]:
         """The input (m,) that holds the goal, estimated from data (preset-specific).
 
-        Raises
-        ------
-        NotImplementedError
-            For presets without an estimate; let the model estimate u0 itself.
+        The hook :func:`koopctl.learn` and the studies use as ``KoopmanModel(..., u0=...)``;
+        None here (no preset estimate), which ``KoopmanModel`` reads as its own default, the
+        local estimate of ``u0=None``. The lander returns its hover input.
+
+        Returns
+        -------
+        ndarray (m,) or None
         """
-        raise NotImplementedError(
-            f"{self.env_id}: this preset has no equilibrium-input estimate; use the model's own "
-            "(KoopmanModel's default u0='local')"
-        )
+        return None
 
     # ------------------------------------------------------------------ serialisation
     def to_dict(self) -> dict[str, Any]:
