@@ -20,6 +20,12 @@ Methods, each run by ``koopctl.evaluate`` in the real gymnasium environment on t
   configuration of ``studies/controller_benchmark.py``) on the shipped model
   ``models/pendulum_dkrc`` (``--dkrc load``; ``--dkrc train`` fits a new one on freshly
   collected data);
+- the bilinear DKRC model ``models/pendulum_dkrc_bilinear`` (``--dkrc-bilinear-model``; N = 24,
+  z⁺ = Az + Bv + vHz) with its default controllers at ``--bilinear-horizon`` (default 30):
+  ``NonlinearMPC(model, 30, env.Q, env.R, env.action_bounds)`` and ``LinearMPC`` (the same
+  arguments; for a bilinear model it solves the QP along the model's rollout of its last plan),
+  in the rows "DKRC bilinear + ..." (``--methods mpc`` / ``nmpc``; skipped when the folder has
+  no model);
 - with ``--dkrc-budgets 5 20``: DKRC trained in the study on 5 and 20 freshly collected games
   (200 steps each), with the same controllers: how much data DKRC needs;
 - the oracle: MPC on the true pendulum model (needs no training data);
@@ -60,7 +66,17 @@ records). With ``--lander`` the same for LunarLanderContinuous-v3, into ``<out>/
   hovers over the pad and never lands. ``--horizon`` and ``--nmpc-mode`` are the
   pendulum's; there is no oracle and no phase figure. DKRC's environment samples are the
   transitions of the five collected games (``pairs_collected``), its training samples the
-  upright free-flight pairs the model is fitted on.
+  upright free-flight pairs the model is fitted on;
+- with ``--methods learn``: the closed-loop learners on the lander (``--lander-learners dmd
+  dkrc``), each the lander recipe inside :func:`koopctl.learn`: DMD (``Identity``, ridge 0.01)
+  or DKRC with the shipped model's ``dkrc_params``, linear form, the table's LinearMPC (L = 30,
+  daqp, terminal "dare"); ``kc.learn`` fits every model on ``env.prepare_data`` with u0 =
+  ``env.equilibrium_input`` (the recipe above). Five games of uniform random inputs, then four
+  iterations of two controller episodes of 400 steps (``LANDER_LEARN``); evaluated on the
+  table's seeds with the table's touchdown, the lander's own success test (landed between the
+  flags). Folders ``<out>/lander/learn/<learner>_seed<s>``, figure
+  ``<out>/lander/learning_curves.png`` and ``learning_curves.csv``; the learners' last
+  iterations join the lander summary.
 """
 from __future__ import annotations
 
@@ -85,6 +101,11 @@ LANDER_TOUCHDOWN_Y = 0.02  # the lander table's touchdown height (the preset's d
 
 
 _CONTROLLER_NAMES = {"lqr": "LQR", "mpc": "LinearMPC", "nmpc": "NonlinearMPC"}
+
+#: the lander learners' schedule: the recipe's five games of uniform inputs (episodes end at a crash,
+#: about 120 steps), then 4 iterations of 2 controller episodes of 400 steps (a landing takes ~390)
+LANDER_LEARN = {"initial_episodes": 5, "initial_policy": "uniform", "iterations": 4,
+                "episodes_per_iteration": 2, "steps": 400}
 
 
 def parse_args(argv=None):
@@ -111,6 +132,10 @@ def parse_args(argv=None):
     p.add_argument("--dkrc", choices=["auto", "load", "train"], default="auto",
                    help="load models/pendulum_dkrc (auto: if present, else train)")
     p.add_argument("--dkrc-model", type=Path, default=ROOT / "models" / "pendulum_dkrc")
+    p.add_argument("--dkrc-bilinear-model", type=Path, default=ROOT / "models" / "pendulum_dkrc_bilinear",
+                   help="the bilinear DKRC model of the 'DKRC bilinear' rows")
+    p.add_argument("--bilinear-horizon", type=int, default=30,
+                   help="horizon of the bilinear DKRC rows' LinearMPC and NonlinearMPC (default 30)")
     p.add_argument("--dkrc-episodes", type=int, default=40, help="episodes collected for --dkrc train")
     p.add_argument("--dkrc-epochs", type=int, default=None, help="override DKRC's default epochs")
     p.add_argument("--dkrc-budgets", type=int, nargs="*", default=[],
@@ -126,6 +151,8 @@ def parse_args(argv=None):
     p.add_argument("--lander-dkrc-model", type=Path, default=ROOT / "models" / "lander_dkrc")
     p.add_argument("--learners", nargs="+", choices=["edmd", "dkrc"], default=["edmd", "dkrc"],
                    help="closed-loop learners (pendulum, --methods learn)")
+    p.add_argument("--lander-learners", nargs="+", choices=["dmd", "dkrc"], default=["dmd", "dkrc"],
+                   help="closed-loop learners on the lander (--lander, --methods learn)")
     p.add_argument("--learn-seeds", type=int, nargs="+", default=[0, 1], help="learner seeds")
     p.add_argument("--learn-iterations", type=int, default=None, help="default: kc.learn's")
     p.add_argument("--curve-every", type=int, default=2000,
@@ -146,12 +173,16 @@ def parse_args(argv=None):
         a.dkrc_episodes, a.dkrc_epochs = 12, 3 if a.dkrc_epochs is None else a.dkrc_epochs
         a.lander_steps, a.lander_episodes = 300, 1
         a.curve_every = 200
+        a.bilinear_horizon = 8
         a.learn_kw = {"initial_episodes": 2, "iterations": 1, "episodes_per_iteration": 1,
                       "steps": 60, "evaluation_steps": 60}
+        a.lander_learn_kw = {**LANDER_LEARN, "initial_episodes": 2, "iterations": 1,
+                             "episodes_per_iteration": 1, "steps": 60, "evaluation_steps": 60}
     else:
         a.learn_kw = {}
+        a.lander_learn_kw = dict(LANDER_LEARN)
     if a.learn_iterations is not None:
-        a.learn_kw["iterations"] = a.learn_iterations
+        a.learn_kw["iterations"] = a.lander_learn_kw["iterations"] = a.learn_iterations
     a.eval_seeds = a.seeds if a.seeds is not None else list(range(a.seed_offset, a.seed_offset + a.episodes))
     return a
 
@@ -273,6 +304,11 @@ def build_methods(env, tag: str, a, rl_steps: int, dkrc_path: Path, dkrc_episode
         dkrcs.append(("DKRC", *get_dkrc(env, dkrc_path, a, dkrc_episodes, dkrc_steps)))
         for b in a.dkrc_budgets:
             dkrcs.append((f"DKRC[{b} games]", *train_dkrc(env, a, b, dkrc_steps)))
+        bil = a.dkrc_bilinear_model
+        if not lander and (bil / "model.json").is_file():
+            dkrcs.append(("DKRC bilinear", kc.load(bil), f"loaded {bil}"))
+        elif not lander:
+            print(f"DKRC bilinear: no model at {bil}; its rows are skipped")
     for label, model, how in dkrcs:
         print(f"{label}: {model} — {how}")
         if model is None:
@@ -283,7 +319,12 @@ def build_methods(env, tag: str, a, rl_steps: int, dkrc_path: Path, dkrc_episode
                           "meta": {k: v for k, v in model.meta_.items() if k in (
                               "seed", "episodes", "steps", "policy", "best_epoch", "epochs_run",
                               "stop_reason", "train_time_s", "games", "pairs", "pairs_collected",
-                              "u0", "train_wall_s")}}
+                              "u0", "train_wall_s")},
+                          "form": getattr(model, "form", "linear")}
+        if label == "DKRC bilinear":
+            records[label]["controllers"] = (
+                f"LinearMPC and NonlinearMPC(model, {a.bilinear_horizon}, env.Q, env.R, "
+                f"env.action_bounds), their defaults")
         Q, R, bounds = env.Q, env.R, env.action_bounds
         if lander:  # studies/lunar_lander.py's controllers; the preset adds the touchdown phase
             built = {"lqr": kc.LQR(model, Q, R, bounds),
@@ -299,6 +340,8 @@ def build_methods(env, tag: str, a, rl_steps: int, dkrc_path: Path, dkrc_episode
             name = f"{label} + {_CONTROLLER_NAMES[key]}"
             if lander:
                 ctrl = built[key]
+            elif label == "DKRC bilinear":  # the bilinear model's default controllers
+                ctrl = getattr(kc, _CONTROLLER_NAMES[key])(model, a.bilinear_horizon, Q, R, bounds)
             else:
                 cls = getattr(kc, _CONTROLLER_NAMES[key])
                 if key == "mpc":
@@ -306,6 +349,8 @@ def build_methods(env, tag: str, a, rl_steps: int, dkrc_path: Path, dkrc_episode
                 else:
                     ctrl = cls(model, a.nmpc_horizon, Q, R, bounds, mode=a.nmpc_mode,
                                terminal=a.nmpc_terminal)
+            records[label].setdefault("controller_settings", {})[name] = {
+                "class": type(ctrl).__name__, "horizon": getattr(getattr(ctrl, "ocp", None), "horizon", None)}
             methods.append({"method": name, "family": "dkrc", "ctrl": ctrl,
                             "env_samples": collected if collected is not None else n_train,
                             "train_samples": n_train, "train_time_s": t})
@@ -379,16 +424,36 @@ def learner_evaluation(seeds: list[int]) -> dict[str, list[int]]:
     return {"reset": list(seeds), "hanging": list(seeds)[:20]}
 
 
-def run_learners(env, a) -> tuple[list[dict], dict]:
-    """The closed-loop learners: summary rows (last iteration) and their histories, by label."""
-    ev = learner_evaluation(a.eval_seeds)
+def _learners(env, tag: str, a) -> list[tuple[str, str, object, object]]:
+    """(folder name, label, unfitted model, controller factory) of every closed-loop learner."""
     Q, R, bounds = env.Q, env.R, env.action_bounds
+    out = []
+    if tag == "lander":  # the lander table's LinearMPC and the shipped model's recipe
+        recipe = kc.load(a.lander_dkrc_model).meta_
+
+        def controller(m):
+            return kc.LinearMPC(m, LANDER_MPC_HORIZON, Q, R, bounds, solver="daqp", terminal="dare")
+
+        controller.__qualname__ = (f"LinearMPC(model, {LANDER_MPC_HORIZON}, env.Q, env.R, "
+                                   f"env.action_bounds, solver='daqp', terminal='dare')")
+        for name in a.lander_learners:
+            for s in a.learn_seeds:
+                if name == "dmd":
+                    model, label = kc.KoopmanModel(kc.Identity(), ridge=recipe["ridge"]), "DMD"
+                else:
+                    kw = {k: v for k, v in recipe["dkrc_params"].items()
+                          if k not in ("random_state", "num_threads", "progress")}
+                    kw.update(random_state=s, num_threads=a.threads)
+                    if a.dkrc_epochs is not None:
+                        kw["epochs"] = a.dkrc_epochs
+                    model, label = kc.DKRC(**kw), "DKRC"
+                out.append((f"{name}_seed{s}", f"{label} closed loop (seed {s})", model, controller, s))
+        return out
 
     def controller(m):
         return kc.LinearMPC(m, 30, Q, R, bounds)
 
     controller.__qualname__ = "LinearMPC(model, 30, env.Q, env.R, env.action_bounds)"
-    rows, curves = [], {}
     for name in a.learners:
         for s in a.learn_seeds:
             if name == "edmd":
@@ -400,32 +465,68 @@ def run_learners(env, a) -> tuple[list[dict], dict]:
                     kw["epochs"] = a.dkrc_epochs
                 model = kc.DKRC(**kw)
                 label = f"DKRC closed loop (seed {s})"
-            t0 = time.perf_counter()
-            res = kc.learn(env, model=model, controller=controller, seed=s, evaluation=ev,
-                           out=a.out / "learn" / f"{name}_seed{s}", progress=not a.no_progress,
-                           **a.learn_kw)
-            h = res.history
-            curves[label] = h
-            last = h.iloc[-1]
-            print(f"{label}: {int(last.env_samples)} samples, " + ", ".join(
-                f"{st} {last[f'return_{st}']:.1f} / {last[f'success_{st}']:.0%}" for st in ev)
-                + f" ({time.perf_counter() - t0:.0f} s this run)")
-            for st, seeds in ev.items():
-                g = res.evaluations[(res.evaluations.iteration == last.iteration)
-                                    & (res.evaluations.start == st)]
-                rows.append({
-                    "method": f"{label} + LinearMPC", "start": st, "episodes": len(seeds),
-                    "mean_return": last[f"return_{st}"], "std_return": last[f"std_{st}"],
-                    "success_rate": last[f"success_{st}"],
-                    "mean_steps_to_success": pd.to_numeric(g["steps_to_success"], errors="coerce").mean(),
-                    "env_samples": int(last.env_samples), "train_samples": int(last.env_samples),
-                    "train_time_s": round(float(h["fit_s"].sum()), 1),
-                    "median_solve_ms": g["median_solve_ms"].median(),
-                    "solver_failures": int(g["solver_failures"].sum()),
-                    "bound_violations": int(g["bound_violations"].sum()),
-                    "eval_wall_s": round(float(h["eval_s"].iloc[-1]), 1),
-                })
-    return rows, curves
+            out.append((f"{name}_seed{s}", label, model, controller, s))
+    return out
+
+
+def run_learners(env, a, tag: str = "pendulum", out: Path | None = None,
+                 seeds: list[int] | None = None) -> tuple[list[dict], dict, pd.DataFrame]:
+    """The closed-loop learners: summary rows (last iteration), their histories by label, and
+    the last iteration's evaluation episodes (``episodes.csv`` rows, with ``method``).
+
+    Pendulum: evaluated on reset = the study's seeds and hanging = the first 20 of them, the
+    learner's defaults. Lander: on ``seeds`` from reset, with ``LANDER_LEARN``'s schedule.
+    """
+    out = a.out if out is None else out
+    if tag == "lander":
+        ev, kw = {"reset": list(seeds)}, a.lander_learn_kw
+    else:
+        ev, kw = learner_evaluation(a.eval_seeds), a.learn_kw
+    rows, curves, episodes = [], {}, []
+    for folder, label, model, controller, s in _learners(env, tag, a):
+        t0 = time.perf_counter()
+        res = kc.learn(env, model=model, controller=controller, seed=s, evaluation=ev,
+                       out=out / "learn" / folder, progress=not a.no_progress, **kw)
+        h = res.history
+        curves[label] = h
+        last = h.iloc[-1]
+        print(f"{label}: {int(last.env_samples)} samples, " + ", ".join(
+            f"{st} {last[f'return_{st}']:.1f} / {last[f'success_{st}']:.0%}" for st in ev)
+            + f" ({time.perf_counter() - t0:.0f} s this run)")
+        for st, sds in ev.items():
+            g = res.evaluations[(res.evaluations.iteration == last.iteration)
+                                & (res.evaluations.start == st)]
+            episodes.append(g.drop(columns="iteration").assign(method=f"{label} + LinearMPC"))
+            rows.append({
+                "method": f"{label} + LinearMPC", "start": st, "episodes": len(sds),
+                "mean_return": last[f"return_{st}"], "std_return": last[f"std_{st}"],
+                "success_rate": last[f"success_{st}"],
+                "mean_steps_to_success": pd.to_numeric(g["steps_to_success"], errors="coerce").mean(),
+                "env_samples": int(last.env_samples),
+                "train_samples": int(last.get("fit_samples", last.env_samples)),
+                "train_time_s": round(float(h["fit_s"].sum()), 1),
+                "median_solve_ms": g["median_solve_ms"].median(),
+                "solver_failures": int(g["solver_failures"].sum()),
+                "bound_violations": int(g["bound_violations"].sum()),
+                "eval_wall_s": round(float(h["eval_s"].iloc[-1]), 1),
+            })
+    return rows, curves, (pd.concat(episodes, ignore_index=True) if episodes else pd.DataFrame())
+
+
+def _append_episodes(path: Path, more: pd.DataFrame) -> None:
+    if len(more):
+        old = pd.read_csv(path) if path.is_file() else pd.DataFrame()
+        pd.concat([old, more], ignore_index=True).to_csv(path, index=False)
+
+
+def write_curves(curves: dict, out: Path, title: str, references: dict | None = None) -> Path:
+    """``learning_curves.png`` and ``learning_curves.csv`` (one row per curve point, ``method``)."""
+    from koopctl.learning import plot_learning_curves
+
+    plot_learning_curves(curves, out / "learning_curves.png", references=references, title=title)
+    pd.concat([h.assign(method=k) for k, h in curves.items()], ignore_index=True).to_csv(
+        out / "learning_curves.csv", index=False)
+    return out / "learning_curves.png"
 
 
 def ddpg_curve(env, a) -> pd.DataFrame:
@@ -482,19 +583,19 @@ def main(argv=None) -> pd.DataFrame:
         summary = run(env, "pendulum", a.out, a, a.steps, a.eval_seeds, a.starts, a.dkrc_model,
                       a.dkrc_episodes, 200 if not a.quick else 60)
         if "learn" in a.methods:
-            rows, curves = run_learners(env, a)
+            t0 = time.perf_counter()
+            rows, curves, eps = run_learners(env, a)
             summary = pd.concat([summary, pd.DataFrame(rows)], ignore_index=True)
             summary.to_csv(a.out / "summary.csv", index=False)
+            _append_episodes(a.out / "episodes.csv", eps)
+            print(f"closed-loop learners: {time.perf_counter() - t0:.0f} s")
             if "rl" in a.methods:
+                t0 = time.perf_counter()
                 curves = {"DDPG (SB3, RL Zoo settings)": ddpg_curve(env, a), **curves}
-            from koopctl.learning import plot_learning_curves
-
-            plot_learning_curves(curves, a.out / "learning_curves.png",
-                                 references={"target −150": -150.0},
-                                 title="Pendulum-v1: evaluation return against environment samples")
-            pd.concat([h.assign(method=k) for k, h in curves.items()], ignore_index=True).to_csv(
-                a.out / "learning_curves.csv", index=False)
-            written.append(a.out / "learning_curves.png")
+                print(f"DDPG learning curve: {time.perf_counter() - t0:.0f} s")
+            written.append(write_curves(
+                curves, a.out, "Pendulum-v1: evaluation return against environment samples",
+                references={"target −150": -150.0}))
         parts.append(summary.assign(env=env.env_id))
         written.append(a.out / "summary.csv")
     if a.lander:
@@ -502,9 +603,17 @@ def main(argv=None) -> pd.DataFrame:
                              phases=[kc.envs.LanderPreset.touchdown_phase(LANDER_TOUCHDOWN_Y)])
         seeds = list(range(a.seed_offset, a.seed_offset + a.lander_episodes))
         recipe = kc.load(a.lander_dkrc_model).meta_  # the paper's five games, as the model was made
-        parts.append(run(lander, "lander", a.out / "lander", a, a.lander_steps, seeds, ["reset"],
-                         a.lander_dkrc_model, int(recipe["games"]),
-                         int(recipe["collect"]["steps"])).assign(env=lander.env_id))
+        lsum = run(lander, "lander", a.out / "lander", a, a.lander_steps, seeds, ["reset"],
+                   a.lander_dkrc_model, int(recipe["games"]), int(recipe["collect"]["steps"]))
+        if "learn" in a.methods:
+            rows, curves, eps = run_learners(lander, a, "lander", a.out / "lander", seeds)
+            lsum = pd.concat([lsum, pd.DataFrame(rows)], ignore_index=True)
+            lsum.to_csv(a.out / "lander" / "summary.csv", index=False)
+            _append_episodes(a.out / "lander" / "episodes.csv", eps)
+            written.append(write_curves(
+                curves, a.out / "lander",
+                f"{lander.env_id}\nseeds {seeds[0]}–{seeds[-1]}, touchdown at y = {LANDER_TOUCHDOWN_Y}"))
+        parts.append(lsum.assign(env=lander.env_id))
         written.append(a.out / "lander" / "summary.csv")
     summary = pd.concat(parts, ignore_index=True)
     cols = ["method", "start", "mean_return", "std_return", "success_rate", "env_samples",

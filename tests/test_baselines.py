@@ -213,23 +213,27 @@ def test_pendulum_vs_ddpg_quick_lander(tmp_path):
 
 
 def test_pendulum_vs_ddpg_lander_controllers_are_the_lander_study_s(tmp_path):
-    """The lander's DKRC rows: the lunar-lander study's controllers; touchdown is the preset's."""
-    study = runpy.run_path(str(STUDY))
-    a = study["parse_args"](["--quick", "--no-progress", "--lander-only", "--methods", "lqr", "mpc",
-                             "--out", str(tmp_path)])
-    env = kc.make_env("LunarLanderContinuous-v3")
-    methods, records = study["build_methods"](env, "lander", a, a.lander_steps,
-                                              ROOT / "models" / "lander_dkrc", 5, 1000)
-    assert [m["method"] for m in methods] == ["DKRC + LQR", "DKRC + LinearMPC"]
+    """The lander's DKRC rows: the lunar-lander study's controllers; touchdown is the preset's.
+
+    Smoke-runs the study (``--quick``) and reads what it wrote; nothing of the study is imported.
+    """
+    pytest.importorskip("Box2D")
+    import json
+
+    run_study("--quick", "--no-progress", "--lander-only", "--methods", "lqr", "mpc", "--out", tmp_path)
+    s = pd.read_csv(tmp_path / "lander" / "summary.csv")
+    assert list(s["method"]) == ["DKRC + LQR", "DKRC + LinearMPC"]
     model = kc.load(ROOT / "models" / "lander_dkrc")
-    assert isinstance(methods[0]["ctrl"], kc.LQR) and isinstance(methods[1]["ctrl"], kc.LinearMPC)
-    assert methods[1]["ctrl"].ocp.horizon == 30
-    for m in methods:
-        # samples: the five collected games' transitions, of which the model is fitted on the upright ones
-        assert m["env_samples"] == model.meta_["pairs_collected"] and m["train_samples"] == model.meta_["n_transitions"]
-    assert "touchdown" in records["DKRC"]["controllers"]
-    # the touchdown the rows are evaluated with is the preset's: engines off at y <= 0.02
-    x = np.array([0.1, env.touchdown_y / 2, 0, 0, -0.1, 0])
+    # samples: the five collected games' transitions, of which the model is fitted on the upright ones
+    assert (s["env_samples"] == model.meta_["pairs_collected"]).all()
+    assert (s["train_samples"] == model.meta_["n_transitions"]).all()
+    rec = json.loads((tmp_path / "lander" / "comparison.json").read_text())["training"]["DKRC"]
+    assert rec["controller_settings"] == {"DKRC + LQR": {"class": "LQR", "horizon": None},
+                                          "DKRC + LinearMPC": {"class": "LinearMPC", "horizon": 30}}
+    assert "touchdown" in rec["controllers"] and "y <= 0.02" in rec["controllers"]
+    # the touchdown the rows are evaluated with is the preset's phase: engines off below the height
+    env = kc.make_env("LunarLanderContinuous-v3", phases=[kc.envs.LanderPreset.touchdown_phase(0.02)])
+    x = np.array([0.1, 0.01, 0, 0, -0.1, 0])
     assert np.array_equal(env.apply_phases(x, np.array([0.7, 0.2]))[0], np.zeros(2))
     env.close()
 
