@@ -332,7 +332,8 @@ def _cmd_learn(args) -> int:
     res = kc.learn(env, model=model, controller=controller, initial_episodes=args.initial_episodes,
                    iterations=args.iterations, episodes_per_iteration=args.episodes_per_iteration,
                    steps=args.steps, seed=args.seed, start=args.start, ou_theta=args.ou_theta,
-                   ou_sigma=args.ou_sigma, initial_policy=args.initial_policy, evaluation=evaluation, evaluation_steps=args.eval_steps,
+                   ou_sigma=args.ou_sigma, initial_policy=args.initial_policy,
+                   evaluation=evaluation, evaluation_steps=args.eval_steps,
                    out=args.out, progress=not args.no_progress, figure=not args.no_figures)
     cols = [c for c in res.history if not c.startswith("std_")]
     with pd.option_context("display.width", 250, "display.max_columns", 30,
