@@ -16,8 +16,11 @@ see the same machine load. Per step: the thread CPU time of the controller call
 
 Writes into ``--out``: ``steps.csv`` (one row per controller call: model, controller, solver,
 compiled, seed, step, cpu_ms, wall_ms, u), ``summary.csv`` (per row: median CPU and wall ms of
-each build, the speed-up of the medians, mean returns, the largest difference of the applied
-inputs and of the returns between the two builds, build seconds), ``targets.csv`` (issue 14's
+each build, the speed-up of the medians, the median CPU time of the exported C step
+(``ctrl.export``, built with :data:`koopctl.controllers.codegen.DEFAULT_FLAGS` and run by its
+own ``main.c`` over the interpreted episodes' states: the step without Python), mean returns, the
+largest difference of the applied inputs and of the returns between the two builds, build
+seconds, cold and from the cache), ``targets.csv`` (issue 14's
 targets, measured), ``qp_plugins.csv`` (:func:`koopctl.controllers.codegen.qp_codegen_support`:
 which QP plugins generate code, compile, and agree with their interpreted call) and ``run.json``
 (arguments, versions, compiler, flags, load average before and after).
@@ -28,6 +31,8 @@ import argparse
 import json
 import os
 import platform
+import subprocess
+import tempfile
 import time
 from importlib import metadata
 from pathlib import Path
@@ -96,6 +101,19 @@ def make(kind: str, model, env, a, solver: str, compile: bool):
     raise ValueError(f"unknown controller {kind!r}")
 
 
+def exported_step_us(ctrl, states: np.ndarray, folder: Path) -> float:
+    """Median CPU µs per call of the exported C step (``ctrl.export``), built with the compiler's
+    optimising flags, run over ``states`` (T, n) by its own ``main.c`` (plan fed back)."""
+    ctrl.export(folder)
+    libs = ["-I.", "libdaqpstat.a"] if (folder / "libdaqpstat.a").exists() else []
+    subprocess.run([codegen.find_compiler(), *codegen.DEFAULT_FLAGS, "-o", "step", "main.c",
+                    "koopctl_step.c", *libs, "-lm"], cwd=folder, check=True, capture_output=True)
+    text = "\n".join(" ".join("%.17g" % v for v in x) for x in states) + "\n"
+    r = subprocess.run(["./step", "--time"], cwd=folder, input=text, capture_output=True, text=True,
+                       check=True)
+    return float(r.stderr.split("median_us")[1].split()[0])
+
+
 def run(a: argparse.Namespace) -> dict[str, pd.DataFrame]:
     a.out.mkdir(parents=True, exist_ok=True)
     env = kc.make_env("Pendulum-v1")
@@ -113,13 +131,19 @@ def run(a: argparse.Namespace) -> dict[str, pd.DataFrame]:
                 t0 = time.perf_counter()
                 comp = Timed(make(kind, model, env, a, solver, True))
                 t_comp = time.perf_counter() - t0
+                t0 = time.perf_counter()
+                make(kind, model, env, a, solver, True)    # the same again: the cached libraries
+                t_cached = time.perf_counter() - t0
                 rets, inputs = {False: [], True: []}, {False: [], True: []}
+                states = []
                 for seed in seeds:
                     for flag, ctrl in ((False, interp), (True, comp)):
                         n0 = len(ctrl.cpu_ms)
                         df, trajs = kc.evaluate(env, ctrl, seeds=[seed], start=a.start, steps=a.steps,
                                                 progress=False, return_trajectories=True)
                         U = np.asarray(trajs[0]["inputs"], dtype=float)
+                        if not flag:
+                            states.append(np.asarray(trajs[0]["states"], dtype=float)[:-1])
                         rets[flag].append(float(df["return"].iloc[0]))
                         inputs[flag].append(U)
                         for k, (c, w) in enumerate(zip(ctrl.cpu_ms[n0:], ctrl.wall_ms[n0:])):
@@ -128,6 +152,8 @@ def run(a: argparse.Namespace) -> dict[str, pd.DataFrame]:
                                                    wall_ms=w, u=float(U[k, 0])))
                 du = max(float(np.abs(ui[:min(len(ui), len(uc))] - uc[:min(len(ui), len(uc))]).max())
                          for ui, uc in zip(inputs[False], inputs[True]))
+                with tempfile.TemporaryDirectory(prefix="koopctl_export_") as tmp:
+                    c_us = exported_step_us(interp.ctrl, np.vstack(states), Path(tmp))
                 ci, cc = np.median(interp.cpu_ms), np.median(comp.cpu_ms)
                 wi, wc = np.median(interp.wall_ms), np.median(comp.wall_ms)
                 summary.append(dict(
@@ -137,11 +163,14 @@ def run(a: argparse.Namespace) -> dict[str, pd.DataFrame]:
                     compiled_parts="; ".join(comp.ctrl.compiled_parts_),
                     interp_cpu_ms=ci, compiled_cpu_ms=cc, speedup_cpu=ci / cc,
                     interp_wall_ms=wi, compiled_wall_ms=wc, speedup_wall=wi / wc,
+                    exported_c_cpu_ms=c_us / 1e3,
                     interp_return=float(np.mean(rets[False])), compiled_return=float(np.mean(rets[True])),
                     max_return_diff=float(np.max(np.abs(np.subtract(rets[False], rets[True])))),
-                    max_input_diff=du, build_s_interp=t_int, build_s_compiled=t_comp))
+                    max_input_diff=du, build_s_interp=t_int, build_s_compiled=t_comp,
+                    build_s_compiled_cached=t_cached))
                 print(f"{mname:14s} {kind:12s} {solver:5s} CPU ms {ci:.3f} -> {cc:.3f} "
-                      f"({ci / cc:.1f}x)  wall {wi:.3f} -> {wc:.3f}  |du| {du:.1e}", flush=True)
+                      f"({ci / cc:.1f}x)  wall {wi:.3f} -> {wc:.3f}  exported C {c_us / 1e3:.3f}  "
+                      f"|du| {du:.1e}  build {t_comp:.1f} s (cached {t_cached:.1f} s)", flush=True)
     steps = pd.DataFrame(steps_rows)
     summ = pd.DataFrame(summary)
     steps.to_csv(a.out / "steps.csv", index=False)

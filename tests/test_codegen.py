@@ -131,8 +131,10 @@ def test_compiled_controller_matches_interpreted(pendulum, kind, form, kw):
     # the compiled Functions do the interpreted ones' floating-point operations in the same order
     np.testing.assert_allclose(Uc, U, rtol=0, atol=1e-12)
     if kind != "LQR":
+        assert "fused sample" in comp.compiled_parts_        # one compiled call per sample
         assert comp.last_success and comp.last_status.startswith("compiled")
         assert np.allclose(comp.plan_[1], interp.plan_[1], atol=1e-12)
+        assert np.allclose(comp.plan_[0], interp.plan_[0], atol=1e-9)   # the predicted states
 
 
 @needs_cc

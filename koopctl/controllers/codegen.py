@@ -93,6 +93,7 @@ _MTIMES_NEW = """  } else {
   }"""
 
 _CASADI_DIR = Path(ca.__file__).resolve().parent
+_CACHE_FORMAT = "koopctl-codegen-1"  # part of every cache key; change it when the build changes
 _NOT_SUPPORTED = "#error Code generation not supported"
 #: header included by generated code -> (extra include folder or None, library to link)
 _PLUGIN_LIBS = {
@@ -208,14 +209,19 @@ def compile_function(f: ca.Function, flags: Optional[Sequence[str]] = None,
         raise ValueError(f"{f.name()}: CasADi cannot generate code for {bad}")
     flags = tuple(_flags() if flags is None else flags)
     link = _link_args(src)
-    key = hashlib.sha256("\n".join([src, cc, *flags, *link, ca.__version__, _machine()]).encode()
-                         ).hexdigest()[:20]
+    key = hashlib.sha256("\n".join([_CACHE_FORMAT, src, cc, *flags, *link, ca.__version__,
+                                    _machine()]).encode()).hexdigest()[:20]
     folder = Path(cache) if cache is not None else cache_dir()
     folder.mkdir(parents=True, exist_ok=True)
     # The library's symbol (and CasADi's prefix of its helpers) carries the key, so libraries
     # of two models' Functions of one name never export the same symbols into one process.
     symbol = f"{f.name()}_{key}"
     lib = folder / f"{symbol}.so"
+    if lib.exists():
+        try:
+            return ca.external(symbol, str(lib))
+        except RuntimeError:  # a damaged or foreign file under this name: build it again
+            lib.unlink(missing_ok=True)
     if not lib.exists():
         xs = f.mx_in()
         renamed = ca.Function(symbol, xs, f.call(xs), f.name_in(), f.name_out())
@@ -329,7 +335,12 @@ def compile_controller(ctrl: Any) -> bool:
     """Swap a controller's per-step Functions for compiled twins; sets ``compiled_`` and ``compiled_parts_``.
 
     ``compiled_`` is True when the whole per-step work is compiled (the transcription's QP
-    included); ``compiled_parts_`` names what was. Without a compiler, or for a QP plugin that
+    included); ``compiled_parts_`` names what was. For an MPC whose sample is one Function
+    (LinearMPC; NonlinearMPC in RTI mode, single shooting, one SQP step) every sample after the
+    first is then one compiled call (:class:`_FusedSample`): lift, shift, linearisation or
+    schedule, QP, certificate and line search, with Python only storing the plan (the Python
+    overhead of the separate calls was about 20 µs a sample, more than the compiled work of a
+    linear model's LinearMPC). Without a compiler, or for a QP plugin that
     cannot be generated, a warning says so and the rest runs interpreted.
     """
     from .lqr import LQR
@@ -373,6 +384,13 @@ def compile_controller(ctrl: Any) -> bool:
         if tr is not None:
             if plugin_generates(tr.solver):
                 swap(tr, "_call", f"{label} ({tr.solver})")
+                try:
+                    _check_steppable(ctrl)
+                except NotImplementedError:
+                    pass
+                else:   # from the second sample on: the whole sample in one compiled call
+                    ctrl._control = _FusedSample(ctrl, ctrl._control)
+                    parts.append("fused sample")
             else:
                 whole = False
                 warnings.warn(f"{type(ctrl).__name__}(compile=True): CasADi cannot generate code for "
@@ -417,6 +435,103 @@ def _box_residual(H, g, w, lo, hi) -> ca.MX:
     return ca.norm_inf(r) / (1 + ca.norm_inf(g))
 
 
+def _check_steppable(ctrl: Any) -> None:
+    from .lqr import LQR
+    from .mpc import LinearMPC, NonlinearMPC
+
+    if isinstance(ctrl, (LQR, LinearMPC)):
+        return
+    if isinstance(ctrl, NonlinearMPC):
+        if ctrl.mode != "rti" or ctrl.shooting != "single" or ctrl.sqp_iterations != 1:
+            raise NotImplementedError("a one-Function step exists for NonlinearMPC(mode='rti', "
+                                      "shooting='single', sqp_iterations=1) only")
+        return
+    raise NotImplementedError(f"no one-Function step for {type(ctrl).__name__}")
+
+
+def _mpc_step_graph(ctrl: Any, x: ca.MX, Wl: ca.MX) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX]:
+    """The sample of an MPC from state x and linearisation / warm-start plan Wl (m, L), in v = u − u0.
+
+    Returns (W, ok, kkt_residual, S): the new plan (m, L) and its predicted states (n_s, L+1) in
+    the OCP's coordinates when ok, else Wl projected onto the bounds (the Python controller's
+    fallback) and S undefined.
+    """
+    from .mpc import LinearMPC
+
+    ocp = ctrl.ocp
+    m, L = ctrl.n_input, ocp.horizon
+    lo, hi = ocp.input_bounds
+    Wfb = _clip(Wl, lo, hi)
+    if isinstance(ctrl, LinearMPC):
+        z0 = _fun(ctrl._lift)(x)
+        qp = ctrl.qp
+        if not ctrl.time_varying:
+            W, g, r = _fun(qp._call)(z0, Wl)
+            ok = ca.logic_and(r <= qp.kkt_tol, _finite(W, g))
+            Wc = _clip(W, lo, hi)
+            N = ocp.n_state
+            S = ca.reshape(ca.DM(qp._c0) + ca.mtimes(ca.DM(qp._Phi), z0) + ca.mtimes(ca.DM(qp._Gam), ca.vec(Wc)),
+                           N, L + 1)
+        else:
+            if ctrl.schedule == "frozen" or L == 1:
+                sched = ca.repmat(z0, 1, L)
+            else:
+                sched = ca.horzcat(z0, _fun(ctrl._rollout)(z0, Wl[:, :L - 1]))
+            W, S, _, r = _fun(qp._call)(z0, sched, Wl)
+            ok = ca.logic_and(r <= qp.kkt_tol, _finite(W, S))
+            Wc = _clip(W, lo, hi)
+        return ca.if_else(ok, Wc, Wfb), ok, r, S
+    tr = ctrl.transcription
+    n_s = ocp.n_state
+    s0 = _fun(ctrl._lift)(x) if ctrl.prediction == "lifted" else x
+    S, W, H, g, dW, _, J_lin = _fun(tr._call)(s0, Wl)
+    wl = ca.vec(Wl)
+    r = _box_residual(H, g, dW, ca.DM(tr.lbx) - wl, ca.DM(tr.ubx) - wl)
+    ok = ca.logic_and(r <= tr.kkt_tol, _finite(S, W, dW, g))
+    if not ctrl.line_search:
+        return ca.if_else(ok, _clip(W, lo, hi), Wfb), ok, r, S
+    search = _line_search_function(tr, ctrl.ocp, n_s, m, L)
+    res = search(s0, Wl, dW, J_lin, ca.fmin(ca.dot(g, dW), 0))
+    n_w, n_S = L * m, n_s * (L + 1)
+    ok = ca.logic_and(ok, res[n_w + n_S] == 1)
+    return (ca.if_else(ok, ca.reshape(res[:n_w], m, L), Wfb), ok, r,
+            ca.reshape(res[n_w:n_w + n_S], n_s, L + 1))
+
+
+def _line_search_function(tr: Any, ocp: Any, n_s: int, m: int, L: int, k: int = 0) -> ca.Function:
+    """RealTimeIteration.step's Armijo backtracking as nested CasADi switches.
+
+    ``search(s0, W_lin, dW, J_lin, slope) -> [vec(W); vec(S); found]`` tries α = 2^-k, 2^-k-1,
+    ... ≥ 1/64 (the step's ``min_step``; ``armijo`` = 1e-4): W = clip(W_lin + α dW), S its
+    rollout and J its exact objective, accepted when J is finite and
+    J ≤ J_lin + armijo α slope + 1e-9 (1 + |J_lin|). Each smaller α is a branch of a switch,
+    evaluated only when the larger one was refused (each branch is a Function of the search's
+    own inputs, so nothing before the search is evaluated again).
+    """
+    armijo, min_step = 1e-4, 1.0 / 64   # RealTimeIteration.step's defaults
+    lo, hi = ocp.input_bounds
+    s0 = ca.MX.sym("s0", n_s)
+    Wl = ca.MX.sym("W_lin", m, L)
+    dW = ca.MX.sym("dW", L * m)
+    J_lin = ca.MX.sym("J_lin")
+    slope = ca.MX.sym("slope")
+    ins = [s0, Wl, dW, J_lin, slope]
+    alpha = 0.5 ** k
+    if alpha < min_step:
+        return ca.Function(f"line_search_{k}", ins, [ca.vertcat(ca.vec(Wl), ca.DM.zeros(n_s * (L + 1)), 0)])
+    Wt = _clip(Wl + alpha * ca.reshape(dW, m, L), lo, hi)
+    St, Jt = _fun(tr._objective)(s0, Wt)
+    accept = ca.logic_and(Jt - Jt == 0,
+                          Jt <= J_lin + armijo * alpha * slope + 1e-9 * (1 + ca.fabs(J_lin)))
+    Wts, Sts = ca.MX.sym("W_trial", m, L), ca.MX.sym("S_trial", n_s, L + 1)
+    take = ca.Function(f"line_search_take_{k}", ins + [Wts, Sts],
+                       [ca.vertcat(ca.vec(Wts), ca.vec(Sts), 1)])
+    nxt = _line_search_function(tr, ocp, n_s, m, L, k + 1)
+    smaller = ca.Function(f"line_search_next_{k}", ins + [Wts, Sts], [nxt(*ins)])
+    switch = ca.Function.if_else(f"line_search_switch_{k}", take, smaller)
+    return ca.Function(f"line_search_{k}", ins, [switch(accept, *ins, Wt, St)])
+
+
 def step_function(ctrl: Any, name: str = "koopctl_step") -> ca.Function:
     """One control step of ``ctrl`` as a single CasADi Function (what :func:`export_controller` generates).
 
@@ -441,8 +556,8 @@ def step_function(ctrl: Any, name: str = "koopctl_step") -> ca.Function:
         multiple shooting, ``sqp_iterations`` > 1).
     """
     from .lqr import LQR
-    from .mpc import LinearMPC, NonlinearMPC
 
+    _check_steppable(ctrl)
     n, m = ctrl.n_state, ctrl.n_input
     lo_u, hi_u = ctrl.bounds_
     x = ca.MX.sym("x", n)
@@ -450,78 +565,91 @@ def step_function(ctrl: Any, name: str = "koopctl_step") -> ca.Function:
         z = _fun(ctrl._lift)(x)
         u = ca.fmin(ca.fmax(ca.DM(ctrl._u0) - ca.mtimes(ca.DM(ctrl.K_), z), ca.DM(lo_u)), ca.DM(hi_u))
         return ca.Function(name, [x], [u], ["x"], ["u"])
-    if not isinstance(ctrl, (LinearMPC, NonlinearMPC)):
-        raise NotImplementedError(f"export is not available for {type(ctrl).__name__}")
-    ocp = ctrl.ocp
-    L = ocp.horizon
-    u0 = ctrl._u0
-    lo, hi = ocp.input_bounds
+    L = ctrl.ocp.horizon
+    u0 = ca.repmat(ca.DM(ctrl._u0), 1, L)
     Up = ca.MX.sym("U_prev", m, L)
     shift = ca.MX.sym("shift")
-    Wp = Up - ca.repmat(ca.DM(u0), 1, L)
+    Wp = Up - u0
     Wsh = ca.horzcat(Wp[:, 1:], Wp[:, L - 1]) if L > 1 else Wp
-    Wl = ca.if_else(shift, Wsh, Wp)
-    Wfb = _clip(Wl, lo, hi)
-    if isinstance(ctrl, LinearMPC):
-        z0 = _fun(ctrl._lift)(x)
-        qp = ctrl.qp
-        if not ctrl.time_varying:
-            W, g, r = _fun(qp._call)(z0, Wl)
-            ok = ca.logic_and(r <= qp.kkt_tol, _finite(W, g))
-        else:
-            if ctrl.schedule == "frozen" or L == 1:
-                sched = ca.repmat(z0, 1, L)
-            else:
-                sched = ca.horzcat(z0, _fun(ctrl._rollout)(z0, Wl[:, :L - 1]))
-            W, S, _, r = _fun(qp._call)(z0, sched, Wl)
-            ok = ca.logic_and(r <= qp.kkt_tol, _finite(W, S))
-        Wn = ca.if_else(ok, _clip(W, lo, hi), Wfb)
-    else:
-        if ctrl.mode != "rti" or ctrl.shooting != "single" or ctrl.sqp_iterations != 1:
-            raise NotImplementedError("export covers NonlinearMPC(mode='rti', shooting='single', "
-                                      "sqp_iterations=1)")
-        tr = ctrl.transcription
-        s0 = _fun(ctrl._lift)(x) if ctrl.prediction == "lifted" else x
-        S, W, H, g, dW, _, J_lin = _fun(tr._call)(s0, Wl)
-        wl = ca.vec(Wl)
-        r = _box_residual(H, g, dW, ca.DM(tr.lbx) - wl, ca.DM(tr.ubx) - wl)
-        ok = ca.logic_and(r <= tr.kkt_tol, _finite(S, W, dW, g))
-        if ctrl.line_search:
-            obj = _fun(tr._objective)
-            dWm = ca.reshape(dW, m, L)
-            slope = ca.fmin(ca.dot(g, dW), 0)
-            armijo, min_step = 1e-4, 1.0 / 64   # RealTimeIteration.step's defaults
-
-            def search(k: int) -> ca.MX:   # α = 2^-k; later trials only run if needed
-                alpha = 0.5 ** k
-                if alpha < min_step:
-                    return ca.vertcat(ca.vec(Wl), 0)
-                Wt = _clip(Wl + alpha * dWm, lo, hi)
-                Jt = obj(s0, Wt)[1]
-                accept = ca.logic_and(Jt - Jt == 0, Jt <= J_lin + armijo * alpha * slope
-                                      + 1e-9 * (1 + ca.fabs(J_lin)))
-                return ca.if_else(accept, ca.vertcat(ca.vec(Wt), 1), search(k + 1), True)
-
-            res = ca.if_else(ok, search(0), ca.vertcat(ca.vec(Wl), 0), True)
-            ok = res[L * m] == 1
-            Wn = ca.if_else(ok, ca.reshape(res[:L * m], m, L), Wfb)
-        else:
-            Wn = ca.if_else(ok, _clip(W, lo, hi), Wfb)
-    U = Wn + ca.repmat(ca.DM(u0), 1, L)
+    Wn, ok, r, _ = _mpc_step_graph(ctrl, x, ca.if_else(shift, Wsh, Wp))
+    U = Wn + u0
     return ca.Function(name, [x, Up, shift], [U[:, 0], U, ok, r],
                        ["x", "U_prev", "shift"], ["u", "U", "ok", "kkt_residual"])
+
+
+def _sample_function(ctrl: Any) -> ca.Function:
+    """The steady-state sample in the controller's own coordinates, for the compiled fast path.
+
+    ``sample(x, W_prev) -> (W, ok, kkt_residual, S)``: W_prev (m, L) the stored plan in v, shifted
+    inside; W and S the new plan and its predicted states when ok.
+    """
+    m, L = ctrl.n_input, ctrl.ocp.horizon
+    x = ca.MX.sym("x", ctrl.n_state)
+    Wp = ca.MX.sym("W_prev", m, L)
+    Wsh = ca.horzcat(Wp[:, 1:], Wp[:, L - 1]) if L > 1 else Wp
+    W, ok, r, S = _mpc_step_graph(ctrl, x, Wsh)
+    return ca.Function("mpc_sample", [x, Wp], [W, ok, r, S], ["x", "W_prev"],
+                       ["W", "ok", "kkt_residual", "S"])
+
+
+class _FusedSample:
+    """A compiled MPC's sample as one compiled call, from the second sample after a reset on.
+
+    At the first sample (no plan) the controller's own ``_control`` runs (its initial
+    iterations, on the compiled Functions). After that, one call of the compiled
+    :func:`_sample_function` does the lift, the shift, the schedule or linearisation, the QP,
+    the certificate and the line search; Python only stores the plan. A sample that is not
+    certified goes through the controller's ``_fallback`` as before.
+    """
+
+    def __init__(self, ctrl: Any, control: Any) -> None:
+        self.ctrl = ctrl
+        self.control = control
+        f = _sample_function(ctrl)
+        self.call = _CompiledBuffered(compile_function(f), f)
+        self.m, self.L = ctrl.n_input, ctrl.ocp.horizon
+        self.n_s = ctrl.ocp.n_state
+        self.sqp = type(ctrl).__name__ == "NonlinearMPC"
+        self.kkt_tol = (ctrl.transcription if self.sqp else ctrl.qp).kkt_tol
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        c = self.ctrl
+        if c._plan_W is None:
+            return self.control(x)
+        W, ok, r, S = self.call(x, c._plan_W)
+        c.last_kkt_residual = float(r[0])
+        c.last_iterations = 1 if self.sqp else -1
+        if ok[0] == 1.0 and self.call._buf.ret() == 0:
+            c._plan_W = W.reshape(self.L, self.m).copy()
+            c._plan_S = S.reshape(self.L + 1, self.n_s).copy()
+            c.last_success = True
+            c.last_status = "compiled"
+            return c._u0 + c._plan_W[0]
+        return c._fallback(f"compiled sample rejected (box-QP residual {float(r[0]):.1e}, "
+                           f"kkt_tol {self.kkt_tol:.0e}, or no descent)", c._shifted())
 
 
 _MAIN_C = r"""/* Runs {name}: one control step of a koopctl {cls}, generated by koopctl {version}.
  *
  *   {name}_demo < states.txt            closed loop over the states given, the plan fed back
  *   {name}_demo --plan < lines.txt      each line: the state, then the previous plan (plan mode)
+ *   {name}_demo --time < states.txt     also report the CPU time per call (stderr)
  *
  * Prints one line per state: u, then (MPC) the flag ok, the box-QP residual and the new plan.
  */
 #include <stdio.h>
+#include <stdlib.h>
 #include <string.h>
+#include <time.h>
 #include "{name}.h"
+
+#define MAX_TIMED 100000
+static double call_us[MAX_TIMED];
+
+static int cmp_double(const void* a, const void* b) {{
+  double d = *(const double*)a - *(const double*)b;
+  return (d > 0) - (d < 0);
+}}
 
 #define N_STATE {n}
 #define N_INPUT {m}
@@ -530,7 +658,11 @@ _MAIN_C = r"""/* Runs {name}: one control step of a koopctl {cls}, generated by 
 static const casadi_real U0[N_INPUT > 0 ? N_INPUT : 1] = {{{u0}}};
 
 int main(int argc, char** argv) {{
-  int plan_mode = argc > 1 && strcmp(argv[1], "--plan") == 0;
+  int plan_mode = 0, timed = 0, n_timed = 0;
+  for (int a = 1; a < argc; ++a) {{
+    if (strcmp(argv[a], "--plan") == 0) plan_mode = 1;
+    if (strcmp(argv[a], "--time") == 0) timed = 1;
+  }}
   casadi_int sz_arg, sz_res, sz_iw, sz_w;
   {name}_work(&sz_arg, &sz_res, &sz_iw, &sz_w);
   const casadi_real* arg[sz_arg];
@@ -557,7 +689,9 @@ int main(int argc, char** argv) {{
 #else
     arg[0] = x; res[0] = u;
 #endif
+    clock_t t0 = clock();
     if ({name}(arg, res, iw, w, mem)) {{ fprintf(stderr, "{name} failed\n"); return 1; }}
+    if (timed && n_timed < MAX_TIMED) call_us[n_timed++] = 1e6 * (double)(clock() - t0) / CLOCKS_PER_SEC;
     for (int j = 0; j < N_INPUT; ++j) printf("%.17g ", u[j]);
 #if HORIZON > 0
     printf("%d %.17g", (int)ok, resid);
@@ -567,6 +701,11 @@ int main(int argc, char** argv) {{
     printf("\n");
   }}
 done:
+  if (timed && n_timed > 0) {{
+    qsort(call_us, n_timed, sizeof(double), cmp_double);
+    fprintf(stderr, "calls %d median_us %.1f max_us %.1f\n", n_timed, call_us[n_timed / 2],
+            call_us[n_timed - 1]);
+  }}
   {name}_release(mem);
   {name}_decref();
   return 0;
