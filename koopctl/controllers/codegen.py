@@ -111,9 +111,9 @@ class CompilerNotFound(KoopctlError, RuntimeError):
 def find_compiler() -> Optional[str]:
     """The C compiler used: ``$KOOPCTL_CC``, ``$CC``, else the first of cc, gcc, clang on PATH (or None)."""
     for var in ("KOOPCTL_CC", "CC"):
-        cmd = os.environ.get(var)
-        if cmd:
-            path = shutil.which(cmd.split()[0])
+        cmd = (os.environ.get(var) or "").strip()
+        if cmd and len(cmd.split()) == 1:   # a wrapper with arguments ("ccache gcc") is not used
+            path = shutil.which(cmd)
             if path:
                 return path
     for name in ("cc", "gcc", "clang"):
@@ -362,8 +362,9 @@ def compile_controller(ctrl: Any) -> bool:
             parts.append(label)
 
     swap(ctrl, "_lift", "lift")
-    if isinstance(ctrl, LQR):
-        pass
+    if isinstance(ctrl, LQR):   # lift, gain and saturation in one compiled call
+        ctrl._control = _FusedLQR(ctrl)
+        parts.append("fused step")
     elif isinstance(ctrl, (LinearMPC, NonlinearMPC)):
         ocp = ctrl.ocp
         if ocp._f_buf is None:
@@ -590,6 +591,24 @@ def _sample_function(ctrl: Any) -> ca.Function:
     W, ok, r, S = _mpc_step_graph(ctrl, x, Wsh)
     return ca.Function("mpc_sample", [x, Wp], [W, ok, r, S], ["x", "W_prev"],
                        ["W", "ok", "kkt_residual", "S"])
+
+
+class _FusedLQR:
+    """A compiled LQR's step as one compiled call (:func:`step_function`: lift, gain, saturation)."""
+
+    def __init__(self, ctrl: Any) -> None:
+        self.ctrl = ctrl
+        f = step_function(ctrl, "lqr_step")
+        self.call = _CompiledBuffered(compile_function(f), f)
+        self.low, self.high = ctrl.bounds_
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        c = self.ctrl
+        u = self.call(x)[0].copy()
+        c.last_success = True
+        c.last_status = "saturated" if bool(np.any(u <= self.low) or np.any(u >= self.high)) else "optimal"
+        c.last_iterations = 0
+        return u
 
 
 class _FusedSample:
