@@ -337,8 +337,9 @@ def learn(
         The model to learn, unfitted: a :class:`~koopctl.KoopmanModel` template (a fresh copy is
         fitted on all the data every iteration) or a :class:`~koopctl.DKRC` trainer (a copy with
         ``warm_start=True`` is refitted every iteration, starting from its previous weights; it
-        trains on all the data and stops early on it). Default
-        ``KoopmanModel(Polynomial(2), form="bilinear")``.
+        trains on all the data and stops early on it). "All the data" is
+        ``env.prepare_data`` of it, with the preset's u0 where it has one (module notes).
+        Default ``KoopmanModel(Polynomial(2), form="bilinear")``.
     controller : callable, optional
         ``controller(model) -> ctrl``, the controller built on each fitted model. Default
         ``LinearMPC(model, 30, env.Q, env.R, env.action_bounds)``.
