@@ -91,11 +91,11 @@ class ModelForm:
             block = W[row: row + rows]
             row += rows
             if len(shape) == 2:
-                out[name] = block.T  # (rows, N) -> (N, rows)
+                P = block.T  # (rows, N) -> (N, rows)
             else:  # (k, N, N): block rows k*N + j hold the coefficient of z_j times input k
-                out[name] = block.reshape(shape[0], N, N).swapaxes(1, 2)
-            if hasattr(out[name], "copy") and isinstance(out[name], np.ndarray):
-                out[name] = out[name].copy()
+                P = block.reshape(shape[0], N, N).swapaxes(1, 2)
+            # numpy: an array of its own, not a view of W; torch: the view (gradients flow)
+            out[name] = P.copy() if isinstance(P, np.ndarray) else P
         return out
 
     def stack(self, params: Optional[dict[str, np.ndarray]] = None) -> np.ndarray:
@@ -198,7 +198,10 @@ class ModelForm:
 
     @property
     def is_linear(self) -> bool:
-        """Whether the step is linear in (z, v) jointly (then every linear-MPC path is exact)."""
+        """Whether the step is linear in (z, v) jointly (then every linear-MPC path is exact).
+
+        A property of the form's regressors, whatever the parameter values.
+        """
         z = ca.SX.sym("z", self.n_lift)
         v = ca.SX.sym("v", self.n_input)
         return bool(ca.is_linear(ca.vertcat(*self.regressor_blocks(z, v)), ca.vertcat(z, v)))
