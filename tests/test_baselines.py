@@ -199,6 +199,13 @@ def test_pendulum_vs_ddpg_quick(tmp_path):
     assert (tmp_path / "policies" / "pendulum_ddpg" / "policy.json").is_file()
     assert (tmp_path / "phase_hanging.png").stat().st_size > 10_000
     assert (shipped.stat().st_mtime_ns if shipped.exists() else None) == before  # --quick never writes models/
+    # the bilinear DKRC rows and the closed-loop learners, and their curves beside DDPG's
+    assert {"DKRC bilinear + LinearMPC", "DKRC bilinear + NonlinearMPC",
+            "EDMD closed loop (seed 0) + LinearMPC", "DKRC closed loop (seed 1) + LinearMPC"} <= set(s["method"])
+    curves = pd.read_csv(tmp_path / "learning_curves.csv")
+    assert {"DDPG (SB3, RL Zoo settings)", "EDMD closed loop (seed 0)"} <= set(curves["method"])
+    assert list(curves[curves.method.str.startswith("DDPG")]["env_samples"]) == [200, 400]
+    assert (tmp_path / "learning_curves.png").is_file()
 
 
 @pytest.mark.slow
