@@ -105,9 +105,9 @@ def exported_step_us(ctrl, states: np.ndarray, folder: Path) -> float:
     """Median CPU µs per call of the exported C step (``ctrl.export``), built with the compiler's
     optimising flags, run over ``states`` (T, n) by its own ``main.c`` (plan fed back)."""
     ctrl.export(folder)
-    libs = ["-I.", "libdaqpstat.a"] if (folder / "libdaqpstat.a").exists() else []
+    libs = (folder / "build_args.txt").read_text().split()
     subprocess.run([codegen.find_compiler(), *codegen.DEFAULT_FLAGS, "-o", "step", "main.c",
-                    "koopctl_step.c", *libs, "-lm"], cwd=folder, check=True, capture_output=True)
+                    "koopctl_step.c", *libs], cwd=folder, check=True, capture_output=True)
     text = "\n".join(" ".join("%.17g" % v for v in x) for x in states) + "\n"
     r = subprocess.run(["./step", "--time"], cwd=folder, input=text, capture_output=True, text=True,
                        check=True)

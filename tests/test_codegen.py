@@ -150,9 +150,9 @@ def test_plugin_without_codegen_keeps_qp_interpreted(pendulum):
 # ----------------------------------------------------------------------------------- export
 def _run_export(ctrl, folder, lines, plan_mode):
     """Build the exported folder with the system compiler alone (as its Makefile does) and run it."""
-    libs = ["-I.", "libdaqpstat.a"] if (folder / "libdaqpstat.a").exists() else []
+    libs = (folder / "build_args.txt").read_text().split()
     cmd = [codegen.find_compiler(), os.environ.get("KOOPCTL_CFLAGS", "-O2"), "-o", "koopctl_step_demo",
-           "main.c", "koopctl_step.c", *libs, "-lm"]
+           "main.c", "koopctl_step.c", *libs]
     r = subprocess.run(cmd, cwd=folder, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     exe = folder / "koopctl_step_demo"

@@ -824,12 +824,16 @@ def export_controller(ctrl: Any, folder: Any, name: str = "koopctl_step") -> Pat
     else:
         for hdr, (inc, lib) in _PLUGIN_LIBS.items():
             if hdr in src:
-                libs += [f"-I{_CASADI_DIR / 'include'}", f"-L{_CASADI_DIR}", f"-l{lib}"]
-                deps = f" and the {lib} library shipped with CasADi"
+                libs += [f"-I{_CASADI_DIR / 'include'}"]
+                if inc:
+                    libs.append(f"-I{_CASADI_DIR / 'include' / inc}")
+                libs += [f"-L{_CASADI_DIR}", f"-Wl,-rpath,{_CASADI_DIR}", f"-l{lib}"]
+                deps = f" and the {lib} library shipped with CasADi (linked from its install folder)"
     build = " ".join(["cc", "-O2", "-o", f"{name}_demo", "main.c", f"{name}.c", *libs, "-lm"])
     make_cmd = " ".join(["$(CC)", "$(CFLAGS)", "-o", f"{name}_demo", "main.c", f"{name}.c", *libs, "-lm"])
     (folder / "Makefile").write_text(f"CC ?= cc\nCFLAGS ?= -O2\n\n{name}_demo: main.c {name}.c {name}.h\n"
                                      f"\t{make_cmd}\n")
+    (folder / "build_args.txt").write_text("\n".join(libs + ["-lm"]) + "\n")  # for scripts
     lo, hi = ctrl.bounds_
     descr_in = {"x": "the measured state (n,)",
                 "U_prev": "the previous plan, inputs u over the horizon, column k = stage k "
