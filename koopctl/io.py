@@ -15,7 +15,7 @@ import numpy as np
 from ._validation import ModelVersionError
 from ._version import __version__
 
-__all__ = ["save_model", "load", "FORMAT_VERSION", "package_versions"]
+__all__ = ["save_model", "load", "FORMAT_VERSION", "package_versions", "lock_folder"]
 
 #: Bumped whenever the folder layout or the meaning of a stored array changes. Format 2 (koopctl
 #: 0.3) stores the model form and its parameters as ``form/<name>``; format 1 (linear models
@@ -90,6 +90,26 @@ def save_model(model: Any, path: str | os.PathLike) -> Path:
         "arrays": sorted(arrays),
     }
     return write_folder(path, {"model.json": meta}, {"arrays.npz": arrays})
+
+
+def lock_folder(out: Path, error: type, what: str):
+    """An exclusive lock on ``out/.lock`` for one writer of a results folder (a sweep, a learner).
+
+    Returns the open lock file (close it to release the lock). A folder another process holds
+    raises ``error`` naming ``what`` holds it; on a system without ``fcntl`` no lock is taken.
+    """
+    out = Path(out)
+    handle = open(out / ".lock", "w")
+    try:
+        import fcntl
+
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except ImportError:  # pragma: no cover - not POSIX
+        pass
+    except OSError:
+        handle.close()
+        raise error(f"{out} is in use by another {what} (it holds {out / '.lock'})") from None
+    return handle
 
 
 def write_folder(path: Path, json_files: dict[str, Any], npz_files: dict[str, dict]) -> Path:

@@ -251,17 +251,9 @@ class _Folder:
 
     def open(self) -> None:
         self.out.mkdir(parents=True, exist_ok=True)
-        self._lock = open(self.out / ".lock", "w")
-        try:
-            import fcntl
+        from .io import lock_folder
 
-            fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except ImportError:  # pragma: no cover - not POSIX
-            pass
-        except OSError:
-            self._lock.close()
-            self._lock = None
-            raise LearnError(f"{self.out} is in use by another learner (it holds {self.out / '.lock'})")
+        self._lock = lock_folder(self.out, LearnError, "learner")
 
     def close(self) -> None:
         if self._lock is not None:

@@ -985,17 +985,9 @@ class _Store:
         """Lock the folder, repair the CSVs and return the ids of finished configurations."""
         self.out.mkdir(parents=True, exist_ok=True)
         self.traj_dir.mkdir(exist_ok=True)
-        self._lock_file = open(self.out / ".lock", "w")
-        try:
-            import fcntl
+        from .io import lock_folder
 
-            fcntl.flock(self._lock_file, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except ImportError:  # pragma: no cover - not POSIX
-            pass
-        except OSError:
-            self._lock_file.close()
-            self._lock_file = None
-            raise SpecError(f"{self.out} is in use by another sweep (it holds {self.out / '.lock'})")
+        self._lock_file = lock_folder(self.out, SpecError, "sweep")
         done: set[str] = set()
         if self.summary_path.exists():
             body, dropped, migrated = _repair_csv(self.summary_path, SUMMARY_COLUMNS)

@@ -734,3 +734,13 @@ def test_figures_label_the_forms(tmp_path):
                                "edmd-rbf bilinear (N=10)"]
     assert ks._label({"dictionary": "edmd-rbf", "form": "bilinear", "n_lift": 10,
                       "controller": "mpc", "horizon": 5}) == "edmd-rbf(10) bilinear/mpc L=5"
+
+
+def test_a_results_folder_has_one_writer(tmp_path):
+    from koopctl.io import lock_folder
+
+    first = lock_folder(tmp_path, SpecError, "sweep")
+    with pytest.raises(SpecError, match="in use by another sweep"):
+        lock_folder(tmp_path, SpecError, "sweep")
+    first.close()
+    lock_folder(tmp_path, SpecError, "sweep").close()  # released: the next writer may open it
