@@ -362,9 +362,11 @@ def compile_controller(ctrl: Any) -> bool:
             parts.append(label)
 
     swap(ctrl, "_lift", "lift")
-    if isinstance(ctrl, LQR):   # lift, gain and saturation in one compiled call
-        ctrl._control = _FusedLQR(ctrl)
-        parts.append("fused step")
+    if isinstance(ctrl, LQR):
+        # only the lift: the gain product stays numpy's. A compiled u0 − K z (one call with the
+        # lift, 0.005 ms less) sums in another order than numpy's BLAS, 7e-13 apart, and a
+        # swing-up's closed loop amplified that to 0.37 in the input within 200 steps
+        pass
     elif isinstance(ctrl, (LinearMPC, NonlinearMPC)):
         ocp = ctrl.ocp
         if ocp._f_buf is None:
@@ -591,24 +593,6 @@ def _sample_function(ctrl: Any) -> ca.Function:
     W, ok, r, S = _mpc_step_graph(ctrl, x, Wsh)
     return ca.Function("mpc_sample", [x, Wp], [W, ok, r, S], ["x", "W_prev"],
                        ["W", "ok", "kkt_residual", "S"])
-
-
-class _FusedLQR:
-    """A compiled LQR's step as one compiled call (:func:`step_function`: lift, gain, saturation)."""
-
-    def __init__(self, ctrl: Any) -> None:
-        self.ctrl = ctrl
-        f = step_function(ctrl, "lqr_step")
-        self.call = _CompiledBuffered(compile_function(f), f)
-        self.low, self.high = ctrl.bounds_
-
-    def __call__(self, x: np.ndarray) -> np.ndarray:
-        c = self.ctrl
-        u = self.call(x)[0].copy()
-        c.last_success = True
-        c.last_status = "saturated" if bool(np.any(u <= self.low) or np.any(u >= self.high)) else "optimal"
-        c.last_iterations = 0
-        return u
 
 
 class _FusedSample:
