@@ -147,6 +147,14 @@ def test_plugin_without_codegen_keeps_qp_interpreted(pendulum):
     assert np.allclose(ctrl(X0), ref(X0), atol=1e-12)
 
 
+@needs_cc
+def test_converged_nmpc_compiles_what_it_can(pendulum):
+    env, models = pendulum
+    with pytest.warns(RuntimeWarning, match="NLP solver is not generated"):
+        ctrl = _make("NonlinearMPC", models["bilinear"], env, compile=True, mode="converged")
+    assert ctrl.compiled_ is False and ctrl.compiled_parts_ == ("lift", "dynamics")
+
+
 # ----------------------------------------------------------------------------------- export
 def _run_export(ctrl, folder, lines, plan_mode):
     """Build the exported folder with the system compiler alone (as its Makefile does) and run it."""
