@@ -46,28 +46,6 @@ from koopctl.controllers import codegen
 ROOT = Path(__file__).resolve().parents[1]
 
 
-class Timed:
-    """Wrap a controller: record the thread CPU time and wall time of every call."""
-
-    def __init__(self, ctrl):
-        self.ctrl = ctrl
-        self.cpu_ms: list[float] = []
-        self.wall_ms: list[float] = []
-
-    def reset(self):
-        self.ctrl.reset()
-
-    def __call__(self, x):
-        t0 = time.thread_time()
-        u = self.ctrl(x)
-        self.cpu_ms.append(1e3 * (time.thread_time() - t0))
-        self.wall_ms.append(1e3 * self.ctrl.last_solve_time)
-        return u
-
-    def __getattr__(self, name):
-        return getattr(self.ctrl, name)
-
-
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -126,10 +104,10 @@ def run(a: argparse.Namespace) -> dict[str, pd.DataFrame]:
         for kind in a.controllers:
             for solver in (["-"] if kind == "LQR" else a.solvers):
                 t0 = time.perf_counter()
-                interp = Timed(make(kind, model, env, a, solver, False))
+                interp = kc.controllers.TimedController(make(kind, model, env, a, solver, False))
                 t_int = time.perf_counter() - t0
                 t0 = time.perf_counter()
-                comp = Timed(make(kind, model, env, a, solver, True))
+                comp = kc.controllers.TimedController(make(kind, model, env, a, solver, True))
                 t_comp = time.perf_counter() - t0
                 t0 = time.perf_counter()
                 make(kind, model, env, a, solver, True)    # the same again: the cached libraries

@@ -84,26 +84,6 @@ STARTS = ("reset", "hanging", "near_upright")
 CONTROLLERS = ("LQR", "LinearMPC", "NonlinearMPC")
 
 
-class TimedController:
-    """Wrap a controller: record the thread CPU time of every call, pass everything else on."""
-
-    def __init__(self, ctrl):
-        self.ctrl = ctrl
-        self.cpu_ms: list[float] = []
-
-    def reset(self):
-        self.ctrl.reset()
-
-    def __call__(self, x):
-        t0 = time.thread_time()
-        u = self.ctrl(x)
-        self.cpu_ms.append(1e3 * (time.thread_time() - t0))
-        return u
-
-    def __getattr__(self, name):  # last_success, last_status, last_iterations, last_solve_time
-        return getattr(self.ctrl, name)
-
-
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -328,7 +308,7 @@ def run_rows(a, env, models) -> pd.DataFrame:
         ctrl = job["make"]()
         build_s = time.perf_counter() - t0
         for start in a.starts:
-            timed = TimedController(ctrl)
+            timed = kc.controllers.TimedController(ctrl)
             df = kc.evaluate(env, timed, seeds=seeds_for(start, a, job["limit"]), start=start,
                              steps=a.steps, progress=not a.no_progress)
             cpu = np.asarray(timed.cpu_ms)

@@ -636,3 +636,15 @@ def test_oracle_with_the_preset_cost_minimises_the_koopman_controllers_cost(env)
     assert o.last_success and -2.0 <= u[0] <= 2.0
     with pytest.raises(ValueError, match="cost must be 'env' or 'preset'"):
         OracleMPC(env, cost="reward")
+
+
+def test_timed_controller_records_each_call(models, env):
+    m = models["dmd"]
+    inner = LQR(m, env.Q, env.R, env.action_bounds)
+    timed = kc.controllers.TimedController(inner)
+    xs = [env.reset(seed=s) for s in range(3)]
+    us = [timed(x) for x in xs]
+    assert len(timed.cpu_ms) == len(timed.wall_ms) == 3 and min(timed.cpu_ms) >= 0
+    assert timed.wall_ms[-1] == 1e3 * inner.last_solve_time
+    np.testing.assert_array_equal(us[-1], inner(xs[-1]))
+    assert timed.last_status == inner.last_status  # the wrapped controller's attributes

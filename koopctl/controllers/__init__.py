@@ -3,7 +3,7 @@ a true-model oracle built on it. Every controller maps a state to a bounded inpu
 ``u = ctrl(x)``, and reports its last solve in ``last_success``, ``last_status``,
 ``last_iterations`` and ``last_solve_time``.
 """
-from .base import Controller
+from .base import Controller, TimedController
 from .lqr import LQR
 from .mpc import LinearMPC, NonlinearMPC
 from .ocp import (
@@ -24,7 +24,7 @@ from .ocp import (
 from .oracle import OracleMPC, pendulum_dynamics, pendulum_linearisation
 
 __all__ = [
-    "Controller", "LQR", "LinearMPC", "NonlinearMPC", "OracleMPC",
+    "Controller", "TimedController", "LQR", "LinearMPC", "NonlinearMPC", "OracleMPC",
     "OptimalControlProblem", "OCPSolution", "CondensedQP", "RealTimeIteration", "MultipleShooting",
     "SingleShooting", "ScheduledQP",
     "DareSolution", "solve_dare", "box_qp_residual", "available_qp_solvers", "pendulum_dynamics",

@@ -9,7 +9,7 @@ import numpy as np
 from .._validation import ShapeError, as_1d, as_square, check_bounds, check_fitted, check_psd
 from ..model import KoopmanModel
 
-__all__ = ["Controller"]
+__all__ = ["Controller", "TimedController"]
 
 _ON_FAILURE = ("fallback", "raise")
 
@@ -87,6 +87,41 @@ class Controller:
         from .codegen import export_controller
 
         return export_controller(self, folder, name)
+
+
+class TimedController:
+    """Wrap a controller and record the cost of every call, for benchmarks.
+
+    ``cpu_ms`` holds the thread CPU time of each call (what the computation costs, less
+    sensitive to a shared machine) and ``wall_ms`` the controller's own ``last_solve_time``
+    (what :func:`koopctl.evaluate` records); everything else (``reset``, ``last_success``, …) is
+    the wrapped controller's.
+
+    Parameters
+    ----------
+    ctrl : Controller
+        Any controller following the protocol (state in, input out, ``last_solve_time``).
+    """
+
+    def __init__(self, ctrl: Any) -> None:
+        self.ctrl = ctrl
+        self.cpu_ms: list[float] = []
+        self.wall_ms: list[float] = []
+
+    def reset(self) -> None:
+        self.ctrl.reset()
+
+    def __call__(self, x: Any) -> np.ndarray:
+        t0 = time.thread_time()
+        u = self.ctrl(x)
+        self.cpu_ms.append(1e3 * (time.thread_time() - t0))
+        self.wall_ms.append(1e3 * float(getattr(self.ctrl, "last_solve_time", np.nan)))
+        return u
+
+    def __getattr__(self, name: str) -> Any:  # last_success, last_status, last_iterations, ...
+        if name == "ctrl":  # (not yet set: during unpickling)
+            raise AttributeError(name)
+        return getattr(self.ctrl, name)
 
 
 # ----------------------------------------------------------------------------------- shared checks
