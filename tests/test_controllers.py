@@ -163,7 +163,7 @@ def test_linear_mpc_solver_failure_uses_the_documented_fallback(models):
     np.testing.assert_allclose(u, np.clip(m.u0_, *bounds))
     # with a previous plan: its first input after the shift
     ok(x)
-    bad._plan_S, bad._plan_W = ok._plan_S.copy(), ok._plan_W.copy()
+    bad._plan_S, bad._plan_W = ok._states().copy(), ok._plan_W.copy()
     u = bad(x)
     assert not bad.last_success
     np.testing.assert_allclose(u, ok.plan_[1][1])

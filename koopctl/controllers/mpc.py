@@ -59,13 +59,17 @@ class _PlanController(Controller):
         """The current plan (S (L+1, ·) predicted states, U (L, m) inputs u), or None before a call."""
         if self._plan_W is None:
             return None
-        return self._plan_S.copy(), self._plan_W + self._u0
+        return self._states().copy(), self._plan_W + self._u0
+
+    def _states(self) -> Optional[np.ndarray]:
+        """The plan's predicted states S (L+1, ·) (a subclass may compute them on demand)."""
+        return self._plan_S
 
     def _shifted(self) -> Optional[tuple[np.ndarray, np.ndarray]]:
         """The plan moved one sample forward (:meth:`OptimalControlProblem.shift`), or None."""
         if self._plan_W is None:
             return None
-        return self.ocp.shift(self._plan_S, self._plan_W)
+        return self.ocp.shift(self._states(), self._plan_W)
 
     def _accept(self, sol: OCPSolution) -> np.ndarray:
         self._plan_S, self._plan_W = sol.S, sol.W
@@ -280,11 +284,17 @@ class LinearMPC(_PlanController):
         self.last_kkt_residual = resid
         if ok:
             np.minimum(np.maximum(w, self.qp.lbx, out=w), self.qp.ubx, out=w)  # round-off ≤ kkt_tol
-            self._plan_W = w.reshape(L, m)
-            self._plan_S = self.qp.predict(z0, w)
+            # the predicted states are computed only when the plan is read or shifted (about
+            # an eighth of a sample's time otherwise, at N = 24, L = 30)
+            self._plan_W, self._plan_S, self._plan_z0 = w.reshape(L, m), None, z0
             self.last_success = True
             return self._u0 + self._plan_W[0]
         return self._fallback(status, self._shifted())
+
+    def _states(self) -> Optional[np.ndarray]:
+        if self._plan_S is None and self._plan_W is not None:  # the condensed QP's plan
+            self._plan_S = self.qp.predict(self._plan_z0, self._plan_W.ravel())
+        return self._plan_S
 
     def _control_ltv(self, z0: np.ndarray) -> np.ndarray:
         """One LTV QP (more at the first sample) along the schedule of the bilinear model's B_k."""
