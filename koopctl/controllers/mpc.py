@@ -262,8 +262,7 @@ class LinearMPC(_PlanController):
         self._lift = _Buffered(model_functions(self.model)["lift"])
         self._rollout = None
         if self.time_varying and horizon > 1:  # the schedule's rollout, on MX (whole matrices)
-            zm, vm = ca.MX.sym("z", N), ca.MX.sym("v", m)
-            step = ca.Function("dynamics", [zm, vm], [self.model.form_.casadi_step(zm, vm)])
+            step = self.model.form_.function("dynamics", ca.MX)
             self._rollout = _Buffered(step.mapaccum(horizon - 1))
         self._setup_plan(ocp, u0, on_failure)
         if compile:

@@ -138,20 +138,21 @@ class ModelForm:
         W = ca.DM(self.stack())
         return ca.mtimes(W.T, ca.vertcat(*self.regressor_blocks(z, v)))
 
-    def function(self, name: str = "step") -> ca.Function:
-        """``step(z, v) -> z_next`` on SX, built once."""
-        if name not in self._functions:
-            z = ca.SX.sym("z", self.n_lift)
-            v = ca.SX.sym("v", self.n_input)
-            self._functions[name] = ca.Function(name, [z, v], [self.casadi_step(z, v)],
-                                                ["z", "v"], ["z_next"])
-        return self._functions[name]
+    def function(self, name: str = "step", symbol: Any = ca.SX) -> ca.Function:
+        """``step(z, v) -> z_next`` on SX (default) or MX (whole-matrix operations), built once."""
+        key = name if symbol is ca.SX else f"{name}/{symbol.__name__}"
+        if key not in self._functions:
+            z = symbol.sym("z", self.n_lift)
+            v = symbol.sym("v", self.n_input)
+            self._functions[key] = ca.Function(name, [z, v], [self.casadi_step(z, v)],
+                                               ["z", "v"], ["z_next"])
+        return self._functions[key]
 
     def _cached(self, key: str, build: Callable[[], ca.Function]) -> ca.Function:
         if key not in self._functions:
             if len(self._functions) > 64:  # many different batch sizes: keep the cache small
                 self._functions = {k: v for k, v in self._functions.items()
-                                   if k in ("step", "jac", "dynamics")}
+                                   if not k.startswith(("map", "accum", "jacmap"))}
             self._functions[key] = build()
         return self._functions[key]
 
