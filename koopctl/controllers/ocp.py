@@ -943,7 +943,6 @@ class ScheduledQP:
         c = [np.zeros(n)]
         for _ in range(L):
             c.append(A @ c[-1] + f0)
-        self._A, self._f0 = A, f0
 
         # on MX: a few dense matrix operations (the scalar SX graph of the same algebra was
         # several times slower to evaluate for N = 24, L = 30)
