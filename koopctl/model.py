@@ -222,12 +222,8 @@ class KoopmanModel:
         return self.form_.params_.get("H")
 
     def _form_param(self, name: str) -> np.ndarray:
-        form = self.__dict__.get("form_")
-        if form is None:
-            from ._validation import NotFittedError
-
-            raise NotFittedError(f"this {type(self).__name__} is not fitted yet; call fit(...) first")
-        return form.params_[name]
+        self._check_fitted()
+        return self.form_.params_[name]
 
     @property
     def is_linear(self) -> bool:
