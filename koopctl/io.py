@@ -186,8 +186,8 @@ def load(path: str | os.PathLike):
     try:
         form = make_form(form_name, N, m)
         form.set_params(params)
-    except ValueError as exc:
-        raise ValueError(f"{path}: {exc}") from None
+    except ValueError as exc:  # ShapeError or ValueError, kept as raised, with the folder named
+        raise type(exc)(f"{path}: {exc}") from None
     if dictionary.n_lift_ != N or arrays["C"].shape != (n, N):
         raise ValueError(f"{path}: stored arrays do not match the stored sizes")
     model = KoopmanModel(dictionary, ridge=meta.get("ridge", 0.0), goal_width=meta.get("goal_width"),
