@@ -11,7 +11,7 @@ from ._validation import (
 )
 from ._version import __version__
 from .controllers import (LQR, Controller, LinearMPC, NonlinearMPC, OptimalControlProblem, OracleMPC,
-                          available_qp_solvers)
+                          TrueModelMPC, available_qp_solvers)
 from .data import Dataset
 from .baselines import RLPolicy, train_rl
 from .dictionaries import RBF, Dictionary, Identity, NeuralDictionary, Polynomial
@@ -28,7 +28,7 @@ __all__ = [
     "__version__",
     "Dataset", "ModelForm", "FORM_REGISTRY", "Dictionary", "Identity", "Polynomial", "RBF", "NeuralDictionary", "KoopmanModel",
     "load", "DKRC", "train_rl", "RLPolicy", "SweepSpec", "SpecError", "run_sweep", "load_results",
-    "Controller", "LQR", "LinearMPC", "NonlinearMPC", "OracleMPC", "OptimalControlProblem",
+    "Controller", "LQR", "LinearMPC", "NonlinearMPC", "OracleMPC", "TrueModelMPC", "OptimalControlProblem",
     "available_qp_solvers",
     "EnvPreset", "make_env", "collect", "rollout", "evaluate",
     "learn", "LearningResult",

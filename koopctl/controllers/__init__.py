@@ -1,5 +1,6 @@
 """Controllers: one optimal control formulation (ocp.py), and LQR, linear MPC, nonlinear MPC and
-a true-model oracle built on it. Every controller maps a state to a bounded input,
+true-model oracles built on it (:class:`OracleMPC` for
+Pendulum-v1, :class:`TrueModelMPC` for any preset with ``true_dynamics()``). Every controller maps a state to a bounded input,
 ``u = ctrl(x)``, and reports its last solve in ``last_success``, ``last_status``,
 ``last_iterations`` and ``last_solve_time``.
 """
@@ -21,10 +22,10 @@ from .ocp import (
     box_qp_residual,
     solve_dare,
 )
-from .oracle import OracleMPC, pendulum_dynamics, pendulum_linearisation
+from .oracle import OracleMPC, TrueModelMPC, pendulum_dynamics, pendulum_linearisation
 
 __all__ = [
-    "Controller", "TimedController", "LQR", "LinearMPC", "NonlinearMPC", "OracleMPC",
+    "Controller", "TimedController", "LQR", "LinearMPC", "NonlinearMPC", "OracleMPC", "TrueModelMPC",
     "OptimalControlProblem", "OCPSolution", "CondensedQP", "RealTimeIteration", "MultipleShooting",
     "SingleShooting", "ScheduledQP",
     "DareSolution", "solve_dare", "box_qp_residual", "available_qp_solvers", "pendulum_dynamics",

@@ -1,4 +1,11 @@
-"""An oracle: the same formulation with the true Pendulum-v1 dynamics and the env's own cost."""
+"""Oracles: the one formulation with an environment's true equations instead of a learned model.
+
+- :class:`TrueModelMPC`: any preset whose :meth:`~koopctl.EnvPreset.true_dynamics` is known
+  (the cart-pole's; a user's own preset), with the preset's Q, R, goal and input bounds, i.e.
+  exactly the cost every Koopman controller minimises: what a perfect model achieves with that
+  cost and horizon.
+- :class:`OracleMPC`: Pendulum-v1 in [θ, θ̇] with the env's exact cost and swing-up guesses.
+"""
 from __future__ import annotations
 
 import math
@@ -10,7 +17,7 @@ import numpy as np
 from .._validation import check_positive_int
 from .mpc import _PlanController, _check_terminal
 
-__all__ = ["OracleMPC", "pendulum_dynamics"]
+__all__ = ["OracleMPC", "TrueModelMPC", "pendulum_dynamics"]
 
 _PARAMS = ("g", "m", "l", "max_speed", "max_torque", "dt")
 
@@ -143,7 +150,8 @@ class OracleMPC(_PlanController):
         if getattr(env, "kind", None) != "pendulum" or not isinstance(params, dict) or any(
                 k not in params for k in _PARAMS):
             raise ValueError("OracleMPC needs a Pendulum-v1 preset from koopctl.make_env "
-                             f"(with params {', '.join(_PARAMS)}); got {env!r}")
+                             f"(with params {', '.join(_PARAMS)}); got {env!r}; for another "
+                             "preset with known equations use koopctl.TrueModelMPC(env)")
         horizon = check_positive_int(horizon, "horizon")
         self.n_starts = check_positive_int(n_starts, "n_starts")
         if self.n_starts > 5:
@@ -256,3 +264,170 @@ class OracleMPC(_PlanController):
 
     def __repr__(self) -> str:
         return f"OracleMPC(horizon={self.ocp.horizon}, solver={self.transcription.solver!r})"
+
+
+_TM_TERMINALS = ("stage", "none", "dare")
+
+
+class TrueModelMPC(_PlanController):
+    """MPC with a preset's true equations in the one formulation, with the preset's own cost.
+
+    Each sample solves, from the observed state x (the preset's state coordinates),
+
+        min Σ_{k<L} (x_k − x*)ᵀ Q (x_k − x*) + (u_k − u0)ᵀ R (u_k − u0) + terminal
+        s.t. x_{k+1} = f(x_k, u_k) (``env.true_dynamics()``), u_lo ≤ u_k ≤ u_hi,
+
+    with x* = ``env.goal``, Q, R = ``env.Q``, ``env.R`` and the bounds ``env.action_bounds``
+    unless given: the problem :class:`~koopctl.NonlinearMPC` (``prediction="relift"``) solves
+    with a learned model, so at the same horizon and terminal term the two differ only in
+    the model. Solved by an NLP plugin (IPOPT by default) in multiple shooting (or single
+    shooting), warm-started with the previous plan shifted by one sample. At the first
+    sample after :meth:`reset` it is solved from ``n_starts`` input plans and the cheapest
+    converged solution is kept (a swing-up problem has several local minima): v = 0, each
+    finite bound held, then the bounds alternated in blocks of a quarter, an eighth of the
+    horizon (bang-bang pumping of either phase).
+
+    Fallback on failure: the previous plan shifted; with none, u0 projected onto the bounds.
+
+    Parameters
+    ----------
+    env : EnvPreset
+        A preset whose ``true_dynamics()`` returns a CasADi Function ``f(x, u) -> x_next``.
+    horizon : int
+        Horizon L in samples.
+    Q, R : array_like, optional
+        Weights on x − x* and u − u0; default ``env.Q``, ``env.R``.
+    bounds : pair of array_like ((m,), (m,)), optional
+        Input bounds; default ``env.action_bounds``.
+    terminal : {"stage", "none", "dare"} or array_like (n, n)
+        ``"stage"`` (default): Q on x_L − x*; ``"none"``; ``"dare"``: the DARE cost-to-go of
+        f linearised at (x*, u0), which fails (``SolverError``) where the linearisation has a
+        mode that is not stabilisable, such as the unit-norm constraint of a (sin θ, cos θ)
+        pair; a matrix: P on x_L − x*.
+    u0 : array_like (m,), optional
+        The input that holds the goal, f(x*, u0) = x*; default zeros.
+    solver : str
+        NLP plugin.
+    solver_options : dict, optional
+        Merged over :data:`~koopctl.controllers.NLP_SOLVER_OPTIONS`.
+    shooting : {"multiple", "single"}
+        The transcription (:class:`~koopctl.controllers.MultipleShooting` or
+        :class:`~koopctl.controllers.SingleShooting`).
+    n_starts : int
+        Input plans tried at the first sample (1 to 7, in the order above).
+    on_failure : {"fallback", "raise"}
+
+    Attributes
+    ----------
+    ocp : OptimalControlProblem
+    transcription : MultipleShooting or SingleShooting
+    bounds_ : tuple of ndarray
+    plan_ : tuple of ndarray or None
+        Last plan (X (L+1, n), U (L, m)).
+
+    Raises
+    ------
+    ValueError
+        A preset without true dynamics (``true_dynamics()`` is None), or bad options.
+    """
+
+    def __init__(
+        self,
+        env: Any,
+        horizon: int = 30,
+        Q: Any = None,
+        R: Any = None,
+        bounds: Optional[tuple[Any, Any]] = None,
+        terminal: Union[str, Any] = "stage",
+        u0: Any = None,
+        solver: str = "ipopt",
+        solver_options: Optional[dict[str, Any]] = None,
+        shooting: str = "multiple",
+        n_starts: int = 5,
+        on_failure: str = "fallback",
+    ) -> None:
+        from .._validation import as_1d
+        from .base import input_bounds
+        from .ocp import OptimalControlProblem
+
+        get = getattr(env, "true_dynamics", None)
+        f = get() if callable(get) else None
+        if f is None:
+            raise ValueError(
+                f"TrueModelMPC needs a preset whose true_dynamics() returns a CasADi Function "
+                f"f(x, u) -> x_next; {env!r} has none (write EnvPreset.true_dynamics in your "
+                "preset, or use a learned model with NonlinearMPC)")
+        if not isinstance(f, ca.Function):
+            raise TypeError(f"true_dynamics() must return a casadi.Function, got {type(f).__name__}")
+        horizon = check_positive_int(horizon, "horizon")
+        self.n_starts = check_positive_int(n_starts, "n_starts")
+        if self.n_starts > 7:
+            raise ValueError(f"n_starts must be at most 7, got {self.n_starts}")
+        if isinstance(terminal, str) and terminal not in _TM_TERMINALS:
+            raise ValueError(f"terminal must be one of {_TM_TERMINALS} or a matrix, got {terminal!r}")
+        if shooting not in ("multiple", "single"):
+            raise ValueError(f"shooting must be 'multiple' or 'single', got {shooting!r}")
+        self.shooting = shooting
+        goal = as_1d(env.goal, "env.goal")
+        n = goal.shape[0]
+        m = int(np.asarray(env.R).shape[0])
+        self.n_state, self.n_input = n, m
+        u0 = np.zeros(m) if u0 is None else as_1d(u0, "u0", m)
+        self.bounds_ = input_bounds(env.action_bounds if bounds is None else bounds, m)
+        Q = env.Q if Q is None else Q
+        R = env.R if R is None else R
+        x = ca.SX.sym("x", n)
+        v = ca.SX.sym("v", m)
+        fv = ca.Function("dynamics", [x, v], [f(x, v + ca.DM(u0))], ["x", "v"], ["x_next"])
+        if isinstance(terminal, str):
+            term_kw = dict(terminal_weight=terminal)
+        else:
+            term_kw = dict(terminal_weight=terminal)
+        ocp = OptimalControlProblem(fv, horizon, Q, R, equilibrium=goal,
+                                    input_bounds=(self.bounds_[0] - u0, self.bounds_[1] - u0),
+                                    **term_kw)
+        if shooting == "multiple":
+            self.transcription = ocp.multiple_shooting(solver=solver, solver_options=solver_options)
+        else:
+            self.transcription = ocp.single_shooting(solver=solver, solver_options=solver_options)
+        self._setup_plan(ocp, u0, on_failure)
+
+    def _first_guesses(self) -> list[np.ndarray]:
+        """Input plans (L, m) for the first sample (see the class docstring)."""
+        L, m = self.ocp.horizon, self.n_input
+        lo, hi = self._v_lo, self._v_hi
+        cands = [np.zeros((L, m))]
+        finite = bool(np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)))
+        if finite:
+            cands += [np.tile(hi, (L, 1)), np.tile(lo, (L, 1))]
+            for block in (max(1, L // 4), max(1, L // 8)):
+                k = (np.arange(L) // block) % 2
+                cands.append(np.where(k[:, None] == 0, hi, lo))
+                cands.append(np.where(k[:, None] == 0, lo, hi))
+        return cands[: self.n_starts]
+
+    def _control(self, x: np.ndarray) -> np.ndarray:
+        ocp = self.ocp
+        shifted = None
+        if self._plan_W is None:
+            best, sol, iters = None, None, 0
+            for W0 in self._first_guesses():
+                sol = self.transcription.solve(x, ocp.rollout(x, W0), W0)
+                iters += max(sol.iterations, 0)
+                if sol.success and (best is None or sol.cost < best.cost):
+                    best = sol
+            sol = best if best is not None else sol
+        else:
+            shifted = self._shifted()
+            S0, W0 = shifted
+            sol = self.transcription.solve(x, S0, W0)
+            iters = max(sol.iterations, 0)
+        self.last_iterations = int(iters)
+        if not sol.success:
+            return self._fallback(sol.status, shifted)
+        sol.W = np.clip(sol.W, self._v_lo, self._v_hi)  # remove IPOPT's bound relaxation (≤ 1e-6)
+        return self._accept(sol)
+
+    def __repr__(self) -> str:
+        return (f"TrueModelMPC(horizon={self.ocp.horizon}, solver={self.transcription.solver!r}, "
+                f"shooting={self.shooting!r})")

@@ -114,6 +114,9 @@ class EnvPreset:
     options : dict
         Preset-specific make_env keywords and their defaults (the lander's ``action_map``);
         stored in :attr:`options`, recorded by :meth:`to_dict`, never passed to gymnasium.
+    register_gym(env_id) : classmethod
+        Called by make_env before it looks the id up in gymnasium's registry: import the
+        package that registers the id (lazily, with an install hint); default nothing.
     gym_target(env_id, gym_kwargs, options) : classmethod
         The ``(gym_id, make_kwargs)`` handed to ``gymnasium.make``; default ``(env_id, kwargs)``.
     setup(env)
@@ -138,6 +141,9 @@ class EnvPreset:
     equilibrium_input(data) -> ndarray (m,) or None
         The input that holds the goal, estimated from data, for ``KoopmanModel(..., u0=...)``;
         default None (no preset estimate: the model's own, ``u0=None``, is the one to use).
+    true_dynamics() -> casadi.Function or None
+        The env's own step ``f(x, u) -> x_next`` in the preset's state and input coordinates,
+        for a true-model MPC (:class:`koopctl.TrueModelMPC`); default None (not known).
 
     Attributes
     ----------
@@ -198,6 +204,10 @@ class EnvPreset:
         self._needs_reset = True
 
     # ------------------------------------------------------------------ construction
+    @classmethod
+    def register_gym(cls, env_id: str) -> None:
+        """Make ``env_id`` known to gymnasium (import its package); nothing here."""
+
     @classmethod
     def gym_target(cls, env_id: str, gym_kwargs: dict[str, Any],
                    options: dict[str, Any]) -> tuple[str, dict[str, Any]]:
@@ -427,6 +437,20 @@ class EnvPreset:
         Dataset
         """
         return data
+
+    def true_dynamics(self):
+        """The env's step as a CasADi Function ``f(x, u) -> x_next``, or None (not known here).
+
+        A preset whose environment's equations are public returns them in its own state and
+        input coordinates: x (n, 1) a state as :meth:`observe` gives it, u (m, 1) an input
+        inside :attr:`action_bounds`, x_next (n, 1) the state after one env step.
+        :class:`koopctl.TrueModelMPC` plugs it into the one optimal control formulation.
+
+        Returns
+        -------
+        casadi.Function or None
+        """
+        return None
 
     def equilibrium_input(self, data: Dataset) -> Optional[np.ndarray]:
         """The input (m,) that holds the goal, estimated from data (preset-specific).

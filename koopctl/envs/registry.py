@@ -13,6 +13,7 @@ from typing import Any, Optional, Sequence
 
 from .._validation import UnknownEnvironmentError
 from . import _gym
+from .cartpole import CartPolePreset
 from .generic import GenericPreset
 from .lander import LanderPreset
 from .pendulum import PendulumPreset
@@ -136,6 +137,7 @@ def make_env(
     if not isinstance(env_id, str):
         raise TypeError(f"env_id must be a str, got {type(env_id).__name__}")
     gym = _gym.gym()
+    preset_class(env_id).register_gym(env_id)  # e.g. import the package that registers the id
     if env_id not in gym.registry:
         close = difflib.get_close_matches(env_id, list(gym.registry.keys()), n=3, cutoff=0.6)
         hint = f"; did you mean {', '.join(repr(c) for c in close)}?" if close else ""
@@ -167,3 +169,4 @@ def make_env(
 register_preset("Pendulum-v1", PendulumPreset)
 register_preset("LunarLanderContinuous-v3", LanderPreset)
 register_preset("LunarLander-v3", LanderPreset)
+register_preset("CartPoleSwingUp-v0", CartPolePreset)
