@@ -2,8 +2,10 @@
 :func:`evaluate` (a controller over many seeds, as a DataFrame)."""
 from __future__ import annotations
 
+import inspect
 import math
 import time
+import warnings
 from collections import Counter
 from typing import Any, Callable, Iterable, Optional, Union
 
@@ -13,7 +15,7 @@ from .._validation import as_1d, check_positive_int
 from ..data import Dataset
 from .preset import EnvPreset
 
-__all__ = ["rollout", "collect", "evaluate"]
+__all__ = ["rollout", "collect", "evaluate", "ShortEpisodesWarning", "SHORT_EPISODE_FRACTION"]
 
 _VIOLATION_TOL = 1e-9
 
@@ -129,20 +131,69 @@ def _random_actor(rng: np.random.Generator, n: int, m: int) -> Callable[[np.ndar
     return actor
 
 
+class ShortEpisodesWarning(UserWarning):
+    """:func:`collect`'s episodes ended (terminated) much earlier than the steps asked for.
+
+    The data then covers only the first few steps after each reset; the message gives the mean
+    length and the remedies (a start near the goal, a stabilising policy, a transition budget).
+    """
+
+
+#: collect warns when the mean length of its terminated episodes is below this fraction of steps
+SHORT_EPISODE_FRACTION = 0.5
+#: collect raises once this many episodes in a row, from the first, all ended at their first step
+_FIRST_STEP_LIMIT = 10
+
+
+def _policy_kind(policy: Any) -> str:
+    """``"random"``, ``"uniform"``, ``"controller"`` (``ctrl(x)``) or ``"policy"`` (``policy(x, rng)``).
+
+    A callable is a controller when it takes exactly one positional argument (a koopctl
+    :class:`~koopctl.Controller`'s ``__call__(x)``, a ``lambda x: ...``); with two or more (or
+    ``*args``), or when its signature cannot be read, it is ``policy(state, rng)``, as before.
+    """
+    if isinstance(policy, str):
+        if policy in ("random", "uniform"):
+            return policy
+        raise ValueError(f"policy must be 'random', 'uniform', a controller ctrl(x) or a callable "
+                         f"policy(state, rng), got {policy!r}")
+    if not callable(policy):
+        raise ValueError(f"policy must be 'random', 'uniform', a controller ctrl(x) or a callable "
+                         f"policy(state, rng), got {type(policy).__name__}")
+    try:
+        params = list(inspect.signature(policy).parameters.values())
+    except (TypeError, ValueError):
+        return "policy"
+    P = inspect.Parameter
+    if any(p.kind == P.VAR_POSITIONAL for p in params):
+        return "policy"
+    positional = [p for p in params if p.kind in (P.POSITIONAL_ONLY, P.POSITIONAL_OR_KEYWORD)]
+    if len(positional) >= 2:
+        return "policy"
+    if len(positional) == 1:
+        return "controller"
+    raise TypeError(f"policy {policy!r} takes no positional argument; give a controller "
+                    "ctrl(x) -> u or a policy(state, rng) -> u")
+
+
 def _episode_policy(policy, rng: np.random.Generator, env: EnvPreset, ou_theta: float,
-                    ou_sigma: float) -> Callable[[np.ndarray], np.ndarray]:
+                    ou_sigma: float, kind: Optional[str] = None) -> Callable[[np.ndarray], np.ndarray]:
     """One episode's data-collection policy: base policy plus OU noise, clipped to the bounds."""
     low, high = env.action_bounds
     mid, half = 0.5 * (low + high), 0.5 * (high - low)
     n, m = env.n_state, env.n_input
-    if policy == "random":
+    kind = _policy_kind(policy) if kind is None else kind
+    if kind == "random":
         actor = _random_actor(rng, n, m)
 
         def base(x):
             return mid + half * actor(x)
-    elif policy == "uniform":
+    elif kind == "uniform":
         def base(x):
             return mid + half * rng.uniform(-1.0, 1.0, size=m)
+    elif kind == "controller":
+        def base(x):
+            return as_1d(policy(x), "controller output", size=m)
     else:
         def base(x):
             return as_1d(policy(x, rng), "policy output", size=m)
@@ -158,61 +209,111 @@ def _episode_policy(policy, rng: np.random.Generator, env: EnvPreset, ou_theta: 
     return pol
 
 
+def _policy_name(policy: Any, kind: str) -> str:
+    if kind in ("random", "uniform"):
+        return kind
+    name = getattr(policy, "__qualname__", None) or type(policy).__name__
+    return f"{'controller' if kind == 'controller' else 'callable'}:{name}"
+
+
 def collect(
     env: EnvPreset,
-    episodes: int = 40,
+    episodes: Optional[int] = None,
     steps: int = 200,
     seed: int = 0,
-    policy: Union[str, Callable[[np.ndarray, np.random.Generator], Any]] = "random",
+    policy: Union[str, Callable[..., Any]] = "random",
     ou_theta: float = 0.15,
     ou_sigma: float = 0.2,
     start: str = "reset",
     progress: bool = False,
+    transitions: Optional[int] = None,
 ) -> Dataset:
-    """Collect training data: a random policy plus Ornstein-Uhlenbeck noise (the DKRC paper's).
+    """Collect training data: a base policy plus Ornstein-Uhlenbeck noise, by episodes or by budget.
 
-    Each episode's input is ``clip(mid + half * (a_t + ε_t), low, high)`` where ``mid`` and
-    ``half`` are the centre and half-width of ``env.action_bounds``, ``a_t`` the base policy's
-    output in [-1, 1] and ε the OU noise ε_{t+1} = ε_t − θ ε_t + σ ξ_t, ξ_t ~ N(0, I), ε_0 = 0
-    (dt = one step; stationary std σ / sqrt(1 − (1 − θ)²) ≈ 0.38 half-widths at the defaults).
+    Each episode's input is ``clip(b_t + half * ε_t, low, high)`` where ``mid`` and ``half``
+    are the centre and half-width of ``env.action_bounds``, ``b_t`` the base policy's input
+    (``mid + half * a_t`` with ``a_t`` in [-1, 1] for the built-in policies) and ε the OU noise
+    ε_{t+1} = ε_t − θ ε_t + σ ξ_t, ξ_t ~ N(0, I), ε_0 = 0 (dt = one step; stationary std
+    σ / sqrt(1 − (1 − θ)²) ≈ 0.38 half-widths at the defaults).
+
+    **How much data.** ``episodes=`` collects that many episodes (default 40 when neither is
+    given); an episode that terminates early (a lander crash, a pole past its limit) is kept
+    shorter, so the data set can be much smaller than ``episodes * steps``. ``transitions=``
+    collects episodes until exactly that many transitions are gathered (the last episode is
+    cut at the budget), so early termination costs more episodes, not data. Either way a
+    :class:`ShortEpisodesWarning` is issued when the episodes that terminated were on average
+    shorter than half of ``steps``; it gives the mean length and what to do.
+
+    **Exploration that reaches the task's region.** Where random inputs never get near the
+    goal (or leave it at once), the data describes the wrong part of the state space:
+
+    - ``policy="random"`` (or ``"uniform"``) with OU noise: the DKRC paper's data; enough
+      where the random inputs keep the system in play (Pendulum-v1, the lander).
+    - ``start="near_goal"``: every preset that can set its env's state
+      (:meth:`EnvPreset.set_env_state`) starts each episode in a box around the goal
+      (:attr:`EnvPreset.near_goal_spread`); with random inputs an unstable system still leaves
+      the box within a few steps, so pair it with a transition budget.
+    - ``policy=ctrl``, the current controller plus noise: a koopctl :class:`~koopctl.Controller`
+      (an LQR on a first DMD model, say) or any ``ctrl(x) -> u``; reset per episode, the OU
+      noise added to its input. It keeps the system near the goal while the noise excites it:
+      the data a model for stabilisation needs (the iteration :func:`koopctl.learn` runs).
 
     Parameters
     ----------
     env : EnvPreset
-    episodes : int
-        Number of episodes.
+    episodes : int, optional
+        Number of episodes (default 40). Not together with ``transitions``.
     steps : int
-        Steps per episode; an episode ends earlier if the env terminates (a lander crash) or
-        truncates, and the shorter trajectory is kept. The preset's phases are not applied:
-        collection explores the dynamics, not the task.
+        Steps per episode at most; an episode ends earlier if the env terminates or truncates,
+        and the shorter trajectory is kept. The preset's phases are not applied: collection
+        explores the dynamics, not the task.
     seed : int
-        Master seed. Episode i gets its own child seed (``numpy.random.SeedSequence(seed)``),
-        which seeds the env reset, the actor's weights and the noise; the same seed gives
-        identical arrays. The env seeds are recorded in ``meta["env_seeds"]``.
-    policy : {"random", "uniform"} or callable
+        Master seed. Episode i gets child i of ``numpy.random.SeedSequence(seed)``, which
+        seeds the env reset, the actor's weights and the noise; the same seed gives identical
+        arrays, and a budget collects the same episodes as ``episodes=`` would, in order. The
+        env seeds are recorded in ``meta["env_seeds"]``.
+    policy : {"random", "uniform"}, controller or callable
         ``"random"``: an untrained actor, a tanh network n -> 32 -> m with new random weights
         each episode (weights N(0, 1/fan_in), biases N(0, 0.25)), scaled to the bounds.
         ``"uniform"``: i.i.d. uniform inputs on the bounds (a_t ~ U(-1, 1)).
-        A callable ``policy(state, rng) -> u`` returns u (m,) in input coordinates; the OU noise
-        is added to it as well (pass ``ou_sigma=0`` for the pure policy).
+        A callable with one positional argument (a koopctl Controller, ``lambda x: ...``) is a
+        controller ``ctrl(x) -> u``: ``ctrl.reset()`` (if it has one) before each episode.
+        A callable with two, ``policy(state, rng) -> u``, gets the episode's generator.
+        Both return u (m,) in input coordinates; the OU noise is added to it as well (pass
+        ``ou_sigma=0`` for the pure policy).
     ou_theta : float
         OU mean reversion per step, in [0, 2).
     ou_sigma : float
         OU noise scale per step, >= 0, in half-widths of the bounds.
     start : str
-        One of ``env.starts``.
+        One of ``env.starts`` (``"near_goal"`` where the preset can set its state).
     progress : bool
-        Show a tqdm progress bar over episodes.
+        Show a tqdm progress bar (over episodes, or over transitions with a budget).
+    transitions : int, optional
+        The transition budget: collect episodes until exactly this many transitions.
 
     Returns
     -------
     Dataset
         ``inputs`` are the inputs actually applied (after clipping). ``meta`` records the env
-        (``to_dict``), seed, policy, OU parameters, start, episodes, steps, state and input
-        names, and the env seeds.
+        (``to_dict``), seed, policy, OU parameters, start, episodes (collected), steps,
+        transitions (the budget, or None), state and input names, the env seeds, and
+        ``episode_lengths``, ``mean_episode_length``, ``terminated_episodes`` (how many ended
+        by termination) and ``short_episodes`` (the warning's text, or None).
+
+    Raises
+    ------
+    ValueError
+        Both ``episodes`` and ``transitions``; bad OU parameters, policy or start; or an env
+        whose first 10 episodes (all of them, if fewer) each terminated at its first step (the
+        reset state is already terminal: nothing to learn a dynamics model from).
     """
     env = _check_preset(env)
-    episodes = check_positive_int(episodes, "episodes")
+    if episodes is not None and transitions is not None:
+        raise ValueError("give episodes= or transitions=, not both (transitions collects episodes "
+                         "until the budget is reached)")
+    budget = None if transitions is None else check_positive_int(transitions, "transitions")
+    episodes = 40 if episodes is None else check_positive_int(episodes, "episodes")
     steps = check_positive_int(steps, "steps")
     seed = check_positive_int(seed, "seed", minimum=0)
     ou_theta = float(ou_theta)
@@ -221,25 +322,41 @@ def collect(
         raise ValueError(f"ou_theta must be in [0, 2), got {ou_theta}")
     if not (ou_sigma >= 0.0) or not math.isfinite(ou_sigma):
         raise ValueError(f"ou_sigma must be finite and >= 0, got {ou_sigma}")
-    if callable(policy):
-        policy_name = f"callable:{getattr(policy, '__qualname__', type(policy).__name__)}"
-    elif policy in ("random", "uniform"):
-        policy_name = policy
-    else:
-        raise ValueError(f"policy must be 'random', 'uniform' or a callable, got {policy!r}")
+    kind = _policy_kind(policy)
+    policy_name = _policy_name(policy, kind)
     env._check_start(start)
 
     from tqdm.auto import tqdm
 
-    S, U, env_seeds = [], [], []
-    for child in tqdm(np.random.SeedSequence(seed).spawn(episodes), desc=f"collect {env.env_id}",
-                      disable=not progress):
+    seq = np.random.SeedSequence(seed)
+    total = episodes if budget is None else budget
+    bar = tqdm(total=total, desc=f"collect {env.env_id}", disable=not progress)
+    S, U, env_seeds, lengths, term = [], [], [], [], []
+    n_trans = 0
+    while (len(S) < episodes) if budget is None else (n_trans < budget):
+        child = seq.spawn(1)[0]  # successive spawns give the children of spawn(episodes), in order
         env_seed = int(child.generate_state(1, dtype=np.uint32)[0])
-        pol = _episode_policy(policy, np.random.default_rng(child), env, ou_theta, ou_sigma)
-        out = rollout(env, pol, env_seed, steps=steps, start=start, phases=False)
+        pol = _episode_policy(policy, np.random.default_rng(child), env, ou_theta, ou_sigma, kind)
+        if kind == "controller" and callable(getattr(policy, "reset", None)):
+            policy.reset()
+        T = steps if budget is None else min(steps, budget - n_trans)
+        out = rollout(env, pol, env_seed, steps=T, start=start, phases=False)
+        k = int(out["inputs"].shape[0])  # >= 1: rollout always takes a first step
         S.append(out["states"])
         U.append(out["inputs"])
         env_seeds.append(env_seed)
+        lengths.append(k)
+        term.append(bool(out["terminated"]))
+        n_trans += k
+        bar.update(1 if budget is None else k)
+        if len(S) == _FIRST_STEP_LIMIT:
+            _check_not_all_first_step(env, lengths, term, start, steps)
+    bar.close()
+    if len(S) < _FIRST_STEP_LIMIT:
+        _check_not_all_first_step(env, lengths, term, start, steps)
+    short = _short_episodes_message(env, lengths, term, steps, start, kind, budget)
+    if short is not None:
+        warnings.warn(short, ShortEpisodesWarning, stacklevel=2)
     meta = {
         "env": env.to_dict(),
         "seed": seed,
@@ -247,15 +364,56 @@ def collect(
         "ou_theta": ou_theta,
         "ou_sigma": ou_sigma,
         "start": start,
-        "episodes": episodes,
+        "episodes": len(S),
         "steps": steps,
+        "transitions": budget,
         "state_names": list(env.state_names),
         "input_names": list(env.input_names),
         "env_seeds": env_seeds,
+        "episode_lengths": lengths,
+        "mean_episode_length": float(np.mean(lengths)),
+        "terminated_episodes": int(sum(term)),
+        "short_episodes": short,
     }
-    if policy == "random":
+    if kind == "random":
         meta["actor"] = {"hidden": _ACTOR_HIDDEN, "activation": "tanh"}
     return Dataset.from_trajectories(S, U, meta=meta)
+
+
+def _check_not_all_first_step(env: EnvPreset, lengths: list, term: list, start: str,
+                              steps: int) -> None:
+    """Raise when every episode so far terminated at its first step (nothing to learn from)."""
+    if steps > 1 and all(t and k == 1 for k, t in zip(lengths, term)):
+        raise ValueError(
+            f"{env.env_id}: each of the first {len(lengths)} episodes (start {start!r}) terminated "
+            "at its first step, so the data would hold no dynamics, only reset states; the reset "
+            "state is already terminal for these inputs: check the env's reset (its noise scale, "
+            "the gymnasium kwargs), start nearer the goal (start='near_goal' where the preset "
+            "offers it) or collect with a stabilising controller (policy=ctrl)"
+        )
+
+
+def _short_episodes_message(env: EnvPreset, lengths: list, term: list, steps: int, start: str,
+                            kind: str, budget: Optional[int]) -> Optional[str]:
+    """The ShortEpisodesWarning text when terminated episodes are much shorter than ``steps``."""
+    ended = [k for k, t in zip(lengths, term) if t]
+    if not ended or len(ended) < 0.5 * len(lengths):
+        return None
+    mean = float(np.mean(ended))
+    if mean >= SHORT_EPISODE_FRACTION * steps:
+        return None
+    if budget is None:
+        size = (f"the data set has {sum(lengths)} transitions instead of {len(lengths) * steps}; "
+                "pass transitions= to collect by a budget")
+    else:
+        size = f"the budget of {budget} transitions took {len(lengths)} episodes"
+    return (
+        f"{env.env_id}: {len(ended)} of {len(lengths)} episodes terminated early, after "
+        f"{mean:.1f} steps on average of the {steps} asked (policy {kind!r}, start {start!r}); "
+        f"{size}. The data covers only the first steps after each reset: start near the goal "
+        "(start='near_goal' where the preset offers it), collect with a stabilising controller "
+        "plus noise (policy=ctrl, e.g. an LQR on a DMD model of this data)"
+    )
 
 
 # ---------------------------------------------------------------------------------- evaluate

@@ -230,6 +230,12 @@ class LanderPreset(EnvPreset):
     def state_map(self, O):
         return O[:, self._obs_index].copy()
 
+    def state_bounds(self, env):
+        """The observation space's bounds of the selected entries (the state map is a selection)."""
+        space = env.observation_space
+        return (np.asarray(space.low, dtype=float)[self._obs_index],
+                np.asarray(space.high, dtype=float)[self._obs_index])
+
     @classmethod
     def _power_to_action(cls, main: float, side: float) -> np.ndarray:
         """Engine powers (0 or [0.5, 1]; side signed) -> the env action that produces them."""

@@ -61,6 +61,25 @@ class PendulumPreset(EnvPreset):
             obs = np.array([np.cos(theta), np.sin(theta), 0.0], dtype=np.float32)
         return obs
 
+    #: |θ| and |θ̇| half-widths of the generic ``"near_goal"`` start (drawn in angle space)
+    near_goal_spread_phase = (0.3, 0.5)
+
+    def set_env_state(self, env, x):
+        """Set the pendulum to the state x = [cos θ, sin θ, θ̇] (3,); return the observation.
+
+        θ = atan2(sin θ, cos θ), so a point off the unit circle is projected onto it.
+        """
+        x = np.asarray(x, dtype=float).reshape(-1)
+        theta = float(np.arctan2(x[1], x[0]))
+        env.unwrapped.state = np.array([theta, float(x[2])])
+        return np.array([np.cos(theta), np.sin(theta), float(x[2])], dtype=np.float32)
+
+    def sample_near_goal(self, rng):
+        """θ ~ U(±0.3), θ̇ ~ U(±0.5) around upright (:attr:`near_goal_spread_phase`), as a state."""
+        a, b = self.near_goal_spread_phase
+        theta, thd = rng.uniform(-a, a), rng.uniform(-b, b)
+        return np.array([np.cos(theta), np.sin(theta), thd])
+
     def _theta(self, X: Any) -> tuple[np.ndarray, np.ndarray]:
         X = as_2d(X, "X", n_cols=3, allow_1d_row=True)
         return np.arctan2(X[:, 1], X[:, 0]), X[:, 2]

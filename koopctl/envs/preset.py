@@ -21,9 +21,14 @@ from .._validation import as_1d, as_2d, as_square, check_bounds, check_positive_
 from ..data import Dataset
 from . import _gym
 
-__all__ = ["EnvPreset", "Phase"]
+__all__ = ["EnvPreset", "Phase", "NEAR_GOAL"]
 
 _DICT_FORMAT = 1
+
+#: The generic start name: reset, then the state set near the goal (:meth:`EnvPreset.reset`).
+NEAR_GOAL = "near_goal"
+#: Stream tag of the near-goal draw, so it is independent of the env's own reset noise.
+_NEAR_GOAL_STREAM = 7193
 
 
 # ---------------------------------------------------------------------------------- phases
@@ -130,6 +135,18 @@ class EnvPreset:
         Input (m,) to env action; default the identity.
     reset_env(env, seed, start) -> obs
         Reset the gymnasium env for a start; default ``env.reset(seed=seed)``.
+    set_env_state(env, x) -> obs
+        Put a (reset) gymnasium env in the preset state x (n,) and return its observation;
+        default none (``NotImplementedError``). A preset that implements it gets the generic
+        start ``"near_goal"`` (see :meth:`reset`), used by :func:`koopctl.collect` to gather
+        data where the task is.
+    near_goal_spread : array_like (n,) or None
+        Half-widths of the box around the goal that ``"near_goal"`` draws from, in state
+        units; with :meth:`sample_near_goal` to draw differently (on a manifold).
+    state_bounds(env) -> (low, high) or None
+        Bounds of the states the observation space allows, used to reject a goal outside
+        them; default the observation space's bounds when the state map is the identity,
+        else None (not checked: a nonlinear map's image is not a box).
     augment_info(info) -> info
         Add preset-specific entries to a step's info.
     success(states, infos) -> (bool, steps or None)
@@ -179,6 +196,7 @@ class EnvPreset:
 
     kind: ClassVar[str] = "generic"
     starts: ClassVar[tuple[str, ...]] = ("reset",)
+    near_goal_spread: ClassVar[Any] = None
     default_goal: ClassVar[Any] = None
     default_Q: ClassVar[Any] = None
     default_R: ClassVar[Any] = None
@@ -202,6 +220,8 @@ class EnvPreset:
         self._obs_dim = 0
         self._env = None
         self._needs_reset = True
+        if self.can_set_state and NEAR_GOAL not in type(self).starts:
+            self.starts = type(self).starts + (NEAR_GOAL,)
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -238,6 +258,21 @@ class EnvPreset:
     def default_phases(self) -> tuple[Phase, ...]:
         """The phases used when :func:`make_env` gets no ``phases`` (none here)."""
         return ()
+
+    def state_bounds(self, env) -> Optional[tuple[np.ndarray, np.ndarray]]:
+        """Bounds ``(low, high)``, ((n,), (n,)), on the states the observation space allows.
+
+        :func:`make_env` rejects a goal outside them. Default: the observation space's bounds
+        when the state map is the identity (the state is the observation), else None, which
+        skips the check: the image of the observation box under a nonlinear state map is not a
+        box, so a preset with another map overrides this where it knows the image (an index
+        selection: the selected bounds).
+        """
+        if type(self).state_map is not EnvPreset.state_map:
+            return None
+        space = env.observation_space
+        return (np.asarray(space.low, dtype=float).reshape(-1),
+                np.asarray(space.high, dtype=float).reshape(-1))
 
     # ------------------------------------------------------------------ sizes, repr, pickling
     @property
@@ -344,20 +379,70 @@ class EnvPreset:
             Seed of ``env.reset(seed=...)`` (and of any extra randomness of ``start``); the same
             seed gives the same initial state.
         start : str
-            One of :attr:`starts`; ``"reset"`` is gymnasium's own reset.
+            One of :attr:`starts`; ``"reset"`` is gymnasium's own reset. ``"near_goal"``,
+            offered by every preset that implements :meth:`set_env_state` (and not handled by
+            its own :meth:`reset_env`), resets the env, draws a state with
+            :meth:`sample_near_goal` from ``numpy.random.default_rng([seed, 7193])`` and sets
+            the env to it.
         """
         self._check_start(start)
         if seed is not None:
             seed = check_positive_int(seed, "seed", minimum=0)
         env = self._get_env()
-        obs = self.reset_env(env, seed, start)
+        if start == NEAR_GOAL and NEAR_GOAL not in type(self).starts:
+            self.reset_env(env, seed, "reset")
+            rng = np.random.default_rng(None if seed is None else [seed, _NEAR_GOAL_STREAM])
+            obs = self.set_env_state(env, self.sample_near_goal(rng))
+        else:
+            obs = self.reset_env(env, seed, start)
         self._needs_reset = False
         return self.observe(obs)
 
+    @property
+    def can_set_state(self) -> bool:
+        """Whether the preset implements :meth:`set_env_state` (and so the start ``"near_goal"``)."""
+        return type(self).set_env_state is not EnvPreset.set_env_state
+
+    def set_env_state(self, env, x: Any):
+        """Put the reset gymnasium ``env`` in the preset state ``x`` (n,); return its observation.
+
+        Not implemented here: a preset whose env can be set (MuJoCo's
+        ``unwrapped.set_state(qpos, qvel)``, a classic-control env's ``unwrapped.state``)
+        overrides it and so offers the start ``"near_goal"``.
+        """
+        raise NotImplementedError(
+            f"{self.env_id}: the {self.kind} preset cannot set the env's state; implement "
+            "set_env_state(env, x) in the preset to get the 'near_goal' start"
+        )
+
+    def sample_near_goal(self, rng: np.random.Generator) -> np.ndarray:
+        """A state (n,) near the goal: ``goal + near_goal_spread * U(-1, 1)`` per entry.
+
+        Parameters
+        ----------
+        rng : numpy.random.Generator
+
+        Raises
+        ------
+        ValueError
+            The preset defines no :attr:`near_goal_spread` (and does not override this).
+        """
+        if self.near_goal_spread is None:
+            raise ValueError(
+                f"{self.env_id}: the {self.kind} preset has no near_goal_spread; set the class "
+                "attribute near_goal_spread (n,) or override sample_near_goal(rng)"
+            )
+        spread = as_1d(self.near_goal_spread, f"{self.env_id} near_goal_spread", size=self.n_state)
+        return self.goal + spread * rng.uniform(-1.0, 1.0, size=self.n_state)
+
     def _check_start(self, start: str) -> None:
         if start not in self.starts:
+            hint = ""
+            if start == NEAR_GOAL:
+                hint = (f"; the {self.kind} preset cannot set its env's state (implement "
+                        "set_env_state(env, x) in the preset to get it)")
             raise ValueError(
-                f"{self.env_id}: unknown start {start!r}; expected one of {list(self.starts)}"
+                f"{self.env_id}: unknown start {start!r}; expected one of {list(self.starts)}{hint}"
             )
 
     def reset_env(self, env, seed: Optional[int], start: str):
@@ -554,6 +639,7 @@ class EnvPreset:
                 f"observation (n={n}), input = action (m={m})"
             )
         self.goal = as_1d(self.default_goal if goal is None else goal, f"{where} goal", size=n)
+        self._check_goal(env, where)
         self.Q = check_psd(as_square(self.default_Q if Q is None else Q, f"{where} Q", n),
                            f"{where} Q")
         self.R = check_psd(as_square(self.default_R if R is None else R, f"{where} R", m),
@@ -573,6 +659,24 @@ class EnvPreset:
             if not callable(p.input):
                 as_1d(p.input, f"{where} phase {p.name!r} input", size=m)
         self.phases = ph
+
+
+    def _check_goal(self, env, where: str) -> None:
+        """Reject a goal that no observation can reach (outside :meth:`state_bounds`)."""
+        bounds = self.state_bounds(env)
+        if bounds is None:
+            return
+        low, high = (np.asarray(b, dtype=float).reshape(-1) for b in bounds)
+        out = np.flatnonzero((self.goal < low) | (self.goal > high))
+        if out.size:
+            names = self.state_names or [f"x{i}" for i in range(self.goal.shape[0])]
+            parts = ", ".join(f"{names[i]}={self.goal[i]:g} not in [{low[i]:g}, {high[i]:g}]"
+                              for i in out)
+            raise ValueError(
+                f"{where}: the goal lies outside the observation space ({parts}), so no episode "
+                "can reach it; give a goal inside the observation space's bounds (goal=...), in "
+                "the preset's state coordinates"
+            )
 
 
 def _bounds(action_bounds, space: tuple[np.ndarray, np.ndarray], m: int, where: str):

@@ -15,6 +15,7 @@ from .._validation import UnknownEnvironmentError
 from . import _gym
 from .cartpole import CartPolePreset
 from .generic import GenericPreset
+from .inverted_pendulum import InvertedPendulumPreset
 from .lander import LanderPreset
 from .pendulum import PendulumPreset
 from .preset import EnvPreset, Phase
@@ -96,7 +97,8 @@ def make_env(
     env_id : str
         A gymnasium id: ``"Pendulum-v1"`` (:class:`~koopctl.envs.pendulum.PendulumPreset`),
         ``"LunarLanderContinuous-v3"`` or ``"LunarLander-v3"`` with ``continuous=True``
-        (:class:`~koopctl.envs.lander.LanderPreset`), an id with a preset registered by
+        (:class:`~koopctl.envs.lander.LanderPreset`), ``"InvertedPendulum-v5"``
+        (:class:`~koopctl.envs.inverted_pendulum.InvertedPendulumPreset`, needs MuJoCo), an id with a preset registered by
         :func:`register_preset`, or any registered id with 1-D Box observation and action
         spaces (:class:`~koopctl.envs.generic.GenericPreset`: state = observation, input =
         action).
@@ -170,3 +172,4 @@ register_preset("Pendulum-v1", PendulumPreset)
 register_preset("LunarLanderContinuous-v3", LanderPreset)
 register_preset("LunarLander-v3", LanderPreset)
 register_preset("CartPoleSwingUp-v0", CartPolePreset)
+register_preset("InvertedPendulum-v5", InvertedPendulumPreset)
