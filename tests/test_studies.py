@@ -61,3 +61,19 @@ def test_local_response_quick(tmp_path):
         diff = m.predict(env.goal, U1)[1:, 1] - m.predict(env.goal, U0)[1:, 1]
         row = df[(df["model"] == "DMD") & (df["weighting"] == weighting)]
         np.testing.assert_allclose(row["impulse"].to_numpy(), diff, atol=1e-10)
+
+
+def test_new_system_quick(tmp_path):
+    pytest.importorskip("mujoco")
+    run_study("new_system.py", "--quick", "--out", tmp_path)
+    ex = pd.read_csv(tmp_path / "exploration.csv").set_index("data")
+    assert {"random", "near_goal", "controller", "recommended"} <= set(ex.index)
+    assert (ex.loc[["random", "near_goal", "controller"], "transitions"] == 300).all()  # budgets
+    # random inputs tip the pole within a few steps; the controller plus noise keeps it up
+    assert ex.loc["random", "mean_episode_length"] < 10 < ex.loc["controller", "mean_episode_length"]
+    assert ex.loc["recommended", "transitions"] == 600
+    s = pd.read_csv(tmp_path / "summary.csv")
+    assert len(s) == 3 and set(s["controller"]) == {"LQR", "LinearMPC", "NonlinearMPC"}
+    ep = pd.read_csv(tmp_path / "episodes.csv")
+    assert (ep["steps"] == 30).all()  # --quick evaluates 30 steps from one seed
+    assert (tmp_path / "summary.png").stat().st_size > 5_000
