@@ -240,6 +240,29 @@ class KoopmanModel:
         self._check_fitted()
         return self.form_.equilibrium_linearisation()
 
+    def lift_jacobian(self, x: Any = None) -> np.ndarray:
+        """J_Ψ = ∂Ψ/∂x (N, n) at the state ``x`` (n,), the goal by default (CasADi's Jacobian)."""
+        self._check_fitted()
+        x = self.goal_ if x is None else as_1d(x, "x", size=self.n_state_)
+        xs = ca.SX.sym("x", self.n_state_)
+        jac = ca.Function("lift_jacobian", [xs], [ca.jacobian(self.dictionary_.casadi(xs), xs)])
+        return np.array(jac(x), dtype=float).reshape(self.n_lift_, self.n_state_)
+
+    def state_linearisation(self) -> tuple[np.ndarray, np.ndarray]:
+        """(A_x (n, n), B_x (n, m)): the Jacobians of the step through the lift at the goal.
+
+        The model's one-step map on states, x⁺ = x* + C F(Ψ(x) − Ψ(x*), u − u0) (what
+        :meth:`step` evaluates), differentiated at (x*, u0): A_x = C A J_Ψ and B_x = C B with
+        (A, B) from :meth:`equilibrium_linearisation` and J_Ψ from :meth:`lift_jacobian`. A
+        feedback v = −K z(x) gives the state closed loop A_x − B_x K J_Ψ to first order; a
+        lifted (A, B) that does not map the lift's tangent directions J_Ψ onto themselves (its
+        features do not follow Ψ(x⁺)) can be stable in z while this is not (see
+        :class:`koopctl.LQR`).
+        """
+        A, B = self.equilibrium_linearisation()
+        J = self.lift_jacobian()
+        return self.C_ @ A @ J, self.C_ @ B
+
     def linearise(self, Z: Any, U: Any) -> tuple[np.ndarray, np.ndarray]:
         """Jacobians of the lifted step along rows (z_k, u_k): A_k = ∂z⁺/∂z, B_k = ∂z⁺/∂u.
 

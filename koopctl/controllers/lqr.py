@@ -5,10 +5,13 @@ from typing import Any, Optional
 
 import numpy as np
 
+from .._validation import SolverError
 from .base import Controller, check_model, input_bounds, model_functions, state_weights
 from .ocp import _Buffered, solve_dare
 
 __all__ = ["LQR"]
+
+_GAINS = ("auto", "lifted", "state")
 
 
 class LQR(Controller):
@@ -22,6 +25,24 @@ class LQR(Controller):
     a stabilising solution; :func:`~koopctl.controllers.solve_dare` then adds the smallest
     ε·I (ε from 1e-12 upwards, scaled by trace(Q_lift)/N) that makes it solvable, and
     :attr:`regularization_` records it (0 when none was needed).
+
+    **Which gain** (``gain``). The state's closed loop is x⁺ = f(x, u0 − K(Ψ(x) − Ψ(x*))), whose
+    Jacobian at the goal is A_x − B_x K J_Ψ (J_Ψ the lift's Jacobian there). LQR of the lifted
+    (A, B) makes A − B K stable, which implies that only when (A, B) respects the lift — A J_Ψ =
+    J_Ψ A_x and B = J_Ψ B_x, the lifted features following Ψ(x⁺) to first order. A fitted lift
+    need not: its A can carry unstable modes that no state linearisation has (products of the
+    unstable mode with itself in a polynomial lift, RBF modes fitted far from the data), which
+    vanish to first order at the goal; the DARE then spends its gain on stabilising them through
+    whatever input channel the fit left them — very large gains on those features and a state
+    closed loop that is unstable, or no stabilising solution at all. ``gain="state"`` instead
+    solves the DARE of the model's own step through the lift linearised at the goal,
+    (A_x, B_x) = :meth:`KoopmanModel.state_linearisation`, with the state weight Q, and applies it
+    in the lift as K = K_x (C J_Ψ)⁻¹ C, so that K J_Ψ = K_x and the model's state closed loop
+    A_x − B_x K_x is stable by construction. ``gain="auto"`` (default) keeps the lifted gain
+    unless the lifted DARE has no stabilising solution or the lifted A has more eigenvalues
+    outside the unit circle than A_x (modes the state does not have); then it takes the state
+    gain. :attr:`gain_` says which one was used, :attr:`state_spectral_radius_` the spectral
+    radius of the model's state closed loop with it.
 
     With ``bounds`` the input is **saturated**: the unconstrained LQR input is clipped into
     the box. That is LQR's usual saturation, not a constrained solve; for an input that is
@@ -39,6 +60,9 @@ class LQR(Controller):
         Input bounds ``(low, high)`` in the model's input units u (not v = u − u0).
     Q_lift : array_like, (N, N), optional
         A weight given directly in the lift instead of Q (then Q must be None).
+    gain : {"auto", "lifted", "state"}
+        The Riccati problem the gain comes from (see above); ``"lifted"`` is the DARE of the
+        lifted (A, B) with Q_lift, ``"state"`` that of (A_x, B_x) with Q (not with ``Q_lift``).
     compile : bool
         Generate the lift as C, compile it with the system compiler and call the compiled
         library (cached on disk; see :mod:`koopctl.controllers.codegen`). Without a compiler
@@ -53,6 +77,10 @@ class LQR(Controller):
     Q_lift_ : ndarray, (N, N)
         The lifted weight actually used (regularisation included).
     regularization_ : float
+    gain_ : str
+        ``"lifted"`` or ``"state"``: the gain actually used.
+    state_spectral_radius_ : float
+        Spectral radius of A_x − B_x K J_Ψ, the model's state closed loop at the goal.
     bounds_ : tuple of ndarray
         ``(low, high)`` in u.
     last_success, last_status, last_iterations, last_solve_time
@@ -70,15 +98,50 @@ class LQR(Controller):
     """
 
     def __init__(self, model: Any, Q: Any, R: Any, bounds: Optional[tuple[Any, Any]] = None,
-                 Q_lift: Any = None, compile: bool = False) -> None:
+                 Q_lift: Any = None, gain: str = "auto", compile: bool = False) -> None:
         self.model = check_model(model)
+        if gain not in _GAINS:
+            raise ValueError(f"unknown gain {gain!r}; choose one of {', '.join(_GAINS)}")
         Qs, Ql, Rs = state_weights(self.model, Q, R, Q_lift)
+        if gain == "state" and Ql is not None:
+            raise ValueError("gain='state' weighs the state error with Q; pass Q instead of "
+                             "Q_lift, or use gain='lifted'")
         C = self.model.C_
         Qlift = C.T @ Qs @ C if Ql is None else Ql
         Qlift = 0.5 * (Qlift + Qlift.T)
         A, B = self.model.equilibrium_linearisation()
-        dare = solve_dare(A, B, Qlift, Rs)
-        self.K_, self.P_, self.Q_lift_, self.regularization_ = dare.K, dare.P, dare.Q, dare.regularization
+        J = self.model.lift_jacobian()
+        Ax, Bx = C @ A @ J, C @ B
+        dare, error = None, None
+        if gain != "state":
+            try:
+                dare = solve_dare(A, B, Qlift, Rs)
+            except SolverError as exc:
+                if gain == "lifted":
+                    raise
+                error = exc
+        if gain == "auto" and dare is not None and Ql is None:
+            n_unstable = lambda M: int(np.sum(np.abs(np.linalg.eigvals(M)) > 1.0))  # noqa: E731
+            if n_unstable(A) > n_unstable(Ax):
+                dare = None
+        if dare is None:
+            CL = np.linalg.solve(C @ J, C)  # C_L J_Ψ = I: read the state's deviation off z
+            try:
+                sd = solve_dare(Ax, Bx, 0.5 * (Qs + Qs.T), Rs)
+            except SolverError as exc:
+                raise SolverError(
+                    f"LQR: no stabilising gain from the lifted model ({error or 'its extra unstable modes'}) "
+                    f"nor from its linearisation through the lift ({exc}); the model's state "
+                    f"linearisation at the goal is not stabilisable: refit with more data near the goal"
+                ) from None
+            self.gain_ = "state"
+            self.K_, self.P_ = sd.K @ CL, CL.T @ sd.P @ CL
+            self.Q_lift_, self.regularization_ = CL.T @ sd.Q @ CL, sd.regularization
+        else:
+            self.gain_ = "lifted"
+            self.K_, self.P_, self.Q_lift_, self.regularization_ = (dare.K, dare.P, dare.Q,
+                                                                    dare.regularization)
+        self.state_spectral_radius_ = float(np.max(np.abs(np.linalg.eigvals(Ax - Bx @ self.K_ @ J))))
         self.R_ = Rs
         self.n_state, self.n_input = self.model.n_state_, self.model.n_input_
         self.bounds_ = input_bounds(bounds, self.n_input)

@@ -8,7 +8,40 @@ import numpy as np
 
 from .._validation import NotFittedError, ShapeError, as_2d
 
-__all__ = ["Dictionary", "DICTIONARY_REGISTRY", "dictionary_from_config"]
+__all__ = ["Dictionary", "DICTIONARY_REGISTRY", "dictionary_from_config", "standardisation",
+           "STD_FLOOR"]
+
+#: The smallest scale :func:`standardisation` gives a state entry, as a fraction of that entry's
+#: root-mean-square value on the training data. An entry that hardly varies on the data (cos θ of
+#: a pole that stayed near the top) would otherwise be divided by its tiny standard deviation,
+#: and a state outside the data (the pole hanging) would land thousands of units away.
+STD_FLOOR = 1e-2
+
+
+def standardisation(X: np.ndarray, floor: float = STD_FLOOR) -> tuple[np.ndarray, np.ndarray]:
+    """Shift and scale that standardise each state entry on the data: s = (x − shift) / scale.
+
+    ``shift`` is the mean of each column and ``scale`` its standard deviation, floored at
+    ``floor`` times the column's root-mean-square value (see :data:`STD_FLOOR`); a column that is
+    zero on every sample gets scale 1.
+
+    Parameters
+    ----------
+    X : ndarray, (n_samples, n)
+    floor : float
+        Relative floor, >= 0.
+
+    Returns
+    -------
+    shift : ndarray, (n,)
+    scale : ndarray, (n,)
+        Positive.
+    """
+    if not floor >= 0:
+        raise ValueError(f"the standardisation floor must be >= 0, got {floor}")
+    shift = X.mean(axis=0)
+    scale = np.maximum(X.std(axis=0), floor * np.sqrt(np.mean(X**2, axis=0)))
+    return shift, np.where(scale > 0, scale, 1.0)
 
 #: Every concrete dictionary class, by name; used to rebuild saved models.
 DICTIONARY_REGISTRY: dict[str, type["Dictionary"]] = {}

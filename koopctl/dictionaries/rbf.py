@@ -7,7 +7,7 @@ import casadi as ca
 import numpy as np
 
 from .._validation import ShapeError, check_positive_int
-from .base import Dictionary
+from .base import STD_FLOOR, Dictionary, standardisation
 
 __all__ = ["RBF"]
 
@@ -19,7 +19,9 @@ class RBF(Dictionary):
     """Radial basis functions centred on states drawn from the training data (EDMD).
 
     Distances are measured after scaling each state coordinate by its standard deviation in
-    the training data, so a velocity in rad/s and a cosine weigh alike.
+    the training data (floored for entries that hardly vary; see
+    :func:`~koopctl.dictionaries.base.standardisation`), so a velocity in rad/s and a cosine
+    weigh alike.
 
     Parameters
     ----------
@@ -33,6 +35,17 @@ class RBF(Dictionary):
         Put the state itself first in the lift.
     random_state : int, optional
         Seed for choosing the centres.
+    standardize : bool
+        Scale the distances as above (default); False measures them in the raw state units.
+    std_floor : float
+        The floor of the scale, as a fraction of each entry's root-mean-square value.
+
+    Attributes
+    ----------
+    centers_ : ndarray, (n_centers, n)
+    scale_ : ndarray, (n,)
+        The per-entry scale of the distances (ones when ``standardize`` is false).
+    width_ : float
     """
 
     def __init__(
@@ -42,12 +55,16 @@ class RBF(Dictionary):
         width: Optional[float] = None,
         include_state: bool = True,
         random_state: Optional[int] = 0,
+        standardize: bool = True,
+        std_floor: float = STD_FLOOR,
     ) -> None:
         self.n_centers = n_centers
         self.kernel = kernel
         self.width = width
         self.include_state = include_state
         self.random_state = random_state
+        self.standardize = standardize
+        self.std_floor = std_floor
 
     def get_params(self) -> dict[str, Any]:
         return {
@@ -56,6 +73,8 @@ class RBF(Dictionary):
             "width": self.width,
             "include_state": self.include_state,
             "random_state": self.random_state,
+            "standardize": self.standardize,
+            "std_floor": self.std_floor,
         }
 
     def _fit(self, X: np.ndarray) -> None:
@@ -69,8 +88,10 @@ class RBF(Dictionary):
                 f"centres, the data has {unique.shape[0]}"
             )
         rng = np.random.default_rng(self.random_state)
-        scale = X.std(axis=0)
-        self.scale_ = np.where(scale > 0, scale, 1.0)
+        if not isinstance(self.standardize, (bool, np.bool_)):
+            raise TypeError(f"standardize must be True or False, got {self.standardize!r}")
+        self.scale_ = (standardisation(X, self.std_floor)[1] if self.standardize
+                       else np.ones(X.shape[1]))
         self.centers_ = unique[rng.choice(unique.shape[0], self.n_centers, replace=False)]
         if self.kernel == "gaussian":
             if self.width is None:
