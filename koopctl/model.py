@@ -13,7 +13,7 @@ from ._validation import ShapeError, as_1d, as_2d, check_fitted
 from .data import Dataset
 from .dictionaries.base import Dictionary
 from .forms import FORM_REGISTRY, make_form
-from .regression import (controllability_rank, estimate_u0, estimate_u0_local, fit_form, fit_output,
+from .regression import (check_enough_samples, controllability_rank, estimate_u0, estimate_u0_local, fit_form, fit_output,
                          goal_weights)
 
 __all__ = ["KoopmanModel"]
@@ -142,12 +142,7 @@ class KoopmanModel:
         dictionary.fit(Xs)
         N = dictionary.n_lift_
         form = make_form(self.form, N, m)
-        if X.shape[0] < form.n_regressors + 1:
-            raise ShapeError(
-                f"too few samples for the lift size: {X.shape[0]} transitions for a {self.form} "
-                f"model of N={N} with m={m} inputs (need at least {form.n_regressors + 1}); "
-                f"collect more data or shrink the lift"
-            )
+        check_enough_samples(X.shape[0], form)
         psi_goal = dictionary.transform(goal[None, :])[0]
         Z = dictionary.transform(X) - psi_goal
         Zn = dictionary.transform(Y) - psi_goal

@@ -8,7 +8,7 @@ import scipy.linalg
 
 from ._validation import ShapeError
 
-__all__ = ["fit_form", "fit_linear", "goal_weights", "RCOND", "estimate_u0", "estimate_u0_local", "fit_output",
+__all__ = ["check_enough_samples", "fit_form", "fit_linear", "goal_weights", "RCOND", "estimate_u0", "estimate_u0_local", "fit_output",
            "controllability_rank"]
 
 
@@ -20,6 +20,31 @@ __all__ = ["fit_form", "fit_linear", "goal_weights", "RCOND", "estimate_u0", "es
 #: against 3e-5 for the weakest genuine direction of an RBF lift). Kept, that direction gave
 #: max |A| ≈ 5e5, and a predicted state 1 % off the unit circle stepped to [42, −18, −999].
 RCOND = 1e-7
+
+
+def check_enough_samples(n_samples: int, form: Any) -> None:
+    """Refuse a fit with fewer transitions than the form has regressors (plus one).
+
+    With fewer samples than unknowns per output the least squares has a whole space of exact
+    fits: it interpolates the data and says nothing about the dynamics, and the minimum-norm
+    answer it returns is an artefact of the pseudo-inverse.
+
+    Raises
+    ------
+    ShapeError
+        Naming the counts and the two remedies: more transitions, or a smaller lift (or the
+        linear form, which has N + m regressors instead of (m + 1) N + m).
+    """
+    need = form.n_regressors + 1
+    if n_samples < need:
+        smaller = (" or the linear form" if form.name != "linear" else "")
+        raise ShapeError(
+            f"too few samples for the lift size: {n_samples} transitions for a {form.name} model "
+            f"with N={form.n_lift} lifted features and m={form.n_input} inputs, which has "
+            f"{form.n_regressors} regressors (need at least {need} transitions). Collect more "
+            f"transitions (kc.collect with more episodes or steps) or use a smaller dictionary "
+            f"(fewer RBF centres, a lower polynomial degree{smaller})."
+        )
 
 
 def _lstsq(G: np.ndarray, Y: np.ndarray, ridge: float, rcond: Optional[float] = RCOND) -> np.ndarray:
@@ -71,6 +96,7 @@ def fit_form(
     if Z.shape[1] != form.n_lift or V.shape[1] != form.n_input:
         raise ShapeError(f"fit_form: the {form.name} form is for N={form.n_lift}, m={form.n_input}; "
                          f"found Z {Z.shape}, V {V.shape}")
+    check_enough_samples(Z.shape[0], form)
     G, Y = form.regressors(Z, V), Z_next
     if weights is not None:
         w = np.asarray(weights, dtype=float).reshape(-1)

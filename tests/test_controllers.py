@@ -517,6 +517,97 @@ def test_bilinear_lqr_is_the_riccati_gain_of_the_goal_linearisation(bilinear):
     np.testing.assert_allclose(ctrl.K_, K, rtol=1e-8, atol=1e-10)
 
 
+def _unstable_quadratic_system():
+    """x⁺ = A x + B u + (0, 0.1 x₀²) with an unstable mode (1.05): known f, A, B; short episodes."""
+    A = np.array([[1.05, 0.1], [0.0, 0.95]])
+    B = np.array([[0.0], [0.3]])
+
+    def f(x, u):
+        return A @ x + B @ u + np.array([0.0, 0.1 * x[0] ** 2])
+
+    rng = np.random.default_rng(0)
+    S, U = [], []
+    for _ in range(60):
+        x = rng.uniform(-1, 1, 2)
+        xs, us = [x], rng.normal(size=(8, 1))
+        for u in us:
+            x = f(x, u)
+            xs.append(x)
+        S.append(np.array(xs))
+        U.append(us)
+    return A, B, f, kc.Dataset.from_trajectories(S, U)
+
+
+def _closed_loop_jacobian(step, ctrl, n, h=1e-6):
+    """Central finite differences at 0 of x ↦ step(x, ctrl(x))."""
+    J = np.zeros((n, n))
+    for i in range(n):
+        e = np.zeros(n)
+        e[i] = h
+        J[:, i] = (step(e, ctrl(e)) - step(-e, ctrl(-e))) / (2 * h)
+    return J
+
+
+def _rho(M):
+    return float(np.max(np.abs(np.linalg.eigvals(M))))
+
+
+def test_lqr_state_gain_holds_where_the_lifted_gain_tips_over():
+    """A cubic lift of an unstable system has unstable lifted modes the state does not have
+    (products of the unstable mode); the lifted DARE's gain is stable in z, not in x. The
+    default picks the gain of the model's linearisation through the lift, which is."""
+    A, B, f, data = _unstable_quadratic_system()
+    Q, R = np.eye(2), np.eye(1)
+    m = kc.KoopmanModel(kc.Polynomial(3, standardize=True), form="bilinear").fit(data, np.zeros(2))
+    lifted = LQR(m, Q, R, gain="lifted")
+    auto = LQR(m, Q, R)
+    assert lifted.gain_ == "lifted" and auto.gain_ == "state"
+    Al, Bl = m.equilibrium_linearisation()
+    assert _rho(Al - Bl @ lifted.K_) < 1  # the lifted closed loop looks stable ...
+    J = m.lift_jacobian()
+    # J_Ψ by CasADi against finite differences of the numpy lift
+    h = 1e-6
+    J_fd = np.column_stack([(m.lift(h * e) - m.lift(-h * e)) / (2 * h) for e in np.eye(2)])
+    np.testing.assert_allclose(J, J_fd, atol=1e-7)
+    for ctrl, stable in ((lifted, False), (auto, True)):
+        # the true closed loop x ↦ f(x, κ(x)): finite differences = closed form A − B K J_Ψ
+        J_true = _closed_loop_jacobian(f, ctrl, 2)
+        np.testing.assert_allclose(J_true, A - B @ ctrl.K_ @ J, atol=1e-6)
+        assert (_rho(J_true) < 1) == stable
+        # the model's own closed loop through the lift, x ↦ x* + C F(z(x), κ(x) − u0)
+        J_model = _closed_loop_jacobian(lambda x, u: m.step(x, u), ctrl, 2)
+        Ax, Bx = m.state_linearisation()
+        np.testing.assert_allclose(J_model, Ax - Bx @ ctrl.K_ @ J, atol=1e-6)
+        assert ctrl.state_spectral_radius_ == pytest.approx(_rho(J_model), abs=1e-6)
+    assert _rho(_closed_loop_jacobian(f, lifted, 2)) > 1.5
+    # the state gain is the Riccati gain of (A_x, B_x) with Q, read through the lift
+    Kx, _, _ = control.dlqr(Ax, Bx, Q, R)
+    np.testing.assert_allclose(auto.K_ @ J, Kx, rtol=1e-8, atol=1e-10)
+    # on the true system from a small state: the default settles near the goal (off it by the
+    # error of the estimated u0), the lifted gain leaves
+    ends = {}
+    for name, ctrl in (("auto", auto), ("lifted", lifted)):
+        x = np.array([0.2, -0.1])
+        for _ in range(100):
+            x = f(x, ctrl(x))
+            if not np.linalg.norm(x) < 1e3:
+                break
+        ends[name] = np.linalg.norm(x)
+    assert ends["auto"] < 0.05 and not ends["lifted"] < 1.0
+
+
+def test_lqr_state_gain_of_a_state_lift_is_the_lifted_gain(models):
+    m = models["lin"]
+    Q, R = _weights(m)
+    a, b = LQR(m, Q, R, gain="state"), LQR(m, Q, R, gain="lifted")
+    assert LQR(m, Q, R).gain_ == "lifted"
+    np.testing.assert_allclose(a.K_, b.K_, rtol=1e-8, atol=1e-10)
+    with pytest.raises(ValueError, match="unknown gain 'riccati'"):
+        LQR(m, Q, R, gain="riccati")
+    with pytest.raises(ValueError, match="pass Q instead of Q_lift"):
+        LQR(m, None, R, Q_lift=np.eye(m.n_lift_), gain="state")
+
+
 def test_scheduled_qp_equals_the_multiple_shooting_rti_at_zero_input(bilinear, env):
     """Two transcriptions of the same LTV problem: the scheduled QP and the RTI linearised at w = 0."""
     m = bilinear["rbf"]

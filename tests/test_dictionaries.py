@@ -10,10 +10,13 @@ from koopctl.dictionaries import dictionary_from_config
 DICTIONARIES = {
     "identity": lambda: kc.Identity(),
     "poly2": lambda: kc.Polynomial(2),
+    "poly2_raw": lambda: kc.Polynomial(2, standardize=False),
+    "poly3_std_nostate": lambda: kc.Polynomial(3, include_state=False, standardize=True),
     "poly3_nostate": lambda: kc.Polynomial(3, include_state=False),
     "rbf_tps": lambda: kc.RBF(n_centers=15, random_state=1),
     "rbf_gauss": lambda: kc.RBF(n_centers=15, kernel="gaussian", random_state=2),
     "rbf_gauss_w": lambda: kc.RBF(n_centers=10, kernel="gaussian", width=0.7, include_state=False),
+    "rbf_raw": lambda: kc.RBF(n_centers=12, random_state=3, standardize=False),
 }
 
 
@@ -67,7 +70,44 @@ def test_polynomial_closed_form():
     X = np.random.default_rng(0).normal(size=(30, 2))
     a, b = X[:, 0], X[:, 1]
     expect = np.column_stack([a, b, a * a, a * b, b * b, a**3, a * a * b, a * b * b, b**3])
-    np.testing.assert_allclose(kc.Polynomial(3).fit(X).transform(X), expect, rtol=1e-14)
+    np.testing.assert_allclose(kc.Polynomial(3, standardize=False).fit(X).transform(X), expect,
+                               rtol=1e-14)
+
+
+def test_standardised_polynomial_closed_form():
+    """Monomials of s = (x − mean) / std after the raw state; the floor for an entry that
+    hardly varies (cos θ of a pole that stayed near the top)."""
+    rng = np.random.default_rng(5)
+    X = np.column_stack([rng.normal(3.0, 0.5, 40), 1.0 + 1e-6 * rng.normal(size=40)])
+    d = kc.Polynomial(2, standardize=True).fit(X)
+    mu, sd = X.mean(axis=0), X.std(axis=0)
+    floor = kc.dictionaries.base.STD_FLOOR * np.sqrt((X**2).mean(axis=0))
+    np.testing.assert_allclose(d.scale_, [sd[0], floor[1]], rtol=1e-14)  # entry 2: floored
+    assert floor[1] > 1e3 * sd[1]
+    s = (X - mu) / d.scale_
+    a, b = s[:, 0], s[:, 1]
+    np.testing.assert_allclose(d.transform(X), np.column_stack([X, a * a, a * b, b * b]),
+                               rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(d.shift_, mu, rtol=1e-15)
+    # an entry that is zero on every sample keeps scale 1; raw has zero shift and unit scale
+    Z = np.column_stack([X[:, 0], np.zeros(40)])
+    np.testing.assert_array_equal(kc.Polynomial(2).fit(Z).scale_[1], 1.0)
+    raw = kc.Polynomial(2, standardize=False).fit(X)
+    np.testing.assert_array_equal(raw.shift_, 0.0)
+    np.testing.assert_array_equal(raw.scale_, 1.0)
+    with pytest.raises(TypeError, match="standardize must be True or False"):
+        kc.Polynomial(2, standardize="yes").fit(X)
+    with pytest.raises(ValueError, match="floor must be >= 0"):
+        kc.Polynomial(2, std_floor=-1.0).fit(X)
+
+
+def test_rbf_scale_is_the_floored_standard_deviation():
+    rng = np.random.default_rng(6)
+    X = np.column_stack([rng.normal(0.0, 2.0, 60), 1.0 + 1e-7 * rng.normal(size=60)])
+    d = kc.RBF(n_centers=10, random_state=0).fit(X)
+    np.testing.assert_allclose(d.scale_, [X[:, 0].std(), 1e-2 * np.sqrt((X[:, 1] ** 2).mean())],
+                               rtol=1e-14)
+    np.testing.assert_array_equal(kc.RBF(n_centers=10, standardize=False).fit(X).scale_, 1.0)
 
 
 def test_rbf_kernels_against_cdist(X):

@@ -188,3 +188,69 @@ def test_goal_weighted_fit_recovers_the_local_system(tmp_path):
     back = kc.load(local.save(tmp_path / "m"))
     assert back.goal_width == 0.1 and back.weight_floor == 0.0
     np.testing.assert_array_equal(back.B_, local.B_)
+
+
+def test_standardised_lift_recovers_a_known_linear_system_exactly(lin2):
+    """Polynomial(1) of the standardised state, s = (x − μ)/σ, is the state in other units: the
+    model is D⁻¹ A D, D⁻¹ B with D = diag(σ), read out by C = D (closed form)."""
+    A, B, data = lin2
+    m = kc.KoopmanModel(kc.Polynomial(1, include_state=False, standardize=True)).fit(
+        data, goal=[0.0, 0.0])
+    X = np.vstack(data.states)
+    D = np.diag(X.std(axis=0))
+    np.testing.assert_allclose(m.dictionary_.scale_, np.diag(D), rtol=1e-14)
+    Di = np.linalg.inv(D)
+    np.testing.assert_allclose(m.A_, Di @ A @ D, atol=1e-12)
+    np.testing.assert_allclose(m.B_, Di @ B, atol=1e-12)
+    np.testing.assert_allclose(m.C_, D, atol=1e-12)
+    U = np.linspace(-1, 1, 6)[:, None]
+    x0 = np.array([0.4, -0.3])
+    xs = [x0]
+    for u in U:
+        xs.append(A @ xs[-1] + B @ u)
+    np.testing.assert_allclose(m.predict(x0, U), np.array(xs), atol=1e-12)
+    # and the raw Identity (DMD) lift still contains the state exactly
+    dmd = kc.KoopmanModel(kc.Identity()).fit(data, goal=[0.0, 0.0])
+    np.testing.assert_array_equal(dmd.lift(X[:5]), X[:5])
+
+
+def test_standardised_polynomial_round_trip_and_an_old_folder_loads_raw(lin2, tmp_path):
+    _, _, data = lin2
+    m = kc.KoopmanModel(kc.Polynomial(2, standardize=True)).fit(data, goal=[0.1, 0.0])
+    m.save(tmp_path / "std")
+    m2 = kc.load(tmp_path / "std")
+    np.testing.assert_array_equal(m2.dictionary_.shift_, m.dictionary_.shift_)
+    np.testing.assert_array_equal(m2.dictionary_.scale_, m.dictionary_.scale_)
+    X = np.vstack(data.states)[:20]
+    np.testing.assert_array_equal(m2.lift(X), m.lift(X))
+    # a folder written before standardisation existed: no standardize/std_floor parameter and no
+    # shift/scale arrays; it must load as the raw lift it was, bit for bit
+    raw = kc.KoopmanModel(kc.Polynomial(2, standardize=False)).fit(data, goal=[0.1, 0.0])
+    raw.save(tmp_path / "old")
+    p = tmp_path / "old" / "model.json"
+    meta = json.loads(p.read_text())
+    for key in ("standardize", "std_floor"):
+        del meta["dictionary"]["params"][key]
+    p.write_text(json.dumps(meta))
+    old = kc.load(tmp_path / "old")
+    assert old.dictionary_.standardize is False
+    U = np.linspace(-1, 1, 9)[:, None]
+    np.testing.assert_array_equal(old.predict([0.2, 0.1], U), raw.predict([0.2, 0.1], U))
+    np.testing.assert_array_equal(old.lift(X), raw.lift(X))
+    # the standardised and the raw lift span the same functions: same one-step predictions
+    np.testing.assert_allclose(m.step(X, np.zeros((20, 1))), raw.step(X, np.zeros((20, 1))),
+                               atol=1e-9)
+
+
+def test_a_dataset_too_small_for_the_lift_names_the_remedy(lin2):
+    _, _, data = lin2
+    small = data.head(30)  # 31 distinct states, 30 transitions
+    for form, regressors in (("linear", 30 + 1), ("bilinear", 2 * 30 + 1)):
+        with pytest.raises(kc.ShapeError, match=(
+                rf"30 transitions for a {form} model with N=30 .* {regressors} regressors "
+                rf".*Collect more transitions.*smaller dictionary")):
+            kc.KoopmanModel(kc.RBF(n_centers=28), form=form).fit(small, goal=[0.0, 0.0])
+    from koopctl.forms import make_form
+    from koopctl.regression import fit_form
+    with pytest.raises(kc.ShapeError, match=r"3 transitions .* \(need at least 4 transitions\)"):
+        fit_form(make_form("linear", 2, 1), np.zeros((3, 2)), np.zeros((3, 1)), np.zeros((3, 2)))
