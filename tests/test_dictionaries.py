@@ -10,7 +10,7 @@ from koopctl.dictionaries import dictionary_from_config
 DICTIONARIES = {
     "identity": lambda: kc.Identity(),
     "poly2": lambda: kc.Polynomial(2),
-    "poly2_raw": lambda: kc.Polynomial(2, standardize=False),
+    "poly2_std": lambda: kc.Polynomial(2, standardize=True),
     "poly3_std_nostate": lambda: kc.Polynomial(3, include_state=False, standardize=True),
     "poly3_nostate": lambda: kc.Polynomial(3, include_state=False),
     "rbf_tps": lambda: kc.RBF(n_centers=15, random_state=1),
@@ -91,14 +91,14 @@ def test_standardised_polynomial_closed_form():
     np.testing.assert_allclose(d.shift_, mu, rtol=1e-15)
     # an entry that is zero on every sample keeps scale 1; raw has zero shift and unit scale
     Z = np.column_stack([X[:, 0], np.zeros(40)])
-    np.testing.assert_array_equal(kc.Polynomial(2).fit(Z).scale_[1], 1.0)
+    np.testing.assert_array_equal(kc.Polynomial(2, standardize=True).fit(Z).scale_[1], 1.0)
     raw = kc.Polynomial(2, standardize=False).fit(X)
     np.testing.assert_array_equal(raw.shift_, 0.0)
     np.testing.assert_array_equal(raw.scale_, 1.0)
     with pytest.raises(TypeError, match="standardize must be True or False"):
         kc.Polynomial(2, standardize="yes").fit(X)
     with pytest.raises(ValueError, match="floor must be >= 0"):
-        kc.Polynomial(2, std_floor=-1.0).fit(X)
+        kc.Polynomial(2, standardize=True, std_floor=-1.0).fit(X)
 
 
 def test_rbf_scale_is_the_floored_standard_deviation():

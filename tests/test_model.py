@@ -10,6 +10,7 @@ from conftest import linear_dataset
 MODELS = {
     "dmd": lambda: kc.Identity(),
     "poly": lambda: kc.Polynomial(2),
+    "poly_std": lambda: kc.Polynomial(2, standardize=True),
     "rbf": lambda: kc.RBF(n_centers=20, random_state=0),
 }
 

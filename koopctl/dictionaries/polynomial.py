@@ -31,7 +31,11 @@ class Polynomial(Dictionary):
         the goal-shifted coordinates drop); what changes is the conditioning: raw monomials of
         entries that differ by orders of magnitude, or sit far from zero, give regressors whose
         weak directions the rank cut-off :data:`koopctl.regression.RCOND` and the DARE's
-        regularisation treat as noise. A model saved before this option loads raw.
+        regularisation treat as noise. Off by default: where the regressors are rank deficient
+        (cos² + sin² = 1 in a lift of a pendulum's (cos θ, sin θ)) the minimum-norm fit depends
+        on the coordinates, and on Pendulum-v1 the raw lift's fit swings up from hanging at
+        least as often (``studies/lift_scaling.py``). A model saved before this option existed
+        loads raw.
 
     Attributes
     ----------
@@ -44,7 +48,7 @@ class Polynomial(Dictionary):
     is identically zero.
     """
 
-    def __init__(self, degree: int = 3, include_state: bool = True, standardize: bool = True,
+    def __init__(self, degree: int = 3, include_state: bool = True, standardize: bool = False,
                  std_floor: float = STD_FLOOR) -> None:
         self.degree = degree
         self.include_state = include_state
