@@ -77,3 +77,24 @@ def test_new_system_quick(tmp_path):
     ep = pd.read_csv(tmp_path / "episodes.csv")
     assert (ep["steps"] == 30).all()  # --quick evaluates 30 steps from one seed
     assert (tmp_path / "summary.png").stat().st_size > 5_000
+
+
+def test_cartpole_swingup_quick(tmp_path):
+    pytest.importorskip("gymnasium_cartpole_swingup")
+    run_study("cartpole_swingup.py", "--quick", "--out", tmp_path, "--seed-offset", 7)
+    df = pd.read_csv(tmp_path / "cartpole_swingup.csv")
+    assert {"configuration", "success_rate", "mean_return", "return_ratio_to_true",
+            "solver_failures", "env_samples", "horizon", "seed_offset"} <= set(df.columns)
+    assert df["configuration"].iloc[0] == "TrueModelMPC"
+    assert {"dmd linear + LinearMPC", "edmd-poly2 bilinear + NonlinearMPC"} <= set(df["configuration"])
+    assert any(c.startswith("kc.learn") for c in df["configuration"])
+    assert (df["horizon"] == 5).all() and (df["seed_offset"] == 7).all()
+    ep = pd.read_csv(tmp_path / "cartpole_swingup_episodes.csv")
+    assert set(ep["seed"]) == {7, 8}
+    # the summary is the mean of the episode rows
+    mean = ep.groupby("configuration")["return"].mean()
+    np.testing.assert_allclose(df.set_index("configuration")["mean_return"].dropna(),
+                               mean.loc[df.set_index("configuration")["mean_return"].dropna().index])
+    ref = df.loc[0, "mean_return"]
+    np.testing.assert_allclose(df["return_ratio_to_true"], df["mean_return"] / ref)
+    assert (tmp_path / "cartpole_swingup.png").stat().st_size > 10_000
