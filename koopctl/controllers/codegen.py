@@ -378,6 +378,19 @@ def compile_controller(ctrl: Any) -> bool:
         elif ctrl.mode == "rti":
             tr, label = ctrl.transcription, "RealTimeIteration"
             swap(tr, "_objective", "line-search objective")
+        elif ctrl.mode == "sqp":
+            # SequentialQP: its data (rollout, gradient, Hessian), line-search objective and QP
+            # are compiled; the iteration around them stays Python (no fused sample)
+            sq, tr, label = ctrl.transcription, None, None
+            swap(sq, "_data", "SQP data")
+            swap(sq, "_objective", "line-search objective")
+            if plugin_generates(sq.solver):
+                swap(sq, "_qp", f"SequentialQP ({sq.solver})")
+            else:
+                whole = False
+                warnings.warn(f"NonlinearMPC(mode='sqp', compile=True): CasADi cannot generate "
+                              f"code for the QP plugin {sq.solver!r} ({', '.join(generating_plugins())} "
+                              "can); the QP stays interpreted", RuntimeWarning, stacklevel=3)
         else:
             tr, label = None, None
             whole = False

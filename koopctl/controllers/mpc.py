@@ -10,6 +10,7 @@ from .._validation import SolverError, check_positive_int
 from .base import (Controller, check_model, check_on_failure, input_bounds, model_functions,
                    state_weights)
 from .ocp import OCPSolution, OptimalControlProblem, _Buffered, solve_dare
+from .sqp import HESSIANS
 
 __all__ = ["LinearMPC", "NonlinearMPC"]
 
@@ -103,6 +104,8 @@ def _lifted_dynamics(model) -> ca.Function:
 
 
 _SCHEDULES = ("plan", "frozen")
+_MODES = ("rti", "sqp", "converged")
+_SQP_MAX_ITERATIONS = 50  # mode="sqp": default most SQP steps a sample
 _PREDICTIONS = ("relift", "lifted")
 
 
@@ -473,7 +476,7 @@ class NonlinearMPC(_PlanController):
         solver: Optional[str] = None,
         solver_options: Optional[dict[str, Any]] = None,
         terminal: Union[str, Any] = "dare",
-        sqp_iterations: int = 1,
+        sqp_iterations: Optional[int] = None,
         initial_iterations: int = 20,
         tol: float = 1e-6,
         shooting: str = "single",
@@ -482,6 +485,7 @@ class NonlinearMPC(_PlanController):
         on_failure: str = "fallback",
         kkt_tol: float = 1e-6,
         prediction: Optional[str] = None,
+        hessian: Optional[str] = None,
         compile: bool = False,
     ) -> None:
         self.model = check_model(model)
@@ -491,8 +495,8 @@ class NonlinearMPC(_PlanController):
         if prediction not in _PREDICTIONS:
             raise ValueError(f"prediction must be None or one of {_PREDICTIONS}, got {prediction!r}")
         self.prediction = prediction
-        if mode not in ("rti", "converged"):
-            raise ValueError(f"mode must be 'rti' or 'converged', got {mode!r}")
+        if mode not in _MODES:
+            raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
         if shooting not in ("single", "multiple"):
             raise ValueError(f"shooting must be 'single' or 'multiple', got {shooting!r}")
         self.mode = mode
@@ -501,7 +505,21 @@ class NonlinearMPC(_PlanController):
         self.n_starts = check_positive_int(n_starts, "n_starts")
         if self.n_starts > 3:
             raise ValueError(f"n_starts must be 1, 2 or 3, got {self.n_starts}")
+        if sqp_iterations is None:
+            sqp_iterations = _SQP_MAX_ITERATIONS if mode == "sqp" else 1
         self.sqp_iterations = check_positive_int(sqp_iterations, "sqp_iterations")
+        if hessian is None:
+            hessian = "exact" if mode == "sqp" else "gauss-newton"
+        if hessian not in HESSIANS:
+            raise ValueError(f"hessian must be None or one of {HESSIANS}, got {hessian!r}")
+        if mode != "sqp" and hessian != "gauss-newton":
+            raise ValueError(f"hessian={hessian!r} needs mode='sqp' (mode={mode!r} has its own: the "
+                             "real-time iteration's Gauss–Newton Hessian, the NLP solver's for "
+                             "'converged')")
+        if mode == "sqp" and shooting != "single":
+            raise ValueError("mode='sqp' iterates single-shooting steps; use shooting='single' "
+                             "(or mode='converged' with shooting='multiple')")
+        self.hessian = hessian
         self.initial_iterations = check_positive_int(initial_iterations, "initial_iterations")
         self.tol = float(tol)
         Qs, _, Qlift, Rs = _koopman_weights(self.model, Q, R, None)
@@ -542,7 +560,11 @@ class NonlinearMPC(_PlanController):
                 term_kw = dict(terminal_weight=terminal)
             ocp = OptimalControlProblem(_lifted_dynamics(self.model), horizon, Qs, Rs,
                                         cost_output=h, input_bounds=v_bounds, **term_kw)
-        if mode == "rti":
+        if mode == "sqp":
+            self.transcription = ocp.sequential_qp(solver=solver or "daqp",
+                                                   solver_options=solver_options,
+                                                   kkt_tol=kkt_tol, hessian=hessian)
+        elif mode == "rti":
             self.transcription = ocp.real_time_iteration(
                 solver=solver or "daqp", solver_options=solver_options, kkt_tol=kkt_tol,
                 shooting=shooting)
@@ -575,6 +597,9 @@ class NonlinearMPC(_PlanController):
                 S0 = self.ocp.rollout(x, W0)
             sol = self.transcription.solve(x, S0, W0)
             return (sol if sol.success else None), sol, max(sol.iterations, 0)
+        if self.mode == "sqp":
+            sol = self.transcription.solve(x, W0, max_iterations=max_it, tol=self.tol)
+            return (sol if sol.success else None), sol, sol.iterations
         S, W = S0, W0
         accepted = None
         it = 0

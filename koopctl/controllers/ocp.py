@@ -721,6 +721,13 @@ class OptimalControlProblem:
         """Inputs × time decision variables only, states by rollout, an NLP plugin; see :class:`SingleShooting`."""
         return SingleShooting(self, solver, solver_options, bound_tol)
 
+    def sequential_qp(self, solver: str = "daqp", solver_options: Optional[dict[str, Any]] = None,
+                      kkt_tol: float = 1e-6, hessian: str = "exact") -> Any:
+        """SQP to convergence with the exact Hessian, from a warm start; see :class:`~koopctl.controllers.sqp.SequentialQP`."""
+        from .sqp import SequentialQP
+
+        return SequentialQP(self, solver, solver_options, kkt_tol, hessian)
+
     def __repr__(self) -> str:
         return (f"OptimalControlProblem(n_state={self.n_state}, n_input={self.n_input}, "
                 f"horizon={self.horizon}, linear_quadratic={self.is_linear_quadratic})")

@@ -1,0 +1,312 @@
+"""Sequential quadratic programming to convergence on the single-shooting NLP of an OCP.
+
+:class:`SequentialQP` solves the problem of an :class:`~koopctl.controllers.OptimalControlProblem`
+
+    min_W J(W) = Σ_{k<L} h(s_k)ᵀ Q h(s_k) + w_kᵀ R w_k + h_T(s_L)ᵀ P h_T(s_L),
+    s_0 = ŝ, s_{k+1} = f(s_k, w_k),  w_lo ≤ w_k ≤ w_hi,
+
+in the inputs alone (the states are the rollout, as in
+:class:`~koopctl.controllers.SingleShooting`), by iterating the condensed QP step of the
+real-time iteration (:class:`~koopctl.controllers.RealTimeIteration`) to convergence, each
+step globalised by an Armijo line search on J. What makes it converge in a few steps where
+the real-time iteration's Gauss–Newton Hessian needs hundreds (it converges only linearly
+when the cost residuals at the optimum are not small, as in a swing-up) is the **exact
+Hessian of J**, assembled from the stage structure instead of by differentiating the whole
+rollout (which is what an NLP solver on the single-shooting problem does, and which costs
+O(L) gradient evaluations):
+
+    ∇²J = Σ_k D_kᵀ ∇²_{(s,w)} [ℓ_k(s, w) + λ_{k+1}ᵀ f(s, w)] D_k + D_Lᵀ ∇²ℓ_T D_L,
+
+with D_k = ∂(s_k, w_k)/∂W (the condensing's Γ_k and a selection of w_k), ℓ_k the stage cost
+and λ the adjoint (co-state) of the rollout, λ_L = ∇ℓ_T(s_L), λ_k = ∇_s ℓ_k + A_kᵀ λ_{k+1}.
+The Gauss–Newton part is the real-time iteration's Hessian; the rest is the second derivative
+of λᵀf and of the outputs h, h_T, whose blocks that are structurally zero (for a bilinear
+model the state–state block of f, for affine outputs every block of h) are skipped at build
+time. The exact Hessian can be indefinite away from a minimum; its eigenvalues are then
+floored (see ``hessian``), so every QP is convex and every step a descent direction.
+
+Convergence: the full QP step ‖δW‖∞ is at most ``tol`` (in input units). A solve that
+reaches ``max_iterations`` first, whose QP fails, or whose line search finds no decrease is
+reported as failed (``success`` False, the reason in ``status``) with the last iterate.
+"""
+from __future__ import annotations
+
+import time
+from typing import Any, Optional
+
+import casadi as ca
+import numpy as np
+
+from .._validation import ShapeError, as_1d, check_positive_int
+from .ocp import (OCPSolution, OptimalControlProblem, _Buffered, _certify, _input_guess,
+                  _refuse_state_bounds, box_qp_residual)
+
+__all__ = ["SequentialQP", "HESSIANS"]
+
+#: Hessians of :class:`SequentialQP`: ``"exact"`` (the exact Hessian of J, eigenvalues floored
+#: where it is not positive definite) and ``"gauss-newton"`` (the real-time iteration's).
+HESSIANS = ("exact", "gauss-newton")
+
+
+class SequentialQP:
+    """Condensed SQP with the exact Hessian, iterated to convergence from a warm start.
+
+    Parameters
+    ----------
+    ocp : OptimalControlProblem
+        Any smooth problem without state bounds.
+    solver : str
+        A CasADi QP plugin for the dense box QP of each step (``"daqp"`` default).
+    solver_options : dict, optional
+        Merged over :data:`~koopctl.controllers.QP_SOLVER_OPTIONS` ``[solver]``.
+    kkt_tol : float
+        Largest accepted :func:`~koopctl.controllers.box_qp_residual` of a QP step.
+    hessian : {"exact", "gauss-newton"}
+        ``"exact"`` (default): ∇²J as above; where it is not positive definite its eigenvalues
+        are replaced by max(|λ|, δ), δ = ``1e-8`` · max(1, max |λ|) (eigenvalue reflection:
+        a direction of negative curvature keeps its scale instead of a near-zero curvature
+        that would send the step to the bounds). ``"gauss-newton"``: the real-time
+        iteration's Hessian (always positive definite; converges linearly).
+
+    Attributes
+    ----------
+    function : casadi.Function
+        ``sqp_data(s0, W) -> (S, H, g, cost)``: the rollout S (n, L+1) of W (m, L) from s0,
+        the Hessian H (L·m, L·m) of J at W (exact or Gauss–Newton, before any eigenvalue
+        floor), its gradient g (L·m, 1) and J(W).
+    qp : casadi.Function
+        ``sqp_qp(H, g, lbx, ubx) -> dW``: the box QP of one step.
+    objective : casadi.Function
+        ``objective(s0, W) -> (S, cost)``, for the line search.
+    """
+
+    def __init__(self, ocp: OptimalControlProblem, solver: str = "daqp",
+                 solver_options: Optional[dict[str, Any]] = None, kkt_tol: float = 1e-6,
+                 hessian: str = "exact") -> None:
+        if hessian not in HESSIANS:
+            raise ValueError(f"hessian must be one of {HESSIANS}, got {hessian!r}")
+        _refuse_state_bounds(ocp, "sequential_qp")
+        self.ocp = ocp
+        self.solver = solver
+        self.kkt_tol = float(kkt_tol)
+        self.hessian = hessian
+        n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
+        Lm = L * m
+        self._Lm = Lm
+        self.function = self._data_function(hessian == "exact")
+        self._data = _Buffered(self.function)
+        conic = ocp._qp_solver(solver, solver_options, ca.Sparsity.dense(Lm, Lm))
+        Hs, gs = ca.MX.sym("H", Lm, Lm), ca.MX.sym("g", Lm)
+        lbs, ubs = ca.MX.sym("lbx", Lm), ca.MX.sym("ubx", Lm)
+        sol = conic(h=Hs, g=gs, lbx=lbs, ubx=ubs, x0=ca.DM.zeros(Lm))
+        self.qp = ca.Function("sqp_qp", [Hs, gs, lbs, ubs], [sol["x"]],
+                              ["H", "g", "lbx", "ubx"], ["dW"])
+        self._qp = _Buffered(self.qp)
+        lo, hi = ocp.input_bounds
+        self.lbx, self.ubx = np.tile(lo, L), np.tile(hi, L)
+        s0m = ca.MX.sym("s0", n)
+        Wm = ca.MX.sym("W", m, L)
+        Sroll = ca.horzcat(s0m, ocp.dynamics.mapaccum(L)(s0m, Wm))
+        self.objective = ca.Function("objective", [s0m, Wm], [Sroll, ocp.stage_costs()(Sroll, Wm)],
+                                     ["s0", "W"], ["S", "cost"])
+        self._objective = _Buffered(self.objective)
+
+    # ------------------------------------------------------------------ the data Function
+    def _data_function(self, exact: bool) -> ca.Function:
+        ocp = self.ocp
+        n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
+        Lm = L * m
+        p, pT = ocp.cost_output.size1_out(0), ocp.terminal_output.size1_out(0)
+        X = ocp._symbol
+        s, w = X.sym("s", n), X.sym("w", m)
+        f = ocp.dynamics(s, w)
+        h = ocp.cost_output(s)
+        hT = ocp.terminal_output(s)
+        lin = ca.Function("stage_linearisation", [s, w],
+                          [f, ca.jacobian(f, s), ca.jacobian(f, w), h, ca.jacobian(h, s)])
+        linT = ca.Function("terminal_linearisation", [s], [hT, ca.jacobian(hT, s)])
+        condense = ocp._condense_function(p, pT)
+        s0m = ca.MX.sym("s0", n)
+        Wm = ca.MX.sym("W", m, L)
+        roll = lin.mapaccum("rollout_linearisation", L, [0], [0])
+        Fm, Am, Bm, Hm, Jm = roll(s0m, Wm)
+        Sm = ca.horzcat(s0m, Fm)
+        hTm, JTm = linT(Sm[:, L])
+        H, g, Gam, _, J0 = condense(s0m, Sm, Wm, Fm, Am, Bm, Hm, Jm, hTm, JTm)
+        if exact:
+            H = H + self._second_order(s, w, f, h, hT, Sm, Wm, Am, Hm, Jm, hTm, JTm, Gam)
+        return ca.Function("sqp_data", [s0m, Wm], [Sm, H, g, J0], ["s0", "W"],
+                           ["S", "H", "g", "cost"])
+
+    def _second_order(self, s, w, f, h, hT, Sm, Wm, Am, Hm, Jm, hTm, JTm, Gam) -> ca.MX:
+        """Σ_k D_kᵀ ∇²(μ_kᵀ h + λ_{k+1}ᵀ f) D_k + Γ_Lᵀ ∇²(μ_Tᵀ h_T) Γ_L (MX, Lm × Lm).
+
+        μ_k = 2 Q h(s_k) and μ_T = 2 P h_T(s_L) are the output multipliers (the Gauss–Newton
+        part holds the first-order output terms), λ the rollout's adjoint.
+        """
+        ocp = self.ocp
+        n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
+        Lm = L * m
+        p, pT = h.numel(), hT.numel()
+        X = type(s)
+        lam, mu = X.sym("lam", n), X.sym("mu", p)
+        sw = ca.vertcat(s, w)
+        Hst = ca.hessian(ca.dot(lam, f) + ca.dot(mu, h), sw)[0]
+        Hss, Hsw, Hww = Hst[:n, :n], Hst[:n, n:], Hst[n:, n:]
+        muT = X.sym("muT", pT)
+        HT = ca.hessian(ca.dot(muT, hT), s)[0]
+        use_ss, use_sw, use_ww = Hss.nnz() > 0, Hsw.nnz() > 0, Hww.nnz() > 0
+        use_T = HT.nnz() > 0
+        if not (use_ss or use_sw or use_ww or use_T):
+            return ca.MX.zeros(Lm, Lm)
+        stage = ca.Function("stage_hessian", [s, w, lam, mu],
+                            [ca.densify(Hss), ca.densify(Hsw), ca.densify(Hww)]).map(L)
+        Q, P = ca.DM(ocp.Q), ca.DM(ocp.P)
+        A_k = ca.horzsplit(Am, n)
+        J_k = ca.horzsplit(Jm, n)
+        # the adjoint of the rollout: λ_L = 2 J_Tᵀ P h_T, λ_k = 2 J_kᵀ Q h_k + A_kᵀ λ_{k+1}
+        lams = [None] * (L + 1)
+        lams[L] = 2 * ca.mtimes(JTm.T, ca.mtimes(P, hTm))
+        for k in range(L - 1, 0, -1):
+            lams[k] = 2 * ca.mtimes(J_k[k].T, ca.mtimes(Q, Hm[:, k])) + ca.mtimes(A_k[k].T, lams[k + 1])
+        Lam = ca.horzcat(*lams[1:])            # λ_1 .. λ_L: the multiplier of stage k is λ_{k+1}
+        Mu = 2 * ca.mtimes(Q, Hm)
+        Mss, Msw, Mww = stage(Sm[:, :L], Wm, Lam, Mu)
+        Mss_k, Msw_k, Mww_k = ca.horzsplit(Mss, n), ca.horzsplit(Msw, m), ca.horzsplit(Mww, m)
+        G_k = [Gam[k * n:(k + 1) * n, :] for k in range(L + 1)]  # Γ_k = ∂s_k/∂W, n × Lm
+        out = ca.MX.zeros(Lm, Lm)
+        cols = []
+        for k in range(L):
+            # cross terms Γ_kᵀ M_sw,k e_kᵀ (+ transpose); Γ_0 = 0
+            cols.append(ca.mtimes(G_k[k].T, Msw_k[k]) if (use_sw and k > 0) else ca.MX.zeros(Lm, m))
+            if use_ss and k > 0:
+                out = out + ca.mtimes(G_k[k].T, ca.mtimes(Mss_k[k], G_k[k]))
+        if use_sw:
+            C = ca.horzcat(*cols)
+            out = out + C + C.T
+        if use_ww:
+            out = out + ca.diagcat(*Mww_k)
+        if use_T:
+            HTf = ca.Function("terminal_hessian", [s, muT], [ca.densify(HT)])
+            MT = HTf(Sm[:, L], 2 * ca.mtimes(P, hTm))
+            out = out + ca.mtimes(G_k[L].T, ca.mtimes(MT, G_k[L]))
+        return 0.5 * (out + out.T)
+
+    # ------------------------------------------------------------------ solve
+    _convexification = "free"
+
+    def _convexify(self, H: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray
+                   ) -> tuple[np.ndarray, bool]:
+        """H itself when positive definite (Cholesky), else a positive definite modification."""
+        try:
+            np.linalg.cholesky(H)
+            return H, False
+        except np.linalg.LinAlgError:
+            pass
+        how = self._convexification
+        if how == "free":
+            # bound-binding inputs (at a bound, the gradient pushing outward) stay at it; the
+            # Hessian of the others is floored, their coupling to the binding ones dropped
+            bind = ((lo >= -1e-12) & (g > 0)) | ((hi <= 1e-12) & (g < 0))
+            free = ~bind
+            Hm = np.zeros_like(H)
+            d = np.abs(np.diag(H))
+            Hm[bind, bind] = np.maximum(d[bind], 1e-8 * max(1.0, float(d.max(initial=0.0))))
+            if free.any():
+                lam, V = np.linalg.eigh(H[np.ix_(free, free)])
+                floor = 1e-8 * max(1.0, float(np.abs(lam).max()))
+                Hm[np.ix_(free, free)] = (V * np.maximum(np.abs(lam), floor)) @ V.T
+            return Hm, True
+        lam, V = np.linalg.eigh(H)
+        floor = 1e-8 * max(1.0, float(np.abs(lam).max()))
+        lam = np.maximum(np.abs(lam), floor) if how == "reflect" else np.maximum(lam, floor)
+        return (V * lam) @ V.T, True
+
+    def solve(self, s0: Any, W_guess: Any = None, max_iterations: int = 50, tol: float = 1e-6,
+              armijo: float = 1e-4, min_step: float = 1.0 / 1024) -> OCPSolution:
+        """Iterate SQP steps from W_guess (L, m) until the full step ‖δW‖∞ ≤ ``tol``.
+
+        Parameters
+        ----------
+        s0 : array_like, (n,)
+        W_guess : array_like, (L, m), optional
+            The warm start (projected onto the bounds); zeros when None.
+        max_iterations : int
+            Most QP steps; reaching it unconverged is a failure.
+        tol : float
+            Convergence: the last full QP step, in input units.
+        armijo, min_step : float
+            The line search: α = 1, ½, ¼, ... ≥ ``min_step`` until
+            J(W + αδW) ≤ J(W) + ``armijo`` · α · gᵀδW.
+
+        Returns
+        -------
+        OCPSolution
+            W (L, m) the last iterate and S its rollout, ``cost`` = J(W), ``iterations`` the QP
+            steps taken, ``kkt_residual`` the scaled projected gradient of J at the last
+            linearisation point (:func:`~koopctl.controllers.box_qp_residual` of the step's QP
+            at δW = 0, with the identity for H). ``success`` True only when converged.
+            ``extra`` holds ``step_norm`` (the last full step), ``convexified`` (steps whose
+            exact Hessian was not positive definite) and ``alpha`` (the last step length).
+        """
+        ocp = self.ocp
+        n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
+        s0 = as_1d(s0, "s0", n)
+        max_iterations = check_positive_int(max_iterations, "max_iterations")
+        W = np.clip(_input_guess(W_guess, ocp), *ocp.input_bounds).ravel(order="C")
+        Lm = self._Lm
+        eye_free = np.zeros(Lm)
+        t0 = time.perf_counter()
+        ok, status, kkt, step, alpha, n_conv, it = False, "", float("nan"), float("inf"), 1.0, 0, 0
+        S = J = None
+        for it in range(1, max_iterations + 1):
+            S_, H_, g_, J_ = self._data(s0, W)
+            S, J, g = S_.copy(), float(J_[0]), g_.copy()
+            H = H_.reshape(Lm, Lm)
+            if not (np.isfinite(J) and np.all(np.isfinite(H)) and np.all(np.isfinite(g))):
+                status = "non-finite rollout, gradient or Hessian"
+                break
+            lo, hi = self.lbx - W, self.ubx - W
+            kkt = box_qp_residual(np.eye(Lm), g, eye_free, lo, hi)
+            if self.hessian == "exact":
+                H, conv = self._convexify(H, g, lo, hi)
+                n_conv += conv
+            dW = self._qp(H, g, lo, hi)[0].copy()
+            resid = box_qp_residual(H, g, dW, lo, hi)
+            qp_ok, qp_status = _certify(self._qp.stats(), resid, self.kkt_tol,
+                                        bool(np.all(np.isfinite(dW))))
+            if not qp_ok:
+                status = f"QP step {it} failed: {qp_status}"
+                break
+            step = float(np.abs(dW).max(initial=0.0))
+            if step <= tol:
+                W = np.minimum(np.maximum(W + dW, self.lbx), self.ubx)
+                St, Jt = self._objective(s0, W)
+                S, J = St.copy(), float(Jt[0])
+                ok, status, alpha = True, f"converged (step {step:.1e} ≤ tol {tol:g})", 1.0
+                break
+            slope = float(g @ dW)
+            alpha = 1.0
+            while True:
+                Wt = np.minimum(np.maximum(W + alpha * dW, self.lbx), self.ubx)
+                St, Jt = self._objective(s0, Wt)
+                Jt = float(Jt[0])
+                if np.isfinite(Jt) and Jt <= J + armijo * alpha * min(slope, 0.0) + 1e-12 * (1 + abs(J)):
+                    break
+                alpha *= 0.5
+                if alpha < min_step:
+                    break
+            if alpha < min_step:
+                status = f"no descent along the QP step {it} (α < {min_step:g}, step {step:.1e})"
+                break
+            W, S, J = Wt, St.copy(), Jt
+        else:
+            status = (f"iteration limit: {max_iterations} SQP steps, last step {step:.1e} > "
+                      f"tol {tol:g}")
+        elapsed = time.perf_counter() - t0
+        if S is None:
+            S = self._objective(s0, W)[0].copy()
+        return OCPSolution(W=W.reshape(L, m).copy(), S=S.reshape(L + 1, n).copy(),
+                           cost=float("nan") if J is None else J, success=ok, status=status,
+                           iterations=it, solve_time=elapsed, kkt_residual=kkt,
+                           extra={"step_norm": step, "convexified": n_conv, "alpha": alpha})
