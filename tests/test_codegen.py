@@ -270,3 +270,22 @@ def test_compiled_controllers_study_quick(tmp_path):
     assert (s["max_input_diff"] <= 1e-9).all()
     plugins = pd.read_csv(tmp_path / "qp_plugins.csv").set_index("plugin")
     assert plugins.loc["qrqp", "generates"] and plugins.loc["daqp", "compiles"]
+
+
+@needs_cc
+@pytest.mark.parametrize("form", ["linear", "bilinear"])
+def test_sqp_nmpc_compiles_and_matches_interpreted(pendulum, form):
+    """mode="sqp", compile=True: the SQP's data, objective and QP compiled, the same closed loop."""
+    env, models = pendulum
+    model = models[form]
+    ctrl = _make("NonlinearMPC", model, env, compile=True, mode="sqp")
+    assert ctrl.compiled_ is True
+    assert {"SQP data", "line-search objective", "SequentialQP (daqp)"} <= set(ctrl.compiled_parts_)
+    ref = _make("NonlinearMPC", model, env, compile=False, mode="sqp")
+    x = X0.copy()
+    for _ in range(5):
+        u, u_ref = ctrl(x), ref(x)
+        assert ctrl.last_success and ref.last_success, (ctrl.last_status, ref.last_status)
+        assert ctrl.last_iterations == ref.last_iterations
+        np.testing.assert_allclose(u, u_ref, atol=1e-9)
+        x = model.step(x, u)

@@ -22,12 +22,13 @@ from .ocp import (
     box_qp_residual,
     solve_dare,
 )
+from .sqp import SequentialQP
 from .oracle import OracleMPC, TrueModelMPC, pendulum_dynamics, pendulum_linearisation
 
 __all__ = [
     "Controller", "TimedController", "LQR", "LinearMPC", "NonlinearMPC", "OracleMPC", "TrueModelMPC",
     "OptimalControlProblem", "OCPSolution", "CondensedQP", "RealTimeIteration", "MultipleShooting",
-    "SingleShooting", "ScheduledQP",
+    "SingleShooting", "ScheduledQP", "SequentialQP",
     "DareSolution", "solve_dare", "box_qp_residual", "available_qp_solvers", "pendulum_dynamics",
     "pendulum_linearisation",
     "QP_SOLVER_OPTIONS", "NLP_SOLVER_OPTIONS",

@@ -365,7 +365,7 @@ class NonlinearMPC(_PlanController):
     lifted cost Cᵀ Q C for (A, B) at the goal) the relift problem for the identity lift (DMD)
     is exactly :class:`LinearMPC`'s.
 
-    Two modes solve it:
+    Three modes solve it:
 
     - ``"rti"`` (default, fast): the real-time iteration — one Gauss–Newton SQP step per sample
       on the condensed QP linearised along the previous plan shifted by one sample (as
@@ -375,6 +375,21 @@ class NonlinearMPC(_PlanController):
       ``initial_iterations`` SQP steps from each of ``n_starts`` initial plans, until the step
       ‖δv‖∞ is below ``tol``, and keeps the cheapest. ``last_iterations`` is the number of SQP
       steps taken.
+    - ``"sqp"`` (converged, fast): sequential quadratic programming to convergence on the
+      single-shooting problem (:class:`~koopctl.controllers.SequentialQP`): the real-time
+      iteration's condensed QP step with the **exact** Hessian of the objective (assembled from
+      the stage structure: the Gauss–Newton part plus the second derivatives of the dynamics
+      weighted by the rollout's adjoint; where it is not positive definite, the inputs held
+      at a bound by the gradient are fixed and the rest's eigenvalues reflected), an Armijo line
+      search on the exact objective, solved by a QP plugin (``solver``, default ``"daqp"``),
+      warm-started with the shifted plan (``n_starts`` plans at the first sample). It stops
+      when a full QP step ‖δv‖∞ is at most ``tol``; reaching ``sqp_iterations`` steps
+      (``initial_iterations`` at the first sample) first, a failed QP or a line search without
+      descent is a failure (``last_success`` False, the reason in ``last_status``) handled by
+      the fallback below. ``last_iterations`` is the number of QP steps. It converges to the
+      same local solution as ``"converged"`` in a few steps where the Gauss–Newton iteration
+      (``hessian="gauss-newton"``) needs tens to hundreds; with ``compile=True`` its per-step
+      Functions run compiled. Measured against IPOPT in ``studies/nmpc_solvers.py``.
     - ``"converged"`` (reference): solved to convergence by an NLP plugin (``solver``,
       default ``"ipopt"``), warm-started with the shifted plan (``n_starts`` plans at the first
       sample): single shooting by default (inputs × time variables;
@@ -401,10 +416,10 @@ class NonlinearMPC(_PlanController):
         Input weight (positive definite).
     bounds : pair of array_like ((m,), (m,)), optional
         Input bounds ``(low, high)`` in input units u.
-    mode : {"rti", "converged"}
+    mode : {"rti", "sqp", "converged"}
     solver : str, optional
-        QP plugin for ``"rti"`` (default ``"daqp"``), NLP plugin for ``"converged"`` (default
-        ``"ipopt"``).
+        QP plugin for ``"rti"`` and ``"sqp"`` (default ``"daqp"``), NLP plugin for
+        ``"converged"`` (default ``"ipopt"``).
     solver_options : dict, optional
         Merged over the plugin's defaults (:data:`~koopctl.controllers.QP_SOLVER_OPTIONS`,
         :data:`~koopctl.controllers.NLP_SOLVER_OPTIONS`).
@@ -417,12 +432,15 @@ class NonlinearMPC(_PlanController):
         ``"dare"``, whose P has eigenvalues up to 4e8 (a weakly controllable lifted mode with
         |λ| > 1) and then dominates the objective; on the DKRC lander ``"dare"`` landed 20 of
         20 tuning games and ``"stage"`` none (measured in ``studies/lunar_lander.py``).
-    sqp_iterations : int
-        SQP steps per sample in ``"rti"`` mode (1 is the real-time iteration).
+    sqp_iterations : int, optional
+        SQP steps per sample in ``"rti"`` mode (default 1: the real-time iteration); the most
+        SQP steps per sample in ``"sqp"`` mode (default 50).
     initial_iterations : int
-        Maximum SQP steps at the first sample after :meth:`reset` (``"rti"`` mode).
+        Maximum SQP steps at the first sample after :meth:`reset` (``"rti"`` and ``"sqp"``
+        modes, for each of the ``n_starts`` plans).
     tol : float
-        Step size that ends the initial iterations.
+        Step size ‖δv‖∞ that ends the initial iterations (``"rti"``) or, at every sample, the
+        iteration (``"sqp"``: converged).
     shooting : {"single", "multiple"}
         ``"rti"`` mode: linearise along the rollout of the shifted inputs from the measured
         state (default; keeps a learned model where it was trained) or along the shifted
@@ -441,9 +459,12 @@ class NonlinearMPC(_PlanController):
         Largest accepted box-QP residual of an SQP step.
     prediction : {None, "relift", "lifted"}
         How the horizon is predicted (see above); None chooses by the model's form.
+    hessian : {None, "exact", "gauss-newton"}
+        ``"sqp"`` mode's Hessian (None: ``"exact"``); the other modes have their own (None).
     compile : bool
-        Generate the per-sample Functions (lift, dynamics, line-search objective, the real-time iteration with its
-        QP when the plugin generates code: ``"daqp"`` and ``"qrqp"`` do) as C, compile
+        Generate the per-sample Functions (lift, dynamics, line-search objective, the real-time
+        iteration, or the SQP's data Function, with its QP when the plugin generates code:
+        ``"daqp"`` and ``"qrqp"`` do; not the NLP of ``"converged"``) as C, compile
         them with the system compiler and call the compiled libraries (cached on disk; see
         :mod:`koopctl.controllers.codegen`). Without a compiler, or for a plugin CasADi cannot
         generate, a warning says so and that part runs interpreted (``compiled_`` False).
@@ -454,7 +475,7 @@ class NonlinearMPC(_PlanController):
         The prediction in use.
     ocp : OptimalControlProblem
         The formulation (in x and v for ``"relift"``, in z and v for ``"lifted"``).
-    transcription : RealTimeIteration or MultipleShooting
+    transcription : RealTimeIteration, SequentialQP, SingleShooting or MultipleShooting
     P_ : ndarray, (N, N)
         The lifted DARE solution (``terminal="dare"``).
     bounds_ : tuple of ndarray
@@ -462,7 +483,8 @@ class NonlinearMPC(_PlanController):
         Last plan (X (L+1, n), U (L, m)); for ``"lifted"`` the states are read out of the
         predicted z, x = x* + C z.
     last_kkt_residual : float
-        Box-QP residual of the last SQP step (NaN in ``"converged"`` mode).
+        Box-QP residual of the last SQP step (``"rti"``), the scaled projected gradient of the
+        objective at the last linearisation point (``"sqp"``), NaN in ``"converged"`` mode.
     """
 
     def __init__(

@@ -1,0 +1,125 @@
+"""NonlinearMPC(mode="sqp") and SequentialQP: the exact Hessian against CasADi's automatic
+differentiation, the converged answer against IPOPT's, warm starts, failures that are reported."""
+import casadi as ca
+import numpy as np
+import pytest
+
+import koopctl as kc
+from koopctl.controllers import NonlinearMPC, SequentialQP
+
+
+@pytest.fixture(scope="module")
+def env():
+    return kc.make_env("Pendulum-v1")
+
+
+@pytest.fixture(scope="module")
+def models(env):
+    data = kc.collect(env, episodes=12, steps=100, seed=0)
+    return {form: kc.KoopmanModel(kc.RBF(n_centers=12, random_state=0), form=form).fit(data, env.goal)
+            for form in ("linear", "bilinear")}
+
+
+X0 = np.array([np.cos(2.5), np.sin(2.5), 0.5])
+
+
+def _s0(ctrl, x):
+    return ctrl._lift(x)[0].copy() if ctrl.prediction == "lifted" else x
+
+
+@pytest.mark.parametrize("form, prediction", [("bilinear", "lifted"), ("linear", "relift"),
+                                              ("bilinear", "relift")])
+def test_exact_hessian_equals_automatic_differentiation(models, env, form, prediction):
+    """The structured Hessian (adjoint + stage second derivatives) is CasADi's Hessian of J(W)."""
+    ctrl = NonlinearMPC(models[form], 6, env.Q, env.R, bounds=env.action_bounds, mode="sqp",
+                        terminal="stage", prediction=prediction)
+    sq = ctrl.transcription
+    assert isinstance(sq, SequentialQP) and sq.hessian == "exact"
+    s0 = _s0(ctrl, X0)
+    W = np.random.default_rng(0).uniform(-1.5, 1.5, (6, 1))
+    S, H, g, J = (np.array(v) for v in sq.function(s0, W.T))
+    Wsym = ca.MX.sym("W", 1, 6)
+    _, Jsym = sq.objective(ca.DM(s0), Wsym)
+    Href, gref = ca.hessian(Jsym, ca.vec(Wsym))
+    Hr, gr, Jr = (np.array(v) for v in ca.Function("ref", [Wsym], [Href, gref, Jsym])(W.T))
+    scale = np.abs(Hr).max()
+    np.testing.assert_allclose(J, Jr, rtol=1e-12)
+    np.testing.assert_allclose(g.ravel(), gr.ravel(), atol=1e-10 * np.abs(gr).max())
+    np.testing.assert_allclose(H, Hr, atol=1e-10 * scale)
+    # and the second-order part is not zero here (the test could not fail otherwise)
+    _, Hgn, _, _ = (np.array(v) for v in SequentialQP(ctrl.ocp, hessian="gauss-newton").function(s0, W.T))
+    assert np.abs(Hgn - Hr).max() > 1e-4 * scale
+
+
+@pytest.mark.parametrize("form", ["bilinear", "linear"])
+def test_sqp_converges_to_ipopts_answer(models, env, form):
+    m = models[form]
+    kw = dict(bounds=env.action_bounds, terminal="stage")
+    sqp = NonlinearMPC(m, 10, env.Q, env.R, mode="sqp", tol=1e-9, **kw)
+    ref = NonlinearMPC(m, 10, env.Q, env.R, mode="converged",
+                       solver_options={"ipopt": {"tol": 1e-12}}, **kw)
+    x = X0
+    for _ in range(3):
+        u, u_ref = sqp(x), ref(x)
+        assert sqp.last_success and ref.last_success, (sqp.last_status, ref.last_status)
+        np.testing.assert_allclose(sqp.plan_[1], ref.plan_[1], atol=1e-6)
+        np.testing.assert_allclose(u, u_ref, atol=1e-6)
+        assert sqp.last_kkt_residual < 1e-7
+        x = m.step(x, u)
+
+
+def test_warm_start_reduces_iterations(models, env):
+    m = models["bilinear"]
+    ctrl = NonlinearMPC(m, 10, env.Q, env.R, bounds=env.action_bounds, mode="sqp", n_starts=1)
+    cold = NonlinearMPC(m, 10, env.Q, env.R, bounds=env.action_bounds, mode="sqp", n_starts=1)
+    u = ctrl(X0)
+    first = ctrl.last_iterations
+    x1 = m.step(X0, u)
+    ctrl(x1)
+    assert ctrl.last_success
+    cold(x1)   # the same state from v = 0 (no plan to shift)
+    assert cold.last_success
+    assert ctrl.last_iterations < cold.last_iterations
+    assert ctrl.last_iterations < first
+
+
+def test_iteration_limit_is_a_failure(models, env):
+    m = models["bilinear"]
+    kw = dict(bounds=env.action_bounds, mode="sqp", n_starts=1, tol=1e-14)
+    ctrl = NonlinearMPC(m, 10, env.Q, env.R, initial_iterations=1, **kw)
+    u = ctrl(X0)
+    assert not ctrl.last_success
+    assert "iteration limit" in ctrl.last_status
+    assert ctrl.last_iterations == 1
+    # no plan to fall back on: u0 projected onto the bounds, never the unconverged iterate
+    np.testing.assert_allclose(u, np.clip(m.u0_, *env.action_bounds))
+    assert ctrl.plan_ is None
+    strict = NonlinearMPC(m, 10, env.Q, env.R, initial_iterations=1, on_failure="raise", **kw)
+    with pytest.raises(kc.SolverError, match="iteration limit"):
+        strict(X0)
+    # a later sample: one SQP step allowed, not converged -> the previous plan shifted
+    ok = NonlinearMPC(m, 10, env.Q, env.R, sqp_iterations=1, **{**kw, "tol": 1e-6})
+    x = np.array([np.cos(0.3), np.sin(0.3), 0.2])   # near the top: inputs inside the bounds
+    ok(x)
+    assert ok.last_success
+    prev = ok.plan_[1].copy()
+    assert np.sum(np.abs(prev) < 1.9) >= 5
+    ok.tol = 1e-14
+    u = ok(m.step(x, prev[0]) + np.array([0.0, 0.0, 0.3]))   # off the plan: more than one step
+    assert not ok.last_success and "iteration limit" in ok.last_status
+    np.testing.assert_allclose(u, prev[1])
+
+
+def test_sqp_options_are_validated(models, env):
+    m = models["bilinear"]
+    with pytest.raises(ValueError, match="needs mode='sqp'"):
+        NonlinearMPC(m, 5, env.Q, env.R, hessian="exact")
+    with pytest.raises(ValueError, match="hessian must be"):
+        NonlinearMPC(m, 5, env.Q, env.R, mode="sqp", hessian="bfgs")
+    with pytest.raises(ValueError, match="shooting='single'"):
+        NonlinearMPC(m, 5, env.Q, env.R, mode="sqp", shooting="multiple")
+    with pytest.raises(ValueError, match="mode must be one of"):
+        NonlinearMPC(m, 5, env.Q, env.R, mode="newton")
+    ctrl = NonlinearMPC(m, 5, env.Q, env.R, mode="sqp")
+    assert ctrl.sqp_iterations > 1 and ctrl.hessian == "exact"
+    assert NonlinearMPC(m, 5, env.Q, env.R).sqp_iterations == 1   # rti unchanged
