@@ -98,3 +98,21 @@ def test_cartpole_swingup_quick(tmp_path):
     ref = df.loc[0, "mean_return"]
     np.testing.assert_allclose(df["return_ratio_to_true"], df["mean_return"] / ref)
     assert (tmp_path / "cartpole_swingup.png").stat().st_size > 10_000
+
+
+def test_lift_scaling_quick(tmp_path):
+    run_study("lift_scaling.py", "--quick", "--out", tmp_path)
+    fits = pd.read_csv(tmp_path / "fits.csv")
+    assert {"DMD", "poly2", "RBF8"} <= set(fits["lift"])
+    assert set(fits["standardize"]) == {False, True}
+    # DMD's lift is the state: the state closed loop is the lifted closed loop, the gain lifted
+    dmd = fits[fits["lift"] == "DMD"]
+    np.testing.assert_allclose(dmd["auto_rho_state"], dmd["auto_rho_lifted"], rtol=1e-9)
+    assert (dmd["auto_gain"] == "lifted").all()
+    # a standardised polynomial lift is the raw one in other coordinates: same numerical rank
+    poly = fits[fits["lift"] == "poly2"].set_index(["form", "standardize"])["rank"]
+    for form in ("linear", "bilinear"):
+        assert poly[(form, True)] == poly[(form, False)]
+    summary = pd.read_csv(tmp_path / "summary.csv")
+    assert {"LQR", "LinearMPC"} <= set(summary["controller"])
+    assert (tmp_path / "summary.png").stat().st_size > 10_000
