@@ -17,7 +17,8 @@ _GAINS = ("auto", "lifted", "state")
 class LQR(Controller):
     """Infinite-horizon LQR of a Koopman model, u = u0 − K z(x), saturated to the bounds.
 
-    K is the Riccati gain of z⁺ = A z + B v — the model's step linearised at the goal
+    K is (by default, see *Which gain* below) the Riccati gain of z⁺ = A z + B v — the model's
+    step linearised at the goal
     (:meth:`KoopmanModel.equilibrium_linearisation`; for a bilinear model the Hᵢ vanish there,
     since z = 0) — for the cost Σ zᵀ Q_lift z + vᵀ R v with
     Q_lift = Cᵀ Q C (the state error read out of the lift and weighted by Q), the same cost as
@@ -37,12 +38,16 @@ class LQR(Controller):
     closed loop that is unstable, or no stabilising solution at all. ``gain="state"`` instead
     solves the DARE of the model's own step through the lift linearised at the goal,
     (A_x, B_x) = :meth:`KoopmanModel.state_linearisation`, with the state weight Q, and applies it
-    in the lift as K = K_x (C J_Ψ)⁻¹ C, so that K J_Ψ = K_x and the model's state closed loop
+    in the lift as K = K_x (C J_Ψ)⁺ C, so that K J_Ψ = K_x and the model's state closed loop
     A_x − B_x K_x is stable by construction. ``gain="auto"`` (default) keeps the lifted gain
     unless the lifted DARE has no stabilising solution or the lifted A has more eigenvalues
     outside the unit circle than A_x (modes the state does not have); then it takes the state
     gain. :attr:`gain_` says which one was used, :attr:`state_spectral_radius_` the spectral
-    radius of the model's state closed loop with it.
+    radius of the model's state closed loop with it. A state whose entries are tied to each
+    other (cos θ and sin θ of one angle) has a direction the data never leaves, and A_x is
+    arbitrary along it: there the state gain and the state spectral radius describe that
+    direction too, and the lifted gain is usually the better one (the reason ``"auto"`` does
+    not switch on the spectral radius alone; ``studies/lift_scaling.py`` measures both).
 
     With ``bounds`` the input is **saturated**: the unconstrained LQR input is clipped into
     the box. That is LQR's usual saturation, not a constrained solve; for an input that is
@@ -125,7 +130,7 @@ class LQR(Controller):
             if n_unstable(A) > n_unstable(Ax):
                 dare = None
         if dare is None:
-            CL = np.linalg.solve(C @ J, C)  # C_L J_Ψ = I: read the state's deviation off z
+            CL = np.linalg.pinv(C @ J) @ C  # C_L J_Ψ = I (C J invertible): the state deviation from z
             try:
                 sd = solve_dare(Ax, Bx, 0.5 * (Qs + Qs.T), Rs)
             except SolverError as exc:
