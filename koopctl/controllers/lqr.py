@@ -40,14 +40,16 @@ class LQR(Controller):
     (A_x, B_x) = :meth:`KoopmanModel.state_linearisation`, with the state weight Q, and applies it
     in the lift as K = K_x (C J_Ψ)⁺ C, so that K J_Ψ = K_x and the model's state closed loop
     A_x − B_x K_x is stable by construction. ``gain="auto"`` (default) keeps the lifted gain
-    unless the lifted DARE has no stabilising solution or the lifted A has more eigenvalues
-    outside the unit circle than A_x (modes the state does not have); then it takes the state
-    gain. :attr:`gain_` says which one was used, :attr:`state_spectral_radius_` the spectral
-    radius of the model's state closed loop with it. A state whose entries are tied to each
-    other (cos θ and sin θ of one angle) has a direction the data never leaves, and A_x is
-    arbitrary along it: there the state gain and the state spectral radius describe that
-    direction too, and the lifted gain is usually the better one (the reason ``"auto"`` does
-    not switch on the spectral radius alone; ``studies/lift_scaling.py`` measures both).
+    unless the lifted DARE has no stabilising solution, or the lifted gain leaves the model's
+    state closed loop unstable while the lifted A has more eigenvalues outside the unit circle
+    than A_x (modes the state does not have: the cause above); then it takes the state gain.
+    :attr:`gain_` says which one was used, :attr:`state_spectral_radius_` the spectral radius
+    of the model's state closed loop with it. Both conditions are needed: a state whose
+    entries are tied to each other (cos θ and sin θ of one angle) has a direction the data never
+    leaves, and A_x is arbitrary along it: there the state gain and the state spectral radius
+    describe that direction too, and the lifted gain is usually the better one; and a lifted
+    gain that holds the state despite a marginal extra lifted mode (|λ| ≈ 1) is kept
+    (``studies/lift_scaling.py`` measures both gains).
 
     With ``bounds`` the input is **saturated**: the unconstrained LQR input is clipped into
     the box. That is LQR's usual saturation, not a constrained solve; for an input that is
@@ -127,7 +129,8 @@ class LQR(Controller):
                 error = exc
         if gain == "auto" and dare is not None and Ql is None:
             n_unstable = lambda M: int(np.sum(np.abs(np.linalg.eigvals(M)) > 1.0))  # noqa: E731
-            if n_unstable(A) > n_unstable(Ax):
+            rho_state = np.max(np.abs(np.linalg.eigvals(Ax - Bx @ dare.K @ J)))
+            if rho_state >= 1.0 and n_unstable(A) > n_unstable(Ax):
                 dare = None
         if dare is None:
             CL = np.linalg.pinv(C @ J) @ C  # C_L J_Ψ = I (C J invertible): the state deviation from z
