@@ -6,6 +6,9 @@ from ._validation import (
     NotFittedError,
     ShapeError,
     SolverError,
+    SolverFailureWarning,
+    KoopctlWarning,
+    TerminalWeightWarning,
     TrainingDivergedError,
     UnknownEnvironmentError,
 )
@@ -34,4 +37,5 @@ __all__ = [
     "learn", "LearningResult",
     "KoopctlError", "ShapeError", "NotFittedError", "ModelVersionError", "UnknownEnvironmentError",
     "SolverError", "TrainingDivergedError", "DependencyNotInstalled",
+    "KoopctlWarning", "TerminalWeightWarning", "SolverFailureWarning",
 ]

@@ -18,6 +18,9 @@ __all__ = [
     "SolverError",
     "TrainingDivergedError",
     "DependencyNotInstalled",
+    "KoopctlWarning",
+    "TerminalWeightWarning",
+    "SolverFailureWarning",
     "as_2d",
     "as_1d",
     "as_square",
@@ -59,6 +62,20 @@ class TrainingDivergedError(KoopctlError, FloatingPointError):
 
 class DependencyNotInstalled(KoopctlError, ImportError):
     """An optional dependency is missing; the message says how to install it."""
+
+
+class KoopctlWarning(UserWarning):
+    """Base class of every warning koopctl issues on purpose."""
+
+
+class TerminalWeightWarning(KoopctlWarning):
+    """The default terminal weight (the DARE solution) does not exist for this model, and a
+    documented fallback was used instead (see :func:`koopctl.controllers.terminal_dare`)."""
+
+
+class SolverFailureWarning(KoopctlWarning):
+    """A controller's solver failed on more than a few percent of its calls, so the fallback
+    input was applied that often (see :attr:`koopctl.Controller.failure_rate_`)."""
 
 
 def _describe(shape: tuple) -> str:

@@ -461,8 +461,12 @@ def test_the_formulation_rejects_bad_pieces():
     with pytest.raises(ValueError, match="equilibrium"):
         OptimalControlProblem(g, 5, np.eye(2), [[1.0]])
     unstabilisable = ca.Function("u", [s, w], [s + w])  # A = I, B = [1, 1]ᵀ: one mode is stuck at 1
-    with pytest.raises(kc.SolverError, match="stabilisable"):
-        OptimalControlProblem(unstabilisable, 5, np.eye(2), [[1.0]])
+    with pytest.raises(kc.SolverError, match="stabilisable.*terminal='stage'"):
+        solve_dare(np.eye(2), np.ones((2, 1)), np.eye(2), [[1.0]])
+    with pytest.warns(kc.TerminalWeightWarning, match="terminal='stage'"):
+        ocp = OptimalControlProblem(unstabilisable, 5, np.eye(2), [[1.0]])
+    assert ocp.dare is None
+    np.testing.assert_array_equal(ocp.P, np.eye(2))  # the stage weight
     with pytest.raises(ValueError, match="stage structure"):
         OptimalControlProblem(f, 5, np.eye(2), [[1.0]]).condensed_qp(solver="hpipm")
     with pytest.raises(ValueError, match="QP plugin"):

@@ -21,6 +21,8 @@ from .ocp import (
     available_qp_solvers,
     box_qp_residual,
     solve_dare,
+    terminal_dare,
+    unstable_modes,
 )
 from .sqp import SequentialQP
 from .oracle import OracleMPC, TrueModelMPC, pendulum_dynamics, pendulum_linearisation
@@ -29,7 +31,8 @@ __all__ = [
     "Controller", "TimedController", "LQR", "LinearMPC", "NonlinearMPC", "OracleMPC", "TrueModelMPC",
     "OptimalControlProblem", "OCPSolution", "CondensedQP", "RealTimeIteration", "MultipleShooting",
     "SingleShooting", "ScheduledQP", "SequentialQP",
-    "DareSolution", "solve_dare", "box_qp_residual", "available_qp_solvers", "pendulum_dynamics",
+    "DareSolution", "solve_dare", "terminal_dare", "unstable_modes", "box_qp_residual",
+    "available_qp_solvers", "pendulum_dynamics",
     "pendulum_linearisation",
     "QP_SOLVER_OPTIONS", "NLP_SOLVER_OPTIONS",
 ]

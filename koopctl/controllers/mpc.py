@@ -9,7 +9,7 @@ import numpy as np
 from .._validation import SolverError, check_positive_int
 from .base import (Controller, check_model, check_on_failure, input_bounds, model_functions,
                    state_weights)
-from .ocp import OCPSolution, OptimalControlProblem, _Buffered, solve_dare
+from .ocp import OCPSolution, OptimalControlProblem, _Buffered, terminal_dare
 from .sqp import HESSIANS
 
 __all__ = ["LinearMPC", "NonlinearMPC"]
@@ -170,7 +170,10 @@ class LinearMPC(_PlanController):
         Merged over :data:`~koopctl.controllers.QP_SOLVER_OPTIONS`.
     terminal : {"dare", "stage", "none"} or array_like (N, N)
         Terminal weight: the DARE solution (default), Q_lift (the DKRC paper's), none, or a
-        matrix in the lift.
+        matrix in the lift. When the DARE has no stabilising solution (unstable lifted modes
+        the input cannot reach), the default falls back to ``"stage"`` with a
+        :class:`~koopctl.TerminalWeightWarning` (see
+        :func:`~koopctl.controllers.terminal_dare`).
     Q_lift : array_like, (N, N), optional
         A weight given directly in the lift instead of Q.
     on_failure : {"fallback", "raise"}
@@ -210,8 +213,6 @@ class LinearMPC(_PlanController):
     NotFittedError, ValueError, ShapeError, TypeError
         Unfitted model, horizon < 1, non-PSD Q, R not positive definite, low > high, wrong
         sizes, unknown solver or schedule.
-    SolverError
-        No stabilising DARE solution for the default terminal weight.
     """
 
     def __init__(
@@ -431,7 +432,9 @@ class NonlinearMPC(_PlanController):
         (L = 30, reset seeds 0–7) the mean return was −440 with ``"stage"`` against −1639 with
         ``"dare"``, whose P has eigenvalues up to 4e8 (a weakly controllable lifted mode with
         |λ| > 1) and then dominates the objective; on the DKRC lander ``"dare"`` landed 20 of
-        20 tuning games and ``"stage"`` none (measured in ``studies/lunar_lander.py``).
+        20 tuning games and ``"stage"`` none (measured in ``studies/lunar_lander.py``). When
+        the DARE has no stabilising solution the default falls back to ``"stage"`` with a
+        :class:`~koopctl.TerminalWeightWarning`.
     sqp_iterations : int, optional
         SQP steps per sample in ``"rti"`` mode (default 1: the real-time iteration); the most
         SQP steps per sample in ``"sqp"`` mode (default 50).
@@ -476,8 +479,10 @@ class NonlinearMPC(_PlanController):
     ocp : OptimalControlProblem
         The formulation (in x and v for ``"relift"``, in z and v for ``"lifted"``).
     transcription : RealTimeIteration, SequentialQP, SingleShooting or MultipleShooting
-    P_ : ndarray, (N, N)
-        The lifted DARE solution (``terminal="dare"``).
+    P_ : ndarray, (N, N) or None
+        The lifted DARE solution (``terminal="dare"``; None when it had no stabilising
+        solution and the stage weight was used instead, with a
+        :class:`~koopctl.TerminalWeightWarning`).
     bounds_ : tuple of ndarray
     plan_ : tuple of ndarray or None
         Last plan (X (L+1, n), U (L, m)); for ``"lifted"`` the states are read out of the
@@ -563,7 +568,10 @@ class NonlinearMPC(_PlanController):
             xs = ca.SX.sym("x", n)
             h = ca.Function("state_error", [xs], [xs - ca.DM(goal)], ["x"], ["e"])
             if isinstance(terminal, str) and terminal == "dare":
-                self.P_ = solve_dare(A, B, Qlift, Rs).P
+                dare = terminal_dare(A, B, Qlift, Rs, "NonlinearMPC(terminal='dare')")
+                terminal = "stage" if dare is None else terminal  # no DARE solution: warned
+            if isinstance(terminal, str) and terminal == "dare":
+                self.P_ = dare.P
                 term_kw = dict(terminal_weight=self.P_, terminal_output=fns["lift"])
             elif isinstance(terminal, str):
                 term_kw = dict(terminal_weight=terminal)
@@ -575,8 +583,12 @@ class NonlinearMPC(_PlanController):
             N = self.model.n_lift_
             zs = ca.SX.sym("z", N)
             h = ca.Function("state_error", [zs], [ca.mtimes(ca.DM(self.model.C_), zs)], ["z"], ["e"])
+            dare = None
             if isinstance(terminal, str) and terminal == "dare":
-                self.P_ = solve_dare(A, B, Qlift, Rs).P
+                dare = terminal_dare(A, B, Qlift, Rs, "NonlinearMPC(terminal='dare')")
+                terminal = "stage" if dare is None else terminal  # no DARE solution: warned
+            if dare is not None:
+                self.P_ = dare.P
                 term_kw = dict(terminal_weight=self.P_)
             else:
                 term_kw = dict(terminal_weight=terminal)

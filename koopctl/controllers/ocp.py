@@ -44,6 +44,7 @@ the plugin's own status says (some plugins return wrong or loose answers quietly
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field
 from typing import Any, Optional, Union
 
@@ -54,6 +55,7 @@ import scipy.linalg
 from .._validation import (
     ShapeError,
     SolverError,
+    TerminalWeightWarning,
     as_1d,
     as_square,
     check_bounds,
@@ -71,6 +73,8 @@ __all__ = [
     "ScheduledQP",
     "DareSolution",
     "solve_dare",
+    "terminal_dare",
+    "unstable_modes",
     "QP_SOLVER_OPTIONS",
     "NLP_SOLVER_OPTIONS",
     "box_qp_residual",
@@ -176,53 +180,64 @@ class DareSolution:
     K : ndarray, (m, n)
         Optimal gain: w = −K s.
     Q : ndarray, (n, n)
-        The state weight actually used (``Q + regularization · I``).
+        The state weight actually used (``Q + regularization · I``; on the stabilisable part,
+        ``Q + regularization · V Vᵀ``).
     regularization : float
         The ε added to Q's diagonal (0 unless the DARE needed it).
+    dropped : ndarray of complex, (r,)
+        Eigenvalues of A left out of the DARE (``drop_unreachable=True`` only; empty when the
+        full DARE was solved). P and K are zero on their left-invariant subspace.
     """
 
     P: np.ndarray
     K: np.ndarray
     Q: np.ndarray
     regularization: float
+    dropped: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=complex))
 
 
-def solve_dare(A: Any, B: Any, Q: Any, R: Any, max_regularization: float = 1e-6) -> DareSolution:
-    """Stabilising solution of P = AᵀPA − AᵀPB(R + BᵀPB)⁻¹BᵀPA + Q, and the gain K.
+def unstable_modes(A: Any, B: Any) -> list[tuple[complex, float]]:
+    """The eigenvalues of A with |λ| ≥ 1 and how well the input reaches each, least reachable first.
 
-    A lifted weight Q = CᵀQ_xC has rank ≤ n in a lift of width N, so a lifted mode that the cost
-    does not see and that is not stable makes the DARE unsolvable. In that case (scipy raises,
-    or the answer is not finite, not PSD, or not stabilising), ε·s·I is added to Q with
-    s = max(1, trace(Q)/n) and ε = 1e-12, 1e-11, ..., up to ``max_regularization``; the first ε
-    that works is returned in :attr:`DareSolution.regularization` (0 when none was needed).
+    The reachability of λ is the PBH measure σ_min([A − λI, B]) / ‖B‖₂ (0: some mode of λ
+    cannot be moved by the input; a DARE has a stabilising solution only if every λ with
+    |λ| ≥ 1 has a positive one). A repeated eigenvalue is listed once per multiplicity.
 
     Parameters
     ----------
     A : array_like, (n, n)
     B : array_like, (n, m)
-    Q : array_like, (n, n), symmetric PSD
-    R : array_like, (m, m), symmetric positive definite
-    max_regularization : float
-        Largest ε tried.
 
     Returns
     -------
-    DareSolution
-
-    Raises
-    ------
-    SolverError
-        No stabilising solution even with the largest regularisation ((A, B) not stabilisable).
+    list of (complex, float)
+        ``(λ, reachability)`` pairs, ascending reachability.
     """
     A = np.asarray(A, dtype=float)
-    n = A.shape[0]
-    A = as_square(A, "A", n)
     B = np.asarray(B, dtype=float)
-    if B.ndim != 2 or B.shape[0] != n:
-        raise ShapeError(f"B: expected ({n}, m), found {B.shape}")
-    m = B.shape[1]
-    Q = check_psd(as_square(Q, "Q", n), "Q")
-    R = check_psd(as_square(R, "R", m), "R", definite=True)
+    n = A.shape[0]
+    lam = np.linalg.eigvals(A)
+    nb = max(float(np.linalg.norm(B, 2)), np.finfo(float).tiny)
+    out = []
+    for i in np.flatnonzero(np.abs(lam) >= 1.0):
+        sig = np.linalg.svd(np.hstack([A - lam[i] * np.eye(n), B]), compute_uv=False)[-1]
+        out.append((complex(lam[i]), float(sig / nb)))
+    out.sort(key=lambda t: (t[1], -abs(t[0])))
+    return out
+
+
+def _describe_modes(modes: list[tuple[complex, float]], limit: int = 6) -> str:
+    parts = []
+    for lam, mu in modes[:limit]:
+        lam_s = f"{lam.real:.4g}" if abs(lam.imag) < 1e-12 else f"{lam.real:.4g}{lam.imag:+.4g}j"
+        parts.append(f"{lam_s} (|λ| {abs(lam):.4g}, reachability {mu:.1e})")
+    more = f" and {len(modes) - limit} more" if len(modes) > limit else ""
+    return ", ".join(parts) + more
+
+
+def _dare_attempts(A, B, Q, R, max_regularization):
+    """The regularisation ladder of :func:`solve_dare`: (DareSolution or None, last error)."""
+    n = A.shape[0]
     scale = max(1.0, float(np.trace(Q)) / n)
     eps_list = [0.0] + [10.0 ** e for e in range(-12, 1) if 10.0 ** e <= max_regularization]
     last_error = "no attempt"
@@ -243,12 +258,151 @@ def solve_dare(A: Any, B: Any, Q: Any, R: Any, max_regularization: float = 1e-6)
         resid = A.T @ P @ A - P - A.T @ P @ B @ K + Qe
         rel = float(np.abs(resid).max() / max(1.0, np.abs(P).max()))
         if rho < 1.0 and lam_min > -1e-8 * max(1.0, np.abs(P).max()) and rel < 1e-6:
-            return DareSolution(P=P, K=K, Q=Qe, regularization=float(eps * scale))
+            return DareSolution(P=P, K=K, Q=Qe, regularization=float(eps * scale)), last_error
         last_error = f"spectral radius of A − BK {rho:.6g}, min eig(P) {lam_min:.3g}, residual {rel:.1e}"
+    return None, last_error
+
+
+def _dare_on_stabilisable_part(A, B, Q, R, max_regularization, modes):
+    """Drop the least reachable unstable modes (conjugate pairs together), fewest first, until the
+    DARE of the rest solves; (DareSolution or None, last error)."""
+    last_error = "no unstable mode to drop"
+    groups: list[list[complex]] = []
+    for lam, _ in modes:  # conjugates are adjacent or equal in reachability: group them
+        if lam.imag < 0 and any(abs(g[0] - lam.conjugate()) < 1e-9 * (1 + abs(lam)) for g in groups):
+            continue
+        groups.append([lam] if abs(lam.imag) < 1e-12 else [lam, lam.conjugate()])
+    for k in range(1, len(groups) + 1):
+        drop = [lam for g in groups[:k] for lam in g]
+
+        def select(x, y, drop=drop):
+            return any(abs(complex(x, y) - lam) <= 1e-8 * (1.0 + abs(lam)) for lam in drop)
+
+        # left-invariant subspace of the dropped modes = the leading Schur vectors of Aᵀ; its
+        # orthogonal complement V is A-invariant and (for unreachable modes) holds range(B)
+        _, Z, sdim = scipy.linalg.schur(A.T, output="real", sort=select)
+        if sdim != len(drop):
+            last_error = f"could not separate {len(drop)} eigenvalues (Schur selected {sdim})"
+            continue
+        V = Z[:, sdim:]
+        sol, last_error = _dare_attempts(V.T @ A @ V, V.T @ B, V.T @ Q @ V, R, max_regularization)
+        if sol is not None:
+            eps = sol.regularization
+            return DareSolution(P=V @ sol.P @ V.T, K=sol.K @ V.T, Q=Q + eps * (V @ V.T),
+                                regularization=eps, dropped=np.array(drop, dtype=complex)), last_error
+    return None, last_error
+
+
+def solve_dare(A: Any, B: Any, Q: Any, R: Any, max_regularization: float = 1e-6,
+               drop_unreachable: bool = False) -> DareSolution:
+    """Stabilising solution of P = AᵀPA − AᵀPB(R + BᵀPB)⁻¹BᵀPA + Q, and the gain K.
+
+    A lifted weight Q = CᵀQ_xC has rank ≤ n in a lift of width N, so a lifted mode that the cost
+    does not see and that is not stable makes the DARE unsolvable. In that case (scipy raises,
+    or the answer is not finite, not PSD, or not stabilising), ε·s·I is added to Q with
+    s = max(1, trace(Q)/n) and ε = 1e-12, 1e-11, ..., up to ``max_regularization``; the first ε
+    that works is returned in :attr:`DareSolution.regularization` (0 when none was needed).
+
+    A mode with |λ| ≥ 1 that the input cannot reach (or reaches so weakly that the DARE cannot
+    be solved accurately, as for spurious unstable modes of a lift fitted on little data) has
+    no stabilising solution at all. With ``drop_unreachable=True`` the DARE is then solved on
+    the stabilisable part: the least reachable unstable modes (see :func:`unstable_modes`;
+    complex pairs together) are removed, as few as make the rest solvable, through the
+    orthonormal complement V of their left-invariant subspace (an ordered real Schur form of
+    Aᵀ): P = V P_s Vᵀ and K = K_s Vᵀ with (P_s, K_s) the DARE solution of
+    (VᵀAV, VᵀB, VᵀQV, R). The removed eigenvalues are in :attr:`DareSolution.dropped`.
+
+    Parameters
+    ----------
+    A : array_like, (n, n)
+    B : array_like, (n, m)
+    Q : array_like, (n, n), symmetric PSD
+    R : array_like, (m, m), symmetric positive definite
+    max_regularization : float
+        Largest ε tried.
+    drop_unreachable : bool
+        Solve on the stabilisable part when the full DARE has no stabilising solution.
+
+    Returns
+    -------
+    DareSolution
+
+    Raises
+    ------
+    SolverError
+        No stabilising solution even with the largest regularisation; the message lists the
+        unstable eigenvalues with their moduli and reachability, and the remedies.
+    """
+    A = np.asarray(A, dtype=float)
+    n = A.shape[0]
+    A = as_square(A, "A", n)
+    B = np.asarray(B, dtype=float)
+    if B.ndim != 2 or B.shape[0] != n:
+        raise ShapeError(f"B: expected ({n}, m), found {B.shape}")
+    m = B.shape[1]
+    Q = check_psd(as_square(Q, "Q", n), "Q")
+    R = check_psd(as_square(R, "R", m), "R", definite=True)
+    sol, last_error = _dare_attempts(A, B, Q, R, max_regularization)
+    if sol is not None:
+        return sol
+    modes = unstable_modes(A, B)
+    if drop_unreachable and np.all(np.isfinite(A)) and np.all(np.isfinite(B)):
+        sol, err2 = _dare_on_stabilisable_part(A, B, Q, R, max_regularization, modes)
+        if sol is not None:
+            return sol
+        last_error = f"{last_error}; on the stabilisable part: {err2}"
+    where = (f"A has {len(modes)} eigenvalues with |λ| ≥ 1, least reachable first (PBH "
+             f"σ_min([A − λI, B])/‖B‖, 0 = unreachable): {_describe_modes(modes)}" if modes else
+             "A has no eigenvalue with |λ| ≥ 1, so the equation is badly scaled")
     raise SolverError(
         "the discrete algebraic Riccati equation has no stabilising solution, even with the state "
-        f"weight regularised by {max_regularization:g}·I ({last_error}); is (A, B) stabilisable?"
+        f"weight regularised by {max_regularization:g}·I ({last_error}); is (A, B) stabilisable? "
+        f"{where}. Remedies: solve_dare(..., drop_unreachable=True) for the DARE on the "
+        "stabilisable part; for an MPC terminal weight pass terminal='stage' (or a matrix); for "
+        "a model, refit so that these modes are stable or reachable (more data near the goal, a "
+        "ridge, a standardised or smaller lift)"
     )
+
+
+def terminal_dare(A: Any, B: Any, Q: Any, R: Any, owner: str = "terminal_weight='dare'"
+                  ) -> Optional[DareSolution]:
+    """The default terminal weight: the DARE solution, or None for the stage weight.
+
+    When the DARE has no stabilising solution (Koopman lifts often carry unstable modes the
+    input cannot reach, or reaches so weakly that the equation cannot be solved accurately), a
+    :class:`~koopctl.TerminalWeightWarning` names those eigenvalues and None is returned: the
+    caller then uses the stage weight (``terminal="stage"``, the DKRC paper's terminal term).
+    The stage weight was chosen over the DARE on the stabilisable part
+    (``solve_dare(..., drop_unreachable=True)``, still available as an explicit matrix) by
+    closed-loop measurement: that P stays dominated by the next weakly reachable modes and
+    swamped the stage cost (see /work/notes/ctrlsafety/findings.md and the tests). Every MPC of
+    koopctl (and so the compiled controllers and the sweep, which build them) gets its default
+    terminal weight here.
+
+    Parameters
+    ----------
+    A, B, Q, R : array_like
+        As for :func:`solve_dare`.
+    owner : str
+        Who asks, for the warning's text.
+
+    Returns
+    -------
+    DareSolution or None
+    """
+    try:
+        return solve_dare(A, B, Q, R)
+    except SolverError as exc:
+        reason = str(exc).split("; is (A, B) stabilisable?")[0]
+        modes = unstable_modes(A, B)
+    warnings.warn(
+        f"{owner}: {reason}. A has {len(modes)} eigenvalues with |λ| ≥ 1, least reachable "
+        f"first: {_describe_modes(modes, 4)}. The terminal weight falls back to the stage "
+        "weight (terminal='stage'); pass terminal='stage' to choose it without this warning, a "
+        "matrix such as solve_dare(A, B, Q, R, drop_unreachable=True).P (the DARE on the "
+        "stabilisable part) for another, or refit the model so that these modes are stable",
+        TerminalWeightWarning, stacklevel=3)
+    return None
 
 
 @dataclass
@@ -375,7 +529,9 @@ class OptimalControlProblem:
         ``"dare"`` (default): P solves the DARE of f linearised at (equilibrium, 0) with state
         weight JᵀQJ, J = ∂h/∂s there, and h_T(s) = s − equilibrium (the infinite-horizon
         cost-to-go of the linearisation; needs f(equilibrium, 0) = equilibrium and a differentiable
-        h). ``"stage"``: P = Q on h_T = h (the DKRC paper's terminal term). ``"none"``: no
+        h). When that DARE has no stabilising solution, the stage weight is used and a
+        :class:`~koopctl.TerminalWeightWarning` says so (see :func:`terminal_dare`); ``dare``
+        is then None. ``"stage"``: P = Q on h_T = h (the DKRC paper's terminal term). ``"none"``: no
         terminal cost. An array: P itself, applied to ``terminal_output``.
     terminal_output : casadi.Function, optional
         ``h_T(s) -> y_T``; default ``s − equilibrium``. Only with an array ``terminal_weight``.
@@ -463,20 +619,21 @@ class OptimalControlProblem:
         if isinstance(terminal_weight, str):
             if terminal_output is not None:
                 raise ValueError("terminal_output is only used with an array terminal_weight")
-            if terminal_weight == "dare":
-                self.terminal_output = self._output(None, "terminal_output")
-                self.dare = self._dare()
-                self.P = self.dare.P
-            elif terminal_weight == "stage":
-                self.terminal_output = self.cost_output
-                self.P = self.Q.copy()
-            elif terminal_weight == "none":
-                self.terminal_output = self._output(None, "terminal_output")
-                self.P = np.zeros((n, n))
-            else:
+            if terminal_weight not in ("dare", "stage", "none"):
                 raise ValueError(
                     f"terminal_weight must be 'dare', 'stage', 'none' or a matrix, got {terminal_weight!r}"
                 )
+            if terminal_weight == "dare":
+                self.dare = self._dare()
+            if self.dare is not None:
+                self.terminal_output = self._output(None, "terminal_output")
+                self.P = self.dare.P
+            elif terminal_weight in ("dare", "stage"):  # "dare" without a solution: warned
+                self.terminal_output = self.cost_output
+                self.P = self.Q.copy()
+            else:
+                self.terminal_output = self._output(None, "terminal_output")
+                self.P = np.zeros((n, n))
         else:
             self.terminal_output = self._output(terminal_output, "terminal_output")
             pT = self.terminal_output.size1_out(0)
@@ -502,7 +659,7 @@ class OptimalControlProblem:
                              f"{fun.size_out(0) if fun.n_out() else 'nothing'}")
         return fun
 
-    def _dare(self) -> DareSolution:
+    def _dare(self) -> Optional[DareSolution]:
         s, w = self._s, self._w
         lin = ca.Function("lin", [s, w], [self._f_expr, ca.jacobian(self._f_expr, s),
                                           ca.jacobian(self._f_expr, w),
@@ -514,7 +671,7 @@ class OptimalControlProblem:
                 f"terminal_weight='dare' needs an equilibrium: f(equilibrium, 0) differs from the "
                 f"equilibrium by {gap:.3g}; give equilibrium= or an explicit terminal_weight"
             )
-        return solve_dare(A, B, J.T @ self.Q @ J, self.R)
+        return terminal_dare(A, B, J.T @ self.Q @ J, self.R)
 
     def _affine_data(self) -> dict[str, np.ndarray]:
         """Constant Jacobians and offsets of an affine problem: f = A s + B w + f0, h = Jh s + h0, h_T = JT s + hT0."""
