@@ -825,8 +825,8 @@ def summarize_episodes(episodes, solve_ms: Sequence[np.ndarray]) -> dict[str, An
         ``mean_return``, ``std_return`` (population std, ddof=0, so one episode gives 0),
         ``min_return``, ``max_return``, ``success_rate``, ``median_steps_to_success`` (over the
         successful episodes; NaN if none), ``median_solve_ms``, ``p95_solve_ms``,
-        ``max_solve_ms``, ``solver_failures`` and ``bound_violations`` (summed over episodes)
-        and ``steps`` (total env steps).
+        ``max_solve_ms``, ``solver_failures`` and ``bound_violations`` (summed over episodes),
+        ``failure_rate`` (``solver_failures`` / ``steps``) and ``steps`` (total env steps).
     """
     import pandas as pd
 
@@ -846,6 +846,8 @@ def summarize_episodes(episodes, solve_ms: Sequence[np.ndarray]) -> dict[str, An
         "p95_solve_ms": float(np.percentile(ms, 95)),
         "max_solve_ms": float(ms.max()),
         "solver_failures": int(episodes["solver_failures"].sum()),
+        "failure_rate": (float(episodes["solver_failures"].sum() / episodes["steps"].sum())
+                         if episodes["steps"].sum() else np.nan),
         "bound_violations": int(episodes["bound_violations"].sum()),
         "steps": int(episodes["steps"].sum()),
     }

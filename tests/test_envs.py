@@ -298,9 +298,11 @@ class _FakeController:
 
 def test_evaluate_counts_bound_violations_and_failures(pendulum):
     ctrl = _FakeController(2.5)
-    df, trajs = evaluate(pendulum, ctrl, seeds=[3, 4], steps=30, progress=False,
-                         return_trajectories=True)
+    with pytest.warns(kc.SolverFailureWarning, match="20 of its 60 calls"):
+        df, trajs = evaluate(pendulum, ctrl, seeds=[3, 4], steps=30, progress=False,
+                             return_trajectories=True)
     assert ctrl.resets == 2
+    np.testing.assert_allclose(df["failure_rate"], [1 / 3, 1 / 3])
     assert list(df["bound_violations"]) == [30, 30]
     assert df["max_violation"].iloc[0] == pytest.approx(0.5)
     assert list(df["solver_failures"]) == [10, 10]
@@ -310,7 +312,8 @@ def test_evaluate_counts_bound_violations_and_failures(pendulum):
     np.testing.assert_array_equal(trajs[0]["inputs"], 2.0)  # clipped before it was sent
     np.testing.assert_array_equal(trajs[0]["raw_inputs"], 2.5)
     assert trajs[0]["seed"] == 3 and trajs[0]["states"].shape == (31, 3)
-    ok = evaluate(pendulum, _FakeController(2.0), seeds=[3], steps=10, progress=False)
+    with pytest.warns(kc.SolverFailureWarning):
+        ok = evaluate(pendulum, _FakeController(2.0), seeds=[3], steps=10, progress=False)
     assert ok["bound_violations"].iloc[0] == 0
 
 

@@ -2,16 +2,26 @@
 from __future__ import annotations
 
 import time
+import warnings
 from typing import Any, Optional
 
 import numpy as np
 
-from .._validation import ShapeError, as_1d, as_square, check_bounds, check_fitted, check_psd
+from .._validation import (ShapeError, SolverFailureWarning, as_1d, as_square, check_bounds,
+                           check_fitted, check_psd)
 from ..model import KoopmanModel
 
-__all__ = ["Controller", "TimedController"]
+__all__ = ["Controller", "TimedController", "FAILURE_WARN_RATE", "FAILURE_WARN_MIN_CALLS"]
 
 _ON_FAILURE = ("fallback", "raise")
+
+#: A controller whose solves failed on more than this fraction of its calls since
+#: :meth:`Controller.reset` (after at least :data:`FAILURE_WARN_MIN_CALLS` calls) issues one
+#: :class:`~koopctl.SolverFailureWarning`; :func:`koopctl.evaluate` applies the same rate to
+#: all steps of an evaluation.
+FAILURE_WARN_RATE = 0.05
+#: Calls since reset before a controller judges its own failure rate.
+FAILURE_WARN_MIN_CALLS = 20
 
 
 class Controller:
@@ -23,6 +33,13 @@ class Controller:
     lift and bookkeeping included) describe it. :meth:`reset` forgets everything carried
     between samples (warm starts, plans) and is called at the start of every episode.
 
+    A failed solve is never applied as an answer: the controller applies its documented
+    fallback input, sets ``last_success`` False, and counts it in ``n_failures_`` (since the
+    last reset). Once more than :data:`FAILURE_WARN_RATE` of at least
+    :data:`FAILURE_WARN_MIN_CALLS` calls since reset have failed, one
+    :class:`~koopctl.SolverFailureWarning` says so (a controller that fails every step does
+    not run on silently).
+
     Attributes
     ----------
     n_state, n_input : int
@@ -30,6 +47,13 @@ class Controller:
     last_status : str
     last_iterations : int
     last_solve_time : float
+    n_calls_ : int
+        Calls since the last :meth:`reset`.
+    n_failures_ : int
+        Calls since the last reset whose solve failed (``last_success`` False), so that the
+        fallback input was applied.
+    failure_rate_ : float
+        ``n_failures_ / n_calls_`` (0 before the first call).
     compiled_ : bool
         The per-step work runs as compiled C (``compile=True``).
     """
@@ -46,6 +70,32 @@ class Controller:
         self.last_status = "not called"
         self.last_iterations = 0
         self.last_solve_time = 0.0
+        self.n_calls_ = 0
+        self.n_failures_ = 0
+        self._failure_warned = False
+
+    @property
+    def failure_rate_(self) -> float:
+        """Fraction of the calls since the last reset whose solve failed (0 before any call)."""
+        n = getattr(self, "n_calls_", 0)
+        return self.n_failures_ / n if n else 0.0
+
+    def _count(self) -> None:
+        """Count the call just made and warn once per reset when too many have failed."""
+        self.n_calls_ = getattr(self, "n_calls_", 0) + 1
+        if not self.last_success:
+            self.n_failures_ = getattr(self, "n_failures_", 0) + 1
+        if (not getattr(self, "_failure_warned", False) and self.n_calls_ >= FAILURE_WARN_MIN_CALLS
+                and self.n_failures_ > FAILURE_WARN_RATE * self.n_calls_):
+            self._failure_warned = True
+            warnings.warn(
+                f"{type(self).__name__}: {self.n_failures_} of {self.n_calls_} solves since reset "
+                f"failed ({100 * self.failure_rate_:.0f} %), and the fallback input was applied "
+                f"each time (last status: {self.last_status}). Remedies: read last_status; a "
+                "shorter horizon or a better-conditioned model (unstable lifted modes make the "
+                "condensed QP ill-conditioned over a long horizon), another solver=..., or "
+                "on_failure='raise' to stop at the first failure",
+                SolverFailureWarning, stacklevel=3)
 
     def reset(self) -> None:
         """Forget warm starts and plans; call at the start of each episode."""
@@ -74,6 +124,7 @@ class Controller:
         x = as_1d(x, "state", self.n_state)
         u = self._control(x)
         self.last_solve_time = time.perf_counter() - t0
+        self._count()
         return u
 
     def _control(self, x: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract

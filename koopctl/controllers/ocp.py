@@ -493,9 +493,15 @@ def _certify(stats: dict[str, Any], resid: float, kkt_tol: float, finite: bool =
 
 
 def _box_residual_mx(w: ca.MX, H: Any, g: ca.MX, lb: Any, ub: Any) -> ca.MX:
-    """:func:`box_qp_residual` as a CasADi expression (evaluated inside a QP's Function)."""
+    """:func:`box_qp_residual` as a CasADi expression (evaluated inside a QP's Function).
+
+    CasADi's fmin, fmax and norm_inf drop NaN (as C's fmin does), so a NaN answer would have a
+    zero residual and be certified; the residual is NaN (never within a tolerance) unless
+    Σw + Σg is finite.
+    """
     r = w - ca.fmin(ca.fmax(w - (ca.mtimes(H, w) + g), lb), ub)
-    return ca.norm_inf(r) / (1 + ca.norm_inf(g))
+    finite = ca.fabs(ca.sum1(w) + ca.sum1(g)) < np.inf
+    return ca.if_else(finite, ca.norm_inf(r) / (1 + ca.norm_inf(g)), np.nan)
 
 
 def _stat_status(stats: dict[str, Any]) -> str:
@@ -999,7 +1005,7 @@ class CondensedQP:
         elapsed = time.perf_counter() - t0
         stats = self._call.stats()
         resid = float(r[0])
-        ok, status = _certify(stats, resid, self.kkt_tol)
+        ok, status = _certify(stats, resid, self.kkt_tol, bool(np.isfinite(w).all()))
         return w.copy(), ok, status, _stat_iterations(stats), resid, elapsed
 
     def solve(self, s0: Any, W_guess: Any = None) -> OCPSolution:

@@ -11,7 +11,7 @@ from typing import Any, Callable, Iterable, Optional, Union
 
 import numpy as np
 
-from .._validation import as_1d, check_positive_int
+from .._validation import SolverFailureWarning, as_1d, check_positive_int
 from ..data import Dataset
 from .preset import EnvPreset
 
@@ -435,6 +435,12 @@ def evaluate(
     ``last_iterations`` (int) and ``last_solve_time`` (seconds; default the measured wall time
     of the call) are read, so a plain callable works too.
 
+    A step whose ``last_success`` is False (the controller's solver failed and it applied its
+    fallback input) is counted in ``solver_failures`` and ``failure_rate``; when more than
+    :data:`koopctl.controllers.base.FAILURE_WARN_RATE` of all steps of the evaluation failed,
+    one :class:`~koopctl.SolverFailureWarning` says so (the controller's own per-episode
+    warning is folded into it).
+
     An input outside ``env.action_bounds`` by more than 1e-9 is counted as a bound violation;
     it is then clipped to the bounds before it is sent, so the env always receives a valid
     action (the recorded ``inputs`` are the clipped ones).
@@ -465,14 +471,16 @@ def evaluate(
         ``success``, ``steps_to_success`` (None where the env has no success criterion or the
         episode failed), ``steps``, ``terminated``, ``truncated``, ``bound_violations``,
         ``max_violation``, ``phase_steps`` (steps whose input a phase set),
-        ``solver_failures`` (steps with ``last_success`` False), ``failure_statuses`` (``status:count`` of those steps), ``mean_iterations``,
+        ``solver_failures`` (steps with ``last_success`` False), ``failure_rate``
+        (``solver_failures`` over the steps whose input the controller chose), ``failure_statuses`` (``status:count`` of those steps), ``mean_iterations``,
         ``median_solve_ms``, ``max_solve_ms`` and ``final_<state name>`` for each state entry.
     trajectories : list of dict, only if ``return_trajectories``
         Per episode: ``seed``, ``states`` (T + 1, n), ``inputs`` (T, m), ``raw_inputs`` (T, m),
         ``rewards`` (T,), ``solve_ms`` (T,), ``phases`` (T,).
     """
     import pandas as pd
-    from tqdm.auto import tqdm
+
+    from ..controllers.base import FAILURE_WARN_RATE
 
     env = _check_preset(env)
     if not callable(ctrl):
@@ -485,6 +493,36 @@ def evaluate(
         steps = check_positive_int(steps, "steps")
 
     rows, trajectories = [], []
+    with warnings.catch_warnings():
+        # the controller's own failure warning, once per episode, is folded into one below
+        warnings.filterwarnings("ignore", category=SolverFailureWarning)
+        calls = _evaluate_episodes(env, ctrl, seeds, start, steps, progress, return_trajectories,
+                                   phases, rows, trajectories)
+    df = pd.DataFrame(rows)
+    n_steps, n_fail = int(sum(calls)), int(df["solver_failures"].sum())
+    if n_steps and n_fail > FAILURE_WARN_RATE * n_steps:
+        worst = Counter()
+        for fs in df["failure_statuses"]:
+            for item in filter(None, fs.split(";")):
+                k, _, v = item.rpartition(":")
+                worst[k] += int(v)
+        top = ", ".join(f"{k} ({v})" for k, v in worst.most_common(3))
+        warnings.warn(
+            f"evaluate {env.env_id}: the controller's solver failed on {n_fail} of its {n_steps} calls "
+            f"({100 * n_fail / n_steps:.0f} %) over {len(df)} episodes, and its fallback input was "
+            f"applied there (statuses: {top}); see the failure_rate column. Remedies: a shorter "
+            "horizon or a better-conditioned model, another solver, or on_failure='raise'",
+            SolverFailureWarning, stacklevel=2)
+    return (df, trajectories) if return_trajectories else df
+
+
+def _evaluate_episodes(env, ctrl, seeds, start, steps, progress, return_trajectories, phases,
+                       rows, trajectories) -> list[int]:
+    """:func:`evaluate`'s episode loop: appends one row (and trajectory) per seed; returns the
+    number of controller calls of each episode."""
+    from tqdm.auto import tqdm
+
+    calls = []
     for s in tqdm(seeds, desc=f"evaluate {env.env_id}", disable=not progress):
         solve_ms, ok_flags, statuses, iters = [], [], [], []
 
@@ -523,6 +561,7 @@ def evaluate(
             "max_violation": float(out["violations"].max()),
             "phase_steps": int(sum(bool(p) for p in out["phases"])),
             "solver_failures": int(sum(not ok for ok in ok_flags)),
+            "failure_rate": float(sum(not ok for ok in ok_flags) / max(1, len(ok_flags))),
             "failure_statuses": ";".join(f"{k}:{v}" for k, v in sorted(fails.items())),
             "mean_iterations": float(np.nanmean(iters)) if np.any(np.isfinite(iters)) else np.nan,
             "median_solve_ms": float(np.median(ms)),
@@ -530,10 +569,10 @@ def evaluate(
         }
         row.update({f"final_{name}": float(v) for name, v in zip(env.state_names, X[-1])})
         rows.append(row)
+        calls.append(len(ok_flags))
         if return_trajectories:
             trajectories.append({
                 "seed": s, "states": X, "inputs": out["inputs"], "raw_inputs": out["raw_inputs"],
                 "rewards": out["rewards"], "solve_ms": ms, "phases": out["phases"],
             })
-    df = pd.DataFrame(rows)
-    return (df, trajectories) if return_trajectories else df
+    return calls
