@@ -7,6 +7,7 @@ from ._validation import (
     ShapeError,
     SolverError,
     SolverFailureWarning,
+    ConditioningWarning,
     KoopctlWarning,
     TerminalWeightWarning,
     TrainingDivergedError,
@@ -37,5 +38,5 @@ __all__ = [
     "learn", "LearningResult",
     "KoopctlError", "ShapeError", "NotFittedError", "ModelVersionError", "UnknownEnvironmentError",
     "SolverError", "TrainingDivergedError", "DependencyNotInstalled",
-    "KoopctlWarning", "TerminalWeightWarning", "SolverFailureWarning",
+    "KoopctlWarning", "TerminalWeightWarning", "SolverFailureWarning", "ConditioningWarning",
 ]

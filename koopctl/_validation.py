@@ -21,6 +21,7 @@ __all__ = [
     "KoopctlWarning",
     "TerminalWeightWarning",
     "SolverFailureWarning",
+    "ConditioningWarning",
     "as_2d",
     "as_1d",
     "as_square",
@@ -71,6 +72,11 @@ class KoopctlWarning(UserWarning):
 class TerminalWeightWarning(KoopctlWarning):
     """The default terminal weight (the DARE solution) does not exist for this model, and a
     documented fallback was used instead (see :func:`koopctl.controllers.terminal_dare`)."""
+
+
+class ConditioningWarning(KoopctlWarning):
+    """A condensed QP is too ill-conditioned to be solved reliably in double precision (the
+    message names the growth of the model's predictions and a horizon that avoids it)."""
 
 
 class SolverFailureWarning(KoopctlWarning):

@@ -54,6 +54,7 @@ import scipy.linalg
 
 from .._validation import (
     ShapeError,
+    ConditioningWarning,
     SolverError,
     TerminalWeightWarning,
     as_1d,
@@ -196,6 +197,12 @@ class DareSolution:
     dropped: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=complex))
 
 
+#: Reachability (see :func:`unstable_modes`) at or below which an unstable mode counts as
+#: unreachable: the input matrix of a fitted model carries round-off of about 1e-16 in
+#: directions the input cannot move (scipy then "solves" the DARE with P ~ 1e30).
+_UNREACHABLE = 1e-10
+
+
 def unstable_modes(A: Any, B: Any) -> list[tuple[complex, float]]:
     """The eigenvalues of A with |λ| ≥ 1 and how well the input reaches each, least reachable first.
 
@@ -303,9 +310,10 @@ def solve_dare(A: Any, B: Any, Q: Any, R: Any, max_regularization: float = 1e-6,
     s = max(1, trace(Q)/n) and ε = 1e-12, 1e-11, ..., up to ``max_regularization``; the first ε
     that works is returned in :attr:`DareSolution.regularization` (0 when none was needed).
 
-    A mode with |λ| ≥ 1 that the input cannot reach (or reaches so weakly that the DARE cannot
-    be solved accurately, as for spurious unstable modes of a lift fitted on little data) has
-    no stabilising solution at all. With ``drop_unreachable=True`` the DARE is then solved on
+    A mode with |λ| ≥ 1 that the input cannot reach (reachability ≤ 1e-10 in
+    :func:`unstable_modes`, i.e. round-off) or reaches so weakly that the DARE cannot be solved
+    accurately (as for spurious unstable modes of a lift fitted on little data) has no
+    stabilising solution. With ``drop_unreachable=True`` the DARE is then solved on
     the stabilisable part: the least reachable unstable modes (see :func:`unstable_modes`;
     complex pairs together) are removed, as few as make the rest solvable, through the
     orthonormal complement V of their left-invariant subspace (an ordered real Schur form of
@@ -342,10 +350,15 @@ def solve_dare(A: Any, B: Any, Q: Any, R: Any, max_regularization: float = 1e-6,
     m = B.shape[1]
     Q = check_psd(as_square(Q, "Q", n), "Q")
     R = check_psd(as_square(R, "R", m), "R", definite=True)
-    sol, last_error = _dare_attempts(A, B, Q, R, max_regularization)
+    modes = unstable_modes(A, B)
+    stuck = [lam for lam, mu in modes if mu <= _UNREACHABLE]
+    if stuck:  # (scipy may still "solve" it, with P ~ 1/μ² from round-off in B)
+        sol, last_error = None, (f"{len(stuck)} eigenvalues with |λ| ≥ 1 are unreachable to "
+                                 f"round-off (reachability ≤ {_UNREACHABLE:.0e})")
+    else:
+        sol, last_error = _dare_attempts(A, B, Q, R, max_regularization)
     if sol is not None:
         return sol
-    modes = unstable_modes(A, B)
     if drop_unreachable and np.all(np.isfinite(A)) and np.all(np.isfinite(B)):
         sol, err2 = _dare_on_stabilisable_part(A, B, Q, R, max_regularization, modes)
         if sol is not None:
@@ -843,7 +856,8 @@ class OptimalControlProblem:
             "condense", [s0, Sb, Wb, Fs, As, Bs, Hs, Js, hTs, JTs],
             [H, g, ca.vertcat(*Gams), ca.vertcat(*cs), J0])
 
-    def _qp_solver(self, solver: str, solver_options: Optional[dict[str, Any]], H_sp: ca.Sparsity):
+    def _qp_solver(self, solver: str, solver_options: Optional[dict[str, Any]], H_sp: ca.Sparsity,
+                   A_sp: Optional[ca.Sparsity] = None):
         if not isinstance(solver, str) or not ca.has_conic(solver):
             raise ValueError(f"unknown or unavailable QP plugin {solver!r}; available here: "
                              f"{', '.join(available_qp_solvers())}")
@@ -853,13 +867,14 @@ class OptimalControlProblem:
         opts = _merge(QP_SOLVER_OPTIONS.get(solver, {}), solver_options)
         opts.setdefault("error_on_fail", False)
         Lm = self.horizon * self.n_input
-        return ca.conic("qp", solver, {"h": H_sp, "a": ca.Sparsity(0, Lm)}, opts)
+        return ca.conic("qp", solver, {"h": H_sp, "a": ca.Sparsity(0, Lm) if A_sp is None else A_sp},
+                        opts)
 
     # ------------------------------------------------------------------ transcriptions
     def condensed_qp(self, solver: str = "daqp", solver_options: Optional[dict[str, Any]] = None,
-                     kkt_tol: float = 1e-6) -> "CondensedQP":
+                     kkt_tol: float = 1e-6, prestabilise: Union[str, bool] = "auto") -> "CondensedQP":
         """The condensed QP (states eliminated) of a linear-quadratic problem; see :class:`CondensedQP`."""
-        return CondensedQP(self, solver, solver_options, kkt_tol)
+        return CondensedQP(self, solver, solver_options, kkt_tol, prestabilise)
 
     def scheduled_qp(self, solver: str = "daqp", solver_options: Optional[dict[str, Any]] = None,
                      kkt_tol: float = 1e-6) -> "ScheduledQP":
@@ -894,6 +909,19 @@ class OptimalControlProblem:
     def __repr__(self) -> str:
         return (f"OptimalControlProblem(n_state={self.n_state}, n_input={self.n_input}, "
                 f"horizon={self.horizon}, linear_quadratic={self.is_linear_quadratic})")
+
+
+#: Condition number of the condensed Hessian above which :class:`CondensedQP` pre-stabilises
+#: (``prestabilise="auto"``): measured on z⁺ = λz + v condensed over 30 steps, DAQP's certified
+#: answers agreed with qpOASES' to ≤ 3e-6 up to 9e9 and differed by 3e-4 at 3e11; from about
+#: 1e16 the Hessian formed in double precision is indefinite and DAQP fails every solve.
+_COND_PRESTABILISE = 1e10
+
+
+def _condition(H: np.ndarray) -> float:
+    """2-norm condition number of a symmetric matrix (inf when it is not positive definite)."""
+    ev = np.linalg.eigvalsh(H)
+    return float(ev[-1] / ev[0]) if ev.size and ev[0] > 0 else float("inf")
 
 
 def available_qp_solvers() -> list[str]:
@@ -932,7 +960,10 @@ class CondensedQP:
     """
 
     def __init__(self, ocp: OptimalControlProblem, solver: str = "daqp",
-                 solver_options: Optional[dict[str, Any]] = None, kkt_tol: float = 1e-6) -> None:
+                 solver_options: Optional[dict[str, Any]] = None, kkt_tol: float = 1e-6,
+                 prestabilise: Union[str, bool] = "auto") -> None:
+        if prestabilise not in ("auto", True, False):
+            raise ValueError(f"prestabilise must be 'auto', True or False, got {prestabilise!r}")
         if not ocp.is_linear_quadratic:
             raise ValueError("condensed_qp needs affine dynamics and affine cost outputs; use "
                              "real_time_iteration or multiple_shooting for a nonlinear problem")
@@ -982,21 +1013,127 @@ class CondensedQP:
         self._c0 = cvec.ravel()
         lo, hi = ocp.input_bounds
         self.lbx, self.ubx = np.tile(lo, L), np.tile(hi, L)
-        self._qp = ocp._qp_solver(solver, solver_options, ca.DM(self.H).sparsity())
-
+        self.condition_number = _condition(self.H)
+        self.K_pre: Optional[np.ndarray] = None
+        pre = None
+        if prestabilise is True or (prestabilise == "auto"
+                                    and not self.condition_number <= _COND_PRESTABILISE):
+            pre = self._prestabilised(A, B, f0, Jh, h0, JT, hT0, Q, R, P, force=prestabilise is True)
         s0m = ca.MX.sym("s0", n)
         Wg = ca.MX.sym("W_guess", m, L)
-        gm = ca.mtimes(ca.DM(self.G), s0m) + ca.DM(self.g0)
-        Hd, lb, ub = ca.DM(self.H), ca.DM(self.lbx), ca.DM(self.ubx)
-        sol = self._qp(h=Hd, g=gm, lbx=lb, ubx=ub, x0=ca.vec(Wg))
-        w = sol["x"]
-        # box_qp_residual inside the Function (saves the numpy round trip every sample)
-        resid = _box_residual_mx(w, Hd, gm, lb, ub)
+        lb, ub = ca.DM(self.lbx), ca.DM(self.ubx)
+        if pre is None:
+            self._qp = ocp._qp_solver(solver, solver_options, ca.DM(self.H).sparsity())
+            gm = ca.mtimes(ca.DM(self.G), s0m) + ca.DM(self.g0)
+            Hd = ca.DM(self.H)
+            sol = self._qp(h=Hd, g=gm, lbx=lb, ubx=ub, x0=ca.vec(Wg))
+            w = sol["x"]
+            # box_qp_residual inside the Function (saves the numpy round trip every sample)
+            resid = _box_residual_mx(w, Hd, gm, lb, ub)
+        else:
+            # v = M ν + N s0 + c_v: the box on v is a (unit lower triangular) linear constraint
+            # on ν; the certificate is the box-QP optimality of v with the constraint
+            # multipliers as −∇_v J, plus the stationarity of the ν-problem
+            K, Hn, Gn, gn0, Mv, Nv, cv = pre
+            self.K_pre, self.condition_number = K, _condition(Hn)
+            Md = ca.DM(Mv)
+            self._qp = ocp._qp_solver(solver, solver_options, ca.DM(Hn).sparsity(), Md.sparsity())
+            gm = ca.mtimes(ca.DM(Gn), s0m) + ca.DM(gn0)
+            off = ca.mtimes(ca.DM(Nv), s0m) + ca.DM(cv)
+            Hd = ca.DM(Hn)
+            sol = self._qp(h=Hd, g=gm, a=Md, lba=lb - off, uba=ub - off,
+                           x0=ca.DM.zeros(Lm))
+            nu, lam = sol["x"], sol["lam_a"]
+            w = ca.mtimes(Md, nu) + off
+            stat = ca.norm_inf(ca.mtimes(Hd, nu) + gm + ca.mtimes(Md.T, lam) + sol["lam_x"])
+            comp = ca.norm_inf(w - ca.fmin(ca.fmax(w + lam, lb), ub))
+            finite = ca.fabs(ca.sum1(w) + ca.sum1(gm) + ca.sum1(lam)) < np.inf
+            resid = ca.if_else(finite, ca.fmax(stat, comp) / (1 + ca.norm_inf(gm)), np.nan)
         self.function = ca.Function(
             "condensed_qp", [s0m, Wg], [ca.reshape(w, m, L), gm, resid],
             ["s0", "W_guess"], ["W", "g", "kkt_residual"],
         )
         self._call = _Buffered(self.function)
+        if not self.condition_number <= _COND_PRESTABILISE:
+            self._warn_conditioning(A, Jh, JT, Q, R, P, Gam, prestabilise)
+
+    def _warn_conditioning(self, A, Jh, JT, Q, R, P, Gam, prestabilise) -> None:
+        """A :class:`~koopctl.ConditioningWarning` naming the growth and the longest horizon
+        whose condensed Hessian (without pre-stabilisation) is conditioned below the threshold."""
+        L, m = self.ocp.horizon, self.ocp.n_input
+        rho = float(np.max(np.abs(np.linalg.eigvals(A)), initial=0.0))
+        H = 2 * np.kron(np.eye(L), R)
+        best = 0
+        for k in range(1, L + 1):  # H of horizon k: stages 1..k−1 and the terminal weight at k
+            JG = JT @ Gam[k][:, :k * m]
+            cond = _condition(H[:k * m, :k * m] + 2 * JG.T @ P @ JG)
+            if cond <= _COND_PRESTABILISE:
+                best = k
+            JGs = Jh @ Gam[k]
+            H = H + 2 * JGs.T @ Q @ JGs
+        hint = (f"a horizon of at most {best} keeps it below {_COND_PRESTABILISE:.0e}" if best
+                else "no horizon keeps it well conditioned")
+        warnings.warn(
+            f"the condensed QP's Hessian has condition number {self.condition_number:.1e} "
+            f"(threshold {_COND_PRESTABILISE:.0e}; inf: not positive definite in double precision): "
+            f"the model's spectral radius is {rho:.4g}, so its predictions grow by up to "
+            f"{rho ** L:.1e} over {L} steps, and "
+            + ("pre-stabilisation was not asked for (prestabilise=False)" if prestabilise is False
+               else "pre-stabilisation by the DARE gain did not help (weakly reachable unstable "
+                    "modes)")
+            + ". QP solves will fail or be inaccurate. Remedies: "
+            f"a shorter horizon ({hint}), or a model without these modes (see "
+            "koopctl.controllers.unstable_modes; a standardised or smaller lift, more data near "
+            "the goal, a ridge)", ConditioningWarning, stacklevel=5)
+
+    def _prestabilised(self, A, B, f0, Jh, h0, JT, hT0, Q, R, P, force=False):
+        """The QP in ν with v_k = −K s_k + ν_k, K the DARE gain of the stage cost (None if no
+        K makes the Hessian better conditioned, unless ``force``).
+
+        Returns (K, H_ν, G_ν, g0_ν, M, N, c_v) with v = M ν + N s0 + c_v.
+        """
+        ocp = self.ocp
+        n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
+        Lm = L * m
+        try:
+            K = solve_dare(A, B, Jh.T @ Q @ Jh, R, drop_unreachable=True).K
+        except SolverError:
+            return None
+        Ac = A - B @ K
+        Phi = np.zeros((L + 1, n, n))
+        Gam = np.zeros((L + 1, n, Lm))
+        cvec = np.zeros((L + 1, n))
+        Phi[0] = np.eye(n)
+        for k in range(L):
+            Phi[k + 1] = Ac @ Phi[k]
+            Gam[k + 1] = Ac @ Gam[k]
+            Gam[k + 1][:, k * m:(k + 1) * m] += B
+            cvec[k + 1] = Ac @ cvec[k] + f0
+        Mv = np.zeros((Lm, Lm))
+        Nv = np.zeros((Lm, n))
+        cv = np.zeros(Lm)
+        for k in range(L):
+            rows = slice(k * m, (k + 1) * m)
+            Mv[rows] = -K @ Gam[k]
+            Mv[rows, rows] += np.eye(m)
+            Nv[rows] = -K @ Phi[k]
+            cv[rows] = -K @ cvec[k]
+        Rb = np.kron(np.eye(L), R)
+        RM = Rb @ Mv
+        H = 2 * Mv.T @ RM
+        G = 2 * RM.T @ Nv
+        g0 = 2 * RM.T @ cv
+        for k in range(1, L + 1):
+            J, y0, W = (Jh, h0, Q) if k < L else (JT, hT0, P)
+            JG = J @ Gam[k]
+            WJG = W @ JG
+            H += 2 * JG.T @ WJG
+            G += 2 * WJG.T @ (J @ Phi[k])
+            g0 += 2 * WJG.T @ (J @ cvec[k] + y0)
+        H = 0.5 * (H + H.T)
+        if not force and not _condition(H) < 1e-2 * self.condition_number:
+            return None
+        return K, H, G, g0, Mv, Nv, cv
 
     def _solve_vec(self, s0: np.ndarray, w_guess: np.ndarray):
         """Fast path: (s0 (n,), vec(W) guess) -> (vec(W), success, status, iterations, residual, time)."""
@@ -1034,6 +1171,11 @@ class CondensedQP:
 
     def cost(self, s0: np.ndarray, w: np.ndarray) -> float:
         """The objective for s0 (n,) and vec(W) (L·m,)."""
+        if self.K_pre is not None:  # the quadratic form in W cancels catastrophically here
+            ocp = self.ocp
+            S = self.predict(s0, w)
+            W = w.reshape(ocp.horizon, ocp.n_input)
+            return float(ocp.stage_costs()(S.T, W.T))
         g = self.G @ s0 + self.g0
         const = self._J00 + self._J0_lin @ s0 + 0.5 * s0 @ self._HJ @ s0
         return float(0.5 * w @ self.H @ w + g @ w + const)

@@ -1,0 +1,155 @@
+"""Defaults that build and failures that speak (issue 17): the terminal-weight fallback, the
+failure counts and warnings, the pre-stabilised condensed QP and the certificate."""
+import warnings
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import pytest
+import scipy.linalg
+
+import koopctl as kc
+from koopctl.controllers import LinearMPC, NonlinearMPC, OptimalControlProblem, solve_dare, unstable_modes
+from koopctl.controllers.ocp import _box_residual_mx
+
+from conftest import linear_dataset
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# x1⁺ = 1.2 x1 (the input never reaches it: unstable and unreachable), x2⁺ = 0.3 x1 + 0.5 x2 + u
+A_UNREACH = np.array([[1.2, 0.0], [0.3, 0.5]])
+B_UNREACH = np.array([[0.0], [1.0]])
+
+
+@pytest.fixture(scope="module")
+def unreachable_model():
+    data = linear_dataset(A_UNREACH, B_UNREACH, n_traj=4, T=12, seed=3)
+    return kc.KoopmanModel(kc.Identity()).fit(data, goal=np.zeros(2))
+
+
+def test_dare_error_names_the_unreachable_eigenvalue_and_the_remedies():
+    control = pytest.importorskip("control")
+    with pytest.raises(Exception):  # python-control agrees: no stabilising solution
+        control.dare(A_UNREACH, B_UNREACH, np.eye(2), np.eye(1))
+    with pytest.raises(kc.SolverError, match=r"\|λ\| 1\.2, reachability 0\.0e\+00.*terminal='stage'"):
+        solve_dare(A_UNREACH, B_UNREACH, np.eye(2), np.eye(1))
+    (lam, mu), = unstable_modes(A_UNREACH, B_UNREACH)
+    assert lam == pytest.approx(1.2) and mu == pytest.approx(0.0, abs=1e-15)
+
+
+def test_dare_on_the_stabilisable_part_equals_the_reduced_dare():
+    Q, R = np.diag([2.0, 1.0]), np.array([[0.5]])
+    sol = solve_dare(A_UNREACH, B_UNREACH, Q, R, drop_unreachable=True)
+    np.testing.assert_allclose(sol.dropped, [1.2])
+    # independent: the reachable, A-invariant subspace is span(e2); its DARE is scalar
+    p = scipy.linalg.solve_discrete_are(np.array([[0.5]]), np.array([[1.0]]), np.array([[1.0]]), R)
+    np.testing.assert_allclose(sol.P, np.diag([0.0, p[0, 0]]), atol=1e-12)
+    np.testing.assert_allclose(sol.K, [[0.0, 0.5 * p[0, 0] / (0.5 + p[0, 0])]], atol=1e-12)
+
+
+def test_default_terminal_falls_back_to_the_stage_weight(unreachable_model):
+    m = unreachable_model
+    Q, R = np.diag([1.0, 2.0]), np.array([[0.1]])
+    with pytest.warns(kc.TerminalWeightWarning, match=r"\|λ\| 1\.2.*terminal='stage'"):
+        ctrl = LinearMPC(m, 8, Q, R, bounds=([-1.0], [1.0]))
+    assert ctrl.ocp.dare is None
+    np.testing.assert_allclose(ctrl.ocp.P, m.C_.T @ Q @ m.C_, atol=1e-12)  # Q_lift = CᵀQC
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        stage = LinearMPC(m, 8, Q, R, bounds=([-1.0], [1.0]), terminal="stage")
+    np.testing.assert_array_equal(ctrl.qp.H, stage.qp.H)
+    x = np.array([0.2, -0.4])
+    np.testing.assert_array_equal(ctrl(x), stage(x))
+    assert ctrl.last_success
+    for prediction in ("relift", "lifted"):
+        with pytest.warns(kc.TerminalWeightWarning):
+            nl = NonlinearMPC(m, 8, Q, R, bounds=([-1.0], [1.0]), prediction=prediction)
+        assert nl.P_ is None
+        np.testing.assert_allclose(nl.ocp.P, Q)  # the stage weight on the state (or C z)
+        nl(x)
+        assert nl.last_success
+    with pytest.raises(kc.SolverError, match=r"LQR needs a stabilising.*\|λ\| 1\.2.*LinearMPC"):
+        kc.LQR(m, Q, R)
+
+
+def test_failure_counts_and_warning_on_a_controller_forced_to_fail(unreachable_model):
+    m = unreachable_model
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", kc.TerminalWeightWarning)
+        bad = LinearMPC(m, 8, np.eye(2), [[0.1]], bounds=([-1.0], [1.0]),
+                        solver_options={"daqp": {"iter_limit": 1}})
+    x = np.array([0.3, 0.8])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", kc.SolverFailureWarning)
+        for _ in range(kc.controllers.base.FAILURE_WARN_MIN_CALLS - 1):
+            bad(x)
+    assert bad.n_calls_ == bad.n_failures_ == kc.controllers.base.FAILURE_WARN_MIN_CALLS - 1
+    with pytest.warns(kc.SolverFailureWarning, match="20 of 20 solves since reset failed"):
+        bad(x)
+    assert bad.failure_rate_ == 1.0
+    with warnings.catch_warnings():  # once per reset
+        warnings.simplefilter("error", kc.SolverFailureWarning)
+        bad(x)
+    bad.reset()
+    assert (bad.n_calls_, bad.n_failures_, bad.failure_rate_) == (0, 0, 0.0)
+
+
+@pytest.mark.parametrize("kind", ["LinearMPC", "NonlinearMPC"])
+@pytest.mark.parametrize("path", ["pendulum_dkrc", "pendulum_dkrc_bilinear"])
+def test_no_failure_warning_on_the_shipped_pendulum_models(kind, path):
+    env = kc.make_env("Pendulum-v1")
+    model = kc.load(ROOT / "models" / path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", kc.KoopctlWarning)
+        cls = LinearMPC if kind == "LinearMPC" else NonlinearMPC
+        ctrl = cls(model, 30, env.Q, env.R, bounds=env.action_bounds)
+        df = kc.evaluate(env, ctrl, seeds=[0, 1], steps=60, progress=False)
+    assert (df["failure_rate"] <= 0.05).all()
+    assert ctrl.n_calls_ == 60
+
+
+def _unstable_ocp(lam=2.0, horizon=30):
+    s, w = ca.SX.sym("s", 1), ca.SX.sym("w", 1)
+    f = ca.Function("f", [s, w], [lam * s + w])
+    return OptimalControlProblem(f, horizon, np.eye(1), 0.1 * np.eye(1), terminal_weight="stage",
+                                 input_bounds=([-1.0], [1.0]))
+
+
+def test_prestabilised_condensed_qp_solves_what_daqp_could_not():
+    ocp = _unstable_ocp()
+    with pytest.warns(kc.ConditioningWarning, match="a horizon of at most 16"):
+        plain = ocp.condensed_qp(prestabilise=False)  # (the build says so)
+    assert not plain.condition_number < 1e16  # 2^60 growth: H is not PD in double precision
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", kc.ConditioningWarning)
+        auto = ocp.condensed_qp()
+    assert auto.K_pre is not None and auto.condition_number < 1e3
+    # independent: the sparse (multiple-shooting) QP, solved by HPIPM's Riccati recursion
+    ref = ocp.multiple_shooting(solver="hpipm")
+    for s0 in (0.3, -0.45, 0.05):  # states the bounded input can still hold
+        before = plain.solve([s0])
+        assert not before.success
+        after = auto.solve([s0])
+        assert after.success and after.kkt_residual <= 1e-6
+        truth = ref.solve([s0])
+        assert truth.success
+        np.testing.assert_allclose(after.W, truth.W, atol=1e-7)
+        assert after.cost == pytest.approx(truth.cost, rel=1e-8)
+        assert np.abs(after.W).max() <= 1.0
+
+
+def test_a_well_conditioned_qp_is_not_prestabilised():
+    ocp = _unstable_ocp(lam=1.05, horizon=10)
+    auto, plain = ocp.condensed_qp(), ocp.condensed_qp(prestabilise=False)
+    assert auto.K_pre is None and auto.condition_number == plain.condition_number
+    for s0 in (0.3, -2.0):
+        np.testing.assert_array_equal(auto.solve([s0]).W, plain.solve([s0]).W)
+
+
+def test_the_certificate_rejects_a_non_finite_answer():
+    w, g = ca.MX.sym("w", 2), ca.MX.sym("g", 2)
+    f = ca.Function("r", [w, g], [_box_residual_mx(w, ca.DM.eye(2), g, ca.DM([-1, -1]), ca.DM([1, 1]))])
+    assert float(f([0.5, -1.0], [-0.5, 2.0])) == 0.0  # the exact minimiser
+    for bad in ([np.nan, 0.0], [np.inf, 0.0]):
+        assert np.isnan(float(f(bad, [0.0, 0.0])))
+    assert np.isnan(float(f([0.0, 0.0], [np.nan, 0.0])))
