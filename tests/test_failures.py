@@ -68,7 +68,7 @@ def test_default_terminal_falls_back_to_the_stage_weight(unreachable_model):
         np.testing.assert_allclose(nl.ocp.P, Q)  # the stage weight on the state (or C z)
         nl(x)
         assert nl.last_success
-    with pytest.raises(kc.SolverError, match=r"LQR needs a stabilising.*\|λ\| 1\.2.*LinearMPC"):
+    with pytest.raises(kc.SolverError, match=r"LQR.*\|λ\| 1\.2.*Remedies"):
         kc.LQR(m, Q, R)
 
 
