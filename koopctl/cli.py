@@ -225,8 +225,10 @@ def _cmd_collect(args) -> int:
     import koopctl as kc
 
     env = kc.make_env(args.env)
-    data = kc.collect(env, episodes=args.episodes, steps=args.steps, seed=args.seed,
-                      policy=args.policy, start=args.start, progress=not args.no_progress)
+    episodes = None if args.transitions is not None else args.episodes
+    data = kc.collect(env, episodes=episodes, steps=args.steps, seed=args.seed,
+                      policy=args.policy, start=args.start, progress=not args.no_progress,
+                      transitions=args.transitions)
     path = data.save(args.out)
     print(f"{data} -> {path}")
     return 0
@@ -398,6 +400,8 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser("collect", help="collect training data (random actor + OU noise)")
     c.add_argument("--env", default="Pendulum-v1")
     c.add_argument("--episodes", type=int, default=40)
+    c.add_argument("--transitions", type=int, default=None,
+                   help="a transition budget: collect episodes until this many (replaces --episodes)")
     c.add_argument("--steps", type=int, default=200)
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--policy", choices=["random", "uniform"], default="random")

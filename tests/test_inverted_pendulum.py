@@ -277,3 +277,14 @@ def test_goal_outside_the_observation_space(dies_at_once, pendulum):
     with pytest.raises(ValueError, match="outside the observation space"):
         make_env("LunarLanderContinuous-v3", goal=[0.0, 0.0, 7.0, 0.0, 0.0, 0.0])
     make_env("LunarLanderContinuous-v3").close()  # the default goal is inside
+
+
+def test_cli_collect_by_budget(tmp_path):
+    from koopctl.cli import main
+
+    out = tmp_path / "ip.npz"
+    with pytest.warns(ShortEpisodesWarning):
+        assert main(["collect", "--env", IP, "--transitions", "57", "--steps", "20", "--start",
+                     "near_goal", "--out", str(out), "--no-progress"]) == 0
+    d = kc.Dataset.load(out)
+    assert d.n_transitions == 57 and d.meta["transitions"] == 57 and d.meta["start"] == "near_goal"
