@@ -10,15 +10,18 @@ first, measured on any env id whose preset has default weights:
 1. **Data options** (``exploration.csv``), each a transition budget of ``--budget`` with
    ``kc.collect(..., transitions=...)``, episodes of at most ``--steps`` steps:
    ``random`` (random actor + OU noise from ``reset``), ``near_goal`` (the same from the
-   preset's ``"near_goal"`` start, where it has one), and ``controller`` (an LQR on a DMD model
+   preset's ``"near_goal"`` start, where it has one), ``controller`` (an LQR on a DMD model
    of the ``near_goal`` data, or of the ``random`` data where there is no near-goal start, plus
-   OU noise of ``--controller-sigma`` half-widths). Recorded: transitions, episodes, mean
-   episode length, terminated episodes, the state's spread.
+   OU noise of ``--controller-sigma`` half-widths), and ``near_goal+controller`` (both
+   together). ``recommended`` is the ``controller`` data: on InvertedPendulum-v5 the EDMD
+   lifts fitted on it hold the pole where the same lifts fitted on ``near_goal+controller``
+   do not (the random episodes' few steps after each reset are fast falls that dominate the
+   fit; see the CSVs of ``--data``). Recorded: transitions, episodes, mean episode length,
+   terminated episodes, the state's spread.
 2. **The grid** (``episodes.csv``, ``summary.csv``, ``summary.png``): DMD (``Identity``),
    EDMD-poly (``Polynomial()``) and EDMD-RBF (``RBF()``), every class with its defaults, in
-   each form of ``--forms``, fitted on the data ``--data`` (default ``recommended``: the
-   ``near_goal`` and ``controller`` data together), times ``LQR``, ``LinearMPC`` and
-   ``NonlinearMPC`` at horizon ``--horizon`` with their defaults and the preset's Q, R and
+   each form of ``--forms``, fitted on the data ``--data`` (default ``recommended``), times
+   ``LQR``, ``LinearMPC`` and ``NonlinearMPC`` at horizon ``--horizon`` with their defaults and the preset's Q, R and
    bounds, evaluated by ``kc.evaluate`` on ``--seeds`` from ``--start``. A controller that
    does not build, or raises while running, is a row with its error (``error``); ``success``
    is the preset's success test (the fraction of seeds; for a preset without one the mean
@@ -65,7 +68,8 @@ def parse(argv=None):
     p.add_argument("--controller-sigma", type=float, default=0.1,
                    help="OU noise of the controller data, in half-widths of the bounds")
     p.add_argument("--data", default="recommended",
-                   choices=["recommended", "random", "near_goal", "controller"])
+                   choices=["recommended", "random", "near_goal", "controller",
+                            "near_goal+controller"])
     p.add_argument("--forms", default="linear,bilinear")
     p.add_argument("--models", default=",".join(MODELS))
     p.add_argument("--controllers", default=",".join(CONTROLLERS))
@@ -86,7 +90,7 @@ def _describe(name: str, data: kc.Dataset) -> dict:
     X = np.concatenate(data.states)
     row = {"data": name, "transitions": data.n_transitions, "episodes": data.n_trajectories,
            "mean_episode_length": data.n_transitions / data.n_trajectories}
-    if name != "recommended":  # a concatenation keeps the first part's meta
+    if "+" not in name:  # a concatenation keeps the first part's meta
         row.update({"terminated_episodes": data.meta["terminated_episodes"],
                     "start": data.meta["start"], "policy": data.meta["policy"],
                     "short_episodes_warning": data.meta["short_episodes"] is not None})
@@ -109,7 +113,8 @@ def collect_options(env, a) -> dict[str, kc.Dataset]:
         out["controller"] = kc.collect(env, transitions=a.budget, steps=a.steps, seed=a.seed + 1,
                                        start="near_goal" if near else "reset", policy=lqr,
                                        ou_sigma=a.controller_sigma)
-    out["recommended"] = kc.Dataset.concatenate([first, out["controller"]])
+    out["near_goal+controller"] = kc.Dataset.concatenate([first, out["controller"]])
+    out["recommended"] = out["controller"]
     return out
 
 

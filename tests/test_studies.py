@@ -67,11 +67,12 @@ def test_new_system_quick(tmp_path):
     pytest.importorskip("mujoco")
     run_study("new_system.py", "--quick", "--out", tmp_path)
     ex = pd.read_csv(tmp_path / "exploration.csv").set_index("data")
-    assert {"random", "near_goal", "controller", "recommended"} <= set(ex.index)
+    assert {"random", "near_goal", "controller", "near_goal+controller", "recommended"} <= set(ex.index)
     assert (ex.loc[["random", "near_goal", "controller"], "transitions"] == 300).all()  # budgets
     # random inputs tip the pole within a few steps; the controller plus noise keeps it up
     assert ex.loc["random", "mean_episode_length"] < 10 < ex.loc["controller", "mean_episode_length"]
-    assert ex.loc["recommended", "transitions"] == 600
+    assert ex.loc["near_goal+controller", "transitions"] == 600
+    assert ex.loc["recommended", "transitions"] == 300  # the controller data
     s = pd.read_csv(tmp_path / "summary.csv")
     assert len(s) == 3 and set(s["controller"]) == {"LQR", "LinearMPC", "NonlinearMPC"}
     ep = pd.read_csv(tmp_path / "episodes.csv")
