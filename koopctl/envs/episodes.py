@@ -241,8 +241,9 @@ def collect(
     shorter, so the data set can be much smaller than ``episodes * steps``. ``transitions=``
     collects episodes until exactly that many transitions are gathered (the last episode is
     cut at the budget), so early termination costs more episodes, not data. Either way a
-    :class:`ShortEpisodesWarning` is issued when the episodes that terminated were on average
-    shorter than half of ``steps``; it gives the mean length and what to do.
+    :class:`ShortEpisodesWarning` is issued when at least half of the episodes terminated and
+    those lasted on average less than half of ``steps`` (:data:`SHORT_EPISODE_FRACTION`); it
+    gives the mean length and what to do.
 
     **Exploration that reaches the task's region.** Where random inputs never get near the
     goal (or leave it at once), the data describes the wrong part of the state space:
@@ -257,6 +258,9 @@ def collect(
       (an LQR on a first DMD model, say) or any ``ctrl(x) -> u``; reset per episode, the OU
       noise added to its input. It keeps the system near the goal while the noise excites it:
       the data a model for stabilisation needs (the iteration :func:`koopctl.learn` runs).
+
+    ``studies/new_system.py`` measures the three on any env id (episode lengths, and which
+    model, form and controller hold the task when fitted on each).
 
     Parameters
     ----------
