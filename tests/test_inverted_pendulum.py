@@ -288,3 +288,12 @@ def test_cli_collect_by_budget(tmp_path):
                      "near_goal", "--out", str(out), "--no-progress"]) == 0
     d = kc.Dataset.load(out)
     assert d.n_transitions == 57 and d.meta["transitions"] == 57 and d.meta["start"] == "near_goal"
+
+
+def test_collect_by_episodes_is_unchanged(pendulum):
+    """Values recorded from kc.collect at commit 1801b90 (before the budget and controller policy)."""
+    d = collect(pendulum, episodes=5, steps=50, seed=3)
+    assert d.meta["env_seeds"] == [819382448, 1645421708, 3451799802, 118549108, 2942680743]
+    assert float(np.concatenate(d.inputs).sum()) == -95.28009366351043
+    assert d.inputs[4][-1].tolist() == [1.0334642811686403]
+    assert d.states[2][7].tolist() == [0.6741088032722473, 0.738632082939148, 0.8514934182167053]
