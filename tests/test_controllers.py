@@ -556,13 +556,14 @@ def _rho(M):
     return float(np.max(np.abs(np.linalg.eigvals(M))))
 
 
-def test_lqr_state_gain_holds_where_the_lifted_gain_tips_over():
+@pytest.mark.parametrize("form", ["linear", "bilinear"])
+def test_lqr_state_gain_holds_where_the_lifted_gain_tips_over(form):
     """A cubic lift of an unstable system has unstable lifted modes the state does not have
     (products of the unstable mode); the lifted DARE's gain is stable in z, not in x. The
     default picks the gain of the model's linearisation through the lift, which is."""
     A, B, f, data = _unstable_quadratic_system()
     Q, R = np.eye(2), np.eye(1)
-    m = kc.KoopmanModel(kc.Polynomial(3, standardize=True), form="bilinear").fit(data, np.zeros(2))
+    m = kc.KoopmanModel(kc.Polynomial(3, standardize=True), form=form).fit(data, np.zeros(2))
     lifted = LQR(m, Q, R, gain="lifted")
     auto = LQR(m, Q, R)
     assert lifted.gain_ == "lifted" and auto.gain_ == "state"
