@@ -16,8 +16,6 @@ one-line message (``studies/peer_benchmark.py`` prints it and skips that peer's 
 - :func:`rl_learning_curve`: a Stable-Baselines3 agent's evaluation return against environment
   samples (checkpoints of one training run), in the columns of
   :attr:`koopctl.LearningResult.history`.
-- :class:`CPUTimed`: a controller wrapper that also records the process CPU time of every call
-  (wall time is shared with whatever else the machine runs; CPU time much less so).
 """
 from __future__ import annotations
 
@@ -36,7 +34,7 @@ from .data import Dataset
 
 __all__ = ["PEER_PACKAGES", "import_peer", "peer_versions", "DoMPCController",
            "PeerKoopmanModel", "fit_pykoop_edmd", "feature_mismatch", "rl_learning_curve",
-           "CPUTimed", "plot_step_times", "plot_ident"]
+           "plot_step_times", "plot_ident"]
 
 #: distribution name -> import name of every peer the comparisons know
 PEER_PACKAGES = {"do-mpc": "do_mpc", "pykoop": "pykoop", "pykoopman": "pykoopman",
@@ -181,8 +179,7 @@ class DoMPCController(Controller):
         mpc.set_rterm(w=0.0)
         for side, val in (("lower", lo), ("upper", hi)):
             if np.any(np.isfinite(val)):
-                mpc.bounds[side, "_u", "w"] = np.where(np.isfinite(val), val,
-                                                       -np.inf if side == "lower" else np.inf)
+                mpc.bounds[side, "_u", "w"] = val
         mpc.setup()
         self.mpc = mpc
         self._fresh = True
@@ -419,53 +416,6 @@ def rl_learning_curve(env: Any, algo: str, steps: int, every: int,
     return pd.DataFrame(rows).assign(train_time_s=round(float(pol.meta["train_time_s"]), 1))
 
 
-# ------------------------------------------------------------------------------------- timing
-class CPUTimed(Controller):
-    """A controller wrapped so that every call's process CPU time is recorded too.
-
-    Forwards ``reset`` and the ``last_*`` attributes of the wrapped controller;
-    ``cpu_ms`` and ``wall_ms`` list every call since construction (or :meth:`clear`).
-
-    Parameters
-    ----------
-    ctrl : Controller
-        Any koopctl controller (``n_state``, ``n_input``, ``reset``, ``last_*``).
-    """
-
-    def __init__(self, ctrl: Any) -> None:
-        if not callable(ctrl):
-            raise TypeError(f"ctrl must be callable, got {type(ctrl).__name__}")
-        self.ctrl = ctrl
-        self.n_state, self.n_input = int(ctrl.n_state), int(ctrl.n_input)
-        self.compiled_ = bool(getattr(ctrl, "compiled_", False))
-        self._init_status()
-        self.clear()
-
-    def clear(self) -> None:
-        """Forget the recorded times."""
-        self.cpu_ms: list[float] = []
-        self.wall_ms: list[float] = []
-
-    def reset(self) -> None:
-        """Reset the wrapped controller."""
-        self.ctrl.reset()
-        self._init_status()
-
-    def __call__(self, x: Any) -> np.ndarray:
-        c0, t0 = time.process_time(), time.perf_counter()
-        u = self.ctrl(x)
-        self.cpu_ms.append(1e3 * (time.process_time() - c0))
-        self.wall_ms.append(1e3 * (time.perf_counter() - t0))
-        for k in ("last_success", "last_status", "last_iterations"):
-            setattr(self, k, getattr(self.ctrl, k, getattr(self, k)))
-        self.last_solve_time = float(getattr(self.ctrl, "last_solve_time", self.wall_ms[-1] / 1e3))
-        return u
-
-    def __repr__(self) -> str:
-        return f"CPUTimed({self.ctrl!r})"
-
-
-
 # ------------------------------------------------------------------------------------- figures
 def plot_step_times(steps, summary, path, title: Optional[str] = None):
     """Time per controller call on a log axis, one panel per model, wall and CPU time.
@@ -494,11 +444,10 @@ def plot_step_times(steps, summary, path, title: Optional[str] = None):
                 ax.boxplot([v], positions=[i + off], vert=False, widths=0.28, showfliers=False,
                            whis=(5, 95), patch_artist=True,
                            boxprops={"facecolor": c, "alpha": 0.6}, medianprops={"color": "k"})
-            ax.annotate(f"return {r.mean_return:.0f}, {100 * r.success_rate:.0f} % up",
-                        (1.02, i), xycoords=("axes fraction", "data"), fontsize=7, va="center")
         ax.set_xscale("log")
         ax.set_yticks(range(len(rows)))
-        ax.set_yticklabels(rows.controller, fontsize=8)
+        ax.set_yticklabels([f"{r.controller}\nreturn {r.mean_return:.0f}, {100 * r.success_rate:.0f} % up"
+                            for r in rows.itertuples()], fontsize=7)
         ax.invert_yaxis()
         ax.set_xlabel("ms per step (box: quartiles, whiskers 5–95 %; blue wall, orange CPU)")
         ax.set_title(mod, fontsize=9)

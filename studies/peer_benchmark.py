@@ -18,8 +18,8 @@ comes with ``koopctl[rl]``); a missing one is skipped with a one-line message.
   linear EDMD (21 thin-plate RBFs + state, N = 24, fitted here on ``--episodes`` games of
   ``kc.collect``) and the shipped bilinear DKRC ``models/pendulum_dkrc_bilinear`` (N = 24).
   Pendulum-v1 from ``hanging`` on ``--seeds`` (default 9100–9104); every controller runs every
-  seed, seed by seed in turn, so all see the same machine load. Per step: wall and process CPU
-  time of the controller call (median, p95); per row: return, success, solver failures, the
+  seed, seed by seed in turn, so all see the same machine load. Per step: wall and thread CPU
+  time of the controller call (``kc.controllers.TimedController``; median, p95); per row: return, success, solver failures, the
   speed ratio against do-mpc's default on the same model. Before the episodes, a check that
   both solve the same problem: the first plan from a state near the goal (where the problem has
   one minimum), koopctl's converged solve against do-mpc's, and the objective of do-mpc's plan
@@ -42,8 +42,9 @@ comes with ``koopctl[rl]``); a missing one is skipped with a one-line message.
 Writes into ``--out`` (default ``docs/figures/peers``): ``mpc_steps.csv`` (one row per
 controller call), ``mpc_episodes.csv``, ``mpc_summary.csv``, ``mpc_same_problem.csv``,
 ``mpc_step_time.png`` (time per step, log axis); ``ident.csv``, ``ident_rmse.png``;
-``learning_curves.csv``, ``learning_at_equal_samples.csv``, ``learning_curves.png``; and
-``run.json`` (arguments, the version of every peer and package, the commit, load averages).
+``learning_curves.csv``, ``learning_at_equal_samples.csv``, ``learning_curves.png``; and per
+comparison ``run_<part>.json`` (arguments, the version of every peer and package, the commit,
+wall and CPU seconds, load averages).
 """
 from __future__ import annotations
 
@@ -195,7 +196,7 @@ def run_mpc(env, a) -> pd.DataFrame:
                 _say(f"  same problem from {r['state']}: u koopctl {r['u_koopctl']:+.6f}, do-mpc "
                      f"{r['u_dompc']:+.6f}, plan diff {r['max_plan_diff']:.1e}, objective "
                      f"{r['objective_koopctl']:.6g} vs {r['objective_dompc_by_koopctl']:.6g}")
-        timed = [(tool, name, peers.CPUTimed(c)) for tool, name, c in rows]
+        timed = [(tool, name, kc.controllers.TimedController(c)) for tool, name, c in rows]
         bar = tqdm(total=len(a.seeds) * len(timed), desc=f"mpc {label}", disable=a.no_progress)
         for s in a.seeds:  # seed by seed, every controller in turn: the same machine load
             for tool, name, c in timed:
@@ -305,21 +306,24 @@ def _rl_curves(env, a) -> dict[str, pd.DataFrame]:
                       "seed": 0, "hyperparams": a.rl_hyperparams}, sort_keys=True)
     old = pd.read_csv(path) if path.is_file() and not a.quick else pd.DataFrame()
     curves = {}
+    try:
+        peers.import_peer("stable-baselines3")
+    except kc.DependencyNotInstalled as exc:
+        _skip(exc)
+        return {algo: g.drop(columns=["algo", "settings"]) for algo, g in old.groupby("algo")
+                if algo in a.rl_algos and (g.settings == tag).all()} if len(old) else {}
     for algo in a.rl_algos:
         g = old[(old.algo == algo) & (old.settings == tag)] if len(old) else old
         if len(g) and not a.retrain_rl:
             _say(f"{algo.upper()} learning curve: read {path}")
             curves[algo] = g.drop(columns=["algo", "settings"])
             continue
-        try:
-            t0 = time.perf_counter()
-            curves[algo] = peers.rl_learning_curve(
-                env, algo, a.rl_steps, a.curve_every, a.eval_seeds, seed=0,
-                hyperparams=a.rl_hyperparams, episode_steps=60 if a.quick else None,
-                progress=not a.no_progress)
-            _say(f"{algo.upper()} learning curve: trained and evaluated in {time.perf_counter() - t0:.0f} s")
-        except kc.DependencyNotInstalled as exc:
-            _skip(exc)
+        t0 = time.perf_counter()
+        curves[algo] = peers.rl_learning_curve(
+            env, algo, a.rl_steps, a.curve_every, a.eval_seeds, seed=0,
+            hyperparams=a.rl_hyperparams, episode_steps=60 if a.quick else None,
+            progress=not a.no_progress)
+        _say(f"{algo.upper()} learning curve: trained and evaluated in {time.perf_counter() - t0:.0f} s")
     if curves:
         keep = old[~old.algo.isin(list(curves))] if len(old) else old
         new = pd.concat([keep] + [c.assign(algo=k, settings=tag) for k, c in curves.items()],
@@ -380,21 +384,22 @@ def _commit() -> str:
 def main(argv=None) -> dict:
     a = parse_args(argv)
     env = kc.make_env("Pendulum-v1")
-    load0 = os.getloadavg()
-    out, wall = {}, {}
+    out = {}
     for part, fn in (("mpc", run_mpc), ("ident", run_ident), ("learning", run_learning)):
         if part in a.parts:
             _say(f"== {part}")
-            t0 = time.perf_counter()
+            load0, t0, c0 = os.getloadavg(), time.perf_counter(), time.process_time()
             out[part] = fn(env, a)
-            wall[part] = round(time.perf_counter() - t0, 1)
-            _say(f"== {part}: {wall[part]:.0f} s")
-    a.out.mkdir(parents=True, exist_ok=True)
-    run = {"args": {k: str(v) for k, v in vars(a).items()}, "commit": _commit(),
-           "peers": peers.peer_versions(), "versions": kc.io.package_versions(),
-           "wall_s": wall, "loadavg_before": load0, "loadavg_after": os.getloadavg(),
-           "cpu_count": os.cpu_count()}
-    (a.out / "run.json").write_text(json.dumps(run, indent=2, default=str))
+            run = {"part": part, "args": {k: str(v) for k, v in vars(a).items()},
+                   "commit": _commit(), "peers": peers.peer_versions(),
+                   "versions": kc.io.package_versions(),
+                   "wall_s": round(time.perf_counter() - t0, 1),
+                   "process_cpu_s": round(time.process_time() - c0, 1),
+                   "loadavg_before": load0, "loadavg_after": os.getloadavg(),
+                   "cpu_count": os.cpu_count()}
+            a.out.mkdir(parents=True, exist_ok=True)
+            (a.out / f"run_{part}.json").write_text(json.dumps(run, indent=2, default=str))
+            _say(f"== {part}: {run['wall_s']:.0f} s ({run['process_cpu_s']:.0f} s CPU)")
     _say(f"wrote {a.out}")
     return out
 

@@ -201,6 +201,6 @@ def test_peer_benchmark_quick(tmp_path):
     assert (tmp_path / "mpc_step_time.png").stat().st_size > 10_000
     assert (tmp_path / "ident_rmse.png").stat().st_size > 5_000
     import json
-    run = json.loads((tmp_path / "run.json").read_text())
+    run = json.loads((tmp_path / "run_mpc.json").read_text())
     assert run["peers"]["do-mpc"] and run["peers"]["pykoop"]
     assert len(run["commit"]) == 40 or run["commit"] == "unknown"
