@@ -1,5 +1,6 @@
 """Defaults that build and failures that speak (issue 17): the terminal-weight fallback, the
 failure counts and warnings, the pre-stabilised condensed QP and the certificate."""
+import shutil
 import warnings
 from pathlib import Path
 
@@ -153,3 +154,25 @@ def test_the_certificate_rejects_a_non_finite_answer():
     for bad in ([np.nan, 0.0], [np.inf, 0.0]):
         assert np.isnan(float(f(bad, [0.0, 0.0])))
     assert np.isnan(float(f([0.0, 0.0], [np.nan, 0.0])))
+
+
+@pytest.mark.skipif(not any(shutil.which(c) for c in ("cc", "gcc", "clang")), reason="no C compiler")
+def test_compiled_prestabilised_linear_mpc_equals_the_interpreted_one(tmp_path, monkeypatch):
+    monkeypatch.setenv("KOOPCTL_CACHE", str(tmp_path / "koopctl_cache"))  # never ~/.cache
+    monkeypatch.setenv("KOOPCTL_CFLAGS", "-O0")
+    A = np.array([[2.0, 0.0], [0.3, 0.5]])  # unstable and reachable: 2^80 growth over L = 40
+    data = linear_dataset(A, np.array([[1.0], [0.5]]), n_traj=4, T=12, seed=3)
+    m = kc.KoopmanModel(kc.Identity()).fit(data, goal=np.zeros(2))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", kc.KoopctlWarning)
+        kw = dict(bounds=([-1.0], [1.0]), terminal="stage")
+        interp = LinearMPC(m, 40, np.eye(2), [[0.1]], **kw)
+        comp = LinearMPC(m, 40, np.eye(2), [[0.1]], compile=True, **kw)
+    assert interp.qp.K_pre is not None and comp.compiled_
+    x = np.array([0.2, -0.3])
+    for _ in range(6):
+        u = interp(x)
+        np.testing.assert_allclose(comp(x), u, rtol=0, atol=1e-12)
+        assert interp.last_success and comp.last_success
+        x = A @ x + np.array([1.0, 0.5]) * u[0]
+    assert np.abs(x).max() < 0.05  # held at the origin
