@@ -83,7 +83,11 @@ class _PlanController(Controller):
         self.last_success = False
         self.last_status = status or "solver failed"
         if self.on_failure == "raise":
-            raise SolverError(f"{type(self).__name__}: the solver failed ({self.last_status})")
+            raise SolverError(
+                f"{type(self).__name__}: the solver failed ({self.last_status}). Remedies: "
+                "on_failure='fallback' applies the previous plan's next input instead; a "
+                "shorter horizon or a better-conditioned model (see ConditioningWarning), "
+                "another solver=..., or a larger kkt_tol if the status reports a rejected residual")
         if shifted is not None:
             self._plan_S, self._plan_W = shifted
             return self._u0 + self._plan_W[0]
