@@ -117,3 +117,16 @@ def test_lift_scaling_quick(tmp_path):
     summary = pd.read_csv(tmp_path / "summary.csv")
     assert {"LQR", "LinearMPC"} <= set(summary["controller"])
     assert (tmp_path / "summary.png").stat().st_size > 10_000
+
+
+def test_nmpc_solvers_quick(tmp_path):
+    run_study("nmpc_solvers.py", "--quick", "--out", tmp_path)
+    s = pd.read_csv(tmp_path / "summary.csv")
+    assert {"rti", "sqp", "ipopt", "ipopt warm", "sqpmethod"} <= set(s["solver"])
+    assert {"median_cpu_ms", "p95_cpu_ms", "median_iterations", "mean_return"} <= set(s.columns)
+    steps = pd.read_csv(tmp_path / "steps.csv")
+    assert len(steps) == len(s) * 4                               # --quick: 1 episode of 4 steps
+    # the converged solvers agree: the same closed loop, so the same return
+    conv = s[s.solver.isin(["sqp", "ipopt"])].groupby("model")["mean_return"]
+    assert (conv.max() - conv.min()).max() < 1e-3
+    assert (tmp_path / "nmpc_solvers.png").stat().st_size > 10_000
