@@ -48,9 +48,9 @@ SOLVERS = {
     "sqp": dict(mode="sqp"),
     "sqp compiled": dict(mode="sqp", compile=True),
     "sqp gauss-newton": dict(mode="sqp", hessian="gauss-newton"),
-    "ipopt": dict(mode="converged"),
-    "ipopt warm": dict(mode="converged", solver_options=IPOPT_WARM),
     "sqpmethod": dict(mode="converged", solver="sqpmethod"),
+    "ipopt warm": dict(mode="converged", solver_options=IPOPT_WARM),
+    "ipopt": dict(mode="converged"),
 }
 
 
@@ -153,9 +153,10 @@ def main(argv=None):
             max_iterations=int(warm.iterations.max()), success_rate=float(df.success.mean()),
             mean_return=float(np.mean(returns)), episodes=len(seeds), steps=a.steps,
             build_s=build_s, compiled=bool(getattr(ctrl, "compiled_", False))))
-    pd.DataFrame(rows).to_csv(out / "steps.csv", index=False)
+        # written after every row, so an interrupted run keeps what it measured
+        pd.DataFrame(rows).to_csv(out / "steps.csv", index=False)
+        pd.DataFrame(summary).to_csv(out / "summary.csv", index=False)
     s = pd.DataFrame(summary)
-    s.to_csv(out / "summary.csv", index=False)
     with pd.option_context("display.width", 200, "display.max_columns", 20):
         print(s[["model", "solver", "median_cpu_ms", "p95_cpu_ms", "first_cpu_ms", "median_iterations",
                  "p95_iterations", "success_rate", "mean_return"]].round(2).to_string(index=False))

@@ -22,8 +22,9 @@ and λ the adjoint (co-state) of the rollout, λ_L = ∇ℓ_T(s_L), λ_k = ∇_s
 The Gauss–Newton part is the real-time iteration's Hessian; the rest is the second derivative
 of λᵀf and of the outputs h, h_T, whose blocks that are structurally zero (for a bilinear
 model the state–state block of f, for affine outputs every block of h) are skipped at build
-time. The exact Hessian can be indefinite away from a minimum; its eigenvalues are then
-floored (see ``hessian``), so every QP is convex and every step a descent direction.
+time. The exact Hessian can be indefinite away from a minimum (and along the bounds at one);
+it is then made positive definite (see ``hessian``), so every QP is convex and every step a
+descent direction.
 
 Convergence: the full QP step ‖δW‖∞ is at most ``tol`` (in input units). A solve that
 reaches ``max_iterations`` first, whose QP fails, or whose line search finds no decrease is
@@ -62,11 +63,12 @@ class SequentialQP:
     kkt_tol : float
         Largest accepted :func:`~koopctl.controllers.box_qp_residual` of a QP step.
     hessian : {"exact", "gauss-newton"}
-        ``"exact"`` (default): ∇²J as above; where it is not positive definite its eigenvalues
-        are replaced by max(|λ|, δ), δ = ``1e-8`` · max(1, max |λ|) (eigenvalue reflection:
-        a direction of negative curvature keeps its scale instead of a near-zero curvature
-        that would send the step to the bounds). ``"gauss-newton"``: the real-time
-        iteration's Hessian (always positive definite; converges linearly).
+        ``"exact"`` (default): ∇²J as above; where it is not positive definite, the inputs a
+        bound holds (at it, the gradient pushing outward) keep a diagonal curvature and the
+        Hessian of the others has its eigenvalues replaced by max(|λ|, δ), δ = ``1e-8`` ·
+        max(1, max |λ|) (a direction of negative curvature keeps its scale instead of a
+        near-zero curvature that would send the step to the bounds). ``"gauss-newton"``: the
+        real-time iteration's Hessian (always positive definite; converges only linearly).
 
     Attributes
     ----------
@@ -193,34 +195,33 @@ class SequentialQP:
         return 0.5 * (out + out.T)
 
     # ------------------------------------------------------------------ solve
-    _convexification = "free"
-
-    def _convexify(self, H: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray
+    @staticmethod
+    def _convexify(H: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray
                    ) -> tuple[np.ndarray, bool]:
-        """H itself when positive definite (Cholesky), else a positive definite modification."""
+        """H itself when positive definite (Cholesky), else a positive definite modification.
+
+        The inputs that a bound holds (at it, the gradient pushing outward: lo, hi are the
+        step's bounds W_lo − W, W_hi − W) keep a diagonal curvature and stay at the bound; the
+        Hessian of the others has its eigenvalues reflected and floored, max(|λ|, δ). Reflecting
+        every eigenvalue instead keeps the steps into a bound short (the reflected negative
+        curvature), and clipping them to δ sends free directions to the bounds; both took
+        several times more steps on the lifted pendulum models.
+        """
         try:
             np.linalg.cholesky(H)
             return H, False
         except np.linalg.LinAlgError:
             pass
-        how = self._convexification
-        if how == "free":
-            # bound-binding inputs (at a bound, the gradient pushing outward) stay at it; the
-            # Hessian of the others is floored, their coupling to the binding ones dropped
-            bind = ((lo >= -1e-12) & (g > 0)) | ((hi <= 1e-12) & (g < 0))
-            free = ~bind
-            Hm = np.zeros_like(H)
-            d = np.abs(np.diag(H))
-            Hm[bind, bind] = np.maximum(d[bind], 1e-8 * max(1.0, float(d.max(initial=0.0))))
-            if free.any():
-                lam, V = np.linalg.eigh(H[np.ix_(free, free)])
-                floor = 1e-8 * max(1.0, float(np.abs(lam).max()))
-                Hm[np.ix_(free, free)] = (V * np.maximum(np.abs(lam), floor)) @ V.T
-            return Hm, True
-        lam, V = np.linalg.eigh(H)
-        floor = 1e-8 * max(1.0, float(np.abs(lam).max()))
-        lam = np.maximum(np.abs(lam), floor) if how == "reflect" else np.maximum(lam, floor)
-        return (V * lam) @ V.T, True
+        bind = ((lo >= -1e-12) & (g > 0)) | ((hi <= 1e-12) & (g < 0))
+        free = ~bind
+        Hm = np.zeros_like(H)
+        d = np.abs(np.diag(H))
+        Hm[bind, bind] = np.maximum(d[bind], 1e-8 * max(1.0, float(d.max(initial=0.0))))
+        if free.any():
+            lam, V = np.linalg.eigh(H[np.ix_(free, free)])
+            floor = 1e-8 * max(1.0, float(np.abs(lam).max()))
+            Hm[np.ix_(free, free)] = (V * np.maximum(np.abs(lam), floor)) @ V.T
+        return Hm, True
 
     def solve(self, s0: Any, W_guess: Any = None, max_iterations: int = 50, tol: float = 1e-6,
               armijo: float = 1e-4, min_step: float = 1.0 / 1024) -> OCPSolution:
@@ -255,7 +256,7 @@ class SequentialQP:
         max_iterations = check_positive_int(max_iterations, "max_iterations")
         W = np.clip(_input_guess(W_guess, ocp), *ocp.input_bounds).ravel(order="C")
         Lm = self._Lm
-        eye_free = np.zeros(Lm)
+        zero_step = np.zeros(Lm)
         t0 = time.perf_counter()
         ok, status, kkt, step, alpha, n_conv, it = False, "", float("nan"), float("inf"), 1.0, 0, 0
         S = J = None
@@ -267,7 +268,7 @@ class SequentialQP:
                 status = "non-finite rollout, gradient or Hessian"
                 break
             lo, hi = self.lbx - W, self.ubx - W
-            kkt = box_qp_residual(np.eye(Lm), g, eye_free, lo, hi)
+            kkt = box_qp_residual(np.eye(Lm), g, zero_step, lo, hi)
             if self.hessian == "exact":
                 H, conv = self._convexify(H, g, lo, hi)
                 n_conv += conv
