@@ -182,13 +182,17 @@ def plot(summary: pd.DataFrame, path: Path, title: str) -> None:
     labels = [f"{m} {f}" for m, f in dict.fromkeys(zip(summary["model"], summary["form"]))]
     ctrls = list(dict.fromkeys(summary["controller"]))
     M = np.full((len(labels), len(ctrls)), np.nan)
+    failed = np.zeros_like(M, dtype=bool)
     for r in summary.itertuples():
-        M[labels.index(f"{r.model} {r.form}"), ctrls.index(r.controller)] = r.success
+        i, j = labels.index(f"{r.model} {r.form}"), ctrls.index(r.controller)
+        M[i, j], failed[i, j] = r.success, bool(r.error)
     fig, ax = plt.subplots(figsize=(1.8 * len(ctrls) + 2.5, 0.5 * len(labels) + 1.5))
     ax.imshow(np.nan_to_num(M, nan=-0.2), vmin=-0.2, vmax=1.0, cmap="RdYlGn", aspect="auto")
     for i in range(len(labels)):
         for j in range(len(ctrls)):
-            ax.text(j, i, "error" if np.isnan(M[i, j]) else f"{100 * M[i, j]:.0f} %",
+            text = "error" if failed[i, j] else "no test" if np.isnan(M[i, j]) else \
+                f"{100 * M[i, j]:.0f} %"
+            ax.text(j, i, text,
                     ha="center", va="center", fontsize=9)
     ax.set_xticks(range(len(ctrls)), ctrls)
     ax.set_yticks(range(len(labels)), labels)
