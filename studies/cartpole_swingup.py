@@ -49,7 +49,7 @@ def _args(argv):
     p.add_argument("--transitions", type=int, default=3000,
                    help="transitions per data source (3000 from hanging + 3000 near the goal)")
     p.add_argument("--models", nargs="+",
-                   default=["dmd", "edmd-poly3", "edmd-rbf", "dkrc"],
+                   default=["dmd", "edmd-poly2", "edmd-rbf", "dkrc"],
                    choices=["dmd", "edmd-poly2", "edmd-poly3", "edmd-rbf", "dkrc"])
     p.add_argument("--forms", nargs="+", default=["linear", "bilinear"],
                    choices=["linear", "bilinear"])
@@ -154,7 +154,7 @@ def main(argv=None) -> pd.DataFrame:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 res = kc.learn(
-                    env, model=kc.KoopmanModel(kc.Polynomial(2 if a.quick else 3), form="bilinear"),
+                    env, model=kc.KoopmanModel(kc.Polynomial(2), form="bilinear"),
                     controller=lambda m: _controller("NonlinearMPC", m, env, a),
                     initial_episodes=10 if a.quick else 60, iterations=a.learn_iterations,
                     episodes_per_iteration=2 if a.quick else 10, steps=40 if a.quick else 100,

@@ -184,9 +184,37 @@ def test_true_model_mpc_bounded_and_equals_lqr_on_a_linear_preset():
 
 
 def test_true_model_mpc_needs_true_dynamics():
-    env = kc.make_env("Pendulum-v1")
+    env = kc.make_env("MountainCarContinuous-v0", goal=[0.45, 0.0], Q=[1.0, 1.0], R=[[0.1]])
     with pytest.raises(ValueError, match="true_dynamics"):
         kc.TrueModelMPC(env)
     with pytest.raises(ValueError, match="TrueModelMPC"):
         kc.OracleMPC(kc.make_env("CartPoleSwingUp-v0"))
+    env.close()
+
+
+def test_pendulum_true_dynamics_match_the_env_and_the_oracle():
+    """The pendulum's trig-state step against the env, and TrueModelMPC against OracleMPC
+    (a second implementation: [θ, θ̇] coordinates, the same preset cost and horizon)."""
+    env = kc.make_env("Pendulum-v1")
+    f = env.true_dynamics()
+    e = env.make()
+    e.reset(seed=0)
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        th, thd, u = rng.uniform(-np.pi, np.pi), rng.uniform(-6, 6), rng.uniform(-2, 2)
+        e.unwrapped.state = np.array([th, thd])
+        obs = e.step(np.array([u], dtype=np.float32))[0]
+        mine = np.array(f([np.cos(th), np.sin(th), thd], float(np.float32(u)))).ravel()
+        np.testing.assert_allclose(mine, obs, atol=1e-5)
+    e.close()
+    true = kc.TrueModelMPC(env, horizon=10, terminal="stage", n_starts=1)
+    oracle = kc.OracleMPC(env, horizon=10, cost="preset", terminal="stage", n_starts=1)
+    for seed in range(3):
+        true.reset()
+        oracle.reset()
+        x = env.reset(seed=seed, start="near_upright")
+        for _ in range(4):
+            u = true(x)
+            np.testing.assert_allclose(u, oracle(x), atol=1e-5)
+            x = env.step(u)[0]
     env.close()

@@ -47,6 +47,30 @@ class PendulumPreset(EnvPreset):
         self.state_names = ["cos_theta", "sin_theta", "theta_dot"]
         self.input_names = ["torque"]
 
+    def true_dynamics(self, sharpness: float = 20.0):
+        """Pendulum-v1's step in the state [cos θ, sin θ, θ̇], a CasADi Function ``f(x, u) -> x_next``.
+
+        θ̇⁺ = c(θ̇ + (3g/(2l) sin θ + 3/(m l²) u) dt) and θ⁺ = θ + θ̇⁺ dt (gymnasium's
+        semi-implicit Euler), with θ⁺ entering as the rotation of (cos θ, sin θ) by θ̇⁺ dt and c
+        the smooth speed clip of :func:`koopctl.controllers.pendulum_dynamics`,
+        c(ω) = ω − sp(ω − M) + sp(−ω − M), sp(y) = log(1 + e^{βy})/β, β = ``sharpness``. The env
+        clips u to ±max_torque; the Function does not.
+        """
+        import casadi as ca
+
+        g, m, l, M, dt = (self.params[k] for k in ("g", "m", "l", "max_speed", "dt"))
+        x, u = ca.SX.sym("x", 3), ca.SX.sym("u", 1)
+
+        def sp(y):
+            by = sharpness * y
+            return (ca.fmax(by, 0) + ca.log1p(ca.exp(-ca.fabs(by)))) / sharpness
+
+        w = x[2] + (3 * g / (2 * l) * x[1] + 3.0 / (m * l**2) * u[0]) * dt
+        w = w - sp(w - M) + sp(-w - M)
+        ca_, sa_ = ca.cos(w * dt), ca.sin(w * dt)
+        x_next = ca.vertcat(x[0] * ca_ - x[1] * sa_, x[1] * ca_ + x[0] * sa_, w)
+        return ca.Function("pendulum_trig", [x, u], [x_next], ["x", "u"], ["x_next"])
+
     def reset_env(self, env, seed, start):
         if start == "reset":
             obs, _ = env.reset(seed=seed)
