@@ -8,8 +8,12 @@ Everything through the public API: ``kc.make_env("CartPoleSwingUp-v0")`` (the pr
 bounds, 300 steps), training data by ``kc.collect`` (``--data``: random actor + OU noise from the
 hanging reset, plus as many transitions from the preset's ``"near_goal"`` start, each
 ``--transitions`` long), DMD / EDMD (polynomial, RBF) / DKRC lifts in the linear and bilinear
-forms, each under ``kc.LinearMPC`` and ``kc.NonlinearMPC`` (RTI), and ``kc.learn`` (its model and
-controller with this study's horizon and terminal term); beside them ``kc.TrueModelMPC``, the
+forms, each under ``kc.LinearMPC`` and ``kc.NonlinearMPC`` (RTI), all fitted once on that data,
+and ``kc.learn`` (the recipe that swings up: the current controller plus OU noise, σ = 0.1, in
+closed loop; ``KoopmanModel(Polynomial(3), form="bilinear", goal_width=1.0)``, the fit
+weighted towards the goal, under ``NonlinearMPC(prediction="relift")``; 60 random episodes
+then 4 iterations of 10 controller episodes of 100 steps; its history in
+``cartpole_swingup_learn_history.csv``); beside them ``kc.TrueModelMPC``, the
 same formulation with the env's own equations (``env.true_dynamics()``). Every controller has
 horizon ``--horizon``, the preset's Q and R and the terminal term ``--terminal``, so a row differs
 from the true-model row only in the model.
@@ -20,7 +24,8 @@ solver failures, solve times, samples, fit time), ``cartpole_swingup_episodes.cs
 episode) and ``cartpole_swingup.png`` (cos θ and x against time for the first episodes of the
 true-model MPC and of the best learned configuration). Seeds: evaluation resets
 ``seed_offset + 0 .. seed_offset + seeds - 1``; data and learner seeds are fixed (data seeds 0
-and 1, learner seed 0, learner validation seeds 10000+) and disjoint from both evaluation sets.
+and 1, learner seed 0, learner evaluation seeds 10000-10004); their env seeds are 32-bit
+``SeedSequence`` draws, and the study warns if one of them is an evaluation seed.
 """
 from __future__ import annotations
 
@@ -58,6 +63,9 @@ def _args(argv):
     p.add_argument("--dkrc-time", type=float, default=120.0, help="DKRC time limit, s (120)")
     p.add_argument("--no-learn", action="store_true", help="skip the kc.learn row")
     p.add_argument("--learn-iterations", type=int, default=4)
+    p.add_argument("--learn-seed", type=int, default=0)
+    p.add_argument("--learn-goal-width", type=float, default=1.0,
+                   help="goal_width of the learner's model (1.0; see KoopmanModel)")
     p.add_argument("--figure-episodes", type=int, default=3)
     p.add_argument("--out", type=Path, default=HERE)
     p.add_argument("--quick", action="store_true")
@@ -134,6 +142,9 @@ def main(argv=None) -> pd.DataFrame:
     near = kc.collect(env, transitions=a.transitions, steps=100, seed=1, start="near_goal")
     train = kc.Dataset.concatenate([hanging, near])
     n_train = train.n_transitions
+    overlap = set(hanging.meta["env_seeds"]) & set(seeds)
+    if overlap:
+        warnings.warn(f"training seeds {sorted(overlap)} are evaluation seeds")
     val = kc.collect(env, transitions=max(100, a.transitions // 5), steps=100, seed=2)
 
     jobs = [("true", None, None)] + [(m, f, c) for m in a.models for f in a.forms
@@ -154,18 +165,27 @@ def main(argv=None) -> pd.DataFrame:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 res = kc.learn(
-                    env, model=kc.KoopmanModel(kc.Polynomial(2), form="bilinear"),
-                    controller=lambda m: _controller("NonlinearMPC", m, env, a),
+                    env, model=kc.KoopmanModel(kc.Polynomial(2 if a.quick else 3), form="bilinear",
+                                               goal_width=a.learn_goal_width),
+                    controller=lambda m: kc.NonlinearMPC(
+                        m, a.horizon, env.Q, env.R, env.action_bounds, terminal=a.terminal,
+                        prediction="relift"),
                     initial_episodes=10 if a.quick else 60, iterations=a.learn_iterations,
                     episodes_per_iteration=2 if a.quick else 10, steps=40 if a.quick else 100,
-                    seed=0, evaluation={"reset": [10000, 10001] if a.quick else
-                                        list(range(10000, 10005))},
+                    ou_sigma=0.1, seed=a.learn_seed,
+                    evaluation={"reset": [10000, 10001] if a.quick else list(range(10000, 10005))},
                     evaluation_steps=steps, progress=False, figure=False)
             fit_s = time.perf_counter() - t0
             samples = int(res.history["env_samples"].iloc[-1])
-            evaluate("kc.learn (EDMD-poly bilinear + NonlinearMPC)", res.controller,
-                     model="kc.learn", form="bilinear", controller="NonlinearMPC",
-                     env_samples=samples, n_lift=res.model.n_lift_, fit_s=round(fit_s, 1))
+            overlap = set(res.data.meta.get("env_seeds", [])) & set(seeds)
+            if overlap:
+                warnings.warn(f"learner training seeds {sorted(overlap)} are evaluation seeds")
+            res.history.assign(learn_seed=a.learn_seed).to_csv(
+                a.out / "cartpole_swingup_learn_history.csv", index=False)
+            evaluate("kc.learn: EDMD-poly3 bilinear, goal-weighted + NonlinearMPC(relift)",
+                     res.controller, model="kc.learn", form="bilinear",
+                     controller="NonlinearMPC(relift)", env_samples=samples,
+                     n_lift=res.model.n_lift_, fit_s=round(fit_s, 1))
             continue
         key = (name, form)
         if key not in models:
