@@ -328,20 +328,30 @@ def _cmd_learn(args) -> int:
         def controller(m):
             return kc.NonlinearMPC(m, L, Q, R, bounds)
     controller.__qualname__ = f"{_CTRL_CLASS[args.controller]}(model, {L}, env.Q, env.R, env.action_bounds)"
-    evaluation = {"reset": list(range(args.eval_reset))}
+    evaluation = {"reset": list(range(args.eval_reset))} if args.eval_reset > 0 else {}
     if "hanging" in env.starts and args.eval_hanging > 0:
         evaluation["hanging"] = list(range(args.eval_hanging))
+    from .learning import default_validation
+
+    if args.val_reset < 1 or args.val_hanging < 0:
+        raise SystemExit("koopctl learn: --val-reset must be >= 1 and --val-hanging >= 0")
+    validation = default_validation(env, reset=args.val_reset, hanging=args.val_hanging)
     res = kc.learn(env, model=model, controller=controller, initial_episodes=args.initial_episodes,
                    iterations=args.iterations, episodes_per_iteration=args.episodes_per_iteration,
                    steps=args.steps, seed=args.seed, start=args.start, ou_theta=args.ou_theta,
                    ou_sigma=args.ou_sigma, initial_policy=args.initial_policy,
-                   evaluation=evaluation, evaluation_steps=args.eval_steps,
+                   evaluation=evaluation, evaluation_steps=args.eval_steps, validation=validation,
+                   max_env_samples=args.max_env_samples, time_limit=args.time_limit,
+                   patience=args.patience, fill=not args.no_fill,
                    out=args.out, progress=not args.no_progress, figure=not args.no_figures)
     cols = [c for c in res.history if not c.startswith("std_")]
     with pd.option_context("display.width", 250, "display.max_columns", 30,
                            "display.float_format", "{:.4g}".format):
         print(res.history[cols].to_string(index=False))
-    print(f"wrote {args.out}/history.csv (evaluations.csv, data.npz, model/, learning_curve.png alongside)")
+    print(f"returned: iteration {res.best_iteration} (best val_score); stopped: {res.stop_reason} "
+          f"({res.stop_message})")
+    print(f"wrote {args.out}/history.csv (model/ is the returned model; last_model/, data.npz, "
+          "evaluations.csv, validation.csv, learning_curve.png alongside)")
     return 0
 
 
@@ -372,10 +382,22 @@ def _add_learn_parser(sub) -> None:
     g.add_argument("--start", default="reset", help="start of the training episodes")
     g.add_argument("--ou-theta", type=float, default=0.15)
     g.add_argument("--ou-sigma", type=float, default=0.2)
-    g.add_argument("--eval-reset", type=int, default=50, help="evaluation reset seeds 0..K-1")
+    g.add_argument("--eval-reset", type=int, default=50, help="evaluation reset seeds 0..K-1 (0: none)")
     g.add_argument("--eval-hanging", type=int, default=20,
                    help="evaluation hanging seeds 0..K-1 (presets with that start)")
     g.add_argument("--eval-steps", type=int, default=None)
+    g.add_argument("--val-reset", type=int, default=20,
+                   help="validation reset seeds 5000..5000+K-1, which choose the returned model")
+    g.add_argument("--val-hanging", type=int, default=10,
+                   help="validation hanging seeds 5000..5000+K-1 (presets with that start)")
+    g.add_argument("--max-env-samples", type=int, default=None,
+                   help="budget of training transitions; the run stops when it is used up")
+    g.add_argument("--time-limit", type=float, default=None,
+                   help="seconds; no iteration starts that would end past it")
+    g.add_argument("--patience", type=int, default=None,
+                   help="stop after this many iterations without a better validation score")
+    g.add_argument("--no-fill", action="store_true",
+                   help="exactly the given episodes per iteration, even when they end early")
     g.add_argument("--dkrc-epochs", type=int, default=None)
     g.add_argument("--threads", type=int, default=1, help="torch threads for DKRC (default 1)")
     g.add_argument("--out", type=Path, default=Path("results/learn"),

@@ -1,18 +1,43 @@
-"""Learning in closed loop: collect with the current controller, refit, evaluate, repeat.
+"""Learning in closed loop: collect with the current controller, refit, validate, repeat; return the best.
 
 :func:`learn` is the model-based learner's loop against a real gymnasium environment:
 
 1. **initial data**: ``initial_episodes`` episodes of the random actor plus Ornstein–Uhlenbeck
    noise (the data :func:`koopctl.collect` gathers; ``initial_policy="uniform"`` for its
    uniform random inputs), and a first fit;
-2. each **iteration**: ``episodes_per_iteration`` episodes of the current controller with OU
-   exploration noise added to its input, ``u_t = clip(ctrl(x_t) + h ε_t, low, high)`` (h the
-   half-width of the bounds, ε_{t+1} = ε_t − θ ε_t + σ ξ_t, ξ_t ~ N(0, I), ε_0 = 0; the
+2. each **iteration**: ``episodes_per_iteration`` episodes of the current (latest) controller
+   with OU exploration noise added to its input, ``u_t = clip(ctrl(x_t) + h ε_t, low, high)``
+   (h the half-width of the bounds, ε_{t+1} = ε_t − θ ε_t + σ ξ_t, ξ_t ~ N(0, I), ε_0 = 0; the
    input applied, after clipping, is the one recorded; the preset's phases are not applied, as
    in :func:`koopctl.collect`); the transitions are added to the data and the model is refitted
    on all of it (a DKRC lift warm-started from its previous weights, ``DKRC(warm_start=True)``);
-3. after the first fit and after every iteration, an **evaluation** of the controller without
-   noise, by :func:`koopctl.evaluate`, on fixed evaluation seeds that are never trained on.
+3. after the first fit and after every iteration, a **validation** of the controller without
+   noise, by :func:`koopctl.evaluate`, on the validation seeds, and an **evaluation** the same
+   way on the evaluation seeds. Neither is ever trained on.
+
+**Which model is returned.** The model (and its controller) of the iteration with the highest
+validation score, ``val_score``: the mean return over all validation episodes of the iteration
+(every start pooled); a tie goes to the earlier iteration (fewer samples). The evaluation
+episodes play no part in that choice, so the evaluation columns of the returned iteration are
+an unbiased estimate of what it does: validation and evaluation seeds must be disjoint, and
+training episodes never draw either. The closed loop itself runs on with the latest model: the
+choice only decides what is returned.
+
+**Why it stopped** (``LearningResult.stop_reason``, and ``stop_reason`` in the folder's
+``learn.json``): ``"iterations"`` (all ``iterations`` done), ``"max_env_samples"`` (the
+transition budget is used up), ``"patience"`` (no validation improvement for ``patience``
+iterations after the best), ``"time_limit"`` (the next iteration would not finish within
+``time_limit`` seconds, judged by the last iteration's duration). The stopping settings are
+checked before every iteration after the first; they are not part of a folder's identity, so
+a finished run resumes with a larger budget, limit or patience, as with a larger ``iterations``.
+
+**Transitions, not episodes.** Each iteration collects ``episodes × steps`` transitions: an
+episode that terminates early (a lander crash, a fallen pole) is followed by more episodes of
+the same iteration until that many transitions are in (``fill=True``; the last episode is cut
+to the count). With ``fill=False`` exactly ``episodes`` episodes are run, and a warning says
+when they were much shorter than ``steps``. ``max_env_samples`` caps the total: the iteration
+that reaches it is cut at it. Where every episode runs its ``steps`` (the pendulum), both give
+the same episodes.
 
 **Fitting through the preset.** Every fit is on ``env.prepare_data(data)``, the part of the data
 the preset says a model should be fitted on, with u0 = ``env.equilibrium_input`` of that part
@@ -23,25 +48,30 @@ an explicit ``u0`` keeps it. A DKRC trainer with a preset u0 trains its lift on 
 centred at u0 and the model is refitted with that u0 (``studies/lunar_lander.py``'s recipe).
 
 ``env_samples`` in the history is the number of transitions the learner collected for training,
-all of them (evaluation episodes are not counted, as the RL Zoo does not count its evaluation
-episodes); ``fit_samples`` is the part ``env.prepare_data`` keeps, the transitions the model was
-fitted on (equal to ``env_samples`` for presets without the hook).
+all of them (validation and evaluation episodes are not counted, as the RL Zoo does not count
+its evaluation episodes); ``fit_samples`` is the part ``env.prepare_data`` keeps, the
+transitions the model was fitted on (equal to ``env_samples`` for presets without the hook).
 
 **Seeds.** Training episode ``k`` of iteration ``i`` (iteration 0: the initial episodes) draws
 everything from ``numpy.random.SeedSequence((seed, i, k))``: the env seed (32 bits, skipping any
-evaluation seed of the same start, so the two sets are disjoint by construction), the random
-actor's weights and the noise. The same arguments give the same run.
+evaluation or validation seed of the same start, so the sets are disjoint by construction), the
+random actor's weights and the noise. The same arguments give the same run. The default
+validation seeds (:func:`default_validation`) lie apart from the default evaluation seeds
+(:func:`default_evaluation`) and from the seeds the studies evaluate on.
 
 **Resumable folder** (``out=``), the pattern of :mod:`koopctl.sweep`: ``learn.json`` (settings,
-versions, run history), ``data.npz`` (every training transition), ``evaluations.csv`` (one row
-per evaluation episode and iteration), ``history.csv`` (one row per finished iteration: the
-commit record, rewritten atomically after the other files), ``model/`` (the latest model,
-:func:`koopctl.load` reads it), ``learning_curve.png``, and for DKRC ``dkrc_warm.pt`` (the
-trainer's weights, for the next warm start). Rerunning into the folder resumes after the last
-finished iteration (an iteration interrupted half-way runs again, its episodes and evaluation
-rows cut away), and gives the rows an uninterrupted run gives; a larger ``iterations`` extends a
-finished run. A resume with other settings is refused, naming the setting; a lock file keeps two
-learners out of one folder.
+versions, run history with each run's stopping settings, ``stop_reason`` and
+``best_iteration``), ``data.npz`` (every training transition), ``evaluations.csv`` and
+``validation.csv`` (one row per episode and iteration), ``history.csv`` (one row per finished
+iteration: the commit record, rewritten atomically after the other files), ``model/`` (the
+best model so far, the one returned; :func:`koopctl.load` reads it), ``last_model/`` (the
+latest iteration's, which the loop goes on from), ``learning_curve.png``, and for DKRC
+``dkrc_warm.pt`` (the trainer's weights, for the next warm start). Rerunning into the folder
+resumes after the last finished iteration (an iteration interrupted half-way runs again, its
+episodes and evaluation rows cut away), and gives the rows an uninterrupted run gives; a
+larger ``iterations`` (or budget, limit, patience) extends a finished run. A resume with other
+settings is refused, naming the setting (folders of format 1, written before validation
+existed, are refused: use a new folder); a lock file keeps two learners out of one folder.
 """
 from __future__ import annotations
 
@@ -50,6 +80,7 @@ import json
 import math
 import os
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping, Optional, Sequence, Union
@@ -59,17 +90,29 @@ import numpy as np
 from ._validation import KoopctlError, check_positive_int
 from .data import Dataset
 
-__all__ = ["learn", "LearningResult", "LearnError", "default_evaluation", "plot_learning_curves",
-           "HISTORY_COLUMNS"]
+__all__ = ["learn", "LearningResult", "LearnError", "LearnWarning", "default_evaluation",
+           "default_validation", "plot_learning_curves", "HISTORY_COLUMNS", "STOP_REASONS"]
 
-_FORMAT = 1
-#: History columns before the per-start ``return_<start>``, ``std_<start>``, ``success_<start>``.
+_FORMAT = 2
+#: History columns before the per-start ``return_<start>``, ``std_<start>``, ``success_<start>``
+#: (evaluation) and ``val_return_<start>``, ``val_success_<start>`` (validation).
 HISTORY_COLUMNS = ["iteration", "episodes", "env_samples", "fit_samples", "new_samples", "train_return",
-                   "collect_s", "fit_s", "eval_s", "wall_s", "n_lift", "solver_failures"]
+                   "collect_s", "fit_s", "val_s", "eval_s", "wall_s", "n_lift", "solver_failures",
+                   "val_score"]
+
+#: Why :func:`learn` stopped (``LearningResult.stop_reason``); see the module notes.
+STOP_REASONS = ("iterations", "max_env_samples", "patience", "time_limit")
+
+#: First seed of :func:`default_validation` (apart from evaluation seeds 0–49 and the studies' 1000+).
+VALIDATION_SEED0 = 5000
 
 
 class LearnError(KoopctlError, ValueError):
     """Arguments or an output folder that :func:`learn` cannot run with; raised before any work."""
+
+
+class LearnWarning(UserWarning):
+    """Something in a :func:`learn` run the user should know: episodes much shorter than asked."""
 
 
 @dataclass
@@ -79,7 +122,7 @@ class LearningResult:
     Attributes
     ----------
     model : KoopmanModel
-        The model after the last iteration.
+        The model of the best iteration on the validation episodes (:attr:`best_iteration`).
     data : Dataset
         Every training transition, in the order collected (``episode_ids`` count from 0;
         ``meta["env_seeds"]``, ``meta["iterations"]`` give each episode's env seed and iteration).
@@ -89,14 +132,27 @@ class LearningResult:
         (those ``env.prepare_data`` keeps, fitted on), ``new_samples``,
         ``train_return`` (mean return of this iteration's training episodes, noise included),
         ``collect_s``, ``fit_s``, ``eval_s``, ``wall_s`` (seconds; wall_s cumulative over
-        iterations), ``n_lift``, ``solver_failures`` (evaluation steps), and per evaluation
-        start ``return_<start>`` (mean), ``std_<start>``, ``success_<start>`` (rate).
+        iterations), ``n_lift``, ``solver_failures`` (evaluation and validation steps),
+        ``val_s`` (validation seconds), ``val_score`` (mean return over the iteration's
+        validation episodes, the selection score), per evaluation start ``return_<start>``
+        (mean), ``std_<start>``, ``success_<start>`` (rate), and per validation start
+        ``val_return_<start>``, ``val_success_<start>``.
     evaluations : pandas.DataFrame
-        :func:`koopctl.evaluate`'s rows for every iteration and start, with ``iteration``.
+        :func:`koopctl.evaluate`'s rows for every iteration and evaluation start, with ``iteration``.
     controller : callable
         The controller built on :attr:`model`.
     out : Path or None
         The output folder.
+    best_iteration : int
+        The iteration whose model is returned: the first argmax of ``history["val_score"]``.
+    stop_reason : str
+        One of :data:`STOP_REASONS`.
+    stop_message : str
+        The same in a sentence, with the numbers.
+    validation : pandas.DataFrame
+        :func:`koopctl.evaluate`'s rows of the validation episodes, with ``iteration``.
+    last_model : KoopmanModel
+        The model of the last iteration (the one the loop would go on from).
     """
 
     model: Any
@@ -105,6 +161,11 @@ class LearningResult:
     evaluations: Any
     controller: Any
     out: Optional[Path] = None
+    best_iteration: int = 0
+    stop_reason: str = "iterations"
+    stop_message: str = ""
+    validation: Any = None
+    last_model: Any = None
 
 
 # ---------------------------------------------------------------------------------- defaults
@@ -118,6 +179,31 @@ def default_evaluation(env) -> dict[str, list[int]]:
     if "hanging" in env.starts:
         ev["hanging"] = list(range(20))
     return ev
+
+
+def default_validation(env, reset: int = 20, hanging: int = 10) -> dict[str, list[int]]:
+    """The validation seeds: reset seeds 5000 … 5000 + reset − 1, and as many hanging seeds
+    (``hanging`` of them) where the preset has that start.
+
+    Disjoint from :func:`default_evaluation` (0–49) and from the seeds the studies and the
+    README evaluate on (1000 onwards, below 5000), so a final evaluation there stays held out.
+
+    Parameters
+    ----------
+    env : EnvPreset
+    reset, hanging : int
+        Number of reset and hanging seeds (>= 1 reset; hanging 0 for none).
+
+    Returns
+    -------
+    dict of str -> list of int
+    """
+    reset = check_positive_int(reset, "reset")
+    hanging = check_positive_int(hanging, "hanging", minimum=0)
+    val = {"reset": list(range(VALIDATION_SEED0, VALIDATION_SEED0 + reset))}
+    if "hanging" in env.starts and hanging:
+        val["hanging"] = list(range(VALIDATION_SEED0, VALIDATION_SEED0 + hanging))
+    return val
 
 
 def _default_model():
@@ -167,25 +253,38 @@ def _noisy(ctrl: Callable, env, rng, theta: float, sigma: float) -> Callable:
 
 
 def _collect(env, ctrl, iteration: int, episodes: int, steps: int, seed: int, start: str,
-             forbidden: frozenset, theta: float, sigma: float, initial_policy: str = "random"):
-    """Training episodes of one iteration: (states, inputs, env seeds, returns)."""
+             forbidden: frozenset, theta: float, sigma: float, initial_policy: str = "random",
+             fill: bool = True, budget: Optional[int] = None):
+    """Training episodes of one iteration: (states, inputs, env seeds, returns).
+
+    ``fill``: episodes until ``episodes * steps`` transitions (the last one cut to the count);
+    otherwise exactly ``episodes`` episodes. ``budget`` (transitions left) caps either.
+    """
     from .envs import rollout
     from .envs.episodes import _episode_policy
 
+    quota = episodes * steps if fill else None
+    if budget is not None:
+        quota = budget if quota is None else min(quota, budget)
     S, U, seeds, returns = [], [], [], []
-    for k in range(episodes):
+    n = 0
+    k = 0
+    while (quota is None or n < quota) and (fill or k < episodes):
         env_seed, rng = _episode_seed(seed, iteration, k, forbidden)
+        k += 1
         if ctrl is None:  # the initial episodes: kc.collect's random actor and OU noise
             pol = _episode_policy(initial_policy, rng, env, theta, sigma)
         else:
             if callable(getattr(ctrl, "reset", None)):
                 ctrl.reset()
             pol = _noisy(ctrl, env, rng, theta, sigma)
-        out = rollout(env, pol, env_seed, steps=steps, start=start, phases=False)
+        T = steps if quota is None else min(steps, quota - n)
+        out = rollout(env, pol, env_seed, steps=T, start=start, phases=False)
         S.append(out["states"])
         U.append(out["inputs"])
         seeds.append(env_seed)
         returns.append(float(out["rewards"].sum()))
+        n += out["inputs"].shape[0]
     return S, U, seeds, returns
 
 
@@ -274,13 +373,17 @@ class _Folder:
 
 
 #: settings added after a folder format was first written, with the value older folders ran with
-_ADDED_SETTINGS = {"initial_policy": "random"}
+_ADDED_SETTINGS = {"initial_policy": "random", "validation": None, "fill": False}
 
 
 def _check_settings(old: dict, new: dict, out: Path) -> None:
+    fmt = old.get("format", 1)
     old = old.get("settings")
     if old is None:
         return
+    if fmt < _FORMAT:
+        raise LearnError(f"{out} was written by an older learner (folder format {fmt}, without "
+                         f"validation episodes); it cannot be resumed: use a new output folder")
     old = {**_ADDED_SETTINGS, **old}
     new = json.loads(json.dumps(new, default=str))
     diff = [k for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
@@ -313,13 +416,19 @@ def learn(
     initial_policy: str = "random",
     evaluation: Optional[Mapping[str, Sequence[int]]] = None,
     evaluation_steps: Optional[int] = None,
+    validation: Optional[Mapping[str, Sequence[int]]] = None,
+    max_env_samples: Optional[int] = None,
+    time_limit: Optional[float] = None,
+    patience: Optional[int] = None,
+    fill: bool = True,
     out: Optional[Union[str, os.PathLike]] = None,
     progress: bool = True,
     figure: bool = True,
 ) -> LearningResult:
-    """Learn a Koopman model and its controller in closed loop with the real environment.
+    """Learn a Koopman model and its controller in closed loop; return the best on validation.
 
-    See the module notes for the loop, the seeds and the output folder.
+    See the module notes for the loop, the choice of the returned model, the stopping rules,
+    the seeds and the output folder.
 
     Parameters
     ----------
@@ -336,19 +445,19 @@ def learn(
         ``controller(model) -> ctrl``, the controller built on each fitted model. Default
         ``LinearMPC(model, 30, env.Q, env.R, env.action_bounds)``.
     initial_episodes : int
-        Episodes of the random actor (with OU noise) before the first fit.
+        Episodes of the random actor (with OU noise) before the first fit (with ``fill``:
+        ``initial_episodes * steps`` transitions of it).
     iterations : int
-        Closed-loop iterations after the first fit (0: the initial fit only).
+        Closed-loop iterations after the first fit (0: the initial fit only); the most the
+        run does, it may stop earlier (``max_env_samples``, ``time_limit``, ``patience``).
     episodes_per_iteration : int
-        Training episodes of the noisy controller per iteration.
+        Training episodes of the noisy controller per iteration (with ``fill``:
+        ``episodes_per_iteration * steps`` transitions of it).
     steps : int or None
-        Steps per training episode (default 100; None: the env's time limit). An episode
-        that terminates earlier (a lander crash) is kept as it is. The defaults, 20 random
-        episodes and 4 iterations of 10 controller episodes of 100 steps, are 6000 transitions
-        in all; on Pendulum-v1 100-step episodes measured better than 200-step ones at the same
-        budget (a controller that has swung up spends the rest of a long episode holding the
-        top, and the refit then favours that region: 200-step episodes, seed 0, ended at
-        −310 / 68 % from reset and 65 % from hanging, 100-step ones at −212 / 100 % and 100 %).
+        Steps per training episode (default 100; None: the env's time limit). The defaults,
+        20 random episodes and 4 iterations of 10 controller episodes of 100 steps, are 6000
+        transitions in all. Why 100 and not the pendulum's 200: ``docs/figures/learning``
+        and the README's "Learning in closed loop".
     seed : int
         Seed of the learner: every training episode's env seed, actor and noise (see module notes).
     start : str
@@ -364,30 +473,51 @@ def learn(
         actor (default) or uniform random inputs (the lander recipe's).
     evaluation : mapping of start -> seeds, optional
         Evaluation episodes after every fit, run without noise by :func:`koopctl.evaluate`;
-        default :func:`default_evaluation` (pendulum: reset seeds 0–49 and hanging 0–19).
-        Never used for training (training env seeds skip them).
+        default :func:`default_evaluation` (pendulum: reset seeds 0–49 and hanging 0–19);
+        ``{}`` for none. Never trained on, and never used to choose the returned model.
     evaluation_steps : int, optional
-        Steps per evaluation episode; default the env's time limit.
+        Steps per evaluation and validation episode; default the env's time limit.
+    validation : mapping of start -> seeds, optional
+        Validation episodes after every fit, run like the evaluation; their mean return
+        (``val_score``) chooses the returned model. Default :func:`default_validation`
+        (reset seeds 5000–5019, hanging 5000–5009 where the preset has it). Must share no
+        seed of a start with ``evaluation``; never trained on.
+    max_env_samples : int, optional
+        Budget of training transitions (``env_samples``): the iteration that reaches it is cut
+        there and the run stops (``stop_reason="max_env_samples"``). Default: no budget.
+    time_limit : float, optional
+        Seconds of wall time (``wall_s``, cumulative over resumed runs, validation and
+        evaluation included): an iteration starts only when the time so far plus the last
+        iteration's duration fits (``stop_reason="time_limit"``). The first fit always runs.
+    patience : int, optional
+        Stop when ``patience`` iterations in a row have not raised the best ``val_score``
+        (``stop_reason="patience"``). Default: run every iteration.
+    fill : bool
+        Collect ``episodes * steps`` transitions per iteration, running more episodes when
+        episodes terminate early (default); False: exactly the given episodes, with a
+        :class:`LearnWarning` when they averaged under half of ``steps``.
     out : path, optional
         Output folder: written after every iteration, resumed from when it exists.
     progress : bool
         A tqdm bar over iterations.
     figure : bool
-        Write ``learning_curve.png`` into ``out`` at the end (needs ``out``).
+        Write ``learning_curve.png`` into ``out`` at the end (needs ``out`` and evaluation).
 
     Returns
     -------
     LearningResult
+        ``model`` and ``controller`` of the best iteration on validation, ``best_iteration``,
+        ``stop_reason``, the full ``history``.
 
     Raises
     ------
     LearnError
-        Bad arguments, an output folder written with other settings or in use.
+        Bad arguments, validation seeds shared with the evaluation, an output folder written
+        with other settings or in use.
     """
     import pandas as pd
     from tqdm.auto import tqdm
 
-    from .envs import evaluate
     from .envs.episodes import _check_preset
 
     env = _check_preset(env)
@@ -408,8 +538,23 @@ def learn(
         steps = env._episode_steps(steps)
         evaluation_steps = env._episode_steps(evaluation_steps)
         env._check_start(start)
+        if max_env_samples is not None:
+            max_env_samples = check_positive_int(max_env_samples, "max_env_samples")
+        if patience is not None:
+            patience = check_positive_int(patience, "patience")
     except (TypeError, ValueError) as exc:
         raise LearnError(str(exc)) from None
+    if time_limit is not None:
+        try:
+            time_limit = float(time_limit)
+        except (TypeError, ValueError):
+            raise LearnError(f"time_limit must be a number of seconds, got {time_limit!r}") from None
+        if not (math.isfinite(time_limit) and time_limit > 0):
+            raise LearnError(f"time_limit must be finite and > 0 seconds, got {time_limit}; "
+                             "pass None for no limit")
+    if not isinstance(fill, (bool, np.bool_)):
+        raise LearnError(f"fill must be True or False, got {fill!r}")
+    fill = bool(fill)
     for name, v in (("ou_theta", ou_theta), ("initial_ou_theta", initial_ou_theta)):
         if not 0.0 <= float(v) < 2.0:
             raise LearnError(f"{name} must be in [0, 2), got {v}")
@@ -418,14 +563,18 @@ def learn(
             raise LearnError(f"{name} must be finite and >= 0, got {v}")
     if initial_policy not in ("random", "uniform"):
         raise LearnError(f"initial_policy must be 'random' or 'uniform', got {initial_policy!r}")
-    ev = default_evaluation(env) if evaluation is None else {
-        str(k): [check_positive_int(s, "evaluation seed", minimum=0) for s in v]
-        for k, v in evaluation.items()}
-    for s, seeds in ev.items():
-        env._check_start(s)
-        if not seeds:
-            raise LearnError(f"evaluation start {s!r} has no seeds")
-    forbidden = frozenset(ev.get(start, ()))
+    ev = _check_seeds(env, default_evaluation(env) if evaluation is None else evaluation,
+                      "evaluation", allow_empty=True)
+    val = _check_seeds(env, default_validation(env) if validation is None else validation,
+                       "validation", allow_empty=False)
+    for s in sorted(set(ev) & set(val)):
+        shared = sorted(set(ev[s]) & set(val[s]))
+        if shared:
+            raise LearnError(f"validation and evaluation share {s!r} seeds {shared[:5]}"
+                             f"{' ...' if len(shared) > 5 else ''}: the returned model would be "
+                             "chosen on the evaluation episodes; pass validation= seeds disjoint "
+                             "from evaluation=")
+    forbidden = frozenset(ev.get(start, ())) | frozenset(val.get(start, ()))
     settings = {
         "env": env.to_dict(), "model": _describe_model(template),
         "controller": _describe_controller(make_ctrl), "initial_episodes": initial_episodes,
@@ -433,7 +582,10 @@ def learn(
         "start": start, "ou_theta": float(ou_theta), "ou_sigma": float(ou_sigma),
         "initial_ou_theta": float(initial_ou_theta), "initial_ou_sigma": float(initial_ou_sigma),
         "initial_policy": initial_policy, "evaluation": ev, "evaluation_steps": evaluation_steps,
+        "validation": val, "fill": fill,
     }
+    stopping = {"iterations": iterations, "max_env_samples": max_env_samples,
+                "time_limit": time_limit, "patience": patience}
     trainer = None
     if _is_dkrc(template):
         trainer = copy.deepcopy(template)
@@ -447,19 +599,26 @@ def learn(
     ep_iter: list[int] = []
     rows: list[dict] = []
     evals: list = []
-    fitted = None
+    vals: list = []
+    fitted = best_model = None
     if folder is not None:
         folder.open()
     try:
         meta = {} if folder is None else folder.read_meta()
         if folder is not None:
             _check_settings(meta, settings, folder.out)
-            rows, evals, S, U, env_seeds, ep_iter, fitted = _resume(folder.out, trainer)
+            rows, evals, vals, S, U, env_seeds, ep_iter, fitted, best_model = _resume(folder.out, trainer)
             if rows and fitted is None:  # a KoopmanModel template: refit on the data (deterministic)
-                fitted, _ = _fit(template, None, _dataset(S, U, env_seeds, ep_iter, env, settings),
-                                 env)
+                data = _dataset(S, U, env_seeds, ep_iter, env, settings)
+                fitted, _ = _fit(template, None, data, env)
+                b = _best(rows)
+                keep = [k for k, i in enumerate(ep_iter) if i <= b]
+                best_model = fitted if b == rows[-1]["iteration"] else _fit(
+                    template, None, _dataset([S[k] for k in keep], [U[k] for k in keep],
+                                             [env_seeds[k] for k in keep], [ep_iter[k] for k in keep],
+                                             env, settings), env)[0]
             run = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "resumed_after": len(rows) - 1
-                   if rows else None, "iterations": iterations}
+                   if rows else None, **stopping}
             meta = {"format": _FORMAT, "settings": settings,
                     "versions": _versions(), "runs": list(meta.get("runs", [])) + [run]}
             folder.write_meta(meta)
@@ -467,53 +626,66 @@ def learn(
         bar = tqdm(total=iterations + 1, initial=len(rows), desc=f"learn {env.env_id}",
                    unit="iter", disable=not progress)
         try:
-            for it in range(len(rows), iterations + 1):
+            while True:
+                it = len(rows)
+                stop = _stop(rows, stopping) if rows else None
+                if stop is not None:
+                    break
                 t0 = time.perf_counter()
                 ctrl = None if it == 0 else make_ctrl(fitted)
                 n_ep = initial_episodes if it == 0 else episodes_per_iteration
                 th, sg = ((initial_ou_theta, initial_ou_sigma) if it == 0 else (ou_theta, ou_sigma))
+                have = int(sum(u.shape[0] for u in U))
+                left = None if max_env_samples is None else max_env_samples - have
                 s_, u_, seeds_, rets = _collect(env, ctrl, it, n_ep, steps, seed, start, forbidden,
-                                                float(th), float(sg), initial_policy)
+                                                float(th), float(sg), initial_policy, fill, left)
+                new = int(sum(u.shape[0] for u in u_))
+                if not fill and new < 0.5 * n_ep * steps and (left is None or new < left):
+                    warnings.warn(
+                        f"learn: iteration {it}'s {len(u_)} episodes lasted {new / len(u_):.1f} "
+                        f"steps on average of steps={steps} ({new} transitions, not "
+                        f"{n_ep * steps}): they terminate early; fill=True collects more episodes "
+                        "until the count is reached", LearnWarning, stacklevel=2)
                 S += s_
                 U += u_
                 env_seeds += seeds_
-                ep_iter += [it] * n_ep
+                ep_iter += [it] * len(s_)
                 data = _dataset(S, U, env_seeds, ep_iter, env, settings)
                 t1 = time.perf_counter()
                 fitted, fit_data = _fit(template, trainer, data, env)
                 t2 = time.perf_counter()
                 ctrl = make_ctrl(fitted)
-                row_ev, frames = {}, []
-                fails = 0
-                for s, seeds in ev.items():
-                    df = evaluate(env, ctrl, seeds=seeds, start=s, steps=evaluation_steps, progress=False)
-                    frames.append(df.assign(iteration=it))
-                    row_ev[f"return_{s}"] = float(df["return"].mean())
-                    row_ev[f"std_{s}"] = float(df["return"].std(ddof=0))
-                    succ = df["success"]
-                    row_ev[f"success_{s}"] = (float(succ.astype(float).mean())
-                                              if succ.notna().all() else float("nan"))
-                    fails += int(df["solver_failures"].sum())
+                row_val, frames_val, fails_val = _episodes(env, ctrl, val, evaluation_steps, it, "val_")
                 t3 = time.perf_counter()
+                row_ev, frames, fails = _episodes(env, ctrl, ev, evaluation_steps, it, "")
+                t4 = time.perf_counter()
+                pooled = pd.concat(frames_val, ignore_index=True)["return"]
                 row = {"iteration": it, "episodes": len(S), "env_samples": data.n_transitions,
-                       "fit_samples": fit_data.n_transitions,
-                       "new_samples": int(sum(u.shape[0] for u in u_)),
+                       "fit_samples": fit_data.n_transitions, "new_samples": new,
                        "train_return": float(np.mean(rets)), "collect_s": round(t1 - t0, 3),
-                       "fit_s": round(t2 - t1, 3), "eval_s": round(t3 - t2, 3),
-                       "wall_s": round(wall0 + (t3 - t0), 3), "n_lift": int(fitted.n_lift_),
-                       "solver_failures": fails, **row_ev}
+                       "fit_s": round(t2 - t1, 3), "val_s": round(t3 - t2, 3),
+                       "eval_s": round(t4 - t3, 3), "wall_s": round(wall0 + (t4 - t0), 3),
+                       "n_lift": int(fitted.n_lift_), "solver_failures": fails + fails_val,
+                       "val_score": float(pooled.mean()), **row_ev, **row_val}
                 wall0 = row["wall_s"]
                 rows.append(row)
                 evals += frames
+                vals += frames_val
+                if _best(rows) == it:
+                    best_model = fitted
                 if folder is not None:
-                    _commit(folder.out, data, fitted, trainer, rows, evals)
-                bar.set_postfix_str(f"samples {row['env_samples']}, "
+                    _commit(folder.out, data, fitted, best_model, trainer, rows, evals, vals)
+                bar.set_postfix_str(f"samples {row['env_samples']}, val {row['val_score']:.0f}, "
                                     + ", ".join(f"{s} {row_ev[f'return_{s}']:.0f}" for s in ev))
                 bar.update(1)
         finally:
             bar.close()
+        reason, message = stop
+        best = _best(rows)
         if folder is not None:
-            meta["runs"][-1]["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S")
+            meta["runs"][-1].update({"finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                                     "stop_reason": reason, "stop_message": message,
+                                     "best_iteration": best})
             folder.write_meta(meta)
     finally:
         if folder is not None:
@@ -522,12 +694,87 @@ def learn(
     history = history[[c for c in HISTORY_COLUMNS if c in history] +
                        [c for c in history if c not in HISTORY_COLUMNS]]
     evaluations = pd.concat(evals, ignore_index=True) if evals else pd.DataFrame()
+    validation_rows = pd.concat(vals, ignore_index=True)
     data = _dataset(S, U, env_seeds, ep_iter, env, settings)
-    if folder is not None and figure:
+    if folder is not None and figure and ev:
         plot_learning_curves({"learner": history}, folder.out / "learning_curve.png",
                              starts=list(ev), title=f"Closed-loop learning on {env.env_id}")
-    return LearningResult(fitted, data, history, evaluations, make_ctrl(fitted),
-                          None if folder is None else folder.out)
+    return LearningResult(best_model, data, history, evaluations, make_ctrl(best_model),
+                          None if folder is None else folder.out, best_iteration=best,
+                          stop_reason=reason, stop_message=message, validation=validation_rows,
+                          last_model=fitted)
+
+
+def _check_seeds(env, seeds: Any, name: str, allow_empty: bool) -> dict[str, list[int]]:
+    """A start -> seeds mapping, validated: known starts, non-negative int seeds, none empty."""
+    if not isinstance(seeds, Mapping):
+        raise LearnError(f"{name} must be a mapping of start -> seeds, e.g. {{'reset': [0, 1]}}, "
+                         f"got {type(seeds).__name__}")
+    out = {}
+    for k, v in seeds.items():
+        try:
+            env._check_start(str(k))
+            out[str(k)] = [check_positive_int(s, f"{name} seed", minimum=0) for s in v]
+        except (TypeError, ValueError) as exc:
+            raise LearnError(f"{name}: {exc}") from None
+        if not out[str(k)]:
+            raise LearnError(f"{name} start {k!r} has no seeds; give seeds or leave the start out")
+    if not out and not allow_empty:
+        raise LearnError(f"{name} has no start: the returned model is chosen on it; give e.g. "
+                         f"{{'reset': [5000, 5001, 5002]}} or leave {name}=None for the default")
+    return out
+
+
+def _episodes(env, ctrl, seeds: Mapping[str, list], steps: int, it: int, prefix: str):
+    """Noise-free episodes on ``seeds`` by koopctl.evaluate: (row columns, frames, solver failures)."""
+    from .envs import evaluate
+
+    row, frames, fails = {}, [], 0
+    for s, sds in seeds.items():
+        df = evaluate(env, ctrl, seeds=sds, start=s, steps=steps, progress=False)
+        frames.append(df.assign(iteration=it))
+        row[f"{prefix}return_{s}"] = float(df["return"].mean())
+        if not prefix:
+            row[f"std_{s}"] = float(df["return"].std(ddof=0))
+        succ = df["success"]
+        row[f"{prefix}success_{s}"] = (float(succ.astype(float).mean())
+                                       if succ.notna().all() else float("nan"))
+        fails += int(df["solver_failures"].sum())
+    return row, frames, fails
+
+
+def _best(rows: Sequence[Mapping]) -> int:
+    """The iteration of the first maximum of ``val_score`` (NaN scores never win unless all are)."""
+    scores = np.array([float(r["val_score"]) for r in rows])
+    if not np.isfinite(scores).any():
+        return int(rows[-1]["iteration"])
+    scores = np.where(np.isfinite(scores), scores, -np.inf)
+    return int(rows[int(np.argmax(scores))]["iteration"])
+
+
+def _stop(rows: Sequence[Mapping], stopping: Mapping) -> Optional[tuple[str, str]]:
+    """Why not to start another iteration after ``rows``, as (reason, message), or None."""
+    last = rows[-1]
+    it = int(last["iteration"])
+    if it >= stopping["iterations"]:
+        return "iterations", f"all {stopping['iterations']} iterations done"
+    budget = stopping["max_env_samples"]
+    if budget is not None and int(last["env_samples"]) >= budget:
+        return "max_env_samples", f"{int(last['env_samples'])} env samples reached max_env_samples={budget}"
+    patience = stopping["patience"]
+    best = _best(rows)
+    if patience is not None and it - best >= patience:
+        return "patience", (f"no val_score above iteration {best}'s "
+                            f"{float(rows[best]['val_score']):.4g} in the {it - best} iterations after it "
+                            f"(patience={patience})")
+    limit = stopping["time_limit"]
+    if limit is not None:
+        prev = float(rows[-2]["wall_s"]) if len(rows) > 1 else 0.0
+        took = float(last["wall_s"]) - prev
+        if float(last["wall_s"]) + took > limit:
+            return "time_limit", (f"{float(last['wall_s']):.1f} s so far, the last iteration took "
+                                  f"{took:.1f} s: another would pass time_limit={limit:g} s")
+    return None
 
 
 def _dataset(S, U, env_seeds, ep_iter, env, settings) -> Dataset:
@@ -544,12 +791,14 @@ def _versions() -> dict:
     return package_versions()
 
 
-def _commit(out: Path, data: Dataset, model, trainer, rows, evals) -> None:
-    """Write one finished iteration: data, model, warm-start weights, evaluations, then history."""
+def _commit(out: Path, data: Dataset, model, best_model, trainer, rows, evals, vals) -> None:
+    """Write one finished iteration: data, models, warm-start weights, episodes, then history."""
     import pandas as pd
 
     data.save(out / "data.npz")
-    model.save(out / "model")
+    model.save(out / "last_model")
+    if best_model is model or not (out / "model").exists():
+        best_model.save(out / "model")
     if trainer is not None:
         import torch
 
@@ -557,24 +806,28 @@ def _commit(out: Path, data: Dataset, model, trainer, rows, evals) -> None:
         torch.save({"network": trainer.network_, "shift": trainer.shift_, "scale": trainer.scale_,
                     "u0": trainer.u0_}, tmp)
         os.replace(tmp, out / "dkrc_warm.pt")
-    _atomic_write(out / "evaluations.csv", _csv_bytes(pd.concat(evals, ignore_index=True)))
+    if evals:
+        _atomic_write(out / "evaluations.csv", _csv_bytes(pd.concat(evals, ignore_index=True)))
+    _atomic_write(out / "validation.csv", _csv_bytes(pd.concat(vals, ignore_index=True)))
     _atomic_write(out / "history.csv", _csv_bytes(pd.DataFrame(rows)))  # the commit record
 
 
 def _resume(out: Path, trainer):
-    """Finished iterations of a folder: (rows, evaluation frames, S, U, env seeds, iterations, model)."""
+    """Finished iterations of a folder: (rows, evaluation frames, validation frames, S, U,
+    env seeds, iterations, last model, best model); the models only for a DKRC trainer."""
     import pandas as pd
 
     hist = out / "history.csv"
     if not hist.exists():
-        return [], [], [], [], [], [], None
+        return [], [], [], [], [], [], [], None, None
     history = pd.read_csv(hist)
     if history.empty:
-        return [], [], [], [], [], [], None
+        return [], [], [], [], [], [], [], None, None
     rows = history.to_dict("records")
     last = rows[-1]
     if not (out / "data.npz").exists():
-        raise LearnError(f"{out}: history.csv has iterations but data.npz is missing")
+        raise LearnError(f"{out}: history.csv has iterations but data.npz is missing; use a new "
+                         "output folder")
     data = Dataset.load(out / "data.npz")
     n_ep = int(last["episodes"])
     if data.n_trajectories < n_ep:
@@ -585,12 +838,15 @@ def _resume(out: Path, trainer):
     U = [u for u in data.inputs[:n_ep]]
     env_seeds = list(data.meta["env_seeds"][:n_ep])
     ep_iter = list(data.meta["iterations"][:n_ep])
-    evals = []
-    if (out / "evaluations.csv").exists():
-        ev = pd.read_csv(out / "evaluations.csv")
-        ev = ev[ev["iteration"] <= int(last["iteration"])]
-        evals = [g for _, g in ev.groupby("iteration", sort=True)]
-    fitted = None
+
+    def frames(name):
+        if not (out / name).exists():
+            return []
+        df = pd.read_csv(out / name)
+        df = df[df["iteration"] <= int(last["iteration"])]
+        return [g for _, g in df.groupby("iteration", sort=True)]
+
+    fitted = best_model = None
     if trainer is not None:
         import torch
 
@@ -599,8 +855,10 @@ def _resume(out: Path, trainer):
         warm = torch.load(out / "dkrc_warm.pt", weights_only=False)
         trainer.network_, trainer.shift_, trainer.scale_, trainer.u0_ = (
             warm["network"], warm["shift"], warm["scale"], warm["u0"])
-        fitted = load(out / "model")
-    return rows, evals, S, U, env_seeds, ep_iter, fitted
+        fitted = load(out / "last_model")
+        best_model = fitted if _best(rows) == int(last["iteration"]) else load(out / "model")
+    return (rows, frames("evaluations.csv"), frames("validation.csv"), S, U, env_seeds, ep_iter,
+            fitted, best_model)
 
 
 # ---------------------------------------------------------------------------------- figure

@@ -6,10 +6,11 @@ import pandas as pd
 import pytest
 
 import koopctl as kc
-from koopctl.learning import LearnError, _episode_seed
+from koopctl.learning import LearnError, _episode_seed, default_evaluation, default_validation
 
-TIMING = ["collect_s", "fit_s", "eval_s", "wall_s"]
+TIMING = ["collect_s", "fit_s", "val_s", "eval_s", "wall_s"]
 EVAL = {"reset": [0, 1], "hanging": [0]}
+VAL = {"reset": [2, 3], "hanging": [1]}
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +27,7 @@ def _ctrl(env):
 def _tiny(env, **kw):
     args = dict(model=kc.KoopmanModel(kc.Polynomial(2), form="bilinear"), controller=_ctrl(env),
                 initial_episodes=2, iterations=1, episodes_per_iteration=2, steps=40, seed=3,
-                evaluation=EVAL, evaluation_steps=30, progress=False)
+                evaluation=EVAL, validation=VAL, evaluation_steps=30, progress=False)
     args.update(kw)
     return kc.learn(env, **args)
 
@@ -73,9 +74,10 @@ def test_evaluation_seeds_are_never_trained_on(result, env):
 
 
 def test_refit_equals_a_direct_fit_on_the_data(result, env):
+    """The last iteration's model is a direct fit on all the data (the returned one: see below)."""
     direct = kc.KoopmanModel(kc.Polynomial(2), form="bilinear").fit(result.data, goal=env.goal)
     for a in ("A_", "B_", "H_", "C_", "u0_"):
-        np.testing.assert_array_equal(getattr(result.model, a), getattr(direct, a))
+        np.testing.assert_array_equal(getattr(result.last_model, a), getattr(direct, a))
 
 
 def test_exploration_is_the_documented_ou_noise(result, env):
@@ -159,11 +161,22 @@ def test_cli_learn(tmp_path, capsys):
     rc = main(["learn", "--dictionary", "edmd-poly", "--n-lift", "9", "--horizon", "5",
                "--initial-episodes", "2", "--iterations", "1", "--episodes-per-iteration", "1",
                "--steps", "30", "--eval-reset", "2", "--eval-hanging", "1", "--eval-steps", "20",
-               "--seed", "1", "--out", str(out), "--no-progress"])
+               "--seed", "1", "--out", str(out), "--no-progress", "--val-reset", "1",
+               "--val-hanging", "0"])
     assert rc == 0
     h = pd.read_csv(out / "history.csv")
     assert list(h["env_samples"]) == [60, 90]
-    assert "env_samples" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "env_samples" in printed and "stopped: iterations" in printed
+    # resumed with more iterations and a budget: cut at the budget, and says so
+    rc = main(["learn", "--dictionary", "edmd-poly", "--n-lift", "9", "--horizon", "5",
+               "--initial-episodes", "2", "--iterations", "3", "--episodes-per-iteration", "1",
+               "--steps", "30", "--eval-reset", "2", "--eval-hanging", "1", "--eval-steps", "20",
+               "--seed", "1", "--out", str(out), "--no-progress", "--val-reset", "1",
+               "--val-hanging", "0", "--max-env-samples", "100"])
+    assert rc == 0
+    assert list(pd.read_csv(out / "history.csv")["env_samples"]) == [60, 90, 100]
+    assert "stopped: max_env_samples" in capsys.readouterr().out
 
 
 def test_dkrc_warm_start_continues_from_the_previous_weights(env):
@@ -231,6 +244,7 @@ def test_fits_go_through_the_preset_data_hooks(tmp_path):
     env.prepare_data = lambda d: d.subset(list(range(1, d.n_trajectories)))  # drop the first episode
     env.equilibrium_input = lambda d: np.array([0.25 + 1e-3 * d.n_trajectories])
     res = _tiny(env, out=tmp_path / "hooks", figure=False)
+    res.model = res.last_model  # the fit of the last iteration, on all the data
     h, data = res.history, res.data
     assert list(h["env_samples"]) == [80, 160] and data.n_transitions == 160
     assert list(h["fit_samples"]) == [40, 120]
@@ -248,8 +262,8 @@ def test_fits_go_through_the_preset_data_hooks(tmp_path):
     assert abs(float(lift_u0[0]) - 0.251) > 1e-6
     # a resumed KoopmanModel run refits the same way
     again = _tiny(env, out=tmp_path / "hooks", figure=False)
-    np.testing.assert_array_equal(again.model.u0_, [0.253])
-    np.testing.assert_array_equal(again.model.H_, res.model.H_)
+    np.testing.assert_array_equal(again.last_model.u0_, [0.253])
+    np.testing.assert_array_equal(again.last_model.H_, res.model.H_)
 
 
 @pytest.mark.slow
@@ -295,3 +309,149 @@ def test_initial_policy_and_old_folders(env, tmp_path):
     assert len(_tiny(env, iterations=1, out=tmp_path / "old", figure=False).history) == 2
     with pytest.raises(LearnError, match="initial_policy"):
         _tiny(env, iterations=1, out=tmp_path / "old", initial_policy="uniform")
+
+
+# ---------------------------------------------------------------------------------- validation, best, stop
+@pytest.fixture(scope="module")
+def best_run(env, tmp_path_factory):
+    """Seed 6: the validation score falls after the initial fit, so the best is not the last."""
+    out = tmp_path_factory.mktemp("best") / "run"
+    return _tiny(env, seed=6, iterations=4, out=out, figure=False)
+
+
+def test_returned_model_is_the_best_on_validation(best_run, env):
+    res, h = best_run, best_run.history
+    # the selection score is the mean of the recorded validation episodes of each iteration
+    table = res.validation.groupby("iteration")["return"].mean()
+    np.testing.assert_allclose(h.set_index("iteration")["val_score"], table, rtol=0, atol=1e-9)
+    for st in VAL:
+        g = res.validation[res.validation.start == st].groupby("iteration")["return"].mean()
+        np.testing.assert_allclose(h[f"val_return_{st}"], g.values, rtol=0, atol=1e-9)
+    best = int(table.values.argmax())
+    assert res.best_iteration == best == 0 and len(h) == 5  # not the last iteration
+    # the returned model is the fit on the episodes up to the best iteration, not the last fit
+    keep = [k for k, i in enumerate(res.data.meta["iterations"]) if i <= best]
+    direct = kc.KoopmanModel(kc.Polynomial(2), form="bilinear").fit(res.data.subset(keep), goal=env.goal)
+    np.testing.assert_array_equal(res.model.H_, direct.H_)
+    last = kc.KoopmanModel(kc.Polynomial(2), form="bilinear").fit(res.data, goal=env.goal)
+    np.testing.assert_array_equal(res.last_model.H_, last.H_)
+    assert not np.array_equal(res.model.H_, res.last_model.H_)
+    # the returned controller is built on it: its input is the best model's controller's
+    x = env.reset(0)
+    np.testing.assert_allclose(res.controller(x), _ctrl(env)(direct)(x), rtol=0, atol=1e-9)
+    # the folder: model/ is the best, last_model/ the last, learn.json says which and why
+    import json
+
+    np.testing.assert_array_equal(kc.load(res.out / "model").H_, direct.H_)
+    np.testing.assert_array_equal(kc.load(res.out / "last_model").H_, last.H_)
+    run = json.loads((res.out / "learn.json").read_text())["runs"][-1]
+    assert run["best_iteration"] == 0 and run["stop_reason"] == res.stop_reason == "iterations"
+    cols = ["iteration", "start", "seed", "return", "steps"]
+    pd.testing.assert_frame_equal(pd.read_csv(res.out / "validation.csv")[cols],
+                                  res.validation[cols].reset_index(drop=True), check_dtype=False)
+
+
+def test_validation_seeds_are_disjoint_from_training_and_evaluation(best_run, env):
+    res = best_run
+    train = set(res.data.meta["env_seeds"])
+    for st, seeds in VAL.items():
+        assert sorted(set(res.validation[res.validation.start == st]["seed"])) == seeds
+        assert not set(seeds) & set(EVAL.get(st, []))
+    assert not train & set(VAL["reset"]) and not train & set(EVAL["reset"])
+    # training seeds skip validation seeds: put the first draw of episode (6, 0, 0) in validation
+    first, _ = _episode_seed(6, 0, 0, frozenset())
+    again = _tiny(env, seed=6, iterations=0, validation={"reset": [first]})
+    assert again.data.meta["env_seeds"][0] != first
+    assert again.data.meta["env_seeds"][1:] == res.data.meta["env_seeds"][1:2]
+    # the defaults are disjoint too
+    dv, de = default_validation(env), default_evaluation(env)
+    assert set(dv) == set(de) == {"reset", "hanging"}
+    for st in dv:
+        assert not set(dv[st]) & set(de[st]) and not set(dv[st]) & set(range(1000, 1050))
+    with pytest.raises(LearnError, match=r"share 'reset' seeds \[1\]"):
+        _tiny(env, validation={"reset": [1, 9]})
+
+
+def test_stop_patience(best_run, env):
+    res = _tiny(env, seed=6, iterations=4, patience=2)
+    scores = best_run.history["val_score"].to_numpy()
+    # the first iteration i with i - argmax(scores[:i+1]) >= 2, from the uninterrupted table
+    stop = next(i for i in range(len(scores)) if i - int(scores[:i + 1].argmax()) >= 2)
+    assert res.stop_reason == "patience" and len(res.history) == stop + 1 < len(scores)
+    assert "patience=2" in res.stop_message
+    drop = lambda h: h.drop(columns=TIMING)  # noqa: E731
+    pd.testing.assert_frame_equal(drop(res.history), drop(best_run.history.iloc[:stop + 1]))
+    np.testing.assert_array_equal(res.model.H_, best_run.model.H_)
+
+
+def test_stop_budget_cuts_the_last_iteration(env, tmp_path):
+    res = _tiny(env, iterations=5, max_env_samples=100, out=tmp_path / "b", figure=False)
+    assert res.stop_reason == "max_env_samples" and "max_env_samples=100" in res.stop_message
+    assert list(res.history["env_samples"]) == [80, 100] and res.data.n_transitions == 100
+    assert [u.shape[0] for u in res.data.inputs] == [40, 40, 20]
+    # a budget below the initial data cuts the initial episodes
+    small = _tiny(env, iterations=5, max_env_samples=50)
+    assert [u.shape[0] for u in small.data.inputs] == [40, 10] and len(small.history) == 1
+    # resumed with the same budget: nothing new; with a larger one: it goes on
+    again = _tiny(env, iterations=5, max_env_samples=100, out=tmp_path / "b", figure=False)
+    assert len(again.history) == 2 and again.stop_reason == "max_env_samples"
+    more = _tiny(env, iterations=5, max_env_samples=180, out=tmp_path / "b", figure=False)
+    assert list(more.history["env_samples"]) == [80, 100, 180]
+    import json
+
+    runs = json.loads((tmp_path / "b" / "learn.json").read_text())["runs"]
+    assert [r["stop_reason"] for r in runs] == ["max_env_samples"] * 3
+    assert [r["max_env_samples"] for r in runs] == [100, 100, 180]
+
+
+def test_stop_time_limit(env):
+    res = _tiny(env, iterations=5, time_limit=1e-3)
+    assert res.stop_reason == "time_limit" and len(res.history) == 1  # the first fit always runs
+    assert "time_limit=0.001" in res.stop_message
+    assert res.best_iteration == 0
+
+
+def test_fill_keeps_the_transition_count_when_episodes_end_early():
+    """InvertedPendulum-v5's random episodes end after a few steps: fill runs more of them."""
+    pytest.importorskip("mujoco")
+    e = kc.make_env("InvertedPendulum-v5", goal=np.zeros(4), Q=np.eye(4), R=np.eye(1))
+    kw = dict(model=kc.KoopmanModel(kc.Identity()), controller=lambda m: kc.LQR(m, e.Q, e.R),
+              initial_episodes=2, iterations=0, steps=30, evaluation={}, validation={"reset": [5000]},
+              evaluation_steps=20, progress=False)
+    full = kc.learn(e, **kw)
+    lengths = [u.shape[0] for u in full.data.inputs]
+    assert sum(lengths) == 60 == full.history["env_samples"].iloc[0] and len(lengths) > 2
+    with pytest.warns(kc.LearnWarning, match="terminate early"):
+        short = kc.learn(e, fill=False, **kw)
+    assert short.data.n_trajectories == 2 and short.data.n_transitions < 30
+    # the same seeded episodes: fill only adds episodes after them
+    assert short.data.meta["env_seeds"] == full.data.meta["env_seeds"][:2]
+    assert full.evaluations.empty and "return_reset" not in full.history
+    e.close()
+
+
+@pytest.mark.parametrize("kw, match", [
+    ({"validation": {}}, "validation has no start"),
+    ({"validation": {"reset": []}}, "no seeds"),
+    ({"validation": {"upside": [1]}}, "unknown start"),
+    ({"validation": [5000]}, "mapping of start"),
+    ({"max_env_samples": 0}, "max_env_samples"),
+    ({"time_limit": -1.0}, "time_limit"),
+    ({"time_limit": "10 min"}, "time_limit"),
+    ({"patience": 0}, "patience"),
+    ({"fill": "yes"}, "fill"),
+])
+def test_bad_stopping_and_validation_arguments(env, kw, match):
+    with pytest.raises(LearnError, match=match):
+        _tiny(env, **kw)
+
+
+def test_old_folder_format_is_refused(env, tmp_path):
+    import json
+
+    _tiny(env, iterations=0, out=tmp_path / "f1", figure=False)
+    meta = json.loads((tmp_path / "f1" / "learn.json").read_text())
+    meta["format"] = 1
+    (tmp_path / "f1" / "learn.json").write_text(json.dumps(meta))
+    with pytest.raises(LearnError, match="format 1.*new output folder"):
+        _tiny(env, iterations=0, out=tmp_path / "f1")
