@@ -34,7 +34,8 @@ Methods, each run by ``koopctl.evaluate`` in the real gymnasium environment on t
   bilinear, with LinearMPC L = 30; the learner's defaults, 6000 environment samples), once per
   learner seed in ``--learn-seeds`` (default 0 1), each into its resumable folder
   ``<out>/learn/<learner>_seed<s>``, evaluated on reset seeds = the evaluation seeds and hanging
-  seeds = the first 20 of them; the summary gets each learner's last iteration;
+  seeds = the first 20 of them; the summary gets the iteration each learner returns (the best
+  on its validation seeds), with every sample the run collected;
 - DDPG's learning curve: the policy after every ``--curve-every`` steps of the same training
   (``train_rl(checkpoints=...)``), evaluated on the learners' evaluation seeds. It is kept next
   to the shipped policy (``models/pendulum_ddpg/learning_curve.csv``) and recomputed (a DDPG
@@ -75,7 +76,7 @@ records). With ``--lander`` the same for LunarLanderContinuous-v3, into ``<out>/
   iterations of two controller episodes of 400 steps (``LANDER_LEARN``); evaluated on the
   table's seeds with the table's touchdown, the lander's own success test (landed between the
   flags). Folders ``<out>/lander/learn/<learner>_seed<s>``, figure
-  ``<out>/lander/learning_curves.png`` and ``learning_curves.csv``; the learners' last
+  ``<out>/lander/learning_curves.png`` and ``learning_curves.csv``; the learners' returned
   iterations join the lander summary.
 """
 from __future__ import annotations
@@ -471,8 +472,9 @@ def _learners(env, tag: str, a) -> list[tuple[str, str, object, object]]:
 
 def run_learners(env, a, tag: str = "pendulum", out: Path | None = None,
                  seeds: list[int] | None = None) -> tuple[list[dict], dict, pd.DataFrame]:
-    """The closed-loop learners: summary rows (last iteration), their histories by label, and
-    the last iteration's evaluation episodes (``episodes.csv`` rows, with ``method``).
+    """The closed-loop learners: summary rows (the returned iteration, best on validation), their
+    histories by label, and that iteration's evaluation episodes (``episodes.csv`` rows, with
+    ``method``).
 
     Pendulum: evaluated on reset = the study's seeds and hanging = the first 20 of them, the
     learner's defaults. Lander: on ``seeds`` from reset, with ``LANDER_LEARN``'s schedule.
@@ -489,8 +491,8 @@ def run_learners(env, a, tag: str = "pendulum", out: Path | None = None,
                        out=out / "learn" / folder, progress=not a.no_progress, **kw)
         h = res.history
         curves[label] = h
-        last = h.iloc[-1]
-        print(f"{label}: {int(last.env_samples)} samples, " + ", ".join(
+        last = h.iloc[res.best_iteration]  # the returned model: best on the validation seeds
+        print(f"{label}: {int(h.env_samples.iloc[-1])} samples, iteration {res.best_iteration}: " + ", ".join(
             f"{st} {last[f'return_{st}']:.1f} / {last[f'success_{st}']:.0%}" for st in ev)
             + f" ({time.perf_counter() - t0:.0f} s this run)")
         for st, sds in ev.items():
@@ -502,7 +504,7 @@ def run_learners(env, a, tag: str = "pendulum", out: Path | None = None,
                 "mean_return": last[f"return_{st}"], "std_return": last[f"std_{st}"],
                 "success_rate": last[f"success_{st}"],
                 "mean_steps_to_success": pd.to_numeric(g["steps_to_success"], errors="coerce").mean(),
-                "env_samples": int(last.env_samples),
+                "env_samples": int(h.env_samples.iloc[-1]),
                 "train_samples": int(last.get("fit_samples", last.env_samples)),
                 "train_time_s": round(float(h["fit_s"].sum()), 1),
                 "median_solve_ms": g["median_solve_ms"].median(),
