@@ -34,8 +34,10 @@ a finished run resumes with a larger budget, limit or patience, as with a larger
 **Transitions, not episodes.** Each iteration collects ``episodes × steps`` transitions: an
 episode that terminates early (a lander crash, a fallen pole) is followed by more episodes of
 the same iteration until that many transitions are in (``fill=True``; the last episode is cut
-to the count). With ``fill=False`` exactly ``episodes`` episodes are run, and a warning says
-when they were much shorter than ``steps``. ``max_env_samples`` caps the total: the iteration
+to the count). With ``fill=False`` exactly ``episodes`` episodes are run. Either way a
+:class:`~koopctl.envs.ShortEpisodesWarning` says when most of an iteration's episodes
+terminated much earlier than ``steps`` (the rule of :func:`koopctl.collect`, which collects
+by ``transitions=`` the way ``fill`` does). ``max_env_samples`` caps the total: the iteration
 that reaches it is cut at it. Where every episode runs its ``steps`` (the pendulum), both give
 the same episodes.
 
@@ -90,7 +92,7 @@ import numpy as np
 from ._validation import KoopctlError, check_positive_int
 from .data import Dataset
 
-__all__ = ["learn", "LearningResult", "LearnError", "LearnWarning", "default_evaluation",
+__all__ = ["learn", "LearningResult", "LearnError", "default_evaluation",
            "default_validation", "plot_learning_curves", "HISTORY_COLUMNS", "STOP_REASONS"]
 
 _FORMAT = 2
@@ -109,10 +111,6 @@ VALIDATION_SEED0 = 5000
 
 class LearnError(KoopctlError, ValueError):
     """Arguments or an output folder that :func:`learn` cannot run with; raised before any work."""
-
-
-class LearnWarning(UserWarning):
-    """Something in a :func:`learn` run the user should know: episodes much shorter than asked."""
 
 
 @dataclass
@@ -255,7 +253,7 @@ def _noisy(ctrl: Callable, env, rng, theta: float, sigma: float) -> Callable:
 def _collect(env, ctrl, iteration: int, episodes: int, steps: int, seed: int, start: str,
              forbidden: frozenset, theta: float, sigma: float, initial_policy: str = "random",
              fill: bool = True, budget: Optional[int] = None):
-    """Training episodes of one iteration: (states, inputs, env seeds, returns).
+    """Training episodes of one iteration: (states, inputs, env seeds, returns, terminated).
 
     ``fill``: episodes until ``episodes * steps`` transitions (the last one cut to the count);
     otherwise exactly ``episodes`` episodes. ``budget`` (transitions left) caps either.
@@ -266,7 +264,9 @@ def _collect(env, ctrl, iteration: int, episodes: int, steps: int, seed: int, st
     quota = episodes * steps if fill else None
     if budget is not None:
         quota = budget if quota is None else min(quota, budget)
-    S, U, seeds, returns = [], [], [], []
+    from .envs.episodes import _FIRST_STEP_LIMIT, _check_not_all_first_step
+
+    S, U, seeds, returns, term = [], [], [], [], []
     n = 0
     k = 0
     while (quota is None or n < quota) and (fill or k < episodes):
@@ -284,8 +284,13 @@ def _collect(env, ctrl, iteration: int, episodes: int, steps: int, seed: int, st
         U.append(out["inputs"])
         seeds.append(env_seed)
         returns.append(float(out["rewards"].sum()))
+        term.append(bool(out["terminated"]))
         n += out["inputs"].shape[0]
-    return S, U, seeds, returns
+        if k == _FIRST_STEP_LIMIT:
+            _check_not_all_first_step(env, [u.shape[0] for u in U], term, start, steps)
+    if k < _FIRST_STEP_LIMIT:
+        _check_not_all_first_step(env, [u.shape[0] for u in U], term, start, steps)
+    return S, U, seeds, returns, term
 
 
 # ---------------------------------------------------------------------------------- fitting
@@ -494,8 +499,9 @@ def learn(
         (``stop_reason="patience"``). Default: run every iteration.
     fill : bool
         Collect ``episodes * steps`` transitions per iteration, running more episodes when
-        episodes terminate early (default); False: exactly the given episodes, with a
-        :class:`LearnWarning` when they averaged under half of ``steps``.
+        episodes terminate early (default); False: exactly the given episodes. Either way a
+        :class:`~koopctl.envs.ShortEpisodesWarning` says when most episodes terminated much
+        earlier than ``steps`` (:func:`koopctl.collect`'s rule).
     out : path, optional
         Output folder: written after every iteration, resumed from when it exists.
     progress : bool
@@ -514,11 +520,13 @@ def learn(
     LearnError
         Bad arguments, validation seeds shared with the evaluation, an output folder written
         with other settings or in use.
+    ValueError
+        An env whose training episodes all terminate at their first step (nothing to learn).
     """
     import pandas as pd
     from tqdm.auto import tqdm
 
-    from .envs.episodes import _check_preset
+    from .envs.episodes import ShortEpisodesWarning, _check_preset
 
     env = _check_preset(env)
     template = _default_model() if model is None else model
@@ -637,15 +645,13 @@ def learn(
                 th, sg = ((initial_ou_theta, initial_ou_sigma) if it == 0 else (ou_theta, ou_sigma))
                 have = int(sum(u.shape[0] for u in U))
                 left = None if max_env_samples is None else max_env_samples - have
-                s_, u_, seeds_, rets = _collect(env, ctrl, it, n_ep, steps, seed, start, forbidden,
-                                                float(th), float(sg), initial_policy, fill, left)
+                s_, u_, seeds_, rets, term = _collect(env, ctrl, it, n_ep, steps, seed, start,
+                                                      forbidden, float(th), float(sg),
+                                                      initial_policy, fill, left)
                 new = int(sum(u.shape[0] for u in u_))
-                if not fill and new < 0.5 * n_ep * steps and (left is None or new < left):
-                    warnings.warn(
-                        f"learn: iteration {it}'s {len(u_)} episodes lasted {new / len(u_):.1f} "
-                        f"steps on average of steps={steps} ({new} transitions, not "
-                        f"{n_ep * steps}): they terminate early; fill=True collects more episodes "
-                        "until the count is reached", LearnWarning, stacklevel=2)
+                short = _short_message(env, it, [u.shape[0] for u in u_], term, steps, n_ep, fill)
+                if short is not None:
+                    warnings.warn(short, ShortEpisodesWarning, stacklevel=2)
                 S += s_
                 U += u_
                 env_seeds += seeds_
@@ -741,6 +747,27 @@ def _episodes(env, ctrl, seeds: Mapping[str, list], steps: int, it: int, prefix:
                                        if succ.notna().all() else float("nan"))
         fails += int(df["solver_failures"].sum())
     return row, frames, fails
+
+
+def _short_message(env, it: int, lengths: list, term: list, steps: int, episodes: int,
+                   fill: bool) -> Optional[str]:
+    """The ShortEpisodesWarning text, by :func:`koopctl.collect`'s rule: most episodes terminated,
+    after fewer than ``SHORT_EPISODE_FRACTION * steps`` steps on average."""
+    from .envs.episodes import SHORT_EPISODE_FRACTION
+
+    ended = [k for k, t in zip(lengths, term) if t]
+    if not ended or len(ended) < 0.5 * len(lengths):
+        return None
+    mean = float(np.mean(ended))
+    if mean >= SHORT_EPISODE_FRACTION * steps:
+        return None
+    size = (f"fill=True ran {len(lengths)} episodes for the {sum(lengths)} transitions" if fill
+            else f"the iteration has {sum(lengths)} transitions instead of {episodes * steps}; "
+                 "fill=True runs more episodes until the count is reached")
+    return (f"learn on {env.env_id}, iteration {it}: {len(ended)} of {len(lengths)} training "
+            f"episodes terminated early, after {mean:.1f} steps on average of steps={steps}; "
+            f"{size}. The data covers only the first steps after each reset; the closed-loop "
+            "iterations, or start='near_goal' where the preset offers it, reach further")
 
 
 def _best(rows: Sequence[Mapping]) -> int:

@@ -173,7 +173,8 @@ def main(argv=None) -> pd.DataFrame:
                     initial_episodes=10 if a.quick else 60, iterations=a.learn_iterations,
                     episodes_per_iteration=2 if a.quick else 10, steps=40 if a.quick else 100,
                     ou_sigma=0.1, seed=a.learn_seed,
-                    evaluation={"reset": [10000, 10001] if a.quick else list(range(10000, 10005))},
+                    validation={"reset": [10000, 10001] if a.quick else list(range(10000, 10005))},
+                    evaluation={},
                     evaluation_steps=steps, progress=False, figure=False)
             fit_s = time.perf_counter() - t0
             samples = int(res.history["env_samples"].iloc[-1])

@@ -282,9 +282,11 @@ def test_lander_learner_uses_the_lander_recipe():
     """On the lander: fitted on the upright free flight with the hover input, as models/lander_dkrc."""
     pytest.importorskip("Box2D")
     env = kc.make_env("LunarLanderContinuous-v3")
-    res = kc.learn(env, model=kc.KoopmanModel(kc.Identity(), ridge=1e-2), initial_episodes=3,
-                   initial_policy="uniform", iterations=0, steps=None, evaluation={"reset": [0]},
-                   evaluation_steps=50, progress=False)
+    with pytest.warns(kc.envs.ShortEpisodesWarning, match="fill=True ran"):  # crashes
+        res = kc.learn(env, model=kc.KoopmanModel(kc.Identity(), ridge=1e-2), initial_episodes=3,
+                       initial_policy="uniform", iterations=0, steps=None, evaluation={"reset": [0]},
+                       validation={"reset": [1]}, evaluation_steps=50, progress=False)
+    assert res.data.n_transitions == 3 * env.max_episode_steps  # fill: crashes cost episodes, not data
     flight = env.prepare_data(res.data)
     assert res.history["env_samples"].iloc[0] == res.data.n_transitions > flight.n_transitions
     assert res.history["fit_samples"].iloc[0] == flight.n_transitions
@@ -414,14 +416,15 @@ def test_stop_time_limit(env):
 def test_fill_keeps_the_transition_count_when_episodes_end_early():
     """InvertedPendulum-v5's random episodes end after a few steps: fill runs more of them."""
     pytest.importorskip("mujoco")
-    e = kc.make_env("InvertedPendulum-v5", goal=np.zeros(4), Q=np.eye(4), R=np.eye(1))
+    e = kc.make_env("InvertedPendulum-v5")
     kw = dict(model=kc.KoopmanModel(kc.Identity()), controller=lambda m: kc.LQR(m, e.Q, e.R),
               initial_episodes=2, iterations=0, steps=30, evaluation={}, validation={"reset": [5000]},
               evaluation_steps=20, progress=False)
-    full = kc.learn(e, **kw)
+    with pytest.warns(kc.envs.ShortEpisodesWarning, match="fill=True ran"):
+        full = kc.learn(e, **kw)
     lengths = [u.shape[0] for u in full.data.inputs]
     assert sum(lengths) == 60 == full.history["env_samples"].iloc[0] and len(lengths) > 2
-    with pytest.warns(kc.LearnWarning, match="terminate early"):
+    with pytest.warns(kc.envs.ShortEpisodesWarning, match="instead of 60; fill=True"):
         short = kc.learn(e, fill=False, **kw)
     assert short.data.n_trajectories == 2 and short.data.n_transitions < 30
     # the same seeded episodes: fill only adds episodes after them
@@ -455,3 +458,18 @@ def test_old_folder_format_is_refused(env, tmp_path):
     (tmp_path / "f1" / "learn.json").write_text(json.dumps(meta))
     with pytest.raises(LearnError, match="format 1.*new output folder"):
         _tiny(env, iterations=0, out=tmp_path / "f1")
+
+
+def test_episodes_that_end_at_their_first_step_are_refused():
+    """An env whose every episode terminates at once gives no dynamics: a clear error, not a loop."""
+    e = kc.make_env("Pendulum-v1")
+    step = e.step
+
+    def terminal(u):
+        x, r, _, trunc, info = step(u)
+        return x, r, True, trunc, info
+
+    e.step = terminal
+    with pytest.raises(ValueError, match="terminated at its first step"):
+        _tiny(e)
+    e.close()
