@@ -24,7 +24,7 @@ solver failures, solve times, samples, fit time), ``cartpole_swingup_episodes.cs
 episode) and ``cartpole_swingup.png`` (cos θ and x against time for the first episodes of the
 true-model MPC and of the best learned configuration). Seeds: evaluation resets
 ``seed_offset + 0 .. seed_offset + seeds - 1``; data and learner seeds are fixed (data seeds 0
-and 1, learner seed 0, learner evaluation seeds 10000-10004); their env seeds are 32-bit
+and 1, learner seed 0, learner validation seeds 10000-10004, which choose its returned iteration); their env seeds are 32-bit
 ``SeedSequence`` draws, and the study warns if one of them is an evaluation seed.
 """
 from __future__ import annotations
