@@ -176,3 +176,17 @@ def test_compiled_prestabilised_linear_mpc_equals_the_interpreted_one(tmp_path, 
         assert interp.last_success and comp.last_success
         x = A @ x + np.array([1.0, 0.5]) * u[0]
     assert np.abs(x).max() < 0.05  # held at the origin
+
+
+def test_scheduled_qp_warns_when_its_hessian_is_ill_conditioned():
+    s, w = ca.SX.sym("s", 1), ca.SX.sym("w", 1)
+    for lam, warns in ((2.0, True), (1.05, False)):
+        f = ca.Function("f", [s, w], [lam * s + w + 0.1 * w * s])  # bilinear: B(s) = 1 + 0.1 s
+        ocp = OptimalControlProblem(f, 30, np.eye(1), 0.1 * np.eye(1), terminal_weight="stage",
+                                    input_bounds=([-1.0], [1.0]))
+        with warnings.catch_warnings(record=True) as rec:
+            warnings.simplefilter("always")
+            qp = ocp.scheduled_qp()
+        got = [r for r in rec if issubclass(r.category, kc.ConditioningWarning)]
+        assert bool(got) == warns, (lam, qp.condition_number)
+        assert (qp.condition_number > 1e10) == warns

@@ -1301,6 +1301,18 @@ class ScheduledQP:
         const = ca.bilin(ca.DM(Q), y0, y0) + ca.bilin(Qb, y_free, y_free) + ca.bilin(ca.DM(P), yT_free, yT_free)
         data = ca.Function("scheduled_qp_data", [s0, Sb], [H, g, const, Bk])
         self._data = data
+        # the Hessian along the goal schedule (B_k = ∂f/∂w at s = 0): the conditioning check of
+        # CondensedQP, as a warning only (this QP is condensed anew every sample)
+        self.condition_number = _condition(np.array(data(zero_n, np.zeros((n, L)))[0]))
+        if not self.condition_number <= _COND_PRESTABILISE:
+            rho = float(np.max(np.abs(np.linalg.eigvals(A)), initial=0.0))
+            warnings.warn(
+                f"the scheduled QP's Hessian at the goal has condition number "
+                f"{self.condition_number:.1e} (threshold {_COND_PRESTABILISE:.0e}; inf: not positive "
+                f"definite in double precision): the drift's spectral radius is {rho:.4g}, so "
+                f"predictions grow by up to {rho ** L:.1e} over {L} steps. QP solves will fail or "
+                "be inaccurate. Remedies: a shorter horizon, or a model without these modes (see "
+                "koopctl.controllers.unstable_modes)", ConditioningWarning, stacklevel=5)
 
         self._qp = ocp._qp_solver(solver, solver_options, ca.Sparsity.dense(Lm, Lm))
         lo, hi = ocp.input_bounds
