@@ -12,13 +12,15 @@ forms, each under ``kc.LinearMPC`` and ``kc.NonlinearMPC`` (RTI), all fitted onc
 and ``kc.learn`` (the recipe that swings up: the current controller plus OU noise, σ = 0.1, in
 closed loop; ``KoopmanModel(Polynomial(3), form="bilinear", goal_width=1.0)``, the fit
 weighted towards the goal, under ``NonlinearMPC(prediction="relift")``; 60 random episodes
-then 4 iterations of 10 controller episodes of 100 steps; its history in
+then 4 iterations of 10 controller episodes of 100 steps, ``fill=False``: exactly these episodes,
+however early the cart leaves the track; its history in
 ``cartpole_swingup_learn_history.csv``); beside them ``kc.TrueModelMPC``, the
 same formulation with the env's own equations (``env.true_dynamics()``). Every controller has
 horizon ``--horizon``, the preset's Q and R and the terminal term ``--terminal``, so a row differs
 from the true-model row only in the model.
 
-Writes, next to this file unless ``--out`` is given: ``cartpole_swingup.csv`` (one row per
+Writes into ``--out`` (default ``results/cartpole_swingup``; the measured runs are kept in
+``docs/figures/cartpole_swingup/``): ``cartpole_swingup.csv`` (one row per
 configuration: success rate, mean and std of the return, its ratio to the true-model MPC's,
 solver failures, solve times, samples, fit time), ``cartpole_swingup_episodes.csv`` (one row per
 episode) and ``cartpole_swingup.png`` (cos θ and x against time for the first episodes of the
@@ -39,7 +41,7 @@ import pandas as pd
 
 import koopctl as kc
 
-HERE = Path(__file__).resolve().parent
+ROOT = Path(__file__).resolve().parent.parent
 ENV_ID = "CartPoleSwingUp-v0"
 
 
@@ -67,7 +69,7 @@ def _args(argv):
     p.add_argument("--learn-goal-width", type=float, default=1.0,
                    help="goal_width of the learner's model (1.0; see KoopmanModel)")
     p.add_argument("--figure-episodes", type=int, default=3)
-    p.add_argument("--out", type=Path, default=HERE)
+    p.add_argument("--out", type=Path, default=ROOT / "results" / "cartpole_swingup")
     p.add_argument("--quick", action="store_true")
     a = p.parse_args(argv)
     if a.quick:
@@ -172,7 +174,7 @@ def main(argv=None) -> pd.DataFrame:
                         prediction="relift"),
                     initial_episodes=10 if a.quick else 60, iterations=a.learn_iterations,
                     episodes_per_iteration=2 if a.quick else 10, steps=40 if a.quick else 100,
-                    ou_sigma=0.1, seed=a.learn_seed,
+                    ou_sigma=0.1, seed=a.learn_seed, fill=False,
                     validation={"reset": [10000, 10001] if a.quick else list(range(10000, 10005))},
                     evaluation={},
                     evaluation_steps=steps, progress=False, figure=False)
