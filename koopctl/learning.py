@@ -753,18 +753,16 @@ def _short_message(env, it: int, lengths: list, term: list, steps: int, episodes
                    fill: bool) -> Optional[str]:
     """The ShortEpisodesWarning text, by :func:`koopctl.collect`'s rule: most episodes terminated,
     after fewer than ``SHORT_EPISODE_FRACTION * steps`` steps on average."""
-    from .envs.episodes import SHORT_EPISODE_FRACTION
+    from .envs.episodes import short_episodes
 
-    ended = [k for k, t in zip(lengths, term) if t]
-    if not ended or len(ended) < 0.5 * len(lengths):
+    short = short_episodes(lengths, term, steps)
+    if short is None:
         return None
-    mean = float(np.mean(ended))
-    if mean >= SHORT_EPISODE_FRACTION * steps:
-        return None
+    n_ended, mean = short
     size = (f"fill=True ran {len(lengths)} episodes for the {sum(lengths)} transitions" if fill
             else f"the iteration has {sum(lengths)} transitions instead of {episodes * steps}; "
                  "fill=True runs more episodes until the count is reached")
-    return (f"learn on {env.env_id}, iteration {it}: {len(ended)} of {len(lengths)} training "
+    return (f"learn on {env.env_id}, iteration {it}: {n_ended} of {len(lengths)} training "
             f"episodes terminated early, after {mean:.1f} steps on average of steps={steps}; "
             f"{size}. The data covers only the first steps after each reset; the closed-loop "
             "iterations, or start='near_goal' where the preset offers it, reach further")

@@ -7,7 +7,7 @@ import math
 import time
 import warnings
 from collections import Counter
-from typing import Any, Callable, Iterable, Optional, Union
+from typing import Any, Callable, Iterable, Optional, Sequence, Union
 
 import numpy as np
 
@@ -397,22 +397,36 @@ def _check_not_all_first_step(env: EnvPreset, lengths: list, term: list, start: 
         )
 
 
-def _short_episodes_message(env: EnvPreset, lengths: list, term: list, steps: int, start: str,
-                            kind: str, budget: Optional[int]) -> Optional[str]:
-    """The ShortEpisodesWarning text when terminated episodes are much shorter than ``steps``."""
+def short_episodes(lengths: Sequence[int], term: Sequence[bool], steps: int
+                   ) -> Optional[tuple[int, float]]:
+    """The short-episode rule of :class:`ShortEpisodesWarning`, shared with :func:`koopctl.learn`.
+
+    Returns ``(n_terminated, mean_length_of_those)`` when at least half the episodes terminated
+    and those averaged under ``SHORT_EPISODE_FRACTION * steps`` steps, else None.
+    """
     ended = [k for k, t in zip(lengths, term) if t]
     if not ended or len(ended) < 0.5 * len(lengths):
         return None
     mean = float(np.mean(ended))
     if mean >= SHORT_EPISODE_FRACTION * steps:
         return None
+    return len(ended), mean
+
+
+def _short_episodes_message(env: EnvPreset, lengths: list, term: list, steps: int, start: str,
+                            kind: str, budget: Optional[int]) -> Optional[str]:
+    """The ShortEpisodesWarning text when terminated episodes are much shorter than ``steps``."""
+    short = short_episodes(lengths, term, steps)
+    if short is None:
+        return None
+    n_ended, mean = short
     if budget is None:
         size = (f"the data set has {sum(lengths)} transitions instead of {len(lengths) * steps}; "
                 "pass transitions= to collect by a budget")
     else:
         size = f"the budget of {budget} transitions took {len(lengths)} episodes"
     return (
-        f"{env.env_id}: {len(ended)} of {len(lengths)} episodes terminated early, after "
+        f"{env.env_id}: {n_ended} of {len(lengths)} episodes terminated early, after "
         f"{mean:.1f} steps on average of the {steps} asked (policy {kind!r}, start {start!r}); "
         f"{size}. The data covers only the first steps after each reset: start near the goal "
         "(start='near_goal' where the preset offers it), collect with a stabilising controller "
