@@ -79,6 +79,28 @@ def _angle_normalize(th):
     return th - 2 * math.pi * ca.floor((th + math.pi) / (2 * math.pi))
 
 
+def _best_first_solve(ctrl: _PlanController, s0: np.ndarray, guesses: Any) -> tuple[Any, int]:
+    """Solve from each first guess (no plan yet): the cheapest success, else the last answer,
+    and the iterations summed over the solves."""
+    best, sol, iters = None, None, 0
+    for W0 in guesses:
+        sol = ctrl.transcription.solve(s0, ctrl.ocp.rollout(s0, W0), W0)
+        iters += max(sol.iterations, 0)
+        if sol.success and (best is None or sol.cost < best.cost):
+            best = sol
+    return (best if best is not None else sol), iters
+
+
+def _finish(ctrl: _PlanController, sol: Any, iters: int, shifted: Any) -> np.ndarray:
+    """Record the iterations; fall back on a failed solve, else accept the plan clipped to the
+    bounds (removing IPOPT's bound relaxation, ≤ 1e-6)."""
+    ctrl.last_iterations = int(iters)
+    if not sol.success:
+        return ctrl._fallback(sol.status, shifted)
+    sol.W = np.clip(sol.W, ctrl._v_lo, ctrl._v_hi)
+    return ctrl._accept(sol)
+
+
 class OracleMPC(_PlanController):
     """MPC with the true Pendulum-v1 model and the environment's exact cost (an upper reference).
 
@@ -241,14 +263,8 @@ class OracleMPC(_PlanController):
         ocp = self.ocp
         s0 = self.to_phase(x)
         if self._plan_W is None:
-            best, shifted = None, None
-            iters = 0
-            for W0 in self._guesses(s0, ocp.horizon):
-                sol = self.transcription.solve(s0, ocp.rollout(s0, W0), W0)
-                iters += max(sol.iterations, 0)
-                if sol.success and (best is None or sol.cost < best.cost):
-                    best = sol
-            sol = best if best is not None else sol
+            shifted = None
+            sol, iters = _best_first_solve(self, s0, self._guesses(s0, ocp.horizon))
         else:
             shifted = self._shifted()
             S0, W0 = shifted
@@ -256,11 +272,7 @@ class OracleMPC(_PlanController):
             s0[0] += 2 * math.pi * round((S0[0, 0] - s0[0]) / (2 * math.pi))
             sol = self.transcription.solve(s0, S0, W0)
             iters = sol.iterations
-        self.last_iterations = int(iters)
-        if not sol.success:
-            return self._fallback(sol.status, shifted)
-        sol.W = np.clip(sol.W, self._v_lo, self._v_hi)  # remove IPOPT's bound relaxation (≤ 1e-6)
-        return self._accept(sol)
+        return _finish(self, sol, iters, shifted)
 
     def __repr__(self) -> str:
         return f"OracleMPC(horizon={self.ocp.horizon}, solver={self.transcription.solver!r})"
@@ -407,26 +419,15 @@ class TrueModelMPC(_PlanController):
         return cands[: self.n_starts]
 
     def _control(self, x: np.ndarray) -> np.ndarray:
-        ocp = self.ocp
         shifted = None
         if self._plan_W is None:
-            best, sol, iters = None, None, 0
-            for W0 in self._first_guesses():
-                sol = self.transcription.solve(x, ocp.rollout(x, W0), W0)
-                iters += max(sol.iterations, 0)
-                if sol.success and (best is None or sol.cost < best.cost):
-                    best = sol
-            sol = best if best is not None else sol
+            sol, iters = _best_first_solve(self, x, self._first_guesses())
         else:
             shifted = self._shifted()
             S0, W0 = shifted
             sol = self.transcription.solve(x, S0, W0)
             iters = max(sol.iterations, 0)
-        self.last_iterations = int(iters)
-        if not sol.success:
-            return self._fallback(sol.status, shifted)
-        sol.W = np.clip(sol.W, self._v_lo, self._v_hi)  # remove IPOPT's bound relaxation (≤ 1e-6)
-        return self._accept(sol)
+        return _finish(self, sol, iters, shifted)
 
     def __repr__(self) -> str:
         return (f"TrueModelMPC(horizon={self.ocp.horizon}, solver={self.transcription.solver!r}, "
