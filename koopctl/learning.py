@@ -211,13 +211,34 @@ def _default_model():
     return KoopmanModel(Polynomial(2), form="bilinear")
 
 
+_DEFAULT_HORIZONS = (30, 25, 20, 15, 10, 5)
+
+
 def _default_controller(env) -> Callable[[Any], Any]:
+    """``LinearMPC(model, L, env.Q, env.R, env.action_bounds)`` at the longest L of
+    :data:`_DEFAULT_HORIZONS` whose condensed Hessian is conditioned within
+    :data:`~koopctl.controllers.ocp.CONDITION_LIMIT`.
+
+    A lift with unstable modes makes the Hessian grow like ρ(A)^{2L}; past the limit the QP is
+    not positive definite in double precision and most solves fail (on InvertedPendulum-v5 the
+    refits' bilinear QP at L = 30 failed 67–93 % of its solves; see the issue-17 notes). The
+    horizon then shortens with the model, never per environment.
+    """
     from .controllers import LinearMPC
+    from .controllers.ocp import CONDITION_LIMIT
+    from ._validation import ConditioningWarning
 
     def controller(model):
-        return LinearMPC(model, 30, env.Q, env.R, env.action_bounds)
+        for L in _DEFAULT_HORIZONS[:-1]:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", ConditioningWarning)
+                ctrl = LinearMPC(model, L, env.Q, env.R, env.action_bounds)
+            if ctrl.qp.condition_number <= CONDITION_LIMIT:
+                return ctrl
+        return LinearMPC(model, _DEFAULT_HORIZONS[-1], env.Q, env.R, env.action_bounds)
 
-    controller.__qualname__ = "LinearMPC(model, 30, env.Q, env.R, env.action_bounds)"
+    controller.__qualname__ = ("LinearMPC(model, L, env.Q, env.R, env.action_bounds), L the longest of "
+                               f"{_DEFAULT_HORIZONS} conditioned within 1e10")
     return controller
 
 
@@ -448,7 +469,10 @@ def learn(
         Default ``KoopmanModel(Polynomial(2), form="bilinear")``.
     controller : callable, optional
         ``controller(model) -> ctrl``, the controller built on each fitted model. Default
-        ``LinearMPC(model, 30, env.Q, env.R, env.action_bounds)``.
+        ``LinearMPC(model, L, env.Q, env.R, env.action_bounds)`` with L the longest of
+        30, 25, 20, 15, 10 whose QP Hessian is conditioned within
+        :data:`koopctl.controllers.ocp.CONDITION_LIMIT` (else 5): a lift with unstable modes
+        makes longer QPs unsolvable (``result.controller.ocp.horizon`` is the one chosen).
     initial_episodes : int
         Episodes of the random actor (with OU noise) before the first fit (with ``fill``:
         ``initial_episodes * steps`` transitions of it).

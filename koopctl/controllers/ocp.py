@@ -915,7 +915,9 @@ class OptimalControlProblem:
 #: (``prestabilise="auto"``): measured on z⁺ = λz + v condensed over 30 steps, DAQP's certified
 #: answers agreed with qpOASES' to ≤ 3e-6 up to 9e9 and differed by 3e-4 at 3e11; from about
 #: 1e16 the Hessian formed in double precision is indefinite and DAQP fails every solve.
-_COND_PRESTABILISE = 1e10
+CONDITION_LIMIT = 1e10
+"""Condition number of a condensed QP's Hessian above which it is pre-stabilised or warned about."""
+_COND_PRESTABILISE = CONDITION_LIMIT
 
 
 def _condition(H: np.ndarray) -> float:
