@@ -915,6 +915,23 @@ class OptimalControlProblem:
 #: (``prestabilise="auto"``): measured on z⁺ = λz + v condensed over 30 steps, DAQP's certified
 #: answers agreed with qpOASES' to ≤ 3e-6 up to 9e9 and differed by 3e-4 at 3e11; from about
 #: 1e16 the Hessian formed in double precision is indefinite and DAQP fails every solve.
+def _propagation(A: np.ndarray, B: np.ndarray, f0: np.ndarray, L: int
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """S_k = Φ_k s0 + Γ_k vec(W) + c_k for s⁺ = A s + B w + f0: (Φ (L+1, n, n), Γ (L+1, n, L·m),
+    c (L+1, n)), the condensing of :class:`CondensedQP` (A the open or the pre-stabilised loop)."""
+    n, m = B.shape
+    Phi = np.zeros((L + 1, n, n))
+    Gam = np.zeros((L + 1, n, L * m))
+    cvec = np.zeros((L + 1, n))
+    Phi[0] = np.eye(n)
+    for k in range(L):
+        Phi[k + 1] = A @ Phi[k]
+        Gam[k + 1] = A @ Gam[k]
+        Gam[k + 1][:, k * m:(k + 1) * m] += B
+        cvec[k + 1] = A @ cvec[k] + f0
+    return Phi, Gam, cvec
+
+
 CONDITION_LIMIT = 1e10
 """Condition number of a condensed QP's Hessian above which it is pre-stabilised or warned about."""
 _COND_PRESTABILISE = CONDITION_LIMIT
@@ -981,15 +998,7 @@ class CondensedQP:
         Lm = L * m
         # S_k = Φ_k s0 + Γ_k vec(W) + c_k, then the quadratic objective in vec(W) (numerically:
         # for an affine problem every Jacobian is a constant)
-        Phi = np.zeros((L + 1, n, n))
-        Gam = np.zeros((L + 1, n, Lm))
-        cvec = np.zeros((L + 1, n))
-        Phi[0] = np.eye(n)
-        for k in range(L):
-            Phi[k + 1] = A @ Phi[k]
-            Gam[k + 1] = A @ Gam[k]
-            Gam[k + 1][:, k * m:(k + 1) * m] += B
-            cvec[k + 1] = A @ cvec[k] + f0
+        Phi, Gam, cvec = _propagation(A, B, f0, L)
         H = 2 * np.kron(np.eye(L), R)
         G = np.zeros((Lm, n))
         g0 = np.zeros(Lm)
@@ -1102,15 +1111,7 @@ class CondensedQP:
         except SolverError:
             return None
         Ac = A - B @ K
-        Phi = np.zeros((L + 1, n, n))
-        Gam = np.zeros((L + 1, n, Lm))
-        cvec = np.zeros((L + 1, n))
-        Phi[0] = np.eye(n)
-        for k in range(L):
-            Phi[k + 1] = Ac @ Phi[k]
-            Gam[k + 1] = Ac @ Gam[k]
-            Gam[k + 1][:, k * m:(k + 1) * m] += B
-            cvec[k + 1] = Ac @ cvec[k] + f0
+        Phi, Gam, cvec = _propagation(Ac, B, f0, L)
         Mv = np.zeros((Lm, Lm))
         Nv = np.zeros((Lm, n))
         cv = np.zeros(Lm)
