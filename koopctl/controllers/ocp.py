@@ -757,6 +757,20 @@ class OptimalControlProblem:
         funs = (self.dynamics, self.cost_output, self.terminal_output)
         return ca.MX if any(f.is_a("MXFunction") for f in funs) else ca.SX
 
+    def _linearisations(self) -> dict[str, Any]:
+        """One stage's symbols s, w, f(s, w), h(s), h_T(s) (in :attr:`_symbol`) and the Functions
+        ``stage_linearisation`` (s, w) -> (f, ∂f/∂s, ∂f/∂w, h, ∂h/∂s) and
+        ``terminal_linearisation`` s -> (h_T, ∂h_T/∂s), shared by the RTI and the SQP."""
+        X = self._symbol
+        s, w = X.sym("s", self.n_state), X.sym("w", self.n_input)
+        f = self.dynamics(s, w)
+        h = self.cost_output(s)
+        hT = self.terminal_output(s)
+        lin = ca.Function("stage_linearisation", [s, w],
+                          [f, ca.jacobian(f, s), ca.jacobian(f, w), h, ca.jacobian(h, s)])
+        linT = ca.Function("terminal_linearisation", [s], [hT, ca.jacobian(hT, s)])
+        return {"s": s, "w": w, "f": f, "h": h, "hT": hT, "functions": (lin, linT)}
+
     def _rti_data_function(self, shooting: str = "single") -> ca.Function:
         """Condensed Gauss–Newton QP of the problem linearised along (S_lin, W_lin).
 
@@ -768,14 +782,7 @@ class OptimalControlProblem:
         """
         n, m, L = self.n_state, self.n_input, self.horizon
         p, pT = self.cost_output.size1_out(0), self.terminal_output.size1_out(0)
-        X = self._symbol
-        s, w = X.sym("s", n), X.sym("w", m)
-        f = self.dynamics(s, w)
-        h = self.cost_output(s)
-        hT = self.terminal_output(s)
-        lin = ca.Function("stage_linearisation", [s, w],
-                          [f, ca.jacobian(f, s), ca.jacobian(f, w), h, ca.jacobian(h, s)])
-        linT = ca.Function("terminal_linearisation", [s], [hT, ca.jacobian(hT, s)])
+        lin, linT = self._linearisations()["functions"]
         lin_map = lin.map(L)
 
         condense = self._condense_function(p, pT)

@@ -38,7 +38,7 @@ from typing import Any, Optional
 import casadi as ca
 import numpy as np
 
-from .._validation import ShapeError, as_1d, check_positive_int
+from .._validation import as_1d, check_positive_int
 from .ocp import (OCPSolution, OptimalControlProblem, _Buffered, _certify, _input_guess,
                   _refuse_state_bounds, box_qp_residual)
 
@@ -117,16 +117,10 @@ class SequentialQP:
     def _data_function(self, exact: bool) -> ca.Function:
         ocp = self.ocp
         n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
-        Lm = L * m
         p, pT = ocp.cost_output.size1_out(0), ocp.terminal_output.size1_out(0)
-        X = ocp._symbol
-        s, w = X.sym("s", n), X.sym("w", m)
-        f = ocp.dynamics(s, w)
-        h = ocp.cost_output(s)
-        hT = ocp.terminal_output(s)
-        lin = ca.Function("stage_linearisation", [s, w],
-                          [f, ca.jacobian(f, s), ca.jacobian(f, w), h, ca.jacobian(h, s)])
-        linT = ca.Function("terminal_linearisation", [s], [hT, ca.jacobian(hT, s)])
+        pieces = ocp._linearisations()
+        s, w, f, h, hT = (pieces[k] for k in ("s", "w", "f", "h", "hT"))
+        lin, linT = pieces["functions"]
         condense = ocp._condense_function(p, pT)
         s0m = ca.MX.sym("s0", n)
         Wm = ca.MX.sym("W", m, L)
