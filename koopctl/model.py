@@ -70,7 +70,7 @@ class KoopmanModel:
     ----------
     form_ : koopctl.forms.ModelForm
         The fitted form: the lifted step as a CasADi expression, its numpy evaluation and its
-        Jacobians (controllers use these, never A_ and B_ by name).
+        Jacobians (controllers use these, never ``A_`` and ``B_`` by name).
     dictionary_ : Dictionary
         The fitted copy of ``dictionary``.
     A_ : ndarray, (N, N)

@@ -48,7 +48,7 @@ class LQR(Controller):
     entries are tied to each other (cos θ and sin θ of one angle) has a direction the data never
     leaves, and A_x is arbitrary along it: there the state gain and the state spectral radius
     describe that direction too, and the lifted gain is usually the better one; and a lifted
-    gain that holds the state despite a marginal extra lifted mode (|λ| ≈ 1) is kept
+    gain that holds the state despite a marginal extra lifted mode (``|λ| ≈ 1``) is kept
     (``studies/lift_scaling.py`` measures both gains).
 
     With ``bounds`` the input is **saturated**: the unconstrained LQR input is clipped into

@@ -345,7 +345,7 @@ class LinearMPC(_PlanController):
 class NonlinearMPC(_PlanController):
     """Nonlinear MPC with the model's own nonlinear step, in one of two predictions.
 
-    ``prediction="relift"`` (the state re-lifted every stage): from the measured x,
+    ``prediction="relift"`` (the state re-lifted every stage): from the measured x::
 
         min Σ_{k<L} (x_k − x*)ᵀ Q (x_k − x*) + v_kᵀ R v_k + (terminal term at x_L)
         s.t. x_{k+1} = x* + C F(z(x_k), v_k),  z(x) = Ψ(x) − Ψ(x*),
@@ -435,7 +435,7 @@ class NonlinearMPC(_PlanController):
         on z(x_L). Which is better depends on the model: on the shipped DKRC pendulum model
         (L = 30, reset seeds 0–7) the mean return was −440 with ``"stage"`` against −1639 with
         ``"dare"``, whose P has eigenvalues up to 4e8 (a weakly controllable lifted mode with
-        |λ| > 1) and then dominates the objective; on the DKRC lander ``"dare"`` landed 20 of
+        ``|λ| > 1``) and then dominates the objective; on the DKRC lander ``"dare"`` landed 20 of
         20 tuning games and ``"stage"`` none (measured in ``studies/lunar_lander.py``). When
         the DARE has no stabilising solution the default falls back to ``"stage"`` with a
         :class:`~koopctl.TerminalWeightWarning`.

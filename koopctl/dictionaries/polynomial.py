@@ -23,7 +23,7 @@ class Polynomial(Dictionary):
     include_state : bool
         Put the state (the degree-1 monomials) first in the lift.
     standardize : bool
-        Take the monomials of the standardised state s = (x − shift_) / scale_ (each entry's
+        Take the monomials of the standardised state s = (x − ``shift_``) / ``scale_`` (each entry's
         mean and standard deviation on the training data, floored for entries that hardly vary;
         :func:`~koopctl.dictionaries.base.standardisation`) instead of the raw state. The state
         itself, when included, stays raw, so the lift still contains it exactly. With all

@@ -108,8 +108,10 @@ class EnvPreset:
     observation, input = action, goal, Q and R given by the caller); a registered preset
     (:func:`koopctl.envs.register_preset`) is a subclass that overrides some of the hooks below.
 
-    Subclass hooks (all optional)
-    -----------------------------
+    Notes
+    -----
+    Subclass hooks, all optional:
+
     kind : str
         A short name (``"pendulum"``, ``"lander"``, ``"generic"``).
     starts : tuple of str
