@@ -5,6 +5,7 @@ any preset with ``true_dynamics()``). Every controller maps a state to a bounded
 ``last_iterations`` and ``last_solve_time``.
 """
 from .base import Controller, TimedController
+from .estimation import DisturbanceEstimator
 from .lqr import LQR
 from .mpc import LinearMPC, NonlinearMPC
 from .ocp import (
@@ -28,7 +29,7 @@ from .sqp import SequentialQP
 from .oracle import OracleMPC, TrueModelMPC, pendulum_dynamics, pendulum_linearisation
 
 __all__ = [
-    "Controller", "TimedController", "LQR", "LinearMPC", "NonlinearMPC", "OracleMPC", "TrueModelMPC",
+    "Controller", "TimedController", "DisturbanceEstimator", "LQR", "LinearMPC", "NonlinearMPC", "OracleMPC", "TrueModelMPC",
     "OptimalControlProblem", "OCPSolution", "CondensedQP", "RealTimeIteration", "MultipleShooting",
     "SingleShooting", "ScheduledQP", "SequentialQP",
     "DareSolution", "solve_dare", "terminal_dare", "unstable_modes", "box_qp_residual",

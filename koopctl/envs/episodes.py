@@ -444,6 +444,8 @@ def evaluate(
     progress: bool = True,
     return_trajectories: bool = False,
     phases: bool = True,
+    obs_noise: Any = 0.0,
+    obs_seed: int = 0,
 ):
     """Run a controller in the real gymnasium environment, one episode per seed.
 
@@ -481,6 +483,15 @@ def evaluate(
     phases : bool
         Apply the preset's phases (default; see :func:`rollout`). False runs the controller
         alone (on the lander: no touchdown, so every Koopman controller hovers above the pad).
+    obs_noise : float or array_like (n,)
+        Standard deviation of Gaussian measurement noise (per state entry, or one for all):
+        the controller is called with the observation x_t + σ ε_t, ε_t ~ N(0, I), while the
+        env runs on, and the return, success, phases and recorded ``states`` are computed from,
+        the true state. 0 (default) calls the controller with the true state, bit for bit as
+        without the argument.
+    obs_seed : int
+        Seeds the noise: episode ``seed`` draws from ``numpy.random.default_rng([obs_seed,
+        seed])``, so a run is reproducible and each episode's noise is its own.
 
     Returns
     -------
@@ -494,7 +505,13 @@ def evaluate(
         ``median_solve_ms``, ``max_solve_ms`` and ``final_<state name>`` for each state entry.
     trajectories : list of dict, only if ``return_trajectories``
         Per episode: ``seed``, ``states`` (T + 1, n), ``inputs`` (T, m), ``raw_inputs`` (T, m),
-        ``rewards`` (T,), ``solve_ms`` (T,), ``phases`` (T,).
+        ``rewards`` (T,), ``solve_ms`` (T,), ``phases`` (T,), ``observations`` (T, n) (what the
+        controller was called with: the states plus the noise).
+
+    Raises
+    ------
+    ShapeError, ValueError
+        ``obs_noise`` of the wrong size, negative or not finite.
     """
     import pandas as pd
 
@@ -509,13 +526,15 @@ def evaluate(
         raise ValueError("evaluate needs at least one seed")
     if steps is not None:
         steps = check_positive_int(steps, "steps")
+    noise = _obs_noise(obs_noise, env.n_state)
+    obs_seed = check_positive_int(obs_seed, "obs_seed", minimum=0)
 
     rows, trajectories = [], []
     with warnings.catch_warnings():
         # the controller's own failure warning, once per episode, is folded into one below
         warnings.filterwarnings("ignore", category=SolverFailureWarning)
         calls = _evaluate_episodes(env, ctrl, seeds, start, steps, progress, return_trajectories,
-                                   phases, rows, trajectories)
+                                   phases, rows, trajectories, noise, obs_seed)
     df = pd.DataFrame(rows)
     n_steps, n_fail = int(sum(calls)), int(df["solver_failures"].sum())
     if n_steps and n_fail > FAILURE_WARN_RATE * n_steps:
@@ -534,17 +553,32 @@ def evaluate(
     return (df, trajectories) if return_trajectories else df
 
 
+def _obs_noise(obs_noise: Any, n: int) -> Optional[np.ndarray]:
+    """The measurement noise's standard deviations (n,), or None for none."""
+    sd = np.asarray(obs_noise, dtype=np.float64)
+    if sd.ndim == 0:
+        sd = np.full(n, float(sd))
+    sd = as_1d(sd, "obs_noise", n)
+    if np.any(sd < 0):
+        raise ValueError(f"obs_noise must be >= 0 (standard deviations), got {sd}")
+    return None if not np.any(sd > 0) else sd
+
+
 def _evaluate_episodes(env, ctrl, seeds, start, steps, progress, return_trajectories, phases,
-                       rows, trajectories) -> list[int]:
+                       rows, trajectories, noise=None, obs_seed=0) -> list[int]:
     """:func:`evaluate`'s episode loop: appends one row (and trajectory) per seed; returns the
     number of controller calls of each episode."""
     from tqdm.auto import tqdm
 
     calls = []
     for s in tqdm(seeds, desc=f"evaluate {env.env_id}", disable=not progress):
-        solve_ms, ok_flags, statuses, iters = [], [], [], []
+        solve_ms, ok_flags, statuses, iters, observed = [], [], [], [], []
+        rng = None if noise is None else np.random.default_rng([obs_seed, s])
 
         def pol(x):
+            if rng is not None:
+                x = x + noise * rng.standard_normal(x.shape[0])
+            observed.append(x)
             t0 = time.perf_counter()
             u = ctrl(x)
             wall = time.perf_counter() - t0
@@ -592,5 +626,6 @@ def _evaluate_episodes(env, ctrl, seeds, start, steps, progress, return_trajecto
             trajectories.append({
                 "seed": s, "states": X, "inputs": out["inputs"], "raw_inputs": out["raw_inputs"],
                 "rewards": out["rewards"], "solve_ms": ms, "phases": out["phases"],
+                "observations": np.asarray(observed, dtype=np.float64).reshape(-1, env.n_state),
             })
     return calls
