@@ -1,4 +1,4 @@
-"""Controllers: one optimal control formulation (ocp.py), and LQR, linear MPC, nonlinear MPC and
+"""Controllers: one optimal control formulation (the ocp/ subpackage), and LQR, linear MPC, nonlinear MPC and
 true-model oracles built on it (:class:`OracleMPC` for Pendulum-v1, :class:`TrueModelMPC` for
 any preset with ``true_dynamics()``). Every controller maps a state to a bounded input,
 ``u = ctrl(x)``, and reports its last solve in ``last_success``, ``last_status``,

@@ -33,14 +33,17 @@ reported as failed (``success`` False, the reason in ``status``) with the last i
 from __future__ import annotations
 
 import time
-from typing import Any, Optional
+from typing import TYPE_CHECKING, Any, Optional
 
 import casadi as ca
 import numpy as np
 
 from .._validation import as_1d, check_positive_int
-from .ocp import (OCPSolution, OptimalControlProblem, _Buffered, _certify, _input_guess,
-                  _refuse_state_bounds, box_qp_residual)
+from .ocp.qp import _Buffered, _certify, box_qp_residual
+from .ocp.solution import OCPSolution, _input_guess, _refuse_state_bounds
+
+if TYPE_CHECKING:  # hints only: the problem imports this module to build it
+    from .ocp.problem import OptimalControlProblem
 
 __all__ = ["SequentialQP", "HESSIANS"]
 

@@ -1,0 +1,171 @@
+"""Multiple shooting: states and inputs as decision variables, solved by an NLP or a structured QP plugin."""
+from __future__ import annotations
+
+import time
+from typing import TYPE_CHECKING, Any, Optional
+
+import casadi as ca
+import numpy as np
+
+from ..._validation import ShapeError, as_1d
+from .qp import NLP_SOLVER_OPTIONS, QP_SOLVER_OPTIONS, _Buffered, _merge, _stat_iterations, _stat_status
+from .solution import OCPSolution, _check_input_bounds, _input_guess
+
+if TYPE_CHECKING:  # hints only: a transcription never imports the problem at run time
+    from .problem import OptimalControlProblem
+
+
+class MultipleShooting:
+    """States × time and inputs × time decision variables, interleaved ``[s_0, w_0, ..., s_L]``.
+
+    The equality constraints are the gaps f(s_k, w_k) − s_{k+1} = 0 in stage order; s_0 is fixed
+    through its bounds (lbx = ubx = ŝ), the inputs and states carry their box bounds. An NLP
+    plugin (``"ipopt"``, ``"sqpmethod"``, ``"fatrop"``, ...) solves any problem; a QP plugin
+    (``"hpipm"``, ``"osqp"``, ...) can solve a linear-quadratic one (this sparse QP is what
+    HPIPM and FATROP are built for; for everything else the condensed QP is faster).
+
+    Parameters
+    ----------
+    ocp : OptimalControlProblem
+    solver : str
+        NLP plugin, or QP plugin for a linear-quadratic problem.
+    solver_options : dict, optional
+        Merged over :data:`NLP_SOLVER_OPTIONS` / :data:`QP_SOLVER_OPTIONS` ``[solver]``.
+    bound_tol : float
+        A solution whose inputs leave the bounds by more than ``bound_tol · (1 + max |bound|)``
+        is rejected (interior-point solvers relax bounds by about 1e-8).
+
+    Attributes
+    ----------
+    function : casadi.Function
+        ``multiple_shooting(s0, S_guess, W_guess, lam_x0, lam_g0) -> (S, W, cost, lam_x, lam_g)``
+        with S (n, L+1), W (m, L), multipliers as vectors.
+    """
+
+    def __init__(self, ocp: OptimalControlProblem, solver: str = "ipopt",
+                 solver_options: Optional[dict[str, Any]] = None, bound_tol: float = 1e-6) -> None:
+        self.ocp = ocp
+        self.solver = solver
+        self.bound_tol = float(bound_tol)
+        n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
+        X = ocp._symbol
+        Sv = [X.sym(f"s_{k}", n) for k in range(L + 1)]
+        Wv = [X.sym(f"w_{k}", m) for k in range(L)]
+        x = ca.vertcat(*[v for k in range(L) for v in (Sv[k], Wv[k])], Sv[L])
+        S = ca.horzcat(*Sv)   # states × time
+        W = ca.horzcat(*Wv)   # inputs × time
+        J = ocp.stage_costs()(S, W)
+        gaps = ca.vertcat(*[ocp.dynamics(Sv[k], Wv[k]) - Sv[k + 1] for k in range(L)])
+        prob = {"x": x, "f": J, "g": gaps}
+        if isinstance(solver, str) and ca.has_nlpsol(solver) and solver not in QP_SOLVER_OPTIONS:
+            opts = _merge(NLP_SOLVER_OPTIONS.get(solver, {}), solver_options)
+            if solver == "fatrop":
+                opts.setdefault("structure_detection", "auto")
+            opts.setdefault("error_on_fail", False)
+            self._solver = ca.nlpsol("ms", solver, prob, opts)
+            self.kind = "nlp"
+        elif isinstance(solver, str) and ca.has_conic(solver):
+            if not ocp.is_linear_quadratic:
+                raise ValueError(f"{solver} is a QP plugin but the problem is not linear-quadratic; "
+                                 "use an NLP plugin such as 'ipopt'")
+            opts = _merge(QP_SOLVER_OPTIONS.get(solver, {}), solver_options)
+            if solver == "qpoases":
+                opts["sparse"] = True
+                opts.pop("hessian_type", None)
+            if solver == "hpipm":
+                opts.setdefault("N", L)
+                opts.setdefault("nx", [n] * (L + 1))
+                opts.setdefault("nu", [m] * L + [0])
+                opts.setdefault("ng", [0] * (L + 1))
+            if solver == "fatrop":
+                opts.setdefault("N", L)
+                opts.setdefault("nx", [n] * (L + 1))
+                opts.setdefault("nu", [m] * L + [0])
+                opts.setdefault("ng", [0] * (L + 1))
+            opts.setdefault("error_on_fail", False)
+            # the QP's constant data, so the conic is called directly (its stats stay readable)
+            x_sx = x if isinstance(x, ca.SX) else None
+            if x_sx is None:
+                raise ValueError("a QP plugin needs SX-evaluable dynamics and outputs")
+            H_sx, g_sx = ca.hessian(J, x)
+            A_sx = ca.jacobian(gaps, x)
+            data = ca.Function("ms_qp_data", [x], [H_sx, g_sx, J, A_sx, gaps])
+            Hn, gn, Jn, An, bn = data(np.zeros(x.numel()))
+            self._qp_data = (ca.DM(Hn), ca.DM(gn), float(Jn), ca.DM(An), ca.DM(bn))
+            self._solver = ca.conic("ms", solver, {"h": self._qp_data[0].sparsity(),
+                                                   "a": self._qp_data[3].sparsity()}, opts)
+            self.kind = "qp"
+        else:
+            raise ValueError(f"unknown or unavailable solver plugin {solver!r}")
+        lo, hi = ocp.input_bounds
+        if ocp.state_bounds is None:
+            slo, shi = np.full(n, -np.inf), np.full(n, np.inf)
+        else:
+            slo, shi = ocp.state_bounds
+        s0 = ca.MX.sym("s0", n)
+        Sg = ca.MX.sym("S_guess", n, L + 1)
+        Wg = ca.MX.sym("W_guess", m, L)
+        nx, ng = x.numel(), gaps.numel()
+        lam_x0 = ca.MX.sym("lam_x0", nx)
+        lam_g0 = ca.MX.sym("lam_g0", ng)
+
+        x0 = ca.vertcat(ca.vec(ca.vertcat(Sg[:, :L], Wg)), Sg[:, L])
+        lb_stage = ca.vertcat(ca.DM(slo), ca.DM(lo))
+        ub_stage = ca.vertcat(ca.DM(shi), ca.DM(hi))
+        lbx = ca.vertcat(s0, ca.DM(lo), ca.repmat(lb_stage, L - 1, 1), ca.DM(slo))
+        ubx = ca.vertcat(s0, ca.DM(hi), ca.repmat(ub_stage, L - 1, 1), ca.DM(shi))
+        if self.kind == "nlp":
+            sol = self._solver(x0=x0, lbx=lbx, ubx=ubx, lbg=0, ubg=0, lam_x0=lam_x0, lam_g0=lam_g0)
+            cost, lam_g = sol["f"], sol["lam_g"]
+        else:  # gaps = A x + b = 0; objective ½xᵀHx + gᵀx + J(0), g = ∇J(0)
+            Hn, gn, Jn, An, bn = self._qp_data
+            sol = self._solver(h=Hn, g=gn, a=An, lba=-bn, uba=-bn, lbx=lbx, ubx=ubx, x0=x0,
+                               lam_x0=lam_x0, lam_a0=lam_g0)
+            cost, lam_g = sol["cost"] + Jn, sol["lam_a"]
+        xs = sol["x"]
+        SW = ca.reshape(xs[: L * (n + m)], n + m, L)
+        S_out = ca.horzcat(SW[:n, :], xs[L * (n + m):])
+        W_out = SW[n:, :]
+        self.function = ca.Function(
+            "multiple_shooting", [s0, Sg, Wg, lam_x0, lam_g0],
+            [S_out, W_out, cost, sol["lam_x"], lam_g],
+            ["s0", "S_guess", "W_guess", "lam_x0", "lam_g0"], ["S", "W", "cost", "lam_x", "lam_g"],
+        )
+        self._call = _Buffered(self.function)
+        self._nx, self._ng = nx, ng
+
+    def solve(self, s0: Any, S_guess: Any = None, W_guess: Any = None,
+              multipliers: Optional[tuple[np.ndarray, np.ndarray]] = None) -> OCPSolution:
+        """Solve from s0 (n,) with a primal guess (S (L+1, n), W (L, m)) and optional multipliers.
+
+        Without guesses, W = 0 and S is the rollout of the dynamics from s0.
+
+        Returns
+        -------
+        OCPSolution
+            ``extra["multipliers"]`` = (lam_x, lam_g) for a dual warm start.
+        """
+        ocp = self.ocp
+        n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
+        s0 = as_1d(s0, "s0", n)
+        W_guess = _input_guess(W_guess, ocp)
+        S_guess = ocp.rollout(s0, W_guess) if S_guess is None else np.asarray(S_guess, dtype=float)
+        if S_guess.shape != (L + 1, n):
+            raise ShapeError(f"S_guess: expected ({L + 1}, {n}), found {S_guess.shape}")
+        S_guess = S_guess.copy()
+        S_guess[0] = s0
+        lam_x, lam_g = (np.zeros(self._nx), np.zeros(self._ng)) if multipliers is None else multipliers
+        t0 = time.perf_counter()
+        S, W, cost, lx, lg = self._call(s0, S_guess, W_guess, lam_x, lam_g)
+        elapsed = time.perf_counter() - t0
+        stats = self._call.stats()
+        W = W.reshape(L, m).copy()
+        S = S.reshape(L + 1, n).copy()
+        ok, status = _check_input_bounds(
+            W, ocp, bool(stats.get("success", False)) and bool(np.all(np.isfinite(W))),
+            _stat_status(stats), self.bound_tol)
+        return OCPSolution(
+            W=W, S=S, cost=float(cost[0]),
+            success=ok, status=status, iterations=_stat_iterations(stats),
+            solve_time=elapsed, extra={"multipliers": (lx.copy(), lg.copy())},
+        )

@@ -1,0 +1,410 @@
+"""The problem statement, :class:`OptimalControlProblem`: dynamics, horizon, weights, bounds; the
+transcriptions are built from it (:mod:`koopctl.controllers.ocp`)."""
+from __future__ import annotations
+
+from typing import Any, Optional, Union
+
+import casadi as ca
+import numpy as np
+
+from ..._validation import ShapeError, as_1d, as_square, check_bounds, check_positive_int, check_psd
+from .condensed_qp import CondensedQP
+from .multiple_shooting import MultipleShooting
+from .qp import QP_SOLVER_OPTIONS, _STAGEWISE_ONLY, _Buffered, _merge, available_qp_solvers
+from .real_time_iteration import RealTimeIteration
+from .riccati import DareSolution, terminal_dare
+from .scheduled_qp import ScheduledQP
+from .single_shooting import SingleShooting
+
+
+class OptimalControlProblem:
+    """A finite-horizon optimal control problem with box input bounds.
+
+    minimise Σ_{k<L} h(s_k)ᵀQh(s_k) + w_kᵀRw_k + h_T(s_L)ᵀPh_T(s_L) subject to
+    s_{k+1} = f(s_k, w_k), s_0 = ŝ, w_lo ≤ w_k ≤ w_hi and optional state bounds on s_1..s_L.
+
+    Parameters
+    ----------
+    dynamics : casadi.Function
+        ``f(s, w) -> s_next`` with s (n, 1), w (m, 1); it must evaluate on SX symbols (plain
+        CasADi arithmetic, SX or MX, no callbacks).
+    horizon : int
+        Number of stages L ≥ 1.
+    Q : array_like, (p, p) or (p,) diagonal
+        Stage weight on the cost output, symmetric PSD.
+    R : array_like, (m, m) or (m,) diagonal
+        Input weight, symmetric positive definite.
+    cost_output : casadi.Function, optional
+        ``h(s) -> y`` (p, 1); default ``s − equilibrium``.
+    terminal_weight : {"dare", "stage", "none"} or array_like
+        ``"dare"`` (default): P solves the DARE of f linearised at (equilibrium, 0) with state
+        weight JᵀQJ, J = ∂h/∂s there, and h_T(s) = s − equilibrium (the infinite-horizon
+        cost-to-go of the linearisation; needs f(equilibrium, 0) = equilibrium and a differentiable
+        h). When that DARE has no stabilising solution, the stage weight is used and a
+        :class:`~koopctl.TerminalWeightWarning` says so (see :func:`terminal_dare`); ``dare``
+        is then None. ``"stage"``: P = Q on h_T = h (the DKRC paper's terminal term). ``"none"``: no
+        terminal cost. An array: P itself, applied to ``terminal_output``.
+    terminal_output : casadi.Function, optional
+        ``h_T(s) -> y_T``; default ``s − equilibrium``. Only with an array ``terminal_weight``.
+    input_bounds : pair of array_like ((m,), (m,)), optional
+        ``(w_lo, w_hi)``; infinite entries leave a side free. Default unbounded.
+    state_bounds : pair of array_like ((n,), (n,)), optional
+        Bounds on s_1 .. s_L. Only :meth:`multiple_shooting` imposes them; the condensed QP,
+        the real-time iteration and single shooting refuse a problem that has them
+        (``ValueError`` naming the transcription) rather than ignore them.
+    equilibrium : array_like, (n,), optional
+        The state the default outputs and the DARE refer to; default zeros.
+
+    Attributes
+    ----------
+    n_state, n_input, horizon : int
+    Q, R, P : ndarray
+    input_bounds : tuple of ndarray
+    dare : DareSolution or None
+        The DARE solution when ``terminal_weight="dare"``.
+    is_linear_quadratic : bool
+        f is affine in (s, w) and h, h_T are affine in s, so the problem is a QP.
+
+    Raises
+    ------
+    ShapeError
+        Dynamics, outputs or weights of inconsistent sizes.
+    ValueError
+        Horizon < 1, non-PSD Q or P, R not positive definite, lower bound above upper bound, or
+        a DARE terminal weight at a point that is not an equilibrium.
+    TypeError
+        ``dynamics`` or an output that is not a casadi.Function.
+    """
+
+    def __init__(
+        self,
+        dynamics: ca.Function,
+        horizon: int,
+        Q: Any,
+        R: Any,
+        cost_output: Optional[ca.Function] = None,
+        terminal_weight: Union[str, Any] = "dare",
+        terminal_output: Optional[ca.Function] = None,
+        input_bounds: Optional[tuple[Any, Any]] = None,
+        state_bounds: Optional[tuple[Any, Any]] = None,
+        equilibrium: Any = None,
+    ) -> None:
+        if not isinstance(dynamics, ca.Function):
+            raise TypeError(f"dynamics must be a casadi.Function, got {type(dynamics).__name__}")
+        if dynamics.n_in() != 2 or dynamics.n_out() != 1:
+            raise ShapeError(
+                f"dynamics must map (s, w) -> s_next; it has {dynamics.n_in()} inputs and "
+                f"{dynamics.n_out()} outputs"
+            )
+        n, m = dynamics.size1_in(0), dynamics.size1_in(1)
+        if dynamics.size2_in(0) != 1 or dynamics.size2_in(1) != 1 or dynamics.size_out(0) != (n, 1):
+            raise ShapeError(
+                f"dynamics must take column vectors s ({n}, 1), w ({m}, 1) and return ({n}, 1); "
+                f"found inputs {dynamics.size_in(0)}, {dynamics.size_in(1)} and output "
+                f"{dynamics.size_out(0)}"
+            )
+        self.dynamics = dynamics
+        self._f_buf: Optional[_Buffered] = None
+        self.n_state, self.n_input = n, m
+        self.horizon = check_positive_int(horizon, "horizon")
+        self.equilibrium = np.zeros(n) if equilibrium is None else as_1d(equilibrium, "equilibrium", n)
+
+        s = ca.SX.sym("s", n)
+        w = ca.SX.sym("w", m)
+        try:
+            self._f_expr = dynamics(s, w)
+        except RuntimeError as exc:
+            raise TypeError(f"dynamics must evaluate on SX symbols: {exc}") from None
+        self._s, self._w = s, w
+        self.cost_output = self._output(cost_output, "cost_output")
+        p = self.cost_output.size1_out(0)
+        self.Q = check_psd(as_square(Q, "Q", p), "Q")
+        self.R = check_psd(as_square(R, "R", m), "R", definite=True)
+        if input_bounds is None:
+            self.input_bounds = (np.full(m, -np.inf), np.full(m, np.inf))
+        else:
+            self.input_bounds = check_bounds(input_bounds, m, "input_bounds")
+        self.state_bounds = None if state_bounds is None else check_bounds(state_bounds, n, "state_bounds")
+
+        self.dare: Optional[DareSolution] = None
+        if isinstance(terminal_weight, str):
+            if terminal_output is not None:
+                raise ValueError("terminal_output is only used with an array terminal_weight")
+            if terminal_weight not in ("dare", "stage", "none"):
+                raise ValueError(
+                    f"terminal_weight must be 'dare', 'stage', 'none' or a matrix, got {terminal_weight!r}"
+                )
+            if terminal_weight == "dare":
+                self.dare = self._dare()
+            if self.dare is not None:
+                self.terminal_output = self._output(None, "terminal_output")
+                self.P = self.dare.P
+            elif terminal_weight in ("dare", "stage"):  # "dare" without a solution: warned
+                self.terminal_output = self.cost_output
+                self.P = self.Q.copy()
+            else:
+                self.terminal_output = self._output(None, "terminal_output")
+                self.P = np.zeros((n, n))
+        else:
+            self.terminal_output = self._output(terminal_output, "terminal_output")
+            pT = self.terminal_output.size1_out(0)
+            self.P = check_psd(as_square(terminal_weight, "terminal_weight", pT), "terminal_weight")
+
+        x = ca.vertcat(s, w)
+        self.is_linear_quadratic = bool(
+            ca.is_linear(self._f_expr, x)
+            and ca.is_linear(self.cost_output(s), s)
+            and ca.is_linear(self.terminal_output(s), s)
+        )
+
+    # ------------------------------------------------------------------ internals
+    def _output(self, fun: Optional[ca.Function], name: str) -> ca.Function:
+        n = self.n_state
+        if fun is None:
+            s = ca.SX.sym("s", n)
+            return ca.Function(name, [s], [s - ca.DM(self.equilibrium)], ["s"], ["y"])
+        if not isinstance(fun, ca.Function):
+            raise TypeError(f"{name} must be a casadi.Function, got {type(fun).__name__}")
+        if fun.n_in() != 1 or fun.n_out() != 1 or fun.size_in(0) != (n, 1) or fun.size2_out(0) != 1:
+            raise ShapeError(f"{name} must map s ({n}, 1) -> y (p, 1); found {fun.size_in(0)} -> "
+                             f"{fun.size_out(0) if fun.n_out() else 'nothing'}")
+        return fun
+
+    def _dare(self) -> Optional[DareSolution]:
+        s, w = self._s, self._w
+        lin = ca.Function("lin", [s, w], [self._f_expr, ca.jacobian(self._f_expr, s),
+                                          ca.jacobian(self._f_expr, w),
+                                          ca.jacobian(self.cost_output(s), s)])
+        f0, A, B, J = (np.array(v) for v in lin(self.equilibrium, np.zeros(self.n_input)))
+        gap = np.abs(f0.ravel() - self.equilibrium).max()
+        if gap > 1e-8 * max(1.0, np.abs(self.equilibrium).max()):
+            raise ValueError(
+                f"terminal_weight='dare' needs an equilibrium: f(equilibrium, 0) differs from the "
+                f"equilibrium by {gap:.3g}; give equilibrium= or an explicit terminal_weight"
+            )
+        return terminal_dare(A, B, J.T @ self.Q @ J, self.R)
+
+    def _affine_data(self) -> dict[str, np.ndarray]:
+        """Constant Jacobians and offsets of an affine problem: f = A s + B w + f0, h = Jh s + h0, h_T = JT s + hT0."""
+        s, w = self._s, self._w
+        h, hT = self.cost_output(s), self.terminal_output(s)
+        fun = ca.Function("affine", [s, w], [self._f_expr, ca.jacobian(self._f_expr, s),
+                                             ca.jacobian(self._f_expr, w), h, ca.jacobian(h, s),
+                                             hT, ca.jacobian(hT, s)])
+        out = [np.array(v) for v in fun(np.zeros(self.n_state), np.zeros(self.n_input))]
+        keys = ("f0", "A", "B", "h0", "Jh", "hT0", "JT")
+        d = dict(zip(keys, out))
+        for k in ("f0", "h0", "hT0"):
+            d[k] = d[k].ravel()
+        return d
+
+    def stage_costs(self) -> ca.Function:
+        """The objective as a Function ``cost(S, W) -> J`` with S (n, L+1), W (m, L) (columns = time)."""
+        n, m, L = self.n_state, self.n_input, self.horizon
+        S = self._symbol.sym("S", n, L + 1)
+        W = self._symbol.sym("W", m, L)
+        J = 0
+        for k in range(L):
+            y = self.cost_output(S[:, k])
+            J += ca.bilin(ca.DM(self.Q), y, y) + ca.bilin(ca.DM(self.R), W[:, k], W[:, k])
+        yT = self.terminal_output(S[:, L])
+        J += ca.bilin(ca.DM(self.P), yT, yT)
+        return ca.Function("cost", [S, W], [J], ["S", "W"], ["cost"])
+
+    def rollout(self, s0: Any, W: Any) -> np.ndarray:
+        """Simulate the dynamics: s0 (n,), W (L', m) -> S (L' + 1, n)."""
+        s0 = as_1d(s0, "s0", self.n_state)
+        W = np.asarray(W, dtype=float).reshape(-1, self.n_input)
+        F = self.dynamics.mapaccum(W.shape[0])
+        S = np.array(F(s0, W.T)).T
+        return np.vstack([s0, S])
+
+    def shift(self, S: np.ndarray, W: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Shift a plan one sample forward: drop stage 0, repeat the last input, extend the states.
+
+        Parameters
+        ----------
+        S : ndarray, (L + 1, n)
+        W : ndarray, (L, m)
+
+        Returns
+        -------
+        S_next : ndarray, (L + 1, n)
+            ``[s_1, ..., s_L, f(s_L, w_{L-1})]``.
+        W_next : ndarray, (L, m)
+            ``[w_1, ..., w_{L-1}, w_{L-1}]``.
+        """
+        if self._f_buf is None:
+            self._f_buf = _Buffered(self.dynamics)
+        W_next = np.empty_like(W)
+        W_next[:-1], W_next[-1] = W[1:], W[-1]
+        S_next = np.empty_like(S)
+        S_next[:-1] = S[1:]
+        S_next[-1] = self._f_buf(S[-1], W[-1])[0]
+        return S_next, W_next
+
+    @property
+    def _symbol(self):
+        """MX when any of the user's Functions is an MX Function (kept whole: fast matrix ops), else SX."""
+        funs = (self.dynamics, self.cost_output, self.terminal_output)
+        return ca.MX if any(f.is_a("MXFunction") for f in funs) else ca.SX
+
+    def _linearisations(self) -> dict[str, Any]:
+        """One stage's symbols s, w, f(s, w), h(s), h_T(s) (in :attr:`_symbol`) and the Functions
+        ``stage_linearisation`` (s, w) -> (f, ∂f/∂s, ∂f/∂w, h, ∂h/∂s) and
+        ``terminal_linearisation`` s -> (h_T, ∂h_T/∂s), shared by the RTI and the SQP."""
+        X = self._symbol
+        s, w = X.sym("s", self.n_state), X.sym("w", self.n_input)
+        f = self.dynamics(s, w)
+        h = self.cost_output(s)
+        hT = self.terminal_output(s)
+        lin = ca.Function("stage_linearisation", [s, w],
+                          [f, ca.jacobian(f, s), ca.jacobian(f, w), h, ca.jacobian(h, s)])
+        linT = ca.Function("terminal_linearisation", [s], [hT, ca.jacobian(hT, s)])
+        return {"s": s, "w": w, "f": f, "h": h, "hT": hT, "functions": (lin, linT)}
+
+    def _rti_data_function(self, shooting: str = "single") -> ca.Function:
+        """Condensed Gauss–Newton QP of the problem linearised along (S_lin, W_lin).
+
+        With δs_0 = s0 − s̄_0 and δs_{k+1} = A_k δs_k + B_k δw_k + d_k (d_k the gap
+        f(s̄_k, w̄_k) − s̄_{k+1}), δS = c + Γ δW, and the objective is ½δWᵀHδW + gᵀδW + J0.
+        The stage linearisations are one Function mapped over the horizon (in the symbol type
+        of the user's Functions); the condensing is a separate MX Function of them
+        (:meth:`_condense_function`).
+        """
+        n, m, L = self.n_state, self.n_input, self.horizon
+        p, pT = self.cost_output.size1_out(0), self.terminal_output.size1_out(0)
+        lin, linT = self._linearisations()["functions"]
+        lin_map = lin.map(L)
+
+        condense = self._condense_function(p, pT)
+        s0m = ca.MX.sym("s0", n)
+        Sm = ca.MX.sym("S_lin", n, L + 1)
+        Wm = ca.MX.sym("W_lin", m, L)
+        if shooting == "single":
+            # linearise along the rollout of W_lin from s0 (no gaps): one pass that simulates
+            # and linearises, stage k's state being the accumulated output of stage k − 1
+            roll = lin.mapaccum("rollout_linearisation", L, [0], [0])
+            Fm, Am, Bm, Hm, Jm = roll(s0m, Wm)
+            Sm = ca.horzcat(s0m, Fm)
+        else:
+            Fm, Am, Bm, Hm, Jm = lin_map(Sm[:, :L], Wm)
+        hTm, JTm = linT(Sm[:, L])
+        out = condense(s0m, Sm, Wm, Fm, Am, Bm, Hm, Jm, hTm, JTm)
+        return ca.Function("rti_qp_data", [s0m, Wm], [Sm] + list(out), ["s0", "W_lin"],
+                           ["S_base", "H", "g", "Gamma", "c", "J0"]) if shooting == "single" else \
+            ca.Function("rti_qp_data", [s0m, Sm, Wm], [Sm] + list(out), ["s0", "S_lin", "W_lin"],
+                        ["S_base", "H", "g", "Gamma", "c", "J0"])
+
+    def _condense_function(self, p: int, pT: int) -> ca.Function:
+        """The condensing of the linearised problem, on MX (whole-matrix operations).
+
+        ``condense(s0, S_lin, W_lin, F, A, B, h, Jh, hT, JT) -> (H, g, Gamma, c, J0)``: with the
+        stage Jacobians A_k, B_k, the gaps F_k − s̄_{k+1}, the outputs h_k and their Jacobians,
+        δS = c + Γ δW (Γ block lower triangular) and the Gauss–Newton objective
+        ½δWᵀHδW + gᵀδW + J0. Γ is built stage by stage from its non-zero blocks only
+        (Γ_{k+1} = A_k Γ_k with B_k appended: L²N²m/2 multiply-adds), then H = 2(YᵀQ̄Y +
+        Γ_Lᵀ J_TᵀPJ_T Γ_L) + 2R̄ with Y the stacked output blocks J_k Γ_k. As MX this is a few
+        hundred dense matrix operations; the same algebra as a scalar SX graph had about 8e5
+        instructions for N = 24, L = 30 and took 10–20 ms to evaluate (1.5 ms at N = 16).
+        """
+        n, m, L = self.n_state, self.n_input, self.horizon
+        Q, R, P = ca.DM(self.Q), ca.DM(self.R), ca.DM(self.P)
+        s0 = ca.MX.sym("s0", n)
+        Sb = ca.MX.sym("S_lin", n, L + 1)
+        Wb = ca.MX.sym("W_lin", m, L)
+        Fs = ca.MX.sym("F", n, L)
+        As = ca.MX.sym("A", n, n * L)
+        Bs = ca.MX.sym("B", n, m * L)
+        Hs = ca.MX.sym("h", p, L)
+        Js = ca.MX.sym("Jh", p, n * L)
+        hTs = ca.MX.sym("hT", pT)
+        JTs = ca.MX.sym("JT", pT, n)
+        Lm = L * m
+        A_k = ca.horzsplit(As, n)
+        B_k = ca.horzsplit(Bs, m)
+        J_k = ca.horzsplit(Js, n)
+        c = s0 - Sb[:, 0]
+        G = None  # the non-zero column blocks of Γ_k, n × (k m)
+        cs, Gams, rows, y_free = [c], [ca.MX.zeros(n, Lm)], [], []
+        J0 = 0
+        for k in range(L):
+            yk = Hs[:, k] + ca.mtimes(J_k[k], c)
+            y_free.append(yk)
+            J0 = J0 + ca.bilin(Q, yk, yk) + ca.bilin(R, Wb[:, k], Wb[:, k])
+            if k > 0:
+                rows.append(ca.horzcat(ca.mtimes(J_k[k], G), ca.MX.zeros(p, (L - k) * m)))
+            c = ca.mtimes(A_k[k], c) + Fs[:, k] - Sb[:, k + 1]
+            G = B_k[k] if G is None else ca.horzcat(ca.mtimes(A_k[k], G), B_k[k])
+            cs.append(c)
+            Gams.append(ca.horzcat(G, ca.MX.zeros(n, (L - k - 1) * m)) if k < L - 1 else G)
+        yL = hTs + ca.mtimes(JTs, c)
+        ML = ca.mtimes(JTs, G)
+        PM = ca.mtimes(P, ML)
+        H = 2 * ca.mtimes(ML.T, PM) + ca.DM(2 * np.kron(np.eye(L), self.R))
+        g = 2 * ca.mtimes(PM.T, yL) + 2 * ca.vec(ca.mtimes(R, Wb))
+        if rows:
+            Y = ca.vertcat(*rows)
+            Qb = ca.DM(np.kron(np.eye(L - 1), self.Q))
+            QY = ca.mtimes(Qb, Y)
+            H = H + 2 * ca.mtimes(Y.T, QY)
+            g = g + 2 * ca.mtimes(QY.T, ca.vertcat(*y_free[1:]))
+        J0 = J0 + ca.bilin(P, yL, yL)
+        H = 0.5 * (H + H.T)
+        return ca.Function(
+            "condense", [s0, Sb, Wb, Fs, As, Bs, Hs, Js, hTs, JTs],
+            [H, g, ca.vertcat(*Gams), ca.vertcat(*cs), J0])
+
+    def _qp_solver(self, solver: str, solver_options: Optional[dict[str, Any]], H_sp: ca.Sparsity,
+                   A_sp: Optional[ca.Sparsity] = None):
+        if not isinstance(solver, str) or not ca.has_conic(solver):
+            raise ValueError(f"unknown or unavailable QP plugin {solver!r}; available here: "
+                             f"{', '.join(available_qp_solvers())}")
+        if solver in _STAGEWISE_ONLY:
+            raise ValueError(f"{solver} needs the stage structure of a multiple-shooting QP; use it "
+                             f"with multiple_shooting(solver={solver!r}), not with the condensed QP")
+        opts = _merge(QP_SOLVER_OPTIONS.get(solver, {}), solver_options)
+        opts.setdefault("error_on_fail", False)
+        Lm = self.horizon * self.n_input
+        return ca.conic("qp", solver, {"h": H_sp, "a": ca.Sparsity(0, Lm) if A_sp is None else A_sp},
+                        opts)
+
+    # ------------------------------------------------------------------ transcriptions
+    def condensed_qp(self, solver: str = "daqp", solver_options: Optional[dict[str, Any]] = None,
+                     kkt_tol: float = 1e-6, prestabilise: Union[str, bool] = "auto") -> "CondensedQP":
+        """The condensed QP (states eliminated) of a linear-quadratic problem; see :class:`CondensedQP`."""
+        return CondensedQP(self, solver, solver_options, kkt_tol, prestabilise)
+
+    def scheduled_qp(self, solver: str = "daqp", solver_options: Optional[dict[str, Any]] = None,
+                     kkt_tol: float = 1e-6) -> "ScheduledQP":
+        """The linear time-varying QP with B_k = ∂f/∂w at a state schedule; see :class:`ScheduledQP`."""
+        return ScheduledQP(self, solver, solver_options, kkt_tol)
+
+    def real_time_iteration(self, solver: str = "daqp",
+                            solver_options: Optional[dict[str, Any]] = None,
+                            kkt_tol: float = 1e-6, shooting: str = "single") -> "RealTimeIteration":
+        """One Gauss–Newton SQP step per call on the linearised condensed QP; see :class:`RealTimeIteration`."""
+        return RealTimeIteration(self, solver, solver_options, kkt_tol, shooting)
+
+    def multiple_shooting(self, solver: str = "ipopt",
+                          solver_options: Optional[dict[str, Any]] = None,
+                          bound_tol: float = 1e-6) -> "MultipleShooting":
+        """States × time decision variables solved by an NLP (or, if LQ, QP) plugin; see :class:`MultipleShooting`."""
+        return MultipleShooting(self, solver, solver_options, bound_tol)
+
+    def single_shooting(self, solver: str = "ipopt",
+                        solver_options: Optional[dict[str, Any]] = None,
+                        bound_tol: float = 1e-6) -> "SingleShooting":
+        """Inputs × time decision variables only, states by rollout, an NLP plugin; see :class:`SingleShooting`."""
+        return SingleShooting(self, solver, solver_options, bound_tol)
+
+    def sequential_qp(self, solver: str = "daqp", solver_options: Optional[dict[str, Any]] = None,
+                      kkt_tol: float = 1e-6, hessian: str = "exact") -> Any:
+        """SQP to convergence with the exact Hessian, from a warm start; see :class:`~koopctl.controllers.sqp.SequentialQP`."""
+        from ..sqp import SequentialQP
+
+        return SequentialQP(self, solver, solver_options, kkt_tol, hessian)
+
+    def __repr__(self) -> str:
+        return (f"OptimalControlProblem(n_state={self.n_state}, n_input={self.n_input}, "
+                f"horizon={self.horizon}, linear_quadratic={self.is_linear_quadratic})")

@@ -1,0 +1,162 @@
+"""QP and NLP plugin options, the zero-copy call of a CasADi Function, and the box-QP
+certificate, shared by every transcription of :mod:`koopctl.controllers.ocp`.
+
+Box-QP answers are certified: the solution w of min ½wᵀHw + gᵀw, lo ≤ w ≤ hi is optimal iff
+w = Π_[lo,hi](w − (Hw + g)), so the residual of that fixed point (scaled) is computed after
+every QP solve and a solve whose residual exceeds ``kkt_tol`` is reported as failed, whatever
+the plugin's own status says (some plugins return wrong or loose answers quietly).
+"""
+from __future__ import annotations
+
+from typing import Any, Optional
+
+import casadi as ca
+import numpy as np
+
+#: Default options per QP plugin (merged under the user's ``solver_options``). Tolerances are
+#: tightened where the plugin's defaults are loose, as measured here on the condensed pendulum
+#: QPs: OSQP's 1e-3 gave box-QP residuals up to 1e-3 and PROXQP's up to 3e-2; DAQP at its default
+#: primal tolerance once returned "success" with a residual of 2.5e-6 (caught by the certificate),
+#: never with 1e-9 (same speed).
+QP_SOLVER_OPTIONS: dict[str, dict[str, Any]] = {
+    "daqp": {"daqp": {"primal_tol": 1e-9}},
+    "qpoases": {"printLevel": "none", "sparse": False, "hessian_type": "posdef"},
+    "osqp": {"osqp": {"verbose": False, "eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 100000}},
+    "piqp": {"piqp": {"verbose": False}},
+    "proxqp": {"proxqp": {"verbose": False, "eps_abs": 1e-9}},
+    "highs": {"highs": {"output_flag": False}},
+    "qrqp": {"print_iter": False, "print_header": False, "print_info": False},
+    "ipqp": {"print_iter": False, "print_header": False, "print_info": False},
+    "superscs": {"superscs": {"verbose": 0}},
+    "hpipm": {"hpipm": {}},
+    "fatrop": {},
+}
+
+#: Default options per NLP plugin (merged under the user's ``solver_options``).
+NLP_SOLVER_OPTIONS: dict[str, dict[str, Any]] = {
+    "ipopt": {"print_time": False,
+              "ipopt": {"print_level": 0, "sb": "yes", "max_iter": 200, "tol": 1e-8}},
+    "sqpmethod": {"print_time": False, "print_header": False, "print_iteration": False,
+                  "print_status": False, "qpsol": "qrqp",
+                  "qpsol_options": {"print_iter": False, "print_header": False,
+                                    "print_info": False, "error_on_fail": False}},
+    "fatrop": {"print_time": False, "fatrop": {"print_level": 0}},
+}
+
+_STAGEWISE_ONLY = ("hpipm", "fatrop")  # need the stage structure: multiple shooting only
+
+
+# ----------------------------------------------------------------------------------- helpers
+def _merge(defaults: dict[str, Any], user: Optional[dict[str, Any]]) -> dict[str, Any]:
+    """Merge user options over defaults, one level deep for nested plugin dictionaries."""
+    out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in defaults.items()}
+    for k, v in (user or {}).items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k].update(v)
+        else:
+            out[k] = v
+    return out
+
+
+class _Buffered:
+    """Call a CasADi Function through its zero-copy buffer (≈1 µs overhead instead of ≈50 µs).
+
+    Inputs and outputs are dense numpy vectors in CasADi's column-major order; a (rows = time)
+    C-ordered array of shape (T, n) is exactly the column-major vector of the n × T matrix.
+    """
+
+    def __init__(self, f: ca.Function) -> None:
+        for i in range(f.n_in()):
+            if f.nnz_in(i) != f.numel_in(i):
+                raise ValueError(f"{f.name()}: input {f.name_in(i)} is not dense")
+        for i in range(f.n_out()):
+            if f.nnz_out(i) != f.numel_out(i):
+                raise ValueError(f"{f.name()}: output {f.name_out(i)} is not dense")
+        self.f = f
+        self._buf, self._eval = f.buffer()
+        self.args = [np.zeros(f.nnz_in(i)) for i in range(f.n_in())]
+        self.res = [np.zeros(f.nnz_out(i)) for i in range(f.n_out())]
+        for i, a in enumerate(self.args):
+            self._buf.set_arg(i, memoryview(a))
+        for i, r in enumerate(self.res):
+            self._buf.set_res(i, memoryview(r))
+
+    def __call__(self, *args: np.ndarray) -> list[np.ndarray]:
+        for a, v in zip(self.args, args):
+            a[:] = np.ravel(v)
+        self._eval()
+        return self.res
+
+    def stats(self) -> dict[str, Any]:
+        return self._buf.stats()
+
+
+def box_qp_residual(H: np.ndarray, g: np.ndarray, w: np.ndarray, lo: np.ndarray,
+                    hi: np.ndarray) -> float:
+    """Scaled optimality residual of w for min ½wᵀHw + gᵀw s.t. lo ≤ w ≤ hi (H positive definite).
+
+    Returns ‖w − Π(w − (Hw + g))‖∞ / (1 + ‖g‖∞), zero exactly at the unique minimiser; it also
+    counts any bound violation of w.
+    """
+    r = w - np.minimum(np.maximum(w - (H @ w + g), lo), hi)
+    return float(np.abs(r).max(initial=0.0) / (1.0 + np.abs(g).max(initial=0.0)))
+
+
+def _stat_iterations(stats: dict[str, Any]) -> int:
+    it = stats.get("iter_count", -1)
+    try:
+        return int(it)
+    except (TypeError, ValueError):
+        return -1
+
+
+def _certify(stats: dict[str, Any], resid: float, kkt_tol: float, finite: bool = True
+             ) -> tuple[bool, str]:
+    """(success, status) of a box QP: the plugin's success, a finite answer and the box-QP
+    residual within ``kkt_tol`` (NaN fails too); the status says why an answer was rejected."""
+    solved = bool(stats.get("success", False))
+    ok = solved and finite and resid <= kkt_tol
+    status = _stat_status(stats)
+    if solved and not ok:
+        status = (f"{status} (rejected: box-QP residual {resid:.1e} > kkt_tol {kkt_tol:.0e})"
+                  if finite else f"{status} (rejected: non-finite answer)")
+    return ok, status
+
+
+def _box_residual_mx(w: ca.MX, H: Any, g: ca.MX, lb: Any, ub: Any) -> ca.MX:
+    """:func:`box_qp_residual` as a CasADi expression (evaluated inside a QP's Function).
+
+    CasADi's fmin, fmax and norm_inf drop NaN (as C's fmin does), so a NaN answer would have a
+    zero residual and be certified; the residual is NaN (never within a tolerance) unless
+    Σw + Σg is finite.
+    """
+    r = w - ca.fmin(ca.fmax(w - (ca.mtimes(H, w) + g), lb), ub)
+    finite = ca.fabs(ca.sum1(w) + ca.sum1(g)) < np.inf
+    return ca.if_else(finite, ca.norm_inf(r) / (1 + ca.norm_inf(g)), np.nan)
+
+
+def _stat_status(stats: dict[str, Any]) -> str:
+    st = stats.get("return_status", "")
+    if not isinstance(st, str) or not st:
+        st = f"{stats.get('unified_return_status', 'unknown')} ({st})"
+    return st
+
+
+#: Condition number of the condensed Hessian above which :class:`CondensedQP` pre-stabilises
+#: (``prestabilise="auto"``): measured on z⁺ = λz + v condensed over 30 steps, DAQP's certified
+#: answers agreed with qpOASES' to ≤ 3e-6 up to 9e9 and differed by 3e-4 at 3e11; from about
+#: 1e16 the Hessian formed in double precision is indefinite and DAQP fails every solve.
+CONDITION_LIMIT = 1e10
+"""Condition number of a condensed QP's Hessian above which it is pre-stabilised or warned about."""
+_COND_PRESTABILISE = CONDITION_LIMIT
+
+
+def _condition(H: np.ndarray) -> float:
+    """2-norm condition number of a symmetric matrix (inf when it is not positive definite)."""
+    ev = np.linalg.eigvalsh(H)
+    return float(ev[-1] / ev[0]) if ev.size and ev[0] > 0 else float("inf")
+
+
+def available_qp_solvers() -> list[str]:
+    """QP plugins of :data:`QP_SOLVER_OPTIONS` that this CasADi build can load."""
+    return [p for p in QP_SOLVER_OPTIONS if ca.has_conic(p)]

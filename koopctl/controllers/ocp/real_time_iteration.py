@@ -1,0 +1,179 @@
+"""The real-time iteration: one Gauss–Newton SQP step per sample on the linearised condensed QP."""
+from __future__ import annotations
+
+import time
+from typing import TYPE_CHECKING, Any, Optional
+
+import casadi as ca
+import numpy as np
+
+from ..._validation import ShapeError, as_1d
+from .qp import _Buffered, _certify, _stat_iterations, box_qp_residual
+from .solution import OCPSolution, _refuse_state_bounds
+
+if TYPE_CHECKING:  # hints only: a transcription never imports the problem at run time
+    from .problem import OptimalControlProblem
+
+
+class RealTimeIteration:
+    """One Gauss–Newton SQP iteration on the condensed QP, linearised along a given plan.
+
+    For any smooth problem and a plan W̄ (typically the previous solution shifted by
+    :meth:`OptimalControlProblem.shift`), the dynamics are linearised at each (s̄_k, w̄_k), the
+    cost outputs are linearised (Gauss–Newton Hessian 2JᵀQJ, always PSD), the states are
+    eliminated, and the box QP in δW (bounds w_lo − w̄ ≤ δw ≤ w_hi − w̄) is solved by a
+    ``conic`` plugin. The new plan is (S̄ + δS, W̄ + δW). For a linear-quadratic problem one
+    step gives the exact optimum from any plan. This is the real-time iteration of Diehl, Bock
+    and Schlöder (as in acados), in its condensed form.
+
+    Two linearisation trajectories:
+
+    - ``shooting="single"`` (default): S̄ is the rollout of W̄ from the current state, so the
+      plan never leaves the model's own trajectories. Learned models extrapolate badly off the
+      states they were trained on, and linearising there gave QP Hessians with condition
+      numbers of 1e18 for the DKRC pendulum model (the QP solver then fails); the rollout keeps
+      the linearisation where the model is meaningful.
+    - ``shooting="multiple"``: S̄ is given (the shifted predicted states), and the gaps
+      d_k = f(s̄_k, w̄_k) − s̄_{k+1} and δs_0 = s0 − s̄_0 enter the QP, as in acados.
+
+    Parameters
+    ----------
+    ocp : OptimalControlProblem
+    solver : str
+        A CasADi QP plugin.
+    solver_options : dict, optional
+    kkt_tol : float
+        Largest accepted :func:`box_qp_residual` of the QP step.
+    shooting : {"single", "multiple"}
+
+    Attributes
+    ----------
+    function : casadi.Function
+        ``rti(s0, [S_lin,] W_lin) -> (S, W, H, g, dW, cost_model)`` with s0 (n, 1), S_lin and S
+        (n, L+1), W_lin and W (m, L), H (L·m, L·m), g (L·m, 1) and dW (L·m, 1) the QP in δW and
+        its solution, cost_model the Gauss–Newton model's objective at the new plan. S_lin is
+        an input only for ``shooting="multiple"``.
+    """
+
+    def __init__(self, ocp: OptimalControlProblem, solver: str = "daqp",
+                 solver_options: Optional[dict[str, Any]] = None, kkt_tol: float = 1e-6,
+                 shooting: str = "single") -> None:
+        if shooting not in ("single", "multiple"):
+            raise ValueError(f"shooting must be 'single' or 'multiple', got {shooting!r}")
+        _refuse_state_bounds(ocp, "real_time_iteration")
+        self.ocp = ocp
+        self.solver = solver
+        self.kkt_tol = float(kkt_tol)
+        self.shooting = shooting
+        n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
+        data = ocp._rti_data_function(shooting)
+        self._data = data
+        self._qp = ocp._qp_solver(solver, solver_options, ca.Sparsity.dense(L * m, L * m))
+        lo, hi = ocp.input_bounds
+        self.lbx, self.ubx = np.tile(lo, L), np.tile(hi, L)
+
+        s0m = ca.MX.sym("s0", n)
+        Sm = ca.MX.sym("S_lin", n, L + 1)
+        Wm = ca.MX.sym("W_lin", m, L)
+        ins = [s0m, Wm] if shooting == "single" else [s0m, Sm, Wm]
+        Sl, Hm, gm, Gm, cm, J0m = data(*ins)
+        wv = ca.vec(Wm)
+        sol = self._qp(h=Hm, g=gm, lbx=ca.DM(self.lbx) - wv, ubx=ca.DM(self.ubx) - wv,
+                       x0=ca.DM.zeros(L * m))
+        dW = sol["x"]
+        dS = cm + ca.mtimes(Gm, dW)
+        S_new = Sl + ca.reshape(dS, n, L + 1)
+        W_new = Wm + ca.reshape(dW, m, L)
+        cost_model = J0m + 0.5 * ca.bilin(Hm, dW, dW) + ca.dot(gm, dW)
+        self.function = ca.Function(
+            "rti", ins, [S_new, W_new, Hm, gm, dW, cost_model, J0m],
+            [x.name() for x in ins], ["S", "W", "H", "g", "dW", "cost_model", "cost_lin"],
+        )
+        self._call = _Buffered(self.function)
+        self._Lm = L * m
+        # the exact single-shooting objective, for the line search: (s0, W) -> (S, J)
+        Sroll = ca.horzcat(s0m, ocp.dynamics.mapaccum(L)(s0m, Wm))
+        self.objective = ca.Function("objective", [s0m, Wm], [Sroll, ocp.stage_costs()(Sroll, Wm)],
+                                     ["s0", "W"], ["S", "cost"])
+        self._objective = _Buffered(self.objective)
+
+    def step(self, s0: Any, W_lin: Any, S_lin: Any = None, line_search: bool = False,
+             armijo: float = 1e-4, min_step: float = 1.0 / 64) -> OCPSolution:
+        """One SQP step from the plan W_lin (L, m) (and S_lin (L+1, n) for multiple shooting).
+
+        Parameters
+        ----------
+        s0 : array_like, (n,)
+        W_lin : array_like, (L, m)
+        S_lin : array_like, (L + 1, n), only for ``shooting="multiple"``
+        line_search : bool
+            Single shooting only: backtrack W_lin + α δW, α = 1, ½, ¼, ... ≥ ``min_step`` until
+            the exact objective (a rollout) satisfies Armijo's condition
+            J(α) ≤ J(0) + ``armijo`` · α · gᵀδW. Every trial point lies inside the bounds (the
+            box is convex). If no α passes, the step is reported failed and the plan kept.
+
+        Returns
+        -------
+        OCPSolution
+            The new plan: S is its rollout when the line search ran, else the QP's linearised
+            prediction. ``success`` is the QP step's (plugin status and box-QP residual, and the
+            line search when used); on failure W is the linearisation plan, unchanged, and S
+            its rollout or S_lin. ``extra`` holds ``step_norm`` = α‖δW‖∞, ``alpha`` and
+            ``cost_lin``, the objective at the linearisation plan.
+        """
+        ocp = self.ocp
+        n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
+        s0 = as_1d(s0, "s0", n)
+        W_lin = np.asarray(W_lin, dtype=float)
+        if W_lin.shape != (L, m):
+            raise ShapeError(f"W_lin: expected ({L}, {m}), found {W_lin.shape}")
+        if self.shooting == "multiple":
+            if line_search:
+                raise ValueError("the line search needs shooting='single'")
+            S_lin = np.asarray(S_lin, dtype=float)
+            if S_lin.shape != (L + 1, n):
+                raise ShapeError(f"S_lin: expected ({L + 1}, {n}), found {S_lin.shape}")
+            args = (s0, S_lin, W_lin)
+        else:
+            args = (s0, W_lin)
+        t0 = time.perf_counter()
+        S, W, H, g, dW, cost, cost_lin = self._call(*args)
+        stats = self._call.stats()
+        wl = W_lin.ravel()
+        resid = box_qp_residual(H.reshape(self._Lm, self._Lm), g, dW, self.lbx - wl, self.ubx - wl)
+        finite = bool(np.all(np.isfinite(S)) and np.all(np.isfinite(W)))
+        ok, status = _certify(stats, resid, self.kkt_tol, finite)
+        alpha = 1.0
+        J_lin = float(cost_lin[0])
+        cost_out = float(cost[0])
+        Sn = Wn = None
+        if ok and line_search:
+            slope = float(g @ dW)
+            dWm = dW.reshape(L, m)
+            while True:
+                Wt = np.clip(W_lin + alpha * dWm, *ocp.input_bounds)
+                St, Jt = self._objective(s0, Wt)
+                Jt = float(Jt[0])
+                # Armijo's condition, with room for round-off between the two evaluations of J
+                if np.isfinite(Jt) and Jt <= (J_lin + armijo * alpha * min(slope, 0.0)
+                                              + 1e-9 * (1.0 + abs(J_lin))):
+                    Wn, Sn, cost_out = Wt, St.reshape(L + 1, n).copy(), Jt
+                    break
+                alpha *= 0.5
+                if alpha < min_step:
+                    ok = False
+                    status = f"{status} (rejected: no descent along the QP step, α < {min_step:g})"
+                    break
+        elapsed = time.perf_counter() - t0
+        if ok and Wn is None:
+            Wn = np.clip(W.reshape(L, m), *ocp.input_bounds)
+            Sn = S.reshape(L + 1, n).copy()
+        if not ok:
+            Wn = W_lin.copy()
+            Sn = S_lin.copy() if self.shooting == "multiple" else ocp.rollout(s0, W_lin)
+            cost_out = J_lin
+        return OCPSolution(W=Wn, S=Sn, cost=cost_out, success=ok, status=status,
+                           iterations=_stat_iterations(stats), solve_time=elapsed,
+                           kkt_residual=resid,
+                           extra={"step_norm": float(alpha * np.max(np.abs(dW), initial=0.0)),
+                                  "alpha": alpha, "cost_lin": J_lin})

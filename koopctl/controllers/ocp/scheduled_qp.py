@@ -1,0 +1,201 @@
+"""The linear time-varying QP of input-affine dynamics along a state schedule (bilinear models)."""
+from __future__ import annotations
+
+import time
+import warnings
+from typing import TYPE_CHECKING, Any, Optional
+
+import casadi as ca
+import numpy as np
+
+from ..._validation import ConditioningWarning, ShapeError, as_1d
+from .qp import _COND_PRESTABILISE, _Buffered, _box_residual_mx, _certify, _condition, _stat_iterations
+from .solution import OCPSolution, _input_guess, _refuse_state_bounds
+
+if TYPE_CHECKING:  # hints only: a transcription never imports the problem at run time
+    from .problem import OptimalControlProblem
+
+
+class ScheduledQP:
+    """The linear time-varying QP of input-affine dynamics with a linear drift, along a schedule.
+
+    For dynamics s⁺ = f(s, w) = A s + B(s) w + f0 (f(s, 0) affine in s and f affine in w for
+    fixed s, as for a bilinear Koopman model s⁺ = A s + B w + Σᵢ wᵢ Hᵢ s) and affine cost
+    outputs, each call takes a state schedule s̄_0 .. s̄_{L−1} and solves
+
+        min J  s.t. s_{k+1} = A s_k + B_k w_k + f0,  B_k = ∂f/∂w (s̄_k),  w_lo ≤ w_k ≤ w_hi,
+
+    exactly the problem linearised at (s̄_k, w = 0) (for such f, ∂f/∂s there is A and the gap
+    is zero). The states are eliminated with the output Markov parameters J A^p B_k, with the
+    powers of A and their products with the output Jacobians computed once at build time; per
+    call only the B_k, the condensed Hessian and gradient and one dense box QP of size L·m are
+    computed, all inside one CasADi Function. The answer is certified with
+    :func:`box_qp_residual` as for :class:`CondensedQP`.
+
+    Parameters
+    ----------
+    ocp : OptimalControlProblem
+        Dynamics of the form above, affine cost outputs, no state bounds.
+    solver : str
+        A CasADi QP plugin.
+    solver_options : dict, optional
+        Merged over :data:`QP_SOLVER_OPTIONS` ``[solver]``.
+    kkt_tol : float
+        Largest accepted :func:`box_qp_residual`.
+
+    Attributes
+    ----------
+    function : casadi.Function
+        ``scheduled_qp(s0, S_schedule, W_guess) -> (W, S, cost, kkt_residual)`` with s0 (n, 1),
+        S_schedule (n, L) the schedule s̄_0 .. s̄_{L−1}, W_guess and W (m, L), S (n, L+1) the
+        predicted states of the time-varying model, cost the objective.
+
+    Raises
+    ------
+    ValueError
+        f(s, 0) is not affine in s, f is not affine in w, a cost output is not affine, or the
+        problem has state bounds.
+    """
+
+    def __init__(self, ocp: OptimalControlProblem, solver: str = "daqp",
+                 solver_options: Optional[dict[str, Any]] = None, kkt_tol: float = 1e-6) -> None:
+        _refuse_state_bounds(ocp, "scheduled_qp")
+        s, w = ocp._s, ocp._w
+        f = ocp._f_expr
+        Bs = ca.jacobian(f, w)
+        f_free = ca.substitute(f, w, ca.DM.zeros(ocp.n_input))
+        h, hT = ocp.cost_output(s), ocp.terminal_output(s)
+        if (ca.depends_on(Bs, w) or ca.depends_on(ca.jacobian(f_free, s), s)
+                or not ca.is_linear(h, s) and ca.depends_on(ca.jacobian(h, s), s)
+                or not ca.is_linear(hT, s) and ca.depends_on(ca.jacobian(hT, s), s)):
+            raise ValueError("scheduled_qp needs dynamics s⁺ = A s + B(s) w + f0 (affine drift, "
+                             "affine in w) and affine cost outputs; use real_time_iteration or "
+                             "multiple_shooting for other problems")
+        self.ocp = ocp
+        self.solver = solver
+        self.kkt_tol = float(kkt_tol)
+        n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
+        zero_n, zero_m = np.zeros(n), np.zeros(m)
+        consts = ca.Function("scheduled_consts", [s], [ca.jacobian(f_free, s), f_free, ca.jacobian(h, s), h,
+                                                       ca.jacobian(hT, s), hT])
+        A, f0, Jh, h0, JT, hT0 = (np.array(v) for v in consts(zero_n))
+        f0, h0, hT0 = f0.ravel(), h0.ravel(), hT0.ravel()
+        Q, R, P = ocp.Q, ocp.R, ocp.P
+        p, pT = Jh.shape[0], JT.shape[0]
+        # free response c_k (w = 0 from s0 = 0) and the powers of A
+        Apow = [np.eye(n)]
+        for _ in range(L):
+            Apow.append(A @ Apow[-1])
+        c = [np.zeros(n)]
+        for _ in range(L):
+            c.append(A @ c[-1] + f0)
+
+        # on MX: a few dense matrix operations (the scalar SX graph of the same algebra was
+        # several times slower to evaluate for N = 24, L = 30)
+        s0 = ca.MX.sym("s0", n)
+        Sb = ca.MX.sym("S_schedule", n, L)
+        Bfun = ca.Function("input_matrix", [s], [Bs]).map(L)
+        Bk = Bfun(Sb)  # n × (L m)
+        Lm = L * m
+        # outputs y_k = Jh s_k + h0 (k = 1..L−1) and y_L = JT s_L + hT0, s_k = A^k s0 + c_k + Σ Γ_kj w_j;
+        # every Markov block Jh A^q B_j at once, then Y_kj = (Jh A^(k−1−j)) B_j picked out of it
+        if L > 1:
+            Mstack = np.vstack([Jh @ Apow[q] for q in range(L - 1)])  # (L−1) p × n
+            MB = ca.mtimes(ca.DM(Mstack), Bk)                        # (L−1) p × L m
+            rows_mb = (L - 1) * p
+            zero = rows_mb * Lm  # index of an appended zero
+            idx = np.full(((L - 1) * p, Lm), zero, dtype=np.int64)
+            for k in range(1, L):
+                for j in range(k):
+                    q = k - 1 - j
+                    for r in range(p):
+                        for cc in range(m):
+                            # column-major position of MB[q p + r, j m + cc]
+                            idx[(k - 1) * p + r, j * m + cc] = (j * m + cc) * rows_mb + q * p + r
+            flat = ca.vertcat(ca.vec(MB), ca.MX.zeros(1, 1))
+            Y = ca.reshape(flat[idx.ravel(order="F").tolist()], (L - 1) * p, Lm)
+        else:
+            Y = ca.MX(0, Lm)
+        GL = ca.horzcat(*[ca.mtimes(ca.DM(Apow[L - 1 - j]), Bk[:, j * m:(j + 1) * m]) for j in range(L)])
+        YT = ca.mtimes(ca.DM(JT), GL)
+        if L > 1:
+            Fstack = np.vstack([Jh @ Apow[k] for k in range(1, L)])
+            fstack = np.concatenate([Jh @ c[k] + h0 for k in range(1, L)])
+            y_free = ca.mtimes(ca.DM(Fstack), s0) + ca.DM(fstack)
+        else:
+            y_free = ca.MX(0, 1)
+        yT_free = ca.mtimes(ca.DM(JT @ Apow[L]), s0) + ca.DM(JT @ c[L] + hT0)
+        y0 = ca.mtimes(ca.DM(Jh), s0) + ca.DM(h0)
+        Qb = ca.DM(np.kron(np.eye(L - 1), Q)) if L > 1 else ca.DM(0, 0)
+        QY = ca.mtimes(Qb, Y)
+        PYT = ca.mtimes(ca.DM(P), YT)
+        H = 2 * (ca.mtimes(Y.T, QY) + ca.mtimes(YT.T, PYT)) + ca.DM(2 * np.kron(np.eye(L), R))
+        H = 0.5 * (H + H.T)
+        g = 2 * (ca.mtimes(QY.T, y_free) + ca.mtimes(PYT.T, yT_free))
+        const = ca.bilin(ca.DM(Q), y0, y0) + ca.bilin(Qb, y_free, y_free) + ca.bilin(ca.DM(P), yT_free, yT_free)
+        data = ca.Function("scheduled_qp_data", [s0, Sb], [H, g, const, Bk])
+        self._data = data
+        # the Hessian along the goal schedule (B_k = ∂f/∂w at s = 0): the conditioning check of
+        # CondensedQP, as a warning only (this QP is condensed anew every sample)
+        self.condition_number = _condition(np.array(data(zero_n, np.zeros((n, L)))[0]))
+        if not self.condition_number <= _COND_PRESTABILISE:
+            rho = float(np.max(np.abs(np.linalg.eigvals(A)), initial=0.0))
+            warnings.warn(
+                f"the scheduled QP's Hessian at the goal has condition number "
+                f"{self.condition_number:.1e} (threshold {_COND_PRESTABILISE:.0e}; inf: not positive "
+                f"definite in double precision): the drift's spectral radius is {rho:.4g}, so "
+                f"predictions grow by up to {rho ** L:.1e} over {L} steps. QP solves will fail or "
+                "be inaccurate. Remedies: a shorter horizon, or a model without these modes (see "
+                "koopctl.controllers.unstable_modes)", ConditioningWarning, stacklevel=5)
+
+        self._qp = ocp._qp_solver(solver, solver_options, ca.Sparsity.dense(Lm, Lm))
+        lo, hi = ocp.input_bounds
+        self.lbx, self.ubx = np.tile(lo, L), np.tile(hi, L)
+        s0m = ca.MX.sym("s0", n)
+        Sm = ca.MX.sym("S_schedule", n, L)
+        Wg = ca.MX.sym("W_guess", m, L)
+        Hm, gm, cm, Bm = data(s0m, Sm)
+        lb, ub = ca.DM(self.lbx), ca.DM(self.ubx)
+        sol = self._qp(h=Hm, g=gm, lbx=lb, ubx=ub, x0=ca.vec(Wg))
+        wv = sol["x"]
+        resid = _box_residual_mx(wv, Hm, gm, lb, ub)
+        cost = 0.5 * ca.bilin(Hm, wv, wv) + ca.dot(gm, wv) + cm
+        # the time-varying model's prediction of the planned inputs
+        sk, S_cols = s0m, [s0m]
+        Wm = ca.reshape(wv, m, L)
+        for k in range(L):
+            sk = ca.mtimes(ca.DM(A), sk) + ca.mtimes(Bm[:, k * m:(k + 1) * m], Wm[:, k]) + ca.DM(f0)
+            S_cols.append(sk)
+        self.function = ca.Function(
+            "scheduled_qp", [s0m, Sm, Wg], [Wm, ca.horzcat(*S_cols), cost, resid],
+            ["s0", "S_schedule", "W_guess"], ["W", "S", "cost", "kkt_residual"])
+        self._call = _Buffered(self.function)
+
+    def solve(self, s0: Any, S_schedule: Any, W_guess: Any = None) -> OCPSolution:
+        """Solve from s0 (n,) with input matrices at the schedule S_schedule (L, n), rows s̄_0 .. s̄_{L−1}.
+
+        Returns
+        -------
+        OCPSolution
+            W (L, m) projected onto the bounds (round-off ≤ ``kkt_tol``) when successful, S
+            (L + 1, n) the time-varying model's prediction.
+        """
+        ocp = self.ocp
+        n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
+        s0 = as_1d(s0, "s0", n)
+        Sb = np.asarray(S_schedule, dtype=float)
+        if Sb.shape != (L, n):
+            raise ShapeError(f"S_schedule: expected ({L}, {n}), found {Sb.shape}")
+        Wg = _input_guess(W_guess, ocp)
+        t0 = time.perf_counter()
+        W, S, cost, r = self._call(s0, Sb, Wg)
+        elapsed = time.perf_counter() - t0
+        stats = self._call.stats()
+        resid = float(r[0])
+        ok, status = _certify(stats, resid, self.kkt_tol, bool(np.all(np.isfinite(S))))
+        W = W.reshape(L, m).copy()
+        if ok:
+            W = np.clip(W, *ocp.input_bounds)
+        return OCPSolution(W=W, S=S.reshape(L + 1, n).copy(), cost=float(cost[0]), success=ok,
+                           status=status, iterations=_stat_iterations(stats), solve_time=elapsed,
+                           kkt_residual=resid)

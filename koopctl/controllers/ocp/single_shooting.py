@@ -1,0 +1,97 @@
+"""Single shooting: the inputs as decision variables, the states by rollout, an NLP plugin."""
+from __future__ import annotations
+
+import time
+from typing import TYPE_CHECKING, Any, Optional
+
+import casadi as ca
+import numpy as np
+
+from ..._validation import as_1d
+from .qp import NLP_SOLVER_OPTIONS, _Buffered, _merge, _stat_iterations, _stat_status
+from .solution import OCPSolution, _check_input_bounds, _input_guess, _refuse_state_bounds
+
+if TYPE_CHECKING:  # hints only: a transcription never imports the problem at run time
+    from .problem import OptimalControlProblem
+
+
+class SingleShooting:
+    """Inputs × time decision variables; the states are the rollout of the dynamics from s0.
+
+    The NLP is min_W J(rollout(s0, W), W) subject to the input bounds only: no equality
+    constraints, so every iterate is a trajectory of the model. For learned models this is the
+    robust choice: with multiple shooting the state variables can leave the region the model
+    was trained on, and IPOPT then declared local infeasibility at about a third of the samples
+    on the DKRC pendulum model (L = 30); in single shooting with the exact Hessian it converged
+    in 9–11 iterations (0.3–0.4 s CPU) per sample after the first. IPOPT's limited-memory
+    Hessian (``{"ipopt": {"hessian_approximation": "limited-memory"}}``) took about 40
+    iterations for the same time and sometimes hit the iteration limit.
+
+    Parameters
+    ----------
+    ocp : OptimalControlProblem
+    solver : str
+        NLP plugin.
+    solver_options : dict, optional
+        Merged over :data:`NLP_SOLVER_OPTIONS` ``[solver]``.
+    bound_tol : float
+        As for :class:`MultipleShooting`.
+
+    Attributes
+    ----------
+    function : casadi.Function
+        ``single_shooting(s0, W_guess) -> (S, W, cost)`` with S (n, L+1), W (m, L).
+    """
+
+    def __init__(self, ocp: OptimalControlProblem, solver: str = "ipopt",
+                 solver_options: Optional[dict[str, Any]] = None, bound_tol: float = 1e-6) -> None:
+        if not (isinstance(solver, str) and ca.has_nlpsol(solver)):
+            raise ValueError(f"unknown or unavailable NLP plugin {solver!r}")
+        _refuse_state_bounds(ocp, "single_shooting")
+        self.ocp = ocp
+        self.solver = solver
+        self.bound_tol = float(bound_tol)
+        n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
+        X = ocp._symbol
+        Wv = X.sym("W", m, L)
+        s0 = X.sym("s0", n)
+        S = ca.horzcat(s0, ocp.dynamics.mapaccum(L)(s0, Wv))
+        J = ocp.stage_costs()(S, Wv)
+        opts = _merge(NLP_SOLVER_OPTIONS.get(solver, {}), solver_options)
+        opts.setdefault("error_on_fail", False)
+        self._solver = ca.nlpsol("ss", solver, {"x": ca.vec(Wv), "p": s0, "f": J}, opts)
+        self._roll = ca.Function("rollout", [s0, Wv], [S])
+        lo, hi = ocp.input_bounds
+        s0m = ca.MX.sym("s0", n)
+        Wg = ca.MX.sym("W_guess", m, L)
+        sol = self._solver(x0=ca.vec(Wg), p=s0m, lbx=ca.DM(np.tile(lo, L)),
+                           ubx=ca.DM(np.tile(hi, L)))
+        Wo = ca.reshape(sol["x"], m, L)
+        self.function = ca.Function("single_shooting", [s0m, Wg], [self._roll(s0m, Wo), Wo, sol["f"]],
+                                    ["s0", "W_guess"], ["S", "W", "cost"])
+        self._call = _Buffered(self.function)
+
+    def solve(self, s0: Any, S_guess: Any = None, W_guess: Any = None,
+              multipliers: Any = None) -> OCPSolution:
+        """Solve from s0 (n,) warm-started with W_guess (L, m) (S_guess and multipliers are unused).
+
+        Returns
+        -------
+        OCPSolution
+        """
+        ocp = self.ocp
+        n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
+        s0 = as_1d(s0, "s0", n)
+        lo, hi = ocp.input_bounds
+        W_guess = np.clip(_input_guess(W_guess, ocp), lo, hi)
+        t0 = time.perf_counter()
+        S, W, cost = self._call(s0, W_guess)
+        elapsed = time.perf_counter() - t0
+        stats = self._call.stats()
+        W = W.reshape(L, m).copy()
+        S = S.reshape(L + 1, n).copy()
+        ok, status = _check_input_bounds(
+            W, ocp, bool(stats.get("success", False)) and bool(np.all(np.isfinite(W))),
+            _stat_status(stats), self.bound_tol)
+        return OCPSolution(W=W, S=S, cost=float(cost[0]), success=ok, status=status,
+                           iterations=_stat_iterations(stats), solve_time=elapsed)

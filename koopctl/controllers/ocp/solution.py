@@ -1,0 +1,78 @@
+"""What every transcription returns (:class:`OCPSolution`) and the checks of a plan they share."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from ..._validation import ShapeError
+
+if TYPE_CHECKING:  # hints only: a transcription never imports the problem at run time
+    from .problem import OptimalControlProblem
+
+
+@dataclass
+class OCPSolution:
+    """The result of one solve of an :class:`OptimalControlProblem` (rows are time steps).
+
+    Attributes
+    ----------
+    W : ndarray, (L, m)
+        Planned inputs w_0 .. w_{L-1}.
+    S : ndarray, (L + 1, n)
+        Predicted states s_0 .. s_L (for a real-time iteration: the linearised prediction).
+    cost : float
+        Objective value (for a real-time iteration: the Gauss–Newton model's value).
+    success : bool
+        The solver reported success and, for QPs, the box-QP residual is within ``kkt_tol``.
+    status : str
+        The solver's return status (with the reason when koopctl rejects an answer).
+    iterations : int
+        Solver iterations (−1 when the plugin does not report them).
+    solve_time : float
+        Wall time of the solver call, seconds.
+    kkt_residual : float
+        :func:`box_qp_residual` of the QP answer (NaN for NLP solves).
+    extra : dict
+        Multipliers for warm starts and other solver-specific data.
+    """
+
+    W: np.ndarray
+    S: np.ndarray
+    cost: float
+    success: bool
+    status: str
+    iterations: int
+    solve_time: float
+    kkt_residual: float = float("nan")
+    extra: dict = field(default_factory=dict)
+
+
+def _input_guess(W_guess: Any, ocp: "OptimalControlProblem") -> np.ndarray:
+    """W_guess (L, m) as a float array (zeros when None), its shape checked."""
+    L, m = ocp.horizon, ocp.n_input
+    W = np.zeros((L, m)) if W_guess is None else np.asarray(W_guess, dtype=float)
+    if W.shape != (L, m):
+        raise ShapeError(f"W_guess: expected ({L}, {m}), found {W.shape}")
+    return W
+
+
+def _check_input_bounds(W: np.ndarray, ocp: "OptimalControlProblem", ok: bool, status: str,
+                        bound_tol: float) -> tuple[bool, str]:
+    """Reject an NLP answer whose inputs leave the box by more than ``bound_tol`` (relative)."""
+    lo, hi = ocp.input_bounds
+    excess = float(max(0.0, np.max(lo - W), np.max(W - hi)))
+    scale = 1.0 + np.max(np.abs(np.r_[lo, hi][np.isfinite(np.r_[lo, hi])]), initial=0.0)
+    if ok and excess > bound_tol * scale:
+        return False, f"{status} (rejected: input bound exceeded by {excess:.1e})"
+    return ok, status
+
+
+def _refuse_state_bounds(ocp: "OptimalControlProblem", transcription: str) -> None:
+    """Raise if ``ocp`` has state bounds, which ``transcription`` cannot impose."""
+    if ocp.state_bounds is not None:
+        raise ValueError(
+            f"{transcription} cannot impose state_bounds (only input bounds are enforced there); "
+            "use multiple_shooting for a problem with state bounds, or drop state_bounds"
+        )
