@@ -130,3 +130,13 @@ def test_nmpc_solvers_quick(tmp_path):
     conv = s[s.solver.isin(["sqp", "ipopt"])].groupby("model")["mean_return"]
     assert (conv.max() - conv.min()).max() < 1e-3
     assert (tmp_path / "nmpc_solvers.png").stat().st_size > 10_000
+
+
+def test_mountain_car_quick(tmp_path):
+    run_study("mountain_car.py", "--quick", "--out", tmp_path)
+    s = pd.read_csv(tmp_path / "summary.csv")
+    assert list(s["controller"]) == ["zero force", "LQR", "LinearMPC(5)", "NonlinearMPC(5)"]
+    ep = pd.read_csv(tmp_path / "episodes.csv")
+    assert len(ep) == 4 and (ep["steps"] == 30).all()
+    # the zero-force row is the env's own return: -0.1 u² per step with u = 0, and no flag
+    assert s["mean_return"].iloc[0] == 0.0 and s["flag_pct"].iloc[0] == 0.0
