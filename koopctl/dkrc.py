@@ -198,7 +198,9 @@ class DKRC:
     history_ : list of dict
         Per-epoch losses: ``epoch``, ``horizon``, ``linearity``, ``residual``, ``kstep``,
         ``l1``, ``rank_surrogate``, ``rank_deficit`` (N − rank of the epoch's least-squares A, B
-        on the training set), ``loss`` (the reported total L1 + L2), ``val`` and ``time``.
+        on the training set), ``loss`` (the reported total L1 + L2), ``val`` and ``time``; and
+        the gradient's health: ``grad_norm`` (mean norm of the whole gradient before clipping)
+        and ``clipped`` (fraction of the epoch's steps whose gradient ``grad_clip`` scaled down).
     best_epoch_ : int
     network_ : torch.nn.Sequential
         The trained network (without the input standardisation).
@@ -529,7 +531,14 @@ class DKRC:
                         if not torch.isfinite(gn):
                             raise TrainingDivergedError(
                                 f"DKRC training diverged at epoch {epoch}: the gradient is not finite")
+                    else:  # the same norm, read only (nothing is scaled)
+                        gn = torch.linalg.vector_norm(torch.stack(
+                            [torch.linalg.vector_norm(q.grad) for q in params if q.grad is not None]))
                     opt.step()
+                    gn = float(gn)
+                    sums["grad_norm"] = sums.get("grad_norm", 0.0) + gn
+                    sums["clipped"] = sums.get("clipped", 0.0) + float(
+                        self.grad_clip is not None and gn > self.grad_clip)
                     for k, v in terms.items():
                         sums[k] = sums.get(k, 0.0) + float(v.detach())
                     n_batches += 1

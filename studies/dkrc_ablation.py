@@ -47,7 +47,19 @@ CONFIGS = {
                         "w_kstep": 0.0, "w_state": 0.0, "w_rank": 0.0, "w_linearity": 1.0,
                         "w_l1": 1.0},
 }
-HORIZONS = (1, 10, 50)
+#: long-horizon rows (issue 20): what limits training for the 40-60-step horizons of an MPC at
+#: L = 60 — the loss horizon and its ramp, the lift size, the weighting of far steps, and (data
+#: changes, keys starting with "_") the length of the training trajectories
+LONG_CONFIGS = {
+    "horizon 40": {"horizon": 40, "horizon_ramp": 15, "epochs": 35},
+    "horizon 60": {"horizon": 60, "horizon_ramp": 20, "epochs": 40},
+    "horizon 60, no ramp": {"horizon": 60, "horizon_ramp": 1, "epochs": 40},
+    "horizon 60, N=32": {"horizon": 60, "horizon_ramp": 20, "epochs": 40, "n_lift": 32},
+    "horizon 60, 100-step trajectories": {"horizon": 60, "horizon_ramp": 20, "epochs": 40,
+                                          "_steps": 100},
+}
+CONFIGS.update(LONG_CONFIGS)
+HORIZONS = (1, 10, 30, 50, 60)
 
 
 def main(argv=None) -> int:
@@ -78,14 +90,21 @@ def main(argv=None) -> int:
     N = None
     for form in args.forms:
         for name, change in configs.items():
-            kw = {**base, **change}
+            kw = {**base, **{k: v for k, v in change.items() if not k.startswith("_")}}
             if form != "linear":
                 kw["form"] = form
             if change.get("horizon") == 1:
                 kw["horizon_ramp"] = 1
+            if args.quick:  # the long rows cut to the tiny data and budget
+                kw.update(horizon=min(kw.get("horizon", 5), 5), epochs=2,
+                          horizon_ramp=min(kw.get("horizon_ramp", 2), 2),
+                          n_lift=min(kw.get("n_lift", 10), 12))
+            tr, va = train, val
+            if "_steps" in change:  # the same transitions, in shorter trajectories
+                tr, va = (_chunks(d, min(change["_steps"], steps)) for d in (train, val))
             trainer = DKRC(**kw)
             t0 = time.perf_counter()
-            model = trainer.fit(train, val, goal=env.goal)
+            model = trainer.fit(tr, va, goal=env.goal)
             N = model.n_lift_
             rows.append(_row(name, model, test, horizons, time.perf_counter() - t0,
                              len(trainer.history_), change, trainer.train_cpu_time_))
@@ -103,6 +122,17 @@ def main(argv=None) -> int:
         w.writerows(rows)
     print(f"wrote {out / 'ablation.csv'}")
     return 0
+
+
+def _chunks(data, steps):
+    """The same transitions as trajectories of ``steps`` transitions each (a shorter last piece
+    is dropped): what data of shorter episodes gives the windows of a long loss horizon."""
+    X, U = [], []
+    for x, u in zip(data.states, data.inputs):
+        for t in range(0, u.shape[0] - steps + 1, steps):
+            X.append(x[t: t + steps + 1])
+            U.append(u[t: t + steps])
+    return koopctl.Dataset.from_trajectories(X, U, meta=data.meta)
 
 
 def _row(name, model, test, horizons, seconds, epochs, change, cpu=float("nan")):

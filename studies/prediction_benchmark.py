@@ -1,7 +1,11 @@
 """Multi-step prediction accuracy of DMD, EDMD and DKRC lifts on held-out pendulum trajectories.
 
 Every lift is fitted in each model form of ``--forms`` (linear z⁺ = Az + Bv and bilinear
-z⁺ = Az + Bv + Σ vᵢHᵢz by default); DKRC is trained (or loaded) for each form.
+z⁺ = Az + Bv + Σ vᵢHᵢz by default); DKRC is trained (or loaded) for each form, and so is every
+extra DKRC model of ``--dkrc-extra`` (by default the shipped long-horizon bilinear model,
+``models/pendulum_dkrc_bilinear_long``), retrained from the trainer parameters stored in its
+metadata. RMSE is reported at 1, 10, 30, 50 and 60 steps (those up to ``--horizon``), every
+horizon over the same start points (those that leave ``--horizon`` steps).
 
     python studies/prediction_benchmark.py --dkrc load   # the README's table (shipped DKRC models)
     python studies/prediction_benchmark.py               # the same with DKRC retrained (minutes)
@@ -27,13 +31,17 @@ import koopctl as kc
 from koopctl.metrics import prediction_errors
 from koopctl.plots import plot_prediction_error
 
+ROOT = Path(__file__).resolve().parents[1]
+#: the horizons of the CSV (those up to --horizon, and --horizon itself)
+HORIZONS = (1, 10, 30, 50, 60)
+
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--episodes", type=int, default=100, help="trajectories collected (default 100)")
     p.add_argument("--steps", type=int, default=200, help="steps per trajectory (default 200)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--horizon", type=int, default=50, help="largest prediction horizon")
+    p.add_argument("--horizon", type=int, default=60, help="largest prediction horizon (default 60)")
     p.add_argument("--rbf", type=int, nargs="+", default=[21, 100],
                    help="numbers of thin-plate RBF centres (lift size = centres + 3)")
     p.add_argument("--poly", type=int, nargs="+", default=[3], help="polynomial degrees")
@@ -43,11 +51,15 @@ def parse_args(argv=None):
                    help="train DKRC on the same data (default), load the shipped models "
                         "(models/pendulum_dkrc, models/pendulum_dkrc_<form>), or skip")
     p.add_argument("--dkrc-epochs", type=int, default=None, help="override DKRC's default epochs")
+    p.add_argument("--dkrc-extra", type=Path, nargs="*", default=[ROOT / "models" / "pendulum_dkrc_bilinear_long"],
+                   help="more shipped DKRC model folders: loaded with --dkrc load, retrained from "
+                        "their stored trainer parameters with --dkrc train (default: the long-horizon "
+                        "bilinear model); none with an empty list")
     p.add_argument("--out", type=Path, default=Path("results/prediction"))
     p.add_argument("--quick", action="store_true", help="tiny settings, for the tests")
     a = p.parse_args(argv)
     if a.quick:
-        a.episodes, a.steps, a.horizon, a.rbf, a.poly = 12, 60, 20, [10], [2]
+        a.episodes, a.steps, a.horizon, a.rbf, a.poly = 12, 60, 30, [10], [2]
         a.dkrc_epochs = 3 if a.dkrc_epochs is None else a.dkrc_epochs
     return a
 
@@ -73,22 +85,35 @@ def main(argv=None) -> pd.DataFrame:
         for label, make in candidates:
             fit(_label(label, form), make(), form)
     dkrc_same = {}  # DKRC label -> the linear EDMD-RBF label of the same lift size
+    jobs = []  # (label stem, form, shipped folder, trainer parameters or None for the defaults)
     for form in (a.forms if a.dkrc != "off" and hasattr(kc, "DKRC") else []):
+        jobs.append(("DKRC", form, ROOT / "models" / ("pendulum_dkrc" + ("" if form == "linear" else f"_{form}")), None))
+    for folder in (a.dkrc_extra if a.dkrc != "off" and hasattr(kc, "DKRC") else []):
+        if not (Path(folder) / "model.json").exists():
+            print(f"skipping --dkrc-extra {folder}: no model folder there")
+            continue
+        shipped = kc.load(folder)
+        if shipped.form in a.forms:
+            params = dict(shipped.meta_["dkrc_params"])
+            jobs.append((f"DKRC-{Path(folder).name.rsplit('_', 1)[-1]}", shipped.form, Path(folder), params))
+    for stem, form, folder, params in jobs:
         t = time.perf_counter()
         if a.dkrc == "load":
-            name = "pendulum_dkrc" + ("" if form == "linear" else f"_{form}")
-            m = kc.load(Path(__file__).resolve().parents[1] / "models" / name)
+            m = kc.load(folder)
             if m.form != form:
-                raise ValueError(f"models/{name} is a {m.form} model, expected {form}")
+                raise ValueError(f"{folder} is a {m.form} model, expected {form}")
         else:
-            kw = {"random_state": a.seed, "num_threads": 1, "progress": False}
+            kw = dict(params) if params is not None else {}
+            kw.update(random_state=a.seed, num_threads=1, progress=False)
             if form != "linear":
                 kw["form"] = form
             if a.dkrc_epochs is not None:
                 kw["epochs"] = a.dkrc_epochs
+            if a.quick and params is not None:  # the extra model's horizon cut to the tiny data
+                kw.update(horizon=min(kw["horizon"], 10), horizon_ramp=2)
             m = kc.DKRC(**kw).fit(train, val, goal=env.goal)
         m.fit_seconds = time.perf_counter() - t
-        label = _label(f"DKRC (N={m.n_lift_})", form)
+        label = _label(f"{stem} (N={m.n_lift_})", form)
         models[label] = m
         same = f"EDMD-RBF{m.n_lift_ - 3}"
         if m.n_lift_ > 3:
@@ -107,7 +132,7 @@ def main(argv=None) -> pd.DataFrame:
         def output(self, Z):
             return Z
     all_models = {"persistence": _Persist(), **models}
-    horizons = sorted({1, 10, a.horizon} & set(range(1, a.horizon + 1)))
+    horizons = sorted({h for h in HORIZONS if h <= a.horizon} | {a.horizon})
     for label, m in all_models.items():
         err = prediction_errors(m, test, a.horizon, stride=10)
         with np.errstate(over="ignore", invalid="ignore"):

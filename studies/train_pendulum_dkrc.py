@@ -7,6 +7,8 @@ and saves the model (with the exact command, seed, data and scores in its metada
 
     python studies/train_pendulum_dkrc.py                 # writes models/pendulum_dkrc
     python studies/train_pendulum_dkrc.py --form bilinear # writes models/pendulum_dkrc_bilinear
+    python studies/train_pendulum_dkrc.py --form bilinear --long
+                                  # writes models/pendulum_dkrc_bilinear_long (the lift for L = 60)
     python studies/train_pendulum_dkrc.py --quick --out /tmp/dkrc_smoke
 """
 from __future__ import annotations
@@ -32,6 +34,10 @@ from koopctl import DKRC
 from koopctl.metrics import prediction_rmse
 
 HORIZONS = (1, 10, 50)
+#: ``--long``: the trainer settings of the long-horizon model (what measured best for 50- and
+#: 60-step prediction in studies/dkrc_ablation.py's long-horizon rows), and its report horizons
+LONG = {"horizon": 60, "horizon_ramp": 20, "epochs": 40}
+LONG_HORIZONS = (1, 10, 30, 50, 60)
 
 
 def main(argv=None) -> int:
@@ -44,11 +50,15 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0, help="seed of the data, the split and the training")
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--long", action="store_true",
+                   help="train for long horizons (the LONG settings: the 60-step loss the "
+                        "NonlinearMPC at L = 60 needs); default folder name gets a _long suffix")
     p.add_argument("--quick", action="store_true", help="tiny data and training (smoke test)")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     if args.out is None:
-        args.out = "models/pendulum_dkrc" + ("" if args.form == "linear" else f"_{args.form}")
+        args.out = ("models/pendulum_dkrc" + ("" if args.form == "linear" else f"_{args.form}")
+                    + ("_long" if args.long else ""))
     command = "python " + " ".join(shlex.quote(a) for a in [sys.argv[0], *(argv if argv is not None else sys.argv[1:])])
 
     episodes, steps = (10, 60) if args.quick else (args.episodes, args.steps)
@@ -59,6 +69,8 @@ def main(argv=None) -> int:
     kw = dict(random_state=args.seed, num_threads=1, progress=not args.no_progress)
     if args.form != "linear":  # only passed when not the default, so the linear run is as before
         kw["form"] = args.form
+    if args.long:
+        kw.update(LONG)
     if args.quick:
         kw.update(n_lift=10, hidden=(16, 16, 16, 16), epochs=2, horizon=5, horizon_ramp=2)
     trainer = DKRC(**kw)
@@ -66,7 +78,8 @@ def main(argv=None) -> int:
     model = trainer.fit(train, val, goal=env.goal, meta={"command": command, "study": "train_pendulum_dkrc"})
     fit_s = time.perf_counter() - t0
 
-    horizons = tuple(h for h in HORIZONS if h <= min(u.shape[0] for u in test.inputs))
+    horizons = tuple(h for h in (LONG_HORIZONS if args.long else HORIZONS)
+                     if h <= min(u.shape[0] for u in test.inputs))
     N = model.n_lift_
     edmd = koopctl.KoopmanModel(koopctl.RBF(n_centers=N - env.n_state)).fit(train, goal=env.goal)
     references = [("DKRC" if args.form == "linear" else f"DKRC-{args.form}", model),
