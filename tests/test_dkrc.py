@@ -154,6 +154,22 @@ def test_same_seed_same_model(tiny_model, pendulum_data):
     assert not np.array_equal(other.A_, model.A_)
 
 
+def test_gradient_norm_history_matches_torch_and_reads_only(pendulum_data):
+    # grad_norm is the whole gradient's norm before clipping: the trainer's own sum over
+    # parameters (grad_clip=None) equals torch's clip_grad_norm_ (a clip too large to act), the
+    # two runs are the same training, and a clip below every norm scales every step
+    env, train, val = pendulum_data
+    free, loose, tight = (_tiny(grad_clip=c, epochs=2) for c in (None, 1e12, 1e-12))
+    m_free, m_loose = (t.fit(train, val, goal=env.goal) for t in (free, loose))
+    tight.fit(train, val, goal=env.goal)
+    np.testing.assert_array_equal(m_free.A_, m_loose.A_)
+    for a, b in zip(free.history_, loose.history_):
+        assert a["grad_norm"] > 0
+        np.testing.assert_allclose(a["grad_norm"], b["grad_norm"], rtol=1e-12)
+        assert a["clipped"] == 0.0 and b["clipped"] == 0.0
+    assert [h["clipped"] for h in tight.history_] == [1.0, 1.0]
+
+
 def test_goal_weighted_training_uses_the_model_weights(pendulum_data):
     # with goal_width, the trainer's end-of-epoch fit and the returned model use the weights of
     # KoopmanModel(goal_width=...), and they change the fit
