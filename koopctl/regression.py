@@ -16,9 +16,9 @@ __all__ = ["check_enough_samples", "fit_form", "fit_linear", "goal_weights", "RC
 #: largest are treated as zero. Gymnasium's observations are float32 (relative resolution 6e-8),
 #: so a direction that small is rounding, not data. The case that needs it: a Polynomial(2) lift
 #: of the pendulum's (cos θ, sin θ) holds the identity cos² + sin² = 1, so in goal coordinates
-#: z_cos² + z_sin² ≈ 0 up to float32 rounding (relative singular value 8e-10 on the README's data,
-#: against 3e-5 for the weakest genuine direction of an RBF lift). Kept, that direction gave
-#: max |A| ≈ 5e5, and a predicted state 1 % off the unit circle stepped to [42, −18, −999].
+#: z_cos² + z_sin² ≈ 0 up to float32 rounding, orders of magnitude below the weakest genuine
+#: direction of an RBF lift; kept, that direction gives huge entries in A, and a predicted state
+#: slightly off the unit circle steps far away (tests/test_forms.py shows both).
 RCOND = 1e-7
 
 

@@ -71,7 +71,7 @@ class LanderPreset(EnvPreset):
     ``[0, 1, 4, 2, 3, 5]`` in the env's normalised units (legs dropped; θ̇ is in units of
     0.4 rad/s, as the env reports it). Goal zeros(6): the observation puts the pad centre at
     x = 0 and subtracts the pad height plus the leg length from y, so a landed lander reads
-    y ≈ 0 (measured −0.0008 ± 0.0005 over heuristic landings; the legs compress slightly).
+    y ≈ 0 (slightly below: the legs compress).
     dt = 1/FPS = 0.02 s, 1000 steps. ``params`` holds gravity, wind settings, dt and the flag
     positions ``helipad_x_obs`` (±0.2) in observation units.
 
@@ -143,9 +143,8 @@ class LanderPreset(EnvPreset):
     default_R = ((0.1, 0.0), (0.0, 0.1))
     options = {"action_map": "pdm"}
     #: height (observation units; 0.015 is 10 cm above the pad) below which the engines are cut.
-    #: Chosen with the shipped DKRC model on seeds 1100-1399 (LQR and LinearMPC(30)): 0.01 landed
-    #: 100 % at 246, 0.015 100 % at 251, 0.02 (studies/lunar_lander.py's) 98.7-99 % at 252-253
-    #: (the lander falls further, touches down on one leg and tips onto its hull), 0.03: 43 %.
+    #: Chosen with the shipped DKRC model (LQR and LinearMPC(30)) among 0.01-0.03: higher cuts let
+    #: the lander fall further, touch down on one leg and tip onto its hull (docs/results/lander.md).
     touchdown_y = 0.015
     #: the free-flight envelope models are fitted in (rad), and steps trimmed at each game's end
     max_tilt = 0.5
