@@ -111,6 +111,7 @@ def test_a_constant_input_disturbance_is_recovered(which, linear_model, bilinear
         est.update(x, u)
     np.testing.assert_allclose(est.d_, d_true, atol=1e-6)
     np.testing.assert_allclose(est.z_, x, atol=1e-6)
+    assert est.x_ is None
 
 
 def test_hautus_rank():
@@ -148,3 +149,24 @@ def test_a_model_whose_input_does_nothing_is_refused():
     model = kc.KoopmanModel(kc.Identity(), u0=[0.0]).fit(data, goal=[0.0, 0.0])
     with pytest.raises(ValueError, match="not observable.*offset_free=False"):
         DisturbanceEstimator(model)
+
+
+def test_extended_filter_through_a_nonlinear_lift_recovers_the_disturbance():
+    """Plant = a Polynomial(2) bilinear model's own step through the lift with u + d_true: the
+    state read-out EKF (prediction="relift") converges to d_true and to the state."""
+    data = _bilinear_data(seed=3)
+    model = kc.KoopmanModel(kc.Polynomial(2), form="bilinear", u0=[0.0]).fit(data, goal=[0.0, 0.0])
+    d_true = np.array([-0.21])
+    est = DisturbanceEstimator(model, prediction="relift", process_noise=1e-8,
+                               disturbance_noise=1e-3, measurement_noise=1e-8)
+    assert est.P_.shape == (3, 3) and est.z_ is None
+    x = np.array([0.3, -0.2])
+    est.update(x)
+    for k in range(150):
+        u = np.array([0.2 * np.sin(0.2 * k)])
+        x = model.step(x, u + d_true)
+        est.update(x, u)
+    np.testing.assert_allclose(est.d_, d_true, atol=1e-5)
+    np.testing.assert_allclose(est.x_, x, atol=1e-6)
+    with pytest.raises(ValueError, match="prediction must be one of"):
+        DisturbanceEstimator(model, prediction="state")

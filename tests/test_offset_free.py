@@ -72,3 +72,65 @@ def test_evaluate_obs_noise_bad_input(pendulum):
         kc.evaluate(pendulum, _Recorder(), seeds=[1], steps=5, progress=False, obs_noise=-0.1)
     with pytest.raises(ValueError, match="NaN"):
         kc.evaluate(pendulum, _Recorder(), seeds=[1], steps=5, progress=False, obs_noise=np.nan)
+
+
+# ------------------------------------------------------------------ per-sample input bounds
+def _lq(bounds, horizon=8, bilinear=False):
+    import casadi as ca
+
+    A = np.array([[1.0, 0.1], [0.0, 1.0]])
+    B = np.array([[0.005], [0.1]])
+    s, w = ca.SX.sym("s", 2), ca.SX.sym("w", 1)
+    rhs = ca.mtimes(ca.DM(A), s) + ca.mtimes(ca.DM(B), w)
+    if bilinear:
+        rhs = rhs + w * ca.mtimes(ca.DM([[0.0, 0.0], [0.05, 0.0]]), s)
+    f = ca.Function("f", [s, w], [rhs])
+    return kc.OptimalControlProblem(f, horizon, np.diag([1.0, 0.1]), [[0.01]], input_bounds=bounds)
+
+
+_TRANSCRIPTIONS = {
+    "condensed": lambda ocp, vb: ocp.condensed_qp(variable_bounds=vb),
+    "scheduled": lambda ocp, vb: ocp.scheduled_qp(variable_bounds=vb),
+    "rti": lambda ocp, vb: ocp.real_time_iteration(variable_bounds=vb),
+    "rti-multiple": lambda ocp, vb: ocp.real_time_iteration(shooting="multiple", variable_bounds=vb),
+    "sqp": lambda ocp, vb: ocp.sequential_qp(variable_bounds=vb),
+    "single": lambda ocp, vb: ocp.single_shooting(variable_bounds=vb),
+    "multiple": lambda ocp, vb: ocp.multiple_shooting(variable_bounds=vb),
+}
+
+
+def _solve(name, tr, ocp, s0):
+    L = ocp.horizon
+    if name == "scheduled":
+        return tr.solve(s0, np.tile(s0, (L, 1)))
+    if name.startswith("rti"):
+        W = np.zeros((L, 1))
+        return tr.step(s0, W, ocp.rollout(s0, W) if name == "rti-multiple" else None)
+    return tr.solve(s0)
+
+
+@pytest.mark.parametrize("name", sorted(_TRANSCRIPTIONS))
+def test_set_input_bounds_equals_a_problem_built_with_those_bounds(name):
+    """Moving the box of a variable-bounds transcription gives the transcription built with it."""
+    s0 = np.array([1.0, -0.5])
+    moved = (np.array([-0.25]), np.array([0.55]))  # binding: the free answer starts near −0.6
+    ref = _solve(name, _TRANSCRIPTIONS[name](_lq(moved), False), _lq(moved), s0)
+    ocp = _lq((-0.4, 0.4))
+    tr = _TRANSCRIPTIONS[name](ocp, True)
+    before = _solve(name, tr, ocp, s0)
+    tr.set_input_bounds(*moved)
+    sol = _solve(name, tr, ocp, s0)
+    assert ref.success and sol.success, (ref.status, sol.status)
+    tol = 1e-5 if name in ("single", "multiple") else 1e-10
+    np.testing.assert_allclose(sol.W, ref.W, atol=tol)
+    assert sol.W.min() >= moved[0][0] - tol and abs(sol.W.min() - moved[0][0]) < 1e-5  # binds
+    assert before.W.min() < moved[0][0] - 0.1
+    # the default box is the problem's own, and a fixed-bounds transcription refuses to move it
+    fixed = _TRANSCRIPTIONS[name](ocp, False)
+    np.testing.assert_allclose(_solve(name, fixed, ocp, s0).W, before.W, atol=tol)
+    with pytest.raises(ValueError, match="variable_bounds=True"):
+        fixed.set_input_bounds(*moved)
+    with pytest.raises(ValueError, match="lower bound"):
+        tr.set_input_bounds([1.0], [0.0])
+    with pytest.raises(kc.ShapeError):
+        tr.set_input_bounds([0.0, 0.0], [1.0, 1.0])

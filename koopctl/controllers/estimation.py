@@ -36,19 +36,29 @@ Hautus matrix [[A − I, B_d], [I, 0]] has full column rank N + m, i.e. iff B_d 
 input matrix at the goal) has rank m. A model whose inputs do not act on the lift (B = 0), or
 act along collinear directions, has an unobservable disturbance; the estimator raises then.
 
-Bilinear models (B_k = B + [H₁z, …, H_m z]): the filter is an extended Kalman filter,
-linearised each step at the current estimate (:meth:`koopctl.KoopmanModel.linearise`); for a
-linear form this is the ordinary Kalman filter, whose gain converges to the steady-state one
-(python-control's ``dlqe`` of the augmented pair; a test checks it).
+Two state spaces, matching the two predictions of :class:`~koopctl.NonlinearMPC`:
+
+- ``prediction="lifted"``: the filter state is z (N), the model step is the form's lifted step
+  and the measurement is the lift of the measured state (above). :class:`~koopctl.LinearMPC`
+  and the lifted NonlinearMPC start their prediction from its ẑ.
+- ``prediction="relift"`` (the state read-out): the filter state is x (n), the model step is
+  the step through the lift x⁺ = x* + C F(Ψ(x) − Ψ(x*), u − u0 + d) and the measurement is x
+  itself; the relift NonlinearMPC starts from its x̂. The condition is then rank(C B) = m.
+
+Either way the model step is nonlinear in the filter state for a bilinear form or a re-lift,
+and the filter is an extended Kalman filter, linearised each step at the current estimate
+(CasADi Jacobians of the step); for a linear form in the lift it is the ordinary Kalman
+filter, whose gain converges to the steady-state one (python-control's ``dlqe`` of the
+augmented pair; a test checks it).
 """
 from __future__ import annotations
 
 from typing import Any, Optional
 
+import casadi as ca
 import numpy as np
 
 from .._validation import ShapeError, as_1d, check_psd
-from ..model import KoopmanModel
 from .base import check_model
 
 __all__ = ["DisturbanceEstimator", "augmented_observability_rank"]
@@ -97,50 +107,64 @@ def augmented_observability_rank(A: Any, B_d: Any, C: Any, C_d: Any = None) -> t
     return int(np.sum(s > tol)), N + q
 
 
+_PREDICTIONS = ("lifted", "relift")
+
+
 class DisturbanceEstimator:
-    """Kalman filter on the lifted model augmented with a constant input disturbance.
+    """Kalman filter on the Koopman model augmented with a constant input disturbance.
 
-    The filter state is [z; d] (N + m): z the goal-shifted lifted state, d the input
-    disturbance (in input units, like u). Model and measurement (module notes):
+    The filter state is [s; d]: s the lifted state z (N) for ``prediction="lifted"`` or the
+    state x (n) for ``"relift"``, and d the input disturbance (m,) in input units, like u.
+    Model and measurement (module notes), with F_s the model step in s:
 
-        z⁺ = F(z, u − u0 + d) + w_z,   d⁺ = d + w_d,   y = Ψ(x) − Ψ(x*) = z + e,
+        s⁺ = F_s(s, u + d) + w_s,   d⁺ = d + w_d,   y = s + e,
 
-    with w_z ~ N(0, ``process_noise``), w_d ~ N(0, ``disturbance_noise``) and
+    y the lift of the measured state (``"lifted"``: y = Ψ(x) − Ψ(x*)) or the measured state
+    itself (``"relift"``), w_s ~ N(0, ``process_noise``), w_d ~ N(0, ``disturbance_noise``),
     e ~ N(0, ``measurement_noise``). Each :meth:`update` predicts with the input applied since
-    the last measurement (an extended Kalman filter for a bilinear model: the step's Jacobians
-    at the current estimate) and corrects with the new measurement.
+    the last measurement (an extended Kalman filter: the step's Jacobians at the current
+    estimate) and corrects with the new measurement.
 
     Parameters
     ----------
     model : KoopmanModel
-        A fitted model (any form); its input matrix at the goal must have full column rank
-        (the observability condition in the module notes).
-    process_noise : float, array_like (N,) or (N, N), optional
-        Covariance of the lifted model's one-step error. A scalar is a multiple of the identity,
-        a vector a diagonal. Default: the model's one-step residual in the lift on its training
-        data, squared (``model.fit_info_["residual_rms_lift"] ** 2``), times the identity.
+        A fitted model (any form). Its input must act on the measured coordinates at the goal
+        (rank B = m for ``"lifted"``, rank C B = m for ``"relift"``: the observability
+        condition in the module notes).
+    prediction : {"lifted", "relift"}
+        The filter's state space (see the module notes).
+    process_noise : float, array_like (k,) or (k, k), optional
+        Covariance of the model's one-step error in s (k = N or n). A scalar is a multiple of
+        the identity, a vector a diagonal. Default: the model's one-step residual on its
+        training data, squared, times the identity (``model.fit_info_["residual_rms_lift"]``
+        for ``"lifted"``, ``["residual_rms_state"]`` for ``"relift"``).
     disturbance_noise : float, array_like (m,) or (m, m)
         Covariance of the disturbance's random walk per step: larger follows a changing
-        disturbance faster, and passes more measurement noise into d.
-    measurement_noise : float, array_like (N,) or (N, N)
-        Covariance of the measured lift's noise (positive definite). A state noise of standard
-        deviation σ maps to about σ² J_Ψ J_Ψᵀ in the lift (J_Ψ = :meth:`KoopmanModel.lift_jacobian`).
-    initial_covariance : array_like (N + m,) or (N + m, N + m), optional
-        Covariance of [z; d] after the first measurement. Default: the steady-state covariance
+        disturbance faster and passes more measurement noise into d̂.
+    measurement_noise : float, array_like (k,) or (k, k)
+        Covariance of the measurement's noise (positive definite). A state noise of standard
+        deviation σ is σ² per state entry for ``"relift"`` and about σ² J_Ψ J_Ψᵀ in the lift
+        (J_Ψ = :meth:`KoopmanModel.lift_jacobian`).
+    initial_covariance : array_like (k + m,) or (k + m, k + m), optional
+        Covariance of [s; d] after the first measurement. Default: the steady-state covariance
         of the filter for the model's linearisation at the goal (the filter starts as it would
         settle there).
 
     Attributes
     ----------
-    z_ : ndarray, (N,)
-        The lifted state estimate (after the last measurement).
+    s_ : ndarray, (k,)
+        The state estimate in the filter's space (after the last measurement).
+    z_ : ndarray, (N,) or None
+        ``s_`` for ``"lifted"`` (None for ``"relift"``).
+    x_ : ndarray, (n,) or None
+        ``s_`` for ``"relift"`` (None for ``"lifted"``).
     d_ : ndarray, (m,)
         The disturbance estimate.
-    P_ : ndarray, (N + m, N + m)
+    P_ : ndarray, (k + m, k + m)
         The estimate's covariance.
-    gain_ : ndarray, (N + m, N) or None
+    gain_ : ndarray, (k + m, k) or None
         The last Kalman gain (None before the second measurement).
-    innovation_ : ndarray, (N,) or None
+    innovation_ : ndarray, (k,) or None
         The last measurement minus its prediction.
     n_updates_ : int
         Measurements since :meth:`reset`.
@@ -150,40 +174,58 @@ class DisturbanceEstimator:
     NotFittedError, TypeError
         An unfitted model or not a KoopmanModel.
     ShapeError, ValueError
-        Covariances of the wrong shape, not PSD (``measurement_noise`` not positive definite).
+        Covariances of the wrong shape, not PSD (``measurement_noise`` not positive definite),
+        an unknown prediction.
     ValueError
-        An unobservable disturbance (the model's input has no effect on the lift).
+        An unobservable disturbance (the model's input does not act on the measured coordinates).
     """
 
-    def __init__(self, model: Any, process_noise: Any = None, disturbance_noise: Any = 1e-3,
-                 measurement_noise: Any = 1e-6, initial_covariance: Any = None) -> None:
+    def __init__(self, model: Any, prediction: str = "lifted", process_noise: Any = None,
+                 disturbance_noise: Any = 1e-3, measurement_noise: Any = 1e-6,
+                 initial_covariance: Any = None) -> None:
         self.model = check_model(model)
-        N, m = self.model.n_lift_, self.model.n_input_
-        self.n_lift, self.n_input = N, m
-        A, B = self.model.equilibrium_linearisation()
-        rank, need = augmented_observability_rank(A, B, np.eye(N))
+        if prediction not in _PREDICTIONS:
+            raise ValueError(f"prediction must be one of {_PREDICTIONS}, got {prediction!r}")
+        self.prediction = prediction
+        m = self.model.n_input_
+        if prediction == "lifted":
+            k = self.model.n_lift_
+            A, B = self.model.equilibrium_linearisation()
+            rms_key, what = "residual_rms_lift", "input matrix B"
+        else:
+            k = self.model.n_state_
+            A, B = self.model.state_linearisation()
+            rms_key, what = "residual_rms_state", "input matrix in the state, C B,"
+        self.n_filter_state, self.n_input = k, m
+        rank, need = augmented_observability_rank(A, B, np.eye(k))
         if rank < need:
             sv = np.linalg.svd(B, compute_uv=False)
             raise ValueError(
-                f"offset-free estimation needs an input disturbance the measured lift can see, but "
-                f"the augmented pair ([A B; 0 I], [I 0]) is not observable: the model's input "
-                f"matrix B ({N}, {m}) has singular values {np.array2string(sv, precision=3)} "
-                f"(rank {rank - N} < {m}), so its input does not act on the lift "
-                f"(or its inputs act along the same direction). Remedies: a model whose input acts "
-                f"on the lifted state (check model.B_; more input excitation in the training "
-                f"data), or offset_free=False")
+                f"offset-free estimation needs an input disturbance the measurement can see, but "
+                f"the augmented pair ([A B; 0 I], [I 0]) is not observable: the model's {what} "
+                f"({k}, {m}) has singular values {np.array2string(sv, precision=3)} (rank "
+                f"{rank - k} < {m}), so its input does not act on the measured coordinates (or its "
+                f"inputs act along the same direction). Remedies: a model whose input acts on the "
+                f"state (check model.B_; more input excitation in the training data), or "
+                f"offset_free=False")
         if process_noise is None:
-            rms = float(self.model.fit_info_.get("residual_rms_lift", 0.0) or 0.0)
+            rms = float(self.model.fit_info_.get(rms_key, 0.0) or 0.0)
             process_noise = max(rms, 1e-6) ** 2
-        self.process_noise = _covariance(process_noise, N, "process_noise", definite=False)
+        self.process_noise = _covariance(process_noise, k, "process_noise", definite=False)
         self.disturbance_noise = _covariance(disturbance_noise, m, "disturbance_noise", definite=False)
-        self.measurement_noise = _covariance(measurement_noise, N, "measurement_noise", definite=True)
-        self._Qa = np.block([[self.process_noise, np.zeros((N, m))],
-                             [np.zeros((m, N)), self.disturbance_noise]])
+        self.measurement_noise = _covariance(measurement_noise, k, "measurement_noise", definite=True)
+        self._Qa = np.block([[self.process_noise, np.zeros((k, m))],
+                             [np.zeros((m, k)), self.disturbance_noise]])
+        fns = self.model.to_casadi()
+        step = fns["step_lifted"] if prediction == "lifted" else fns["step"]
+        ss, us = ca.SX.sym("s", k), ca.SX.sym("u", m)
+        nxt = step(ss, us)
+        self._step = ca.Function("estimator_step", [ss, us],
+                                 [nxt, ca.jacobian(nxt, ss), ca.jacobian(nxt, us)])
         if initial_covariance is None:
             self.initial_covariance = self._steady_covariance(A, B)
         else:
-            self.initial_covariance = _covariance(initial_covariance, N + m, "initial_covariance",
+            self.initial_covariance = _covariance(initial_covariance, k + m, "initial_covariance",
                                                   definite=False)
         self.reset()
 
@@ -191,22 +233,30 @@ class DisturbanceEstimator:
         """The filtered (posterior) steady-state covariance at the goal's linearisation."""
         import scipy.linalg
 
-        N, m = self.n_lift, self.n_input
-        Aa, Ca = self._augmented(A, B), np.hstack([np.eye(N), np.zeros((N, m))])
-        Qa = self._Qa + 1e-12 * np.eye(N + m)  # the DARE wants a stabilisable (Aa, Qa^½)
+        k, m = self.n_filter_state, self.n_input
+        Aa, Ca = self._augmented(A, B), np.hstack([np.eye(k), np.zeros((k, m))])
+        Qa = self._Qa + 1e-12 * np.eye(k + m)  # the DARE wants a stabilisable (Aa, Qa^½)
         try:
             Pp = scipy.linalg.solve_discrete_are(Aa.T, Ca.T, Qa, self.measurement_noise)
         except (np.linalg.LinAlgError, ValueError):
-            return self._Qa + np.block([[self.measurement_noise, np.zeros((N, m))],
-                                        [np.zeros((m, N)), np.eye(m)]])
+            return self._Qa + np.block([[self.measurement_noise, np.zeros((k, m))],
+                                        [np.zeros((m, k)), np.eye(m)]])
         K = Pp @ Ca.T @ np.linalg.inv(Ca @ Pp @ Ca.T + self.measurement_noise)
-        P = (np.eye(N + m) - K @ Ca) @ Pp
+        P = (np.eye(k + m) - K @ Ca) @ Pp
         return 0.5 * (P + P.T)
 
     @staticmethod
     def _augmented(A_k: np.ndarray, B_k: np.ndarray) -> np.ndarray:
-        N, m = B_k.shape
-        return np.block([[A_k, B_k], [np.zeros((m, N)), np.eye(m)]])
+        k, m = B_k.shape
+        return np.block([[A_k, B_k], [np.zeros((m, k)), np.eye(m)]])
+
+    @property
+    def z_(self) -> Optional[np.ndarray]:
+        return self.s_ if self.prediction == "lifted" else None
+
+    @property
+    def x_(self) -> Optional[np.ndarray]:
+        return self.s_ if self.prediction == "relift" else None
 
     def reset(self, d0: Any = None) -> None:
         """Forget the estimate; the next :meth:`update` initialises it from its measurement.
@@ -218,19 +268,17 @@ class DisturbanceEstimator:
         """
         self._d_init = (np.zeros(self.n_input) if d0 is None
                         else as_1d(d0, "d0", self.n_input).copy())
-        self.z_: Optional[np.ndarray] = None
+        self.s_: Optional[np.ndarray] = None
         self.d_ = self._d_init.copy()
         self.P_ = self.initial_covariance.copy()
         self.gain_: Optional[np.ndarray] = None
         self.innovation_: Optional[np.ndarray] = None
         self.n_updates_ = 0
 
-    def predict_measurement(self, u: Any) -> np.ndarray:
-        """The lift the model expects next, F(ẑ, u − u0 + d̂) (N,), for the input u (m,)."""
-        if self.z_ is None:
-            raise ValueError("predict_measurement needs an estimate: call update(x) first")
-        u = as_1d(u, "u", self.n_input)
-        return self.model.step_lifted(self.z_, u + self.d_)
+    def measure(self, x: Any) -> np.ndarray:
+        """The measurement y (k,) of the state x (n,): its lift (``"lifted"``) or x itself."""
+        x = as_1d(x, "x", self.model.n_state_)
+        return self.model.lift(x) if self.prediction == "lifted" else x.copy()
 
     def update(self, x: Any, u: Any = None) -> np.ndarray:
         """Take the measured state x and return the disturbance estimate d̂ (m,).
@@ -241,18 +289,18 @@ class DisturbanceEstimator:
             The measured state (noisy or not).
         u : array_like, (m,), optional
             The input applied since the previous measurement (required after the first
-            measurement since :meth:`reset`; ignored at the first, which initialises ẑ = Ψ(x)
-            − Ψ(x*) and d̂ = d0).
+            measurement since :meth:`reset`; ignored at the first, which initialises ŝ = y and
+            d̂ = d0).
 
         Returns
         -------
         ndarray, (m,)
-            d̂ after this measurement (also in :attr:`d_`; the lifted estimate is :attr:`z_`).
+            d̂ after this measurement (also in :attr:`d_`; the state estimate is :attr:`s_`).
         """
-        y = self.model.lift(as_1d(x, "x", self.model.n_state_))
-        N, m = self.n_lift, self.n_input
-        if self.z_ is None:
-            self.z_ = y.copy()
+        y = self.measure(x)
+        k, m = self.n_filter_state, self.n_input
+        if self.s_ is None:
+            self.s_ = y
             self.d_ = self._d_init.copy()
             self.P_ = self.initial_covariance.copy()
             self.n_updates_ = 1
@@ -261,24 +309,24 @@ class DisturbanceEstimator:
             raise ValueError("update(x, u): u, the input applied since the previous measurement, "
                              "is required after the first measurement (call reset() to start over)")
         u = as_1d(u, "u", m)
-        ue = u + self.d_  # the effective input the model sees
-        A_k, B_k = self.model.linearise(self.z_[None, :], ue[None, :])
-        Fa = self._augmented(A_k[0], B_k[0])
-        z_pred = self.model.step_lifted(self.z_, ue)
+        nxt, A_k, B_k = self._step(self.s_, u + self.d_)  # the effective input the model sees
+        s_pred = np.array(nxt, dtype=float).ravel()
+        Fa = self._augmented(np.array(A_k, dtype=float), np.array(B_k, dtype=float).reshape(k, m))
         P_pred = Fa @ self.P_ @ Fa.T + self._Qa
-        # correction with y = z + e (C = [I 0]): S = P_zz + R, K = P[:, :N] S⁻¹
-        S = P_pred[:N, :N] + self.measurement_noise
-        K = np.linalg.solve(S, P_pred[:N, :]).T  # P Cᵀ S⁻¹ (P and S symmetric)
-        innov = y - z_pred
-        xa = np.concatenate([z_pred, self.d_]) + K @ innov
-        IKC = np.eye(N + m)
-        IKC[:, :N] -= K
+        # correction with y = s + e (C = [I 0]): S = P_ss + R, K = P Cᵀ S⁻¹
+        S = P_pred[:k, :k] + self.measurement_noise
+        K = np.linalg.solve(S, P_pred[:k, :]).T  # P Cᵀ S⁻¹ (P and S symmetric)
+        innov = y - s_pred
+        xa = np.concatenate([s_pred, self.d_]) + K @ innov
+        IKC = np.eye(k + m)
+        IKC[:, :k] -= K
         P = IKC @ P_pred @ IKC.T + K @ self.measurement_noise @ K.T  # Joseph form
         self.P_ = 0.5 * (P + P.T)
-        self.z_, self.d_ = xa[:N], xa[N:]
+        self.s_, self.d_ = xa[:k], xa[k:]
         self.gain_, self.innovation_ = K, innov
         self.n_updates_ += 1
         return self.d_.copy()
 
     def __repr__(self) -> str:
-        return f"DisturbanceEstimator({self.model!r}, N={self.n_lift}, m={self.n_input})"
+        return (f"DisturbanceEstimator({self.model!r}, prediction={self.prediction!r}, "
+                f"k={self.n_filter_state}, m={self.n_input})")

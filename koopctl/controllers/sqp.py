@@ -40,7 +40,7 @@ import numpy as np
 
 from .._validation import as_1d, check_positive_int
 from .ocp.qp import _Buffered, _certify, box_qp_residual
-from .ocp.solution import OCPSolution, _input_guess, _refuse_state_bounds
+from .ocp.solution import OCPSolution, _InputBox, _input_guess, _refuse_state_bounds
 
 if TYPE_CHECKING:  # hints only: the problem imports this module to build it
     from .ocp.problem import OptimalControlProblem
@@ -52,7 +52,7 @@ __all__ = ["SequentialQP", "HESSIANS"]
 HESSIANS = ("exact", "gauss-newton")
 
 
-class SequentialQP:
+class SequentialQP(_InputBox):
     """Condensed SQP with the exact Hessian, iterated to convergence from a warm start.
 
     Parameters
@@ -87,7 +87,7 @@ class SequentialQP:
 
     def __init__(self, ocp: OptimalControlProblem, solver: str = "daqp",
                  solver_options: Optional[dict[str, Any]] = None, kkt_tol: float = 1e-6,
-                 hessian: str = "exact") -> None:
+                 hessian: str = "exact", variable_bounds: bool = False) -> None:
         if hessian not in HESSIANS:
             raise ValueError(f"hessian must be one of {HESSIANS}, got {hessian!r}")
         _refuse_state_bounds(ocp, "sequential_qp")
@@ -107,8 +107,7 @@ class SequentialQP:
         self.qp = ca.Function("sqp_qp", [Hs, gs, lbs, ubs], [sol["x"]],
                               ["H", "g", "lbx", "ubx"], ["dW"])
         self._qp = _Buffered(self.qp)
-        lo, hi = ocp.input_bounds
-        self.lbx, self.ubx = np.tile(lo, L), np.tile(hi, L)
+        self._init_input_box(ocp, variable_bounds)  # (its QP takes the bounds as inputs anyway)
         s0m = ca.MX.sym("s0", n)
         Wm = ca.MX.sym("W", m, L)
         Sroll = ca.horzcat(s0m, ocp.dynamics.mapaccum(L)(s0m, Wm))
@@ -251,7 +250,7 @@ class SequentialQP:
         n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
         s0 = as_1d(s0, "s0", n)
         max_iterations = check_positive_int(max_iterations, "max_iterations")
-        W = np.clip(_input_guess(W_guess, ocp), *ocp.input_bounds).ravel(order="C")
+        W = np.clip(_input_guess(W_guess, ocp), *self.input_box).ravel(order="C")
         Lm = self._Lm
         zero_step = np.zeros(Lm)
         t0 = time.perf_counter()

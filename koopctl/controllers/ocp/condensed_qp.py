@@ -11,7 +11,7 @@ import numpy as np
 from ..._validation import ConditioningWarning, SolverError, as_1d
 from .qp import _COND_PRESTABILISE, _Buffered, _box_residual_mx, _certify, _condition, _stat_iterations
 from .riccati import solve_dare
-from .solution import OCPSolution, _input_guess, _refuse_state_bounds
+from .solution import OCPSolution, _InputBox, _input_guess, _refuse_state_bounds
 
 if TYPE_CHECKING:  # hints only: a transcription never imports the problem at run time
     from .problem import OptimalControlProblem
@@ -34,7 +34,7 @@ def _propagation(A: np.ndarray, B: np.ndarray, f0: np.ndarray, L: int
     return Phi, Gam, cvec
 
 
-class CondensedQP:
+class CondensedQP(_InputBox):
     """The states-eliminated QP of a linear-quadratic :class:`OptimalControlProblem`.
 
     With S = Φ s0 + Γ W + c the objective is ½ vec(W)ᵀ H vec(W) + (G s0 + g0)ᵀ vec(W) + const,
@@ -65,7 +65,7 @@ class CondensedQP:
 
     def __init__(self, ocp: OptimalControlProblem, solver: str = "daqp",
                  solver_options: Optional[dict[str, Any]] = None, kkt_tol: float = 1e-6,
-                 prestabilise: Union[str, bool] = "auto") -> None:
+                 prestabilise: Union[str, bool] = "auto", variable_bounds: bool = False) -> None:
         if prestabilise not in ("auto", True, False):
             raise ValueError(f"prestabilise must be 'auto', True or False, got {prestabilise!r}")
         if not ocp.is_linear_quadratic:
@@ -107,8 +107,7 @@ class CondensedQP:
         self._Gam = Gam.reshape((L + 1) * n, Lm)
         self._Phi = Phi.reshape((L + 1) * n, n)
         self._c0 = cvec.ravel()
-        lo, hi = ocp.input_bounds
-        self.lbx, self.ubx = np.tile(lo, L), np.tile(hi, L)
+        self._init_input_box(ocp, variable_bounds)
         self.condition_number = _condition(self.H)
         self.K_pre: Optional[np.ndarray] = None
         pre = None
@@ -117,7 +116,7 @@ class CondensedQP:
             pre = self._prestabilised(A, B, f0, Jh, h0, JT, hT0, Q, R, P, force=prestabilise is True)
         s0m = ca.MX.sym("s0", n)
         Wg = ca.MX.sym("W_guess", m, L)
-        lb, ub = ca.DM(self.lbx), ca.DM(self.ubx)
+        box_in, lb, ub = self._box_inputs()
         if pre is None:
             self._qp = ocp._qp_solver(solver, solver_options, ca.DM(self.H).sparsity())
             gm = ca.mtimes(ca.DM(self.G), s0m) + ca.DM(self.g0)
@@ -146,8 +145,8 @@ class CondensedQP:
             finite = ca.fabs(ca.sum1(w) + ca.sum1(gm) + ca.sum1(lam)) < np.inf
             resid = ca.if_else(finite, ca.fmax(stat, comp) / (1 + ca.norm_inf(gm)), np.nan)
         self.function = ca.Function(
-            "condensed_qp", [s0m, Wg], [ca.reshape(w, m, L), gm, resid],
-            ["s0", "W_guess"], ["W", "g", "kkt_residual"],
+            "condensed_qp", [s0m, Wg] + box_in, [ca.reshape(w, m, L), gm, resid],
+            ["s0", "W_guess"] + [b.name() for b in box_in], ["W", "g", "kkt_residual"],
         )
         self._call = _Buffered(self.function)
         if not self.condition_number <= _COND_PRESTABILISE:
@@ -226,7 +225,7 @@ class CondensedQP:
     def _solve_vec(self, s0: np.ndarray, w_guess: np.ndarray):
         """Fast path: (s0 (n,), vec(W) guess) -> (vec(W), success, status, iterations, residual, time)."""
         t0 = time.perf_counter()
-        w, g, r = self._call(s0, w_guess)
+        w, g, r = self._call(s0, w_guess, *self._box_args())
         elapsed = time.perf_counter() - t0
         stats = self._call.stats()
         resid = float(r[0])

@@ -9,13 +9,13 @@ import numpy as np
 
 from ..._validation import ShapeError, as_1d
 from .qp import NLP_SOLVER_OPTIONS, QP_SOLVER_OPTIONS, _Buffered, _merge, _stat_iterations, _stat_status
-from .solution import OCPSolution, _check_input_bounds, _input_guess
+from .solution import OCPSolution, _InputBox, _check_input_bounds, _input_guess
 
 if TYPE_CHECKING:  # hints only: a transcription never imports the problem at run time
     from .problem import OptimalControlProblem
 
 
-class MultipleShooting:
+class MultipleShooting(_InputBox):
     """States × time and inputs × time decision variables, interleaved ``[s_0, w_0, ..., s_L]``.
 
     The equality constraints are the gaps f(s_k, w_k) − s_{k+1} = 0 in stage order; s_0 is fixed
@@ -43,7 +43,8 @@ class MultipleShooting:
     """
 
     def __init__(self, ocp: OptimalControlProblem, solver: str = "ipopt",
-                 solver_options: Optional[dict[str, Any]] = None, bound_tol: float = 1e-6) -> None:
+                 solver_options: Optional[dict[str, Any]] = None, bound_tol: float = 1e-6,
+                 variable_bounds: bool = False) -> None:
         self.ocp = ocp
         self.solver = solver
         self.bound_tol = float(bound_tol)
@@ -97,7 +98,12 @@ class MultipleShooting:
             self.kind = "qp"
         else:
             raise ValueError(f"unknown or unavailable solver plugin {solver!r}")
-        lo, hi = ocp.input_bounds
+        self._init_input_box(ocp, variable_bounds)
+        box_in = []
+        lo, hi = ca.DM(ocp.input_bounds[0]), ca.DM(ocp.input_bounds[1])
+        if self.variable_bounds:
+            box_in = [ca.MX.sym("lbw", m), ca.MX.sym("ubw", m)]
+            lo, hi = box_in
         if ocp.state_bounds is None:
             slo, shi = np.full(n, -np.inf), np.full(n, np.inf)
         else:
@@ -110,10 +116,10 @@ class MultipleShooting:
         lam_g0 = ca.MX.sym("lam_g0", ng)
 
         x0 = ca.vertcat(ca.vec(ca.vertcat(Sg[:, :L], Wg)), Sg[:, L])
-        lb_stage = ca.vertcat(ca.DM(slo), ca.DM(lo))
-        ub_stage = ca.vertcat(ca.DM(shi), ca.DM(hi))
-        lbx = ca.vertcat(s0, ca.DM(lo), ca.repmat(lb_stage, L - 1, 1), ca.DM(slo))
-        ubx = ca.vertcat(s0, ca.DM(hi), ca.repmat(ub_stage, L - 1, 1), ca.DM(shi))
+        lb_stage = ca.vertcat(ca.DM(slo), lo)
+        ub_stage = ca.vertcat(ca.DM(shi), hi)
+        lbx = ca.vertcat(s0, lo, ca.repmat(lb_stage, L - 1, 1), ca.DM(slo))
+        ubx = ca.vertcat(s0, hi, ca.repmat(ub_stage, L - 1, 1), ca.DM(shi))
         if self.kind == "nlp":
             sol = self._solver(x0=x0, lbx=lbx, ubx=ubx, lbg=0, ubg=0, lam_x0=lam_x0, lam_g0=lam_g0)
             cost, lam_g = sol["f"], sol["lam_g"]
@@ -127,9 +133,10 @@ class MultipleShooting:
         S_out = ca.horzcat(SW[:n, :], xs[L * (n + m):])
         W_out = SW[n:, :]
         self.function = ca.Function(
-            "multiple_shooting", [s0, Sg, Wg, lam_x0, lam_g0],
+            "multiple_shooting", [s0, Sg, Wg, lam_x0, lam_g0] + box_in,
             [S_out, W_out, cost, sol["lam_x"], lam_g],
-            ["s0", "S_guess", "W_guess", "lam_x0", "lam_g0"], ["S", "W", "cost", "lam_x", "lam_g"],
+            ["s0", "S_guess", "W_guess", "lam_x0", "lam_g0"] + [b.name() for b in box_in],
+            ["S", "W", "cost", "lam_x", "lam_g"],
         )
         self._call = _Buffered(self.function)
         self._nx, self._ng = nx, ng
@@ -156,14 +163,14 @@ class MultipleShooting:
         S_guess[0] = s0
         lam_x, lam_g = (np.zeros(self._nx), np.zeros(self._ng)) if multipliers is None else multipliers
         t0 = time.perf_counter()
-        S, W, cost, lx, lg = self._call(s0, S_guess, W_guess, lam_x, lam_g)
+        S, W, cost, lx, lg = self._call(s0, S_guess, W_guess, lam_x, lam_g, *self._box_args())
         elapsed = time.perf_counter() - t0
         stats = self._call.stats()
         W = W.reshape(L, m).copy()
         S = S.reshape(L + 1, n).copy()
         ok, status = _check_input_bounds(
             W, ocp, bool(stats.get("success", False)) and bool(np.all(np.isfinite(W))),
-            _stat_status(stats), self.bound_tol)
+            _stat_status(stats), self.bound_tol, self.input_box)
         return OCPSolution(
             W=W, S=S, cost=float(cost[0]),
             success=ok, status=status, iterations=_stat_iterations(stats),

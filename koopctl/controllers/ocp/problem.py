@@ -371,39 +371,42 @@ class OptimalControlProblem:
 
     # ------------------------------------------------------------------ transcriptions
     def condensed_qp(self, solver: str = "daqp", solver_options: Optional[dict[str, Any]] = None,
-                     kkt_tol: float = 1e-6, prestabilise: Union[str, bool] = "auto") -> "CondensedQP":
+                     kkt_tol: float = 1e-6, prestabilise: Union[str, bool] = "auto",
+                     variable_bounds: bool = False) -> "CondensedQP":
         """The condensed QP (states eliminated) of a linear-quadratic problem; see :class:`CondensedQP`."""
-        return CondensedQP(self, solver, solver_options, kkt_tol, prestabilise)
+        return CondensedQP(self, solver, solver_options, kkt_tol, prestabilise, variable_bounds)
 
     def scheduled_qp(self, solver: str = "daqp", solver_options: Optional[dict[str, Any]] = None,
-                     kkt_tol: float = 1e-6) -> "ScheduledQP":
+                     kkt_tol: float = 1e-6, variable_bounds: bool = False) -> "ScheduledQP":
         """The linear time-varying QP with B_k = ∂f/∂w at a state schedule; see :class:`ScheduledQP`."""
-        return ScheduledQP(self, solver, solver_options, kkt_tol)
+        return ScheduledQP(self, solver, solver_options, kkt_tol, variable_bounds)
 
     def real_time_iteration(self, solver: str = "daqp",
                             solver_options: Optional[dict[str, Any]] = None,
-                            kkt_tol: float = 1e-6, shooting: str = "single") -> "RealTimeIteration":
+                            kkt_tol: float = 1e-6, shooting: str = "single",
+                            variable_bounds: bool = False) -> "RealTimeIteration":
         """One Gauss–Newton SQP step per call on the linearised condensed QP; see :class:`RealTimeIteration`."""
-        return RealTimeIteration(self, solver, solver_options, kkt_tol, shooting)
+        return RealTimeIteration(self, solver, solver_options, kkt_tol, shooting, variable_bounds)
 
     def multiple_shooting(self, solver: str = "ipopt",
                           solver_options: Optional[dict[str, Any]] = None,
-                          bound_tol: float = 1e-6) -> "MultipleShooting":
+                          bound_tol: float = 1e-6, variable_bounds: bool = False) -> "MultipleShooting":
         """States × time decision variables solved by an NLP (or, if LQ, QP) plugin; see :class:`MultipleShooting`."""
-        return MultipleShooting(self, solver, solver_options, bound_tol)
+        return MultipleShooting(self, solver, solver_options, bound_tol, variable_bounds)
 
     def single_shooting(self, solver: str = "ipopt",
                         solver_options: Optional[dict[str, Any]] = None,
-                        bound_tol: float = 1e-6) -> "SingleShooting":
+                        bound_tol: float = 1e-6, variable_bounds: bool = False) -> "SingleShooting":
         """Inputs × time decision variables only, states by rollout, an NLP plugin; see :class:`SingleShooting`."""
-        return SingleShooting(self, solver, solver_options, bound_tol)
+        return SingleShooting(self, solver, solver_options, bound_tol, variable_bounds)
 
     def sequential_qp(self, solver: str = "daqp", solver_options: Optional[dict[str, Any]] = None,
-                      kkt_tol: float = 1e-6, hessian: str = "exact") -> Any:
+                      kkt_tol: float = 1e-6, hessian: str = "exact",
+                      variable_bounds: bool = False) -> Any:
         """SQP to convergence with the exact Hessian, from a warm start; see :class:`~koopctl.controllers.sqp.SequentialQP`."""
         from ..sqp import SequentialQP
 
-        return SequentialQP(self, solver, solver_options, kkt_tol, hessian)
+        return SequentialQP(self, solver, solver_options, kkt_tol, hessian, variable_bounds)
 
     def __repr__(self) -> str:
         return (f"OptimalControlProblem(n_state={self.n_state}, n_input={self.n_input}, "

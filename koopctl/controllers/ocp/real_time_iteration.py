@@ -9,13 +9,13 @@ import numpy as np
 
 from ..._validation import ShapeError, as_1d
 from .qp import _Buffered, _certify, _stat_iterations, box_qp_residual
-from .solution import OCPSolution, _refuse_state_bounds
+from .solution import OCPSolution, _InputBox, _refuse_state_bounds
 
 if TYPE_CHECKING:  # hints only: a transcription never imports the problem at run time
     from .problem import OptimalControlProblem
 
 
-class RealTimeIteration:
+class RealTimeIteration(_InputBox):
     """One Gauss–Newton SQP iteration on the condensed QP, linearised along a given plan.
 
     For any smooth problem and a plan W̄ (typically the previous solution shifted by
@@ -57,7 +57,7 @@ class RealTimeIteration:
 
     def __init__(self, ocp: OptimalControlProblem, solver: str = "daqp",
                  solver_options: Optional[dict[str, Any]] = None, kkt_tol: float = 1e-6,
-                 shooting: str = "single") -> None:
+                 shooting: str = "single", variable_bounds: bool = False) -> None:
         if shooting not in ("single", "multiple"):
             raise ValueError(f"shooting must be 'single' or 'multiple', got {shooting!r}")
         _refuse_state_bounds(ocp, "real_time_iteration")
@@ -69,16 +69,17 @@ class RealTimeIteration:
         data = ocp._rti_data_function(shooting)
         self._data = data
         self._qp = ocp._qp_solver(solver, solver_options, ca.Sparsity.dense(L * m, L * m))
-        lo, hi = ocp.input_bounds
-        self.lbx, self.ubx = np.tile(lo, L), np.tile(hi, L)
+        self._init_input_box(ocp, variable_bounds)
 
         s0m = ca.MX.sym("s0", n)
         Sm = ca.MX.sym("S_lin", n, L + 1)
         Wm = ca.MX.sym("W_lin", m, L)
+        box_in, lb, ub = self._box_inputs()
         ins = [s0m, Wm] if shooting == "single" else [s0m, Sm, Wm]
         Sl, Hm, gm, Gm, cm, J0m = data(*ins)
+        ins = ins + box_in
         wv = ca.vec(Wm)
-        sol = self._qp(h=Hm, g=gm, lbx=ca.DM(self.lbx) - wv, ubx=ca.DM(self.ubx) - wv,
+        sol = self._qp(h=Hm, g=gm, lbx=lb - wv, ubx=ub - wv,
                        x0=ca.DM.zeros(L * m))
         dW = sol["x"]
         dS = cm + ca.mtimes(Gm, dW)
@@ -137,7 +138,7 @@ class RealTimeIteration:
         else:
             args = (s0, W_lin)
         t0 = time.perf_counter()
-        S, W, H, g, dW, cost, cost_lin = self._call(*args)
+        S, W, H, g, dW, cost, cost_lin = self._call(*args, *self._box_args())
         stats = self._call.stats()
         wl = W_lin.ravel()
         resid = box_qp_residual(H.reshape(self._Lm, self._Lm), g, dW, self.lbx - wl, self.ubx - wl)
@@ -151,7 +152,7 @@ class RealTimeIteration:
             slope = float(g @ dW)
             dWm = dW.reshape(L, m)
             while True:
-                Wt = np.clip(W_lin + alpha * dWm, *ocp.input_bounds)
+                Wt = np.clip(W_lin + alpha * dWm, *self.input_box)
                 St, Jt = self._objective(s0, Wt)
                 Jt = float(Jt[0])
                 # Armijo's condition, with room for round-off between the two evaluations of J
@@ -166,7 +167,7 @@ class RealTimeIteration:
                     break
         elapsed = time.perf_counter() - t0
         if ok and Wn is None:
-            Wn = np.clip(W.reshape(L, m), *ocp.input_bounds)
+            Wn = np.clip(W.reshape(L, m), *self.input_box)
             Sn = S.reshape(L + 1, n).copy()
         if not ok:
             Wn = W_lin.copy()

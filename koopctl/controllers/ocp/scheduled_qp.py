@@ -10,13 +10,13 @@ import numpy as np
 
 from ..._validation import ConditioningWarning, ShapeError, as_1d
 from .qp import _COND_PRESTABILISE, _Buffered, _box_residual_mx, _certify, _condition, _stat_iterations
-from .solution import OCPSolution, _input_guess, _refuse_state_bounds
+from .solution import OCPSolution, _InputBox, _input_guess, _refuse_state_bounds
 
 if TYPE_CHECKING:  # hints only: a transcription never imports the problem at run time
     from .problem import OptimalControlProblem
 
 
-class ScheduledQP:
+class ScheduledQP(_InputBox):
     """The linear time-varying QP of input-affine dynamics with a linear drift, along a schedule.
 
     For dynamics s⁺ = f(s, w) = A s + B(s) w + f0 (f(s, 0) affine in s and f affine in w for
@@ -58,7 +58,8 @@ class ScheduledQP:
     """
 
     def __init__(self, ocp: OptimalControlProblem, solver: str = "daqp",
-                 solver_options: Optional[dict[str, Any]] = None, kkt_tol: float = 1e-6) -> None:
+                 solver_options: Optional[dict[str, Any]] = None, kkt_tol: float = 1e-6,
+                 variable_bounds: bool = False) -> None:
         _refuse_state_bounds(ocp, "scheduled_qp")
         s, w = ocp._s, ocp._w
         f = ocp._f_expr
@@ -149,13 +150,12 @@ class ScheduledQP:
                 "koopctl.controllers.unstable_modes)", ConditioningWarning, stacklevel=5)
 
         self._qp = ocp._qp_solver(solver, solver_options, ca.Sparsity.dense(Lm, Lm))
-        lo, hi = ocp.input_bounds
-        self.lbx, self.ubx = np.tile(lo, L), np.tile(hi, L)
+        self._init_input_box(ocp, variable_bounds)
         s0m = ca.MX.sym("s0", n)
         Sm = ca.MX.sym("S_schedule", n, L)
         Wg = ca.MX.sym("W_guess", m, L)
         Hm, gm, cm, Bm = data(s0m, Sm)
-        lb, ub = ca.DM(self.lbx), ca.DM(self.ubx)
+        box_in, lb, ub = self._box_inputs()
         sol = self._qp(h=Hm, g=gm, lbx=lb, ubx=ub, x0=ca.vec(Wg))
         wv = sol["x"]
         resid = _box_residual_mx(wv, Hm, gm, lb, ub)
@@ -167,8 +167,9 @@ class ScheduledQP:
             sk = ca.mtimes(ca.DM(A), sk) + ca.mtimes(Bm[:, k * m:(k + 1) * m], Wm[:, k]) + ca.DM(f0)
             S_cols.append(sk)
         self.function = ca.Function(
-            "scheduled_qp", [s0m, Sm, Wg], [Wm, ca.horzcat(*S_cols), cost, resid],
-            ["s0", "S_schedule", "W_guess"], ["W", "S", "cost", "kkt_residual"])
+            "scheduled_qp", [s0m, Sm, Wg] + box_in, [Wm, ca.horzcat(*S_cols), cost, resid],
+            ["s0", "S_schedule", "W_guess"] + [b.name() for b in box_in],
+            ["W", "S", "cost", "kkt_residual"])
         self._call = _Buffered(self.function)
 
     def solve(self, s0: Any, S_schedule: Any, W_guess: Any = None) -> OCPSolution:
@@ -188,14 +189,14 @@ class ScheduledQP:
             raise ShapeError(f"S_schedule: expected ({L}, {n}), found {Sb.shape}")
         Wg = _input_guess(W_guess, ocp)
         t0 = time.perf_counter()
-        W, S, cost, r = self._call(s0, Sb, Wg)
+        W, S, cost, r = self._call(s0, Sb, Wg, *self._box_args())
         elapsed = time.perf_counter() - t0
         stats = self._call.stats()
         resid = float(r[0])
         ok, status = _certify(stats, resid, self.kkt_tol, bool(np.all(np.isfinite(S))))
         W = W.reshape(L, m).copy()
         if ok:
-            W = np.clip(W, *ocp.input_bounds)
+            W = np.clip(W, *self.input_box)
         return OCPSolution(W=W, S=S.reshape(L + 1, n).copy(), cost=float(cost[0]), success=ok,
                            status=status, iterations=_stat_iterations(stats), solve_time=elapsed,
                            kkt_residual=resid)

@@ -9,13 +9,13 @@ import numpy as np
 
 from ..._validation import as_1d
 from .qp import NLP_SOLVER_OPTIONS, _Buffered, _merge, _stat_iterations, _stat_status
-from .solution import OCPSolution, _check_input_bounds, _input_guess, _refuse_state_bounds
+from .solution import OCPSolution, _InputBox, _check_input_bounds, _input_guess, _refuse_state_bounds
 
 if TYPE_CHECKING:  # hints only: a transcription never imports the problem at run time
     from .problem import OptimalControlProblem
 
 
-class SingleShooting:
+class SingleShooting(_InputBox):
     """Inputs × time decision variables; the states are the rollout of the dynamics from s0.
 
     The NLP is min_W J(rollout(s0, W), W) subject to the input bounds only: no equality
@@ -44,7 +44,8 @@ class SingleShooting:
     """
 
     def __init__(self, ocp: OptimalControlProblem, solver: str = "ipopt",
-                 solver_options: Optional[dict[str, Any]] = None, bound_tol: float = 1e-6) -> None:
+                 solver_options: Optional[dict[str, Any]] = None, bound_tol: float = 1e-6,
+                 variable_bounds: bool = False) -> None:
         if not (isinstance(solver, str) and ca.has_nlpsol(solver)):
             raise ValueError(f"unknown or unavailable NLP plugin {solver!r}")
         _refuse_state_bounds(ocp, "single_shooting")
@@ -61,14 +62,15 @@ class SingleShooting:
         opts.setdefault("error_on_fail", False)
         self._solver = ca.nlpsol("ss", solver, {"x": ca.vec(Wv), "p": s0, "f": J}, opts)
         self._roll = ca.Function("rollout", [s0, Wv], [S])
-        lo, hi = ocp.input_bounds
+        self._init_input_box(ocp, variable_bounds)
+        box_in, lb, ub = self._box_inputs()
         s0m = ca.MX.sym("s0", n)
         Wg = ca.MX.sym("W_guess", m, L)
-        sol = self._solver(x0=ca.vec(Wg), p=s0m, lbx=ca.DM(np.tile(lo, L)),
-                           ubx=ca.DM(np.tile(hi, L)))
+        sol = self._solver(x0=ca.vec(Wg), p=s0m, lbx=lb, ubx=ub)
         Wo = ca.reshape(sol["x"], m, L)
-        self.function = ca.Function("single_shooting", [s0m, Wg], [self._roll(s0m, Wo), Wo, sol["f"]],
-                                    ["s0", "W_guess"], ["S", "W", "cost"])
+        self.function = ca.Function("single_shooting", [s0m, Wg] + box_in,
+                                    [self._roll(s0m, Wo), Wo, sol["f"]],
+                                    ["s0", "W_guess"] + [b.name() for b in box_in], ["S", "W", "cost"])
         self._call = _Buffered(self.function)
 
     def solve(self, s0: Any, S_guess: Any = None, W_guess: Any = None,
@@ -82,16 +84,15 @@ class SingleShooting:
         ocp = self.ocp
         n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
         s0 = as_1d(s0, "s0", n)
-        lo, hi = ocp.input_bounds
-        W_guess = np.clip(_input_guess(W_guess, ocp), lo, hi)
+        W_guess = np.clip(_input_guess(W_guess, ocp), *self.input_box)
         t0 = time.perf_counter()
-        S, W, cost = self._call(s0, W_guess)
+        S, W, cost = self._call(s0, W_guess, *self._box_args())
         elapsed = time.perf_counter() - t0
         stats = self._call.stats()
         W = W.reshape(L, m).copy()
         S = S.reshape(L + 1, n).copy()
         ok, status = _check_input_bounds(
             W, ocp, bool(stats.get("success", False)) and bool(np.all(np.isfinite(W))),
-            _stat_status(stats), self.bound_tol)
+            _stat_status(stats), self.bound_tol, self.input_box)
         return OCPSolution(W=W, S=S, cost=float(cost[0]), success=ok, status=status,
                            iterations=_stat_iterations(stats), solve_time=elapsed)

@@ -6,7 +6,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ..._validation import ShapeError
+from ..._validation import ShapeError, check_bounds
 
 if TYPE_CHECKING:  # hints only: a transcription never imports the problem at run time
     from .problem import OptimalControlProblem
@@ -58,10 +58,60 @@ def _input_guess(W_guess: Any, ocp: "OptimalControlProblem") -> np.ndarray:
     return W
 
 
+class _InputBox:
+    """The input box a transcription enforces, settable between solves (per-sample bounds).
+
+    Every transcription starts with the problem's ``input_bounds``. One built with
+    ``variable_bounds=True`` takes the box as two more inputs of its CasADi Functions
+    (``lbw``, ``ubw``, (m, 1) each: the same box at every stage), so that
+    :meth:`set_input_bounds` can move it between samples without rebuilding (an offset-free MPC
+    moves it by its disturbance estimate). Built without (the default), its Functions are
+    unchanged and :meth:`set_input_bounds` raises.
+    """
+
+    def _init_input_box(self, ocp: "OptimalControlProblem", variable_bounds: bool) -> None:
+        self.variable_bounds = bool(variable_bounds)
+        self._box_m, self._box_L = ocp.n_input, ocp.horizon
+        self._set_box(*ocp.input_bounds)
+
+    def _set_box(self, lo: np.ndarray, hi: np.ndarray) -> None:
+        self.input_box = (np.array(lo, dtype=float), np.array(hi, dtype=float))
+        self.lbx, self.ubx = np.tile(self.input_box[0], self._box_L), np.tile(self.input_box[1], self._box_L)
+
+    def set_input_bounds(self, low: Any, high: Any) -> None:
+        """Enforce ``low ≤ w_k ≤ high`` (each (m,)) at every stage from the next solve on.
+
+        Raises
+        ------
+        ValueError
+            The transcription was built without ``variable_bounds=True``, or low > high.
+        ShapeError
+            Bounds of the wrong size.
+        """
+        if not self.variable_bounds:
+            raise ValueError(f"{type(self).__name__} was built with fixed input bounds; build it with "
+                             "variable_bounds=True to set them between solves")
+        self._set_box(*check_bounds((low, high), self._box_m, "input_bounds"))
+
+    def _box_inputs(self) -> tuple[list, Any, Any]:
+        """(extra Function inputs, lower, upper bound of vec(W) (L·m)): symbols or constants."""
+        import casadi as ca
+
+        if not self.variable_bounds:
+            return [], ca.DM(self.lbx), ca.DM(self.ubx)
+        lbw, ubw = ca.MX.sym("lbw", self._box_m), ca.MX.sym("ubw", self._box_m)
+        return [lbw, ubw], ca.repmat(lbw, self._box_L, 1), ca.repmat(ubw, self._box_L, 1)
+
+    def _box_args(self) -> tuple:
+        """The values of the extra inputs of :meth:`_box_inputs` for the current box."""
+        return self.input_box if self.variable_bounds else ()
+
+
 def _check_input_bounds(W: np.ndarray, ocp: "OptimalControlProblem", ok: bool, status: str,
-                        bound_tol: float) -> tuple[bool, str]:
-    """Reject an NLP answer whose inputs leave the box by more than ``bound_tol`` (relative)."""
-    lo, hi = ocp.input_bounds
+                        bound_tol: float, box: Any = None) -> tuple[bool, str]:
+    """Reject an NLP answer whose inputs leave the box (default the problem's) by more than
+    ``bound_tol`` (relative)."""
+    lo, hi = ocp.input_bounds if box is None else box
     excess = float(max(0.0, np.max(lo - W), np.max(W - hi)))
     scale = 1.0 + np.max(np.abs(np.r_[lo, hi][np.isfinite(np.r_[lo, hi])]), initial=0.0)
     if ok and excess > bound_tol * scale:
