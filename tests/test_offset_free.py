@@ -134,3 +134,124 @@ def test_set_input_bounds_equals_a_problem_built_with_those_bounds(name):
         tr.set_input_bounds([1.0], [0.0])
     with pytest.raises(kc.ShapeError):
         tr.set_input_bounds([0.0, 0.0], [1.0, 1.0])
+
+
+# ------------------------------------------------------------------ offset_free on the MPCs
+A_P = np.array([[1.0, 0.1], [-0.05, 0.98]])
+B_P = np.array([[0.0], [0.1]])
+D_TRUE = np.array([0.4])
+
+
+@pytest.fixture(scope="module")
+def exact_linear():
+    from conftest import linear_dataset
+
+    return kc.KoopmanModel(kc.Identity(), u0=[0.0]).fit(linear_dataset(A_P, B_P), goal=[0.0, 0.0])
+
+
+def _closed_loop(ctrl, steps=300, x0=(0.5, -0.3)):
+    """The plant is the model's system with a constant input disturbance D_TRUE."""
+    ctrl.reset()
+    x, us = np.array(x0, float), []
+    for _ in range(steps):
+        u = ctrl(x)
+        us.append(u)
+        x = A_P @ x + B_P @ (u + D_TRUE)
+    return x, np.array(us)
+
+
+def _builders():
+    Q, R = np.diag([1.0, 0.1]), [[0.01]]
+    return {
+        "linear-mpc": lambda mdl, of, b: kc.LinearMPC(mdl, 10, Q, R, bounds=b, offset_free=of),
+        "nmpc-rti-relift": lambda mdl, of, b: kc.NonlinearMPC(mdl, 10, Q, R, bounds=b,
+                                                              prediction="relift", offset_free=of),
+        "nmpc-rti-lifted": lambda mdl, of, b: kc.NonlinearMPC(mdl, 10, Q, R, bounds=b,
+                                                              prediction="lifted", offset_free=of),
+        "nmpc-sqp": lambda mdl, of, b: kc.NonlinearMPC(mdl, 10, Q, R, bounds=b, mode="sqp",
+                                                       offset_free=of),
+    }
+
+
+@pytest.mark.parametrize("name", sorted(_builders()))
+def test_offset_free_removes_the_offset_of_a_constant_input_disturbance(exact_linear, name):
+    """Without it the loop settles where the closed-form LQR loop does, x = (I − A + BK)⁻¹ B d;
+    with it at the goal, with d̂ = d and u = −d, inside the bounds."""
+    make = _builders()[name]
+    bounds = (-2.0, 2.0)  # never binding at the steady state
+    x_off, _ = _closed_loop(make(exact_linear, False, bounds))
+    K = kc.LQR(exact_linear, np.diag([1.0, 0.1]), [[0.01]]).K_
+    x_lqr = np.linalg.solve(np.eye(2) - A_P + B_P @ K, B_P @ D_TRUE)
+    np.testing.assert_allclose(x_off, x_lqr, atol=1e-6)
+    assert np.abs(x_off).max() > 0.05  # a real offset
+    ctrl = make(exact_linear, True, bounds)
+    x_on, us = _closed_loop(ctrl)
+    np.testing.assert_allclose(x_on, 0.0, atol=1e-6)
+    np.testing.assert_allclose(ctrl.disturbance_, D_TRUE, atol=1e-6)
+    np.testing.assert_allclose(us[-1], -D_TRUE, atol=1e-6)
+    assert us.min() >= bounds[0] and us.max() <= bounds[1]
+    U = ctrl.plan_[1]
+    np.testing.assert_allclose(U[0], us[-1], atol=1e-12)  # the plan is in input units
+
+
+@pytest.mark.parametrize("name", ["linear-mpc", "nmpc-rti-lifted"])
+def test_offset_free_keeps_the_true_bounds_when_the_box_moves(exact_linear, name):
+    """A disturbance that pushes the holding input to the bound: the applied input never leaves
+    the box although the model's effective input box moved by d̂ every sample."""
+    make = _builders()[name]
+    ctrl = make(exact_linear, True, (-0.45, 0.45))
+    _, us = _closed_loop(ctrl, x0=(1.5, 1.0))
+    assert us.min() >= -0.45 and us.max() <= 0.45
+    assert us.min() < -0.449  # it binds on the way
+    assert ctrl.n_failures_ == 0
+
+
+def test_offset_free_bilinear_linear_mpc():
+    """A bilinear model of a bilinear system: the scheduled QP with the moving box, offset-free."""
+    H = np.array([[[0.0, 0.0], [0.2, 0.0]]])
+    rng = np.random.default_rng(0)
+    S, U = [], []
+    for _ in range(8):
+        x = rng.normal(size=2)
+        xs, us = [x], 0.5 * rng.normal(size=(30, 1))
+        for u in us:
+            x = A_P @ x + B_P @ u + u[0] * H[0] @ x
+            xs.append(x)
+        S.append(np.array(xs))
+        U.append(us)
+    mdl = kc.KoopmanModel(kc.Identity(), form="bilinear", u0=[0.0]).fit(
+        kc.Dataset.from_trajectories(S, U), goal=[0.0, 0.0])
+    ctrl = kc.LinearMPC(mdl, 10, np.diag([1.0, 0.1]), [[0.01]], bounds=(-2, 2), offset_free=True)
+    x = np.array([0.5, -0.3])
+    for _ in range(300):
+        u = ctrl(x)
+        x = A_P @ x + B_P @ (u + D_TRUE) + (u + D_TRUE)[0] * H[0] @ x
+    np.testing.assert_allclose(x, 0.0, atol=1e-6)
+    np.testing.assert_allclose(ctrl.disturbance_, D_TRUE, atol=1e-6)
+
+
+def test_offset_free_bad_input(exact_linear):
+    from koopctl.controllers import DisturbanceEstimator
+    from conftest import linear_dataset
+
+    Q, R = np.diag([1.0, 0.1]), [[0.01]]
+    with pytest.raises(TypeError, match="offset_free must be True, False or"):
+        kc.LinearMPC(exact_linear, 5, Q, R, offset_free="yes")
+    with pytest.raises(ValueError, match="prediction='lifted'"):
+        kc.LinearMPC(exact_linear, 5, Q, R,
+                     offset_free=DisturbanceEstimator(exact_linear, prediction="relift"))
+    ok = kc.LinearMPC(exact_linear, 5, Q, R, offset_free=DisturbanceEstimator(
+        exact_linear, disturbance_noise=[1e-2], measurement_noise=[1e-4, 1e-4]))
+    assert ok.estimator.disturbance_noise[0, 0] == 1e-2
+    with pytest.raises(kc.ShapeError, match="measurement_noise"):
+        DisturbanceEstimator(exact_linear, measurement_noise=np.eye(3))
+    # a model whose input does nothing: the disturbance is not observable
+    dead = kc.KoopmanModel(kc.Identity(), u0=[0.0]).fit(linear_dataset(A_P, np.zeros((2, 1))),
+                                                         goal=[0.0, 0.0])
+    with pytest.raises(ValueError, match="input does not act.*offset_free=False"):
+        kc.NonlinearMPC(dead, 5, Q, R, terminal="stage", offset_free=True)
+    with pytest.raises(ValueError, match="input does not act.*offset_free=False"):
+        kc.LinearMPC(dead, 5, Q, R, terminal="stage", offset_free=True)
+    # no one-Function step (export) for an offset-free controller yet: a clear refusal
+    with pytest.raises(NotImplementedError, match="offset-free"):
+        ok.export("unused_folder")

@@ -455,6 +455,10 @@ def _check_steppable(ctrl: Any) -> None:
     from .lqr import LQR
     from .mpc import LinearMPC, NonlinearMPC
 
+    if getattr(ctrl, "estimator", None) is not None:  # (its sample runs the estimator in Python)
+        raise NotImplementedError("no one-Function step for an offset-free MPC yet (its sample "
+                                  "updates the disturbance estimate first); compile=True compiles "
+                                  "its per-sample Functions, the estimator runs in numpy")
     if isinstance(ctrl, (LQR, LinearMPC)):
         return
     if isinstance(ctrl, NonlinearMPC):

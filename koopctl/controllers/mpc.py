@@ -9,6 +9,7 @@ import numpy as np
 from .._validation import SolverError, check_positive_int
 from .base import (Controller, check_model, check_on_failure, input_bounds, model_functions,
                    state_weights)
+from .estimation import DisturbanceEstimator
 from .ocp import OCPSolution, OptimalControlProblem, _Buffered, terminal_dare
 from .sqp import HESSIANS
 
@@ -34,33 +35,100 @@ class _PlanController(Controller):
     accepted), keeping that shifted plan; with no previous plan (the first sample after
     :meth:`reset`) v = 0 projected onto the bounds, i.e. u0 moved into the box.
     ``on_failure="raise"`` raises :class:`~koopctl.SolverError` instead.
+
+    Offset-free control (:meth:`_setup_offset_free`): with a disturbance estimator the plan's
+    inputs are the effective inputs w = v + d̂ the model sees, the transcription's input box is
+    moved to [v_lo + d̂, v_hi + d̂] every sample, and the applied input is u = u0 + w_0 − d̂.
     """
+
+    #: The disturbance estimator (offset-free control), or None.
+    estimator: Optional[DisturbanceEstimator] = None
+    _d: Optional[np.ndarray] = None
 
     def _setup_plan(self, ocp: OptimalControlProblem, u0: np.ndarray, on_failure: str) -> None:
         self.ocp = ocp
         self._u0 = u0.copy()
         self.on_failure = check_on_failure(on_failure)
         self._v_lo, self._v_hi = ocp.input_bounds
+        self._v_box = ocp.input_bounds
         self._init_status()
         self._plan_S: Optional[np.ndarray] = None
         self._plan_W: Optional[np.ndarray] = None
+
+    def _setup_offset_free(self, offset_free: Any, prediction: str, box_owner: Any = None) -> None:
+        """The disturbance estimator of ``offset_free`` (True, False or a DisturbanceEstimator)
+        in the OCP's state space ``prediction``; ``box_owner`` is the transcription whose input
+        box moves with d̂ (built with ``variable_bounds=True``)."""
+        if offset_free is None or offset_free is False:
+            self.estimator = None
+            return
+        if offset_free is True:
+            est = DisturbanceEstimator(self.model, prediction=prediction)
+        elif isinstance(offset_free, DisturbanceEstimator):
+            est = offset_free
+            if est.model is not self.model or est.prediction != prediction:
+                raise ValueError(
+                    f"offset_free: the DisturbanceEstimator must be built on this controller's model "
+                    f"with prediction={prediction!r} (the OCP's state space), got one on "
+                    f"{est.model!r} with prediction={est.prediction!r}. Remedy: "
+                    f"DisturbanceEstimator(model, prediction={prediction!r}, ...)")
+        else:
+            raise TypeError("offset_free must be True, False or a koopctl.controllers."
+                            f"DisturbanceEstimator, got {type(offset_free).__name__}")
+        self.estimator = est
+        self._box_owner = box_owner
+        self._d = np.zeros(self.model.n_input_)
+        self._u_last: Optional[np.ndarray] = None
+
+    def _observe(self, x: np.ndarray) -> np.ndarray:
+        """Offset-free: update the estimate with the measured x, move the input box by d̂, and
+        return the OCP's initial state (the estimator's ẑ or x̂)."""
+        est = self.estimator
+        d = est.update(x, self._u_last)
+        self._d = d
+        self._v_lo, self._v_hi = self._v_box[0] + d, self._v_box[1] + d
+        self._box_owner.set_input_bounds(self._v_lo, self._v_hi)
+        return est.s_.copy()
+
+    def _applied(self, w: np.ndarray) -> np.ndarray:
+        """The input u for the plan's first input w: u0 + w, or u0 + w − d̂ (offset-free)."""
+        if self.estimator is None:
+            return self._u0 + w
+        # w lies in [v_lo + d̂, v_hi + d̂]: the clip removes the sum's round-off only
+        return np.clip(self._u0 + w - self._d, *self.bounds_)
+
+    def __call__(self, x: Any) -> np.ndarray:
+        u = super().__call__(x)
+        if self.estimator is not None:
+            self._u_last = u.copy()  # what the estimator's next prediction applies
+        return u
+
+    @property
+    def disturbance_(self) -> Optional[np.ndarray]:
+        """The input disturbance estimate d̂ (m,) of the last call (offset-free), or None."""
+        return None if self.estimator is None else self._d.copy()
 
     def _init_status(self) -> None:
         super()._init_status()
         self.last_kkt_residual = float("nan")
 
     def reset(self) -> None:
-        """Forget the plan and warm start; call at the start of each episode."""
+        """Forget the plan and warm start (and the disturbance estimate); call at the start of
+        each episode."""
         self._init_status()
         self._plan_S = None
         self._plan_W = None
+        if self.estimator is not None:
+            self.estimator.reset()
+            self._d = np.zeros(self.model.n_input_)
+            self._u_last = None
 
     @property
     def plan_(self) -> Optional[tuple[np.ndarray, np.ndarray]]:
         """The current plan (S (L+1, ·) predicted states, U (L, m) inputs u), or None before a call."""
         if self._plan_W is None:
             return None
-        return self._states().copy(), self._plan_W + self._u0
+        return self._states().copy(), self._applied(self._plan_W)
 
     def _states(self) -> Optional[np.ndarray]:
         """The plan's predicted states S (L+1, ·) (a subclass may compute them on demand)."""
@@ -70,13 +138,16 @@ class _PlanController(Controller):
         """The plan moved one sample forward (:meth:`OptimalControlProblem.shift`), or None."""
         if self._plan_W is None:
             return None
-        return self.ocp.shift(self._states(), self._plan_W)
+        S, W = self.ocp.shift(self._states(), self._plan_W)
+        if self.estimator is not None:  # into this sample's box (it moved with d̂)
+            W = np.clip(W, self._v_lo, self._v_hi)
+        return S, W
 
     def _accept(self, sol: OCPSolution) -> np.ndarray:
         self._plan_S, self._plan_W = sol.S, sol.W
         self.last_success = True
         self.last_status = sol.status
-        return self._u0 + sol.W[0]
+        return self._applied(sol.W[0])
 
     def _fallback(self, status: str, shifted: Optional[tuple[np.ndarray, np.ndarray]]
                   ) -> np.ndarray:
@@ -90,9 +161,11 @@ class _PlanController(Controller):
                 "another solver=..., or a larger kkt_tol if the status reports a rejected residual")
         if shifted is not None:
             self._plan_S, self._plan_W = shifted
-            return self._u0 + self._plan_W[0]
+            # (offset-free: planned in the previous sample's box, d̂ has moved since; the applied
+            # input is clipped to the bounds)
+            return self._applied(self._plan_W[0])
         self._plan_S = self._plan_W = None
-        return self._u0 + np.clip(np.zeros_like(self._u0), self._v_lo, self._v_hi)
+        return self._applied(np.clip(np.zeros_like(self._u0), self._v_lo, self._v_hi))
 
 
 def _koopman_weights(model, Q, R, Q_lift):
@@ -195,6 +268,21 @@ class LinearMPC(_PlanController):
         them with the system compiler and call the compiled libraries (cached on disk; see
         :mod:`koopctl.controllers.codegen`). Without a compiler, or for a plugin CasADi cannot
         generate, a warning says so and that part runs interpreted (``compiled_`` False).
+    offset_free : bool or DisturbanceEstimator
+        Offset-free control under model mismatch: estimate a constant input disturbance d
+        from the measured states with a Kalman filter on the lifted model (an EKF for a
+        bilinear one; :class:`~koopctl.controllers.DisturbanceEstimator`, whose parameters
+        are the noise covariances), predict with it and aim at the input that cancels it.
+        Every sample the estimate is updated with the measured x and the input applied since,
+        the QP starts from the filter's ẑ, its inputs are the effective inputs w = v + d̂ (the
+        model and the cost are unchanged, so is the target), the input box moves to
+        [u_min − u0 + d̂, u_max − u0 + d̂], and u = u0 + w_0 − d̂ is applied (always inside
+        the bounds). ``True`` uses the estimator's default covariances; pass a
+        ``DisturbanceEstimator(model, prediction="lifted", ...)`` to choose them. False
+        (default): the controller as without the argument, bit for bit. Raises
+        ValueError when the model's input does not act on the lift (the disturbance is not
+        observable). With ``compile=True`` the per-sample Functions are compiled and the
+        estimator runs in numpy; ``export`` refuses an offset-free controller.
 
     Attributes
     ----------
@@ -207,6 +295,10 @@ class LinearMPC(_PlanController):
         ``(low, high)`` in u.
     plan_ : tuple of ndarray or None
         Last plan (Z (L+1, N), U (L, m)).
+    estimator : DisturbanceEstimator or None
+        The disturbance estimator (``offset_free``).
+    disturbance_ : ndarray (m,) or None
+        Its estimate d̂ at the last call (None without ``offset_free``).
     last_kkt_residual : float
         Box-QP optimality residual of the last answer (see ``kkt_tol``), with the attributes
         of :class:`~koopctl.controllers.Controller`; ``last_iterations`` is the plugin's count,
@@ -235,6 +327,7 @@ class LinearMPC(_PlanController):
         schedule: str = "plan",
         initial_iterations: int = 5,
         compile: bool = False,
+        offset_free: Any = False,
     ) -> None:
         self.model = check_model(model)
         horizon = check_positive_int(horizon, "horizon")
@@ -263,23 +356,27 @@ class LinearMPC(_PlanController):
         else:
             ocp = OptimalControlProblem(_lifted_dynamics(self.model), horizon, Qlift, Rs,
                                         terminal_weight=terminal, input_bounds=v_bounds)
+        vb = {} if offset_free is False else {"variable_bounds": True}
         if self.time_varying:
-            self.qp = ocp.scheduled_qp(solver=solver, solver_options=solver_options, kkt_tol=kkt_tol)
+            self.qp = ocp.scheduled_qp(solver=solver, solver_options=solver_options, kkt_tol=kkt_tol,
+                                       **vb)
         else:
-            self.qp = ocp.condensed_qp(solver=solver, solver_options=solver_options, kkt_tol=kkt_tol)
+            self.qp = ocp.condensed_qp(solver=solver, solver_options=solver_options, kkt_tol=kkt_tol,
+                                       **vb)
         self._lift = _Buffered(model_functions(self.model)["lift"])
         self._rollout = None
         if self.time_varying and horizon > 1:  # the schedule's rollout, on MX (whole matrices)
             step = self.model.form_.function("dynamics", ca.MX)
             self._rollout = _Buffered(step.mapaccum(horizon - 1))
         self._setup_plan(ocp, u0, on_failure)
+        self._setup_offset_free(offset_free, "lifted", self.qp)
         if compile:
             from .codegen import compile_controller
 
             compile_controller(self)
 
     def _control(self, x: np.ndarray) -> np.ndarray:
-        z0 = self._lift(x)[0].copy()
+        z0 = self._lift(x)[0].copy() if self.estimator is None else self._observe(x)
         if self.time_varying:
             return self._control_ltv(z0)
         m, L = self.n_input, self.ocp.horizon
@@ -295,7 +392,7 @@ class LinearMPC(_PlanController):
             # an eighth of a sample's time otherwise, at N = 24, L = 30)
             self._plan_W, self._plan_S, self._plan_z0 = w.reshape(L, m), None, z0
             self.last_success = True
-            return self._u0 + self._plan_W[0]
+            return self._applied(self._plan_W[0])
         return self._fallback(status, self._shifted())
 
     def _states(self) -> Optional[np.ndarray]:
@@ -475,6 +572,22 @@ class NonlinearMPC(_PlanController):
         them with the system compiler and call the compiled libraries (cached on disk; see
         :mod:`koopctl.controllers.codegen`). Without a compiler, or for a plugin CasADi cannot
         generate, a warning says so and that part runs interpreted (``compiled_`` False).
+    offset_free : bool or DisturbanceEstimator
+        Offset-free control under model mismatch: estimate a constant input disturbance d
+        from the measured states with a Kalman filter on the model (an EKF for a
+        bilinear one or a re-lift, in the OCP's state space: z for ``"lifted"``, x for
+        ``"relift"``; :class:`~koopctl.controllers.DisturbanceEstimator`, whose parameters
+        are the noise covariances), predict with it and aim at the input that cancels it.
+        Every sample the estimate is updated with the measured x and the input applied since,
+        the prediction starts from the filter's ẑ (or x̂), its inputs are the effective inputs w = v + d̂ (the
+        model and the cost are unchanged, so is the target), the input box moves to
+        [u_min − u0 + d̂, u_max − u0 + d̂], and u = u0 + w_0 − d̂ is applied (always inside
+        the bounds). ``True`` uses the estimator's default covariances; pass a
+        ``DisturbanceEstimator(model, prediction=..., ...)`` with this controller's prediction to choose them. False
+        (default): the controller as without the argument, bit for bit. Raises
+        ValueError when the model's input does not act on the lift (the disturbance is not
+        observable). With ``compile=True`` the per-sample Functions are compiled and the
+        estimator runs in numpy; ``export`` refuses an offset-free controller.
 
     Attributes
     ----------
@@ -491,6 +604,10 @@ class NonlinearMPC(_PlanController):
     plan_ : tuple of ndarray or None
         Last plan (X (L+1, n), U (L, m)); for ``"lifted"`` the states are read out of the
         predicted z, x = x* + C z.
+    estimator : DisturbanceEstimator or None
+        The disturbance estimator (``offset_free``).
+    disturbance_ : ndarray (m,) or None
+        Its estimate d̂ at the last call (None without ``offset_free``).
     last_kkt_residual : float
         Box-QP residual of the last SQP step (``"rti"``), the scaled projected gradient of the
         objective at the last linearisation point (``"sqp"``), NaN in ``"converged"`` mode.
@@ -518,6 +635,7 @@ class NonlinearMPC(_PlanController):
         prediction: Optional[str] = None,
         hessian: Optional[str] = None,
         compile: bool = False,
+        offset_free: Any = False,
     ) -> None:
         self.model = check_model(model)
         horizon = check_positive_int(horizon, "horizon")
@@ -598,21 +716,23 @@ class NonlinearMPC(_PlanController):
                 term_kw = dict(terminal_weight=terminal)
             ocp = OptimalControlProblem(_lifted_dynamics(self.model), horizon, Qs, Rs,
                                         cost_output=h, input_bounds=v_bounds, **term_kw)
+        vb = {} if offset_free is False else {"variable_bounds": True}
         if mode == "sqp":
             self.transcription = ocp.sequential_qp(solver=solver or "daqp",
                                                    solver_options=solver_options,
-                                                   kkt_tol=kkt_tol, hessian=hessian)
+                                                   kkt_tol=kkt_tol, hessian=hessian, **vb)
         elif mode == "rti":
             self.transcription = ocp.real_time_iteration(
                 solver=solver or "daqp", solver_options=solver_options, kkt_tol=kkt_tol,
-                shooting=shooting)
+                shooting=shooting, **vb)
         elif shooting == "single":
             self.transcription = ocp.single_shooting(solver=solver or "ipopt",
-                                                     solver_options=solver_options)
+                                                     solver_options=solver_options, **vb)
         else:
             self.transcription = ocp.multiple_shooting(solver=solver or "ipopt",
-                                                       solver_options=solver_options)
+                                                       solver_options=solver_options, **vb)
         self._setup_plan(ocp, u0, on_failure)
+        self._setup_offset_free(offset_free, prediction, self.transcription)
         if compile:
             from .codegen import compile_controller
 
@@ -653,7 +773,9 @@ class NonlinearMPC(_PlanController):
 
     def _control(self, x: np.ndarray) -> np.ndarray:
         ocp = self.ocp
-        if self.prediction == "lifted":
+        if self.estimator is not None:
+            x = self._observe(x)  # the estimate ẑ or x̂, in the OCP's state space
+        elif self.prediction == "lifted":
             x = self._lift(x)[0].copy()  # the OCP's state is z
         shifted = None
         if self._plan_W is None:

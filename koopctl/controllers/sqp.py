@@ -72,6 +72,10 @@ class SequentialQP(_InputBox):
         max(1, max |λ|) (a direction of negative curvature keeps its scale instead of a
         near-zero curvature that would send the step to the bounds). ``"gauss-newton"``: the
         real-time iteration's Hessian (always positive definite; converges only linearly).
+    variable_bounds : bool
+        Take the input box as two more inputs ``lbw``, ``ubw`` (m, 1) of the built Functions so
+        that :meth:`set_input_bounds` moves it between solves (an offset-free MPC moves it by
+        its disturbance estimate); default False: the problem's bounds built in, as before.
 
     Attributes
     ----------

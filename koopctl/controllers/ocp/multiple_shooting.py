@@ -34,6 +34,10 @@ class MultipleShooting(_InputBox):
     bound_tol : float
         A solution whose inputs leave the bounds by more than ``bound_tol · (1 + max |bound|)``
         is rejected (interior-point solvers relax bounds by about 1e-8).
+    variable_bounds : bool
+        Take the input box as two more inputs ``lbw``, ``ubw`` (m, 1) of the built Functions so
+        that :meth:`set_input_bounds` moves it between solves (an offset-free MPC moves it by
+        its disturbance estimate); default False: the problem's bounds built in, as before.
 
     Attributes
     ----------

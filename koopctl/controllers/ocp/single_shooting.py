@@ -36,6 +36,10 @@ class SingleShooting(_InputBox):
         Merged over :data:`NLP_SOLVER_OPTIONS` ``[solver]``.
     bound_tol : float
         As for :class:`MultipleShooting`.
+    variable_bounds : bool
+        Take the input box as two more inputs ``lbw``, ``ubw`` (m, 1) of the built Functions so
+        that :meth:`set_input_bounds` moves it between solves (an offset-free MPC moves it by
+        its disturbance estimate); default False: the problem's bounds built in, as before.
 
     Attributes
     ----------
