@@ -130,6 +130,43 @@ class Controller:
     def _control(self, x: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
         raise NotImplementedError
 
+    # ------------------------------------------------------------------ protocol (koopctl.controllers.protocol)
+    def sample_functions(self) -> dict[str, Any]:
+        """The CasADi Functions one sample calls, by label, in call order (label -> :class:`~koopctl.controllers.protocol.SamplePart`).
+
+        What ``compile=True`` compiles (:func:`~koopctl.controllers.codegen.compile_controller`);
+        the labels become :attr:`compiled_parts_`. None by default: a controller without
+        Functions cannot be compiled.
+        """
+        return {}
+
+    def use_compiled(self, calls: dict[str, Any]) -> None:
+        """Call these (compiled twins of :meth:`sample_functions`, by label; any subset) instead.
+
+        Raises
+        ------
+        ValueError
+            A label the controller does not publish.
+        """
+        if calls:
+            raise ValueError(f"{type(self).__name__} publishes no sample functions; got {sorted(calls)}")
+
+    def interpreted_parts(self) -> list[str]:
+        """Warnings naming per-sample work that can never be compiled (an NLP solver); none by default."""
+        return []
+
+    def step_spec(self, name: str = "koopctl_step") -> Any:
+        """One control step as one CasADi Function with named ports (:class:`~koopctl.controllers.protocol.StepSpec`).
+
+        What :meth:`export` writes as C.
+
+        Raises
+        ------
+        NotImplementedError
+            The controller (or its mode) has no one-Function step.
+        """
+        raise NotImplementedError(f"no one-Function step for {type(self).__name__}")
+
     def export(self, folder: Any, name: str = "koopctl_step") -> Any:
         """Write one control step as self-contained C (source, header, ``main.c``, Makefile, README).
 

@@ -3,11 +3,14 @@ from __future__ import annotations
 
 from typing import Any, Optional
 
+import casadi as ca
 import numpy as np
 
 from .._validation import SolverError
 from .base import Controller, check_model, input_bounds, model_functions, state_weights
-from .ocp import _Buffered, solve_dare
+from .ocp.qp import _Buffered, use_calls
+from .ocp.riccati import solve_dare
+from .protocol import SamplePart, StepPort, StepSpec
 
 __all__ = ["LQR"]
 
@@ -153,7 +156,8 @@ class LQR(Controller):
         self.R_ = Rs
         self.n_state, self.n_input = self.model.n_state_, self.model.n_input_
         self.bounds_ = input_bounds(bounds, self.n_input)
-        self._lift = _Buffered(model_functions(self.model)["lift"])
+        self._lift_f = model_functions(self.model)["lift"]
+        self._lift = _Buffered(self._lift_f)
         self._u0 = self.model.u0_.copy()
         self._init_status()
         if compile:
@@ -171,6 +175,30 @@ class LQR(Controller):
         self.last_status = "saturated" if saturated else "optimal"
         self.last_iterations = 0
         return u
+
+    # ------------------------------------------------------------------ protocol
+    def sample_functions(self) -> dict[str, SamplePart]:
+        """The lift only: the gain product stays numpy's (see :mod:`koopctl.controllers.protocol`).
+
+        A compiled u0 − K z (one call with the lift) sums in another order than numpy's BLAS,
+        about 1e-12 apart, which a swing-up's closed loop amplifies within a few hundred steps.
+        """
+        return {"lift": SamplePart(self._lift_f)}
+
+    def use_compiled(self, calls: dict[str, Any]) -> None:
+        use_calls(self, calls, {"lift": "_lift"})
+
+    def step_spec(self, name: str = "koopctl_step") -> StepSpec:
+        """``name(x) -> u``, u = clip(u0 − K z(x)) (see :class:`~koopctl.controllers.protocol.StepSpec`)."""
+        lo_u, hi_u = self.bounds_
+        x = ca.MX.sym("x", self.n_state)
+        z = self._lift_f(x)
+        u = ca.fmin(ca.fmax(ca.DM(self._u0) - ca.mtimes(ca.DM(self.K_), z), ca.DM(lo_u)), ca.DM(hi_u))
+        return StepSpec(
+            ca.Function(name, [x], [u], ["x"], ["u"]),
+            (StepPort("x", "measured", "the measured state (n,)"),),
+            (StepPort("u", "input", "the input to apply, inside the bounds"),),
+            "LQR: the lift, the gain and the saturation; no state between samples.")
 
     def __repr__(self) -> str:
         return f"LQR({self.model!r})"

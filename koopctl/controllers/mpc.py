@@ -6,11 +6,13 @@ from typing import Any, Optional, Union
 import casadi as ca
 import numpy as np
 
-from .._validation import SolverError, check_positive_int
+from .._validation import ShapeError, SolverError, check_positive_int
 from .base import (Controller, check_model, check_on_failure, input_bounds, model_functions,
                    state_weights)
 from .estimation import DisturbanceEstimator
-from .ocp import OCPSolution, OptimalControlProblem, _Buffered, terminal_dare
+from .ocp import OCPSolution, OptimalControlProblem, terminal_dare
+from .ocp.qp import _Buffered, use_calls
+from .protocol import SamplePart, StepPort, StepSpec
 from .sqp import HESSIANS
 
 __all__ = ["LinearMPC", "NonlinearMPC"]
@@ -166,6 +168,158 @@ class _PlanController(Controller):
             return self._applied(self._plan_W[0])
         self._plan_S = self._plan_W = None
         return self._applied(np.clip(np.zeros_like(self._u0), self._v_lo, self._v_hi))
+
+    # ------------------------------------------------------------------ protocol
+    #: the compiled one-call sample (``use_compiled({"fused sample": ...})``), or None
+    _fused: Any = None
+    #: ``last_iterations`` reported by a fused sample
+    _fused_iterations = -1
+
+    def set_plan(self, U: Any, S: Any) -> None:
+        """Set the plan carried to the next sample (the setter of :attr:`plan_`).
+
+        Parameters
+        ----------
+        U : array_like, (L, m), or None
+            Planned inputs in input units u.
+        S : array_like, (L + 1, ocp.n_state), or None
+            Their predicted states in the OCP's coordinates (z for :class:`LinearMPC` and
+            ``prediction="lifted"``, x for ``"relift"``). ``set_plan(None, None)`` forgets the
+            plan (the next sample starts as after :meth:`reset`).
+
+        Raises
+        ------
+        ShapeError
+            U or S of the wrong shape.
+        """
+        if U is None and S is None:
+            self._plan_S = self._plan_W = None
+            return
+        L, m, ns = self.ocp.horizon, self.n_input, self.ocp.n_state
+        U = np.asarray(U, dtype=float)
+        S = np.asarray(S, dtype=float)
+        if U.shape != (L, m):
+            raise ShapeError(f"U: expected ({L}, {m}), found {U.shape}")
+        if S.shape != (L + 1, ns):
+            raise ShapeError(f"S: expected ({L + 1}, {ns}) (the OCP's states), found {S.shape}")
+        self._plan_W, self._plan_S = U - self._u0, S.copy()
+
+    def _sample_graph(self, x: ca.MX, Wl: ca.MX) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX]:
+        """The sample from state x and linearisation / warm-start plan Wl (m, L), in v = u − u0.
+
+        Returns (W, ok, kkt_residual, S): the new plan (m, L) and its predicted states
+        (n_s, L+1) in the OCP's coordinates when ok, else Wl projected onto the bounds (the
+        Python controller's fallback) and S undefined.
+        """
+        raise NotImplementedError(f"no one-Function step for {type(self).__name__}")
+
+    def _check_steppable(self) -> None:
+        """Raise NotImplementedError when the sample is not one Function."""
+        if self.estimator is not None:  # (its sample runs the estimator in Python)
+            raise NotImplementedError("no one-Function step for an offset-free MPC yet (its sample "
+                                      "updates the disturbance estimate first); compile=True compiles "
+                                      "its per-sample Functions, the estimator runs in numpy")
+
+    def _sample_function(self) -> ca.Function:
+        """The steady-state sample in the controller's own coordinates (the fused sample).
+
+        ``sample(x, W_prev) -> (W, ok, kkt_residual, S)``: W_prev (m, L) the stored plan in v,
+        shifted inside; W and S the new plan and its predicted states when ok.
+        """
+        m, L = self.n_input, self.ocp.horizon
+        x = ca.MX.sym("x", self.n_state)
+        Wp = ca.MX.sym("W_prev", m, L)
+        Wsh = ca.horzcat(Wp[:, 1:], Wp[:, L - 1]) if L > 1 else Wp
+        W, ok, r, S = self._sample_graph(x, Wsh)
+        return ca.Function("mpc_sample", [x, Wp], [W, ok, r, S], ["x", "W_prev"],
+                           ["W", "ok", "kkt_residual", "S"])
+
+    def _fused_args(self, x: np.ndarray) -> tuple:
+        """The fused sample's inputs, in its order (a controller with more inputs adds them here)."""
+        return x, self._plan_W
+
+    def _fused_control(self, x: np.ndarray) -> np.ndarray:
+        """A sample as one call of the compiled fused sample (from the second sample after a reset on).
+
+        The fused sample does the lift, the shift, the schedule or linearisation, the QP, the
+        certificate and the line search; Python only stores the plan. A sample that is not
+        certified goes through :meth:`_fallback` as before.
+        """
+        W, ok, r, S = self._fused(*self._fused_args(x))
+        self.last_kkt_residual = float(r[0])
+        self.last_iterations = self._fused_iterations
+        if ok[0] == 1.0 and self._fused.stats()["success"]:
+            L = self.ocp.horizon
+            self._plan_W = W.reshape(L, self.n_input).copy()
+            self._plan_S = S.reshape(L + 1, self.ocp.n_state).copy()
+            self.last_success = True
+            self.last_status = "compiled"
+            return self._u0 + self._plan_W[0]
+        return self._fallback(f"compiled sample rejected (box-QP residual {float(r[0]):.1e}, "
+                              f"kkt_tol {self._kkt_tol:.0e}, or no descent)", self._shifted())
+
+    def step_spec(self, name: str = "koopctl_step") -> StepSpec:
+        """``name(x, U_prev, shift) -> (u, U, ok, kkt_residual)``: one sample as one Function.
+
+        ``U_prev`` (m, L) is the previous plan in input units (columns = time); with ``shift``
+        = 1 it is moved one sample forward (drop the first input, repeat the last) and used as
+        the warm start / linearisation plan, exactly as the Python controller does with its own
+        plan; with ``shift`` = 0 it is used as it is. ``U`` is the new plan, ``ok`` 1 when the
+        answer passed the box-QP certificate (and, for the RTI, the line search found a step);
+        when ``ok`` is 0, u and U are the (shifted) previous plan projected onto the bounds.
+        """
+        self._check_steppable()
+        m, L = self.n_input, self.ocp.horizon
+        x = ca.MX.sym("x", self.n_state)
+        u0 = ca.repmat(ca.DM(self._u0), 1, L)
+        Up = ca.MX.sym("U_prev", m, L)
+        shift = ca.MX.sym("shift")
+        Wp = Up - u0
+        Wsh = ca.horzcat(Wp[:, 1:], Wp[:, L - 1]) if L > 1 else Wp
+        Wn, ok, r, _ = self._sample_graph(x, ca.if_else(shift, Wsh, Wp))
+        U = Wn + u0
+        f = ca.Function(name, [x, Up, shift], [U[:, 0], U, ok, r],
+                        ["x", "U_prev", "shift"], ["u", "U", "ok", "kkt_residual"])
+        inputs = (
+            StepPort("x", "measured", "the measured state (n,)"),
+            StepPort("U_prev", "carried", "the previous plan, inputs u over the horizon, column k = "
+                     "stage k (in C: `U_prev[k*m + j]`); u0 everywhere after a reset",
+                     value=np.tile(self._u0[:, None], (1, L)), pair="U"),
+            StepPort("shift", "constant", "1: shift `U_prev` one sample forward first (every "
+                     "sample); 0: use it as it is", value=np.ones(1)),
+        )
+        outputs = (
+            StepPort("u", "input", "the input to apply, inside the bounds"),
+            StepPort("U", "carried", "the new plan (feed it back as `U_prev` next sample)"),
+            StepPort("ok", "flag", "1 if the QP answer was certified (box-QP residual ≤ kkt_tol) "
+                     "and, for the RTI, the line search accepted a step; 0: u and U are the "
+                     "shifted previous plan"),
+            StepPort("kkt_residual", "residual", "the box-QP optimality residual of the QP answer"),
+        )
+        notes = ("The plan is state carried between samples: keep `U` and pass it back as `U_prev` "
+                 "with `shift` = 1. The Python controller's first sample after `reset()` is not "
+                 "part of the step: LinearMPC on a linear model starts from u0 everywhere (the "
+                 "same as Python); on a bilinear model Python iterates the schedule up to "
+                 "`initial_iterations` times, and NonlinearMPC iterates up to `initial_iterations` "
+                 "SQP steps from `n_starts` plans. In C, iterate at the first state by calling "
+                 "the step with `shift` = 0 and the returned plan, or start from a plan computed "
+                 "in Python (`ctrl.plan_[1]`).")
+        return StepSpec(f, inputs, outputs, notes)
+
+
+def _finite(*vs: ca.MX) -> ca.MX:
+    """1 when every entry of every ``v`` is finite (0·NaN and 0·inf are NaN, and NaN == 0 is false)."""
+    return ca.sum1(ca.vertcat(*[ca.vec(v) for v in vs]) * 0) == 0
+
+
+def _clip(W: ca.MX, lo: np.ndarray, hi: np.ndarray) -> ca.MX:
+    L = W.size2()
+    return ca.fmin(ca.fmax(W, ca.repmat(ca.DM(lo), 1, L)), ca.repmat(ca.DM(hi), 1, L))
+
+
+def _box_residual(H, g, w, lo, hi) -> ca.MX:
+    r = w - ca.fmin(ca.fmax(w - (ca.mtimes(H, w) + g), lo), hi)
+    return ca.norm_inf(r) / (1 + ca.norm_inf(g))
 
 
 def _koopman_weights(model, Q, R, Q_lift):
@@ -363,11 +517,13 @@ class LinearMPC(_PlanController):
         else:
             self.qp = ocp.condensed_qp(solver=solver, solver_options=solver_options, kkt_tol=kkt_tol,
                                        **vb)
-        self._lift = _Buffered(model_functions(self.model)["lift"])
-        self._rollout = None
+        self._lift_f = model_functions(self.model)["lift"]
+        self._lift = _Buffered(self._lift_f)
+        self._rollout = self._rollout_f = None
         if self.time_varying and horizon > 1:  # the schedule's rollout, on MX (whole matrices)
             step = self.model.form_.function("dynamics", ca.MX)
-            self._rollout = _Buffered(step.mapaccum(horizon - 1))
+            self._rollout_f = step.mapaccum(horizon - 1)
+            self._rollout = _Buffered(self._rollout_f)
         self._setup_plan(ocp, u0, on_failure)
         self._setup_offset_free(offset_free, "lifted", self.qp)
         if compile:
@@ -376,6 +532,8 @@ class LinearMPC(_PlanController):
             compile_controller(self)
 
     def _control(self, x: np.ndarray) -> np.ndarray:
+        if self._fused is not None and self._plan_W is not None:
+            return self._fused_control(x)
         z0 = self._lift(x)[0].copy() if self.estimator is None else self._observe(x)
         if self.time_varying:
             return self._control_ltv(z0)
@@ -434,6 +592,60 @@ class LinearMPC(_PlanController):
             return z0[None, :].copy()
         Z = self._rollout(z0, W[:-1])[0].reshape(-1, z0.size)
         return np.vstack([z0, Z])
+
+    # ------------------------------------------------------------------ protocol
+    @property
+    def _kkt_tol(self) -> float:
+        return self.qp.kkt_tol
+
+    def _qp_label(self) -> str:
+        return f"{type(self.qp).__name__} ({self.qp.solver})"
+
+    def sample_functions(self) -> dict[str, SamplePart]:
+        """Lift, dynamics, the schedule's rollout (bilinear), the QP and the fused sample."""
+        parts = {"lift": SamplePart(self._lift_f),
+                 "dynamics": SamplePart(self.ocp.sample_functions()["dynamics"])}
+        if self._rollout_f is not None:
+            parts["schedule rollout"] = SamplePart(self._rollout_f)
+        parts[self._qp_label()] = SamplePart(self.qp.sample_functions()["qp"], self.qp.solver)
+        try:
+            self._check_steppable()
+        except NotImplementedError:
+            return parts
+        parts["fused sample"] = SamplePart(self._sample_function(), self.qp.solver)
+        return parts
+
+    def use_compiled(self, calls: dict[str, Any]) -> None:
+        calls = dict(calls)
+        if "dynamics" in calls:
+            self.ocp.use_compiled({"dynamics": calls.pop("dynamics")})
+        if self._qp_label() in calls:
+            self.qp.use_compiled({"qp": calls.pop(self._qp_label())})
+        use_calls(self, calls, {"lift": "_lift", "schedule rollout": "_rollout",
+                                "fused sample": "_fused"})
+
+    def _sample_graph(self, x: ca.MX, Wl: ca.MX) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX]:
+        ocp = self.ocp
+        L = ocp.horizon
+        lo, hi = ocp.input_bounds
+        Wfb = _clip(Wl, lo, hi)
+        z0 = self._lift_f(x)
+        qp = self.qp
+        qp_f = qp.sample_functions()["qp"]
+        if not self.time_varying:
+            W, g, r = qp_f(z0, Wl)
+            ok = ca.logic_and(r <= qp.kkt_tol, _finite(W, g))
+            Wc = _clip(W, lo, hi)
+            S = qp.predict_symbolic(z0, ca.vec(Wc))
+        else:
+            if self.schedule == "frozen" or L == 1:
+                sched = ca.repmat(z0, 1, L)
+            else:
+                sched = ca.horzcat(z0, self._rollout_f(z0, Wl[:, :L - 1]))
+            W, S, _, r = qp_f(z0, sched, Wl)
+            ok = ca.logic_and(r <= qp.kkt_tol, _finite(W, S))
+            Wc = _clip(W, lo, hi)
+        return ca.if_else(ok, Wc, Wfb), ok, r, S
 
     def __repr__(self) -> str:
         return f"LinearMPC({self.model!r}, horizon={self.ocp.horizon}, solver={self.qp.solver!r})"
@@ -678,7 +890,8 @@ class NonlinearMPC(_PlanController):
         self.bounds_ = input_bounds(bounds, m)
         u0, goal = self.model.u0_, self.model.goal_
         fns = model_functions(self.model)
-        self._lift = _Buffered(fns["lift"])
+        self._lift_f = fns["lift"]
+        self._lift = _Buffered(self._lift_f)
         A, B = self.model.equilibrium_linearisation()
         self.P_ = None
         v_bounds = (self.bounds_[0] - u0, self.bounds_[1] - u0)
@@ -772,6 +985,8 @@ class NonlinearMPC(_PlanController):
         return accepted, sol, it
 
     def _control(self, x: np.ndarray) -> np.ndarray:
+        if self._fused is not None and self._plan_W is not None:
+            return self._fused_control(x)
         ocp = self.ocp
         if self.estimator is not None:
             x = self._observe(x)  # the estimate ẑ or x̂, in the OCP's state space
@@ -805,6 +1020,82 @@ class NonlinearMPC(_PlanController):
         if plan is None or self.prediction == "relift":
             return plan
         return self.model.goal_ + plan[0] @ self.model.C_.T, plan[1]
+
+    # ------------------------------------------------------------------ protocol
+    _fused_iterations = 1
+
+    @property
+    def _kkt_tol(self) -> float:
+        return self.transcription.kkt_tol
+
+    def _tr_roles(self) -> dict[str, str]:
+        """This mode's transcription parts: label -> the transcription's role."""
+        tr = self.transcription
+        if self.mode == "rti":
+            return {"line-search objective": "objective", f"RealTimeIteration ({tr.solver})": "qp"}
+        if self.mode == "sqp":
+            return {"SQP data": "data", "line-search objective": "objective",
+                    f"SequentialQP ({tr.solver})": "qp"}
+        return {}
+
+    def sample_functions(self) -> dict[str, SamplePart]:
+        """Lift, dynamics, the transcription's Functions (RTI, SQP) and, when the sample is one
+        Function (RTI, single shooting, one SQP step), the fused sample."""
+        parts = {"lift": SamplePart(self._lift_f),
+                 "dynamics": SamplePart(self.ocp.sample_functions()["dynamics"])}
+        tr = self.transcription
+        fs = tr.sample_functions() if self.mode != "converged" else {}
+        for label, role in self._tr_roles().items():
+            parts[label] = SamplePart(fs[role], tr.solver if role == "qp" else None)
+        try:
+            self._check_steppable()
+        except NotImplementedError:
+            return parts
+        parts["fused sample"] = SamplePart(self._sample_function(), tr.solver)
+        return parts
+
+    def use_compiled(self, calls: dict[str, Any]) -> None:
+        calls = dict(calls)
+        if "dynamics" in calls:
+            self.ocp.use_compiled({"dynamics": calls.pop("dynamics")})
+        roles = self._tr_roles()
+        tr_calls = {roles[k]: calls.pop(k) for k in list(calls) if k in roles}
+        if tr_calls:
+            self.transcription.use_compiled(tr_calls)
+        use_calls(self, calls, {"lift": "_lift", "fused sample": "_fused"})
+
+    def interpreted_parts(self) -> list[str]:
+        if self.mode == "converged":
+            return ["NonlinearMPC(mode='converged', compile=True): the NLP solver is not "
+                    "generated; only the lift and the dynamics are compiled"]
+        return []
+
+    def _check_steppable(self) -> None:
+        super()._check_steppable()
+        if self.mode != "rti" or self.shooting != "single" or self.sqp_iterations != 1:
+            raise NotImplementedError("a one-Function step exists for NonlinearMPC(mode='rti', "
+                                      "shooting='single', sqp_iterations=1) only")
+
+    def _sample_graph(self, x: ca.MX, Wl: ca.MX) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX]:
+        self._check_steppable()
+        tr, ocp = self.transcription, self.ocp
+        m, L = self.n_input, ocp.horizon
+        lo, hi = ocp.input_bounds
+        Wfb = _clip(Wl, lo, hi)
+        n_s = ocp.n_state
+        s0 = self._lift_f(x) if self.prediction == "lifted" else x
+        S, W, H, g, dW, _, J_lin = tr.sample_functions()["qp"](s0, Wl)
+        wl = ca.vec(Wl)
+        r = _box_residual(H, g, dW, ca.DM(tr.lbx) - wl, ca.DM(tr.ubx) - wl)
+        ok = ca.logic_and(r <= tr.kkt_tol, _finite(S, W, dW, g))
+        if not self.line_search:
+            return ca.if_else(ok, _clip(W, lo, hi), Wfb), ok, r, S
+        search = tr.line_search_function()
+        res = search(s0, Wl, dW, J_lin, ca.fmin(ca.dot(g, dW), 0))
+        n_w, n_S = L * m, n_s * (L + 1)
+        ok = ca.logic_and(ok, res[n_w + n_S] == 1)
+        return (ca.if_else(ok, ca.reshape(res[:n_w], m, L), Wfb), ok, r,
+                ca.reshape(res[n_w:n_w + n_S], n_s, L + 1))
 
     def __repr__(self) -> str:
         return (f"NonlinearMPC({self.model!r}, horizon={self.ocp.horizon}, mode={self.mode!r}, "

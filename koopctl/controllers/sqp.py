@@ -39,7 +39,7 @@ import casadi as ca
 import numpy as np
 
 from .._validation import as_1d, check_positive_int
-from .ocp.qp import _Buffered, _certify, box_qp_residual
+from .ocp.qp import _Buffered, _certify, box_qp_residual, use_calls
 from .ocp.solution import OCPSolution, _InputBox, _input_guess, _refuse_state_bounds
 
 if TYPE_CHECKING:  # hints only: the problem imports this module to build it
@@ -311,3 +311,13 @@ class SequentialQP(_InputBox):
                            cost=float("nan") if J is None else J, success=ok, status=status,
                            iterations=it, solve_time=elapsed, kkt_residual=kkt,
                            extra={"step_norm": step, "convexified": n_conv, "alpha": alpha})
+
+    # ------------------------------------------------------------------ protocol
+    def sample_functions(self) -> dict[str, ca.Function]:
+        """The CasADi Functions a solve calls, by role (``"data"``, ``"objective"``, ``"qp"``):
+        what ``compile=True`` compiles (see :mod:`koopctl.controllers.protocol`)."""
+        return {"data": self.function, "objective": self.objective, "qp": self.qp}
+
+    def use_compiled(self, calls: dict[str, Any]) -> None:
+        """Call these (compiled twins of :meth:`sample_functions`, by role) instead."""
+        use_calls(self, calls, {"data": "_data", "objective": "_objective", "qp": "_qp"})

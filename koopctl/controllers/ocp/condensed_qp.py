@@ -9,7 +9,8 @@ import casadi as ca
 import numpy as np
 
 from ..._validation import ConditioningWarning, SolverError, as_1d
-from .qp import _COND_PRESTABILISE, _Buffered, _box_residual_mx, _certify, _condition, _stat_iterations
+from .qp import (_COND_PRESTABILISE, _Buffered, _box_residual_mx, _certify, _condition, _stat_iterations,
+                 use_calls)
 from .riccati import solve_dare
 from .solution import OCPSolution, _InputBox, _input_guess, _refuse_state_bounds
 
@@ -270,3 +271,19 @@ class CondensedQP(_InputBox):
         g = self.G @ s0 + self.g0
         const = self._J00 + self._J0_lin @ s0 + 0.5 * s0 @ self._HJ @ s0
         return float(0.5 * w @ self.H @ w + g @ w + const)
+
+    def predict_symbolic(self, s0: Any, w: Any) -> Any:
+        """:meth:`predict` on CasADi symbols: S (n, L + 1) (columns = time) for s0 (n, 1) and vec(W) (L·m, 1)."""
+        ocp = self.ocp
+        return ca.reshape(ca.DM(self._c0) + ca.mtimes(ca.DM(self._Phi), s0)
+                          + ca.mtimes(ca.DM(self._Gam), w), ocp.n_state, ocp.horizon + 1)
+
+    # ------------------------------------------------------------------ protocol
+    def sample_functions(self) -> dict[str, ca.Function]:
+        """The CasADi Functions a solve calls, by role (``"qp"``): what ``compile=True``
+        compiles (see :mod:`koopctl.controllers.protocol`)."""
+        return {"qp": self.function}
+
+    def use_compiled(self, calls: dict[str, Any]) -> None:
+        """Call these (compiled twins of :meth:`sample_functions`, by role) instead."""
+        use_calls(self, calls, {"qp": "_call"})

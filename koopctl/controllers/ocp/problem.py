@@ -10,7 +10,7 @@ import numpy as np
 from ..._validation import ShapeError, as_1d, as_square, check_bounds, check_positive_int, check_psd
 from .condensed_qp import CondensedQP
 from .multiple_shooting import MultipleShooting
-from .qp import QP_SOLVER_OPTIONS, _STAGEWISE_ONLY, _Buffered, _merge, available_qp_solvers
+from .qp import QP_SOLVER_OPTIONS, _STAGEWISE_ONLY, _Buffered, _merge, available_qp_solvers, use_calls
 from .real_time_iteration import RealTimeIteration
 from .riccati import DareSolution, terminal_dare
 from .scheduled_qp import ScheduledQP
@@ -242,6 +242,15 @@ class OptimalControlProblem:
         S_next[:-1] = S[1:]
         S_next[-1] = self._f_buf(S[-1], W[-1])[0]
         return S_next, W_next
+
+    def sample_functions(self) -> dict[str, ca.Function]:
+        """The CasADi Functions the problem itself calls every sample, by role (``"dynamics"``:
+        :meth:`shift`'s step): what ``compile=True`` compiles (see :mod:`koopctl.controllers.protocol`)."""
+        return {"dynamics": self.dynamics}
+
+    def use_compiled(self, calls: dict[str, Any]) -> None:
+        """Call these (compiled twins of :meth:`sample_functions`, by role) instead."""
+        use_calls(self, calls, {"dynamics": "_f_buf"})
 
     @property
     def _symbol(self):

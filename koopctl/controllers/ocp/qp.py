@@ -91,6 +91,23 @@ class _Buffered:
         return self._buf.stats()
 
 
+def use_calls(owner: Any, calls: dict[str, Any], attributes: dict[str, str]) -> None:
+    """Install (compiled) ``calls`` on ``owner`` by role: ``attributes`` maps each role that
+    ``owner.sample_functions()`` publishes to the owner's attribute holding its buffered call.
+
+    Raises
+    ------
+    ValueError
+        A role the owner does not publish.
+    """
+    unknown = sorted(set(calls) - set(attributes))
+    if unknown:
+        raise ValueError(f"{type(owner).__name__}.use_compiled: unknown part(s) {unknown}; it "
+                         f"publishes {sorted(attributes)}")
+    for role, call in calls.items():
+        setattr(owner, attributes[role], call)
+
+
 def box_qp_residual(H: np.ndarray, g: np.ndarray, w: np.ndarray, lo: np.ndarray,
                     hi: np.ndarray) -> float:
     """Scaled optimality residual of w for min ½wᵀHw + gᵀw s.t. lo ≤ w ≤ hi (H positive definite).

@@ -8,7 +8,7 @@ import casadi as ca
 import numpy as np
 
 from ..._validation import ShapeError, as_1d
-from .qp import _Buffered, _certify, _stat_iterations, box_qp_residual
+from .qp import _Buffered, _certify, _stat_iterations, box_qp_residual, use_calls
 from .solution import OCPSolution, _InputBox, _refuse_state_bounds
 
 if TYPE_CHECKING:  # hints only: a transcription never imports the problem at run time
@@ -182,3 +182,50 @@ class RealTimeIteration(_InputBox):
                            kkt_residual=resid,
                            extra={"step_norm": float(alpha * np.max(np.abs(dW), initial=0.0)),
                                   "alpha": alpha, "cost_lin": J_lin})
+
+    def line_search_function(self, k: int = 0) -> ca.Function:
+        """:meth:`step`'s Armijo backtracking (its defaults) as nested CasADi switches.
+
+        ``search(s0, W_lin, dW, J_lin, slope) -> [vec(W); vec(S); found]`` tries α = 2^-k, 2^-k-1,
+        ... ≥ 1/64 (the step's ``min_step``; ``armijo`` = 1e-4): W = clip(W_lin + α dW), S its
+        rollout and J its exact objective (:attr:`objective`), accepted when J is finite and
+        J ≤ J_lin + armijo α slope + 1e-9 (1 + |J_lin|). Each smaller α is a branch of a switch,
+        evaluated only when the larger one was refused (each branch is a Function of the search's
+        own inputs, so nothing before the search is evaluated again). Used by the controllers'
+        one-Function sample (compiled and exported steps).
+        """
+        armijo, min_step = 1e-4, 1.0 / 64   # step()'s defaults
+        ocp = self.ocp
+        n_s, m, L = ocp.n_state, ocp.n_input, ocp.horizon
+        lo, hi = ocp.input_bounds
+        s0 = ca.MX.sym("s0", n_s)
+        Wl = ca.MX.sym("W_lin", m, L)
+        dW = ca.MX.sym("dW", L * m)
+        J_lin = ca.MX.sym("J_lin")
+        slope = ca.MX.sym("slope")
+        ins = [s0, Wl, dW, J_lin, slope]
+        alpha = 0.5 ** k
+        if alpha < min_step:
+            return ca.Function(f"line_search_{k}", ins, [ca.vertcat(ca.vec(Wl), ca.DM.zeros(n_s * (L + 1)), 0)])
+        Wt = ca.fmin(ca.fmax(Wl + alpha * ca.reshape(dW, m, L), ca.repmat(ca.DM(lo), 1, L)),
+                     ca.repmat(ca.DM(hi), 1, L))
+        St, Jt = self.objective(s0, Wt)
+        accept = ca.logic_and(Jt - Jt == 0,
+                              Jt <= J_lin + armijo * alpha * slope + 1e-9 * (1 + ca.fabs(J_lin)))
+        Wts, Sts = ca.MX.sym("W_trial", m, L), ca.MX.sym("S_trial", n_s, L + 1)
+        take = ca.Function(f"line_search_take_{k}", ins + [Wts, Sts],
+                           [ca.vertcat(ca.vec(Wts), ca.vec(Sts), 1)])
+        nxt = self.line_search_function(k + 1)
+        smaller = ca.Function(f"line_search_next_{k}", ins + [Wts, Sts], [nxt(*ins)])
+        switch = ca.Function.if_else(f"line_search_switch_{k}", take, smaller)
+        return ca.Function(f"line_search_{k}", ins, [switch(accept, *ins, Wt, St)])
+
+    # ------------------------------------------------------------------ protocol
+    def sample_functions(self) -> dict[str, ca.Function]:
+        """The CasADi Functions a solve calls, by role (``"qp"``, ``"objective"``): what ``compile=True``
+        compiles (see :mod:`koopctl.controllers.protocol`)."""
+        return {"qp": self.function, "objective": self.objective}
+
+    def use_compiled(self, calls: dict[str, Any]) -> None:
+        """Call these (compiled twins of :meth:`sample_functions`, by role) instead."""
+        use_calls(self, calls, {"qp": "_call", "objective": "_objective"})

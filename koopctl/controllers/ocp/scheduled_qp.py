@@ -9,7 +9,8 @@ import casadi as ca
 import numpy as np
 
 from ..._validation import ConditioningWarning, ShapeError, as_1d
-from .qp import _COND_PRESTABILISE, _Buffered, _box_residual_mx, _certify, _condition, _stat_iterations
+from .qp import (_COND_PRESTABILISE, _Buffered, _box_residual_mx, _certify, _condition, _stat_iterations,
+                 use_calls)
 from .solution import OCPSolution, _InputBox, _input_guess, _refuse_state_bounds
 
 if TYPE_CHECKING:  # hints only: a transcription never imports the problem at run time
@@ -204,3 +205,13 @@ class ScheduledQP(_InputBox):
         return OCPSolution(W=W, S=S.reshape(L + 1, n).copy(), cost=float(cost[0]), success=ok,
                            status=status, iterations=_stat_iterations(stats), solve_time=elapsed,
                            kkt_residual=resid)
+
+    # ------------------------------------------------------------------ protocol
+    def sample_functions(self) -> dict[str, ca.Function]:
+        """The CasADi Functions a solve calls, by role (``"qp"``): what ``compile=True``
+        compiles (see :mod:`koopctl.controllers.protocol`)."""
+        return {"qp": self.function}
+
+    def use_compiled(self, calls: dict[str, Any]) -> None:
+        """Call these (compiled twins of :meth:`sample_functions`, by role) instead."""
+        use_calls(self, calls, {"qp": "_call"})
