@@ -50,6 +50,18 @@ def _jsonable(obj: Any) -> Any:
     return obj
 
 
+#: The model class :func:`load_model` builds; :mod:`koopctl.model` registers
+#: :class:`~koopctl.KoopmanModel` here when it is imported (the model imports this module, never
+#: the other way round, so the two form no import circle).
+MODEL_CLASSES: dict[str, type] = {}
+
+
+def register_model_class(cls: type) -> type:
+    """Register the class :func:`load_model` builds (by its name); returns ``cls``."""
+    MODEL_CLASSES[cls.__name__] = cls
+    return cls
+
+
 def save_model(model: Any, path: str | os.PathLike) -> Path:
     """Write a fitted :class:`~koopctl.KoopmanModel` to the folder ``path``.
 
@@ -158,8 +170,8 @@ def load(path: str | os.PathLike):
     """
     from .dictionaries import dictionary_from_config
     from .forms import make_form
-    from .model import KoopmanModel
 
+    KoopmanModel = MODEL_CLASSES["KoopmanModel"]
     path = Path(path)
     if not (path / "model.json").is_file():
         raise FileNotFoundError(f"no koopctl model at {path} (expected {path / 'model.json'})")

@@ -13,12 +13,14 @@ from ._validation import ShapeError, as_1d, as_2d, check_fitted
 from .data import Dataset
 from .dictionaries.base import Dictionary
 from .forms import FORM_REGISTRY, make_form
+from .io import register_model_class, save_model
 from .regression import (check_enough_samples, controllability_rank, estimate_u0, estimate_u0_local, fit_form, fit_output,
                          goal_weights)
 
 __all__ = ["KoopmanModel"]
 
 
+@register_model_class
 class KoopmanModel:
     """A Koopman model for control in the paper's goal-shifted coordinates.
 
@@ -420,8 +422,6 @@ class KoopmanModel:
     # ------------------------------------------------------------------ persistence
     def save(self, path: str | os.PathLike) -> Path:
         """Save as a self-describing folder (``model.json`` + ``arrays.npz``); see :func:`koopctl.load`."""
-        from .io import save_model
-
         return save_model(self, path)
 
     def __repr__(self) -> str:

@@ -645,17 +645,15 @@ def build_model(dictionary: str, n_lift: Optional[int], data, goal, seed: int = 
             raise ValueError(f"edmd-rbf needs n_lift > {n}, got {n_lift}")
         lift = D.RBF(n_centers=n_lift - n, random_state=seed)
     elif dictionary == "dkrc":
-        import koopctl
+        from .dkrc import DKRC
 
-        if not hasattr(koopctl, "DKRC"):
-            raise SpecError("train_dkrc needs koopctl.DKRC, which this koopctl does not have")
         train, val = data.split((0.8, 0.2), seed=seed)
         kw: dict[str, Any] = {"random_state": seed, "form": form}
         if n_lift is not None:
             kw["n_lift"] = n_lift
         if dkrc_epochs is not None:
             kw["epochs"] = dkrc_epochs
-        return refit(koopctl.DKRC(**kw).fit(train, val, goal=goal), train)
+        return refit(DKRC(**kw).fit(train, val, goal=goal), train)
     else:
         raise SpecError(f"unknown dictionary {dictionary!r}{_suggest(dictionary, DICTIONARIES)}")
     return KoopmanModel(lift, goal_width=goal_width, form=form).fit(data, goal=goal)

@@ -540,7 +540,7 @@ class LinearMPC(_PlanController):
         m, L = self.n_input, self.ocp.horizon
         prev = self._plan_W
         w_guess = np.zeros(L * m) if prev is None else np.concatenate((prev.ravel()[m:], prev[-1]))
-        w, ok, status, it, resid, _ = self.qp._solve_vec(z0, w_guess)
+        w, ok, status, it, resid, _ = self.qp.solve_vec(z0, w_guess)
         self.last_iterations = it
         self.last_status = status
         self.last_kkt_residual = resid

@@ -79,29 +79,31 @@ def _angle_normalize(th):
     return th - 2 * math.pi * ca.floor((th + math.pi) / (2 * math.pi))
 
 
-def _best_first_solve(ctrl: _PlanController, s0: np.ndarray, guesses: Any) -> tuple[Any, int]:
-    """Solve from each first guess (no plan yet): the cheapest success, else the last answer,
-    and the iterations summed over the solves."""
-    best, sol, iters = None, None, 0
-    for W0 in guesses:
-        sol = ctrl.transcription.solve(s0, ctrl.ocp.rollout(s0, W0), W0)
-        iters += max(sol.iterations, 0)
-        if sol.success and (best is None or sol.cost < best.cost):
-            best = sol
-    return (best if best is not None else sol), iters
+class _TrueModelPlan(_PlanController):
+    """The multi-start first solve and the accept/fallback tail shared by the true-model MPCs."""
+
+    def _best_first_solve(self, s0: np.ndarray, guesses: Any) -> tuple[Any, int]:
+        """Solve from each first guess (no plan yet): the cheapest success, else the last answer,
+        and the iterations summed over the solves."""
+        best, sol, iters = None, None, 0
+        for W0 in guesses:
+            sol = self.transcription.solve(s0, self.ocp.rollout(s0, W0), W0)
+            iters += max(sol.iterations, 0)
+            if sol.success and (best is None or sol.cost < best.cost):
+                best = sol
+        return (best if best is not None else sol), iters
+
+    def _finish(self, sol: Any, iters: int, shifted: Any) -> np.ndarray:
+        """Record the iterations; fall back on a failed solve, else accept the plan clipped to the
+        bounds (removing IPOPT's bound relaxation, ≤ 1e-6)."""
+        self.last_iterations = int(iters)
+        if not sol.success:
+            return self._fallback(sol.status, shifted)
+        sol.W = np.clip(sol.W, self._v_lo, self._v_hi)
+        return self._accept(sol)
 
 
-def _finish(ctrl: _PlanController, sol: Any, iters: int, shifted: Any) -> np.ndarray:
-    """Record the iterations; fall back on a failed solve, else accept the plan clipped to the
-    bounds (removing IPOPT's bound relaxation, ≤ 1e-6)."""
-    ctrl.last_iterations = int(iters)
-    if not sol.success:
-        return ctrl._fallback(sol.status, shifted)
-    sol.W = np.clip(sol.W, ctrl._v_lo, ctrl._v_hi)
-    return ctrl._accept(sol)
-
-
-class OracleMPC(_PlanController):
+class OracleMPC(_TrueModelPlan):
     """MPC with the true Pendulum-v1 model and the environment's exact cost (an upper reference).
 
     Each sample solves, from the observed state converted to s = [θ, θ̇],
@@ -264,7 +266,7 @@ class OracleMPC(_PlanController):
         s0 = self.to_phase(x)
         if self._plan_W is None:
             shifted = None
-            sol, iters = _best_first_solve(self, s0, self._guesses(s0, ocp.horizon))
+            sol, iters = self._best_first_solve(s0, self._guesses(s0, ocp.horizon))
         else:
             shifted = self._shifted()
             S0, W0 = shifted
@@ -272,7 +274,7 @@ class OracleMPC(_PlanController):
             s0[0] += 2 * math.pi * round((S0[0, 0] - s0[0]) / (2 * math.pi))
             sol = self.transcription.solve(s0, S0, W0)
             iters = sol.iterations
-        return _finish(self, sol, iters, shifted)
+        return self._finish(sol, iters, shifted)
 
     def __repr__(self) -> str:
         return f"OracleMPC(horizon={self.ocp.horizon}, solver={self.transcription.solver!r})"
@@ -281,7 +283,7 @@ class OracleMPC(_PlanController):
 _TM_TERMINALS = ("stage", "none", "dare")
 
 
-class TrueModelMPC(_PlanController):
+class TrueModelMPC(_TrueModelPlan):
     """MPC with a preset's true equations in the one formulation, with the preset's own cost.
 
     Each sample solves, from the observed state x (the preset's state coordinates),
@@ -421,13 +423,13 @@ class TrueModelMPC(_PlanController):
     def _control(self, x: np.ndarray) -> np.ndarray:
         shifted = None
         if self._plan_W is None:
-            sol, iters = _best_first_solve(self, x, self._first_guesses())
+            sol, iters = self._best_first_solve(x, self._first_guesses())
         else:
             shifted = self._shifted()
             S0, W0 = shifted
             sol = self.transcription.solve(x, S0, W0)
             iters = max(sol.iterations, 0)
-        return _finish(self, sol, iters, shifted)
+        return self._finish(sol, iters, shifted)
 
     def __repr__(self) -> str:
         return (f"TrueModelMPC(horizon={self.ocp.horizon}, solver={self.transcription.solver!r}, "

@@ -25,6 +25,11 @@ __all__ = ["EnvPreset", "Phase", "NEAR_GOAL"]
 
 _DICT_FORMAT = 1
 
+#: The factory :meth:`EnvPreset.from_dict` rebuilds presets with: ``{"make_env": make_env}``,
+#: set by :mod:`koopctl.envs.registry` when it is imported (the registry imports the presets,
+#: never the other way round, so the two form no import circle).
+PRESET_FACTORY: dict[str, Any] = {}
+
 #: The generic start name: reset, then the state set near the goal (:meth:`EnvPreset.reset`).
 NEAR_GOAL = "near_goal"
 #: Stream tag of the near-goal draw, so it is independent of the env's own reset noise.
@@ -595,8 +600,7 @@ class EnvPreset:
         at one time step does not transfer to another), or if the recorded phases are not the
         preset's defaults.
         """
-        from .registry import make_env
-
+        make_env = PRESET_FACTORY["make_env"]
         if not isinstance(d, dict) or d.get("format") != _DICT_FORMAT:
             raise ValueError(f"not a koopctl environment description (format {_DICT_FORMAT}): {d!r}")
         options = {k: d[k] for k in d.get("options", ["action_map"]) if d.get(k) is not None}

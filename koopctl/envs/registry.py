@@ -18,7 +18,7 @@ from .generic import GenericPreset
 from .inverted_pendulum import InvertedPendulumPreset
 from .lander import LanderPreset
 from .pendulum import PendulumPreset
-from .preset import EnvPreset, Phase
+from .preset import PRESET_FACTORY, EnvPreset, Phase
 
 __all__ = ["register_preset", "unregister_preset", "registered_presets", "preset_class", "make_env"]
 
@@ -173,3 +173,4 @@ register_preset("LunarLanderContinuous-v3", LanderPreset)
 register_preset("LunarLander-v3", LanderPreset)
 register_preset("CartPoleSwingUp-v0", CartPolePreset)
 register_preset("InvertedPendulum-v5", InvertedPendulumPreset)
+PRESET_FACTORY["make_env"] = make_env  # for EnvPreset.from_dict

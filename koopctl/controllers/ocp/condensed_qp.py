@@ -227,7 +227,7 @@ class CondensedQP(_InputBox):
             return None
         return K, H, G, g0, Mv, Nv, cv
 
-    def _solve_vec(self, s0: np.ndarray, w_guess: np.ndarray):
+    def solve_vec(self, s0: np.ndarray, w_guess: np.ndarray):
         """Fast path: (s0 (n,), vec(W) guess) -> (vec(W), success, status, iterations, residual, time)."""
         t0 = time.perf_counter()
         w, g, r = self._call(s0, w_guess, *self._box_args())
@@ -249,7 +249,7 @@ class CondensedQP(_InputBox):
         ocp = self.ocp
         s0 = as_1d(s0, "s0", ocp.n_state)
         Wg = _input_guess(W_guess, ocp)
-        w, ok, status, it, resid, elapsed = self._solve_vec(s0, Wg.ravel())
+        w, ok, status, it, resid, elapsed = self.solve_vec(s0, Wg.ravel())
         if ok:
             w = np.clip(w, self.lbx, self.ubx)
         return OCPSolution(W=w.reshape(ocp.horizon, ocp.n_input), S=self.predict(s0, w),
