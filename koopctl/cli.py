@@ -348,7 +348,7 @@ def _cmd_learn(args) -> int:
     with pd.option_context("display.width", 250, "display.max_columns", 30,
                            "display.float_format", "{:.4g}".format):
         print(res.history[cols].to_string(index=False))
-    print(f"returned: iteration {res.best_iteration} (best val_score); stopped: {res.stop_reason} "
+    print(f"returned: iteration {res.best_iteration} (first by validation success, solver failures, val_score); stopped: {res.stop_reason} "
           f"({res.stop_message})")
     print(f"wrote {args.out}/history.csv (model/ is the returned model; last_model/, data.npz, "
           "evaluations.csv, validation.csv, learning_curve.png alongside)")

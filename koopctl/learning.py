@@ -15,13 +15,26 @@
    noise, by :func:`koopctl.evaluate`, on the validation seeds, and an **evaluation** the same
    way on the evaluation seeds. Neither is ever trained on.
 
-**Which model is returned.** The model (and its controller) of the iteration with the highest
-validation score, ``val_score``: the mean return over all validation episodes of the iteration
-(every start pooled); a tie goes to the earlier iteration (fewer samples). The evaluation
-episodes play no part in that choice, so the evaluation columns of the returned iteration are
-an unbiased estimate of what it does: validation and evaluation seeds must be disjoint, and
-training episodes never draw either. The closed loop itself runs on with the latest model: the
-choice only decides what is returned.
+**Which model is returned.** The model (and its controller) of the iteration that ranks first
+on the validation episodes, by three keys in turn: the success rate (``val_success``, the
+preset's success test over all validation episodes of the iteration, every start pooled; presets
+without a test skip this key), then the solver-failure rate (``val_failure_rate``, failed solves
+over the controller's steps; lower is better), then the mean return (``val_score``). A tie on
+all three goes to the earlier iteration (fewer samples). Success comes first because a return
+averages a few good episodes with a few falls: an iteration whose return is higher but which
+fails on more starts is the worse controller to hand over. The evaluation episodes play no part
+in that choice, so the evaluation columns of the returned iteration are an unbiased estimate of
+what it does: validation and evaluation seeds must be disjoint, and training episodes never
+draw either.
+
+**Which controller collects.** Each iteration's training episodes are run by the latest
+iteration's controller, unless that one *mostly fails* on validation (success rate below
+:data:`MOSTLY_FAILING`, or more than that share of its solves failed) and the best iteration's
+does not: then the best iteration's controller collects (``collected_with`` in the history;
+−1 for the initial random episodes). A failing controller's episodes are falls from a few
+states, with saturated inputs; refitting on them does not repair the model, while the best
+controller's noisy episodes reach the task's region again. The model is still refitted on all
+the data every iteration.
 
 **Why it stopped** (``LearningResult.stop_reason``, and ``stop_reason`` in the folder's
 ``learn.json``): ``"iterations"`` (all ``iterations`` done), ``"max_env_samples"`` (the
@@ -100,7 +113,11 @@ _FORMAT = 2
 #: (evaluation) and ``val_return_<start>``, ``val_success_<start>`` (validation).
 HISTORY_COLUMNS = ["iteration", "episodes", "env_samples", "fit_samples", "new_samples", "train_return",
                    "collect_s", "fit_s", "val_s", "eval_s", "wall_s", "n_lift", "solver_failures",
-                   "val_score"]
+                   "val_score", "val_success", "val_failure_rate", "collected_with"]
+
+#: A controller "mostly fails" on validation below this success rate or above this solver-failure
+#: rate; the next iteration then collects with the best iteration's controller (module notes).
+MOSTLY_FAILING = 0.5
 
 #: Why :func:`learn` stopped (``LearningResult.stop_reason``); see the module notes.
 STOP_REASONS = ("iterations", "max_env_samples", "patience", "time_limit")
@@ -132,7 +149,10 @@ class LearningResult:
         ``collect_s``, ``fit_s``, ``eval_s``, ``wall_s`` (seconds; wall_s cumulative over
         iterations), ``n_lift``, ``solver_failures`` (evaluation and validation steps),
         ``val_s`` (validation seconds), ``val_score`` (mean return over the iteration's
-        validation episodes, the selection score), per evaluation start ``return_<start>``
+        validation episodes), ``val_success`` (their success rate, NaN without a success
+        test), ``val_failure_rate`` (their solver-failure rate), the three selection keys;
+        ``collected_with`` (the iteration whose controller ran this iteration's training
+        episodes, −1 for the random ones), per evaluation start ``return_<start>``
         (mean), ``std_<start>``, ``success_<start>`` (rate), and per validation start
         ``val_return_<start>``, ``val_success_<start>``.
     evaluations : pandas.DataFrame
@@ -142,7 +162,8 @@ class LearningResult:
     out : Path or None
         The output folder.
     best_iteration : int
-        The iteration whose model is returned: the first argmax of ``history["val_score"]``.
+        The iteration whose model is returned: the first to rank highest by
+        (``val_success``, lower ``val_failure_rate``, ``val_score``) (module notes).
     stop_reason : str
         One of :data:`STOP_REASONS`.
     stop_message : str
@@ -507,8 +528,9 @@ def learn(
     evaluation_steps : int, optional
         Steps per evaluation and validation episode; default the env's time limit.
     validation : mapping of start -> seeds, optional
-        Validation episodes after every fit, run like the evaluation; their mean return
-        (``val_score``) chooses the returned model. Default :func:`default_validation`
+        Validation episodes after every fit, run like the evaluation; their success rate,
+        solver-failure rate and mean return choose the returned model (and, when the latest
+        controller mostly fails, the one that collects). Default :func:`default_validation`
         (reset seeds 5000–5019, hanging 5000–5009 where the preset has it). Must share no
         seed of a start with ``evaluation``; never trained on.
     max_env_samples : int, optional
@@ -519,7 +541,8 @@ def learn(
         evaluation included): an iteration starts only when the time so far plus the last
         iteration's duration fits (``stop_reason="time_limit"``). The first fit always runs.
     patience : int, optional
-        Stop when ``patience`` iterations in a row have not raised the best ``val_score``
+        Stop when ``patience`` iterations in a row have not produced a better iteration by the
+        selection keys (success, failures, ``val_score``)
         (``stop_reason="patience"``). Default: run every iteration.
     fill : bool
         Collect ``episodes * steps`` transitions per iteration, running more episodes when
@@ -664,7 +687,9 @@ def learn(
                 if stop is not None:
                     break
                 t0 = time.perf_counter()
-                ctrl = None if it == 0 else make_ctrl(fitted)
+                behaviour = -1 if it == 0 else _behaviour(rows)
+                ctrl = (None if it == 0 else
+                        make_ctrl(fitted if behaviour == rows[-1]["iteration"] else best_model))
                 n_ep = initial_episodes if it == 0 else episodes_per_iteration
                 th, sg = ((initial_ou_theta, initial_ou_sigma) if it == 0 else (ou_theta, ou_sigma))
                 have = int(sum(u.shape[0] for u in U))
@@ -689,14 +714,16 @@ def learn(
                 t3 = time.perf_counter()
                 row_ev, frames, fails = _episodes(env, ctrl, ev, evaluation_steps, it, "")
                 t4 = time.perf_counter()
-                pooled = pd.concat(frames_val, ignore_index=True)["return"]
+                score, success, failure_rate = _pooled(frames_val)
                 row = {"iteration": it, "episodes": len(S), "env_samples": data.n_transitions,
                        "fit_samples": fit_data.n_transitions, "new_samples": new,
                        "train_return": float(np.mean(rets)), "collect_s": round(t1 - t0, 3),
                        "fit_s": round(t2 - t1, 3), "val_s": round(t3 - t2, 3),
                        "eval_s": round(t4 - t3, 3), "wall_s": round(wall0 + (t4 - t0), 3),
                        "n_lift": int(fitted.n_lift_), "solver_failures": fails + fails_val,
-                       "val_score": float(pooled.mean()), **row_ev, **row_val}
+                       "val_score": score, "val_success": success,
+                       "val_failure_rate": failure_rate, "collected_with": behaviour,
+                       **row_ev, **row_val}
                 wall0 = row["wall_s"]
                 rows.append(row)
                 evals += frames
@@ -792,13 +819,56 @@ def _short_message(env, it: int, lengths: list, term: list, steps: int, episodes
             "iterations, or start='near_goal' where the preset offers it, reach further")
 
 
+def _pooled(frames: Sequence[Any]) -> tuple[float, float, float]:
+    """(mean return, success rate, solver-failure rate) over all episodes of ``frames``.
+
+    The success rate is NaN where an episode has no success test (the preset defines none); the
+    failure rate is the failed solves over the steps whose input the controller chose.
+    """
+    import pandas as pd
+
+    df = pd.concat(frames, ignore_index=True)
+    succ = df["success"]
+    success = float(succ.astype(float).mean()) if succ.notna().all() else float("nan")
+    chosen = float((df["steps"] - df.get("phase_steps", 0)).sum())
+    failure_rate = float(df["solver_failures"].sum()) / chosen if chosen > 0 else 0.0
+    return float(df["return"].mean()), success, failure_rate
+
+
+def _key(row: Mapping) -> tuple[float, float, float]:
+    """The selection key of an iteration, larger is better: validation success rate, then the
+    solver-failure rate (lower), then ``val_score``; a NaN entry ranks below every number (a
+    success rate is NaN in every row of a preset without a success test, so it then ties)."""
+    def num(v, sign=1.0):
+        v = float(v)
+        return sign * v if math.isfinite(v) else -math.inf
+
+    return (num(row.get("val_success", math.nan)), num(row.get("val_failure_rate", math.nan), -1.0),
+            num(row["val_score"]))
+
+
 def _best(rows: Sequence[Mapping]) -> int:
-    """The iteration of the first maximum of ``val_score`` (NaN scores never win unless all are)."""
-    scores = np.array([float(r["val_score"]) for r in rows])
-    if not np.isfinite(scores).any():
+    """The iteration of the first maximum of :func:`_key` (the last one when no score is finite)."""
+    if not any(math.isfinite(float(r["val_score"])) for r in rows):
         return int(rows[-1]["iteration"])
-    scores = np.where(np.isfinite(scores), scores, -np.inf)
-    return int(rows[int(np.argmax(scores))]["iteration"])
+    keys = [_key(r) for r in rows]
+    return int(rows[max(range(len(rows)), key=lambda k: (keys[k], -k))]["iteration"])
+
+
+def _failing(row: Mapping) -> bool:
+    """Whether an iteration's controller mostly fails on validation (:data:`MOSTLY_FAILING`)."""
+    success = float(row.get("val_success", math.nan))
+    failures = float(row.get("val_failure_rate", math.nan))
+    return ((math.isfinite(success) and success < MOSTLY_FAILING)
+            or (math.isfinite(failures) and failures > MOSTLY_FAILING))
+
+
+def _behaviour(rows: Sequence[Mapping]) -> int:
+    """The iteration whose controller collects the next iteration's training episodes: the
+    latest, unless it mostly fails on validation and the best iteration does not."""
+    last = int(rows[-1]["iteration"])
+    best = _best(rows)
+    return best if _failing(rows[-1]) and not _failing(rows[best]) else last
 
 
 def _stop(rows: Sequence[Mapping], stopping: Mapping) -> Optional[tuple[str, str]]:
@@ -813,8 +883,11 @@ def _stop(rows: Sequence[Mapping], stopping: Mapping) -> Optional[tuple[str, str
     patience = stopping["patience"]
     best = _best(rows)
     if patience is not None and it - best >= patience:
-        return "patience", (f"no val_score above iteration {best}'s "
-                            f"{float(rows[best]['val_score']):.4g} in the {it - best} iterations after it "
+        b = rows[best]
+        return "patience", (f"no iteration ranked above iteration {best} (validation success "
+                            f"{float(b.get('val_success', math.nan)):.3g}, failure rate "
+                            f"{float(b.get('val_failure_rate', math.nan)):.3g}, val_score "
+                            f"{float(b['val_score']):.4g}) in the {it - best} iterations after it "
                             f"(patience={patience})")
     limit = stopping["time_limit"]
     if limit is not None:

@@ -413,6 +413,96 @@ def test_stop_time_limit(env):
     assert res.best_iteration == 0
 
 
+def _ranked(validation: pd.DataFrame) -> int:
+    """The returned iteration by the documented keys, recomputed from the validation episodes."""
+    best, key = None, None
+    for it, g in validation.groupby("iteration", sort=True):
+        k = (g["success"].astype(float).mean(),
+             -g["solver_failures"].sum() / (g["steps"] - g["phase_steps"]).sum(), g["return"].mean())
+        if key is None or k > key:
+            best, key = int(it), k
+    return best
+
+
+def test_validation_keys_are_the_episode_rates(best_run):
+    h = best_run.history.set_index("iteration")
+    v = best_run.validation
+    for it, g in v.groupby("iteration"):
+        assert h.loc[it, "val_success"] == g["success"].astype(float).mean()
+        assert h.loc[it, "val_failure_rate"] == g["solver_failures"].sum() / g["steps"].sum()
+    assert best_run.best_iteration == _ranked(v)
+    # every latest controller succeeds as rarely as the best (0 %): the latest always collects
+    assert list(best_run.history["collected_with"]) == [-1, 0, 1, 2, 3]
+
+
+def test_selection_ranks_success_then_failures_then_return():
+    from koopctl.learning import _best
+
+    def row(it, score, succ=float("nan"), fail=0.0):
+        return {"iteration": it, "val_score": score, "val_success": succ, "val_failure_rate": fail}
+
+    # success first: a higher return with more falls loses
+    assert _best([row(0, -300, 1.0), row(1, -150, 0.9)]) == 0
+    # then solver failures, then return
+    assert _best([row(0, -150, 1.0, 0.2), row(1, -300, 1.0, 0.0), row(2, -200, 1.0, 0.0)]) == 2
+    # no success test (NaN everywhere): failures, then return; ties go to the earlier iteration
+    assert _best([row(0, -200, fail=0.1), row(1, -300), row(2, -250), row(3, -250)]) == 2
+    assert _best([row(0, -200), row(1, -200)]) == 0
+    # NaN scores never win unless all are (then the last, as before)
+    assert _best([row(0, float("nan")), row(1, -900)]) == 1
+    assert _best([row(0, float("nan")), row(1, float("nan"))]) == 1
+    # a folder written before these keys: the return alone
+    assert _best([{"iteration": 0, "val_score": -2.0}, {"iteration": 1, "val_score": -1.0}]) == 1
+
+
+@pytest.mark.filterwarnings("ignore::koopctl.SolverFailureWarning")
+def test_a_mostly_failing_latest_controller_hands_collection_to_the_best():
+    """Controllers of refits that fail every solve (faked) never collect: the best one does."""
+    e = kc.make_env("Pendulum-v1")
+    e.success = lambda states, infos=None: (True, 0)  # every episode succeeds: failures decide
+
+    def run(fail_after_first):
+        seen, calls = [], []
+
+        def factory(m):
+            if all(m is not o for o in seen):
+                seen.append(m)
+            k = next(i for i, o in enumerate(seen) if o is m)
+            calls.append(k)
+            inner = kc.LinearMPC(m, 5, e.Q, e.R, e.action_bounds)
+
+            class Ctrl:
+                last_success = not (fail_after_first and k > 0)
+
+                def __call__(self, x):
+                    return inner(x)
+
+                def reset(self):
+                    inner.reset()
+
+            return Ctrl()
+
+        res = _tiny(e, controller=factory, iterations=3, evaluation={})
+        return res, calls
+
+    res, calls = run(True)
+    h = res.history
+    assert list(h["val_failure_rate"]) == [0.0, 1.0, 1.0, 1.0]
+    assert res.best_iteration == 0 == _ranked(res.validation)
+    # factory calls: validation of fit i, then the collecting controller of iteration i + 1;
+    # the last one is the returned controller
+    assert calls == [0, 0, 1, 0, 2, 0, 3, 0]
+    assert list(h["collected_with"]) == [-1, 0, 0, 0]
+    ok, calls_ok = run(False)
+    assert calls_ok == [0, 0, 1, 1, 2, 2, 3, ok.best_iteration] and list(ok.history["collected_with"]) == [-1, 0, 1, 2]
+    # the same first two iterations; from iteration 2 on the collected episodes differ
+    n = ok.history["episodes"].iloc[1]
+    for a, b in zip(res.data.states[:n], ok.data.states[:n]):
+        np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(res.data.states[n], ok.data.states[n])
+    e.close()
+
+
 def test_fill_keeps_the_transition_count_when_episodes_end_early():
     """InvertedPendulum-v5's random episodes end after a few steps: fill runs more of them."""
     pytest.importorskip("mujoco")
