@@ -44,15 +44,21 @@ iterations after the best), ``"time_limit"`` (the next iteration would not finis
 checked before every iteration after the first; they are not part of a folder's identity, so
 a finished run resumes with a larger budget, limit or patience, as with a larger ``iterations``.
 
-**Transitions, not episodes.** Each iteration collects ``episodes × steps`` transitions: an
-episode that terminates early (a lander crash, a fallen pole) is followed by more episodes of
-the same iteration until that many transitions are in (``fill=True``; the last episode is cut
-to the count). With ``fill=False`` exactly ``episodes`` episodes are run. Either way a
+**Transitions, not episodes.** Every iteration runs its episodes (``initial_episodes``, then
+``episodes_per_iteration``) in full. With ``fill=True`` (default), when early terminations (a
+lander crash, a fallen pole) leave an iteration short, more episodes follow until it holds one
+closed-loop iteration's transitions, ``episodes_per_iteration × steps`` (the last one cut to the
+count). The initial random episodes are topped up to the same amount,
+``min(initial_episodes, episodes_per_iteration) × steps``, not to ``initial_episodes × steps``:
+random episodes that end early all cover the first few steps after a reset, and filling them to
+many times an iteration's data outweighs what the controller's episodes add in the task's region
+(the cart-pole swing-up, where 60 asked random episodes became hundreds); one iteration's worth
+still gives the first fit enough transitions where random episodes last only a few steps (the
+inverted pendulum). Where episodes run their ``steps`` (the pendulum) nothing is added. With
+``fill=False`` exactly the asked episodes are run. Either way a
 :class:`~koopctl.envs.ShortEpisodesWarning` says when most of an iteration's episodes
-terminated much earlier than ``steps`` (the rule of :func:`koopctl.collect`, which collects
-by ``transitions=`` the way ``fill`` does). ``max_env_samples`` caps the total: the iteration
-that reaches it is cut at it. Where every episode runs its ``steps`` (the pendulum), both give
-the same episodes.
+terminated much earlier than ``steps`` (the rule of :func:`koopctl.collect`).
+``max_env_samples`` caps the total: the iteration that reaches it is cut at it.
 
 **Fitting through the preset.** Every fit is on ``env.prepare_data(data)``, the part of the data
 the preset says a model should be fitted on, with u0 = ``env.equilibrium_input`` of that part
@@ -294,24 +300,21 @@ def _noisy(ctrl: Callable, env, rng, theta: float, sigma: float) -> Callable:
 
 def _collect(env, ctrl, iteration: int, episodes: int, steps: int, seed: int, start: str,
              forbidden: frozenset, theta: float, sigma: float, initial_policy: str = "random",
-             fill: bool = True, budget: Optional[int] = None):
+             target: Optional[int] = None, budget: Optional[int] = None):
     """Training episodes of one iteration: (states, inputs, env seeds, returns, terminated).
 
-    ``fill``: episodes until ``episodes * steps`` transitions (the last one cut to the count);
-    otherwise exactly ``episodes`` episodes. ``budget`` (transitions left) caps either.
+    ``episodes`` episodes, then (``target``, the fill) more episodes until ``target``
+    transitions are in (the last one cut to the count). ``budget`` (transitions left) caps all.
     """
     from .envs import rollout
-    from .envs.episodes import _episode_policy
-
-    quota = episodes * steps if fill else None
-    if budget is not None:
-        quota = budget if quota is None else min(quota, budget)
-    from .envs.episodes import _FIRST_STEP_LIMIT, _check_not_all_first_step
+    from .envs.episodes import _FIRST_STEP_LIMIT, _check_not_all_first_step, _episode_policy
 
     S, U, seeds, returns, term = [], [], [], [], []
     n = 0
     k = 0
-    while (quota is None or n < quota) and (fill or k < episodes):
+    while k < episodes or (target is not None and n < target):
+        if budget is not None and n >= budget:
+            break
         env_seed, rng = _episode_seed(seed, iteration, k, forbidden)
         k += 1
         if ctrl is None:  # the initial episodes: kc.collect's random actor and OU noise
@@ -320,7 +323,9 @@ def _collect(env, ctrl, iteration: int, episodes: int, steps: int, seed: int, st
             if callable(getattr(ctrl, "reset", None)):
                 ctrl.reset()
             pol = _noisy(ctrl, env, rng, theta, sigma)
-        T = steps if quota is None else min(steps, quota - n)
+        T = steps if k <= episodes else min(steps, target - n)  # a top-up episode is cut to the target
+        if budget is not None:
+            T = min(T, budget - n)
         out = rollout(env, pol, env_seed, steps=T, start=start, phases=False)
         S.append(out["states"])
         U.append(out["inputs"])
@@ -333,6 +338,12 @@ def _collect(env, ctrl, iteration: int, episodes: int, steps: int, seed: int, st
     if k < _FIRST_STEP_LIMIT:
         _check_not_all_first_step(env, [u.shape[0] for u in U], term, start, steps)
     return S, U, seeds, returns, term
+
+
+def _fill_target(fill: bool, episodes: int, episodes_per_iteration: int, steps: int) -> Optional[int]:
+    """Transitions an iteration of ``episodes`` episodes is topped up to (None: no fill): one
+    closed-loop iteration's worth, ``min(episodes, episodes_per_iteration) * steps`` (module notes)."""
+    return min(episodes, episodes_per_iteration) * steps if fill else None
 
 
 # ---------------------------------------------------------------------------------- fitting
@@ -495,14 +506,15 @@ def learn(
         :data:`koopctl.controllers.ocp.CONDITION_LIMIT` (else 5): a lift with unstable modes
         makes longer QPs unsolvable (``result.controller.ocp.horizon`` is the one chosen).
     initial_episodes : int
-        Episodes of the random actor (with OU noise) before the first fit (with ``fill``:
-        ``initial_episodes * steps`` transitions of it).
+        Episodes of the random actor (with OU noise) before the first fit, all run in full;
+        with ``fill``, topped up to ``min(initial_episodes, episodes_per_iteration) * steps``
+        transitions when they end early.
     iterations : int
         Closed-loop iterations after the first fit (0: the initial fit only); the most the
         run does, it may stop earlier (``max_env_samples``, ``time_limit``, ``patience``).
     episodes_per_iteration : int
-        Training episodes of the noisy controller per iteration (with ``fill``:
-        ``episodes_per_iteration * steps`` transitions of it).
+        Training episodes of the noisy controller per iteration (with ``fill``: topped up to
+        ``episodes_per_iteration * steps`` transitions when they end early).
     steps : int or None
         Steps per training episode (default 100; None: the env's time limit). The defaults,
         20 random episodes and 4 iterations of 10 controller episodes of 100 steps, are 6000
@@ -545,8 +557,10 @@ def learn(
         selection keys (success, failures, ``val_score``)
         (``stop_reason="patience"``). Default: run every iteration.
     fill : bool
-        Collect ``episodes * steps`` transitions per iteration, running more episodes when
-        episodes terminate early (default); False: exactly the given episodes. Either way a
+        Top up an iteration whose episodes ended early with more episodes, to one closed-loop
+        iteration's transitions, ``episodes_per_iteration * steps`` (the initial phase to
+        ``min(initial_episodes, episodes_per_iteration) * steps``; module notes); default.
+        False: exactly the given episodes. Either way a
         :class:`~koopctl.envs.ShortEpisodesWarning` says when most episodes terminated much
         earlier than ``steps`` (:func:`koopctl.collect`'s rule).
     out : path, optional
@@ -696,7 +710,9 @@ def learn(
                 left = None if max_env_samples is None else max_env_samples - have
                 s_, u_, seeds_, rets, term = _collect(env, ctrl, it, n_ep, steps, seed, start,
                                                       forbidden, float(th), float(sg),
-                                                      initial_policy, fill, left)
+                                                      initial_policy,
+                                                      _fill_target(fill, n_ep, episodes_per_iteration,
+                                                                   steps), left)
                 new = int(sum(u.shape[0] for u in u_))
                 short = _short_message(env, it, [u.shape[0] for u in u_], term, steps, n_ep, fill)
                 if short is not None:

@@ -503,6 +503,13 @@ def test_a_mostly_failing_latest_controller_hands_collection_to_the_best():
     e.close()
 
 
+def test_fill_never_cuts_the_asked_episodes(env):
+    """Episodes that run their steps (the pendulum): every asked episode runs in full, fill or not."""
+    res = _tiny(env, initial_episodes=3, episodes_per_iteration=1, iterations=1)
+    assert [u.shape[0] for u in res.data.inputs] == [40] * 4
+    assert list(res.history["env_samples"]) == [120, 160]
+
+
 def test_fill_keeps_the_transition_count_when_episodes_end_early():
     """InvertedPendulum-v5's random episodes end after a few steps: fill runs more of them."""
     pytest.importorskip("mujoco")
@@ -520,6 +527,14 @@ def test_fill_keeps_the_transition_count_when_episodes_end_early():
     # the same seeded episodes: fill only adds episodes after them
     assert short.data.meta["env_seeds"] == full.data.meta["env_seeds"][:2]
     assert full.evaluations.empty and "return_reset" not in full.history
+    # more initial episodes than an iteration has: they all run, and are topped up only to one
+    # closed-loop iteration's transitions (2 * 30), not to 5 * 30
+    with pytest.warns(kc.envs.ShortEpisodesWarning):
+        five = kc.learn(e, **{**kw, "initial_episodes": 5, "episodes_per_iteration": 2})
+    lengths = [u.shape[0] for u in five.data.inputs]
+    assert five.data.meta["env_seeds"][:2] == full.data.meta["env_seeds"][:2]
+    assert sum(lengths[:5]) < 60 and len(lengths) > 5  # the random episodes end after a few steps
+    assert sum(lengths) == 60 == five.history["env_samples"].iloc[0] and sum(lengths[:-1]) < 60
     e.close()
 
 
