@@ -321,13 +321,18 @@ def _cmd_learn(args) -> int:
     env = kc.make_env(args.env)
     model = _learn_model(args, env.n_state)
     Q, R, bounds, L = env.Q, env.R, env.action_bounds, args.horizon
-    if args.controller == "mpc":
-        def controller(m):
-            return kc.LinearMPC(m, L, Q, R, bounds)
+    if args.controller == "mpc" and L is None:
+        controller = None  # kc.learn's default: LinearMPC at the longest well-conditioned horizon
     else:
-        def controller(m):
-            return kc.NonlinearMPC(m, L, Q, R, bounds)
-    controller.__qualname__ = f"{_CTRL_CLASS[args.controller]}(model, {L}, env.Q, env.R, env.action_bounds)"
+        L = 30 if L is None else L
+        if args.controller == "mpc":
+            def controller(m):
+                return kc.LinearMPC(m, L, Q, R, bounds)
+        else:
+            def controller(m):
+                return kc.NonlinearMPC(m, L, Q, R, bounds)
+        controller.__qualname__ = (f"{_CTRL_CLASS[args.controller]}(model, {L}, env.Q, env.R, "
+                                   "env.action_bounds)")
     evaluation = {"reset": list(range(args.eval_reset))} if args.eval_reset > 0 else {}
     if "hanging" in env.starts and args.eval_hanging > 0:
         evaluation["hanging"] = list(range(args.eval_hanging))
@@ -369,7 +374,9 @@ def _add_learn_parser(sub) -> None:
                    help="lift size (edmd-poly: the closest degree, 9 = degree 2 on the pendulum)")
     g.add_argument("--form", default="bilinear", help="model form (default bilinear)")
     g.add_argument("--controller", choices=list(_CTRL_CLASS), default="mpc")
-    g.add_argument("--horizon", type=int, default=30)
+    g.add_argument("--horizon", type=int, default=None,
+                   help="MPC horizon (default: mpc as kc.learn's default controller, the longest of "
+                        "30, 25, 20, 15, 10, 5 whose QP is well conditioned; nmpc 30)")
     g.add_argument("--initial-episodes", type=int, default=20)
     g.add_argument("--initial-policy", choices=["random", "uniform"], default="random",
                    help="base policy of the initial episodes (kc.collect's; default random)")

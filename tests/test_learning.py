@@ -6,7 +6,8 @@ import pandas as pd
 import pytest
 
 import koopctl as kc
-from koopctl.learning import LearnError, _episode_seed, default_evaluation, default_validation
+from koopctl.learning import (LearnError, _default_controller, _episode_seed, default_evaluation,
+                              default_validation)
 
 TIMING = ["collect_s", "fit_s", "val_s", "eval_s", "wall_s"]
 EVAL = {"reset": [0, 1], "hanging": [0]}
@@ -177,6 +178,22 @@ def test_cli_learn(tmp_path, capsys):
     assert rc == 0
     assert list(pd.read_csv(out / "history.csv")["env_samples"]) == [60, 90, 100]
     assert "stopped: max_env_samples" in capsys.readouterr().out
+
+
+def test_cli_learn_without_a_horizon_uses_the_learners_default_controller(tmp_path):
+    import json
+
+    from koopctl.cli import main
+
+    out = tmp_path / "cli_default"
+    rc = main(["learn", "--initial-episodes", "2", "--iterations", "0", "--steps", "30",
+               "--eval-reset", "0", "--eval-hanging", "0", "--eval-steps", "10", "--out", str(out),
+               "--no-progress", "--no-figures", "--val-reset", "1", "--val-hanging", "0"])
+    assert rc == 0
+    settings = json.loads((out / "learn.json").read_text())["settings"]
+    e = kc.make_env("Pendulum-v1")
+    assert settings["controller"] == _default_controller(e).__qualname__
+    e.close()
 
 
 def test_dkrc_warm_start_continues_from_the_previous_weights(env):
