@@ -170,6 +170,13 @@ def _builders():
                                                               prediction="lifted", offset_free=of),
         "nmpc-sqp": lambda mdl, of, b: kc.NonlinearMPC(mdl, 10, Q, R, bounds=b, mode="sqp",
                                                        offset_free=of),
+        # the filter in the lift (the default filters the state read-out)
+        "linear-mpc-lifted-filter": lambda mdl, of, b: kc.LinearMPC(
+            mdl, 10, Q, R, bounds=b, offset_free=of and kc.controllers.DisturbanceEstimator(
+                mdl, prediction="lifted")),
+        "nmpc-relift-lifted-filter": lambda mdl, of, b: kc.NonlinearMPC(
+            mdl, 10, Q, R, bounds=b, prediction="relift", offset_free=of and
+            kc.controllers.DisturbanceEstimator(mdl, prediction="lifted")),
     }
 
 
@@ -237,9 +244,10 @@ def test_offset_free_bad_input(exact_linear):
     Q, R = np.diag([1.0, 0.1]), [[0.01]]
     with pytest.raises(TypeError, match="offset_free must be True, False or"):
         kc.LinearMPC(exact_linear, 5, Q, R, offset_free="yes")
-    with pytest.raises(ValueError, match="prediction='lifted'"):
-        kc.LinearMPC(exact_linear, 5, Q, R,
-                     offset_free=DisturbanceEstimator(exact_linear, prediction="relift"))
+    other = kc.KoopmanModel(kc.Identity(), u0=[0.0]).fit(linear_dataset(A_P, B_P, seed=1),
+                                                          goal=[0.0, 0.0])
+    with pytest.raises(ValueError, match="built on this controller's model"):
+        kc.LinearMPC(exact_linear, 5, Q, R, offset_free=DisturbanceEstimator(other))
     ok = kc.LinearMPC(exact_linear, 5, Q, R, offset_free=DisturbanceEstimator(
         exact_linear, disturbance_noise=[1e-2], measurement_noise=[1e-4, 1e-4]))
     assert ok.estimator.disturbance_noise[0, 0] == 1e-2

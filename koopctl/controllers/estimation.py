@@ -59,7 +59,8 @@ import casadi as ca
 import numpy as np
 
 from .._validation import ShapeError, as_1d, check_psd
-from .base import check_model
+from .base import check_model, model_functions
+from .ocp.qp import _Buffered
 
 __all__ = ["DisturbanceEstimator", "augmented_observability_rank"]
 
@@ -216,12 +217,17 @@ class DisturbanceEstimator:
         self.measurement_noise = _covariance(measurement_noise, k, "measurement_noise", definite=True)
         self._Qa = np.block([[self.process_noise, np.zeros((k, m))],
                              [np.zeros((m, k)), self.disturbance_noise]])
-        fns = self.model.to_casadi()
+        fns = model_functions(self.model)  # MX: a network's layers stay matrix operations
         step = fns["step_lifted"] if prediction == "lifted" else fns["step"]
-        ss, us = ca.SX.sym("s", k), ca.SX.sym("u", m)
+        ss, us = ca.MX.sym("s", k), ca.MX.sym("u", m)
         nxt = step(ss, us)
-        self._step = ca.Function("estimator_step", [ss, us],
-                                 [nxt, ca.jacobian(nxt, ss), ca.jacobian(nxt, us)])
+        self.step_function = ca.Function("estimator_step", [ss, us],
+                                         [nxt, ca.densify(ca.jacobian(nxt, ss)),
+                                          ca.densify(ca.jacobian(nxt, us))],
+                                         ["s", "u"], ["s_next", "ds_next_ds", "ds_next_du"])
+        self._step = _Buffered(self.step_function)
+        self._lift = _Buffered(fns["lift"])
+        self._Fa = np.eye(k + m)  # the augmented Jacobian [[A_k, B_k], [0, I]], filled each step
         if initial_covariance is None:
             self.initial_covariance = self._steady_covariance(A, B)
         else:
@@ -278,7 +284,7 @@ class DisturbanceEstimator:
     def measure(self, x: Any) -> np.ndarray:
         """The measurement y (k,) of the state x (n,): its lift (``"lifted"``) or x itself."""
         x = as_1d(x, "x", self.model.n_state_)
-        return self.model.lift(x) if self.prediction == "lifted" else x.copy()
+        return self._lift(x)[0].ravel().copy() if self.prediction == "lifted" else x.copy()
 
     def update(self, x: Any, u: Any = None) -> np.ndarray:
         """Take the measured state x and return the disturbance estimate d̂ (m,).
@@ -310,8 +316,10 @@ class DisturbanceEstimator:
                              "is required after the first measurement (call reset() to start over)")
         u = as_1d(u, "u", m)
         nxt, A_k, B_k = self._step(self.s_, u + self.d_)  # the effective input the model sees
-        s_pred = np.array(nxt, dtype=float).ravel()
-        Fa = self._augmented(np.array(A_k, dtype=float), np.array(B_k, dtype=float).reshape(k, m))
+        s_pred = nxt.ravel().copy()
+        Fa = self._Fa
+        Fa[:k, :k] = A_k.reshape(k, k, order="F")  # (the buffers are column-major)
+        Fa[:k, k:] = B_k.reshape(k, m, order="F")
         P_pred = Fa @ self.P_ @ Fa.T + self._Qa
         # correction with y = s + e (C = [I 0]): S = P_ss + R, K = P Cᵀ S⁻¹
         S = P_pred[:k, :k] + self.measurement_noise

@@ -65,19 +65,19 @@ class _PlanController(Controller):
             self.estimator = None
             return
         if offset_free is True:
-            est = DisturbanceEstimator(self.model, prediction=prediction)
+            est = DisturbanceEstimator(self.model, prediction="relift")
         elif isinstance(offset_free, DisturbanceEstimator):
             est = offset_free
-            if est.model is not self.model or est.prediction != prediction:
+            if est.model is not self.model:
                 raise ValueError(
                     f"offset_free: the DisturbanceEstimator must be built on this controller's model "
-                    f"with prediction={prediction!r} (the OCP's state space), got one on "
-                    f"{est.model!r} with prediction={est.prediction!r}. Remedy: "
-                    f"DisturbanceEstimator(model, prediction={prediction!r}, ...)")
+                    f"({self.model!r}), got one on {est.model!r}. Remedy: "
+                    f"DisturbanceEstimator(model, ...) with the model given to the controller")
         else:
             raise TypeError("offset_free must be True, False or a koopctl.controllers."
                             f"DisturbanceEstimator, got {type(offset_free).__name__}")
         self.estimator = est
+        self._of_prediction = prediction
         self._box_owner = box_owner
         self._d = np.zeros(self.model.n_input_)
         self._u_last: Optional[np.ndarray] = None
@@ -90,7 +90,11 @@ class _PlanController(Controller):
         self._d = d
         self._v_lo, self._v_hi = self._v_box[0] + d, self._v_box[1] + d
         self._box_owner.set_input_bounds(self._v_lo, self._v_hi)
-        return est.s_.copy()
+        if est.prediction == self._of_prediction:
+            return est.s_.copy()
+        if est.prediction == "relift":  # a lifted OCP starts from the lift of the estimated state
+            return self._lift(est.x_)[0].copy()
+        return self.model.goal_ + self.model.C_ @ est.z_  # a relift OCP from the read-out of ẑ
 
     def _applied(self, w: np.ndarray) -> np.ndarray:
         """The input u for the plan's first input w: u0 + w, or u0 + w − d̂ (offset-free)."""
@@ -424,19 +428,24 @@ class LinearMPC(_PlanController):
         generate, a warning says so and that part runs interpreted (``compiled_`` False).
     offset_free : bool or DisturbanceEstimator
         Offset-free control under model mismatch: estimate a constant input disturbance d
-        from the measured states with a Kalman filter on the lifted model (an EKF for a
-        bilinear one; :class:`~koopctl.controllers.DisturbanceEstimator`, whose parameters
-        are the noise covariances), predict with it and aim at the input that cancels it.
-        Every sample the estimate is updated with the measured x and the input applied since,
-        the QP starts from the filter's ẑ, its inputs are the effective inputs w = v + d̂ (the
-        model and the cost are unchanged, so is the target), the input box moves to
-        [u_min − u0 + d̂, u_max − u0 + d̂], and u = u0 + w_0 − d̂ is applied (always inside
-        the bounds). ``True`` uses the estimator's default covariances; pass a
-        ``DisturbanceEstimator(model, prediction="lifted", ...)`` to choose them. False
-        (default): the controller as without the argument, bit for bit. Raises
-        ValueError when the model's input does not act on the lift (the disturbance is not
-        observable). With ``compile=True`` the per-sample Functions are compiled and the
-        estimator runs in numpy; ``export`` refuses an offset-free controller.
+        from the measured states with a Kalman filter on the model augmented with it
+        (:class:`~koopctl.controllers.DisturbanceEstimator`, whose parameters are the noise
+        covariances; why an input disturbance is in its module notes), predict with it and aim
+        at the input that cancels it. Every sample the estimate is updated with the measured
+        x and the input applied since, the prediction starts from the filter's estimate (the
+        lift of x̂ for a prediction in the lift), its inputs are the effective inputs
+        w = v + d̂ (model, cost and target unchanged), the input box moves to
+        [u_min − u0 + d̂, u_max − u0 + d̂], and u = u0 + w_0 − d̂ is applied (inside the
+        bounds). ``True``: ``DisturbanceEstimator(model, prediction="relift")``, the extended
+        Kalman filter on the state read-out (its noise covariances in state units; on the
+        shipped DKRC pendulum model its estimate and the closed loop were as good as the
+        filter on the 24-wide lift, with a filter of the state's size: see
+        ``studies/constrained_tracking.py --parts mismatch``); pass an estimator of your own
+        to choose the covariances or the filter's space. False (default): the controller as
+        without the argument, bit for bit. A model whose input does not act on the measured
+        coordinates raises ValueError (the disturbance is not observable). With
+        ``compile=True`` the per-sample Functions are compiled and the estimator runs in numpy;
+        ``export`` refuses an offset-free controller.
 
     Attributes
     ----------
@@ -786,20 +795,24 @@ class NonlinearMPC(_PlanController):
         generate, a warning says so and that part runs interpreted (``compiled_`` False).
     offset_free : bool or DisturbanceEstimator
         Offset-free control under model mismatch: estimate a constant input disturbance d
-        from the measured states with a Kalman filter on the model (an EKF for a
-        bilinear one or a re-lift, in the OCP's state space: z for ``"lifted"``, x for
-        ``"relift"``; :class:`~koopctl.controllers.DisturbanceEstimator`, whose parameters
-        are the noise covariances), predict with it and aim at the input that cancels it.
-        Every sample the estimate is updated with the measured x and the input applied since,
-        the prediction starts from the filter's ẑ (or x̂), its inputs are the effective inputs w = v + d̂ (the
-        model and the cost are unchanged, so is the target), the input box moves to
-        [u_min − u0 + d̂, u_max − u0 + d̂], and u = u0 + w_0 − d̂ is applied (always inside
-        the bounds). ``True`` uses the estimator's default covariances; pass a
-        ``DisturbanceEstimator(model, prediction=..., ...)`` with this controller's prediction to choose them. False
-        (default): the controller as without the argument, bit for bit. Raises
-        ValueError when the model's input does not act on the lift (the disturbance is not
-        observable). With ``compile=True`` the per-sample Functions are compiled and the
-        estimator runs in numpy; ``export`` refuses an offset-free controller.
+        from the measured states with a Kalman filter on the model augmented with it
+        (:class:`~koopctl.controllers.DisturbanceEstimator`, whose parameters are the noise
+        covariances; why an input disturbance is in its module notes), predict with it and aim
+        at the input that cancels it. Every sample the estimate is updated with the measured
+        x and the input applied since, the prediction starts from the filter's estimate (the
+        lift of x̂ for a prediction in the lift), its inputs are the effective inputs
+        w = v + d̂ (model, cost and target unchanged), the input box moves to
+        [u_min − u0 + d̂, u_max − u0 + d̂], and u = u0 + w_0 − d̂ is applied (inside the
+        bounds). ``True``: ``DisturbanceEstimator(model, prediction="relift")``, the extended
+        Kalman filter on the state read-out (its noise covariances in state units; on the
+        shipped DKRC pendulum model its estimate and the closed loop were as good as the
+        filter on the 24-wide lift, with a filter of the state's size: see
+        ``studies/constrained_tracking.py --parts mismatch``); pass an estimator of your own
+        to choose the covariances or the filter's space. False (default): the controller as
+        without the argument, bit for bit. A model whose input does not act on the measured
+        coordinates raises ValueError (the disturbance is not observable). With
+        ``compile=True`` the per-sample Functions are compiled and the estimator runs in numpy;
+        ``export`` refuses an offset-free controller.
 
     Attributes
     ----------
