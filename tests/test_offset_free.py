@@ -263,3 +263,23 @@ def test_offset_free_bad_input(exact_linear):
     # no one-Function step (export) for an offset-free controller yet: a clear refusal
     with pytest.raises(NotImplementedError, match="offset-free"):
         ok.export("unused_folder")
+
+
+@pytest.mark.parametrize("kind", ["linear-mpc", "nmpc-rti-lifted"])
+def test_offset_free_compiled_equals_interpreted(exact_linear, kind):
+    from koopctl.controllers import codegen
+
+    if codegen.find_compiler() is None:
+        pytest.skip("no C compiler")
+    make = _builders()[kind]
+    ref = make(exact_linear, True, (-2.0, 2.0))
+    if kind == "linear-mpc":
+        comp = kc.LinearMPC(exact_linear, 10, np.diag([1.0, 0.1]), [[0.01]], bounds=(-2.0, 2.0),
+                            offset_free=True, compile=True)
+    else:
+        comp = kc.NonlinearMPC(exact_linear, 10, np.diag([1.0, 0.1]), [[0.01]], bounds=(-2.0, 2.0),
+                               prediction="lifted", offset_free=True, compile=True)
+    assert comp.compiled_ and "fused sample" not in comp.compiled_parts_
+    _, u_ref = _closed_loop(ref, steps=60)
+    _, u_comp = _closed_loop(comp, steps=60)
+    np.testing.assert_allclose(u_comp, u_ref, atol=1e-9)
