@@ -45,6 +45,14 @@ Two state spaces, matching the two predictions of :class:`~koopctl.NonlinearMPC`
   the step through the lift x⁺ = x* + C F(Ψ(x) − Ψ(x*), u − u0 + d) and the measurement is x
   itself; the relift NonlinearMPC starts from its x̂. The condition is then rank(C B) = m.
 
+The MPCs' ``offset_free=True`` filters the state read-out, whatever their prediction (a lifted
+prediction starts from the lift of x̂): its covariances are in state units (a sensor's noise
+is σ² per state entry) and its size is the state's, and on the shipped DKRC pendulum model its
+disturbance estimate was closer to the true mismatch than the lifted filter's (measured in
+``studies/constrained_tracking.py --parts mismatch``); measuring the state through C with the
+lifted filter (the unmeasured lifted coordinates estimated by the filter) destabilised the
+closed loop there, so it is not offered.
+
 Either way the model step is nonlinear in the filter state for a bilinear form or a re-lift,
 and the filter is an extended Kalman filter, linearised each step at the current estimate
 (CasADi Jacobians of the step); for a linear form in the lift it is the ordinary Kalman
