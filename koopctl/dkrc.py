@@ -95,6 +95,7 @@ __all__ = ["DKRC"]
 
 _TORCH_HINT = 'DKRC training needs PyTorch; install it with `pip install "koopctl[torch]"`'
 _AB_MODES = ("lstsq", "paper", "gradient")
+_KSTEP_WEIGHTINGS = ("uniform", "relative")
 _ACTIVATIONS = ("tanh", "relu", "sigmoid", "softplus")
 _EPS = 1e-12
 
@@ -150,6 +151,13 @@ class DKRC:
     w_linearity, w_residual, w_kstep : float
         Weights of the autonomous linearity residual (K = z⁺ z†), the controlled one-step
         residual and the k-step residual (mean over steps 1..h of the lifted rollout error).
+    kstep_weighting : {"uniform", "relative"}
+        How the steps of the k-step (and state) loss share the gradient: ``"uniform"`` (default)
+        the plain mean over steps 1..h, where the far steps' larger errors dominate;
+        ``"relative"`` each step's error divided by its own detached batch value (times the
+        mean's, so the loss value is the same): every horizon counts by its relative error, the
+        gradient of ē · mean_k log e_k. Measured for long horizons in
+        ``studies/dkrc_ablation.py``.
     w_l1 : float
         Weight of ‖A‖₁ + ‖B‖₁ (mean absolute entries of the batch's least-squares A, B).
     w_rank : float
@@ -229,6 +237,7 @@ class DKRC:
         w_residual: float = 1.0,
         w_kstep: float = 1.0,
         w_state: float = 1.0,
+        kstep_weighting: str = "uniform",
         w_l1: float = 0.0,
         w_rank: float = 0.1,
         rank_tol: float = 1e-6,
@@ -261,6 +270,7 @@ class DKRC:
         self.w_residual = w_residual
         self.w_kstep = w_kstep
         self.w_state = w_state
+        self.kstep_weighting = kstep_weighting
         self.w_l1 = w_l1
         self.w_rank = w_rank
         self.rank_tol = rank_tol
@@ -287,6 +297,10 @@ class DKRC:
             "ridge", "grad_clip", "patience", "time_limit", "random_state", "device", "dtype", "num_threads", "form",
             "warm_start")}
         p["hidden"] = [int(h) for h in p["hidden"]]
+        # parameters added later appear only when set, so the metadata of models (and the
+        # identity of kc.learn folders) trained before them stays the same
+        if self.kstep_weighting != "uniform":
+            p["kstep_weighting"] = self.kstep_weighting
         return p
 
     def __repr__(self) -> str:
@@ -326,6 +340,9 @@ class DKRC:
         hidden = [check_positive_int(h, "hidden width") for h in self.hidden]
         if self.activation not in _ACTIVATIONS:
             raise ValueError(f"activation must be one of {_ACTIVATIONS}, got {self.activation!r}")
+        if self.kstep_weighting not in _KSTEP_WEIGHTINGS:
+            raise ValueError(f"kstep_weighting must be one of {_KSTEP_WEIGHTINGS}, got "
+                             f"{self.kstep_weighting!r}")
         if self.ab_update not in _AB_MODES:
             raise ValueError(f"ab_update must be one of {_AB_MODES}, got {self.ab_update!r}")
         if self.dtype not in ("float64", "float32"):
@@ -673,12 +690,21 @@ class DKRC:
                 return z @ C
         z = Z[:, 0]
         acc_z = acc_x = 0.0
+        ez, ex = [], []
         for k in range(h):
             z = self._step(z, V[:, k], P)
-            acc_z = acc_z + _weighted_nmse(z - Z[:, k + 1], var, wts)
-            acc_x = acc_x + _weighted_nmse(read(z) - Ex[:, k + 1], var_x, wts)
+            ez.append(_weighted_nmse(z - Z[:, k + 1], var, wts))
+            ex.append(_weighted_nmse(read(z) - Ex[:, k + 1], var_x, wts))
+            acc_z = acc_z + ez[-1]
+            acc_x = acc_x + ex[-1]
         terms["kstep"] = acc_z / h
         terms["state"] = acc_x / h
+        if self.kstep_weighting == "relative":
+            # each step's error divided by its own (detached) size, times the mean's: the same
+            # value as the uniform mean, but every horizon moves the lift by its relative error
+            kz, kx = self._relative_mean(ez), self._relative_mean(ex)
+        else:
+            kz, kx = terms["kstep"], terms["state"]
         l1 = [Pk.abs().mean() for Pk in P_ls.values()]
         terms["l1"] = l1[0]
         for x in l1[1:]:
@@ -686,10 +712,20 @@ class DKRC:
         terms["rank_surrogate"] = (self._rank_surrogate(torch, A_ls, B_ls) if self.w_rank > 0
                                    else torch.zeros((), dtype=Z.dtype))
         terms["objective"] = (self.w_linearity * terms["linearity"] + self.w_residual * terms["residual"]
-                              + self.w_kstep * terms["kstep"] + self.w_state * terms["state"]
+                              + self.w_kstep * kz + self.w_state * kx
                               + self.w_l1 * terms["l1"]
                               + self.w_rank * terms["rank_surrogate"])
         return terms
+
+    @staticmethod
+    def _relative_mean(errors):
+        """mean_k e_k · (ē / e_k) with the factor detached: the value of the mean ē, the
+        gradient of ē · mean_k log e_k."""
+        mean = sum(e.detach() for e in errors) / len(errors)
+        out = 0.0
+        for e in errors:
+            out = out + e * (mean / (e.detach() + _EPS))
+        return out / len(errors)
 
     def _products(self, Z, V, P):
         """The form's step split by regressor block, rows: [Z Aᵀ, V Bᵀ, (v ⊗ z) W_H] for the

@@ -54,6 +54,8 @@ LONG_CONFIGS = {
     "horizon 40": {"horizon": 40, "horizon_ramp": 15, "epochs": 35},
     "horizon 60": {"horizon": 60, "horizon_ramp": 20, "epochs": 40},
     "horizon 60, no ramp": {"horizon": 60, "horizon_ramp": 1, "epochs": 40},
+    "horizon 60, relative step weights": {"horizon": 60, "horizon_ramp": 20, "epochs": 40,
+                                          "kstep_weighting": "relative"},
     "horizon 60, N=32": {"horizon": 60, "horizon_ramp": 20, "epochs": 40, "n_lift": 32},
     "horizon 60, 100-step trajectories": {"horizon": 60, "horizon_ramp": 20, "epochs": 40,
                                           "_steps": 100},

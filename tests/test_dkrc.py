@@ -170,6 +170,36 @@ def test_gradient_norm_history_matches_torch_and_reads_only(pendulum_data):
     assert [h["clipped"] for h in tight.history_] == [1.0, 1.0]
 
 
+def test_relative_step_weights_value_and_gradient():
+    # the relative k-step mean has the uniform mean's value and the gradient of
+    # ē · mean_k log e_k (ē held fixed), computed here independently by autograd
+    theta = torch.tensor([0.3, -1.2, 2.0], dtype=torch.float64, requires_grad=True)
+    a = torch.tensor([[1.0, 0.5, 0.1], [0.2, 3.0, -1.0], [4.0, 0.0, 2.5]], dtype=torch.float64)
+
+    def errors():
+        return [((a[k] * theta).sum() ** 2) for k in range(3)]
+
+    rel = DKRC._relative_mean(errors())
+    e = errors()
+    mean = sum(e) / 3
+    assert float(rel) == pytest.approx(float(mean), rel=1e-9)  # (up to the guard eps)
+    (g_rel,) = torch.autograd.grad(rel, theta)
+    e = errors()
+    ref = (sum(x.detach() for x in e) / 3) * sum(torch.log(x) for x in e) / 3
+    (g_ref,) = torch.autograd.grad(ref, theta)
+    np.testing.assert_allclose(g_rel.numpy(), g_ref.numpy(), rtol=1e-8)
+    (g_uni,) = torch.autograd.grad(sum(errors()) / 3, theta)
+    assert not np.allclose(g_rel.numpy(), g_uni.numpy())
+    with pytest.raises(ValueError, match="kstep_weighting"):
+        _tiny(kstep_weighting="far").fit(*_two_steps())
+
+
+def _two_steps():
+    env = koopctl.make_env("Pendulum-v1")
+    d = koopctl.collect(env, episodes=2, steps=10, seed=0)
+    return d, None, env.goal
+
+
 def test_goal_weighted_training_uses_the_model_weights(pendulum_data):
     # with goal_width, the trainer's end-of-epoch fit and the returned model use the weights of
     # KoopmanModel(goal_width=...), and they change the fit

@@ -140,3 +140,14 @@ def test_mountain_car_quick(tmp_path):
     assert len(ep) == 4 and (ep["steps"] == 30).all()
     # the zero-force row is the env's own return: -0.1 u² per step with u = 0, and no flag
     assert s["mean_return"].iloc[0] == 0.0 and s["flag_pct"].iloc[0] == 0.0
+
+
+def test_long_horizon_control_quick(tmp_path):
+    run_study("long_horizon_control.py", "--quick", "--no-progress", "--out", tmp_path)
+    df = pd.read_csv(tmp_path / "closed_loop.csv")
+    # one row per controller (NonlinearMPC with its one terminal, LinearMPC) and start
+    assert len(df) == 4 and set(df["controller"]) == {"NonlinearMPC", "LinearMPC"}
+    assert set(df["start"]) == {"reset", "hanging"} and (df["episodes"] == 1).all()
+    assert np.isfinite(df["mean_return"]).all() and (df["mean_return"] < 0).all()
+    assert (df["cpu_ms_per_step"] > 0).all()
+    assert (tmp_path / "closed_loop.png").stat().st_size > 10_000
