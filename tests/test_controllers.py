@@ -744,3 +744,32 @@ def test_timed_controller_records_each_call(models, env):
     assert timed.wall_ms[-1] == 1e3 * inner.last_solve_time
     np.testing.assert_array_equal(us[-1], inner(xs[-1]))
     assert timed.last_status == inner.last_status  # the wrapped controller's attributes
+
+
+@pytest.mark.parametrize("prediction", ["relift", "lifted"])
+def test_nonlinear_mpc_fourth_start_is_the_lqr_closed_loop_through_the_prediction(models, env,
+                                                                                   prediction):
+    # an independent rollout: kc.LQR's (saturated) inputs fed to the model's own step
+    m = models["rbf"]
+    bounds = (m.u0_ - 0.4, m.u0_ + 0.4)
+    nl = NonlinearMPC(m, 8, env.Q, env.R, bounds=bounds, prediction=prediction)
+    lqr = kc.LQR(m, env.Q, env.R, bounds=bounds)
+    x = np.array([np.cos(2.5), np.sin(2.5), 0.5])
+    s0 = x if prediction == "relift" else m.lift(x)
+    starts = nl._first_guesses(s0)
+    assert len(starts) == 4
+    np.testing.assert_array_equal(starts[0], 0.0)
+    U, xk, zk = [], x.copy(), m.lift(x)
+    for _ in range(8):
+        if prediction == "relift":
+            u = lqr(xk)
+            xk = m.step(xk, u)
+        else:
+            u = np.clip(m.u0_ - lqr.K_ @ zk, *bounds)
+            zk = m.step_lifted(zk, u)
+        U.append(u - m.u0_)
+    assert np.abs(np.array(U)).max() > 0.1  # (not a trivial plan)
+    np.testing.assert_allclose(starts[3], np.array(U), atol=1e-10)
+    assert len(NonlinearMPC(m, 8, env.Q, env.R, bounds=bounds, n_starts=3)._first_guesses(s0)) == 3
+    with pytest.raises(ValueError, match="n_starts must be 1, 2, 3 or 4"):
+        NonlinearMPC(m, 8, env.Q, env.R, n_starts=5)

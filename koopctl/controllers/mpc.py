@@ -10,6 +10,7 @@ from .._validation import ShapeError, SolverError, check_positive_int
 from .base import (Controller, check_model, check_on_failure, input_bounds, model_functions,
                    state_weights)
 from .estimation import DisturbanceEstimator
+from .lqr import LQR
 from .ocp import OCPSolution, OptimalControlProblem, terminal_dare
 from .ocp.qp import _Buffered, use_calls
 from .protocol import SamplePart, StepPort, StepSpec
@@ -777,8 +778,16 @@ class NonlinearMPC(_PlanController):
         (Armijo); see :meth:`~koopctl.controllers.RealTimeIteration.step`.
     n_starts : int
         Initial plans tried at the first sample after :meth:`reset` (1: v = 0; 2: also the
-        upper bound held over the horizon; 3 (default): also the lower bound); the lowest-cost
-        solution is kept. Measured as above: −626 with one start, −440 with three.
+        upper bound held over the horizon; 3: also the lower bound; 4 (default): also the
+        closed loop of the model's :class:`LQR` with the same Q and R, v_k = −K z(s_k) clipped
+        to the bounds, rolled out through the prediction over the horizon); the lowest-cost
+        solution is kept. Measured as above: −626 with one start, −440 with three. The fourth
+        is there for open-loop unstable systems: holding an input for L samples drives the
+        model far from its data (on InvertedPendulum-v5 a cubic relift's rollouts reached
+        non-finite values or costs 1e7), where the iteration failed or converged to a plan
+        that lets the system fall, while the LQR's closed loop stays near the goal
+        (``studies/new_system.py``). Where the model has no stabilising LQR gain, that start is
+        left out.
     on_failure : {"fallback", "raise"}
     kkt_tol : float
         Largest accepted box-QP residual of an SQP step.
@@ -854,7 +863,7 @@ class NonlinearMPC(_PlanController):
         tol: float = 1e-6,
         shooting: str = "single",
         line_search: bool = True,
-        n_starts: int = 3,
+        n_starts: int = 4,
         on_failure: str = "fallback",
         kkt_tol: float = 1e-6,
         prediction: Optional[str] = None,
@@ -877,8 +886,8 @@ class NonlinearMPC(_PlanController):
         self.shooting = shooting
         self.line_search = bool(line_search) and shooting == "single"
         self.n_starts = check_positive_int(n_starts, "n_starts")
-        if self.n_starts > 3:
-            raise ValueError(f"n_starts must be 1, 2 or 3, got {self.n_starts}")
+        if self.n_starts > 4:
+            raise ValueError(f"n_starts must be 1, 2, 3 or 4, got {self.n_starts}")
         if sqp_iterations is None:
             sqp_iterations = _SQP_MAX_ITERATIONS if mode == "sqp" else 1
         self.sqp_iterations = check_positive_int(sqp_iterations, "sqp_iterations")
@@ -959,19 +968,43 @@ class NonlinearMPC(_PlanController):
                                                        solver_options=solver_options, **vb)
         self._setup_plan(ocp, u0, on_failure)
         self._setup_offset_free(offset_free, prediction, self.transcription)
+        self._start_gain: Optional[np.ndarray] = None
+        if self.n_starts > 3:
+            try:
+                self._start_gain = LQR(self.model, Q, R).K_  # v = −K z
+            except SolverError:  # no stabilising gain: the open-loop starts only
+                pass
         if compile:
             from .codegen import compile_controller
 
             compile_controller(self)
 
-    def _first_guesses(self) -> list[np.ndarray]:
-        """Input plans (L, m) tried at the first sample: v = 0, then each finite bound held."""
+    def _first_guesses(self, s0: np.ndarray) -> list[np.ndarray]:
+        """Input plans (L, m) tried at the first sample from the OCP state s0: v = 0, each
+        finite bound held, the LQR's closed loop (see ``n_starts``)."""
         L, m = self.ocp.horizon, self.n_input
         cands = [np.zeros((L, m))]
         for side in (self._v_hi, self._v_lo):
             if np.all(np.isfinite(side)):
                 cands.append(np.tile(side, (L, 1)))
-        return cands[: self.n_starts]
+        cands = cands[: min(self.n_starts, 3)]
+        if self._start_gain is not None:
+            cands.append(self._closed_loop_plan(s0))
+        return cands
+
+    def _closed_loop_plan(self, s0: np.ndarray) -> np.ndarray:
+        """v_k = −K z(s_k) clipped to the bounds along the prediction from s0 (zeros once the
+        rollout is no longer finite)."""
+        L, m = self.ocp.horizon, self.n_input
+        W = np.zeros((L, m))
+        s = s0
+        for k in range(L):
+            z = s if self.prediction == "lifted" else self._lift(s)[0]
+            if not np.all(np.isfinite(z)):
+                break
+            W[k] = np.clip(-self._start_gain @ z, self._v_lo, self._v_hi)
+            s = np.asarray(self.ocp.dynamics(s, W[k]), dtype=float).ravel()
+        return W
 
     def _solve_from(self, x: np.ndarray, W0: np.ndarray, S0: Optional[np.ndarray],
                     max_it: int, first: bool) -> tuple[Optional[OCPSolution], OCPSolution, int]:
@@ -1008,7 +1041,7 @@ class NonlinearMPC(_PlanController):
         shifted = None
         if self._plan_W is None:
             best, last, iters = None, None, 0
-            for W0 in self._first_guesses():
+            for W0 in self._first_guesses(x):
                 S0 = ocp.rollout(x, W0) if self.shooting == "multiple" else None
                 acc, last, it = self._solve_from(x, W0, S0, self.initial_iterations, True)
                 iters += it
