@@ -178,15 +178,74 @@ def test_compiled_prestabilised_linear_mpc_equals_the_interpreted_one(tmp_path, 
     assert np.abs(x).max() < 0.05  # held at the origin
 
 
-def test_scheduled_qp_warns_when_its_hessian_is_ill_conditioned():
+def _bilinear_ocp(lam, b=0.1, horizon=30):
     s, w = ca.SX.sym("s", 1), ca.SX.sym("w", 1)
+    f = ca.Function("f", [s, w], [lam * s + w + b * w * s])  # bilinear: B(s) = 1 + b s
+    return OptimalControlProblem(f, horizon, np.eye(1), 0.1 * np.eye(1), terminal_weight="stage",
+                                 input_bounds=([-1.0], [1.0]))
+
+
+def test_scheduled_qp_warns_when_its_hessian_is_ill_conditioned():
     for lam, warns in ((2.0, True), (1.05, False)):
-        f = ca.Function("f", [s, w], [lam * s + w + 0.1 * w * s])  # bilinear: B(s) = 1 + 0.1 s
-        ocp = OptimalControlProblem(f, 30, np.eye(1), 0.1 * np.eye(1), terminal_weight="stage",
-                                    input_bounds=([-1.0], [1.0]))
+        ocp = _bilinear_ocp(lam)
         with warnings.catch_warnings(record=True) as rec:
             warnings.simplefilter("always")
-            qp = ocp.scheduled_qp()
+            qp = ocp.scheduled_qp(prestabilise=False)
         got = [r for r in rec if issubclass(r.category, kc.ConditioningWarning)]
         assert bool(got) == warns, (lam, qp.condition_number)
         assert (qp.condition_number > 1e10) == warns
+        if warns:
+            assert "a horizon of at most 16" in str(got[0].message)
+            assert "prestabilise=False" in str(got[0].message)
+
+
+def test_prestabilised_scheduled_qp_solves_what_daqp_could_not():
+    ocp = _bilinear_ocp(2.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", kc.ConditioningWarning)
+        plain = ocp.scheduled_qp(prestabilise=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", kc.ConditioningWarning)
+        auto = ocp.scheduled_qp()
+    assert auto.prestabilised and not plain.prestabilised and auto.condition_number < 1e3
+    # independent: at a frozen schedule s̄ the problem is time-invariant, s⁺ = 2 s + (1 + 0.1 s̄) w,
+    # whose sparse QP HPIPM solves by its own Riccati recursion
+    for s0, sbar in ((0.3, 0.0), (-0.45, 0.2), (0.05, -1.0)):
+        s, w = ca.SX.sym("s", 1), ca.SX.sym("w", 1)
+        f = ca.Function("f", [s, w], [2.0 * s + (1 + 0.1 * sbar) * w])
+        lti = OptimalControlProblem(f, 30, np.eye(1), 0.1 * np.eye(1), terminal_weight="stage",
+                                    input_bounds=([-1.0], [1.0]))
+        truth = lti.multiple_shooting(solver="hpipm").solve([s0])
+        assert truth.success
+        sched = np.full((30, 1), sbar)
+        assert not plain.solve([s0], sched).success
+        got = auto.solve([s0], sched)
+        assert got.success and got.kkt_residual <= 1e-6
+        np.testing.assert_allclose(got.W, truth.W, atol=1e-7)
+        assert got.cost == pytest.approx(truth.cost, rel=1e-8)
+        np.testing.assert_allclose(got.S[:, 0], truth.S[:, 0], atol=1e-7)
+
+
+def test_prestabilised_scheduled_qp_equals_the_plain_one_where_both_work():
+    # a well-conditioned time-varying problem, forced through the change of variables
+    ocp = _bilinear_ocp(1.05, b=0.5, horizon=12)
+    plain, forced = ocp.scheduled_qp(), ocp.scheduled_qp(prestabilise=True)
+    assert not plain.prestabilised and forced.prestabilised
+    rng = np.random.default_rng(0)
+    for s0 in (0.3, -2.0, 1.5):
+        sched = rng.uniform(-1.0, 1.0, size=(12, 1))
+        a, b = plain.solve([s0], sched), forced.solve([s0], sched)
+        assert a.success and b.success
+        np.testing.assert_allclose(b.W, a.W, atol=1e-9)
+        np.testing.assert_allclose(b.S, a.S, atol=1e-9)
+        assert b.cost == pytest.approx(a.cost, rel=1e-9)
+    # the Riccati gains decouple the stages: H_ν = diag(2 (R + B_k² P_{k+1})), P from numpy
+    sched = rng.uniform(-1.0, 1.0, size=(12, 1))
+    H = np.array(forced._pre_data([0.7], sched.T)[0])
+    Bk = 1 + 0.5 * sched[:, 0]
+    Pn, diag = 1.0, np.zeros(12)  # terminal "stage": P = Q = 1
+    for k in reversed(range(12)):
+        diag[k] = 2 * (0.1 + Bk[k] ** 2 * Pn)
+        K = Bk[k] * Pn * 1.05 / (0.1 + Bk[k] ** 2 * Pn)
+        Pn = 1.0 + 0.1 * K ** 2 + (1.05 - Bk[k] * K) ** 2 * Pn
+    np.testing.assert_allclose(H, np.diag(diag), rtol=1e-10, atol=1e-10)

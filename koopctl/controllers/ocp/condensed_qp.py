@@ -9,8 +9,8 @@ import casadi as ca
 import numpy as np
 
 from ..._validation import ConditioningWarning, SolverError, as_1d
-from .qp import (_COND_PRESTABILISE, _Buffered, _box_residual_mx, _certify, _condition, _stat_iterations,
-                 use_calls)
+from .qp import (_COND_PRESTABILISE, _Buffered, _box_residual_mx, _certify, _condition,
+                 _prestabilised_answer_mx, _stat_iterations, use_calls)
 from .riccati import solve_dare
 from .solution import OCPSolution, _InputBox, _input_guess, _refuse_state_bounds
 
@@ -33,6 +33,38 @@ def _propagation(A: np.ndarray, B: np.ndarray, f0: np.ndarray, L: int
         Gam[k + 1][:, k * m:(k + 1) * m] += B
         cvec[k + 1] = A @ cvec[k] + f0
     return Phi, Gam, cvec
+
+
+def _warn_conditioning(what: str, condition_number: float, A, Jh, JT, Q, R, P, Gam,
+                       prestabilise, how: str, stacklevel: int) -> None:
+    """A :class:`~koopctl.ConditioningWarning` naming the growth and the longest horizon whose
+    condensed Hessian (without pre-stabilisation; Γ (L+1, n, L·m) of :func:`_propagation`) is
+    conditioned below the threshold."""
+    L = Gam.shape[0] - 1
+    m = Gam.shape[2] // L
+    rho = float(np.max(np.abs(np.linalg.eigvals(A)), initial=0.0))
+    H = 2 * np.kron(np.eye(L), R)
+    best = 0
+    for k in range(1, L + 1):  # H of horizon k: stages 1..k−1 and the terminal weight at k
+        JG = JT @ Gam[k][:, :k * m]
+        cond = _condition(H[:k * m, :k * m] + 2 * JG.T @ P @ JG)
+        if cond <= _COND_PRESTABILISE:
+            best = k
+        JGs = Jh @ Gam[k]
+        H = H + 2 * JGs.T @ Q @ JGs
+    hint = (f"a horizon of at most {best} keeps it below {_COND_PRESTABILISE:.0e}" if best
+            else "no horizon keeps it well conditioned")
+    warnings.warn(
+        f"{what} has condition number {condition_number:.1e} "
+        f"(threshold {_COND_PRESTABILISE:.0e}; inf: not positive definite in double precision): "
+        f"the model's spectral radius is {rho:.4g}, so its predictions grow by up to "
+        f"{rho ** L:.1e} over {L} steps, and "
+        + ("pre-stabilisation was not asked for (prestabilise=False)" if prestabilise is False
+           else f"pre-stabilisation {how} did not help (weakly reachable unstable modes)")
+        + ". QP solves will fail or be inaccurate. Remedies: "
+        f"a shorter horizon ({hint}), or a model without these modes (see "
+        "koopctl.controllers.unstable_modes; a standardised or smaller lift, more data near "
+        "the goal, a ridge)", ConditioningWarning, stacklevel=stacklevel)
 
 
 class CondensedQP(_InputBox):
@@ -140,51 +172,15 @@ class CondensedQP(_InputBox):
             self._qp = ocp._qp_solver(solver, solver_options, ca.DM(Hn).sparsity(), Md.sparsity())
             gm = ca.mtimes(ca.DM(Gn), s0m) + ca.DM(gn0)
             off = ca.mtimes(ca.DM(Nv), s0m) + ca.DM(cv)
-            Hd = ca.DM(Hn)
-            sol = self._qp(h=Hd, g=gm, a=Md, lba=lb - off, uba=ub - off,
-                           x0=ca.DM.zeros(Lm))
-            nu, lam = sol["x"], sol["lam_a"]
-            w = ca.mtimes(Md, nu) + off
-            stat = ca.norm_inf(ca.mtimes(Hd, nu) + gm + ca.mtimes(Md.T, lam) + sol["lam_x"])
-            comp = ca.norm_inf(w - ca.fmin(ca.fmax(w + lam, lb), ub))
-            finite = ca.fabs(ca.sum1(w) + ca.sum1(gm) + ca.sum1(lam)) < np.inf
-            resid = ca.if_else(finite, ca.fmax(stat, comp) / (1 + ca.norm_inf(gm)), np.nan)
+            w, resid = _prestabilised_answer_mx(self._qp, ca.DM(Hn), gm, Md, off, lb, ub)
         self.function = ca.Function(
             "condensed_qp", [s0m, Wg] + box_in, [ca.reshape(w, m, L), gm, resid],
             ["s0", "W_guess"] + [b.name() for b in box_in], ["W", "g", "kkt_residual"],
         )
         self._call = _Buffered(self.function)
         if not self.condition_number <= _COND_PRESTABILISE:
-            self._warn_conditioning(A, Jh, JT, Q, R, P, Gam, prestabilise)
-
-    def _warn_conditioning(self, A, Jh, JT, Q, R, P, Gam, prestabilise) -> None:
-        """A :class:`~koopctl.ConditioningWarning` naming the growth and the longest horizon
-        whose condensed Hessian (without pre-stabilisation) is conditioned below the threshold."""
-        L, m = self.ocp.horizon, self.ocp.n_input
-        rho = float(np.max(np.abs(np.linalg.eigvals(A)), initial=0.0))
-        H = 2 * np.kron(np.eye(L), R)
-        best = 0
-        for k in range(1, L + 1):  # H of horizon k: stages 1..k−1 and the terminal weight at k
-            JG = JT @ Gam[k][:, :k * m]
-            cond = _condition(H[:k * m, :k * m] + 2 * JG.T @ P @ JG)
-            if cond <= _COND_PRESTABILISE:
-                best = k
-            JGs = Jh @ Gam[k]
-            H = H + 2 * JGs.T @ Q @ JGs
-        hint = (f"a horizon of at most {best} keeps it below {_COND_PRESTABILISE:.0e}" if best
-                else "no horizon keeps it well conditioned")
-        warnings.warn(
-            f"the condensed QP's Hessian has condition number {self.condition_number:.1e} "
-            f"(threshold {_COND_PRESTABILISE:.0e}; inf: not positive definite in double precision): "
-            f"the model's spectral radius is {rho:.4g}, so its predictions grow by up to "
-            f"{rho ** L:.1e} over {L} steps, and "
-            + ("pre-stabilisation was not asked for (prestabilise=False)" if prestabilise is False
-               else "pre-stabilisation by the DARE gain did not help (weakly reachable unstable "
-                    "modes)")
-            + ". QP solves will fail or be inaccurate. Remedies: "
-            f"a shorter horizon ({hint}), or a model without these modes (see "
-            "koopctl.controllers.unstable_modes; a standardised or smaller lift, more data near "
-            "the goal, a ridge)", ConditioningWarning, stacklevel=5)
+            _warn_conditioning("the condensed QP's Hessian", self.condition_number, A, Jh, JT, Q,
+                               R, P, Gam, prestabilise, "by the DARE gain", stacklevel=5)
 
     def _prestabilised(self, A, B, f0, Jh, h0, JT, hT0, Q, R, P, force=False):
         """The QP in ν with v_k = −K s_k + ν_k, K the DARE gain of the stage cost (None if no

@@ -386,9 +386,10 @@ class OptimalControlProblem:
         return CondensedQP(self, solver, solver_options, kkt_tol, prestabilise, variable_bounds)
 
     def scheduled_qp(self, solver: str = "daqp", solver_options: Optional[dict[str, Any]] = None,
-                     kkt_tol: float = 1e-6, variable_bounds: bool = False) -> "ScheduledQP":
+                     kkt_tol: float = 1e-6, variable_bounds: bool = False,
+                     prestabilise: Union[str, bool] = "auto") -> "ScheduledQP":
         """The linear time-varying QP with B_k = ∂f/∂w at a state schedule; see :class:`ScheduledQP`."""
-        return ScheduledQP(self, solver, solver_options, kkt_tol, variable_bounds)
+        return ScheduledQP(self, solver, solver_options, kkt_tol, variable_bounds, prestabilise)
 
     def real_time_iteration(self, solver: str = "daqp",
                             solver_options: Optional[dict[str, Any]] = None,

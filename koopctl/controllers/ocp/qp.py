@@ -152,6 +152,24 @@ def _box_residual_mx(w: ca.MX, H: Any, g: ca.MX, lb: Any, ub: Any) -> ca.MX:
     return ca.if_else(finite, ca.norm_inf(r) / (1 + ca.norm_inf(g)), np.nan)
 
 
+def _prestabilised_answer_mx(qp: ca.Function, H: Any, g: Any, M: Any, off: Any, lb: Any, ub: Any
+                             ) -> tuple[Any, Any]:
+    """Solve a pre-stabilised QP (min ½νᵀHν + gᵀν s.t. lb ≤ Mν + off ≤ ub, v = Mν + off) with
+    the plugin ``qp`` inside a Function: (v, residual).
+
+    The certificate is the box-QP optimality of v with the constraint multipliers as −∇_v J,
+    plus the stationarity of the ν-problem, scaled by 1 + ‖g‖∞ (NaN unless finite, as in
+    :func:`_box_residual_mx`).
+    """
+    sol = qp(h=H, g=g, a=M, lba=lb - off, uba=ub - off, x0=ca.DM.zeros(M.size2()))
+    nu, lam = sol["x"], sol["lam_a"]
+    w = ca.mtimes(M, nu) + off
+    stat = ca.norm_inf(ca.mtimes(H, nu) + g + ca.mtimes(M.T, lam) + sol["lam_x"])
+    comp = ca.norm_inf(w - ca.fmin(ca.fmax(w + lam, lb), ub))
+    finite = ca.fabs(ca.sum1(w) + ca.sum1(g) + ca.sum1(lam)) < np.inf
+    return w, ca.if_else(finite, ca.fmax(stat, comp) / (1 + ca.norm_inf(g)), np.nan)
+
+
 def _stat_status(stats: dict[str, Any]) -> str:
     st = stats.get("return_status", "")
     if not isinstance(st, str) or not st:

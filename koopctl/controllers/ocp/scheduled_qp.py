@@ -2,15 +2,15 @@
 from __future__ import annotations
 
 import time
-import warnings
-from typing import TYPE_CHECKING, Any, Optional
+from typing import TYPE_CHECKING, Any, Optional, Union
 
 import casadi as ca
 import numpy as np
 
-from ..._validation import ConditioningWarning, ShapeError, as_1d
-from .qp import (_COND_PRESTABILISE, _Buffered, _box_residual_mx, _certify, _condition, _stat_iterations,
-                 use_calls)
+from ..._validation import ShapeError, as_1d
+from .condensed_qp import _propagation, _warn_conditioning
+from .qp import (_COND_PRESTABILISE, _Buffered, _box_residual_mx, _certify, _condition,
+                 _prestabilised_answer_mx, _stat_iterations, use_calls)
 from .solution import OCPSolution, _InputBox, _input_guess, _refuse_state_bounds
 
 if TYPE_CHECKING:  # hints only: a transcription never imports the problem at run time
@@ -33,6 +33,24 @@ class ScheduledQP(_InputBox):
     computed, all inside one CasADi Function. The answer is certified with
     :func:`box_qp_residual` as for :class:`CondensedQP`.
 
+    **Pre-stabilisation** (``prestabilise``), the exact change of variables of
+    :class:`CondensedQP`: the condensed Hessian grows like ρ(A)^{2L}, and for a drift with
+    unstable modes (a lift of an unstable system) it is not positive definite in double
+    precision at L = 30, so every solve fails. With ``"auto"`` (default), when the Hessian
+    along the goal schedule (B_k = ∂f/∂w at s = 0) is conditioned above
+    :data:`~koopctl.controllers.ocp.CONDITION_LIMIT`, each call substitutes w_k = −K_k s_k + ν_k
+    and solves for ν, with the box on w a lower triangular linear constraint on ν (the same
+    problem). The gains K_k are those of the Riccati recursion of the call's own time-varying
+    (A, B_k) and cost, from the terminal weight backwards: in ν the unconstrained problem
+    decouples over the stages, so its Hessian is block diagonal (2(R + B_kᵀP_{k+1}B_k)) and
+    the prediction's growth leaves it. One fixed gain, as in :class:`CondensedQP`, does not
+    do here: B_k moves with the schedule, a DARE gain of weakly reachable modes is large, and
+    A − B_k K was unstable off the goal (on InvertedPendulum-v5 Polynomial(2) bilinear fits
+    every solve failed with it). It is used when it lowers the goal schedule's condition
+    number at least 100-fold; otherwise, or with ``prestabilise=False``, a
+    :class:`~koopctl.ConditioningWarning` names the longest well-conditioned horizon. A
+    pre-stabilised call costs a Riccati recursion of the lifted width more (O(L n³)).
+
     Parameters
     ----------
     ocp : OptimalControlProblem
@@ -43,6 +61,9 @@ class ScheduledQP(_InputBox):
         Merged over :data:`QP_SOLVER_OPTIONS` ``[solver]``.
     kkt_tol : float
         Largest accepted :func:`box_qp_residual`.
+    prestabilise : {"auto", True, False}
+        Pre-stabilise (see above) when the goal schedule's Hessian is ill-conditioned
+        (``"auto"``), always (True) or never (False).
     variable_bounds : bool
         Take the input box as two more inputs ``lbw``, ``ubw`` (m, 1) of the built Functions so
         that :meth:`set_input_bounds` moves it between solves (an offset-free MPC moves it by
@@ -54,6 +75,10 @@ class ScheduledQP(_InputBox):
         ``scheduled_qp(s0, S_schedule, W_guess) -> (W, S, cost, kkt_residual)`` with s0 (n, 1),
         S_schedule (n, L) the schedule s̄_0 .. s̄_{L−1}, W_guess and W (m, L), S (n, L+1) the
         predicted states of the time-varying model, cost the objective.
+    condition_number : float
+        Of the Hessian (in ν when pre-stabilised) along the goal schedule.
+    prestabilised : bool
+        Whether the calls solve the pre-stabilised QP.
 
     Raises
     ------
@@ -64,7 +89,9 @@ class ScheduledQP(_InputBox):
 
     def __init__(self, ocp: OptimalControlProblem, solver: str = "daqp",
                  solver_options: Optional[dict[str, Any]] = None, kkt_tol: float = 1e-6,
-                 variable_bounds: bool = False) -> None:
+                 variable_bounds: bool = False, prestabilise: Union[str, bool] = "auto") -> None:
+        if prestabilise not in ("auto", True, False):
+            raise ValueError(f"prestabilise must be 'auto', True or False, got {prestabilise!r}")
         _refuse_state_bounds(ocp, "scheduled_qp")
         s, w = ocp._s, ocp._w
         f = ocp._f_expr
@@ -83,8 +110,8 @@ class ScheduledQP(_InputBox):
         n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
         zero_n, zero_m = np.zeros(n), np.zeros(m)
         consts = ca.Function("scheduled_consts", [s], [ca.jacobian(f_free, s), f_free, ca.jacobian(h, s), h,
-                                                       ca.jacobian(hT, s), hT])
-        A, f0, Jh, h0, JT, hT0 = (np.array(v) for v in consts(zero_n))
+                                                       ca.jacobian(hT, s), hT, Bs])
+        A, f0, Jh, h0, JT, hT0, B0 = (np.array(v) for v in consts(zero_n))
         f0, h0, hT0 = f0.ravel(), h0.ravel(), hT0.ravel()
         Q, R, P = ocp.Q, ocp.R, ocp.P
         p, pT = Jh.shape[0], JT.shape[0]
@@ -142,40 +169,106 @@ class ScheduledQP(_InputBox):
         data = ca.Function("scheduled_qp_data", [s0, Sb], [H, g, const, Bk])
         self._data = data
         # the Hessian along the goal schedule (B_k = ∂f/∂w at s = 0): the conditioning check of
-        # CondensedQP, as a warning only (this QP is condensed anew every sample)
-        self.condition_number = _condition(np.array(data(zero_n, np.zeros((n, L)))[0]))
-        if not self.condition_number <= _COND_PRESTABILISE:
-            rho = float(np.max(np.abs(np.linalg.eigvals(A)), initial=0.0))
-            warnings.warn(
-                f"the scheduled QP's Hessian at the goal has condition number "
-                f"{self.condition_number:.1e} (threshold {_COND_PRESTABILISE:.0e}; inf: not positive "
-                f"definite in double precision): the drift's spectral radius is {rho:.4g}, so "
-                f"predictions grow by up to {rho ** L:.1e} over {L} steps. QP solves will fail or "
-                "be inaccurate. Remedies: a shorter horizon, or a model without these modes (see "
-                "koopctl.controllers.unstable_modes)", ConditioningWarning, stacklevel=5)
+        # CondensedQP (this QP is condensed anew every sample)
+        goal = (zero_n, np.zeros((n, L)))
+        self.condition_number = _condition(np.array(data(*goal)[0]))
+        self.prestabilised = False
+        pre = None
+        if prestabilise is True or (prestabilise == "auto"
+                                    and not self.condition_number <= _COND_PRESTABILISE):
+            pre = self._riccati_data(A, f0, Jh, h0, JT, hT0, Bfun)
+            cond = _condition(np.array(pre(*goal)[0]))
+            if prestabilise is True or cond < 1e-2 * self.condition_number:
+                self.prestabilised, self.condition_number = True, cond
+            else:
+                pre = None
+        self._pre_data = pre
 
-        self._qp = ocp._qp_solver(solver, solver_options, ca.Sparsity.dense(Lm, Lm))
         self._init_input_box(ocp, variable_bounds)
         s0m = ca.MX.sym("s0", n)
         Sm = ca.MX.sym("S_schedule", n, L)
         Wg = ca.MX.sym("W_guess", m, L)
-        Hm, gm, cm, Bm = data(s0m, Sm)
         box_in, lb, ub = self._box_inputs()
-        sol = self._qp(h=Hm, g=gm, lbx=lb, ubx=ub, x0=ca.vec(Wg))
-        wv = sol["x"]
-        resid = _box_residual_mx(wv, Hm, gm, lb, ub)
-        cost = 0.5 * ca.bilin(Hm, wv, wv) + ca.dot(gm, wv) + cm
+        if pre is None:
+            self._qp = ocp._qp_solver(solver, solver_options, ca.Sparsity.dense(Lm, Lm))
+            Hm, gm, cm, Bm = data(s0m, Sm)
+            sol = self._qp(h=Hm, g=gm, lbx=lb, ubx=ub, x0=ca.vec(Wg))
+            wv = sol["x"]
+            resid = _box_residual_mx(wv, Hm, gm, lb, ub)
+            cost = 0.5 * ca.bilin(Hm, wv, wv) + ca.dot(gm, wv) + cm
+        else:
+            dense = ca.Sparsity.dense(Lm, Lm)
+            self._qp = ocp._qp_solver(solver, solver_options, dense, dense)
+            Hm, gm, Mm, offm, Bm = pre(s0m, Sm)
+            wv, resid = _prestabilised_answer_mx(self._qp, Hm, gm, Mm, offm, lb, ub)
+            cost = 0  # the objective of the rollout below (its quadratic form in w cancels)
         # the time-varying model's prediction of the planned inputs
         sk, S_cols = s0m, [s0m]
         Wm = ca.reshape(wv, m, L)
         for k in range(L):
+            if pre is not None:
+                y = ca.mtimes(ca.DM(Jh), sk) + ca.DM(h0)
+                cost += ca.bilin(ca.DM(Q), y, y) + ca.bilin(ca.DM(R), Wm[:, k], Wm[:, k])
             sk = ca.mtimes(ca.DM(A), sk) + ca.mtimes(Bm[:, k * m:(k + 1) * m], Wm[:, k]) + ca.DM(f0)
             S_cols.append(sk)
+        if pre is not None:
+            yT = ca.mtimes(ca.DM(JT), sk) + ca.DM(hT0)
+            cost += ca.bilin(ca.DM(P), yT, yT)
         self.function = ca.Function(
             "scheduled_qp", [s0m, Sm, Wg] + box_in, [Wm, ca.horzcat(*S_cols), cost, resid],
             ["s0", "S_schedule", "W_guess"] + [b.name() for b in box_in],
             ["W", "S", "cost", "kkt_residual"])
         self._call = _Buffered(self.function)
+        if not self.condition_number <= _COND_PRESTABILISE:
+            Gam = _propagation(A, B0, f0, L)[1]  # the goal schedule's condensing
+            _warn_conditioning("the scheduled QP's Hessian at the goal", self.condition_number,
+                               A, Jh, JT, Q, R, P, Gam, prestabilise,
+                               "by the Riccati gains along the schedule", stacklevel=6)
+
+    def _riccati_data(self, A, f0, Jh, h0, JT, hT0, Bfun) -> ca.Function:
+        """``(s0, S_schedule) -> (H_ν, g_ν, M, off, B_k)``: the QP in ν with w = M ν + off,
+        w_k = −K_k s_k + ν_k, K_k from the Riccati recursion of (A, B_k) and the cost."""
+        ocp = self.ocp
+        n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
+        Q, R, P = ocp.Q, ocp.R, ocp.P
+        Lm = L * m
+        s0 = ca.MX.sym("s0", n)
+        Sb = ca.MX.sym("S_schedule", n, L)
+        Bk = Bfun(Sb)
+        Ad, Rd = ca.DM(A), ca.DM(R)
+        Bj = [Bk[:, k * m:(k + 1) * m] for k in range(L)]
+        # backwards: P_L = JTᵀ P JT, K_k = (R + B_kᵀP_{k+1}B_k)⁻¹ B_kᵀP_{k+1}A, P_k in Joseph form
+        Qx = ca.DM(Jh.T @ Q @ Jh)
+        Pk = ca.DM(JT.T @ P @ JT)
+        K = [None] * L
+        for k in reversed(range(L)):
+            PB = ca.mtimes(Pk, Bj[k])
+            K[k] = ca.solve(Rd + ca.mtimes(Bj[k].T, PB), ca.mtimes(PB.T, Ad))
+            Acl = Ad - ca.mtimes(Bj[k], K[k])
+            Pk = Qx + ca.mtimes([K[k].T, Rd, K[k]]) + ca.mtimes([Acl.T, Pk, Acl])
+            Pk = 0.5 * (Pk + Pk.T)
+        # forwards: s_k = x_k + Γ_k ν (x_k the response to s0 at ν = 0), w_k = M_k ν + off_k
+        x, Gam = s0, ca.MX(n, Lm)
+        M, off = [], []
+        H, g = ca.MX(Lm, Lm), ca.MX(Lm, 1)
+        for k in range(L):
+            E = ca.DM.zeros(m, Lm)
+            E[:, k * m:(k + 1) * m] = np.eye(m)
+            M.append(E - ca.mtimes(K[k], Gam))
+            off.append(-ca.mtimes(K[k], x))
+            Acl = Ad - ca.mtimes(Bj[k], K[k])
+            Gam = ca.mtimes(Acl, Gam) + ca.mtimes(Bj[k], E)
+            x = ca.mtimes(Acl, x) + ca.DM(f0)
+            J, y0, W = (Jh, h0, Q) if k + 1 < L else (JT, hT0, P)
+            JG = ca.mtimes(ca.DM(J), Gam)
+            WJG = ca.mtimes(ca.DM(W), JG)
+            H = H + 2 * ca.mtimes(JG.T, WJG)
+            g = g + 2 * ca.mtimes(WJG.T, ca.mtimes(ca.DM(J), x) + ca.DM(y0))
+        Mv, offv = ca.vertcat(*M), ca.vertcat(*off)
+        RM = ca.mtimes(ca.DM(np.kron(np.eye(L), R)), Mv)
+        H = H + 2 * ca.mtimes(Mv.T, RM)
+        g = g + 2 * ca.mtimes(RM.T, offv)
+        return ca.Function("scheduled_qp_riccati_data", [s0, Sb], [0.5 * (H + H.T), g, Mv, offv, Bk])
 
     def solve(self, s0: Any, S_schedule: Any, W_guess: Any = None) -> OCPSolution:
         """Solve from s0 (n,) with input matrices at the schedule S_schedule (L, n), rows s̄_0 .. s̄_{L−1}.
