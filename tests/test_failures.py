@@ -107,6 +107,9 @@ def test_no_failure_warning_on_the_shipped_pendulum_models(kind, path):
         df = kc.evaluate(env, ctrl, seeds=[0, 1], steps=60, progress=False)
     assert (df["failure_rate"] <= 0.05).all()
     assert ctrl.n_calls_ == 60
+    if kind == "LinearMPC":  # well conditioned: the QP the pendulum always had (bit for bit)
+        assert getattr(ctrl.qp, "K_pre", None) is None
+        assert not getattr(ctrl.qp, "prestabilised", False)
 
 
 def _unstable_ocp(lam=2.0, horizon=30):
