@@ -99,15 +99,15 @@ __all__ = [
     "build_model", "make_controller", "summarize_episodes", "load_results",
     "load_trajectories", "make_figures",
     "DICTIONARIES", "CONTROLLERS", "STARTS", "EPISODE_COLUMNS", "SUMMARY_COLUMNS",
-    "poly_degree_for",
+    "poly_degree_for", "SweepController", "SWEEP_CONTROLLERS", "register_controller",
+    "SweepDictionary", "SWEEP_DICTIONARIES", "register_dictionary",
 ]
 
+#: The built-in dictionary and controller names (the registries below may hold more).
 DICTIONARIES = ("dmd", "edmd-poly", "edmd-rbf", "dkrc")
 CONTROLLERS = ("lqr", "mpc", "nmpc", "oracle")
 #: The pendulum preset's starts (kept for reference; a spec is checked against its env's starts).
 STARTS = ("reset", "hanging", "near_upright")
-_NO_HORIZON = frozenset({"lqr"})
-_NO_DICTIONARY = frozenset({"oracle"})
 _BACKENDS = ("local", "dask")
 #: sweep.json's format: 2 added the ``form`` column (a folder of format 1 is migrated on resume).
 _FORMAT = 2
@@ -132,6 +132,108 @@ SUMMARY_COLUMNS = CONFIG_COLUMNS + [
 
 class SpecError(KoopctlError, ValueError):
     """A sweep spec (or spec file, or output folder) that cannot be run; raised before any work."""
+
+
+# ---------------------------------------------------------------------------------- registries
+@dataclass(frozen=True)
+class SweepController:
+    """How a sweep builds a controller (an entry of :data:`SWEEP_CONTROLLERS`).
+
+    Attributes
+    ----------
+    build : callable
+        ``build(model, env, horizon, Q, R, bounds, options) -> controller`` with Q, R the
+        preset's weights scaled by the configuration's ``q_scale``, ``r_scale``, ``bounds`` the
+        preset's input bounds and ``options`` the sweep's controller settings
+        (``{"mpc_solver": ..., "nmpc_mode": ...}``); ``model`` is None when ``model`` is False,
+        ``horizon`` None when ``horizon`` is False.
+    horizon : bool
+        The controller takes a horizon (the grid's ``horizons`` axis applies to it).
+    model : bool
+        The controller needs a Koopman model (the ``dictionaries``, ``forms``, ``n_lifts``,
+        ``q_scales`` and ``r_scales`` axes apply); False for a true-model reference.
+    """
+
+    build: Callable[..., Any]
+    horizon: bool = True
+    model: bool = True
+
+
+@dataclass(frozen=True)
+class SweepDictionary:
+    """How a sweep builds a lift (an entry of :data:`SWEEP_DICTIONARIES`).
+
+    Attributes
+    ----------
+    build : callable
+        ``build(n_lift, n_state, seed) -> Dictionary``: the lift of a configuration (fitted by
+        the sweep as ``KoopmanModel(lift, goal_width=..., form=...)``).
+    size : callable
+        ``size(n_lift, n_state) -> int``: the lift width N that configuration has (the grid's
+        ``n_lift`` column; configurations of equal size collapse).
+    """
+
+    build: Callable[..., Any]
+    size: Callable[[Optional[int], int], int]
+
+
+#: Sweep controllers by name: the built-ins ``lqr``, ``mpc``, ``nmpc``, ``oracle`` and any
+#: :func:`register_controller` added. A spec's ``controllers`` are names of this table.
+SWEEP_CONTROLLERS: dict[str, SweepController] = {}
+#: Sweep lifts by name: ``dmd``, ``edmd-poly``, ``edmd-rbf`` and any :func:`register_dictionary`
+#: added (``dkrc``, a trained network rather than a fixed lift, is built by :func:`build_model`).
+SWEEP_DICTIONARIES: dict[str, SweepDictionary] = {}
+
+
+def _register(table: dict[str, Any], kind: str, name: Any, entry: Any) -> None:
+    if not isinstance(name, str) or not name.strip() or name != name.strip():
+        raise ValueError(f"a sweep {kind} name must be a non-empty string without surrounding "
+                         f"spaces, got {name!r}")
+    if name in table or (kind == "dictionary" and name == "dkrc"):
+        raise ValueError(f"a sweep {kind} named {name!r} is already registered; choose another name")
+    table[name] = entry
+
+
+def register_controller(name: str, build: Callable[..., Any], *, horizon: bool = True,
+                        model: bool = True) -> None:
+    """Add a controller to the sweep (and so to every spec) under ``name``; see :class:`SweepController`.
+
+    Raises
+    ------
+    ValueError
+        The name is taken (names are never overwritten) or not a clean string.
+    TypeError
+        ``build`` is not callable.
+    """
+    if not callable(build):
+        raise TypeError(f"build must be callable, got {type(build).__name__}")
+    _register(SWEEP_CONTROLLERS, "controller", name, SweepController(build, bool(horizon), bool(model)))
+
+
+def register_dictionary(name: str, build: Callable[..., Any],
+                        size: Callable[[Optional[int], int], int]) -> None:
+    """Add a lift to the sweep under ``name``; see :class:`SweepDictionary`.
+
+    Raises
+    ------
+    ValueError
+        The name is taken (``dkrc`` included) or not a clean string.
+    TypeError
+        ``build`` or ``size`` is not callable.
+    """
+    if not callable(build) or not callable(size):
+        raise TypeError("build and size must be callable")
+    _register(SWEEP_DICTIONARIES, "dictionary", name, SweepDictionary(build, size))
+
+
+def _controller_entry(name: str) -> SweepController:
+    if name not in SWEEP_CONTROLLERS:
+        raise SpecError(f"unknown controller {name!r}{_suggest(name, SWEEP_CONTROLLERS)}")
+    return SWEEP_CONTROLLERS[name]
+
+
+def _dictionary_names() -> tuple:
+    return tuple(SWEEP_DICTIONARIES) + ("dkrc",)
 
 
 # ---------------------------------------------------------------------------------- the spec
@@ -250,8 +352,8 @@ class SweepSpec:
         from .envs import preset_class
         from .forms import FORM_REGISTRY
 
-        for name, allowed in (("dictionaries", DICTIONARIES), ("forms", tuple(FORM_REGISTRY)),
-                              ("controllers", CONTROLLERS),
+        for name, allowed in (("dictionaries", _dictionary_names()), ("forms", tuple(FORM_REGISTRY)),
+                              ("controllers", tuple(SWEEP_CONTROLLERS)),
                               ("starts", preset_class(self.env_id).starts)):
             for v in getattr(self, name):
                 if v not in allowed:
@@ -548,26 +650,23 @@ def expand_grid(spec: SweepSpec, n_state: int) -> list[Config]:
     for seed in spec.seeds:
         for dictionary, form, n_lift in ((d, f, n) for d in spec.dictionaries
                                          for f in spec.forms for n in spec.n_lifts):
-            if dictionary == "dmd":
-                n = n_state
-            elif dictionary == "edmd-rbf":
-                n = n_lift
-            elif dictionary == "edmd-poly":
-                n = _n_poly(n_state, poly_degree_for(n_lift, n_state))
-            else:
+            if dictionary in SWEEP_DICTIONARIES:
+                n = SWEEP_DICTIONARIES[dictionary].size(n_lift, n_state)
+            else:  # dkrc
                 n = n_lift if spec.train_dkrc else dkrc_n[form]
             for controller in spec.controllers:
-                if controller in _NO_DICTIONARY:
+                entry = _controller_entry(controller)
+                if not entry.model:
                     continue
                 for horizon in spec.horizons:
                     for q in spec.q_scales:
                         for r in spec.r_scales:
                             for start in spec.starts:
                                 out.append(Config(dictionary, controller,
-                                                  None if controller in _NO_HORIZON else horizon,
+                                                  horizon if entry.horizon else None,
                                                   n, q, r, start, spec.episodes, seed, form))
         for controller in spec.controllers:
-            if controller not in _NO_DICTIONARY:
+            if _controller_entry(controller).model:
                 continue
             for horizon in spec.horizons:
                 for start in spec.starts:
@@ -613,7 +712,6 @@ def build_model(dictionary: str, n_lift: Optional[int], data, goal, seed: int = 
     -------
     KoopmanModel
     """
-    from . import dictionaries as D
     from .io import load
     from .model import KoopmanModel
 
@@ -636,14 +734,8 @@ def build_model(dictionary: str, n_lift: Optional[int], data, goal, seed: int = 
     if data is None:
         raise ValueError(f"dictionary {dictionary!r} needs training data")
     n = data.n_state
-    if dictionary == "dmd":
-        lift = D.Identity()
-    elif dictionary == "edmd-poly":
-        lift = D.Polynomial(poly_degree_for(n_lift, n))
-    elif dictionary == "edmd-rbf":
-        if n_lift is None or n_lift <= n:
-            raise ValueError(f"edmd-rbf needs n_lift > {n}, got {n_lift}")
-        lift = D.RBF(n_centers=n_lift - n, random_state=seed)
+    if dictionary in SWEEP_DICTIONARIES:
+        lift = SWEEP_DICTIONARIES[dictionary].build(n_lift, n, seed)
     elif dictionary == "dkrc":
         from .dkrc import DKRC
 
@@ -655,7 +747,7 @@ def build_model(dictionary: str, n_lift: Optional[int], data, goal, seed: int = 
             kw["epochs"] = dkrc_epochs
         return refit(DKRC(**kw).fit(train, val, goal=goal), train)
     else:
-        raise SpecError(f"unknown dictionary {dictionary!r}{_suggest(dictionary, DICTIONARIES)}")
+        raise SpecError(f"unknown dictionary {dictionary!r}{_suggest(dictionary, _dictionary_names())}")
     return KoopmanModel(lift, goal_width=goal_width, form=form).fit(data, goal=goal)
 
 
@@ -664,27 +756,73 @@ def make_controller(controller: str, model, env, horizon: Optional[int] = None,
                     nmpc_mode: Optional[str] = None):
     """Build a controller of :mod:`koopctl.controllers` with weights ``q_scale·Q``, ``r_scale·R``.
 
-    ``controller`` is one of :data:`CONTROLLERS`; ``model`` is ignored by the oracle, ``horizon``
-    by LQR. The controllers package is imported here, lazily.
+    ``controller`` is a name of :data:`SWEEP_CONTROLLERS` (built in: :data:`CONTROLLERS`);
+    ``model`` is ignored by the oracle, ``horizon`` by LQR.
     """
-    from . import controllers as C
-
+    entry = _controller_entry(controller)
     Q = (q_scale or 1.0) * np.asarray(env.Q, dtype=float)
     R = (r_scale or 1.0) * np.asarray(env.R, dtype=float)
-    bounds = env.action_bounds
-    if controller == "lqr":
-        return C.LQR(model, Q, R, bounds)
-    if horizon is None:
+    if entry.horizon and horizon is None:
         raise ValueError(f"controller {controller!r} needs a horizon")
-    if controller == "mpc":
-        kw = {} if mpc_solver is None else {"solver": mpc_solver}
-        return C.LinearMPC(model, horizon, Q, R, bounds, **kw)
-    if controller == "nmpc":
-        kw = {} if nmpc_mode is None else {"mode": nmpc_mode}
-        return C.NonlinearMPC(model, horizon, Q, R, bounds, **kw)
-    if controller == "oracle":  # the env's exact cost: Q and R do not apply
-        return C.OracleMPC(env, horizon=horizon)
-    raise SpecError(f"unknown controller {controller!r}{_suggest(controller, CONTROLLERS)}")
+    return entry.build(model if entry.model else None, env, horizon if entry.horizon else None,
+                       Q, R, env.action_bounds, {"mpc_solver": mpc_solver, "nmpc_mode": nmpc_mode})
+
+
+# the built-in lifts and controllers (the libraries are imported when one is built)
+def _identity(n_lift: Optional[int], n_state: int, seed: int) -> Any:
+    from .dictionaries import Identity
+
+    return Identity()
+
+
+def _polynomial(n_lift: Optional[int], n_state: int, seed: int) -> Any:
+    from .dictionaries import Polynomial
+
+    return Polynomial(poly_degree_for(n_lift, n_state))
+
+
+def _rbf(n_lift: Optional[int], n_state: int, seed: int) -> Any:
+    from .dictionaries import RBF
+
+    if n_lift is None or n_lift <= n_state:
+        raise ValueError(f"edmd-rbf needs n_lift > {n_state}, got {n_lift}")
+    return RBF(n_centers=n_lift - n_state, random_state=seed)
+
+
+def _lqr(model, env, horizon, Q, R, bounds, options):
+    from .controllers import LQR
+
+    return LQR(model, Q, R, bounds)
+
+
+def _linear_mpc(model, env, horizon, Q, R, bounds, options):
+    from .controllers import LinearMPC
+
+    kw = {} if options.get("mpc_solver") is None else {"solver": options["mpc_solver"]}
+    return LinearMPC(model, horizon, Q, R, bounds, **kw)
+
+
+def _nonlinear_mpc(model, env, horizon, Q, R, bounds, options):
+    from .controllers import NonlinearMPC
+
+    kw = {} if options.get("nmpc_mode") is None else {"mode": options["nmpc_mode"]}
+    return NonlinearMPC(model, horizon, Q, R, bounds, **kw)
+
+
+def _oracle(model, env, horizon, Q, R, bounds, options):
+    from .controllers import OracleMPC
+
+    return OracleMPC(env, horizon=horizon)  # the env's exact cost: Q and R do not apply
+
+
+register_dictionary("dmd", _identity, lambda n_lift, n_state: n_state)
+register_dictionary("edmd-poly", _polynomial,
+                    lambda n_lift, n_state: _n_poly(n_state, poly_degree_for(n_lift, n_state)))
+register_dictionary("edmd-rbf", _rbf, lambda n_lift, n_state: n_lift)
+register_controller("lqr", _lqr, horizon=False)
+register_controller("mpc", _linear_mpc)
+register_controller("nmpc", _nonlinear_mpc)
+register_controller("oracle", _oracle, model=False)
 
 
 #: Per-process caches (each joblib or Dask worker has its own): models and training data.

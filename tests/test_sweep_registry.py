@@ -1,0 +1,79 @@
+"""The sweep's registries: a toy controller and a toy lift added through the public registration
+alone run in a sweep, and a taken name is refused."""
+import numpy as np
+import pandas as pd
+import pytest
+
+import koopctl as kc
+from koopctl import sweep as ks
+
+
+class HoldGoal(kc.controllers.Controller):
+    """Toy: a proportional law on the state error, u = clip(u0 − k·C(x − x*)) with the model's u0."""
+
+    def __init__(self, model, gain, bounds):
+        self.model, self.gain = model, gain
+        self.n_state, self.n_input = model.n_state_, model.n_input_
+        self.lo, self.hi = bounds
+        self._init_status()
+
+    def _control(self, x):
+        e = x - self.model.goal_
+        u = self.model.u0_ - self.gain * np.array([e[1] + 0.1 * e[2]])
+        self.last_success, self.last_status = True, "ok"
+        return np.clip(u, self.lo, self.hi)
+
+
+def _build_hold(model, env, horizon, Q, R, bounds, options):
+    return HoldGoal(model, gain=float(Q[0, 0]), bounds=bounds)
+
+
+
+def _toy_lift(n_lift, n_state, seed):
+    return kc.Polynomial(2)
+
+
+@pytest.fixture
+def registered():
+    ks.register_controller("toy-hold", _build_hold, horizon=False)
+    ks.register_dictionary("toy-poly2", _toy_lift, lambda n_lift, n_state: 9)
+    yield
+    del ks.SWEEP_CONTROLLERS["toy-hold"], ks.SWEEP_DICTIONARIES["toy-poly2"]
+
+
+def test_registered_controller_and_lift_run_in_a_sweep(tmp_path, registered):
+    spec = ks.SweepSpec(dictionaries=["dmd", "toy-poly2"], controllers=["toy-hold", "lqr"],
+                        horizons=[5, 10], n_lifts=[10], starts=["near_upright"], episodes=2,
+                        steps=20, data_episodes=6, data_steps=40)
+    configs = ks.expand_grid(spec, 3)
+    toy = [c for c in configs if c.controller == "toy-hold"]
+    assert {c.horizon for c in toy} == {None}            # horizon=False collapses the axis
+    assert {c.n_lift for c in configs if c.dictionary == "toy-poly2"} == {9}
+    ks.run_sweep(spec, tmp_path / "out", progress=False, figures=False)
+    ep = pd.read_csv(tmp_path / "out" / "episodes.csv")
+    assert set(ep["controller"]) == {"toy-hold", "lqr"}
+    assert set(ep["dictionary"]) == {"dmd", "toy-poly2"}
+    # the toy rows are what the toy controller does on the same data and starts, by hand
+    env = kc.make_env("Pendulum-v1")
+    data = kc.collect(env, episodes=6, steps=40, seed=0)
+    model = kc.KoopmanModel(kc.Polynomial(2)).fit(data, goal=env.goal)
+    ctrl = HoldGoal(model, gain=float(np.asarray(env.Q)[0, 0]), bounds=env.action_bounds)
+    rows = ep[(ep.controller == "toy-hold") & (ep.dictionary == "toy-poly2")].sort_values("episode")
+    ref = kc.evaluate(env, ctrl, seeds=rows["episode_seed"].tolist(), start="near_upright",
+                      steps=20, progress=False)
+    np.testing.assert_allclose(rows["return"].to_numpy(), ref["return"].to_numpy(), rtol=0, atol=1e-9)
+
+
+def test_a_taken_or_bad_name_is_refused(registered):
+    with pytest.raises(ValueError, match="already registered"):
+        ks.register_controller("mpc", _build_hold)
+    with pytest.raises(ValueError, match="already registered"):
+        ks.register_controller("toy-hold", _build_hold)
+    with pytest.raises(ValueError, match="already registered"):
+        ks.register_dictionary("dkrc", _toy_lift, lambda n, s: 3)
+    with pytest.raises(ValueError, match="non-empty string"):
+        ks.register_controller(" spaced ", _build_hold)
+    with pytest.raises(TypeError, match="callable"):
+        ks.register_controller("toy-2", "not a function")
+    with pytest.raises(ks.SpecError, match="unknown controller"):
+        ks.SweepSpec(controllers=["toy-missing"])
