@@ -301,14 +301,6 @@ def test_multiple_shooting_respects_state_bounds():
     assert free.success and free.S[1:, 1].min() < -0.35  # so the bound binds
 
 
-@pytest.mark.parametrize("transcription", ["condensed_qp", "real_time_iteration", "single_shooting"])
-def test_transcriptions_without_state_constraints_refuse_state_bounds(transcription):
-    ocp = _double_integrator_ocp(([-10, -0.3], [10, 10]))
-    with pytest.raises(ValueError, match=f"{transcription} cannot impose state_bounds"):
-        getattr(ocp, transcription)()
-    getattr(_double_integrator_ocp(), transcription)()  # the same problem without them builds
-
-
 def test_the_formulation_takes_a_true_model(env):
     f = pendulum_dynamics(env.params)
     ocp = OptimalControlProblem(f, 10, np.diag([1.0, 0.1]), [[0.001]], input_bounds=(-2, 2))

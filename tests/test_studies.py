@@ -151,3 +151,20 @@ def test_long_horizon_control_quick(tmp_path):
     assert np.isfinite(df["mean_return"]).all() and (df["mean_return"] < 0).all()
     assert (df["cpu_ms_per_step"] > 0).all()
     assert (tmp_path / "closed_loop.png").stat().st_size > 10_000
+
+
+def test_constrained_tracking_quick(tmp_path):
+    run_study("constrained_tracking.py", "--quick", "--out", tmp_path, "--parts", "velocity",
+              "lander")
+    summ = pd.read_csv(tmp_path / "velocity_summary.csv")
+    assert set(summ["controller"]) == {"NonlinearMPC", "LinearMPC"}
+    assert set(summ["constrained"]) == {True, False}
+    ep = pd.read_csv(tmp_path / "velocity.csv")
+    # the CSV's speed column is the env's |θ̇|, and the violation column measures it
+    over = (ep["max_abs_thetadot"] - ep["speed_bound"]).clip(lower=0)
+    np.testing.assert_allclose(ep["max_state_violation"], over, atol=1e-12)
+    feas = pd.read_csv(tmp_path / "velocity_feasibility.csv")
+    assert not feas["swing_up_exists"].any()   # |θ̇| ≤ 5 admits no swing-up (short horizon here)
+    lander = pd.read_csv(tmp_path / "lander_summary.csv")
+    assert len(lander) == 8 and (tmp_path / "lander.png").stat().st_size > 10_000
+    assert (tmp_path / "velocity.png").stat().st_size > 10_000

@@ -14,6 +14,7 @@ from .lqr import LQR
 from .ocp import OCPSolution, OptimalControlProblem, terminal_dare
 from .ocp.qp import _Buffered, use_calls
 from .protocol import SamplePart, StepPort, StepSpec
+from .constraints import DEFAULT_SOFT, check_visible, constraint_rows
 from .sqp import HESSIANS
 
 __all__ = ["LinearMPC", "NonlinearMPC"]
@@ -118,6 +119,7 @@ class _PlanController(Controller):
     def _init_status(self) -> None:
         super()._init_status()
         self.last_kkt_residual = float("nan")
+        self.last_slack = 0.0
 
     def reset(self) -> None:
         """Forget the plan and warm start (and the disturbance estimate); call at the start of
@@ -154,11 +156,13 @@ class _PlanController(Controller):
         self._plan_S, self._plan_W = sol.S, sol.W
         self.last_success = True
         self.last_status = sol.status
+        self.last_slack = sol.slack
         return self._applied(sol.W[0])
 
     def _fallback(self, status: str, shifted: Optional[tuple[np.ndarray, np.ndarray]]
                   ) -> np.ndarray:
         self.last_success = False
+        self.last_slack = float("nan")
         self.last_status = status or "solver failed"
         if self.on_failure == "raise":
             raise SolverError(
@@ -259,6 +263,8 @@ class _PlanController(Controller):
             self._plan_S = S.reshape(L + 1, self.ocp.n_state).copy()
             self.last_success = True
             self.last_status = "compiled"
+            rows = self.ocp.constraints
+            self.last_slack = 0.0 if rows is None else rows.slack(self._plan_S)
             return self._u0 + self._plan_W[0]
         return self._fallback(f"compiled sample rejected (box-QP residual {float(r[0]):.1e}, "
                               f"kkt_tol {self._kkt_tol:.0e}, or no descent)", self._shifted())
@@ -327,6 +333,40 @@ def _box_residual(H, g, w, lo, hi) -> ca.MX:
     return ca.norm_inf(r) / (1 + ca.norm_inf(g))
 
 
+def _state_rows(ctrl: _PlanController, state_bounds: Any, state_constraints: Any,
+                backoff: Any) -> Optional[tuple[np.ndarray, np.ndarray]]:
+    """The MPCs' state rows G x̂ ≤ h on the predicted state x̂ = x* + C z, tightened by ``backoff``.
+
+    Sets ``ctrl.state_constraints_`` to the rows as given (G (r, n), h (r,); None without any),
+    which :func:`koopctl.evaluate` measures the plant against, and returns (G, h − backoff),
+    the rows the prediction must satisfy (None without any).
+    """
+    model = ctrl.model
+    rows = constraint_rows(state_bounds, state_constraints, model.n_state_)
+    ctrl.state_constraints_ = rows
+    if rows is None:
+        return None
+    G, h = rows
+    names = tuple(getattr(model, "state_names_", None) or
+                  [f"x[{i}]" for i in range(model.n_state_)])
+    check_visible(G, model.C_, names)
+    b = np.asarray(backoff, dtype=float).reshape(-1)
+    if b.size == 1:
+        b = np.full(G.shape[0], b[0])
+    if b.shape != (G.shape[0],) or not np.all(np.isfinite(b)) or np.any(b < 0):
+        raise ValueError(f"backoff must be a finite number ≥ 0 or one per constraint row "
+                         f"({G.shape[0]},), got {backoff!r}")
+    return G, h - b
+
+
+def _predicted_state(model) -> ca.Function:
+    """x̂(z) = x* + C z: the predicted state of a goal-shifted lifted state z, on SX."""
+    z = ca.SX.sym("z", model.n_lift_)
+    return ca.Function("predicted_state", [z], [ca.DM(model.goal_) + ca.mtimes(ca.DM(model.C_), z)],
+                       ["z"], ["x"])
+
+
+
 def _koopman_weights(model, Q, R, Q_lift):
     Qs, Ql, Rs = state_weights(model, Q, R, Q_lift)
     C = model.C_
@@ -381,6 +421,11 @@ class LinearMPC(_PlanController):
     Fallback on failure: the previous plan shifted by one sample (its first input, inside the
     bounds); with no previous plan, u0 projected onto the bounds. ``on_failure="raise"``
     raises :class:`~koopctl.SolverError` instead.
+
+    State constraints (``state_bounds``, ``state_constraints``) act on the predicted state
+    x̂_k = x* + C z_k, k = 1 .. L: linear in z, so they are rows of the same QP (Korda and
+    Mezić's lifted output constraints), whose size stays L·m inputs plus one slack per row
+    whatever the lift's size.
 
     Parameters
     ----------
@@ -447,6 +492,23 @@ class LinearMPC(_PlanController):
         coordinates raises ValueError (the disturbance is not observable). With
         ``compile=True`` the per-sample Functions are compiled and the estimator runs in numpy;
         ``export`` refuses an offset-free controller.
+    state_bounds : pair of array_like ((n,), (n,)), optional
+        Bounds ``(low, high)`` on the predicted state x̂ = x* + C z at stages 1 .. L (±inf:
+        no bound on that side).
+    state_constraints : pair (array_like (r, n), array_like (r,)), optional
+        General rows ``(G, h)`` meaning G x̂ ≤ h at stages 1 .. L (with ``state_bounds``: one
+        set of rows).
+    soft : float or None
+        The rows are hard, imposed with an exact L1 penalty of weight ``soft`` on one slack per
+        row (:mod:`koopctl.controllers.constraints`): while the constrained problem is feasible
+        and ``soft`` exceeds the sum of the multipliers the slack is zero and the answer is
+        the hard-constrained one, and a disturbed state the model cannot bring back inside
+        still gets an answer (the least violation) instead of a failed QP. ``last_slack`` is
+        the slack the accepted plan uses. None: no slack (an infeasible QP is a failed solve).
+    backoff : float or array_like (r,)
+        Tightening of each row on the prediction, G x̂ ≤ h − backoff (≥ 0; default 0), for a
+        plant that must satisfy the rows although the model's prediction is not exact;
+        ``state_constraints_`` and :func:`koopctl.evaluate` keep the rows as given.
 
     Attributes
     ----------
@@ -463,6 +525,11 @@ class LinearMPC(_PlanController):
         The disturbance estimator (``offset_free``).
     disturbance_ : ndarray (m,) or None
         Its estimate d̂ at the last call (None without ``offset_free``).
+    state_constraints_ : tuple of ndarray or None
+        The state rows (G (r, n), h (r,)) as given (bounds included, before ``backoff``).
+    last_slack : float
+        The largest violation of the state rows by the last accepted plan's prediction (0:
+        inside; NaN after a failed solve).
     last_kkt_residual : float
         Box-QP optimality residual of the last answer (see ``kkt_tol``), with the attributes
         of :class:`~koopctl.controllers.Controller`; ``last_iterations`` is the plugin's count,
@@ -492,6 +559,10 @@ class LinearMPC(_PlanController):
         initial_iterations: int = 5,
         compile: bool = False,
         offset_free: Any = False,
+        state_bounds: Optional[tuple[Any, Any]] = None,
+        state_constraints: Optional[tuple[Any, Any]] = None,
+        soft: Optional[float] = DEFAULT_SOFT,
+        backoff: Any = 0.0,
     ) -> None:
         self.model = check_model(model)
         horizon = check_positive_int(horizon, "horizon")
@@ -507,6 +578,9 @@ class LinearMPC(_PlanController):
         u0 = self.model.u0_
         self.time_varying = not self.model.is_linear
         v_bounds = (self.bounds_[0] - u0, self.bounds_[1] - u0)
+        rows = _state_rows(self, state_bounds, state_constraints, backoff)
+        con_kw = {} if rows is None else dict(state_constraints=rows, soft=soft,
+                                              constraint_output=_predicted_state(self.model))
         if self.time_varying and Q_lift is None:
             # the same cost zᵀ CᵀQC z written on the output C z: a p = n output instead of N
             # makes the per-sample condensing several times cheaper
@@ -516,10 +590,10 @@ class LinearMPC(_PlanController):
             if isinstance(terminal, str) and terminal == "stage":
                 terminal = Qlift
             ocp = OptimalControlProblem(_lifted_dynamics(self.model), horizon, Qs, Rs, cost_output=h,
-                                        terminal_weight=terminal, input_bounds=v_bounds)
+                                        terminal_weight=terminal, input_bounds=v_bounds, **con_kw)
         else:
             ocp = OptimalControlProblem(_lifted_dynamics(self.model), horizon, Qlift, Rs,
-                                        terminal_weight=terminal, input_bounds=v_bounds)
+                                        terminal_weight=terminal, input_bounds=v_bounds, **con_kw)
         vb = {} if offset_free is False else {"variable_bounds": True}
         if self.time_varying:
             self.qp = ocp.scheduled_qp(solver=solver, solver_options=solver_options, kkt_tol=kkt_tol,
@@ -560,6 +634,8 @@ class LinearMPC(_PlanController):
             # an eighth of a sample's time otherwise, at N = 24, L = 30)
             self._plan_W, self._plan_S, self._plan_z0 = w.reshape(L, m), None, z0
             self.last_success = True
+            if self.state_constraints_ is not None:
+                self.last_slack = self.qp.slack(z0, w)
             return self._applied(self._plan_W[0])
         return self._fallback(status, self._shifted())
 
@@ -728,6 +804,10 @@ class NonlinearMPC(_PlanController):
     sample; with no previous plan, u0 projected onto the bounds. ``on_failure="raise"`` raises
     :class:`~koopctl.SolverError`.
 
+    State constraints (``state_bounds``, ``state_constraints``) act on the predicted state
+    (x_k itself for ``"relift"``, x* + C z_k for ``"lifted"``), k = 1 .. L, in every mode: rows
+    of the step QPs of ``"rti"`` and ``"sqp"``, NLP constraints of ``"converged"``.
+
     Parameters
     ----------
     model : KoopmanModel
@@ -822,6 +902,23 @@ class NonlinearMPC(_PlanController):
         coordinates raises ValueError (the disturbance is not observable). With
         ``compile=True`` the per-sample Functions are compiled and the estimator runs in numpy;
         ``export`` refuses an offset-free controller.
+    state_bounds : pair of array_like ((n,), (n,)), optional
+        Bounds ``(low, high)`` on the predicted state x̂ = x* + C z at stages 1 .. L (±inf:
+        no bound on that side).
+    state_constraints : pair (array_like (r, n), array_like (r,)), optional
+        General rows ``(G, h)`` meaning G x̂ ≤ h at stages 1 .. L (with ``state_bounds``: one
+        set of rows).
+    soft : float or None
+        The rows are hard, imposed with an exact L1 penalty of weight ``soft`` on one slack per
+        row (:mod:`koopctl.controllers.constraints`): while the constrained problem is feasible
+        and ``soft`` exceeds the sum of the multipliers the slack is zero and the answer is
+        the hard-constrained one, and a disturbed state the model cannot bring back inside
+        still gets an answer (the least violation) instead of a failed QP. ``last_slack`` is
+        the slack the accepted plan uses. None: no slack (an infeasible QP is a failed solve).
+    backoff : float or array_like (r,)
+        Tightening of each row on the prediction, G x̂ ≤ h − backoff (≥ 0; default 0), for a
+        plant that must satisfy the rows although the model's prediction is not exact;
+        ``state_constraints_`` and :func:`koopctl.evaluate` keep the rows as given.
 
     Attributes
     ----------
@@ -842,6 +939,11 @@ class NonlinearMPC(_PlanController):
         The disturbance estimator (``offset_free``).
     disturbance_ : ndarray (m,) or None
         Its estimate d̂ at the last call (None without ``offset_free``).
+    state_constraints_ : tuple of ndarray or None
+        The state rows (G (r, n), h (r,)) as given (bounds included, before ``backoff``).
+    last_slack : float
+        The largest violation of the state rows by the last accepted plan's prediction (0:
+        inside; NaN after a failed solve).
     last_kkt_residual : float
         Box-QP residual of the last SQP step (``"rti"``), the scaled projected gradient of the
         objective at the last linearisation point (``"sqp"``), NaN in ``"converged"`` mode.
@@ -870,6 +972,10 @@ class NonlinearMPC(_PlanController):
         hessian: Optional[str] = None,
         compile: bool = False,
         offset_free: Any = False,
+        state_bounds: Optional[tuple[Any, Any]] = None,
+        state_constraints: Optional[tuple[Any, Any]] = None,
+        soft: Optional[float] = DEFAULT_SOFT,
+        backoff: Any = 0.0,
     ) -> None:
         self.model = check_model(model)
         horizon = check_positive_int(horizon, "horizon")
@@ -917,6 +1023,10 @@ class NonlinearMPC(_PlanController):
         A, B = self.model.equilibrium_linearisation()
         self.P_ = None
         v_bounds = (self.bounds_[0] - u0, self.bounds_[1] - u0)
+        rows = _state_rows(self, state_bounds, state_constraints, backoff)
+        con_kw = {} if rows is None else dict(state_constraints=rows, soft=soft)
+        if rows is not None and prediction == "lifted":
+            con_kw["constraint_output"] = _predicted_state(self.model)
         if prediction == "relift":
             x = ca.MX.sym("x", n)
             v = ca.MX.sym("v", m)
@@ -935,7 +1045,7 @@ class NonlinearMPC(_PlanController):
             else:
                 term_kw = dict(terminal_weight=terminal, terminal_output=fns["lift"])
             ocp = OptimalControlProblem(f, horizon, Qs, Rs, cost_output=h, equilibrium=goal,
-                                        input_bounds=v_bounds, **term_kw)
+                                        input_bounds=v_bounds, **term_kw, **con_kw)
         else:
             N = self.model.n_lift_
             zs = ca.SX.sym("z", N)
@@ -950,7 +1060,7 @@ class NonlinearMPC(_PlanController):
             else:
                 term_kw = dict(terminal_weight=terminal)
             ocp = OptimalControlProblem(_lifted_dynamics(self.model), horizon, Qs, Rs,
-                                        cost_output=h, input_bounds=v_bounds, **term_kw)
+                                        cost_output=h, input_bounds=v_bounds, **term_kw, **con_kw)
         vb = {} if offset_free is False else {"variable_bounds": True}
         if mode == "sqp":
             self.transcription = ocp.sequential_qp(solver=solver or "daqp",
@@ -1130,14 +1240,23 @@ class NonlinearMPC(_PlanController):
         Wfb = _clip(Wl, lo, hi)
         n_s = ocp.n_state
         s0 = self._lift_f(x) if self.prediction == "lifted" else x
-        S, W, H, g, dW, _, J_lin = tr.sample_functions()["qp"](s0, Wl)
+        out = tr.sample_functions()["qp"](s0, Wl)
+        S, W, H, g, dW, _, J_lin = out[:7]
         wl = ca.vec(Wl)
-        r = _box_residual(H, g, dW, ca.DM(tr.lbx) - wl, ca.DM(tr.ubx) - wl)
+        slope, rho = ca.dot(g, dW), ca.MX(0)
+        if ocp.constraints is None:
+            r = _box_residual(H, g, dW, ca.DM(tr.lbx) - wl, ca.DM(tr.ubx) - wl)
+        else:  # state rows: RealTimeIteration.step's certificate and merit J + ρ Σ violation
+            soft = ocp.constraints.soft or 0.0
+            r, rho, v_lin = out[7], out[9], out[10]
+            if soft:
+                slope = slope + rho * out[8] / soft
+                J_lin = J_lin - (soft - rho) * v_lin
         ok = ca.logic_and(r <= tr.kkt_tol, _finite(S, W, dW, g))
         if not self.line_search:
             return ca.if_else(ok, _clip(W, lo, hi), Wfb), ok, r, S
         search = tr.line_search_function()
-        res = search(s0, Wl, dW, J_lin, ca.fmin(ca.dot(g, dW), 0))
+        res = search(s0, Wl, dW, J_lin, ca.fmin(slope, 0), rho)
         n_w, n_S = L * m, n_s * (L + 1)
         ok = ca.logic_and(ok, res[n_w + n_S] == 1)
         return (ca.if_else(ok, ca.reshape(res[:n_w], m, L), Wfb), ok, r,

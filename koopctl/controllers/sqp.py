@@ -39,8 +39,9 @@ import casadi as ca
 import numpy as np
 
 from .._validation import as_1d, check_positive_int
-from .ocp.qp import _Buffered, _certify, box_qp_residual, use_calls
-from .ocp.solution import OCPSolution, _InputBox, _input_guess, _refuse_state_bounds
+from .constraints import merit_weight
+from .ocp.qp import _Buffered, _certify, _constrained_step, box_qp_residual, use_calls
+from .ocp.solution import OCPSolution, _InputBox, _input_guess, _slack
 
 if TYPE_CHECKING:  # hints only: the problem imports this module to build it
     from .ocp.problem import OptimalControlProblem
@@ -58,7 +59,10 @@ class SequentialQP(_InputBox):
     Parameters
     ----------
     ocp : OptimalControlProblem
-        Any smooth problem without state bounds.
+        Any smooth problem. Its state rows (``ocp.constraints``) become general constraints
+        of each step's QP (linearised along the rollout, with their slacks), and the line
+        search and the reported cost use the exact-penalty merit J + soft · Σ_j (row j's
+        largest violation) instead of J.
     solver : str
         A CasADi QP plugin for the dense box QP of each step (``"daqp"`` default).
     solver_options : dict, optional
@@ -82,9 +86,13 @@ class SequentialQP(_InputBox):
     function : casadi.Function
         ``sqp_data(s0, W) -> (S, H, g, cost)``: the rollout S (n, L+1) of W (m, L) from s0,
         the Hessian H (L·m, L·m) of J at W (exact or Gauss–Newton, before any eigenvalue
-        floor), its gradient g (L·m, 1) and J(W).
+        floor), its gradient g (L·m, 1) and J(W) (with state rows: a third input nu (L·r, 1),
+        the rows' multipliers for the Hessian of the Lagrangian, the merit as cost, and a
+        fifth output Gamma ((L+1)·n, L·m), ∂S/∂W).
     qp : casadi.Function
-        ``sqp_qp(H, g, lbx, ubx) -> dW``: the box QP of one step.
+        ``sqp_qp(H, g, lbx, ubx) -> dW``: the box QP of one step (with state rows
+        ``sqp_qp(H, g, lbx, ubx, S, Gamma) -> (dW, kkt_residual, penalty_change, nu)``, nu
+        the rows' multipliers).
     objective : casadi.Function
         ``objective(s0, W) -> (S, cost)``, for the line search.
     """
@@ -94,7 +102,6 @@ class SequentialQP(_InputBox):
                  hessian: str = "exact", variable_bounds: bool = False) -> None:
         if hessian not in HESSIANS:
             raise ValueError(f"hessian must be one of {HESSIANS}, got {hessian!r}")
-        _refuse_state_bounds(ocp, "sequential_qp")
         self.ocp = ocp
         self.solver = solver
         self.kkt_tol = float(kkt_tol)
@@ -104,18 +111,32 @@ class SequentialQP(_InputBox):
         self._Lm = Lm
         self.function = self._data_function(hessian == "exact")
         self._data = _Buffered(self.function)
-        conic = ocp._qp_solver(solver, solver_options, ca.Sparsity.dense(Lm, Lm))
         Hs, gs = ca.MX.sym("H", Lm, Lm), ca.MX.sym("g", Lm)
         lbs, ubs = ca.MX.sym("lbx", Lm), ca.MX.sym("ubx", Lm)
-        sol = conic(h=Hs, g=gs, lbx=lbs, ubx=ubs, x0=ca.DM.zeros(Lm))
-        self.qp = ca.Function("sqp_qp", [Hs, gs, lbs, ubs], [sol["x"]],
-                              ["H", "g", "lbx", "ubx"], ["dW"])
+        if ocp.constraints is None:
+            conic = ocp._qp_solver(solver, solver_options, ca.Sparsity.dense(Lm, Lm))
+            sol = conic(h=Hs, g=gs, lbx=lbs, ubx=ubs, x0=ca.DM.zeros(Lm))
+            self.qp = ca.Function("sqp_qp", [Hs, gs, lbs, ubs], [sol["x"]],
+                                  ["H", "g", "lbx", "ubx"], ["dW"])
+        else:  # the state rows along the rollout S with its Γ (single shooting: no free response)
+            Ss, Gs = ca.MX.sym("S", n, L + 1), ca.MX.sym("Gamma", (L + 1) * n, Lm)
+            step = _constrained_step(
+                ocp, Hs, gs, Gs, ca.vec(Ss), lbs, ubs, Ss,
+                lambda h_sp, a_sp: ocp._qp_solver(solver, solver_options, h_sp, a_sp))
+            self.qp = ca.Function("sqp_qp", [Hs, gs, lbs, ubs, Ss, Gs],
+                                  [step["dW"], step["resid"], step["pen_qp"] - step["pen_lin"],
+                                   step["lam_rows"]],
+                                  ["H", "g", "lbx", "ubx", "S", "Gamma"],
+                                  ["dW", "kkt_residual", "penalty_change", "nu"])
         self._qp = _Buffered(self.qp)
         self._init_input_box(ocp, variable_bounds)  # (its QP takes the bounds as inputs anyway)
         s0m = ca.MX.sym("s0", n)
         Wm = ca.MX.sym("W", m, L)
         Sroll = ca.horzcat(s0m, ocp.dynamics.mapaccum(L)(s0m, Wm))
-        self.objective = ca.Function("objective", [s0m, Wm], [Sroll, ocp.stage_costs()(Sroll, Wm)],
+        Jroll = ocp.stage_costs()(Sroll, Wm)
+        if ocp.constraints is not None:  # the merit J + soft · Σ_j max violation
+            Jroll = Jroll + ocp.constraints.penalty(Sroll)
+        self.objective = ca.Function("objective", [s0m, Wm], [Sroll, Jroll],
                                      ["s0", "W"], ["S", "cost"])
         self._objective = _Buffered(self.objective)
 
@@ -135,16 +156,28 @@ class SequentialQP(_InputBox):
         Sm = ca.horzcat(s0m, Fm)
         hTm, JTm = linT(Sm[:, L])
         H, g, Gam, _, J0 = condense(s0m, Sm, Wm, Fm, Am, Bm, Hm, Jm, hTm, JTm)
+        con = ocp.constraints
+        nu = None if con is None else ca.MX.sym("nu", con.n_rows * L)
         if exact:
-            H = H + self._second_order(s, w, f, h, hT, Sm, Wm, Am, Hm, Jm, hTm, JTm, Gam)
+            H = H + self._second_order(s, w, f, h, hT, Sm, Wm, Am, Hm, Jm, hTm, JTm, Gam,
+                                       None if nu is None else ca.reshape(nu, con.n_rows, L))
+        if con is not None:  # the merit, and Γ for the state rows of the step QP
+            return ca.Function("sqp_data", [s0m, Wm, nu],
+                               [Sm, H, g, J0 + con.penalty(Sm), Gam], ["s0", "W", "nu"],
+                               ["S", "H", "g", "cost", "Gamma"])
         return ca.Function("sqp_data", [s0m, Wm], [Sm, H, g, J0], ["s0", "W"],
                            ["S", "H", "g", "cost"])
 
-    def _second_order(self, s, w, f, h, hT, Sm, Wm, Am, Hm, Jm, hTm, JTm, Gam) -> ca.MX:
+    def _second_order(self, s, w, f, h, hT, Sm, Wm, Am, Hm, Jm, hTm, JTm, Gam, nu=None
+                      ) -> ca.MX:
         """Σ_k D_kᵀ ∇²(μ_kᵀ h + λ_{k+1}ᵀ f) D_k + Γ_Lᵀ ∇²(μ_Tᵀ h_T) Γ_L (MX, Lm × Lm).
 
         μ_k = 2 Q h(s_k) and μ_T = 2 P h_T(s_L) are the output multipliers (the Gauss–Newton
-        part holds the first-order output terms), λ the rollout's adjoint.
+        part holds the first-order output terms), λ the rollout's adjoint. With state rows,
+        ``nu`` (r, L) are their multipliers at stages 1..L (the previous step QP's): the
+        adjoint then differentiates the Lagrangian J + Σ_k ν_kᵀ GJ s_k, whose curvature through
+        the dynamics the exact Hessian of J alone misses (without it the SQP converged only
+        linearly along an active row).
         """
         ocp = self.ocp
         n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
@@ -169,8 +202,13 @@ class SequentialQP(_InputBox):
         # the adjoint of the rollout: λ_L = 2 J_Tᵀ P h_T, λ_k = 2 J_kᵀ Q h_k + A_kᵀ λ_{k+1}
         lams = [None] * (L + 1)
         lams[L] = 2 * ca.mtimes(JTm.T, ca.mtimes(P, hTm))
+        GJt = None if nu is None else ca.DM(ocp.constraints.GJ.T)
+        if GJt is not None:
+            lams[L] = lams[L] + ca.mtimes(GJt, nu[:, L - 1])
         for k in range(L - 1, 0, -1):
             lams[k] = 2 * ca.mtimes(J_k[k].T, ca.mtimes(Q, Hm[:, k])) + ca.mtimes(A_k[k].T, lams[k + 1])
+            if GJt is not None:
+                lams[k] = lams[k] + ca.mtimes(GJt, nu[:, k - 1])
         Lam = ca.horzcat(*lams[1:])            # λ_1 .. λ_L: the multiplier of stage k is λ_{k+1}
         Mu = 2 * ca.mtimes(Q, Hm)
         Mss, Msw, Mww = stage(Sm[:, :L], Wm, Lam, Mu)
@@ -196,8 +234,8 @@ class SequentialQP(_InputBox):
 
     # ------------------------------------------------------------------ solve
     @staticmethod
-    def _convexify(H: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray
-                   ) -> tuple[np.ndarray, bool]:
+    def _convexify(H: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                   rows: Optional[np.ndarray] = None) -> tuple[np.ndarray, bool]:
         """H itself when positive definite (Cholesky), else a positive definite modification.
 
         The inputs that a bound holds (at it, the gradient pushing outward: lo, hi are the
@@ -206,6 +244,13 @@ class SequentialQP(_InputBox):
         every eigenvalue instead keeps the steps into a bound short (the reflected negative
         curvature), and clipping them to δ sends free directions to the bounds; both took
         several times more steps on the lifted pendulum models.
+
+        ``rows`` (a, L·m): the state rows the last step held active. At a constrained minimum
+        the Hessian of the Lagrangian is positive definite only on their null space, and
+        reflecting its eigenvalues also bends the curvature along the rows (the iteration then
+        converged only linearly); so the free block first gets ρ A_fᵀA_f, the rows' own
+        directions (ρ = 1, 10², 10⁴, 10⁶ relative to the diagonal), which leaves the step along
+        them unchanged once the rows hold (A δW → 0); reflection only if none is enough.
         """
         try:
             np.linalg.cholesky(H)
@@ -217,11 +262,57 @@ class SequentialQP(_InputBox):
         Hm = np.zeros_like(H)
         d = np.abs(np.diag(H))
         Hm[bind, bind] = np.maximum(d[bind], 1e-8 * max(1.0, float(d.max(initial=0.0))))
+        if free.any() and rows is not None:
+            Hf = H[np.ix_(free, free)]
+            Af = rows[:, free]
+            AtA = Af.T @ Af
+            scale = max(1.0, float(np.abs(np.diag(Hf)).max())) / max(1e-300, float(np.diag(AtA).max(initial=0.0)))
+            for rho in (1.0, 1e2, 1e4, 1e6):
+                Ht = Hf + rho * scale * AtA
+                try:
+                    np.linalg.cholesky(Ht)
+                except np.linalg.LinAlgError:
+                    continue
+                Hm[np.ix_(free, free)] = Ht
+                return Hm, True
         if free.any():
             lam, V = np.linalg.eigh(H[np.ix_(free, free)])
             floor = 1e-8 * max(1.0, float(np.abs(lam).max()))
             Hm[np.ix_(free, free)] = (V * np.maximum(np.abs(lam), floor)) @ V.T
         return Hm, True
+
+    def _violation(self, S: np.ndarray) -> float:
+        """Σ_j of each state row's largest violation by the rollout S (buffer of (n, L+1))."""
+        ocp = self.ocp
+        return float(ocp.constraints.violation(S.reshape(ocp.horizon + 1, ocp.n_state)).sum())
+
+    def _filter_accepts(self, merit: float, th: float, merit_t: float, th_t: float,
+                        decrease: float) -> bool:
+        """A trial point the exact-penalty merit rejects, accepted as in a filter line search.
+
+        With the penalty weight far above the objective's scale, a full SQP step that bends
+        the rows by round-off-sized amounts (the rows are linearised) fails Armijo's test on
+        the nonsmooth merit and the steps shrink to nothing (the Maratos effect; measured on
+        the DKRC pendulum with |θ̇| ≤ 4: α = 1/64 for tens of steps). So a trial is also taken
+        when the objective J = merit − soft·θ decreases by Armijo's amount (``decrease``:
+        armijo · α · gᵀδW) while the violation θ stays within max(θ, 1e-6) · (1 + 1e-3), or
+        when the violation falls by a thousandth without J rising more than the penalty saved.
+        """
+        soft = self.ocp.constraints.soft or 0.0
+        J, Jt = merit - soft * th, merit_t - soft * th_t
+        small = max(th, 1e-6) * (1 + 1e-3)
+        if th_t <= small and Jt <= J + min(decrease, 0.0):
+            return True
+        return th > 1e-6 and th_t <= (1 - 1e-3) * th and Jt - J <= soft * (th - th_t)
+
+    def _active_rows(self, Gam: np.ndarray, nu: np.ndarray) -> np.ndarray:
+        """The state rows A (a, L·m) in δW that the last step QP held active (ν > 0)."""
+        ocp = self.ocp
+        con, n, L = ocp.constraints, ocp.n_state, ocp.horizon
+        r = con.n_rows
+        G = Gam.reshape(-1, (L + 1) * n).T  # ((L+1) n, L·m), from CasADi's column-major buffer
+        return np.stack([con.GJ[i % r] @ G[(i // r + 1) * n:(i // r + 2) * n]
+                         for i in np.flatnonzero(nu > 0)])
 
     def solve(self, s0: Any, W_guess: Any = None, max_iterations: int = 50, tol: float = 1e-6,
               armijo: float = 1e-4, min_step: float = 1.0 / 1024) -> OCPSolution:
@@ -257,11 +348,14 @@ class SequentialQP(_InputBox):
         W = np.clip(_input_guess(W_guess, ocp), *self.input_box).ravel(order="C")
         Lm = self._Lm
         zero_step = np.zeros(Lm)
+        constrained = ocp.constraints is not None
         t0 = time.perf_counter()
         ok, status, kkt, step, alpha, n_conv, it = False, "", float("nan"), float("inf"), 1.0, 0, 0
         S = J = None
+        nu = np.zeros(0 if not constrained else ocp.constraints.n_rows * L)
         for it in range(1, max_iterations + 1):
-            S_, H_, g_, J_ = self._data(s0, W)
+            data = self._data(s0, W, nu) if constrained else self._data(s0, W)
+            S_, H_, g_, J_ = data[:4]
             S, J, g = S_.copy(), float(J_[0]), g_.copy()
             H = H_.reshape(Lm, Lm)
             if not (np.isfinite(J) and np.all(np.isfinite(H)) and np.all(np.isfinite(g))):
@@ -270,10 +364,16 @@ class SequentialQP(_InputBox):
             lo, hi = self.lbx - W, self.ubx - W
             kkt = box_qp_residual(np.eye(Lm), g, zero_step, lo, hi)
             if self.hessian == "exact":
-                H, conv = self._convexify(H, g, lo, hi)
+                rows = self._active_rows(data[4], nu) if constrained and np.any(nu > 0) else None
+                H, conv = self._convexify(H, g, lo, hi, rows)
                 n_conv += conv
-            dW = self._qp(H, g, lo, hi)[0].copy()
-            resid = box_qp_residual(H, g, dW, lo, hi)
+            dpen = 0.0
+            if constrained:
+                dW_, r_, dp_, nu_ = self._qp(H, g, lo, hi, S_, data[4])
+                dW, resid, dpen, nu = dW_.copy(), float(r_[0]), float(dp_[0]), nu_.copy()
+            else:
+                dW = self._qp(H, g, lo, hi)[0].copy()
+                resid = box_qp_residual(H, g, dW, lo, hi)
             qp_ok, qp_status = _certify(self._qp.stats(), resid, self.kkt_tol,
                                         bool(np.all(np.isfinite(dW))))
             if not qp_ok:
@@ -286,13 +386,23 @@ class SequentialQP(_InputBox):
                 S, J = St.copy(), float(Jt[0])
                 ok, status, alpha = True, f"converged (step {step:.1e} ≤ tol {tol:g})", 1.0
                 break
-            slope = float(g @ dW)
             alpha = 1.0
+            th = self._violation(S) if constrained else 0.0
+            # with state rows: Armijo on the merit J + ρ Σ violation (J and the objective carry
+            # soft · Σ violation, replaced by ρ's; ρ from the step's multipliers)
+            soft = (ocp.constraints.soft or 0.0) if constrained else 0.0
+            rho = merit_weight(ocp.constraints.soft, nu.reshape(L, -1).sum(axis=0)) if constrained else 0.0
+            slope = float(g @ dW) + (rho * dpen / soft if soft else 0.0)
+            M = J - (soft - rho) * th
             while True:
                 Wt = np.minimum(np.maximum(W + alpha * dW, self.lbx), self.ubx)
                 St, Jt = self._objective(s0, Wt)
                 Jt = float(Jt[0])
-                if np.isfinite(Jt) and Jt <= J + armijo * alpha * min(slope, 0.0) + 1e-12 * (1 + abs(J)):
+                Mt = Jt - (soft - rho) * self._violation(St) if constrained else Jt
+                if np.isfinite(Mt) and Mt <= M + armijo * alpha * min(slope, 0.0) + 1e-12 * (1 + abs(M)):
+                    break
+                if constrained and np.isfinite(Jt) and self._filter_accepts(
+                        J, th, Jt, self._violation(St), armijo * alpha * float(g @ dW)):
                     break
                 alpha *= 0.5
                 if alpha < min_step:
@@ -310,6 +420,7 @@ class SequentialQP(_InputBox):
         return OCPSolution(W=W.reshape(L, m).copy(), S=S.reshape(L + 1, n).copy(),
                            cost=float("nan") if J is None else J, success=ok, status=status,
                            iterations=it, solve_time=elapsed, kkt_residual=kkt,
+                           slack=_slack(ocp, S.reshape(L + 1, n)),
                            extra={"step_norm": step, "convexified": n_conv, "alpha": alpha})
 
     # ------------------------------------------------------------------ protocol

@@ -446,6 +446,7 @@ def evaluate(
     phases: bool = True,
     obs_noise: Any = 0.0,
     obs_seed: int = 0,
+    state_constraints: Optional[tuple[Any, Any]] = None,
 ):
     """Run a controller in the real gymnasium environment, one episode per seed.
 
@@ -464,6 +465,11 @@ def evaluate(
     An input outside ``env.action_bounds`` by more than 1e-9 is counted as a bound violation;
     it is then clipped to the bounds before it is sent, so the env always receives a valid
     action (the recorded ``inputs`` are the clipped ones).
+
+    State constraints G x ≤ h (``state_constraints``, else the controller's published
+    ``state_constraints_``, as the MPCs' ``state_bounds``/``state_constraints`` set it) are
+    measured on the env's own states after each step (not the model's prediction): a state
+    with max_j (G x − h)_j > 1e-9 is a state violation.
 
     Parameters
     ----------
@@ -492,6 +498,10 @@ def evaluate(
     obs_seed : int
         Seeds the noise: episode ``seed`` draws from ``numpy.random.default_rng([obs_seed,
         seed])``, so a run is reproducible and each episode's noise is its own.
+    state_constraints : pair (array_like (r, n), array_like (r,)), optional
+        Rows (G, h), G x ≤ h, to measure the states against (for instance an unconstrained
+        controller against the limits of a constrained one); default the controller's
+        ``state_constraints_`` (None: no rows, zero violations).
 
     Returns
     -------
@@ -499,7 +509,10 @@ def evaluate(
         One row per episode with columns ``seed``, ``start``, ``return`` (sum of env rewards),
         ``success``, ``steps_to_success`` (None where the env has no success criterion or the
         episode failed), ``steps``, ``terminated``, ``truncated``, ``bound_violations``,
-        ``max_violation``, ``phase_steps`` (steps whose input a phase set),
+        ``max_violation``, ``state_violations`` (states after a step outside the state rows),
+        ``max_state_violation`` (the largest max_j (G x − h)_j over those states, 0 inside or
+        without rows), ``max_slack`` (the largest ``last_slack`` the controller reported, NaN
+        when it reports none), ``phase_steps`` (steps whose input a phase set),
         ``solver_failures`` (steps with ``last_success`` False), ``failure_rate``
         (``solver_failures`` over the steps whose input the controller chose), ``failure_statuses`` (``status:count`` of those steps), ``mean_iterations``,
         ``median_solve_ms``, ``max_solve_ms`` and ``final_<state name>`` for each state entry.
@@ -528,13 +541,14 @@ def evaluate(
         steps = check_positive_int(steps, "steps")
     noise = _obs_noise(obs_noise, env.n_state)
     obs_seed = check_positive_int(obs_seed, "obs_seed", minimum=0)
+    state_rows = _state_rows(env, ctrl, state_constraints)
 
     rows, trajectories = [], []
     with warnings.catch_warnings():
         # the controller's own failure warning, once per episode, is folded into one below
         warnings.filterwarnings("ignore", category=SolverFailureWarning)
         calls = _evaluate_episodes(env, ctrl, seeds, start, steps, progress, return_trajectories,
-                                   phases, rows, trajectories, noise, obs_seed)
+                                   phases, rows, trajectories, noise, obs_seed, state_rows)
     df = pd.DataFrame(rows)
     n_steps, n_fail = int(sum(calls)), int(df["solver_failures"].sum())
     if n_steps and n_fail > FAILURE_WARN_RATE * n_steps:
@@ -564,15 +578,37 @@ def _obs_noise(obs_noise: Any, n: int) -> Optional[np.ndarray]:
     return None if not np.any(sd > 0) else sd
 
 
+def _state_rows(env: EnvPreset, ctrl: Any, state_constraints: Any
+                ) -> Optional[tuple[np.ndarray, np.ndarray]]:
+    """The rows (G (r, n), h (r,)) :func:`evaluate` measures: given, else the controller's."""
+    from ..controllers.constraints import constraint_rows
+
+    if state_constraints is None:
+        state_constraints = getattr(ctrl, "state_constraints_", None)
+    if state_constraints is None:
+        return None
+    return constraint_rows(None, state_constraints, env.n_state)
+
+
+def _state_violation(X: np.ndarray, rows: Optional[tuple[np.ndarray, np.ndarray]]
+                     ) -> tuple[int, float]:
+    """(states of X (T, n) outside the rows by more than the tolerance, the largest excess ≥ 0)."""
+    if rows is None or X.shape[0] == 0:
+        return 0, 0.0
+    G, h = rows
+    excess = (X @ G.T - h).max(axis=1)
+    return int(np.sum(excess > _VIOLATION_TOL)), float(max(0.0, excess.max()))
+
+
 def _evaluate_episodes(env, ctrl, seeds, start, steps, progress, return_trajectories, phases,
-                       rows, trajectories, noise=None, obs_seed=0) -> list[int]:
+                       rows, trajectories, noise=None, obs_seed=0, state_rows=None) -> list[int]:
     """:func:`evaluate`'s episode loop: appends one row (and trajectory) per seed; returns the
     number of controller calls of each episode."""
     from tqdm.auto import tqdm
 
     calls = []
     for s in tqdm(seeds, desc=f"evaluate {env.env_id}", disable=not progress):
-        solve_ms, ok_flags, statuses, iters, observed = [], [], [], [], []
+        solve_ms, ok_flags, statuses, iters, observed, slacks = [], [], [], [], [], []
         rng = None if noise is None else np.random.default_rng([obs_seed, s])
 
         def pol(x):
@@ -588,6 +624,7 @@ def _evaluate_episodes(env, ctrl, seeds, start, steps, progress, return_trajecto
             statuses.append(str(getattr(ctrl, "last_status", "")))
             it = getattr(ctrl, "last_iterations", None)
             iters.append(np.nan if it is None else float(it))
+            slacks.append(float(getattr(ctrl, "last_slack", np.nan)))
             return u
 
         if callable(getattr(ctrl, "reset", None)):
@@ -600,6 +637,7 @@ def _evaluate_episodes(env, ctrl, seeds, start, steps, progress, return_trajecto
             success, steps_to = None, None
         fails = Counter(st for st, ok in zip(statuses, ok_flags) if not ok)
         ms = np.asarray(solve_ms)
+        n_state_viol, max_state_viol = _state_violation(X[1:], state_rows)
         row = {
             "seed": s,
             "start": start,
@@ -611,6 +649,9 @@ def _evaluate_episodes(env, ctrl, seeds, start, steps, progress, return_trajecto
             "truncated": out["truncated"],
             "bound_violations": int(np.sum(out["violations"] > _VIOLATION_TOL)),
             "max_violation": float(out["violations"].max()),
+            "state_violations": n_state_viol,
+            "max_state_violation": max_state_viol,
+            "max_slack": float(np.nanmax(slacks)) if np.any(np.isfinite(slacks)) else np.nan,
             "phase_steps": int(sum(bool(p) for p in out["phases"])),
             "solver_failures": int(sum(not ok for ok in ok_flags)),
             "failure_rate": float(sum(not ok for ok in ok_flags) / max(1, len(ok_flags))),

@@ -76,7 +76,7 @@ from .riccati import (
     terminal_dare,
     unstable_modes,
 )
-from .solution import OCPSolution, _check_input_bounds, _input_guess, _refuse_state_bounds
+from .solution import OCPSolution, _check_input_bounds, _input_guess, _slack
 from .condensed_qp import CondensedQP, _propagation
 from .scheduled_qp import ScheduledQP
 from .real_time_iteration import RealTimeIteration

@@ -12,7 +12,8 @@ from ..._validation import ConditioningWarning, SolverError, as_1d
 from .qp import (_COND_PRESTABILISE, _Buffered, _box_residual_mx, _certify, _condition,
                  _prestabilised_answer_mx, _stat_iterations, use_calls)
 from .riccati import solve_dare
-from .solution import OCPSolution, _InputBox, _input_guess, _refuse_state_bounds
+from ..constraints import augment_qp, qp_residual
+from .solution import OCPSolution, _InputBox, _input_guess
 
 if TYPE_CHECKING:  # hints only: a transcription never imports the problem at run time
     from .problem import OptimalControlProblem
@@ -74,6 +75,12 @@ class CondensedQP(_InputBox):
     where H, G and g0 are computed once here; a call computes the gradient and hands the dense
     box QP to the ``conic`` plugin, which is the only work done per sample.
 
+    State rows (``ocp.constraints``, see :mod:`koopctl.controllers.constraints`) become general
+    constraints of the same QP, GJ(Φ_k s0 + Γ_k W + c_k) − ε ≤ h0 (constant matrix, bounds
+    affine in s0), with one slack per row; the answer is then certified by
+    :func:`~koopctl.controllers.constraints.qp_residual` instead of the box-QP residual, and
+    :meth:`slack` gives the slack a plan uses.
+
     Parameters
     ----------
     ocp : OptimalControlProblem
@@ -108,7 +115,6 @@ class CondensedQP(_InputBox):
         if not ocp.is_linear_quadratic:
             raise ValueError("condensed_qp needs affine dynamics and affine cost outputs; use "
                              "real_time_iteration or multiple_shooting for a nonlinear problem")
-        _refuse_state_bounds(ocp, "condensed_qp")
         self.ocp = ocp
         self.solver = solver
         self.kkt_tol = float(kkt_tol)
@@ -154,7 +160,11 @@ class CondensedQP(_InputBox):
         s0m = ca.MX.sym("s0", n)
         Wg = ca.MX.sym("W_guess", m, L)
         box_in, lb, ub = self._box_inputs()
-        if pre is None:
+        self._rows = None
+        if ocp.constraints is not None:
+            w, gm, resid = self._constrained(pre, s0m, Wg, Phi, Gam, cvec, solver, solver_options,
+                                             lb, ub)
+        elif pre is None:
             self._qp = ocp._qp_solver(solver, solver_options, ca.DM(self.H).sparsity())
             gm = ca.mtimes(ca.DM(self.G), s0m) + ca.DM(self.g0)
             Hd = ca.DM(self.H)
@@ -166,7 +176,7 @@ class CondensedQP(_InputBox):
             # v = M ν + N s0 + c_v: the box on v is a (unit lower triangular) linear constraint
             # on ν; the certificate is the box-QP optimality of v with the constraint
             # multipliers as −∇_v J, plus the stationarity of the ν-problem
-            K, Hn, Gn, gn0, Mv, Nv, cv = pre
+            K, Hn, Gn, gn0, Mv, Nv, cv = pre[:7]
             self.K_pre, self.condition_number = K, _condition(Hn)
             Md = ca.DM(Mv)
             self._qp = ocp._qp_solver(solver, solver_options, ca.DM(Hn).sparsity(), Md.sparsity())
@@ -181,6 +191,61 @@ class CondensedQP(_InputBox):
         if not self.condition_number <= _COND_PRESTABILISE:
             _warn_conditioning("the condensed QP's Hessian", self.condition_number, A, Jh, JT, Q,
                                R, P, Gam, prestabilise, "by the DARE gain", stacklevel=5)
+
+    def _constrained(self, pre, s0m, Wg, Phi, Gam, cvec, solver, solver_options, lb, ub):
+        """The QP with the state rows (and their slacks) as general constraints: (w, residual) MX.
+
+        The rows GJ s_k ≤ h0 are affine in the decision variables through the condensing
+        (s_k = Φ_k s0 + Γ_k x + c_k, x = vec(W), or ν when pre-stabilised, whose input box
+        is then a general constraint too); :func:`~koopctl.controllers.constraints.qp_residual`
+        certifies the answer.
+        """
+        ocp = self.ocp
+        con = ocp.constraints
+        n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
+        Lm = L * m
+        if pre is not None:
+            K, Hn, Gn, gn0, Mv, Nv, cv, Phi, Gam, cvec = pre
+            self.K_pre, self.condition_number = K, _condition(Hn)
+            Hx, gx = ca.DM(Hn), ca.mtimes(ca.DM(Gn), s0m) + ca.DM(gn0)
+        else:
+            Hx, gx = ca.DM(self.H), ca.mtimes(ca.DM(self.G), s0m) + ca.DM(self.g0)
+        GJb = np.kron(np.eye(L), con.GJ)
+        Ar = GJb @ Gam[1:].reshape(L * n, Lm)                    # rows in x
+        Br = GJb @ Phi[1:].reshape(L * n, n)                     # ... and in s0
+        br = np.tile(con.h0, L) - GJb @ cvec[1:].ravel()
+        self._rows = (Ar, Br, br)
+        b = ca.DM(br) - ca.mtimes(ca.DM(Br), s0m)
+        if pre is None:
+            aug = augment_qp(con, Hx, gx, ca.DM(Ar), b, L)
+            lbx = ca.vertcat(lb, ca.DM(aug["lbe"]))
+            ubx = ca.vertcat(ub, ca.DM(aug["ube"]))
+            x0 = ca.vertcat(ca.vec(Wg), ca.DM.zeros(aug["ns"]))
+        else:
+            off = ca.mtimes(ca.DM(Nv), s0m) + ca.DM(cv)
+            aug = augment_qp(con, Hx, gx, ca.DM(Ar), b, L, A0=ca.DM(Mv), lba0=lb - off,
+                             uba0=ub - off)
+            lbx = ca.vertcat(ca.DM.ones(Lm) * -np.inf, ca.DM(aug["lbe"]))
+            ubx = ca.vertcat(ca.DM.ones(Lm) * np.inf, ca.DM(aug["ube"]))
+            x0 = ca.DM.zeros(Lm + aug["ns"])
+        Ha, A = ca.DM(aug["h"]), ca.DM(aug["a"])
+        self._qp = ocp._qp_solver(solver, solver_options, Ha.sparsity(), A.sparsity())
+        sol = self._qp(h=Ha, g=aug["g"], a=A, lba=aug["lba"], uba=aug["uba"], lbx=lbx, ubx=ubx,
+                       x0=x0)
+        x = sol["x"]
+        resid = qp_residual(x, Ha, aug["g"], A, aug["lba"], aug["uba"], lbx, ubx, sol["lam_a"],
+                            sol["lam_x"], Lm)
+        w = x[:Lm] if pre is None else ca.mtimes(ca.DM(Mv), x[:Lm]) + off
+        return w, gx, resid
+
+    def slack(self, s0: np.ndarray, w: np.ndarray) -> float:
+        """The largest state-row violation of the plan vec(W) (L·m,) from s0 (n,) (0: inside, or no rows)."""
+        if self._rows is None:
+            return 0.0
+        if self.K_pre is not None:
+            return self.ocp.constraints.slack(self.predict(s0, w))
+        Ar, Br, br = self._rows
+        return float(max(0.0, np.max(Ar @ w + Br @ s0 - br, initial=0.0)))
 
     def _prestabilised(self, A, B, f0, Jh, h0, JT, hT0, Q, R, P, force=False):
         """The QP in ν with v_k = −K s_k + ν_k, K the DARE gain of the stage cost (None if no
@@ -221,7 +286,7 @@ class CondensedQP(_InputBox):
         H = 0.5 * (H + H.T)
         if not force and not _condition(H) < 1e-2 * self.condition_number:
             return None
-        return K, H, G, g0, Mv, Nv, cv
+        return K, H, G, g0, Mv, Nv, cv, Phi, Gam, cvec
 
     def solve_vec(self, s0: np.ndarray, w_guess: np.ndarray):
         """Fast path: (s0 (n,), vec(W) guess) -> (vec(W), success, status, iterations, residual, time)."""
@@ -250,7 +315,7 @@ class CondensedQP(_InputBox):
             w = np.clip(w, self.lbx, self.ubx)
         return OCPSolution(W=w.reshape(ocp.horizon, ocp.n_input), S=self.predict(s0, w),
                            cost=self.cost(s0, w), success=ok, status=status, iterations=it,
-                           solve_time=elapsed, kkt_residual=resid)
+                           solve_time=elapsed, kkt_residual=resid, slack=self.slack(s0, w))
 
     def predict(self, s0: np.ndarray, w: np.ndarray) -> np.ndarray:
         """Predicted states (L + 1, n) for s0 (n,) and vec(W) (L·m,)."""

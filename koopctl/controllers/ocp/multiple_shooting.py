@@ -9,7 +9,8 @@ import numpy as np
 
 from ..._validation import ShapeError, as_1d
 from .qp import NLP_SOLVER_OPTIONS, QP_SOLVER_OPTIONS, _Buffered, _merge, _stat_iterations, _stat_status
-from .solution import OCPSolution, _InputBox, _check_input_bounds, _input_guess
+from .qp import _STAGEWISE_ONLY
+from .solution import OCPSolution, _InputBox, _check_input_bounds, _input_guess, _nlp_rows, _slack
 
 if TYPE_CHECKING:  # hints only: a transcription never imports the problem at run time
     from .problem import OptimalControlProblem
@@ -23,6 +24,10 @@ class MultipleShooting(_InputBox):
     plugin (``"ipopt"``, ``"sqpmethod"``, ``"fatrop"``, ...) solves any problem; a QP plugin
     (``"hpipm"``, ``"osqp"``, ...) can solve a linear-quadratic one (this sparse QP is what
     HPIPM and FATROP are built for; for everything else the condensed QP is faster).
+
+    State rows (``ocp.constraints``) follow the gaps in the constraints, GJ s_k − ε ≤ h0, with
+    one slack variable per row after the states and inputs (not with HPIPM or FATROP, whose
+    stage layout here has no general rows).
 
     Parameters
     ----------
@@ -61,6 +66,17 @@ class MultipleShooting(_InputBox):
         W = ca.horzcat(*Wv)   # inputs × time
         J = ocp.stage_costs()(S, W)
         gaps = ca.vertcat(*[ocp.dynamics(Sv[k], Wv[k]) - Sv[k + 1] for k in range(L)])
+        n_gaps, ns = gaps.numel(), 0
+        lbg, ubg = np.zeros(n_gaps), np.zeros(n_gaps)
+        e_lo = e_hi = np.zeros(0)
+        if ocp.constraints is not None:  # the state rows after the gaps, slacks after x
+            x, J, rows, ns, e_lo, e_hi = _nlp_rows(ocp, x, J, S)
+            gaps = ca.vertcat(gaps, rows[0])
+            lbg, ubg = np.r_[lbg, rows[1]], np.r_[ubg, rows[2]]
+            if solver in _STAGEWISE_ONLY:
+                raise ValueError(f"{solver} takes the stage structure without general state "
+                                 "rows here; use solver='ipopt' (or the condensed QP) for a "
+                                 "problem with state constraints")
         prob = {"x": x, "f": J, "g": gaps}
         if isinstance(solver, str) and ca.has_nlpsol(solver) and solver not in QP_SOLVER_OPTIONS:
             opts = _merge(NLP_SOLVER_OPTIONS.get(solver, {}), solver_options)
@@ -108,10 +124,7 @@ class MultipleShooting(_InputBox):
         if self.variable_bounds:
             box_in = [ca.MX.sym("lbw", m), ca.MX.sym("ubw", m)]
             lo, hi = box_in
-        if ocp.state_bounds is None:
-            slo, shi = np.full(n, -np.inf), np.full(n, np.inf)
-        else:
-            slo, shi = ocp.state_bounds
+        slo, shi = np.full(n, -np.inf), np.full(n, np.inf)  # the state rows are in g
         s0 = ca.MX.sym("s0", n)
         Sg = ca.MX.sym("S_guess", n, L + 1)
         Wg = ca.MX.sym("W_guess", m, L)
@@ -119,22 +132,23 @@ class MultipleShooting(_InputBox):
         lam_x0 = ca.MX.sym("lam_x0", nx)
         lam_g0 = ca.MX.sym("lam_g0", ng)
 
-        x0 = ca.vertcat(ca.vec(ca.vertcat(Sg[:, :L], Wg)), Sg[:, L])
+        x0 = ca.vertcat(ca.vec(ca.vertcat(Sg[:, :L], Wg)), Sg[:, L], ca.DM.zeros(ns))
         lb_stage = ca.vertcat(ca.DM(slo), lo)
         ub_stage = ca.vertcat(ca.DM(shi), hi)
-        lbx = ca.vertcat(s0, lo, ca.repmat(lb_stage, L - 1, 1), ca.DM(slo))
-        ubx = ca.vertcat(s0, hi, ca.repmat(ub_stage, L - 1, 1), ca.DM(shi))
+        lbx = ca.vertcat(s0, lo, ca.repmat(lb_stage, L - 1, 1), ca.DM(slo), ca.DM(e_lo))
+        ubx = ca.vertcat(s0, hi, ca.repmat(ub_stage, L - 1, 1), ca.DM(shi), ca.DM(e_hi))
         if self.kind == "nlp":
-            sol = self._solver(x0=x0, lbx=lbx, ubx=ubx, lbg=0, ubg=0, lam_x0=lam_x0, lam_g0=lam_g0)
+            sol = self._solver(x0=x0, lbx=lbx, ubx=ubx, lbg=ca.DM(lbg), ubg=ca.DM(ubg),
+                               lam_x0=lam_x0, lam_g0=lam_g0)
             cost, lam_g = sol["f"], sol["lam_g"]
-        else:  # gaps = A x + b = 0; objective ½xᵀHx + gᵀx + J(0), g = ∇J(0)
+        else:  # g = A x + b within [lbg, ubg]; objective ½xᵀHx + gᵀx + J(0), g = ∇J(0)
             Hn, gn, Jn, An, bn = self._qp_data
-            sol = self._solver(h=Hn, g=gn, a=An, lba=-bn, uba=-bn, lbx=lbx, ubx=ubx, x0=x0,
-                               lam_x0=lam_x0, lam_a0=lam_g0)
+            sol = self._solver(h=Hn, g=gn, a=An, lba=ca.DM(lbg) - bn, uba=ca.DM(ubg) - bn,
+                               lbx=lbx, ubx=ubx, x0=x0, lam_x0=lam_x0, lam_a0=lam_g0)
             cost, lam_g = sol["cost"] + Jn, sol["lam_a"]
         xs = sol["x"]
         SW = ca.reshape(xs[: L * (n + m)], n + m, L)
-        S_out = ca.horzcat(SW[:n, :], xs[L * (n + m):])
+        S_out = ca.horzcat(SW[:n, :], xs[L * (n + m):L * (n + m) + n])
         W_out = SW[n:, :]
         self.function = ca.Function(
             "multiple_shooting", [s0, Sg, Wg, lam_x0, lam_g0] + box_in,
@@ -179,4 +193,5 @@ class MultipleShooting(_InputBox):
             W=W, S=S, cost=float(cost[0]),
             success=ok, status=status, iterations=_stat_iterations(stats),
             solve_time=elapsed, extra={"multipliers": (lx.copy(), lg.copy())},
+            slack=_slack(ocp, S),
         )

@@ -8,6 +8,7 @@ import casadi as ca
 import numpy as np
 
 from ..._validation import ShapeError, as_1d, as_square, check_bounds, check_positive_int, check_psd
+from ..constraints import DEFAULT_SOFT, StateConstraints, constraint_rows
 from .condensed_qp import CondensedQP
 from .multiple_shooting import MultipleShooting
 from .qp import QP_SOLVER_OPTIONS, _STAGEWISE_ONLY, _Buffered, _merge, available_qp_solvers, use_calls
@@ -21,7 +22,8 @@ class OptimalControlProblem:
     """A finite-horizon optimal control problem with box input bounds.
 
     minimise Σ_{k<L} h(s_k)ᵀQh(s_k) + w_kᵀRw_k + h_T(s_L)ᵀPh_T(s_L) subject to
-    s_{k+1} = f(s_k, w_k), s_0 = ŝ, w_lo ≤ w_k ≤ w_hi and optional state bounds on s_1..s_L.
+    s_{k+1} = f(s_k, w_k), s_0 = ŝ, w_lo ≤ w_k ≤ w_hi and optional state rows G c(s_k) ≤ h
+    on s_1..s_L (with an exact-penalty slack unless ``soft=None``).
 
     Parameters
     ----------
@@ -48,18 +50,27 @@ class OptimalControlProblem:
         ``h_T(s) -> y_T``; default ``s − equilibrium``. Only with an array ``terminal_weight``.
     input_bounds : pair of array_like ((m,), (m,)), optional
         ``(w_lo, w_hi)``; infinite entries leave a side free. Default unbounded.
-    state_bounds : pair of array_like ((n,), (n,)), optional
-        Bounds on s_1 .. s_L. Only :meth:`multiple_shooting` imposes them; the condensed QP,
-        the real-time iteration and single shooting refuse a problem that has them
-        (``ValueError`` naming the transcription) rather than ignore them.
+    state_bounds : pair of array_like ((q,), (q,)), optional
+        Bounds lo ≤ c(s_k) ≤ hi on the constraint output at stages 1 .. L (±inf: no bound).
     equilibrium : array_like, (n,), optional
         The state the default outputs and the DARE refer to; default zeros.
+    state_constraints : pair (array_like (r, q), array_like (r,)), optional
+        General rows G c(s_k) ≤ h at stages 1 .. L (with ``state_bounds``, one set of rows).
+    constraint_output : casadi.Function, optional
+        ``c(s) -> y`` (q, 1), affine in s, that the state rows constrain; default c(s) = s.
+    soft : float or None
+        Weight of the exact L1 penalty on one slack per row (default
+        :data:`~koopctl.controllers.constraints.DEFAULT_SOFT`): hard rows that never make a
+        problem infeasible; see :mod:`koopctl.controllers.constraints`. None: hard rows without
+        slack (an infeasible problem is a failed solve). Every transcription imposes the rows.
 
     Attributes
     ----------
     n_state, n_input, horizon : int
     Q, R, P : ndarray
     input_bounds : tuple of ndarray
+    constraints : StateConstraints or None
+        The state rows (see :mod:`koopctl.controllers.constraints`).
     dare : DareSolution or None
         The DARE solution when ``terminal_weight="dare"``.
     is_linear_quadratic : bool
@@ -88,6 +99,9 @@ class OptimalControlProblem:
         input_bounds: Optional[tuple[Any, Any]] = None,
         state_bounds: Optional[tuple[Any, Any]] = None,
         equilibrium: Any = None,
+        state_constraints: Optional[tuple[Any, Any]] = None,
+        constraint_output: Optional[ca.Function] = None,
+        soft: Optional[float] = DEFAULT_SOFT,
     ) -> None:
         if not isinstance(dynamics, ca.Function):
             raise TypeError(f"dynamics must be a casadi.Function, got {type(dynamics).__name__}")
@@ -124,7 +138,10 @@ class OptimalControlProblem:
             self.input_bounds = (np.full(m, -np.inf), np.full(m, np.inf))
         else:
             self.input_bounds = check_bounds(input_bounds, m, "input_bounds")
-        self.state_bounds = None if state_bounds is None else check_bounds(state_bounds, n, "state_bounds")
+        self.constraints = self._state_constraints(state_bounds, state_constraints,
+                                                   constraint_output, soft)
+        self.state_bounds = (None if state_bounds is None else
+                             check_bounds(state_bounds, self._constraint_width, "state_bounds"))
 
         self.dare: Optional[DareSolution] = None
         if isinstance(terminal_weight, str):
@@ -158,6 +175,20 @@ class OptimalControlProblem:
         )
 
     # ------------------------------------------------------------------ internals
+    def _state_constraints(self, state_bounds, state_constraints, constraint_output, soft
+                           ) -> Optional[StateConstraints]:
+        """The rows G c(s) ≤ h of ``state_bounds`` and ``state_constraints`` (None if neither)."""
+        if constraint_output is None:  # c(s) = s
+            sy = ca.SX.sym("s", self.n_state)
+            out = ca.Function("constraint_output", [sy], [sy], ["s"], ["y"])
+        else:
+            out = self._output(constraint_output, "constraint_output")
+        self._constraint_width = out.size1_out(0)
+        rows = constraint_rows(state_bounds, state_constraints, self._constraint_width)
+        if rows is None:
+            return None
+        return StateConstraints.from_output(out, rows[0], rows[1], soft)
+
     def _output(self, fun: Optional[ca.Function], name: str) -> ca.Function:
         n = self.n_state
         if fun is None:

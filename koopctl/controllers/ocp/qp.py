@@ -13,6 +13,8 @@ from typing import Any, Optional
 import casadi as ca
 import numpy as np
 
+from ..constraints import augment_qp, merit_weight, qp_residual
+
 #: Default options per QP plugin (merged under the user's ``solver_options``). Tolerances are
 #: tightened where the plugin's defaults are loose, as measured here on the condensed pendulum
 #: QPs: OSQP's 1e-3 gave box-QP residuals up to 1e-3 and PROXQP's up to 3e-2; DAQP at its default
@@ -195,3 +197,34 @@ def _condition(H: np.ndarray) -> float:
 def available_qp_solvers() -> list[str]:
     """QP plugins of :data:`QP_SOLVER_OPTIONS` that this CasADi build can load."""
     return [p for p in QP_SOLVER_OPTIONS if ca.has_conic(p)]
+
+
+def _constrained_step(ocp, H, g, Gam, S_base, lbx, ubx, S_lin, make_qp):
+    """The step QP in δW of a linearised problem with the state rows (RTI and SQP).
+
+    With the predicted states vec(S) = S_base + Γ δW (S_base ((L+1) n, 1): the linearisation
+    plan plus the free response), the rows GJ s_k ≤ h0 (k = 1..L) are affine in δW; the QP is
+    augmented by the slacks (:func:`~koopctl.controllers.constraints.augment_qp`) and solved by
+    the plugin ``make_qp(h_sparsity, a_sparsity)`` builds. Returns a dict of MX: ``dW``, the
+    certificate ``resid``, ``pen_qp`` (soft Σε of the step), ``pen_lin`` (the penalty at the
+    plan S_lin (n, L+1)), ``lam_rows`` (the rows' multipliers, stage by stage), ``rho`` (the
+    line search's merit weight, :func:`~koopctl.controllers.constraints.merit_weight`), and
+    the plugin ``qp``.
+    """
+    con = ocp.constraints
+    L, m = ocp.horizon, ocp.n_input
+    Lm = L * m
+    Ar, br = con.condensed_rows(Gam, S_base, L)
+    aug = augment_qp(con, H, g, Ar, br, L)
+    qp = make_qp(aug["h"].sparsity(), aug["a"].sparsity())
+    lbx_a = ca.vertcat(lbx, ca.DM(aug["lbe"]))
+    ubx_a = ca.vertcat(ubx, ca.DM(aug["ube"]))
+    sol = qp(h=aug["h"], g=aug["g"], a=aug["a"], lba=aug["lba"], uba=aug["uba"],
+             lbx=lbx_a, ubx=ubx_a, x0=ca.DM.zeros(Lm + aug["ns"]))
+    x = sol["x"]
+    resid = qp_residual(x, aug["h"], aug["g"], aug["a"], aug["lba"], aug["uba"], lbx_a, ubx_a,
+                        sol["lam_a"], sol["lam_x"], Lm)
+    pen_qp = con.soft * ca.sum1(x[Lm:]) if aug["ns"] else ca.MX(0)
+    row_sums = ca.sum2(ca.reshape(sol["lam_a"], con.n_rows, L))
+    return {"dW": x[:Lm], "resid": resid, "pen_qp": pen_qp, "pen_lin": con.penalty(S_lin),
+            "lam_rows": sol["lam_a"], "rho": merit_weight(con.soft, row_sums), "qp": qp}

@@ -8,8 +8,8 @@ import casadi as ca
 import numpy as np
 
 from ..._validation import ShapeError, as_1d
-from .qp import _Buffered, _certify, _stat_iterations, box_qp_residual, use_calls
-from .solution import OCPSolution, _InputBox, _refuse_state_bounds
+from .qp import _Buffered, _certify, _constrained_step, _stat_iterations, box_qp_residual, use_calls
+from .solution import OCPSolution, _InputBox, _slack
 
 if TYPE_CHECKING:  # hints only: a transcription never imports the problem at run time
     from .problem import OptimalControlProblem
@@ -35,6 +35,15 @@ class RealTimeIteration(_InputBox):
       the linearisation where the model is meaningful.
     - ``shooting="multiple"``: S̄ is given (the shifted predicted states), and the gaps
       d_k = f(s̄_k, w̄_k) − s̄_{k+1} and δs_0 = s0 − s̄_0 enter the QP, as in acados.
+
+    State rows (``ocp.constraints``) are linearised with the states, GJ(s̄_k + δs_k) − ε ≤ h0,
+    general constraints of the same step QP with one slack per row; the Function then has four
+    more outputs, ``kkt_residual`` (:func:`~koopctl.controllers.constraints.qp_residual`),
+    ``penalty_change`` (the step's change of soft · Σ slack), ``merit_weight`` (ρ of
+    :func:`~koopctl.controllers.constraints.merit_weight`, from the step's multipliers) and
+    ``violation_lin`` (Σ_j row j's largest violation at the plan). ``cost`` and ``objective``
+    are the exact-penalty J + soft · Σ_j (row j's largest violation); the line search is
+    Armijo's on the merit J + ρ · Σ_j (the same).
 
     Parameters
     ----------
@@ -64,7 +73,6 @@ class RealTimeIteration(_InputBox):
                  shooting: str = "single", variable_bounds: bool = False) -> None:
         if shooting not in ("single", "multiple"):
             raise ValueError(f"shooting must be 'single' or 'multiple', got {shooting!r}")
-        _refuse_state_bounds(ocp, "real_time_iteration")
         self.ocp = ocp
         self.solver = solver
         self.kkt_tol = float(kkt_tol)
@@ -72,7 +80,6 @@ class RealTimeIteration(_InputBox):
         n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
         data = ocp._rti_data_function(shooting)
         self._data = data
-        self._qp = ocp._qp_solver(solver, solver_options, ca.Sparsity.dense(L * m, L * m))
         self._init_input_box(ocp, variable_bounds)
 
         s0m = ca.MX.sym("s0", n)
@@ -83,22 +90,40 @@ class RealTimeIteration(_InputBox):
         Sl, Hm, gm, Gm, cm, J0m = data(*ins)
         ins = ins + box_in
         wv = ca.vec(Wm)
-        sol = self._qp(h=Hm, g=gm, lbx=lb - wv, ubx=ub - wv,
-                       x0=ca.DM.zeros(L * m))
-        dW = sol["x"]
+        extra_out, extra_names = [], []
+        if ocp.constraints is None:
+            self._qp = ocp._qp_solver(solver, solver_options, ca.Sparsity.dense(L * m, L * m))
+            sol = self._qp(h=Hm, g=gm, lbx=lb - wv, ubx=ub - wv, x0=ca.DM.zeros(L * m))
+            dW = sol["x"]
+            cost_model = J0m + 0.5 * ca.bilin(Hm, dW, dW) + ca.dot(gm, dW)
+        else:
+            step = _constrained_step(
+                ocp, Hm, gm, Gm, ca.vec(Sl) + cm, lb - wv, ub - wv, Sl,
+                lambda h_sp, a_sp: ocp._qp_solver(solver, solver_options, h_sp, a_sp))
+            self._qp, dW, resid = step["qp"], step["dW"], step["resid"]
+            pen_qp, pen_lin = step["pen_qp"], step["pen_lin"]
+            cost_model = J0m + 0.5 * ca.bilin(Hm, dW, dW) + ca.dot(gm, dW) + pen_qp
+            J0m = J0m + pen_lin  # the merit J + penalty at the linearisation plan
+            v_lin = pen_lin / ocp.constraints.soft if ocp.constraints.soft else ca.MX(0)
+            extra_out = [resid, pen_qp - pen_lin, step["rho"], v_lin]
+            extra_names = ["kkt_residual", "penalty_change", "merit_weight", "violation_lin"]
         dS = cm + ca.mtimes(Gm, dW)
         S_new = Sl + ca.reshape(dS, n, L + 1)
         W_new = Wm + ca.reshape(dW, m, L)
-        cost_model = J0m + 0.5 * ca.bilin(Hm, dW, dW) + ca.dot(gm, dW)
         self.function = ca.Function(
-            "rti", ins, [S_new, W_new, Hm, gm, dW, cost_model, J0m],
-            [x.name() for x in ins], ["S", "W", "H", "g", "dW", "cost_model", "cost_lin"],
+            "rti", ins, [S_new, W_new, Hm, gm, dW, cost_model, J0m] + extra_out,
+            [x.name() for x in ins], ["S", "W", "H", "g", "dW", "cost_model", "cost_lin"]
+            + extra_names,
         )
         self._call = _Buffered(self.function)
         self._Lm = L * m
-        # the exact single-shooting objective, for the line search: (s0, W) -> (S, J)
+        # the exact single-shooting objective, for the line search: (s0, W) -> (S, J) (with
+        # state rows: the merit J + soft · Σ_j max violation)
         Sroll = ca.horzcat(s0m, ocp.dynamics.mapaccum(L)(s0m, Wm))
-        self.objective = ca.Function("objective", [s0m, Wm], [Sroll, ocp.stage_costs()(Sroll, Wm)],
+        Jroll = ocp.stage_costs()(Sroll, Wm)
+        if ocp.constraints is not None:
+            Jroll = Jroll + ocp.constraints.penalty(Sroll)
+        self.objective = ca.Function("objective", [s0m, Wm], [Sroll, Jroll],
                                      ["s0", "W"], ["S", "cost"])
         self._objective = _Buffered(self.objective)
 
@@ -142,10 +167,20 @@ class RealTimeIteration(_InputBox):
         else:
             args = (s0, W_lin)
         t0 = time.perf_counter()
-        S, W, H, g, dW, cost, cost_lin = self._call(*args, *self._box_args())
+        out = self._call(*args, *self._box_args())
+        S, W, H, g, dW, cost, cost_lin = out[:7]
         stats = self._call.stats()
         wl = W_lin.ravel()
-        resid = box_qp_residual(H.reshape(self._Lm, self._Lm), g, dW, self.lbx - wl, self.ubx - wl)
+        con = ocp.constraints
+        rho = soft = 0.0
+        if con is None:
+            resid = box_qp_residual(H.reshape(self._Lm, self._Lm), g, dW, self.lbx - wl,
+                                    self.ubx - wl)
+            dpen = 0.0
+        else:  # the general-constraint certificate, and the merit J + ρ Σ violation (merit_weight)
+            resid, dpen, rho, v_lin = (float(out[k][0]) for k in (7, 8, 9, 10))
+            soft = con.soft or 0.0
+            dpen = rho * ((dpen / soft if soft else 0.0))
         finite = bool(np.all(np.isfinite(S)) and np.all(np.isfinite(W)))
         ok, status = _certify(stats, resid, self.kkt_tol, finite)
         alpha = 1.0
@@ -153,15 +188,20 @@ class RealTimeIteration(_InputBox):
         cost_out = float(cost[0])
         Sn = Wn = None
         if ok and line_search:
-            slope = float(g @ dW)
+            slope = float(g @ dW) + dpen
             dWm = dW.reshape(L, m)
+            # with state rows: Armijo on the merit J + ρ Σ violation (J_lin and the objective
+            # carry soft · Σ violation, replaced here by ρ's)
+            M_lin = J_lin if con is None else J_lin - (soft - rho) * v_lin
             while True:
                 Wt = np.clip(W_lin + alpha * dWm, *self.input_box)
                 St, Jt = self._objective(s0, Wt)
                 Jt = float(Jt[0])
+                Mt = Jt if con is None else Jt - (soft - rho) * float(
+                    con.violation(St.reshape(L + 1, n)).sum())
                 # Armijo's condition, with room for round-off between the two evaluations of J
-                if np.isfinite(Jt) and Jt <= (J_lin + armijo * alpha * min(slope, 0.0)
-                                              + 1e-9 * (1.0 + abs(J_lin))):
+                if np.isfinite(Mt) and Mt <= (M_lin + armijo * alpha * min(slope, 0.0)
+                                              + 1e-9 * (1.0 + abs(M_lin))):
                     Wn, Sn, cost_out = Wt, St.reshape(L + 1, n).copy(), Jt
                     break
                 alpha *= 0.5
@@ -179,20 +219,21 @@ class RealTimeIteration(_InputBox):
             cost_out = J_lin
         return OCPSolution(W=Wn, S=Sn, cost=cost_out, success=ok, status=status,
                            iterations=_stat_iterations(stats), solve_time=elapsed,
-                           kkt_residual=resid,
+                           kkt_residual=resid, slack=_slack(ocp, Sn),
                            extra={"step_norm": float(alpha * np.max(np.abs(dW), initial=0.0)),
                                   "alpha": alpha, "cost_lin": J_lin})
 
     def line_search_function(self, k: int = 0) -> ca.Function:
         """:meth:`step`'s Armijo backtracking (its defaults) as nested CasADi switches.
 
-        ``search(s0, W_lin, dW, J_lin, slope) -> [vec(W); vec(S); found]`` tries α = 2^-k, 2^-k-1,
+        ``search(s0, W_lin, dW, J_lin, slope, merit_weight) -> [vec(W); vec(S); found]`` tries α = 2^-k, 2^-k-1,
         ... ≥ 1/64 (the step's ``min_step``; ``armijo`` = 1e-4): W = clip(W_lin + α dW), S its
         rollout and J its exact objective (:attr:`objective`), accepted when J is finite and
         J ≤ J_lin + armijo α slope + 1e-9 (1 + |J_lin|). Each smaller α is a branch of a switch,
         evaluated only when the larger one was refused (each branch is a Function of the search's
         own inputs, so nothing before the search is evaluated again). Used by the controllers'
-        one-Function sample (compiled and exported steps).
+        one-Function sample (compiled and exported steps). With state rows J is :meth:`step`'s
+        merit J + ρ Σ violation, ρ = ``merit_weight`` (an unused input without rows).
         """
         armijo, min_step = 1e-4, 1.0 / 64   # step()'s defaults
         ocp = self.ocp
@@ -203,13 +244,17 @@ class RealTimeIteration(_InputBox):
         dW = ca.MX.sym("dW", L * m)
         J_lin = ca.MX.sym("J_lin")
         slope = ca.MX.sym("slope")
-        ins = [s0, Wl, dW, J_lin, slope]
+        rho = ca.MX.sym("merit_weight")
+        ins = [s0, Wl, dW, J_lin, slope, rho]
         alpha = 0.5 ** k
         if alpha < min_step:
             return ca.Function(f"line_search_{k}", ins, [ca.vertcat(ca.vec(Wl), ca.DM.zeros(n_s * (L + 1)), 0)])
         Wt = ca.fmin(ca.fmax(Wl + alpha * ca.reshape(dW, m, L), ca.repmat(ca.DM(lo), 1, L)),
                      ca.repmat(ca.DM(hi), 1, L))
         St, Jt = self.objective(s0, Wt)
+        con = ocp.constraints
+        if con is not None and con.soft:  # the merit J + ρ Σ violation (objective carries soft's)
+            Jt = Jt - (con.soft - rho) * con.penalty(St) / con.soft
         accept = ca.logic_and(Jt - Jt == 0,
                               Jt <= J_lin + armijo * alpha * slope + 1e-9 * (1 + ca.fabs(J_lin)))
         Wts, Sts = ca.MX.sym("W_trial", m, L), ca.MX.sym("S_trial", n_s, L + 1)

@@ -11,7 +11,8 @@ from ..._validation import ShapeError, as_1d
 from .condensed_qp import _propagation, _warn_conditioning
 from .qp import (_COND_PRESTABILISE, _Buffered, _box_residual_mx, _certify, _condition,
                  _prestabilised_answer_mx, _stat_iterations, use_calls)
-from .solution import OCPSolution, _InputBox, _input_guess, _refuse_state_bounds
+from ..constraints import augment_qp, qp_residual
+from .solution import OCPSolution, _InputBox, _input_guess, _slack
 
 if TYPE_CHECKING:  # hints only: a transcription never imports the problem at run time
     from .problem import OptimalControlProblem
@@ -50,6 +51,10 @@ class ScheduledQP(_InputBox):
     number at least 100-fold; otherwise, or with ``prestabilise=False``, a
     :class:`~koopctl.ConditioningWarning` names the longest well-conditioned horizon. A
     pre-stabilised call costs a Riccati recursion of the lifted width more (O(L n³)).
+
+    State rows (``ocp.constraints``) are general constraints of the same QP, their blocks
+    GJ A^(k−1−j) B_j picked out of one product with the schedule's input matrices, with one
+    slack per row, certified by :func:`~koopctl.controllers.constraints.qp_residual`.
 
     Parameters
     ----------
@@ -92,7 +97,6 @@ class ScheduledQP(_InputBox):
                  variable_bounds: bool = False, prestabilise: Union[str, bool] = "auto") -> None:
         if prestabilise not in ("auto", True, False):
             raise ValueError(f"prestabilise must be 'auto', True or False, got {prestabilise!r}")
-        _refuse_state_bounds(ocp, "scheduled_qp")
         s, w = ocp._s, ocp._w
         f = ocp._f_expr
         Bs = ca.jacobian(f, w)
@@ -174,8 +178,8 @@ class ScheduledQP(_InputBox):
         self.condition_number = _condition(np.array(data(*goal)[0]))
         self.prestabilised = False
         pre = None
-        if prestabilise is True or (prestabilise == "auto"
-                                    and not self.condition_number <= _COND_PRESTABILISE):
+        if ocp.constraints is None and (prestabilise is True or (
+                prestabilise == "auto" and not self.condition_number <= _COND_PRESTABILISE)):
             pre = self._riccati_data(A, f0, Jh, h0, JT, hT0, Bfun)
             cond = _condition(np.array(pre(*goal)[0]))
             if prestabilise is True or cond < 1e-2 * self.condition_number:
@@ -189,7 +193,12 @@ class ScheduledQP(_InputBox):
         Sm = ca.MX.sym("S_schedule", n, L)
         Wg = ca.MX.sym("W_guess", m, L)
         box_in, lb, ub = self._box_inputs()
-        if pre is None:
+        if ocp.constraints is not None:  # the rows in the same QP (not pre-stabilised)
+            Hm, gm, cm, Bm = data(s0m, Sm)
+            wv, resid = self._constrained(s0m, Hm, gm, Bm, Wg, Apow, c, solver, solver_options,
+                                          lb, ub)
+            cost = 0.5 * ca.bilin(Hm, wv, wv) + ca.dot(gm, wv) + cm
+        elif pre is None:
             self._qp = ocp._qp_solver(solver, solver_options, ca.Sparsity.dense(Lm, Lm))
             Hm, gm, cm, Bm = data(s0m, Sm)
             sol = self._qp(h=Hm, g=gm, lbx=lb, ubx=ub, x0=ca.vec(Wg))
@@ -270,6 +279,43 @@ class ScheduledQP(_InputBox):
         g = g + 2 * ca.mtimes(RM.T, offv)
         return ca.Function("scheduled_qp_riccati_data", [s0, Sb], [0.5 * (H + H.T), g, Mv, offv, Bk])
 
+    def _constrained(self, s0m, Hm, gm, Bm, Wg, Apow, c, solver, solver_options, lb, ub):
+        """The QP with the state rows GJ s_k ≤ h0 (k = 1..L) and their slacks: (w, residual) MX.
+
+        The rows in W are the Markov blocks GJ A^(k−1−j) B_j of the schedule's input matrices,
+        picked out of one product as for the cost outputs; the answer is certified by
+        :func:`~koopctl.controllers.constraints.qp_residual`.
+        """
+        ocp = self.ocp
+        con = ocp.constraints
+        n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
+        r, Lm = con.n_rows, L * m
+        Mstack = np.vstack([con.GJ @ Apow[q] for q in range(L)])   # L r × n
+        MB = ca.mtimes(ca.DM(Mstack), Bm)                          # L r × L m
+        rows = L * r
+        idx = np.full((rows, Lm), rows * Lm, dtype=np.int64)      # default: an appended zero
+        for k in range(1, L + 1):
+            for j in range(k):
+                q = k - 1 - j
+                for rr in range(r):
+                    for cc in range(m):
+                        idx[(k - 1) * r + rr, j * m + cc] = (j * m + cc) * rows + q * r + rr
+        flat = ca.vertcat(ca.vec(MB), ca.MX.zeros(1, 1))
+        Ar = ca.reshape(flat[idx.ravel(order="F").tolist()], rows, Lm)
+        Fc = np.vstack([con.GJ @ Apow[k] for k in range(1, L + 1)])
+        fc = np.concatenate([con.GJ @ c[k] for k in range(1, L + 1)])
+        b = ca.DM(np.tile(con.h0, L) - fc) - ca.mtimes(ca.DM(Fc), s0m)
+        aug = augment_qp(con, Hm, gm, Ar, b, L)
+        self._qp = ocp._qp_solver(solver, solver_options, aug["h"].sparsity(), aug["a"].sparsity())
+        lbx = ca.vertcat(lb, ca.DM(aug["lbe"]))
+        ubx = ca.vertcat(ub, ca.DM(aug["ube"]))
+        sol = self._qp(h=aug["h"], g=aug["g"], a=aug["a"], lba=aug["lba"], uba=aug["uba"],
+                       lbx=lbx, ubx=ubx, x0=ca.vertcat(ca.vec(Wg), ca.DM.zeros(aug["ns"])))
+        x = sol["x"]
+        resid = qp_residual(x, aug["h"], aug["g"], aug["a"], aug["lba"], aug["uba"], lbx, ubx,
+                            sol["lam_a"], sol["lam_x"], Lm)
+        return x[:Lm], resid
+
     def solve(self, s0: Any, S_schedule: Any, W_guess: Any = None) -> OCPSolution:
         """Solve from s0 (n,) with input matrices at the schedule S_schedule (L, n), rows s̄_0 .. s̄_{L−1}.
 
@@ -295,9 +341,10 @@ class ScheduledQP(_InputBox):
         W = W.reshape(L, m).copy()
         if ok:
             W = np.clip(W, *self.input_box)
-        return OCPSolution(W=W, S=S.reshape(L + 1, n).copy(), cost=float(cost[0]), success=ok,
+        S = S.reshape(L + 1, n).copy()
+        return OCPSolution(W=W, S=S, cost=float(cost[0]), success=ok,
                            status=status, iterations=_stat_iterations(stats), solve_time=elapsed,
-                           kkt_residual=resid)
+                           kkt_residual=resid, slack=_slack(ocp, S))
 
     # ------------------------------------------------------------------ protocol
     def sample_functions(self) -> dict[str, ca.Function]:

@@ -9,7 +9,7 @@ import numpy as np
 
 from ..._validation import as_1d
 from .qp import NLP_SOLVER_OPTIONS, _Buffered, _merge, _stat_iterations, _stat_status
-from .solution import OCPSolution, _InputBox, _check_input_bounds, _input_guess, _refuse_state_bounds
+from .solution import OCPSolution, _InputBox, _check_input_bounds, _input_guess, _nlp_rows, _slack
 
 if TYPE_CHECKING:  # hints only: a transcription never imports the problem at run time
     from .problem import OptimalControlProblem
@@ -26,6 +26,9 @@ class SingleShooting(_InputBox):
     in 9–11 iterations (0.3–0.4 s CPU) per sample after the first. IPOPT's limited-memory
     Hessian (``{"ipopt": {"hessian_approximation": "limited-memory"}}``) took about 40
     iterations for the same time and sometimes hit the iteration limit.
+
+    State rows (``ocp.constraints``) are NLP constraints on the rollout, GJ s_k − ε ≤ h0, with
+    one slack variable per row (cost soft · Σε + ½μ Σε²).
 
     Parameters
     ----------
@@ -52,7 +55,6 @@ class SingleShooting(_InputBox):
                  variable_bounds: bool = False) -> None:
         if not (isinstance(solver, str) and ca.has_nlpsol(solver)):
             raise ValueError(f"unknown or unavailable NLP plugin {solver!r}")
-        _refuse_state_bounds(ocp, "single_shooting")
         self.ocp = ocp
         self.solver = solver
         self.bound_tol = float(bound_tol)
@@ -64,14 +66,22 @@ class SingleShooting(_InputBox):
         J = ocp.stage_costs()(S, Wv)
         opts = _merge(NLP_SOLVER_OPTIONS.get(solver, {}), solver_options)
         opts.setdefault("error_on_fail", False)
-        self._solver = ca.nlpsol("ss", solver, {"x": ca.vec(Wv), "p": s0, "f": J}, opts)
+        xv, prob, lbg, ubg, ns = ca.vec(Wv), {"p": s0, "f": J}, [], [], 0
+        e_lo = e_hi = np.zeros(0)
+        if ocp.constraints is not None:  # rows on the rollout, with their slacks
+            xv, prob["f"], rows, ns, e_lo, e_hi = _nlp_rows(ocp, xv, J, S)
+            prob["g"], lbg, ubg = rows[0], rows[1], rows[2]
+        prob["x"] = xv
+        self._solver = ca.nlpsol("ss", solver, prob, opts)
         self._roll = ca.Function("rollout", [s0, Wv], [S])
         self._init_input_box(ocp, variable_bounds)
         box_in, lb, ub = self._box_inputs()
         s0m = ca.MX.sym("s0", n)
         Wg = ca.MX.sym("W_guess", m, L)
-        sol = self._solver(x0=ca.vec(Wg), p=s0m, lbx=lb, ubx=ub)
-        Wo = ca.reshape(sol["x"], m, L)
+        kw = {"lbg": ca.DM(lbg), "ubg": ca.DM(ubg)} if ocp.constraints is not None else {}
+        sol = self._solver(x0=ca.vertcat(ca.vec(Wg), ca.DM.zeros(ns)), p=s0m,
+                           lbx=ca.vertcat(lb, ca.DM(e_lo)), ubx=ca.vertcat(ub, ca.DM(e_hi)), **kw)
+        Wo = ca.reshape(sol["x"][:L * m], m, L)
         self.function = ca.Function("single_shooting", [s0m, Wg] + box_in,
                                     [self._roll(s0m, Wo), Wo, sol["f"]],
                                     ["s0", "W_guess"] + [b.name() for b in box_in], ["S", "W", "cost"])
@@ -99,4 +109,5 @@ class SingleShooting(_InputBox):
             W, ocp, bool(stats.get("success", False)) and bool(np.all(np.isfinite(W))),
             _stat_status(stats), self.bound_tol, self.input_box)
         return OCPSolution(W=W, S=S, cost=float(cost[0]), success=ok, status=status,
-                           iterations=_stat_iterations(stats), solve_time=elapsed)
+                           iterations=_stat_iterations(stats), solve_time=elapsed,
+                           slack=_slack(ocp, S))

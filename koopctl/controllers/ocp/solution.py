@@ -4,6 +4,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
+import casadi as ca
 import numpy as np
 
 from ..._validation import ShapeError, check_bounds
@@ -33,7 +34,12 @@ class OCPSolution:
     solve_time : float
         Wall time of the solver call, seconds.
     kkt_residual : float
-        :func:`box_qp_residual` of the QP answer (NaN for NLP solves).
+        :func:`box_qp_residual` of the QP answer (NaN for NLP solves); with state rows the
+        certificate of the QP with general constraints
+        (:func:`~koopctl.controllers.constraints.qp_residual`).
+    slack : float
+        The largest violation of the state rows by the predicted states S (0 when they hold or
+        there are none): the slack the plan uses.
     extra : dict
         Multipliers for warm starts and other solver-specific data.
     """
@@ -47,6 +53,12 @@ class OCPSolution:
     solve_time: float
     kkt_residual: float = float("nan")
     extra: dict = field(default_factory=dict)
+    slack: float = 0.0
+
+
+def _slack(ocp: "OptimalControlProblem", S: np.ndarray) -> float:
+    """The largest state-row violation of the prediction S (L+1, n) (0 without rows)."""
+    return 0.0 if ocp.constraints is None else ocp.constraints.slack(S)
 
 
 def _input_guess(W_guess: Any, ocp: "OptimalControlProblem") -> np.ndarray:
@@ -119,10 +131,22 @@ def _check_input_bounds(W: np.ndarray, ocp: "OptimalControlProblem", ok: bool, s
     return ok, status
 
 
-def _refuse_state_bounds(ocp: "OptimalControlProblem", transcription: str) -> None:
-    """Raise if ``ocp`` has state bounds, which ``transcription`` cannot impose."""
-    if ocp.state_bounds is not None:
-        raise ValueError(
-            f"{transcription} cannot impose state_bounds (only input bounds are enforced there); "
-            "use multiple_shooting for a problem with state bounds, or drop state_bounds"
-        )
+def _nlp_rows(ocp, x, J, S):
+    """The NLP's state rows GJ s_k − ε ≤ h0 (k = 1..L) on the states S (n, L+1) (symbolic).
+
+    Returns (x with the slacks appended, J + soft Σε + ½μ Σε², (g, lbg, ubg), slack count,
+    slack lower and upper bounds).
+    """
+    from ..constraints import SLACK_CURVATURE
+
+    con = ocp.constraints
+    L, r, ns = ocp.horizon, con.n_rows, con.n_slack
+    V = ca.mtimes(ca.DM(con.GJ), S[:, 1:])                   # r × L
+    g = ca.vec(V)                                            # stage by stage
+    if ns:
+        e = type(x).sym("slack", ns)
+        g = g - ca.repmat(e, L, 1)
+        x = ca.vertcat(x, e)
+        J = J + con.soft * ca.sum1(e) + 0.5 * SLACK_CURVATURE * con.soft * ca.sumsqr(e)
+    return (x, J, (g, np.full(L * r, -np.inf), np.tile(con.h0, L)), ns, np.zeros(ns),
+            np.full(ns, np.inf))

@@ -1,0 +1,302 @@
+"""Issue 18 on the shipped models: state constraints, reference tracking, offset-free control.
+
+    python studies/constrained_tracking.py                         # every part
+    python studies/constrained_tracking.py --parts velocity lander # some parts
+    python studies/constrained_tracking.py --quick                 # seconds, for the tests
+
+A thin caller of the public API: every part is one function below, registered in ``PARTS`` by
+``@part``, that runs its controllers through ``kc.evaluate`` and writes ``<part>.csv`` (one row
+per episode), ``<part>_summary.csv`` and ``<part>.png`` into ``--out``; ``run_<parts>.json``
+records the arguments, seeds and versions. Every part runs on two seed sets (``--seed-sets``, ``--seeds``
+episodes each).
+
+- ``velocity``: Pendulum-v1 swing-up from hanging on the shipped bilinear DKRC model
+  (``models/pendulum_dkrc_bilinear``) with the speed bound |θ̇| ≤ V as a hard state constraint
+  (``state_bounds``, with the back-off ``--backoff`` on the prediction), for each V of
+  ``--speeds``, by ``NonlinearMPC`` (real-time iteration) and ``LinearMPC`` (the bilinear lift's
+  scheduled QP), each beside the same controller without the constraint, episode by episode
+  in one run (so the per-step times are side by side). The measured |θ̇| is the env's, not the
+  model's prediction. A third row per V asks whether any swing-up exists under that bound: the
+  true model (``env.true_dynamics()``) in the same formulation, multiple shooting, IPOPT, over
+  ``--feasibility-horizon`` steps from hanging, several initial plans.
+- ``lander``: LunarLanderContinuous-v3 with the shipped DKRC model (``models/lander_dkrc``),
+  ``LinearMPC`` and ``NonlinearMPC`` (L = 30, the README snippet's) with the tilt bound
+  |θ| ≤ ``--tilt``, beside the same controllers without it.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from importlib import metadata
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import pandas as pd
+
+import koopctl as kc
+
+ROOT = Path(__file__).resolve().parents[1]
+PENDULUM_MODEL = ROOT / "models" / "pendulum_dkrc_bilinear"
+LANDER_MODEL = ROOT / "models" / "lander_dkrc"
+
+#: part name -> function(args) -> {table name: DataFrame}
+PARTS: dict[str, Callable[[argparse.Namespace], dict[str, pd.DataFrame]]] = {}
+
+
+def part(fn: Callable) -> Callable:
+    """Register a part under its function's name (``--parts`` chooses among them)."""
+    PARTS[fn.__name__] = fn
+    return fn
+
+
+def seed_sets(a: argparse.Namespace) -> list[tuple[str, list[int]]]:
+    return [(f"{s}-{s + a.seeds - 1}", list(range(s, s + a.seeds))) for s in a.seed_sets]
+
+
+def _timed_episode(env, ctrl, seed: int, start: str, steps, rows_ref: np.ndarray, h_ref: np.ndarray):
+    """One episode through kc.evaluate: (row dict, trajectory), the states measured against
+    the rows (rows_ref, h_ref) whether or not the controller imposes them."""
+    df, tr = kc.evaluate(env, ctrl, seeds=[seed], start=start, steps=steps, progress=False,
+                         return_trajectories=True, state_constraints=(rows_ref, h_ref))
+    return df.iloc[0].to_dict(), tr[0]
+
+
+def _summary(df: pd.DataFrame, keys: list[str], measure: str) -> pd.DataFrame:
+    g = df.groupby(keys, sort=False)
+    out = g.agg(episodes=("seed", "size"), success_pct=("success", lambda s: 100 * s.mean()),
+                mean_return=("return", "mean"), max_measure=(measure, "max"),
+                state_violations=("state_violations", "sum"),
+                max_state_violation=("max_state_violation", "max"),
+                max_slack=("max_slack", "max"), solver_failures=("solver_failures", "sum"),
+                median_step_ms=("median_solve_ms", "median")).reset_index()
+    return out.rename(columns={"max_measure": f"max_{measure}"})
+
+
+def _time_ratio(summ: pd.DataFrame, group: list[str]) -> pd.Series:
+    """Each constrained row's median step time over its unconstrained twin's (same group)."""
+    free = summ[~summ["constrained"]].set_index(group)["median_step_ms"]
+    return summ.apply(lambda r: r["median_step_ms"] / free.get(tuple(r[k] for k in group), np.nan)
+                      if r["constrained"] else 1.0, axis=1)
+
+
+# ----------------------------------------------------------------------------------- velocity
+def _feasible_swing_up(env, V: float, L: int, starts: int) -> dict:
+    """The true model's OCP from hanging with |θ̇| ≤ V (hard, no slack): the closest to upright."""
+    from koopctl.controllers import OptimalControlProblem
+
+    ocp = OptimalControlProblem(env.true_dynamics(), L, env.Q, env.R, equilibrium=env.goal,
+                                input_bounds=env.action_bounds, terminal_weight=1e3 * np.eye(3),
+                                state_bounds=([-np.inf, -np.inf, -V], [np.inf, np.inf, V]),
+                                soft=None)
+    ms = ocp.multiple_shooting(solver_options={"ipopt": {"max_iter": 3000}})
+    x0 = np.array([-1.0, 0.0, 0.0])
+    best = np.inf
+    hi = float(env.action_bounds[1][0])
+    for k in range(starts):  # bang-bang pumping plans of different periods as initial guesses
+        period = 1.5 + 0.5 * k
+        W0 = hi * np.sign(np.sin(np.arange(L) * env.dt * 2 * np.pi / period + 0.1))[:, None]
+        sol = ms.solve(x0, W_guess=W0)
+        if sol.success:
+            th = np.arctan2(sol.S[-1, 1], sol.S[-1, 0])
+            best = min(best, abs(float(th)))
+    return {"final_abs_theta": best, "swing_up_exists": bool(best < 0.1)}
+
+
+@part
+def velocity(a: argparse.Namespace) -> dict[str, pd.DataFrame]:
+    env = kc.make_env("Pendulum-v1")
+    model = kc.load(PENDULUM_MODEL)
+    Q, R, b = env.Q, env.R, env.action_bounds
+    build = {
+        "NonlinearMPC": lambda **kw: kc.NonlinearMPC(model, a.horizon, Q, R, b, **kw),
+        "LinearMPC": lambda **kw: kc.LinearMPC(model, a.horizon, Q, R, b, **kw),
+    }
+    rows, feas, traces = [], [], {}
+    from tqdm.auto import tqdm
+
+    sets = seed_sets(a)
+    total = len(a.speeds) * len(build) * sum(len(s) for _, s in sets)
+    bar = tqdm(total=total, desc="velocity", disable=not a.progress)
+    for V in a.speeds:
+        G, h = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]]), np.array([V, V])
+        for name, make in build.items():
+            bounds = ([-np.inf, -np.inf, -V], [np.inf, np.inf, V])
+            ctrls = [(False, None, make())] + [
+                (True, soft, make(state_bounds=bounds, backoff=a.backoff, soft=soft))
+                for soft in a.softs]
+            for label, seeds in sets:
+                for s in seeds:  # the controllers alternate: per-step times side by side
+                    for constrained, soft, ctrl in ctrls:
+                        row, tr = _timed_episode(env, ctrl, s, "hanging", a.steps, G, h)
+                        speed = np.abs(tr["states"][1:, 2])
+                        rows.append(dict(part="velocity", controller=name, speed_bound=V,
+                                         constrained=constrained,
+                                         soft=soft if constrained else np.nan,
+                                         backoff=a.backoff if constrained else 0.0,
+                                         seed_set=label, **row,
+                                         max_abs_thetadot=float(speed.max())))
+                        if (s == seeds[0] and label == sets[0][0]
+                                and (not constrained or soft == a.softs[0])):
+                            traces[(V, name, constrained)] = tr["states"][:, 2]
+                    bar.update()
+        feas.append(dict(speed_bound=V, horizon=a.feasibility_horizon,
+                         **_feasible_swing_up(env, V, a.feasibility_horizon, a.feasibility_starts)))
+    bar.close()
+    env.close()
+    df = pd.DataFrame(rows)
+    df["soft"] = df["soft"].fillna(-1.0)  # a group key (−1: no constraint)
+    keys = ["controller", "speed_bound", "constrained", "soft", "seed_set"]
+    summ = _summary(df, keys, "max_abs_thetadot")
+    summ["step_time_ratio"] = _time_ratio(summ, ["controller", "speed_bound", "seed_set"])
+    summ["target_speed"] = summ["max_max_abs_thetadot"] <= summ["speed_bound"] + 1e-3
+    summ = summ.merge(pd.DataFrame(feas)[["speed_bound", "swing_up_exists", "final_abs_theta"]],
+                      on="speed_bound", how="left")
+    df.to_csv(a.out / "velocity.csv", index=False)
+    summ.to_csv(a.out / "velocity_summary.csv", index=False)
+    pd.DataFrame(feas).to_csv(a.out / "velocity_feasibility.csv", index=False)
+    _plot_traces(traces, a.out / "velocity.png", env.dt, "θ̇ [rad/s]",
+                 "Pendulum-v1 from hanging, first seed: |θ̇| ≤ V (dashed) and without")
+    print(summ.round(3).to_string(index=False), flush=True)
+    return {"velocity": df, "velocity_summary": summ, "velocity_feasibility": pd.DataFrame(feas)}
+
+
+def _plot_traces(traces: dict, path: Path, dt: float, ylabel: str, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    bounds = sorted({k[0] for k in traces})
+    names = sorted({k[1] for k in traces})
+    fig, axes = plt.subplots(len(bounds), len(names), figsize=(5 * len(names), 3 * len(bounds)),
+                             squeeze=False, sharex=True)
+    for i, V in enumerate(bounds):
+        for j, name in enumerate(names):
+            ax = axes[i][j]
+            for constrained, style in ((False, "0.6"), (True, "C0")):
+                y = traces.get((V, name, constrained))
+                if y is not None:
+                    ax.plot(np.arange(len(y)) * dt, y, color=style,
+                            label="constrained" if constrained else "unconstrained")
+            ax.axhline(V, ls="--", color="C3")
+            ax.axhline(-V, ls="--", color="C3")
+            ax.set_title(f"{name}, bound {V:g}")
+            ax.set_ylabel(ylabel)
+            ax.legend(fontsize=7)
+    for ax in axes[-1]:
+        ax.set_xlabel("t [s]")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# ----------------------------------------------------------------------------------- lander
+@part
+def lander(a: argparse.Namespace) -> dict[str, pd.DataFrame]:
+    env = kc.make_env("LunarLanderContinuous-v3")
+    model = kc.load(LANDER_MODEL)
+    Q, R, b = env.Q, env.R, env.action_bounds
+    i_th = list(env.state_names).index("theta")
+    lo, hi = np.full(env.n_state, -np.inf), np.full(env.n_state, np.inf)
+    lo[i_th], hi[i_th] = -a.tilt, a.tilt
+    G = np.zeros((2, env.n_state))
+    G[0, i_th], G[1, i_th] = 1.0, -1.0
+    h = np.array([a.tilt, a.tilt])
+    build = {
+        "LinearMPC": lambda **kw: kc.LinearMPC(model, a.horizon, Q, R, b, **kw),
+        "NonlinearMPC": lambda **kw: kc.NonlinearMPC(model, a.horizon, Q, R, b, **kw),
+    }
+    from tqdm.auto import tqdm
+
+    sets = seed_sets(a)
+    bar = tqdm(total=len(build) * sum(len(s) for _, s in sets), desc="lander",
+               disable=not a.progress)
+    rows, traces = [], {}
+    for name, make in build.items():
+        con, free = make(state_bounds=(lo, hi), backoff=a.tilt_backoff), make()
+        for label, seeds in sets:
+            for s in seeds:
+                for constrained, ctrl in ((False, free), (True, con)):
+                    row, tr = _timed_episode(env, ctrl, s, "reset", a.lander_steps, G, h)
+                    tilt = np.abs(tr["states"][1:, i_th])
+                    rows.append(dict(part="lander", controller=name, tilt_bound=a.tilt,
+                                     constrained=constrained, seed_set=label, **row,
+                                     max_abs_theta=float(tilt.max())))
+                    if s == seeds[0] and label == sets[0][0]:
+                        traces[(a.tilt, name, constrained)] = tr["states"][:, i_th]
+                bar.update()
+    bar.close()
+    env.close()
+    df = pd.DataFrame(rows)
+    keys = ["controller", "tilt_bound", "constrained", "seed_set"]
+    summ = _summary(df, keys, "max_abs_theta")
+    summ["step_time_ratio"] = _time_ratio(summ, ["controller", "tilt_bound", "seed_set"])
+    df.to_csv(a.out / "lander.csv", index=False)
+    summ.to_csv(a.out / "lander_summary.csv", index=False)
+    _plot_traces(traces, a.out / "lander.png", 1.0 / 50, "θ [rad]",
+                 "LunarLanderContinuous-v3, first seed: |θ| ≤ tilt (dashed) and without")
+    print(summ.round(3).to_string(index=False), flush=True)
+    return {"lander": df, "lander_summary": summ}
+
+
+# ----------------------------------------------------------------------------------- main
+def parse(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--parts", nargs="*", default=None, choices=sorted(PARTS),
+                   help="parts to run (default: all)")
+    p.add_argument("--out", type=Path, default=ROOT / "docs" / "figures" / "constrained_tracking")
+    p.add_argument("--quick", action="store_true", help="tiny settings (seconds, for the tests)")
+    p.add_argument("--seeds", type=int, default=20, help="episodes per seed set")
+    p.add_argument("--seed-sets", type=int, nargs="*", default=[0, 1000],
+                   help="first seed of each set")
+    p.add_argument("--horizon", type=int, default=30)
+    p.add_argument("--steps", type=int, default=None, help="steps per pendulum episode")
+    p.add_argument("--speeds", type=float, nargs="*", default=[5.0, 5.5],
+                   help="speed bounds V of the velocity part, rad/s")
+    p.add_argument("--backoff", type=float, default=0.1,
+                   help="tightening of |θ̇| ≤ V on the prediction, rad/s")
+    p.add_argument("--softs", type=float, nargs="*", default=[kc.controllers.constraints.DEFAULT_SOFT, 300.0],
+                   help="penalty weights of the constrained rows (the first one is plotted)")
+    p.add_argument("--feasibility-horizon", type=int, default=100)
+    p.add_argument("--feasibility-starts", type=int, default=3)
+    p.add_argument("--tilt", type=float, default=0.4, help="lander tilt bound, rad")
+    p.add_argument("--tilt-backoff", type=float, default=0.03)
+    p.add_argument("--lander-steps", type=int, default=None)
+    p.add_argument("--no-progress", dest="progress", action="store_false")
+    a = p.parse_args(argv)
+    if a.quick:
+        a.seeds, a.seed_sets, a.steps, a.lander_steps = 1, [0, 1000], 40, 60
+        a.speeds, a.feasibility_horizon, a.feasibility_starts = [5.0], 30, 1
+        a.horizon, a.progress = 10, False
+    a.parts = a.parts or list(PARTS)
+    return a
+
+
+def main(argv=None) -> dict[str, pd.DataFrame]:
+    a = parse(argv)
+    a.out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    results = {}
+    for name in a.parts:
+        results.update(PARTS[name](a))
+    versions = {}
+    for pkg in ("koopctl", "casadi", "numpy", "gymnasium"):
+        try:
+            versions[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            versions[pkg] = None
+    info = dict(args={k: (str(v) if isinstance(v, Path) else v) for k, v in vars(a).items()},
+                seed_sets={label: seeds for label, seeds in seed_sets(a)}, versions=versions,
+                python=platform.python_version(), machine=platform.machine(),
+                wall_s=round(time.perf_counter() - t0, 1))
+    # one record per set of parts, so that parts run separately do not overwrite each other's
+    (a.out / f"run_{'_'.join(a.parts)}.json").write_text(json.dumps(info, indent=2, default=str))
+    return results
+
+
+if __name__ == "__main__":
+    main()
