@@ -201,7 +201,8 @@ def _mpc(kind, model, env, **kw):
     return kc.NonlinearMPC(model, 30, Q, R, b, mode=mode, **kw)
 
 
-@pytest.mark.parametrize("kind", ["LinearMPC", "NonlinearMPC", "NonlinearMPC-sqp"])
+@pytest.mark.parametrize("kind", ["LinearMPC", "NonlinearMPC",
+                                  pytest.param("NonlinearMPC-sqp", marks=pytest.mark.slow)])
 def test_mpc_plants_stay_near_the_speed_bound(kind, bilinear, env):
     V = 4.0
     ctrl = _mpc(kind, bilinear, env, state_bounds=([-np.inf, -np.inf, -V], [np.inf, np.inf, V]))
