@@ -221,17 +221,19 @@ def test_mpc_plants_stay_near_the_speed_bound(kind, bilinear, env):
 
 
 def test_mpc_plan_is_inside_the_rows_when_no_slack_is_used(bilinear, env):
-    ctrl = _mpc("NonlinearMPC", bilinear, env, state_bounds=SPEED_BOUNDS)
+    V = 5.2
+    ctrl = _mpc("NonlinearMPC", bilinear, env,
+                state_bounds=([-np.inf, -np.inf, -V], [np.inf, np.inf, V]))
     x = env.goal.copy()
     x[:2] = [-1.0, 0.0]
-    x[2] = 5.0   # moving fast near the bottom: the unconstrained plan would speed up
+    x[2] = 5.0   # moving fast near the bottom: the unconstrained plan speeds up
     ctrl(x)
     assert ctrl.last_success and ctrl.last_slack <= 1e-9
     X, _ = ctrl.plan_
-    assert np.abs(X[1:, 2]).max() <= SPEED + 1e-6
+    assert np.abs(X[1:, 2]).max() <= V + 1e-6
     free = _mpc("NonlinearMPC", bilinear, env)
     free(x)
-    assert np.abs(free.plan_[0][1:, 2]).max() > SPEED + 0.1
+    assert np.abs(free.plan_[0][1:, 2]).max() > V + 0.1
 
 
 def test_backoff_tightens_the_prediction_only(bilinear, env):
