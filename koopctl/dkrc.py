@@ -69,6 +69,16 @@ RMSE [0.019, 0.023, 0.118] on the same test split, 0.03, 0.07 and 0.13 of linear
 (bilinear EDMD-RBF of the same size: [0.337, 0.261, 0.631]); on a second data seed
 [0.027, 0.025, 0.111], 0.04, 0.06 and 0.08 of EDMD-RBF's. Training ran all 25 epochs (best 22)
 in about 70 CPU seconds.
+
+Long horizons (an MPC at L = 60 predicts 3 s ahead): trained with ``horizon=60`` ramped over 20
+epochs (``models/pendulum_dkrc_bilinear_long``, ``python studies/train_pendulum_dkrc.py --form
+bilinear --long``) the bilinear lift predicts 50 and 60 steps markedly better than the default
+20-step training, at the price of a larger 1- and 10-step error: the mean over steps 1..h puts
+the gradient where the error is largest, the far steps. ``kstep_weighting="relative"`` weighs
+every step by its relative error instead. The per-epoch ``grad_norm`` and ``clipped`` in
+``history_`` show how the gradient through the rollout behaves as the horizon ramps up.
+Measured in ``studies/dkrc_ablation.py`` (the long-horizon rows) and
+``studies/prediction_benchmark.py``; closed loop in ``studies/long_horizon_control.py``.
 """
 from __future__ import annotations
 

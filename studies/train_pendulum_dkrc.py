@@ -34,8 +34,9 @@ from koopctl import DKRC
 from koopctl.metrics import prediction_rmse
 
 HORIZONS = (1, 10, 50)
-#: ``--long``: the trainer settings of the long-horizon model (what measured best for 50- and
-#: 60-step prediction in studies/dkrc_ablation.py's long-horizon rows), and its report horizons
+#: ``--long``: the trainer settings of the long-horizon model (the 60-step loss ramped up over 20
+#: epochs: its 50-step error is what NonlinearMPC at L = 60 needs; studies/dkrc_ablation.py's
+#: row "horizon 60"), and its report horizons
 LONG = {"horizon": 60, "horizon_ramp": 20, "epochs": 40}
 LONG_HORIZONS = (1, 10, 30, 50, 60)
 
