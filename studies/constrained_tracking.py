@@ -210,6 +210,7 @@ def lander(a: argparse.Namespace) -> dict[str, pd.DataFrame]:
         "LinearMPC": lambda **kw: kc.LinearMPC(model, a.horizon, Q, R, b, **kw),
         "NonlinearMPC": lambda **kw: kc.NonlinearMPC(model, a.horizon, Q, R, b, **kw),
     }
+    build = {k: v for k, v in build.items() if k in a.lander_controllers}
     from tqdm.auto import tqdm
 
     sets = seed_sets(a)
@@ -266,6 +267,8 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--tilt", type=float, default=0.4, help="lander tilt bound, rad")
     p.add_argument("--tilt-backoff", type=float, default=0.03)
     p.add_argument("--lander-steps", type=int, default=None)
+    p.add_argument("--lander-controllers", nargs="*", default=["LinearMPC", "NonlinearMPC"],
+                   choices=["LinearMPC", "NonlinearMPC"])
     p.add_argument("--no-progress", dest="progress", action="store_false")
     a = p.parse_args(argv)
     if a.quick:
