@@ -37,19 +37,6 @@ class Fourier(kc.Dictionary):
         return ca.vertcat(ca.sin(self.omega * x), ca.cos(self.omega * x) - 1.0)
 
 
-class InputSquared(kc.ModelForm):
-    """z⁺ = A z + B v + D v²."""
-
-    name = "test-input-squared"
-
-    def regressor_blocks(self, Z, V):
-        return [Z, V, V * V]
-
-    def param_layout(self):
-        N, m = self.n_lift, self.n_input
-        return [("A", (N, N)), ("B", (N, m)), ("D", (N, m))]
-
-
 class StateLQR(kc.Controller):
     """LQR of the model's state linearisation, saturated at the bounds."""
 
@@ -87,6 +74,28 @@ def test_a_new_dictionary_evaluates_fits_saves_and_loads(pendulum, tmp_path):
 
 
 def test_a_new_form_recovers_the_parameters_that_generated_the_data():
+    # defined here, not at import: subclassing registers the form, and other test modules
+    # parametrise over FORM_REGISTRY when they are collected
+    class InputSquared(kc.ModelForm):
+        """z⁺ = A z + B v + D v²."""
+
+        name = "test-input-squared"
+
+        def regressor_blocks(self, Z, V):
+            return [Z, V, V * V]
+
+        def param_layout(self):
+            N, m = self.n_lift, self.n_input
+            return [("A", (N, N)), ("B", (N, m)), ("D", (N, m))]
+
+    try:
+        _check_input_squared()
+    finally:
+        kc.FORM_REGISTRY.pop(InputSquared.name)
+    assert InputSquared.name not in kc.FORM_REGISTRY
+
+
+def _check_input_squared():
     rng = np.random.default_rng(0)
     A = np.array([[0.9, 0.1], [-0.2, 0.8]])
     B = np.array([[0.0], [0.5]])
