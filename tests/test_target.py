@@ -132,3 +132,27 @@ def test_bad_input(lin):
     with pytest.raises(kc.ShapeError):
         SteadyStateTarget(ca.Function("f", [s], [s]))
     assert isinstance(T, HoldTarget)
+
+
+def test_hold_target_feed_forward_to_the_next_reference(lin):
+    """With next_reference r⁺ the input moves the model from r to r⁺ in a step (least squares)."""
+    Q = np.eye(2)
+    r, r_next = SHIFT + np.array([0.2, -0.1]), SHIFT + np.array([0.25, 0.05])
+    e0 = A @ (r - SHIFT) - (r_next - SHIFT)  # the exact model's step at v = 0, minus the target
+    v = -np.linalg.solve(B.T @ Q @ B, B.T @ Q @ e0)
+    sol = model_target(lin, "lifted", Q=Q).solve(r, next_reference=r_next)
+    np.testing.assert_allclose(sol.input, v, atol=1e-7)
+    np.testing.assert_allclose(sol.residual, np.abs(e0 + B @ v).max(), atol=1e-7)
+
+
+def test_pendulum_stage_cost_is_the_env_cost():
+    env = kc.make_env("Pendulum-v1")
+    ell = env.stage_cost()
+    rng = np.random.default_rng(0)
+    gym_env = env.make()
+    for _ in range(5):
+        obs, _ = gym_env.reset(seed=int(rng.integers(1000)))
+        u = rng.uniform(-2, 2, size=1)
+        _, reward, *_ = gym_env.step(u.astype(np.float32))
+        # gymnasium's cost of the step is computed at the state before it
+        np.testing.assert_allclose(float(ell(obs.astype(float), u)), -reward, rtol=1e-5)
