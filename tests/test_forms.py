@@ -8,7 +8,9 @@ import koopctl as kc
 from koopctl.forms import FORM_REGISTRY, BilinearForm, LinearForm, make_form
 from koopctl.regression import fit_form
 
-FORMS = sorted(FORM_REGISTRY)
+# every form koopctl ships (a test module's own toy form, registered when that module is
+# imported, e.g. tests/test_extending.py's, is tested there: this file's formula knows A, B, H)
+FORMS = sorted(n for n, c in FORM_REGISTRY.items() if c.__module__.startswith("koopctl."))
 
 
 def _random_params(form, rng):
