@@ -249,7 +249,11 @@ def _default_controller(env) -> Callable[[Any], Any]:
     A lift with unstable modes makes the Hessian grow like ρ(A)^{2L}; past the limit the QP is
     not positive definite in double precision and most solves fail (on InvertedPendulum-v5 the
     refits' bilinear QP at L = 30 failed 67–93 % of its solves; see the issue-17 notes). The
-    horizon then shortens with the model, never per environment.
+    horizon then shortens with the model, never per environment. A QP that is within the limit
+    only after its pre-stabilisation (``qp.prestabilised``) does not count: it solves, but on
+    those refits its long plans held the pole in fewer validation episodes than the shorter
+    horizon's (learner findings of issue 17), so the horizon keeps following the open-loop
+    conditioning.
     """
     from .controllers import LinearMPC
     from .controllers.ocp import CONDITION_LIMIT
@@ -260,12 +264,13 @@ def _default_controller(env) -> Callable[[Any], Any]:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", ConditioningWarning)
                 ctrl = LinearMPC(model, L, env.Q, env.R, env.action_bounds)
-            if ctrl.qp.condition_number <= CONDITION_LIMIT:
+            qp = ctrl.qp
+            if qp.condition_number <= CONDITION_LIMIT and not getattr(qp, "prestabilised", False):
                 return ctrl
         return LinearMPC(model, _DEFAULT_HORIZONS[-1], env.Q, env.R, env.action_bounds)
 
     controller.__qualname__ = ("LinearMPC(model, L, env.Q, env.R, env.action_bounds), L the longest of "
-                               f"{_DEFAULT_HORIZONS} conditioned within 1e10")
+                               f"{_DEFAULT_HORIZONS} conditioned within 1e10 without pre-stabilisation")
     return controller
 
 

@@ -196,6 +196,32 @@ def test_cli_learn_without_a_horizon_uses_the_learners_default_controller(tmp_pa
     e.close()
 
 
+def test_default_horizon_follows_the_open_loop_conditioning(env, monkeypatch):
+    """The longest horizon whose QP is conditioned within the limit without pre-stabilisation."""
+    import types
+
+    import koopctl.controllers as controllers
+
+    def fake(cond, pre):
+        class MPC:
+            def __init__(self, model, L, Q, R, bounds):
+                self.L = L
+                self.qp = types.SimpleNamespace(condition_number=cond(L), prestabilised=pre(L))
+        return MPC
+
+    limit = kc.controllers.ocp.CONDITION_LIMIT
+
+    def chosen(cond, pre):
+        monkeypatch.setattr(controllers, "LinearMPC", fake(cond, pre))
+        return _default_controller(env)(None).L
+
+    assert chosen(lambda L: 1.0, lambda L: False) == 30
+    assert chosen(lambda L: 10.0 ** L, lambda L: False) == 10  # 1e10 is within the limit
+    # pre-stabilised above 15: well conditioned after the change of variables, but not chosen
+    assert chosen(lambda L: 1.0, lambda L: L > 15) == 15
+    assert chosen(lambda L: 2 * limit, lambda L: False) == 5
+
+
 def test_dkrc_warm_start_continues_from_the_previous_weights(env):
     torch = pytest.importorskip("torch")
     data = kc.collect(env, episodes=3, steps=30, seed=0)
