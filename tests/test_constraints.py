@@ -98,13 +98,23 @@ def test_the_rows_agree_with_an_independent_condensing(reference):
             out.append(s)
         return np.array(out)
 
+    # the states are affine in w: S(w) = S(0) + Γ w, so cost and rows have exact gradients
+    base = states(np.zeros(L))
+    Gam = np.stack([states(e) - base for e in np.eye(L)], axis=-1)   # (L+1, 2, L)
+    W_stage = [Q] * L + [P]
+
     def cost(w):
         S = states(w)
-        return float(sum(S[k] @ Q @ S[k] + R * w[k] ** 2 for k in range(L)) + S[L] @ P @ S[L])
+        return float(sum(S[k] @ W_stage[k] @ S[k] for k in range(L + 1)) + R * w @ w)
 
-    res = minimize(cost, np.zeros(L), method="SLSQP", bounds=[(-5, 5)] * L,
-                   constraints={"type": "ineq", "fun": lambda w: states(w)[1:, 1] + 0.3},
-                   options={"ftol": 1e-14, "maxiter": 500})
+    def grad(w):
+        S = states(w)
+        return sum(2 * Gam[k].T @ (W_stage[k] @ S[k]) for k in range(L + 1)) + 2 * R * w
+
+    res = minimize(cost, np.zeros(L), jac=grad, method="SLSQP", bounds=[(-5, 5)] * L,
+                   constraints={"type": "ineq", "fun": lambda w: states(w)[1:, 1] + 0.3,
+                                "jac": lambda w: Gam[1:, 1, :]},
+                   options={"ftol": 1e-12, "maxiter": 500})
     assert res.success
     np.testing.assert_allclose(reference.W[:, 0], res.x, atol=1e-4)
 
