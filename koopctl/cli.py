@@ -30,9 +30,8 @@ SWEEP_PRESETS: dict[str, dict[str, Any]] = {
     # the bilinear DKRC rows refit the shipped lift unless --dkrc-bilinear-model) × (LQR, and
     # MPC and NMPC at L = 10, 25) + the oracle at L = 10, 25, from the paper's hanging start
     # and from near upright, 10 games each: 124 configurations, 1240 episodes of 200 steps.
-    # Per-step costs measured on this machine: LQR ~0.04 ms, linear MPC ~0.1–0.2 ms, NMPC 1–6 ms
-    # (EDMD) and 6–13 ms (DKRC's network), the oracle 8–11 ms; on the bilinear models MPC
-    # (one LTV QP per sample) 0.1–0.9 ms and NMPC (z rolled in the bilinear step) 0.1–0.9 ms.
+    # Per-step costs of each controller are in the sweep's CSV (median_solve_ms; the default
+    # sweep's is docs/figures/sweep/summary.csv).
     "default": {
         "dictionaries": ["dmd", "edmd-poly", "edmd-rbf", "dkrc"],
         "forms": ["linear", "bilinear"],

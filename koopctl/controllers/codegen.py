@@ -71,8 +71,7 @@ DEFAULT_FLAGS: tuple[str, ...] = ("-O3", "-march=native", "-ffp-contract=off")
 # loop over a row of x with stride nrow_x, a dependent chain of adds that no compiler vectorises
 # without reassociating. Swapped for the axpy order (innermost loop down a column of x): every
 # z[j] receives the same products in the same order, so results are bitwise identical, and the
-# loop vectorises. Measured here on the DKRC relift RTI Function (N = 24, L = 30): 1.9 ms with
-# CasADi's kernel at -O3, 1.1 ms with this one (-O3 -march=native), 2.2 ms interpreted.
+# loop vectorises (the speed-up is measured by studies/compiled_controllers.py).
 _MTIMES_OLD = """  } else {
     for (i=0; i<ncol_y; ++i) {
       for (j=0; j<nrow_x; ++j) {

@@ -440,13 +440,11 @@ class LinearMPC(_PlanController):
     bounds : pair of array_like ((m,), (m,)), optional
         Input bounds ``(low, high)`` in input units u.
     solver : str
-        CasADi QP plugin. ``"daqp"`` (default): the most consistent fast plugin measured here
-        (whole controller call, L = 30, closed-loop state sequences: median 0.07–0.14 ms CPU on
-        DMD, DKRC N = 24 and a 32-wide neural lift; qpOASES 0.09–0.41 ms, faster only on the
-        DKRC model; OSQP 0.39–0.77 ms; qrqp ≥ 0.5 ms with failures; SuperSCS ~35 ms with wrong
-        answers), exact to 1e-12 against qpOASES. ``"qpoases"``, ``"osqp"``, ``"piqp"``,
-        ``"proxqp"``, ``"highs"``, ``"ipqp"``, ``"qrqp"`` and ``"superscs"`` also work; see
-        ``studies/controller_benchmark.py`` for the table.
+        CasADi QP plugin. ``"daqp"`` (default): the most consistent fast plugin on these
+        small dense QPs, and exact against qpOASES. ``"qpoases"``, ``"osqp"``, ``"piqp"``,
+        ``"proxqp"``, ``"highs"``, ``"ipqp"``, ``"qrqp"`` and ``"superscs"`` also work; the
+        timings and failures of each are measured by ``studies/controller_benchmark.py``
+        (``docs/figures/controller_benchmark/qp_solvers.csv``).
     solver_options : dict, optional
         Merged over :data:`~koopctl.controllers.QP_SOLVER_OPTIONS`.
     terminal : {"dare", "stage", "none"} or array_like (N, N)
@@ -831,11 +829,10 @@ class NonlinearMPC(_PlanController):
         ``"dare"`` (default): z(x_L)ᵀ P z(x_L) with P the lifted DARE solution (the lifted LQR
         cost-to-go; with it the identity lift gives exactly :class:`LinearMPC`). ``"stage"``:
         Q on x_L − x*, the DKRC paper's z_Lᵀ CᵀQC z_L read out in the state. A matrix: weight
-        on z(x_L). Which is better depends on the model: on the shipped DKRC pendulum model
-        (L = 30, reset seeds 0–7) the mean return was −440 with ``"stage"`` against −1639 with
-        ``"dare"``, whose P has eigenvalues up to 4e8 (a weakly controllable lifted mode with
-        ``|λ| > 1``) and then dominates the objective; on the DKRC lander ``"dare"`` landed 20 of
-        20 tuning games and ``"stage"`` none (measured in ``studies/lunar_lander.py``). When
+        on z(x_L). Which is better depends on the model: a weakly controllable lifted mode with
+        ``|λ| > 1`` gives P huge eigenvalues that then dominate the objective (the shipped
+        linear DKRC pendulum model does better with ``"stage"``), while the DKRC lander lands
+        with ``"dare"`` and not with ``"stage"`` (``studies/lunar_lander.py``). When
         the DARE has no stabilising solution the default falls back to ``"stage"`` with a
         :class:`~koopctl.TerminalWeightWarning`.
     sqp_iterations : int, optional
@@ -861,7 +858,7 @@ class NonlinearMPC(_PlanController):
         upper bound held over the horizon; 3: also the lower bound; 4 (default): also the
         closed loop of the model's :class:`LQR` with the same Q and R, v_k = −K z(s_k) clipped
         to the bounds, rolled out through the prediction over the horizon); the lowest-cost
-        solution is kept. Measured as above: −626 with one start, −440 with three. The fourth
+        solution is kept (more starts avoid poor local plans at the first sample). The fourth
         is there for open-loop unstable systems: holding an input for L samples drives the
         model far from its data (on InvertedPendulum-v5 a cubic relift's rollouts reached
         non-finite values or costs 1e7), where the iteration failed or converged to a plan
