@@ -415,7 +415,7 @@ def _add_learn_parser(sub) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     from .forms import FORM_REGISTRY
-    from .sweep import CONTROLLERS, DICTIONARIES
+    from .sweep import DICTIONARIES, SWEEP_CONTROLLERS
 
     p = argparse.ArgumentParser(prog="koopctl", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -455,7 +455,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     e = sub.add_parser("evaluate", help="run a controller on a saved model in the real env")
     e.add_argument("--model", type=Path, default=None, help="model folder (not for the oracle)")
-    e.add_argument("--controller", choices=list(CONTROLLERS), required=True)
+    # every sweep controller, the ones registered with koopctl.sweep.register_controller too
+    e.add_argument("--controller", choices=list(SWEEP_CONTROLLERS), required=True)
     e.add_argument("--horizon", type=int, default=20)
     e.add_argument("--q-scale", type=float, default=1.0)
     e.add_argument("--r-scale", type=float, default=1.0)

@@ -77,3 +77,20 @@ def test_a_taken_or_bad_name_is_refused(registered):
         ks.register_controller("toy-2", "not a function")
     with pytest.raises(ks.SpecError, match="unknown controller"):
         ks.SweepSpec(controllers=["toy-missing"])
+
+
+def test_the_cli_offers_registered_controllers(registered, tmp_path):
+    from koopctl import cli
+
+    args = cli.build_parser().parse_args(["evaluate", "--controller", "toy-hold", "--model", "m"])
+    assert args.controller == "toy-hold"
+    with pytest.raises(SystemExit):                       # an unknown name is still refused
+        cli.build_parser().parse_args(["evaluate", "--controller", "toy-unknown"])
+    # and it runs: a saved model, the toy controller, two episodes in the real env
+    env = kc.make_env("Pendulum-v1")
+    kc.KoopmanModel(kc.Polynomial(2)).fit(kc.collect(env, episodes=4, steps=40, seed=0),
+                                          goal=env.goal).save(tmp_path / "m")
+    assert cli.main(["evaluate", "--controller", "toy-hold", "--model", str(tmp_path / "m"),
+                     "--episodes", "2", "--steps", "20", "--start", "near_upright",
+                     "--out", str(tmp_path / "ep.csv"), "--no-progress"]) == 0
+    assert len(pd.read_csv(tmp_path / "ep.csv")) == 2
