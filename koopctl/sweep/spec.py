@@ -237,6 +237,11 @@ class SweepSpec:
     @classmethod
     def from_dict(cls, d: dict[str, Any], where: str = "spec") -> "SweepSpec":
         """Build a spec from a dict, rejecting keys that are not fields (with a suggestion)."""
+        return cls(**cls._checked_keys(d, where))
+
+    @classmethod
+    def _checked_keys(cls, d: Any, where: str) -> dict[str, Any]:
+        """``d`` itself, once it is a mapping whose keys are all fields of the spec."""
         if not isinstance(d, dict):
             raise SpecError(f"{where} must be a mapping of field names to values, got "
                             f"{type(d).__name__}")
@@ -245,7 +250,7 @@ class SweepSpec:
             if key not in known:
                 raise SpecError(f"unknown key {key!r} in {where}{_suggest(key, known)} "
                                 f"(known keys: {', '.join(known)})")
-        return cls(**d)
+        return d
 
     @classmethod
     def from_file(cls, path: str | os.PathLike) -> "SweepSpec":
@@ -259,7 +264,7 @@ class SweepSpec:
             The file cannot be read or parsed, is not a mapping, has an unknown key or a bad
             value; the message names the file and the problem.
         """
-        return cls.from_dict(cls.read_file(path), where=f"spec file {path}")
+        return cls(**cls.read_file(path))
 
     @classmethod
     def read_file(cls, path: str | os.PathLike) -> dict[str, Any]:
@@ -289,17 +294,7 @@ class SweepSpec:
             raise
         except Exception as exc:  # json.JSONDecodeError, yaml.YAMLError
             raise SpecError(f"cannot parse spec file {path}: {exc}") from None
-        d = {} if d is None else d
-        where = f"spec file {path}"
-        if not isinstance(d, dict):
-            raise SpecError(f"{where} must be a mapping of field names to values, got "
-                            f"{type(d).__name__}")
-        known = [f.name for f in dataclasses.fields(cls)]
-        for key in d:
-            if key not in known:
-                raise SpecError(f"unknown key {key!r} in {where}{_suggest(key, known)} "
-                                f"(known keys: {', '.join(known)})")
-        return d
+        return cls._checked_keys({} if d is None else d, f"spec file {path}")
 
 
 def _int(v: Any, name: str, minimum: int) -> int:
