@@ -42,6 +42,15 @@ __all__ = ["SteadyStateTarget", "HoldTarget", "TargetSolution", "model_target", 
 TARGET_METHODS = ("hold", "equilibrium")
 
 
+def _settings(Q: Any, R: Any, p: int, m: int, max_iterations: Any, tol: Any
+              ) -> tuple[np.ndarray, np.ndarray, int, float]:
+    """The targets' checked weights (Q (p, p) on the output, default I; R (m, m) on the input,
+    default 1e-8 I), iteration limit and tolerance."""
+    Q = np.eye(p) if Q is None else check_psd(as_square(Q, "Q", p), "Q")
+    R = 1e-8 * np.eye(m) if R is None else check_psd(as_square(R, "R", m), "R", definite=True)
+    return Q, R, check_positive_int(max_iterations, "max_iterations"), float(tol)
+
+
 @dataclass
 class TargetSolution:
     """A steady-state target (see :class:`SteadyStateTarget`).
@@ -138,11 +147,7 @@ class SteadyStateTarget:
         self.n_disturbance = max(nd, nd_out)
         p = output.size1_out(0)
         self.n_output = p
-        self.Q = np.eye(p) if Q is None else check_psd(as_square(Q, "Q", p), "Q")
-        self.R = 1e-8 * np.eye(m) if R is None else check_psd(as_square(R, "R", m), "R",
-                                                             definite=True)
-        self.max_iterations = check_positive_int(max_iterations, "max_iterations")
-        self.tol = float(tol)
+        self.Q, self.R, self.max_iterations, self.tol = _settings(Q, R, p, m, max_iterations, tol)
         X = ca.MX if (dynamics.is_a("MXFunction") or output.is_a("MXFunction")) else ca.SX
         s, w, d = X.sym("s", ns), X.sym("w", m), X.sym("d", self.n_disturbance)
         f = dynamics(s, w, d) if nd else dynamics(s, w)
@@ -251,11 +256,7 @@ class HoldTarget:
         self.disturbance = disturbance
         self.prediction = prediction
         self.n_state = lift.size1_out(0) if prediction == "lifted" else n
-        self.Q = np.eye(n) if Q is None else check_psd(as_square(Q, "Q", n), "Q")
-        self.R = 1e-8 * np.eye(m) if R is None else check_psd(as_square(R, "R", m), "R",
-                                                             definite=True)
-        self.max_iterations = check_positive_int(max_iterations, "max_iterations")
-        self.tol = float(tol)
+        self.Q, self.R, self.max_iterations, self.tol = _settings(Q, R, n, m, max_iterations, tol)
         X = ca.MX if (step.is_a("MXFunction") or lift.is_a("MXFunction")) else ca.SX
         x, w, d = X.sym("x", n), X.sym("w", m), X.sym("d", self.n_disturbance)
         wd = w + d if disturbance == "input" else w
