@@ -26,6 +26,7 @@ from .ocp import (
     unstable_modes,
 )
 from .sqp import SequentialQP
+from .target import HoldTarget, SteadyStateTarget, TargetSolution, model_target
 from .oracle import OracleMPC, TrueModelMPC, pendulum_dynamics, pendulum_linearisation
 
 __all__ = [
@@ -36,4 +37,5 @@ __all__ = [
     "available_qp_solvers", "pendulum_dynamics",
     "pendulum_linearisation",
     "QP_SOLVER_OPTIONS", "NLP_SOLVER_OPTIONS",
+    "SteadyStateTarget", "HoldTarget", "TargetSolution", "model_target",
 ]
