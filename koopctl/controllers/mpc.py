@@ -14,7 +14,9 @@ from .lqr import LQR
 from .ocp import OCPSolution, OptimalControlProblem, terminal_dare
 from .ocp.qp import _Buffered, use_calls
 from .protocol import SamplePart, StepPort, StepSpec
+from .reference import ReferenceSchedule, ReferenceTracker, StageReference
 from .sqp import HESSIANS
+from .target import TARGET_METHODS
 
 __all__ = ["LinearMPC", "NonlinearMPC"]
 
@@ -120,8 +122,8 @@ class _PlanController(Controller):
         self.last_kkt_residual = float("nan")
 
     def reset(self) -> None:
-        """Forget the plan and warm start (and the disturbance estimate); call at the start of
-        each episode."""
+        """Forget the plan and warm start (and the disturbance estimate), restart the reference's
+        sample count; call at the start of each episode."""
         self._init_status()
         self._plan_S = None
         self._plan_W = None
@@ -129,6 +131,59 @@ class _PlanController(Controller):
             self.estimator.reset()
             self._d = np.zeros(self.model.n_input_)
             self._u_last = None
+        self._k = 0
+        tracker = getattr(self, "_tracker", None)
+        if tracker is not None and tracker.schedule.kind == "callable":
+            tracker.schedule.clear()
+
+    # ------------------------------------------------------------------ references
+    def _setup_reference(self, reference: Any, prediction: str, output: str, Q: Any,
+                         target: str) -> None:
+        """The reference tracker (None without a reference) and the sample count since reset."""
+        if target not in TARGET_METHODS:
+            raise ValueError(f"target must be one of {TARGET_METHODS}, got {target!r}")
+        self._k = 0
+        self._tracker = None
+        if reference is not None:
+            Qt = np.eye(self.model.n_state_) if Q is None else Q
+            self._tracker = ReferenceTracker(reference, self.model, self.ocp, prediction, output,
+                                             Qt, target)
+
+    @property
+    def reference(self) -> Any:
+        """The reference (as given: a state (n,), a trajectory (T, n) or a callable of the sample
+        count since :meth:`reset`), or None when the controller regulates to the model's goal.
+
+        Settable between samples on a controller built with a reference (the problem's
+        Functions take it as an input: nothing is rebuilt); validated when set.
+        """
+        return None if self._tracker is None else self._tracker.schedule.value
+
+    @reference.setter
+    def reference(self, value: Any) -> None:
+        if self._tracker is None:
+            raise ValueError(
+                f"{type(self).__name__} was built without a reference, so its problem has no "
+                "reference input. Build it with reference= (e.g. reference=model.goal_, then set "
+                "the reference you want between samples)")
+        if value is None:
+            raise ValueError("reference cannot be set to None on a controller built with one; "
+                             "set it to the goal (model.goal_) to regulate")
+        self._tracker.schedule = ReferenceSchedule(value, self.model.n_state_, self.ocp.horizon)
+
+    @property
+    def targets_(self) -> list:
+        """The (reference, :class:`~koopctl.controllers.TargetSolution`) pairs of the last sample's
+        horizon (stages 0 .. L), or [] without a reference."""
+        return [] if self._tracker is None else list(self._tracker.last_targets)
+
+    def _next_reference(self) -> Optional[StageReference]:
+        """The problem's references at this sample (None without a reference); counts the sample."""
+        if self._tracker is None:
+            return None
+        ref = self._tracker.stage_reference(self._k)
+        self._k += 1
+        return ref
 
     @property
     def plan_(self) -> Optional[tuple[np.ndarray, np.ndarray]]:
@@ -492,6 +547,8 @@ class LinearMPC(_PlanController):
         initial_iterations: int = 5,
         compile: bool = False,
         offset_free: Any = False,
+        reference: Any = None,
+        target: str = "hold",
     ) -> None:
         self.model = check_model(model)
         horizon = check_positive_int(horizon, "horizon")
@@ -516,10 +573,14 @@ class LinearMPC(_PlanController):
             if isinstance(terminal, str) and terminal == "stage":
                 terminal = Qlift
             ocp = OptimalControlProblem(_lifted_dynamics(self.model), horizon, Qs, Rs, cost_output=h,
-                                        terminal_weight=terminal, input_bounds=v_bounds)
+                                        terminal_weight=terminal, input_bounds=v_bounds,
+                                        reference=reference is not None)
+            ref_output = "state"
         else:
             ocp = OptimalControlProblem(_lifted_dynamics(self.model), horizon, Qlift, Rs,
-                                        terminal_weight=terminal, input_bounds=v_bounds)
+                                        terminal_weight=terminal, input_bounds=v_bounds,
+                                        reference=reference is not None)
+            ref_output = "lift"
         vb = {} if offset_free is False else {"variable_bounds": True}
         if self.time_varying:
             self.qp = ocp.scheduled_qp(solver=solver, solver_options=solver_options, kkt_tol=kkt_tol,
@@ -536,6 +597,8 @@ class LinearMPC(_PlanController):
             self._rollout = _Buffered(self._rollout_f)
         self._setup_plan(ocp, u0, on_failure)
         self._setup_offset_free(offset_free, "lifted", self.qp)
+        Qt = None if Q is None else state_weights(self.model, Q, R)[0]
+        self._setup_reference(reference, "lifted", ref_output, Qt, target)
         if compile:
             from .codegen import compile_controller
 
@@ -545,12 +608,13 @@ class LinearMPC(_PlanController):
         if self._fused is not None and self._plan_W is not None:
             return self._fused_control(x)
         z0 = self._lift(x)[0].copy() if self.estimator is None else self._observe(x)
+        ref = self._next_reference()
         if self.time_varying:
-            return self._control_ltv(z0)
+            return self._control_ltv(z0, ref)
         m, L = self.n_input, self.ocp.horizon
         prev = self._plan_W
         w_guess = np.zeros(L * m) if prev is None else np.concatenate((prev.ravel()[m:], prev[-1]))
-        w, ok, status, it, resid, _ = self.qp.solve_vec(z0, w_guess)
+        w, ok, status, it, resid, _ = self.qp.solve_vec(z0, w_guess, *self.ocp.reference_args(ref))
         self.last_iterations = it
         self.last_status = status
         self.last_kkt_residual = resid
@@ -568,7 +632,7 @@ class LinearMPC(_PlanController):
             self._plan_S = self.qp.predict(self._plan_z0, self._plan_W.ravel())
         return self._plan_S
 
-    def _control_ltv(self, z0: np.ndarray) -> np.ndarray:
+    def _control_ltv(self, z0: np.ndarray, ref: Optional[StageReference] = None) -> np.ndarray:
         """One LTV QP (more at the first sample) along the schedule of the bilinear model's B_k."""
         L = self.ocp.horizon
         shifted = self._shifted()
@@ -582,7 +646,7 @@ class LinearMPC(_PlanController):
         for i in range(n_solves):
             if i > 0:
                 sched, W_guess = self._schedule(z0, best.W), best.W
-            sol = self.qp.solve(z0, sched, W_guess)
+            sol = self.qp.solve(z0, sched, W_guess, reference=ref)
             iters += max(sol.iterations, 0)
             if not sol.success:
                 break
@@ -870,6 +934,8 @@ class NonlinearMPC(_PlanController):
         hessian: Optional[str] = None,
         compile: bool = False,
         offset_free: Any = False,
+        reference: Any = None,
+        target: str = "hold",
     ) -> None:
         self.model = check_model(model)
         horizon = check_positive_int(horizon, "horizon")
@@ -935,7 +1001,8 @@ class NonlinearMPC(_PlanController):
             else:
                 term_kw = dict(terminal_weight=terminal, terminal_output=fns["lift"])
             ocp = OptimalControlProblem(f, horizon, Qs, Rs, cost_output=h, equilibrium=goal,
-                                        input_bounds=v_bounds, **term_kw)
+                                        input_bounds=v_bounds, reference=reference is not None,
+                                        **term_kw)
         else:
             N = self.model.n_lift_
             zs = ca.SX.sym("z", N)
@@ -950,7 +1017,8 @@ class NonlinearMPC(_PlanController):
             else:
                 term_kw = dict(terminal_weight=terminal)
             ocp = OptimalControlProblem(_lifted_dynamics(self.model), horizon, Qs, Rs,
-                                        cost_output=h, input_bounds=v_bounds, **term_kw)
+                                        cost_output=h, input_bounds=v_bounds,
+                                        reference=reference is not None, **term_kw)
         vb = {} if offset_free is False else {"variable_bounds": True}
         if mode == "sqp":
             self.transcription = ocp.sequential_qp(solver=solver or "daqp",
@@ -974,6 +1042,7 @@ class NonlinearMPC(_PlanController):
                 self._start_gain = LQR(self.model, Q, R).K_  # v = −K z
             except SolverError:  # no stabilising gain: the open-loop starts only
                 pass
+        self._setup_reference(reference, prediction, "state", Qs, target)
         if compile:
             from .codegen import compile_controller
 
@@ -1007,21 +1076,22 @@ class NonlinearMPC(_PlanController):
         return W
 
     def _solve_from(self, x: np.ndarray, W0: np.ndarray, S0: Optional[np.ndarray],
-                    max_it: int, first: bool) -> tuple[Optional[OCPSolution], OCPSolution, int]:
+                    max_it: int, first: bool, ref: Optional[StageReference] = None
+                    ) -> tuple[Optional[OCPSolution], OCPSolution, int]:
         """(accepted solution or None, last solution, iterations) from one initial plan."""
         if self.mode == "converged":
             if S0 is None:
                 S0 = self.ocp.rollout(x, W0)
-            sol = self.transcription.solve(x, S0, W0)
+            sol = self.transcription.solve(x, S0, W0, reference=ref)
             return (sol if sol.success else None), sol, max(sol.iterations, 0)
         if self.mode == "sqp":
-            sol = self.transcription.solve(x, W0, max_iterations=max_it, tol=self.tol)
+            sol = self.transcription.solve(x, W0, max_iterations=max_it, tol=self.tol, reference=ref)
             return (sol if sol.success else None), sol, sol.iterations
         S, W = S0, W0
         accepted = None
         it = 0
         for it in range(1, max_it + 1):
-            sol = self.transcription.step(x, W, S, line_search=self.line_search)
+            sol = self.transcription.step(x, W, S, line_search=self.line_search, reference=ref)
             if not sol.success:
                 break
             accepted = sol
@@ -1038,19 +1108,20 @@ class NonlinearMPC(_PlanController):
             x = self._observe(x)  # the estimate ẑ or x̂, in the OCP's state space
         elif self.prediction == "lifted":
             x = self._lift(x)[0].copy()  # the OCP's state is z
+        ref = self._next_reference()
         shifted = None
         if self._plan_W is None:
             best, last, iters = None, None, 0
             for W0 in self._first_guesses(x):
                 S0 = ocp.rollout(x, W0) if self.shooting == "multiple" else None
-                acc, last, it = self._solve_from(x, W0, S0, self.initial_iterations, True)
+                acc, last, it = self._solve_from(x, W0, S0, self.initial_iterations, True, ref)
                 iters += it
                 if acc is not None and (best is None or acc.cost < best.cost):
                     best = acc
         else:
             shifted = self._shifted()
             S0, W0 = shifted
-            best, last, iters = self._solve_from(x, W0, S0, self.sqp_iterations, False)
+            best, last, iters = self._solve_from(x, W0, S0, self.sqp_iterations, False, ref)
         self.last_iterations = int(iters)
         self.last_kkt_residual = last.kkt_residual
         if best is None:  # (an earlier successful step of the initial iterations is kept)

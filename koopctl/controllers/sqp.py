@@ -114,9 +114,12 @@ class SequentialQP(_InputBox):
         self._init_input_box(ocp, variable_bounds)  # (its QP takes the bounds as inputs anyway)
         s0m = ca.MX.sym("s0", n)
         Wm = ca.MX.sym("W", m, L)
+        refs = ocp.reference_symbols(ca.MX)
+        names = ["Y_ref", "W_ref", "yT_ref"][:len(refs)]
         Sroll = ca.horzcat(s0m, ocp.dynamics.mapaccum(L)(s0m, Wm))
-        self.objective = ca.Function("objective", [s0m, Wm], [Sroll, ocp.stage_costs()(Sroll, Wm)],
-                                     ["s0", "W"], ["S", "cost"])
+        self.objective = ca.Function("objective", [s0m, Wm] + refs,
+                                     [Sroll, ocp.stage_costs()(Sroll, Wm, *refs)],
+                                     ["s0", "W"] + names, ["S", "cost"])
         self._objective = _Buffered(self.objective)
 
     # ------------------------------------------------------------------ the data Function
@@ -134,17 +137,24 @@ class SequentialQP(_InputBox):
         Fm, Am, Bm, Hm, Jm = roll(s0m, Wm)
         Sm = ca.horzcat(s0m, Fm)
         hTm, JTm = linT(Sm[:, L])
-        H, g, Gam, _, J0 = condense(s0m, Sm, Wm, Fm, Am, Bm, Hm, Jm, hTm, JTm)
+        refs = ocp.reference_symbols(ca.MX)
+        Wc = Wm
+        if refs:  # the cost on h − ȳ, w − w̄ and h_T − ȳ_T: shifted outputs and inputs
+            Hm, Wc, hTm = Hm - refs[0], Wm - refs[1], hTm - refs[2]
+        H, g, Gam, _, J0 = condense(s0m, Sm, Wc, Fm, Am, Bm, Hm, Jm, hTm, JTm)
         if exact:
             H = H + self._second_order(s, w, f, h, hT, Sm, Wm, Am, Hm, Jm, hTm, JTm, Gam)
-        return ca.Function("sqp_data", [s0m, Wm], [Sm, H, g, J0], ["s0", "W"],
+        names = ["Y_ref", "W_ref", "yT_ref"][:len(refs)]
+        return ca.Function("sqp_data", [s0m, Wm] + refs, [Sm, H, g, J0], ["s0", "W"] + names,
                            ["S", "H", "g", "cost"])
 
     def _second_order(self, s, w, f, h, hT, Sm, Wm, Am, Hm, Jm, hTm, JTm, Gam) -> ca.MX:
         """Σ_k D_kᵀ ∇²(μ_kᵀ h + λ_{k+1}ᵀ f) D_k + Γ_Lᵀ ∇²(μ_Tᵀ h_T) Γ_L (MX, Lm × Lm).
 
         μ_k = 2 Q h(s_k) and μ_T = 2 P h_T(s_L) are the output multipliers (the Gauss–Newton
-        part holds the first-order output terms), λ the rollout's adjoint.
+        part holds the first-order output terms), λ the rollout's adjoint. With references, Hm
+        and hTm are the shifted outputs h − ȳ, h_T − ȳ_T (the multipliers are those of the
+        shifted cost; the second derivatives of h are unchanged).
         """
         ocp = self.ocp
         n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
@@ -224,7 +234,8 @@ class SequentialQP(_InputBox):
         return Hm, True
 
     def solve(self, s0: Any, W_guess: Any = None, max_iterations: int = 50, tol: float = 1e-6,
-              armijo: float = 1e-4, min_step: float = 1.0 / 1024) -> OCPSolution:
+              armijo: float = 1e-4, min_step: float = 1.0 / 1024, reference: Any = None
+              ) -> OCPSolution:
         """Iterate SQP steps from W_guess (L, m) until the full step ‖δW‖∞ ≤ ``tol``.
 
         Parameters
@@ -239,6 +250,8 @@ class SequentialQP(_InputBox):
         armijo, min_step : float
             The line search: α = 1, ½, ¼, ... ≥ ``min_step`` until
             J(W + αδW) ≤ J(W) + ``armijo`` · α · gᵀδW.
+        reference : StageReference, optional
+            Required exactly when the problem has ``reference=True``.
 
         Returns
         -------
@@ -255,13 +268,14 @@ class SequentialQP(_InputBox):
         s0 = as_1d(s0, "s0", n)
         max_iterations = check_positive_int(max_iterations, "max_iterations")
         W = np.clip(_input_guess(W_guess, ocp), *self.input_box).ravel(order="C")
+        refs = ocp.reference_args(reference)
         Lm = self._Lm
         zero_step = np.zeros(Lm)
         t0 = time.perf_counter()
         ok, status, kkt, step, alpha, n_conv, it = False, "", float("nan"), float("inf"), 1.0, 0, 0
         S = J = None
         for it in range(1, max_iterations + 1):
-            S_, H_, g_, J_ = self._data(s0, W)
+            S_, H_, g_, J_ = self._data(s0, W, *refs)
             S, J, g = S_.copy(), float(J_[0]), g_.copy()
             H = H_.reshape(Lm, Lm)
             if not (np.isfinite(J) and np.all(np.isfinite(H)) and np.all(np.isfinite(g))):
@@ -282,7 +296,7 @@ class SequentialQP(_InputBox):
             step = float(np.abs(dW).max(initial=0.0))
             if step <= tol:
                 W = np.minimum(np.maximum(W + dW, self.lbx), self.ubx)
-                St, Jt = self._objective(s0, W)
+                St, Jt = self._objective(s0, W, *refs)
                 S, J = St.copy(), float(Jt[0])
                 ok, status, alpha = True, f"converged (step {step:.1e} ≤ tol {tol:g})", 1.0
                 break
@@ -290,7 +304,7 @@ class SequentialQP(_InputBox):
             alpha = 1.0
             while True:
                 Wt = np.minimum(np.maximum(W + alpha * dW, self.lbx), self.ubx)
-                St, Jt = self._objective(s0, Wt)
+                St, Jt = self._objective(s0, Wt, *refs)
                 Jt = float(Jt[0])
                 if np.isfinite(Jt) and Jt <= J + armijo * alpha * min(slope, 0.0) + 1e-12 * (1 + abs(J)):
                     break
@@ -306,7 +320,7 @@ class SequentialQP(_InputBox):
                       f"tol {tol:g}")
         elapsed = time.perf_counter() - t0
         if S is None:
-            S = self._objective(s0, W)[0].copy()
+            S = self._objective(s0, W, *refs)[0].copy()
         return OCPSolution(W=W.reshape(L, m).copy(), S=S.reshape(L + 1, n).copy(),
                            cost=float("nan") if J is None else J, success=ok, status=status,
                            iterations=it, solve_time=elapsed, kkt_residual=kkt,

@@ -265,11 +265,18 @@ class HoldTarget:
         self.function = ca.Function("hold_linearisation", [x, w, d], [e, ca.jacobian(e, w), z],
                                     ["x", "w", "d"], ["drift", "J", "s"])
 
-    def solve(self, reference: Any, disturbance: Any = None, guess: Optional[tuple[Any, Any]] = None
-              ) -> TargetSolution:
-        """The hold target for reference r (n,) (and disturbance d); see :meth:`SteadyStateTarget.solve`."""
+    def solve(self, reference: Any, disturbance: Any = None, guess: Optional[tuple[Any, Any]] = None,
+              next_reference: Any = None) -> TargetSolution:
+        """The hold target for reference r (n,) (and disturbance d); see :meth:`SteadyStateTarget.solve`.
+
+        With ``next_reference`` r⁺ (n,) (a trajectory's next sample) the input is the one that
+        moves the model's prediction from r to r⁺ in a step, argmin_w ½‖x̂⁺(r, w) − r⁺‖²_Q +
+        ½‖w‖²_R (the feed-forward of the trajectory; ``error`` and ``residual`` then refer to
+        r⁺); r⁺ = r is the hold target.
+        """
         n, m, nd = self.n_output, self.n_input, self.n_disturbance
         r = as_1d(reference, "reference", n)
+        r_next = r if next_reference is None else as_1d(next_reference, "next_reference", n)
         if nd == 0 and disturbance is not None:
             raise ValueError("this target has no disturbance (model_target(..., disturbance="
                              "'input' or 'output') has one); drop disturbance=")
@@ -277,12 +284,13 @@ class HoldTarget:
             raise ValueError(f"this target needs disturbance= ({nd},) (zeros for none)")
         d = np.zeros(0) if nd == 0 else as_1d(disturbance, "disturbance", nd)
         xs = r - d if self.disturbance == "output" else r
+        shift = r_next - r  # the step's target: x̂⁺ = x_s + (r⁺ − r)
         w = np.zeros(m) if guess is None else as_1d(guess[1], "guess input", m).copy()
         Q, R = self.Q, self.R
         it, step = 0, np.inf
         for it in range(1, self.max_iterations + 1):
             e, J, _ = (np.array(v) for v in self.function(xs, w, d))
-            e = e.ravel()
+            e = e.ravel() - shift
             dw = -np.linalg.lstsq(J.T @ Q @ J + R, J.T @ Q @ e + R @ w, rcond=None)[0]
             if not np.all(np.isfinite(dw)):
                 break
@@ -292,9 +300,9 @@ class HoldTarget:
                 break
         e, _, s = (np.array(v).ravel() for v in self.function(xs, w, d))
         out = xs + e + (d if self.disturbance == "output" else 0.0)
-        resid = float(np.abs(e).max(initial=0.0))
+        resid = float(np.abs(e - shift).max(initial=0.0))
         ok = bool(np.all(np.isfinite(out)) and step <= 1e3 * self.tol * (1.0 + np.abs(w).max()))
-        return TargetSolution(state=s, input=w, output=out, error=out - r, residual=resid,
+        return TargetSolution(state=s, input=w, output=out, error=out - r_next, residual=resid,
                               success=ok, iterations=it)
 
 
@@ -317,8 +325,10 @@ def model_target(model: Any, prediction: str = "lifted", Q: Any = None, R: Any =
     (a lifted mode at 0.9995 dominates the model's DC gain, which then moves cos θ, not sin θ),
     and the re-lifted one leaves the unit circle with θ̇ ≠ 0; the hold target's input is the
     model's torque for holding 0.3 rad. For a reference that is not an equilibrium (a
-    trajectory), each sample's target holds that sample's reference quasi-statically; the stage
-    cost on x̂ − r carries the motion between them.
+    trajectory), the MPCs pass the next sample's reference (``next_reference``): the hold
+    target's input is then the model's feed-forward from r(k) to r(k + 1) (exact on a perfect
+    model for a trajectory it can follow); ``"equilibrium"`` holds each sample's reference
+    quasi-statically instead.
 
     Parameters
     ----------

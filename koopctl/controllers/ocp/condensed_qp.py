@@ -12,7 +12,8 @@ from ..._validation import ConditioningWarning, SolverError, as_1d
 from .qp import (_COND_PRESTABILISE, _Buffered, _box_residual_mx, _certify, _condition,
                  _prestabilised_answer_mx, _stat_iterations, use_calls)
 from .riccati import solve_dare
-from .solution import OCPSolution, _InputBox, _input_guess, _refuse_state_bounds
+from .solution import (REFERENCE_NAMES, OCPSolution, _InputBox, _input_guess,
+                       _refuse_state_bounds)
 
 if TYPE_CHECKING:  # hints only: a transcription never imports the problem at run time
     from .problem import OptimalControlProblem
@@ -124,6 +125,7 @@ class CondensedQP(_InputBox):
         H = 2 * np.kron(np.eye(L), R)
         G = np.zeros((Lm, n))
         g0 = np.zeros(Lm)
+        ref_maps = []  # reference=True: ∂g/∂ȳ_k of each stage (Lm, p) and of the terminal (Lm, p_T)
         HJ = np.zeros((n, n))
         J0_lin = np.zeros(n)
         J00 = 0.0
@@ -132,6 +134,7 @@ class CondensedQP(_InputBox):
             r0 = J @ cvec[k] + y0            # output at s0 = 0, W = 0
             JP, JG = J @ Phi[k], J @ Gam[k]
             WJG = W @ JG
+            ref_maps.append(-2 * WJG.T)
             H += 2 * JG.T @ WJG
             G += 2 * WJG.T @ JP
             g0 += 2 * WJG.T @ r0
@@ -140,6 +143,8 @@ class CondensedQP(_InputBox):
             J00 += float(r0 @ W @ r0)
         self.H = 0.5 * (H + H.T)
         self.G, self.g0 = G, g0
+        # g = G s0 + g0 + G_ref [vec(Y_ref); vec(W_ref); yT_ref] (reference=True; see _reference_map)
+        self.G_ref = self._reference_map(ref_maps, -2 * np.kron(np.eye(L), R)) if ocp.reference else None
         self._HJ, self._J0_lin, self._J00 = HJ, J0_lin, J00
         self._Gam = Gam.reshape((L + 1) * n, Lm)
         self._Phi = Phi.reshape((L + 1) * n, n)
@@ -153,10 +158,14 @@ class CondensedQP(_InputBox):
             pre = self._prestabilised(A, B, f0, Jh, h0, JT, hT0, Q, R, P, force=prestabilise is True)
         s0m = ca.MX.sym("s0", n)
         Wg = ca.MX.sym("W_guess", m, L)
+        refs = ocp.reference_symbols(ca.MX)
+        ref_vec = ca.vertcat(*[ca.vec(r) for r in refs]) if refs else None
         box_in, lb, ub = self._box_inputs()
         if pre is None:
             self._qp = ocp._qp_solver(solver, solver_options, ca.DM(self.H).sparsity())
             gm = ca.mtimes(ca.DM(self.G), s0m) + ca.DM(self.g0)
+            if refs:
+                gm = gm + ca.mtimes(ca.DM(self.G_ref), ref_vec)
             Hd = ca.DM(self.H)
             sol = self._qp(h=Hd, g=gm, lbx=lb, ubx=ub, x0=ca.vec(Wg))
             w = sol["x"]
@@ -166,21 +175,31 @@ class CondensedQP(_InputBox):
             # v = M ν + N s0 + c_v: the box on v is a (unit lower triangular) linear constraint
             # on ν; the certificate is the box-QP optimality of v with the constraint
             # multipliers as −∇_v J, plus the stationarity of the ν-problem
-            K, Hn, Gn, gn0, Mv, Nv, cv = pre
+            K, Hn, Gn, gn0, Mv, Nv, cv, Gref = pre
             self.K_pre, self.condition_number = K, _condition(Hn)
             Md = ca.DM(Mv)
             self._qp = ocp._qp_solver(solver, solver_options, ca.DM(Hn).sparsity(), Md.sparsity())
             gm = ca.mtimes(ca.DM(Gn), s0m) + ca.DM(gn0)
+            if refs:
+                self.G_ref = Gref
+                gm = gm + ca.mtimes(ca.DM(Gref), ref_vec)
             off = ca.mtimes(ca.DM(Nv), s0m) + ca.DM(cv)
             w, resid = _prestabilised_answer_mx(self._qp, ca.DM(Hn), gm, Md, off, lb, ub)
         self.function = ca.Function(
-            "condensed_qp", [s0m, Wg] + box_in, [ca.reshape(w, m, L), gm, resid],
-            ["s0", "W_guess"] + [b.name() for b in box_in], ["W", "g", "kkt_residual"],
+            "condensed_qp", [s0m, Wg] + refs + box_in, [ca.reshape(w, m, L), gm, resid],
+            ["s0", "W_guess"] + REFERENCE_NAMES[:len(refs)] + [b.name() for b in box_in],
+            ["W", "g", "kkt_residual"],
         )
         self._call = _Buffered(self.function)
         if not self.condition_number <= _COND_PRESTABILISE:
             _warn_conditioning("the condensed QP's Hessian", self.condition_number, A, Jh, JT, Q,
                                R, P, Gam, prestabilise, "by the DARE gain", stacklevel=5)
+
+    def _reference_map(self, stage_maps: list, input_map: np.ndarray) -> np.ndarray:
+        """[∂g/∂vec(Y_ref), ∂g/∂vec(W_ref), ∂g/∂yT_ref] from the per-stage maps (stages 0..L−1,
+        then the terminal; stage 0's output does not depend on the inputs, so its map is zero)."""
+        L = self.ocp.horizon
+        return np.hstack([np.hstack(stage_maps[:L]), input_map, stage_maps[L]])
 
     def _prestabilised(self, A, B, f0, Jh, h0, JT, hT0, Q, R, P, force=False):
         """The QP in ν with v_k = −K s_k + ν_k, K the DARE gain of the stage cost (None if no
@@ -211,30 +230,37 @@ class CondensedQP(_InputBox):
         H = 2 * Mv.T @ RM
         G = 2 * RM.T @ Nv
         g0 = 2 * RM.T @ cv
+        ref_maps = [np.zeros((Lm, Jh.shape[0]))]
         for k in range(1, L + 1):
             J, y0, W = (Jh, h0, Q) if k < L else (JT, hT0, P)
             JG = J @ Gam[k]
             WJG = W @ JG
+            ref_maps.append(-2 * WJG.T)
             H += 2 * JG.T @ WJG
             G += 2 * WJG.T @ (J @ Phi[k])
             g0 += 2 * WJG.T @ (J @ cvec[k] + y0)
         H = 0.5 * (H + H.T)
         if not force and not _condition(H) < 1e-2 * self.condition_number:
             return None
-        return K, H, G, g0, Mv, Nv, cv
+        Gref = self._reference_map(ref_maps, -2 * RM.T) if ocp.reference else None
+        return K, H, G, g0, Mv, Nv, cv, Gref
 
-    def solve_vec(self, s0: np.ndarray, w_guess: np.ndarray):
-        """Fast path: (s0 (n,), vec(W) guess) -> (vec(W), success, status, iterations, residual, time)."""
+    def solve_vec(self, s0: np.ndarray, w_guess: np.ndarray, *refs: np.ndarray):
+        """Fast path: (s0 (n,), vec(W) guess[, the reference arguments]) -> (vec(W), success,
+        status, iterations, residual, time)."""
         t0 = time.perf_counter()
-        w, g, r = self._call(s0, w_guess, *self._box_args())
+        w, g, r = self._call(s0, w_guess, *refs, *self._box_args())
         elapsed = time.perf_counter() - t0
         stats = self._call.stats()
         resid = float(r[0])
         ok, status = _certify(stats, resid, self.kkt_tol, bool(np.isfinite(w).all()))
         return w.copy(), ok, status, _stat_iterations(stats), resid, elapsed
 
-    def solve(self, s0: Any, W_guess: Any = None) -> OCPSolution:
+    def solve(self, s0: Any, W_guess: Any = None, reference: Any = None) -> OCPSolution:
         """Solve from state s0 (n,), optionally warm-started with W_guess (L, m).
+
+        ``reference`` (a :class:`~koopctl.controllers.reference.StageReference`) is required
+        exactly when the problem has ``reference=True``.
 
         Returns
         -------
@@ -245,25 +271,28 @@ class CondensedQP(_InputBox):
         ocp = self.ocp
         s0 = as_1d(s0, "s0", ocp.n_state)
         Wg = _input_guess(W_guess, ocp)
-        w, ok, status, it, resid, elapsed = self.solve_vec(s0, Wg.ravel())
+        refs = ocp.reference_args(reference)
+        w, ok, status, it, resid, elapsed = self.solve_vec(s0, Wg.ravel(), *refs)
         if ok:
             w = np.clip(w, self.lbx, self.ubx)
         return OCPSolution(W=w.reshape(ocp.horizon, ocp.n_input), S=self.predict(s0, w),
-                           cost=self.cost(s0, w), success=ok, status=status, iterations=it,
-                           solve_time=elapsed, kkt_residual=resid)
+                           cost=self.cost(s0, w, reference), success=ok, status=status,
+                           iterations=it, solve_time=elapsed, kkt_residual=resid)
 
     def predict(self, s0: np.ndarray, w: np.ndarray) -> np.ndarray:
         """Predicted states (L + 1, n) for s0 (n,) and vec(W) (L·m,)."""
         S = self._c0 + self._Phi @ s0 + self._Gam @ w
         return S.reshape(self.ocp.horizon + 1, self.ocp.n_state)
 
-    def cost(self, s0: np.ndarray, w: np.ndarray) -> float:
-        """The objective for s0 (n,) and vec(W) (L·m,)."""
-        if self.K_pre is not None:  # the quadratic form in W cancels catastrophically here
+    def cost(self, s0: np.ndarray, w: np.ndarray, reference: Any = None) -> float:
+        """The objective for s0 (n,) and vec(W) (L·m,) (and the reference, with ``reference=True``)."""
+        if self.K_pre is not None or self.ocp.reference:
+            # (pre-stabilised: the quadratic form in W cancels catastrophically)
             ocp = self.ocp
             S = self.predict(s0, w)
             W = w.reshape(ocp.horizon, ocp.n_input)
-            return float(ocp.stage_costs()(S.T, W.T))
+            refs = [r.T if r.ndim == 2 else r for r in ocp.reference_args(reference)]
+            return float(ocp.stage_costs()(S.T, W.T, *refs))
         g = self.G @ s0 + self.g0
         const = self._J00 + self._J0_lin @ s0 + 0.5 * s0 @ self._HJ @ s0
         return float(0.5 * w @ self.H @ w + g @ w + const)

@@ -9,7 +9,8 @@ import numpy as np
 
 from ..._validation import ShapeError, as_1d
 from .qp import NLP_SOLVER_OPTIONS, QP_SOLVER_OPTIONS, _Buffered, _merge, _stat_iterations, _stat_status
-from .solution import OCPSolution, _InputBox, _check_input_bounds, _input_guess
+from .solution import (REFERENCE_NAMES, OCPSolution, _InputBox, _check_input_bounds,
+                       _input_guess)
 
 if TYPE_CHECKING:  # hints only: a transcription never imports the problem at run time
     from .problem import OptimalControlProblem
@@ -59,9 +60,12 @@ class MultipleShooting(_InputBox):
         x = ca.vertcat(*[v for k in range(L) for v in (Sv[k], Wv[k])], Sv[L])
         S = ca.horzcat(*Sv)   # states × time
         W = ca.horzcat(*Wv)   # inputs × time
-        J = ocp.stage_costs()(S, W)
+        refs = ocp.reference_symbols(X)
+        J = ocp.stage_costs()(S, W, *refs)
         gaps = ca.vertcat(*[ocp.dynamics(Sv[k], Wv[k]) - Sv[k + 1] for k in range(L)])
         prob = {"x": x, "f": J, "g": gaps}
+        if refs:
+            prob["p"] = ca.vertcat(*[ca.vec(r) for r in refs])
         if isinstance(solver, str) and ca.has_nlpsol(solver) and solver not in QP_SOLVER_OPTIONS:
             opts = _merge(NLP_SOLVER_OPTIONS.get(solver, {}), solver_options)
             if solver == "fatrop":
@@ -70,6 +74,10 @@ class MultipleShooting(_InputBox):
             self._solver = ca.nlpsol("ms", solver, prob, opts)
             self.kind = "nlp"
         elif isinstance(solver, str) and ca.has_conic(solver):
+            if refs:
+                raise ValueError(f"{solver}: a QP plugin in multiple_shooting takes no reference "
+                                 "(reference=True); use an NLP plugin such as 'ipopt' or the "
+                                 "condensed QP")
             if not ocp.is_linear_quadratic:
                 raise ValueError(f"{solver} is a QP plugin but the problem is not linear-quadratic; "
                                  "use an NLP plugin such as 'ipopt'")
@@ -118,6 +126,7 @@ class MultipleShooting(_InputBox):
         nx, ng = x.numel(), gaps.numel()
         lam_x0 = ca.MX.sym("lam_x0", nx)
         lam_g0 = ca.MX.sym("lam_g0", ng)
+        refs_m = ocp.reference_symbols(ca.MX)
 
         x0 = ca.vertcat(ca.vec(ca.vertcat(Sg[:, :L], Wg)), Sg[:, L])
         lb_stage = ca.vertcat(ca.DM(slo), lo)
@@ -125,7 +134,9 @@ class MultipleShooting(_InputBox):
         lbx = ca.vertcat(s0, lo, ca.repmat(lb_stage, L - 1, 1), ca.DM(slo))
         ubx = ca.vertcat(s0, hi, ca.repmat(ub_stage, L - 1, 1), ca.DM(shi))
         if self.kind == "nlp":
-            sol = self._solver(x0=x0, lbx=lbx, ubx=ubx, lbg=0, ubg=0, lam_x0=lam_x0, lam_g0=lam_g0)
+            kw = {"p": ca.vertcat(*[ca.vec(r) for r in refs_m])} if refs_m else {}
+            sol = self._solver(x0=x0, lbx=lbx, ubx=ubx, lbg=0, ubg=0, lam_x0=lam_x0, lam_g0=lam_g0,
+                               **kw)
             cost, lam_g = sol["f"], sol["lam_g"]
         else:  # gaps = A x + b = 0; objective ½xᵀHx + gᵀx + J(0), g = ∇J(0)
             Hn, gn, Jn, An, bn = self._qp_data
@@ -137,19 +148,23 @@ class MultipleShooting(_InputBox):
         S_out = ca.horzcat(SW[:n, :], xs[L * (n + m):])
         W_out = SW[n:, :]
         self.function = ca.Function(
-            "multiple_shooting", [s0, Sg, Wg, lam_x0, lam_g0] + box_in,
+            "multiple_shooting", [s0, Sg, Wg, lam_x0, lam_g0] + refs_m + box_in,
             [S_out, W_out, cost, sol["lam_x"], lam_g],
-            ["s0", "S_guess", "W_guess", "lam_x0", "lam_g0"] + [b.name() for b in box_in],
+            ["s0", "S_guess", "W_guess", "lam_x0", "lam_g0"] + REFERENCE_NAMES[:len(refs_m)]
+            + [b.name() for b in box_in],
             ["S", "W", "cost", "lam_x", "lam_g"],
         )
         self._call = _Buffered(self.function)
         self._nx, self._ng = nx, ng
 
     def solve(self, s0: Any, S_guess: Any = None, W_guess: Any = None,
-              multipliers: Optional[tuple[np.ndarray, np.ndarray]] = None) -> OCPSolution:
+              multipliers: Optional[tuple[np.ndarray, np.ndarray]] = None,
+              reference: Any = None) -> OCPSolution:
         """Solve from s0 (n,) with a primal guess (S (L+1, n), W (L, m)) and optional multipliers.
 
-        Without guesses, W = 0 and S is the rollout of the dynamics from s0.
+        Without guesses, W = 0 and S is the rollout of the dynamics from s0. ``reference`` (a
+        :class:`~koopctl.controllers.reference.StageReference`) is required exactly when the
+        problem has ``reference=True``.
 
         Returns
         -------
@@ -166,8 +181,9 @@ class MultipleShooting(_InputBox):
         S_guess = S_guess.copy()
         S_guess[0] = s0
         lam_x, lam_g = (np.zeros(self._nx), np.zeros(self._ng)) if multipliers is None else multipliers
+        refs = ocp.reference_args(reference)
         t0 = time.perf_counter()
-        S, W, cost, lx, lg = self._call(s0, S_guess, W_guess, lam_x, lam_g, *self._box_args())
+        S, W, cost, lx, lg = self._call(s0, S_guess, W_guess, lam_x, lam_g, *refs, *self._box_args())
         elapsed = time.perf_counter() - t0
         stats = self._call.stats()
         W = W.reshape(L, m).copy()

@@ -11,6 +11,7 @@ from ..._validation import ShapeError, as_1d, as_square, check_bounds, check_pos
 from .condensed_qp import CondensedQP
 from .multiple_shooting import MultipleShooting
 from .qp import QP_SOLVER_OPTIONS, _STAGEWISE_ONLY, _Buffered, _merge, available_qp_solvers, use_calls
+from .solution import REFERENCE_NAMES
 from .real_time_iteration import RealTimeIteration
 from .riccati import DareSolution, terminal_dare
 from .scheduled_qp import ScheduledQP
@@ -88,6 +89,8 @@ class OptimalControlProblem:
         input_bounds: Optional[tuple[Any, Any]] = None,
         state_bounds: Optional[tuple[Any, Any]] = None,
         equilibrium: Any = None,
+        reference: bool = False,
+        stage_cost: Optional[ca.Function] = None,
     ) -> None:
         if not isinstance(dynamics, ca.Function):
             raise TypeError(f"dynamics must be a casadi.Function, got {type(dynamics).__name__}")
@@ -150,14 +153,61 @@ class OptimalControlProblem:
             pT = self.terminal_output.size1_out(0)
             self.P = check_psd(as_square(terminal_weight, "terminal_weight", pT), "terminal_weight")
 
+        self.reference = bool(reference)
+        self.stage_cost = self._check_stage_cost(stage_cost, p, m)
+        if self.reference and self.stage_cost is not None:
+            raise ValueError("reference=True applies to the quadratic stage cost; a general "
+                             "stage_cost takes no reference (write the reference into ℓ instead)")
         x = ca.vertcat(s, w)
-        self.is_linear_quadratic = bool(
+        self.is_linear_quadratic = self.stage_cost is None and bool(
             ca.is_linear(self._f_expr, x)
             and ca.is_linear(self.cost_output(s), s)
             and ca.is_linear(self.terminal_output(s), s)
         )
 
     # ------------------------------------------------------------------ internals
+    @staticmethod
+    def _check_stage_cost(fun: Optional[ca.Function], p: int, m: int) -> Optional[ca.Function]:
+        if fun is None:
+            return None
+        if not isinstance(fun, ca.Function):
+            raise TypeError(f"stage_cost must be a casadi.Function ℓ(y, w) -> scalar, got "
+                            f"{type(fun).__name__}")
+        if (fun.n_in() != 2 or fun.n_out() != 1 or fun.size_in(0) != (p, 1)
+                or fun.size_in(1) != (m, 1) or fun.size_out(0) != (1, 1)):
+            raise ShapeError(f"stage_cost must map (y ({p}, 1), w ({m}, 1)) -> a scalar; found "
+                             f"{fun.n_in()} inputs {[fun.size_in(i) for i in range(fun.n_in())]} and "
+                             f"{fun.n_out()} outputs")
+        return fun
+
+    def reference_symbols(self, symbol: Any = ca.MX) -> list[Any]:
+        """New symbols [Y_ref (p, L), W_ref (m, L), yT_ref (p_T, 1)] for a problem with ``reference=True``
+        (an empty list without): the extra inputs, in this order, of every transcription's Function."""
+        if not self.reference:
+            return []
+        p, pT = self.cost_output.size1_out(0), self.terminal_output.size1_out(0)
+        return [symbol.sym("Y_ref", p, self.horizon), symbol.sym("W_ref", self.n_input, self.horizon),
+                symbol.sym("yT_ref", pT)]
+
+    def reference_args(self, reference: Any) -> tuple[np.ndarray, ...]:
+        """The Function arguments (rows = stages) of a :class:`~koopctl.controllers.reference.StageReference`,
+        validated; () for a problem without references (where ``reference`` must be None)."""
+        if not self.reference:
+            if reference is not None:
+                raise ValueError("this problem was built without reference=True; it takes no "
+                                 "reference (build it with reference=True to track one)")
+            return ()
+        if reference is None:
+            raise ValueError("this problem was built with reference=True: pass reference= a "
+                             "StageReference (outputs (L, p), inputs (L, m), terminal (p_T,))")
+        from ..reference import StageReference
+
+        if not isinstance(reference, StageReference):
+            raise TypeError(f"reference must be a StageReference, got {type(reference).__name__}")
+        p, pT = self.cost_output.size1_out(0), self.terminal_output.size1_out(0)
+        r = reference.check(self.horizon, p, self.n_input, pT)
+        return (r.outputs, r.inputs, r.terminal)
+
     def _output(self, fun: Optional[ca.Function], name: str) -> ca.Function:
         n = self.n_state
         if fun is None:
@@ -199,17 +249,29 @@ class OptimalControlProblem:
         return d
 
     def stage_costs(self) -> ca.Function:
-        """The objective as a Function ``cost(S, W) -> J`` with S (n, L+1), W (m, L) (columns = time)."""
+        """The objective as a Function ``cost(S, W[, Y_ref, W_ref, yT_ref]) -> J`` with S (n, L+1),
+        W (m, L) (columns = time) and, with ``reference=True``, the references of
+        :meth:`reference_symbols`."""
         n, m, L = self.n_state, self.n_input, self.horizon
         S = self._symbol.sym("S", n, L + 1)
         W = self._symbol.sym("W", m, L)
+        refs = self.reference_symbols(self._symbol)
         J = 0
         for k in range(L):
             y = self.cost_output(S[:, k])
-            J += ca.bilin(ca.DM(self.Q), y, y) + ca.bilin(ca.DM(self.R), W[:, k], W[:, k])
+            if self.stage_cost is not None:
+                J += self.stage_cost(y, W[:, k])
+            elif refs:
+                e, ew = y - refs[0][:, k], W[:, k] - refs[1][:, k]
+                J += ca.bilin(ca.DM(self.Q), e, e) + ca.bilin(ca.DM(self.R), ew, ew)
+            else:
+                J += ca.bilin(ca.DM(self.Q), y, y) + ca.bilin(ca.DM(self.R), W[:, k], W[:, k])
         yT = self.terminal_output(S[:, L])
+        if refs:
+            yT = yT - refs[2]
         J += ca.bilin(ca.DM(self.P), yT, yT)
-        return ca.Function("cost", [S, W], [J], ["S", "W"], ["cost"])
+        return ca.Function("cost", [S, W] + refs, [J], ["S", "W"] + REFERENCE_NAMES[:len(refs)],
+                           ["cost"])
 
     def rollout(self, s0: Any, W: Any) -> np.ndarray:
         """Simulate the dynamics: s0 (n,), W (L', m) -> S (L' + 1, n)."""
@@ -299,11 +361,16 @@ class OptimalControlProblem:
         else:
             Fm, Am, Bm, Hm, Jm = lin_map(Sm[:, :L], Wm)
         hTm, JTm = linT(Sm[:, L])
-        out = condense(s0m, Sm, Wm, Fm, Am, Bm, Hm, Jm, hTm, JTm)
-        return ca.Function("rti_qp_data", [s0m, Wm], [Sm] + list(out), ["s0", "W_lin"],
+        refs = self.reference_symbols(ca.MX)
+        if refs:  # the cost on h − ȳ and w − w̄: the condensing of the shifted outputs and inputs
+            out = condense(s0m, Sm, Wm - refs[1], Fm, Am, Bm, Hm - refs[0], Jm, hTm - refs[2], JTm)
+        else:
+            out = condense(s0m, Sm, Wm, Fm, Am, Bm, Hm, Jm, hTm, JTm)
+        names = REFERENCE_NAMES[:len(refs)]
+        return ca.Function("rti_qp_data", [s0m, Wm] + refs, [Sm] + list(out), ["s0", "W_lin"] + names,
                            ["S_base", "H", "g", "Gamma", "c", "J0"]) if shooting == "single" else \
-            ca.Function("rti_qp_data", [s0m, Sm, Wm], [Sm] + list(out), ["s0", "S_lin", "W_lin"],
-                        ["S_base", "H", "g", "Gamma", "c", "J0"])
+            ca.Function("rti_qp_data", [s0m, Sm, Wm] + refs, [Sm] + list(out),
+                        ["s0", "S_lin", "W_lin"] + names, ["S_base", "H", "g", "Gamma", "c", "J0"])
 
     def _condense_function(self, p: int, pT: int) -> ca.Function:
         """The condensing of the linearised problem, on MX (whole-matrix operations).

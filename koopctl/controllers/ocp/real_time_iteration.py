@@ -9,7 +9,7 @@ import numpy as np
 
 from ..._validation import ShapeError, as_1d
 from .qp import _Buffered, _certify, _stat_iterations, box_qp_residual, use_calls
-from .solution import OCPSolution, _InputBox, _refuse_state_bounds
+from .solution import REFERENCE_NAMES, OCPSolution, _InputBox, _refuse_state_bounds
 
 if TYPE_CHECKING:  # hints only: a transcription never imports the problem at run time
     from .problem import OptimalControlProblem
@@ -80,6 +80,8 @@ class RealTimeIteration(_InputBox):
         Wm = ca.MX.sym("W_lin", m, L)
         box_in, lb, ub = self._box_inputs()
         ins = [s0m, Wm] if shooting == "single" else [s0m, Sm, Wm]
+        refs = ocp.reference_symbols(ca.MX)
+        ins = ins + refs
         Sl, Hm, gm, Gm, cm, J0m = data(*ins)
         ins = ins + box_in
         wv = ca.vec(Wm)
@@ -98,12 +100,14 @@ class RealTimeIteration(_InputBox):
         self._Lm = L * m
         # the exact single-shooting objective, for the line search: (s0, W) -> (S, J)
         Sroll = ca.horzcat(s0m, ocp.dynamics.mapaccum(L)(s0m, Wm))
-        self.objective = ca.Function("objective", [s0m, Wm], [Sroll, ocp.stage_costs()(Sroll, Wm)],
-                                     ["s0", "W"], ["S", "cost"])
+        self.objective = ca.Function("objective", [s0m, Wm] + refs,
+                                     [Sroll, ocp.stage_costs()(Sroll, Wm, *refs)],
+                                     ["s0", "W"] + REFERENCE_NAMES[:len(refs)], ["S", "cost"])
         self._objective = _Buffered(self.objective)
 
     def step(self, s0: Any, W_lin: Any, S_lin: Any = None, line_search: bool = False,
-             armijo: float = 1e-4, min_step: float = 1.0 / 64) -> OCPSolution:
+             armijo: float = 1e-4, min_step: float = 1.0 / 64, reference: Any = None
+             ) -> OCPSolution:
         """One SQP step from the plan W_lin (L, m) (and S_lin (L+1, n) for multiple shooting).
 
         Parameters
@@ -116,6 +120,8 @@ class RealTimeIteration(_InputBox):
             the exact objective (a rollout) satisfies Armijo's condition
             J(α) ≤ J(0) + ``armijo`` · α · gᵀδW. Every trial point lies inside the bounds (the
             box is convex). If no α passes, the step is reported failed and the plan kept.
+        reference : StageReference, optional
+            Required exactly when the problem has ``reference=True``.
 
         Returns
         -------
@@ -141,8 +147,9 @@ class RealTimeIteration(_InputBox):
             args = (s0, S_lin, W_lin)
         else:
             args = (s0, W_lin)
+        refs = ocp.reference_args(reference)
         t0 = time.perf_counter()
-        S, W, H, g, dW, cost, cost_lin = self._call(*args, *self._box_args())
+        S, W, H, g, dW, cost, cost_lin = self._call(*args, *refs, *self._box_args())
         stats = self._call.stats()
         wl = W_lin.ravel()
         resid = box_qp_residual(H.reshape(self._Lm, self._Lm), g, dW, self.lbx - wl, self.ubx - wl)
@@ -157,7 +164,7 @@ class RealTimeIteration(_InputBox):
             dWm = dW.reshape(L, m)
             while True:
                 Wt = np.clip(W_lin + alpha * dWm, *self.input_box)
-                St, Jt = self._objective(s0, Wt)
+                St, Jt = self._objective(s0, Wt, *refs)
                 Jt = float(Jt[0])
                 # Armijo's condition, with room for round-off between the two evaluations of J
                 if np.isfinite(Jt) and Jt <= (J_lin + armijo * alpha * min(slope, 0.0)

@@ -11,7 +11,8 @@ from ..._validation import ShapeError, as_1d
 from .condensed_qp import _propagation, _warn_conditioning
 from .qp import (_COND_PRESTABILISE, _Buffered, _box_residual_mx, _certify, _condition,
                  _prestabilised_answer_mx, _stat_iterations, use_calls)
-from .solution import OCPSolution, _InputBox, _input_guess, _refuse_state_bounds
+from .solution import (REFERENCE_NAMES, OCPSolution, _InputBox, _input_guess,
+                       _refuse_state_bounds)
 
 if TYPE_CHECKING:  # hints only: a transcription never imports the problem at run time
     from .problem import OptimalControlProblem
@@ -159,6 +160,13 @@ class ScheduledQP(_InputBox):
             y_free = ca.MX(0, 1)
         yT_free = ca.mtimes(ca.DM(JT @ Apow[L]), s0) + ca.DM(JT @ c[L] + hT0)
         y0 = ca.mtimes(ca.DM(Jh), s0) + ca.DM(h0)
+        refs = ocp.reference_symbols(ca.MX)
+        if refs:  # the cost on y − ȳ and w − w̄
+            Yr, Wr, yTr = refs
+            y0 = y0 - Yr[:, 0]
+            if L > 1:
+                y_free = y_free - ca.vec(Yr[:, 1:])
+            yT_free = yT_free - yTr
         Qb = ca.DM(np.kron(np.eye(L - 1), Q)) if L > 1 else ca.DM(0, 0)
         QY = ca.mtimes(Qb, Y)
         PYT = ca.mtimes(ca.DM(P), YT)
@@ -166,16 +174,24 @@ class ScheduledQP(_InputBox):
         H = 0.5 * (H + H.T)
         g = 2 * (ca.mtimes(QY.T, y_free) + ca.mtimes(PYT.T, yT_free))
         const = ca.bilin(ca.DM(Q), y0, y0) + ca.bilin(Qb, y_free, y_free) + ca.bilin(ca.DM(P), yT_free, yT_free)
-        data = ca.Function("scheduled_qp_data", [s0, Sb], [H, g, const, Bk])
+        if refs:
+            Rb = ca.DM(np.kron(np.eye(L), R))
+            g = g - 2 * ca.mtimes(Rb, ca.vec(Wr))
+            const = const + ca.bilin(Rb, ca.vec(Wr), ca.vec(Wr))
+        data = ca.Function("scheduled_qp_data", [s0, Sb] + refs, [H, g, const, Bk])
         self._data = data
         # the Hessian along the goal schedule (B_k = ∂f/∂w at s = 0): the conditioning check of
         # CondensedQP (this QP is condensed anew every sample)
         goal = (zero_n, np.zeros((n, L)))
-        self.condition_number = _condition(np.array(data(*goal)[0]))
+        zero_refs = [np.zeros(r.shape) for r in refs]
+        self.condition_number = _condition(np.array(data(*goal, *zero_refs)[0]))
         self.prestabilised = False
         pre = None
-        if prestabilise is True or (prestabilise == "auto"
-                                    and not self.condition_number <= _COND_PRESTABILISE):
+        if prestabilise is True and refs:
+            raise ValueError("scheduled_qp(prestabilise=True) takes no references yet (the problem "
+                             "has reference=True); use prestabilise='auto' or False")
+        if not refs and (prestabilise is True or (
+                prestabilise == "auto" and not self.condition_number <= _COND_PRESTABILISE)):
             pre = self._riccati_data(A, f0, Jh, h0, JT, hT0, Bfun)
             cond = _condition(np.array(pre(*goal)[0]))
             if prestabilise is True or cond < 1e-2 * self.condition_number:
@@ -188,10 +204,11 @@ class ScheduledQP(_InputBox):
         s0m = ca.MX.sym("s0", n)
         Sm = ca.MX.sym("S_schedule", n, L)
         Wg = ca.MX.sym("W_guess", m, L)
+        refs_m = ocp.reference_symbols(ca.MX)
         box_in, lb, ub = self._box_inputs()
         if pre is None:
             self._qp = ocp._qp_solver(solver, solver_options, ca.Sparsity.dense(Lm, Lm))
-            Hm, gm, cm, Bm = data(s0m, Sm)
+            Hm, gm, cm, Bm = data(s0m, Sm, *refs_m)
             sol = self._qp(h=Hm, g=gm, lbx=lb, ubx=ub, x0=ca.vec(Wg))
             wv = sol["x"]
             resid = _box_residual_mx(wv, Hm, gm, lb, ub)
@@ -215,8 +232,8 @@ class ScheduledQP(_InputBox):
             yT = ca.mtimes(ca.DM(JT), sk) + ca.DM(hT0)
             cost += ca.bilin(ca.DM(P), yT, yT)
         self.function = ca.Function(
-            "scheduled_qp", [s0m, Sm, Wg] + box_in, [Wm, ca.horzcat(*S_cols), cost, resid],
-            ["s0", "S_schedule", "W_guess"] + [b.name() for b in box_in],
+            "scheduled_qp", [s0m, Sm, Wg] + refs_m + box_in, [Wm, ca.horzcat(*S_cols), cost, resid],
+            ["s0", "S_schedule", "W_guess"] + REFERENCE_NAMES[:len(refs_m)] + [b.name() for b in box_in],
             ["W", "S", "cost", "kkt_residual"])
         self._call = _Buffered(self.function)
         if not self.condition_number <= _COND_PRESTABILISE:
@@ -270,8 +287,12 @@ class ScheduledQP(_InputBox):
         g = g + 2 * ca.mtimes(RM.T, offv)
         return ca.Function("scheduled_qp_riccati_data", [s0, Sb], [0.5 * (H + H.T), g, Mv, offv, Bk])
 
-    def solve(self, s0: Any, S_schedule: Any, W_guess: Any = None) -> OCPSolution:
+    def solve(self, s0: Any, S_schedule: Any, W_guess: Any = None, reference: Any = None
+              ) -> OCPSolution:
         """Solve from s0 (n,) with input matrices at the schedule S_schedule (L, n), rows s̄_0 .. s̄_{L−1}.
+
+        ``reference`` (a :class:`~koopctl.controllers.reference.StageReference`) is required
+        exactly when the problem has ``reference=True``.
 
         Returns
         -------
@@ -286,8 +307,9 @@ class ScheduledQP(_InputBox):
         if Sb.shape != (L, n):
             raise ShapeError(f"S_schedule: expected ({L}, {n}), found {Sb.shape}")
         Wg = _input_guess(W_guess, ocp)
+        refs = ocp.reference_args(reference)
         t0 = time.perf_counter()
-        W, S, cost, r = self._call(s0, Sb, Wg, *self._box_args())
+        W, S, cost, r = self._call(s0, Sb, Wg, *refs, *self._box_args())
         elapsed = time.perf_counter() - t0
         stats = self._call.stats()
         resid = float(r[0])

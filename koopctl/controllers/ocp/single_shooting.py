@@ -9,7 +9,8 @@ import numpy as np
 
 from ..._validation import as_1d
 from .qp import NLP_SOLVER_OPTIONS, _Buffered, _merge, _stat_iterations, _stat_status
-from .solution import OCPSolution, _InputBox, _check_input_bounds, _input_guess, _refuse_state_bounds
+from .solution import (REFERENCE_NAMES, OCPSolution, _InputBox, _check_input_bounds,
+                       _input_guess, _refuse_state_bounds)
 
 if TYPE_CHECKING:  # hints only: a transcription never imports the problem at run time
     from .problem import OptimalControlProblem
@@ -60,26 +61,34 @@ class SingleShooting(_InputBox):
         X = ocp._symbol
         Wv = X.sym("W", m, L)
         s0 = X.sym("s0", n)
+        refs = ocp.reference_symbols(X)
         S = ca.horzcat(s0, ocp.dynamics.mapaccum(L)(s0, Wv))
-        J = ocp.stage_costs()(S, Wv)
+        J = ocp.stage_costs()(S, Wv, *refs)
         opts = _merge(NLP_SOLVER_OPTIONS.get(solver, {}), solver_options)
         opts.setdefault("error_on_fail", False)
-        self._solver = ca.nlpsol("ss", solver, {"x": ca.vec(Wv), "p": s0, "f": J}, opts)
+        par = ca.vertcat(s0, *[ca.vec(r) for r in refs])
+        self._solver = ca.nlpsol("ss", solver, {"x": ca.vec(Wv), "p": par, "f": J}, opts)
         self._roll = ca.Function("rollout", [s0, Wv], [S])
         self._init_input_box(ocp, variable_bounds)
         box_in, lb, ub = self._box_inputs()
         s0m = ca.MX.sym("s0", n)
         Wg = ca.MX.sym("W_guess", m, L)
-        sol = self._solver(x0=ca.vec(Wg), p=s0m, lbx=lb, ubx=ub)
+        refs_m = ocp.reference_symbols(ca.MX)
+        sol = self._solver(x0=ca.vec(Wg), p=ca.vertcat(s0m, *[ca.vec(r) for r in refs_m]),
+                           lbx=lb, ubx=ub)
         Wo = ca.reshape(sol["x"], m, L)
-        self.function = ca.Function("single_shooting", [s0m, Wg] + box_in,
+        self.function = ca.Function("single_shooting", [s0m, Wg] + refs_m + box_in,
                                     [self._roll(s0m, Wo), Wo, sol["f"]],
-                                    ["s0", "W_guess"] + [b.name() for b in box_in], ["S", "W", "cost"])
+                                    ["s0", "W_guess"] + REFERENCE_NAMES[:len(refs_m)]
+                                    + [b.name() for b in box_in], ["S", "W", "cost"])
         self._call = _Buffered(self.function)
 
     def solve(self, s0: Any, S_guess: Any = None, W_guess: Any = None,
-              multipliers: Any = None) -> OCPSolution:
+              multipliers: Any = None, reference: Any = None) -> OCPSolution:
         """Solve from s0 (n,) warm-started with W_guess (L, m) (S_guess and multipliers are unused).
+
+        ``reference`` (a :class:`~koopctl.controllers.reference.StageReference`) is required
+        exactly when the problem has ``reference=True``.
 
         Returns
         -------
@@ -89,8 +98,9 @@ class SingleShooting(_InputBox):
         n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
         s0 = as_1d(s0, "s0", n)
         W_guess = np.clip(_input_guess(W_guess, ocp), *self.input_box)
+        refs = ocp.reference_args(reference)
         t0 = time.perf_counter()
-        S, W, cost = self._call(s0, W_guess, *self._box_args())
+        S, W, cost = self._call(s0, W_guess, *refs, *self._box_args())
         elapsed = time.perf_counter() - t0
         stats = self._call.stats()
         W = W.reshape(L, m).copy()

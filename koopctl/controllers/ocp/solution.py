@@ -12,6 +12,11 @@ if TYPE_CHECKING:  # hints only: a transcription never imports the problem at ru
     from .problem import OptimalControlProblem
 
 
+
+#: Names of the reference inputs appended to every transcription's Function when the problem
+#: has ``reference=True`` (see :meth:`OptimalControlProblem.reference_symbols`).
+REFERENCE_NAMES = ["Y_ref", "W_ref", "yT_ref"]
+
 @dataclass
 class OCPSolution:
     """The result of one solve of an :class:`OptimalControlProblem` (rows are time steps).

@@ -1,0 +1,173 @@
+"""References (issue 18): every transcription against each other, no steady-state offset on a
+perfect model, the schedule's indexing, the setter, and bad input."""
+import casadi as ca
+import numpy as np
+import pytest
+
+import koopctl as kc
+from conftest import linear_dataset
+from koopctl.controllers import LinearMPC, NonlinearMPC, OptimalControlProblem
+from koopctl.controllers.reference import ReferenceSchedule, StageReference
+
+A = np.array([[0.95, 0.1], [-0.1, 0.9]])
+B = np.array([[0.2], [1.0]])
+U0, SHIFT = np.array([0.3]), np.array([1.0, -2.0])
+Q, R = np.diag([1.0, 0.5]), np.array([[0.1]])
+
+
+@pytest.fixture(scope="module")
+def lin():
+    data = linear_dataset(A, B, u0=U0, x_shift=SHIFT)
+    return kc.KoopmanModel(kc.Identity()).fit(data, goal=SHIFT)
+
+
+@pytest.fixture(scope="module")
+def bil():
+    """A bilinear Polynomial(2) model of the pendulum (small)."""
+    env = kc.make_env("Pendulum-v1")
+    data = kc.collect(env, episodes=6, steps=100, seed=0)
+    return env, kc.KoopmanModel(kc.Polynomial(2), form="bilinear").fit(data, env.goal)
+
+
+def _lq_problem(L=6, reference=True, terminal="dare", bounds=(-0.6, 0.4)):
+    z, w = ca.SX.sym("z", 2), ca.SX.sym("w", 1)
+    f = ca.Function("f", [z, w], [ca.mtimes(ca.DM(A), z) + ca.mtimes(ca.DM(B), w)])
+    return OptimalControlProblem(f, L, Q, R, terminal_weight=terminal,
+                                 input_bounds=([bounds[0]], [bounds[1]]), reference=reference)
+
+
+def _random_reference(L, seed=0):
+    rng = np.random.default_rng(seed)
+    return StageReference(rng.normal(size=(L, 2)), 0.3 * rng.normal(size=(L, 1)), rng.normal(size=2))
+
+
+def test_every_transcription_solves_the_same_reference_problem():
+    """The condensed QP (plain and pre-stabilised), the scheduled QP, one RTI step (exact for an
+    LQ problem), the SQP and IPOPT in single and multiple shooting: one answer."""
+    L = 6
+    ocp = _lq_problem(L)
+    ref = _random_reference(L)
+    s0 = np.array([0.7, -0.4])
+    Ws = {
+        "condensed": ocp.condensed_qp(prestabilise=False).solve(s0, reference=ref).W,
+        "prestabilised": ocp.condensed_qp(prestabilise=True).solve(s0, reference=ref).W,
+        "scheduled": ocp.scheduled_qp().solve(s0, np.zeros((L, 2)), reference=ref).W,
+        "rti": ocp.real_time_iteration().step(s0, np.zeros((L, 1)), reference=ref).W,
+        "sqp": ocp.sequential_qp().solve(s0, reference=ref).W,
+        "single": ocp.single_shooting().solve(s0, reference=ref).W,
+        "multiple": ocp.multiple_shooting().solve(s0, reference=ref).W,
+    }
+    # the references must matter: the answer differs from the problem without them
+    W0 = _lq_problem(L, reference=False).condensed_qp().solve(s0).W
+    assert np.abs(Ws["condensed"] - W0).max() > 0.05
+    assert np.any(np.isclose(Ws["condensed"], 0.4)) or np.any(np.isclose(Ws["condensed"], -0.6))
+    for name, W in Ws.items():
+        np.testing.assert_allclose(W, Ws["condensed"], atol=2e-6, err_msg=name)
+    # the objective: the condensed QP's value against the problem's stage_costs
+    qp = ocp.condensed_qp(prestabilise=False)
+    sol = qp.solve(s0, reference=ref)
+    J = ocp.stage_costs()(sol.S.T, sol.W.T, ref.outputs.T, ref.inputs.T, ref.terminal)
+    assert abs(sol.cost - float(J)) < 1e-9 * (1 + abs(sol.cost))
+
+
+def _closed_loop_true(ctrl, x0, steps):
+    x = x0.copy()
+    for _ in range(steps):
+        u = ctrl(x)
+        x = A @ (x - SHIFT) + B @ (u - U0) + SHIFT
+    return x, u
+
+
+@pytest.mark.parametrize("make", [
+    lambda m, r: LinearMPC(m, 10, Q, R, ([-3.0], [3.0]), reference=r),
+    lambda m, r: NonlinearMPC(m, 10, Q, R, ([-3.0], [3.0]), reference=r),
+    lambda m, r: NonlinearMPC(m, 10, Q, R, ([-3.0], [3.0]), reference=r, mode="sqp"),
+    lambda m, r: NonlinearMPC(m, 10, Q, R, ([-3.0], [3.0]), reference=r, prediction="lifted"),
+])
+def test_no_offset_on_a_perfect_model(lin, make):
+    """A reachable constant reference (an equilibrium of the true system) is reached exactly."""
+    G = np.linalg.solve(np.eye(2) - A, B)[:, 0]
+    r = SHIFT + 0.8 * G  # held by u = u0 + 0.8
+    ctrl = make(lin, r)
+    x, u = _closed_loop_true(ctrl, SHIFT + np.array([0.5, 0.5]), 150)
+    np.testing.assert_allclose(x, r, atol=1e-6)
+    np.testing.assert_allclose(u, U0 + 0.8, atol=1e-6)
+    # the same controller without a reference settles at the goal instead
+    ctrl0 = make(lin, None)
+    x0, _ = _closed_loop_true(ctrl0, SHIFT + np.array([0.5, 0.5]), 150)
+    np.testing.assert_allclose(x0, SHIFT, atol=1e-6)
+
+
+@pytest.mark.parametrize("kind", ["lmpc", "nmpc", "nmpc-relift"])
+def test_goal_reference_equals_no_reference(bil, kind):
+    env, model = bil
+    x = np.array([np.cos(0.4), np.sin(0.4), 0.2])
+    kw = dict(prediction="relift") if kind == "nmpc-relift" else {}
+    cls = LinearMPC if kind == "lmpc" else NonlinearMPC
+    a = cls(model, 10, env.Q, env.R, env.action_bounds, **kw)
+    b = cls(model, 10, env.Q, env.R, env.action_bounds, reference=env.goal, **kw)
+    ua = np.array([a(x) for _ in range(3)])
+    ub = np.array([b(x) for _ in range(3)])
+    np.testing.assert_allclose(ub, ua, atol=1e-8)
+
+
+def test_setter_and_indexing(bil):
+    env, model = bil
+    L = 5
+    ctrl = NonlinearMPC(model, L, env.Q, env.R, env.action_bounds, reference=env.goal)
+    transcription = ctrl.transcription
+    th = 0.3 * np.sin(np.arange(40) / 5.0)
+    traj = np.c_[np.cos(th), np.sin(th), np.zeros(40)]
+    ctrl.reference = traj
+    assert ctrl.transcription is transcription  # nothing rebuilt
+    x = np.array([1.0, 0.0, 0.0])
+    for k in range(3):
+        ctrl(x)
+        refs = [r for r, _ in ctrl.targets_]
+        np.testing.assert_array_equal(np.array(refs), traj[k:k + L + 1])
+    # against a controller built with the trajectory: the same inputs
+    other = NonlinearMPC(model, L, env.Q, env.R, env.action_bounds, reference=traj)
+    ctrl.reset()
+    np.testing.assert_allclose(np.array([ctrl(x) for _ in range(3)]),
+                               np.array([other(x) for _ in range(3)]), atol=1e-12)
+    # after its end a trajectory holds its last row
+    sched = ReferenceSchedule(traj, 3, L)
+    np.testing.assert_array_equal(sched.at(100), traj[-1])
+    # a callable is called with the sample count since reset
+    calls = []
+
+    def fun(k):
+        calls.append(k)
+        return traj[min(k, 39)]
+
+    ctrl.reference = fun
+    ctrl.reset()
+    ctrl(x)
+    ctrl(x)
+    assert sorted(set(calls)) == list(range(L + 3))
+
+
+def test_bad_references(bil):
+    env, model = bil
+    with pytest.raises(kc.ShapeError, match=r"\(3,\)"):
+        NonlinearMPC(model, 5, env.Q, env.R, env.action_bounds, reference=np.zeros(4))
+    with pytest.raises(kc.ShapeError, match="horizon"):
+        LinearMPC(model, 5, env.Q, env.R, env.action_bounds, reference=np.zeros((3, 3)))
+    with pytest.raises(kc.ShapeError, match=r"\(T, 3\)"):
+        LinearMPC(model, 5, env.Q, env.R, env.action_bounds, reference=np.zeros((10, 2)))
+    ctrl = NonlinearMPC(model, 5, env.Q, env.R, env.action_bounds, reference=lambda k: np.zeros(2))
+    with pytest.raises(kc.ShapeError, match="callable"):
+        ctrl(env.goal)
+    plain = LinearMPC(model, 5, env.Q, env.R, env.action_bounds)
+    with pytest.raises(ValueError, match="built without a reference"):
+        plain.reference = env.goal
+    with pytest.raises(ValueError, match="target"):
+        LinearMPC(model, 5, env.Q, env.R, env.action_bounds, reference=env.goal, target="nope")
+    ocp = _lq_problem(4)
+    qp = ocp.condensed_qp()
+    with pytest.raises(ValueError, match="reference=True"):
+        qp.solve(np.zeros(2))
+    with pytest.raises(kc.ShapeError, match="outputs"):
+        qp.solve(np.zeros(2), reference=StageReference(np.zeros((3, 2)), np.zeros((4, 1)), np.zeros(2)))
+    with pytest.raises(ValueError, match="without reference"):
+        _lq_problem(4, reference=False).condensed_qp().solve(np.zeros(2), reference=_random_reference(4))
