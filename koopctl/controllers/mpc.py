@@ -29,6 +29,12 @@ def _check_terminal(terminal: Any) -> Any:
     return terminal
 
 
+def _ref_kw(ref: Optional[StageReference]) -> dict[str, Any]:
+    """``reference=ref`` for a transcription's solve, or nothing without a reference (the call
+    stays exactly the one without references)."""
+    return {} if ref is None else {"reference": ref}
+
+
 class _PlanController(Controller):
     """Receding-horizon bookkeeping for every MPC: the plan, its shift, the fallback on failure.
 
@@ -646,7 +652,7 @@ class LinearMPC(_PlanController):
         for i in range(n_solves):
             if i > 0:
                 sched, W_guess = self._schedule(z0, best.W), best.W
-            sol = self.qp.solve(z0, sched, W_guess, reference=ref)
+            sol = self.qp.solve(z0, sched, W_guess, **_ref_kw(ref))
             iters += max(sol.iterations, 0)
             if not sol.success:
                 break
@@ -1082,16 +1088,17 @@ class NonlinearMPC(_PlanController):
         if self.mode == "converged":
             if S0 is None:
                 S0 = self.ocp.rollout(x, W0)
-            sol = self.transcription.solve(x, S0, W0, reference=ref)
+            sol = self.transcription.solve(x, S0, W0, **_ref_kw(ref))
             return (sol if sol.success else None), sol, max(sol.iterations, 0)
         if self.mode == "sqp":
-            sol = self.transcription.solve(x, W0, max_iterations=max_it, tol=self.tol, reference=ref)
+            sol = self.transcription.solve(x, W0, max_iterations=max_it, tol=self.tol,
+                                           **_ref_kw(ref))
             return (sol if sol.success else None), sol, sol.iterations
         S, W = S0, W0
         accepted = None
         it = 0
         for it in range(1, max_it + 1):
-            sol = self.transcription.step(x, W, S, line_search=self.line_search, reference=ref)
+            sol = self.transcription.step(x, W, S, line_search=self.line_search, **_ref_kw(ref))
             if not sol.success:
                 break
             accepted = sol
