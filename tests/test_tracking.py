@@ -171,3 +171,86 @@ def test_bad_references(bil):
         qp.solve(np.zeros(2), reference=StageReference(np.zeros((3, 2)), np.zeros((4, 1)), np.zeros(2)))
     with pytest.raises(ValueError, match="without reference"):
         _lq_problem(4, reference=False).condensed_qp().solve(np.zeros(2), reference=_random_reference(4))
+
+
+# ----------------------------------------------------------------------------------- stage_cost
+def _nonlinear_problem(L=5, stage_cost=True):
+    s, w = ca.SX.sym("s", 2), ca.SX.sym("w", 1)
+    f = ca.Function("f", [s, w], [ca.vertcat(s[0] + 0.1 * s[1], s[1] + 0.1 * (ca.sin(s[0]) + w[0]
+                                                                                 + 0.5 * w[0] * s[0]))])
+    y, v = ca.SX.sym("y", 2), ca.SX.sym("v", 1)
+    ell = ca.Function("l", [y, v], [ca.atan2(y[1], 1 + y[0]) ** 2 + 0.3 * y[1] ** 4
+                                    + 0.1 * v[0] ** 2 + 0.05 * ca.sin(y[0]) * v[0]])
+    return OptimalControlProblem(f, L, np.eye(2), [[0.1]], terminal_weight="stage",
+                                 stage_cost=ell if stage_cost else None)
+
+
+@pytest.mark.parametrize("hessian", ["exact", "gauss-newton"])
+def test_general_stage_cost_derivatives_against_casadi(hessian):
+    """The SQP's adjoint gradient and structured Hessian of a general ℓ against CasADi's
+    derivatives of the whole single-shooting objective."""
+    ocp = _nonlinear_problem()
+    L = ocp.horizon
+    sq = ocp.sequential_qp(hessian=hessian)
+    s0, W = np.array([0.4, -0.3]), np.array([[0.2], [-0.1], [0.3], [0.0], [-0.2]])
+    S, H, g, J = (np.array(v) for v in sq.function(s0, W.T))
+    Wv = ca.MX.sym("W", 1, L)
+    J_sym = sq.objective(ca.DM(s0), Wv)[1]
+    g_ref = np.array(ca.Function("g", [Wv], [ca.gradient(J_sym, Wv)])(W.T)).ravel()
+    H_ref = np.array(ca.Function("H", [Wv], [ca.hessian(J_sym, Wv)[0]])(W.T))
+    np.testing.assert_allclose(J.ravel(), np.array(sq.objective(s0, W.T)[1]).ravel(), rtol=1e-12)
+    np.testing.assert_allclose(g.ravel(), g_ref, atol=1e-10)
+    if hessian == "exact":
+        np.testing.assert_allclose(H, H_ref, atol=1e-9)
+    else:  # generalised Gauss–Newton: differs from the exact Hessian by the curvature of f
+        assert np.abs(H - H_ref).max() > 1e-4
+        np.testing.assert_allclose(H, H.T, atol=1e-12)
+
+
+def test_quadratic_stage_cost_equals_the_default(bil):
+    env, model = bil
+    Qm, Rm = env.Q, env.R
+    goal, u0 = model.goal_, model.u0_
+
+    def quad(x, u):
+        e, du = x - ca.DM(goal), u - ca.DM(u0)
+        return ca.bilin(ca.DM(Qm), e, e) + ca.bilin(ca.DM(Rm), du, du)
+
+    x = np.array([np.cos(0.5), np.sin(0.5), 0.3])
+    for mode in ("sqp", "converged"):
+        a = NonlinearMPC(model, 8, Qm, Rm, env.action_bounds, mode=mode, tol=1e-9)
+        b = NonlinearMPC(model, 8, Qm, Rm, env.action_bounds, mode=mode, tol=1e-9, stage_cost=quad)
+        np.testing.assert_allclose(b(x), a(x), atol=1e-5, err_msg=mode)
+        np.testing.assert_allclose(b.plan_[1], a.plan_[1], atol=1e-4, err_msg=mode)
+
+
+def test_pendulum_stage_cost_is_the_env_cost():
+    env = kc.make_env("Pendulum-v1")
+    ell = env.stage_cost()
+    rng = np.random.default_rng(0)
+    gym_env = env.make()
+    for _ in range(5):
+        obs, _ = gym_env.reset(seed=int(rng.integers(1000)))
+        u = rng.uniform(-2, 2, size=1)
+        _, reward, *_ = gym_env.step(u.astype(np.float32))
+        # gymnasium's cost of the step is computed at the state before it
+        np.testing.assert_allclose(float(ell(obs.astype(float), u)), -reward, rtol=1e-5)
+
+
+def test_stage_cost_in_rti_mode_and_bad_input(bil):
+    env, model = bil
+    ctrl = NonlinearMPC(model, 8, env.Q, env.R, env.action_bounds, stage_cost=env.stage_cost())
+    x = np.array([np.cos(2.5), np.sin(2.5), 0.0])
+    for _ in range(3):
+        u = ctrl(x)
+        assert ctrl.last_success and np.all(np.abs(u) <= 2.0)
+    assert ctrl.last_iterations == 1  # one SQP step per sample after the first
+    with pytest.raises(ValueError, match="exclude"):
+        NonlinearMPC(model, 8, env.Q, env.R, stage_cost=env.stage_cost(), reference=env.goal)
+    with pytest.raises(kc.ShapeError, match="stage_cost"):
+        NonlinearMPC(model, 8, env.Q, env.R, stage_cost=ca.Function(
+            "l", [ca.SX.sym("x", 2), ca.SX.sym("u", 1)], [ca.SX(0)]))
+    with pytest.raises(TypeError, match="CasADi scalar"):
+        NonlinearMPC(model, 8, env.Q, env.R, stage_cost=lambda x, u: np.zeros(2))
+    with pytest.raises(ValueError, match="single"):
+        NonlinearMPC(model, 8, env.Q, env.R, stage_cost=env.stage_cost(), shooting="multiple")

@@ -35,6 +35,34 @@ def _ref_kw(ref: Optional[StageReference]) -> dict[str, Any]:
     return {} if ref is None else {"reference": ref}
 
 
+def _stage_cost_function(stage_cost: Any, goal: np.ndarray, u0: np.ndarray) -> ca.Function:
+    """ℓ(x̂, u) (a casadi.Function or a Python function of CasADi symbols) as the problem's
+    ℓ(y, w) on the cost output y = x̂ − x* and w = u − u0 (SX, or MX if ℓ needs MX)."""
+    n, m = goal.size, u0.size
+    if not (isinstance(stage_cost, ca.Function) or callable(stage_cost)):
+        raise TypeError(f"stage_cost must be a casadi.Function or a callable ℓ(x, u) of CasADi "
+                        f"symbols returning a scalar, got {type(stage_cost).__name__}")
+    if isinstance(stage_cost, ca.Function) and (
+            stage_cost.n_in() != 2 or stage_cost.n_out() != 1 or stage_cost.size_in(0) != (n, 1)
+            or stage_cost.size_in(1) != (m, 1) or stage_cost.size_out(0) != (1, 1)):
+        raise ShapeError(f"stage_cost must map (x ({n}, 1), u ({m}, 1)) to a scalar; found "
+                         f"{stage_cost.n_in()} inputs and output {stage_cost.size_out(0) if stage_cost.n_out() else None}")
+    last = None
+    for X in (ca.SX, ca.MX):
+        y, w = X.sym("y", n), X.sym("w", m)
+        try:
+            val = stage_cost(y + ca.DM(goal), w + ca.DM(u0))
+        except Exception as exc:  # noqa: BLE001 - e.g. an MX-only Function called on SX
+            last = exc
+            continue
+        if not isinstance(val, (ca.SX, ca.MX)) or val.shape != (1, 1):
+            raise TypeError("stage_cost must return a CasADi scalar for CasADi symbols (write it "
+                            "with casadi functions: ca.atan2, ca.sin, ... not numpy); got "
+                            f"{type(val).__name__} {getattr(val, 'shape', '')}")
+        return ca.Function("stage_cost", [y, w], [val], ["y", "w"], ["l"])
+    raise TypeError(f"stage_cost could not be evaluated on CasADi symbols: {last}")
+
+
 class _PlanController(Controller):
     """Receding-horizon bookkeeping for every MPC: the plan, its shift, the fallback on failure.
 
@@ -942,9 +970,15 @@ class NonlinearMPC(_PlanController):
         offset_free: Any = False,
         reference: Any = None,
         target: str = "hold",
+        stage_cost: Any = None,
     ) -> None:
         self.model = check_model(model)
         horizon = check_positive_int(horizon, "horizon")
+        if stage_cost is not None and reference is not None:
+            raise ValueError("stage_cost and reference exclude each other: a general stage cost "
+                             "ℓ(x̂, u) has no reference input (write the reference into ℓ), and "
+                             "the reference applies to the quadratic default")
+        self._rti_sqp = stage_cost is not None and mode == "rti"
         if prediction is None:
             prediction = "relift" if self.model.is_linear else "lifted"
         if prediction not in _PREDICTIONS:
@@ -964,10 +998,13 @@ class NonlinearMPC(_PlanController):
             sqp_iterations = _SQP_MAX_ITERATIONS if mode == "sqp" else 1
         self.sqp_iterations = check_positive_int(sqp_iterations, "sqp_iterations")
         if hessian is None:
-            hessian = "exact" if mode == "sqp" else "gauss-newton"
+            hessian = "exact" if (mode == "sqp" or self._rti_sqp) else "gauss-newton"
         if hessian not in HESSIANS:
             raise ValueError(f"hessian must be None or one of {HESSIANS}, got {hessian!r}")
-        if mode != "sqp" and hessian != "gauss-newton":
+        if self._rti_sqp and shooting != "single":
+            raise ValueError("stage_cost in mode='rti' takes single-shooting SQP steps; use "
+                             "shooting='single' (or mode='converged' with shooting='multiple')")
+        if mode != "sqp" and hessian != "gauss-newton" and not self._rti_sqp:
             raise ValueError(f"hessian={hessian!r} needs mode='sqp' (mode={mode!r} has its own: the "
                              "real-time iteration's Gauss–Newton Hessian, the NLP solver's for "
                              "'converged')")
@@ -983,6 +1020,8 @@ class NonlinearMPC(_PlanController):
         self.n_state, self.n_input = n, m
         self.bounds_ = input_bounds(bounds, m)
         u0, goal = self.model.u0_, self.model.goal_
+        ell = None if stage_cost is None else _stage_cost_function(stage_cost, goal, u0)
+        self.stage_cost = stage_cost
         fns = model_functions(self.model)
         self._lift_f = fns["lift"]
         self._lift = _Buffered(self._lift_f)
@@ -1008,7 +1047,7 @@ class NonlinearMPC(_PlanController):
                 term_kw = dict(terminal_weight=terminal, terminal_output=fns["lift"])
             ocp = OptimalControlProblem(f, horizon, Qs, Rs, cost_output=h, equilibrium=goal,
                                         input_bounds=v_bounds, reference=reference is not None,
-                                        **term_kw)
+                                        stage_cost=ell, **term_kw)
         else:
             N = self.model.n_lift_
             zs = ca.SX.sym("z", N)
@@ -1024,9 +1063,9 @@ class NonlinearMPC(_PlanController):
                 term_kw = dict(terminal_weight=terminal)
             ocp = OptimalControlProblem(_lifted_dynamics(self.model), horizon, Qs, Rs,
                                         cost_output=h, input_bounds=v_bounds,
-                                        reference=reference is not None, **term_kw)
+                                        reference=reference is not None, stage_cost=ell, **term_kw)
         vb = {} if offset_free is False else {"variable_bounds": True}
-        if mode == "sqp":
+        if mode == "sqp" or self._rti_sqp:
             self.transcription = ocp.sequential_qp(solver=solver or "daqp",
                                                    solver_options=solver_options,
                                                    kkt_tol=kkt_tol, hessian=hessian, **vb)
@@ -1090,9 +1129,10 @@ class NonlinearMPC(_PlanController):
                 S0 = self.ocp.rollout(x, W0)
             sol = self.transcription.solve(x, S0, W0, **_ref_kw(ref))
             return (sol if sol.success else None), sol, max(sol.iterations, 0)
-        if self.mode == "sqp":
+        if self.mode == "sqp" or self._rti_sqp:
+            kw = dict(accept_unconverged=True) if self._rti_sqp else {}
             sol = self.transcription.solve(x, W0, max_iterations=max_it, tol=self.tol,
-                                           **_ref_kw(ref))
+                                           **_ref_kw(ref), **kw)
             return (sol if sol.success else None), sol, sol.iterations
         S, W = S0, W0
         accepted = None

@@ -141,8 +141,14 @@ class SequentialQP(_InputBox):
         Wc = Wm
         if refs:  # the cost on h − ȳ, w − w̄ and h_T − ȳ_T: shifted outputs and inputs
             Hm, Wc, hTm = Hm - refs[0], Wm - refs[1], hTm - refs[2]
+        if ocp.stage_cost is not None:  # the terminal cost here, the stage cost ℓ below
+            condense = ocp._condense_function(p, pT, (np.zeros((p, p)), np.zeros((m, m))))
         H, g, Gam, _, J0 = condense(s0m, Sm, Wc, Fm, Am, Bm, Hm, Jm, hTm, JTm)
-        if exact:
+        if ocp.stage_cost is not None:
+            dH, dg, dJ = self._general_stage(s, w, f, h, hT, Sm, Wm, Am, Bm, Hm, Jm, hTm, JTm,
+                                             Gam, exact)
+            H, g, J0 = H + dH, g + dg, J0 + dJ
+        elif exact:
             H = H + self._second_order(s, w, f, h, hT, Sm, Wm, Am, Hm, Jm, hTm, JTm, Gam)
         names = ["Y_ref", "W_ref", "yT_ref"][:len(refs)]
         return ca.Function("sqp_data", [s0m, Wm] + refs, [Sm, H, g, J0], ["s0", "W"] + names,
@@ -204,6 +210,78 @@ class SequentialQP(_InputBox):
             out = out + ca.mtimes(G_k[L].T, ca.mtimes(MT, G_k[L]))
         return 0.5 * (out + out.T)
 
+    def _general_stage(self, s, w, f, h, hT, Sm, Wm, Am, Bm, Hm, Jm, hTm, JTm, Gam, exact):
+        """A general stage cost Σ_k ℓ(h(s_k), w_k): its (Hessian, gradient, value) in W (MX).
+
+        Gradient by the adjoint of the rollout, λ_k = J_kᵀ ∇_y ℓ_k + A_kᵀ λ_{k+1} (the terminal
+        cost's part is the condensing's). Hessian ``exact``: Σ_k D_kᵀ ∇²_{(s,w)}[ℓ(h(s), w) +
+        λ_{k+1}ᵀ f(s, w)] D_k + Γ_Lᵀ ∇²(μ_Tᵀ h_T) Γ_L with the full adjoint (stage and
+        terminal) and μ_T = 2 P h_T; otherwise the generalised Gauss–Newton Hessian Σ_k D_kᵀ
+        [J_k 0; 0 I]ᵀ ∇²_{(y,w)} ℓ_k [J_k 0; 0 I] D_k (no second derivatives of f and h). Either
+        may be indefinite (ℓ need not be convex): :meth:`solve` makes it positive definite.
+        """
+        ocp = self.ocp
+        n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
+        Lm = L * m
+        p = h.numel()
+        X = type(s)
+        ell = ocp.stage_cost
+        ys, ws = X.sym("y", p), X.sym("w", m)
+        lv = ell(ys, ws)
+        yw = ca.vertcat(ys, ws)
+        Hyw = ca.hessian(lv, yw)[0]
+        grad = ca.Function("stage_cost_gradient", [ys, ws],
+                           [lv, ca.gradient(lv, ys), ca.gradient(lv, ws)]).map(L)
+        Lv, Gy, Gw = grad(Hm, Wm)
+        A_k, B_k, J_k = ca.horzsplit(Am, n), ca.horzsplit(Bm, m), ca.horzsplit(Jm, n)
+        G_k = [Gam[k * n:(k + 1) * n, :] for k in range(L + 1)]
+        P = ca.DM(ocp.P)
+        # the stage part of the adjoint (λ^s_L = 0) for the gradient; the full one for the Hessian
+        lam_s = [None] * (L + 1)
+        lam_s[L] = ca.MX.zeros(n, 1)
+        for k in range(L - 1, 0, -1):
+            lam_s[k] = ca.mtimes(J_k[k].T, Gy[:, k]) + ca.mtimes(A_k[k].T, lam_s[k + 1])
+        g = ca.vertcat(*[Gw[:, k] + ca.mtimes(B_k[k].T, lam_s[k + 1]) for k in range(L)])
+        J = ca.sum2(Lv)
+        if exact:
+            lam = [None] * (L + 1)
+            lam[L] = 2 * ca.mtimes(JTm.T, ca.mtimes(P, hTm))
+            for k in range(L - 1, 0, -1):
+                lam[k] = ca.mtimes(J_k[k].T, Gy[:, k]) + ca.mtimes(A_k[k].T, lam[k + 1])
+            lm = X.sym("lam", n)
+            sw = ca.vertcat(s, w)
+            Hst = ca.hessian(ell(h, w) + ca.dot(lm, f), sw)[0]
+            stage = ca.Function("stage_hessian", [s, w, lm],
+                                [ca.densify(Hst[:n, :n]), ca.densify(Hst[:n, n:]),
+                                 ca.densify(Hst[n:, n:])]).map(L)
+            Mss, Msw, Mww = stage(Sm[:, :L], Wm, ca.horzcat(*lam[1:]))
+        else:
+            ys2, ws2, Jy = X.sym("y", p), X.sym("w", m), X.sym("J", p, n)
+            Hf = ca.Function("stage_ggn", [ys, ws], [Hyw])
+            Hk = Hf(ys2, ws2)
+            Hyy, Hyw_, Hww = Hk[:p, :p], Hk[:p, p:], Hk[p:, p:]
+            stage = ca.Function("stage_ggn_blocks", [ys2, ws2, Jy],
+                                [ca.densify(ca.mtimes(Jy.T, ca.mtimes(Hyy, Jy))),
+                                 ca.densify(ca.mtimes(Jy.T, Hyw_)), ca.densify(Hww)]).map(L)
+            Mss, Msw, Mww = stage(Hm, Wm, Jm)
+        Mss_k, Msw_k, Mww_k = ca.horzsplit(Mss, n), ca.horzsplit(Msw, m), ca.horzsplit(Mww, m)
+        out = ca.MX.zeros(Lm, Lm)
+        cols = []
+        for k in range(L):
+            cols.append(ca.mtimes(G_k[k].T, Msw_k[k]) if k > 0 else ca.MX.zeros(Lm, m))
+            if k > 0:
+                out = out + ca.mtimes(G_k[k].T, ca.mtimes(Mss_k[k], G_k[k]))
+        C = ca.horzcat(*cols)
+        out = out + C + C.T + ca.diagcat(*Mww_k)
+        if exact:
+            muT = X.sym("muT", hT.numel())
+            HT = ca.hessian(ca.dot(muT, hT), s)[0]
+            if HT.nnz() > 0:
+                HTf = ca.Function("terminal_hessian", [s, muT], [ca.densify(HT)])
+                MT = HTf(Sm[:, L], 2 * ca.mtimes(P, hTm))
+                out = out + ca.mtimes(G_k[L].T, ca.mtimes(MT, G_k[L]))
+        return 0.5 * (out + out.T), g, J
+
     # ------------------------------------------------------------------ solve
     @staticmethod
     def _convexify(H: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray
@@ -234,8 +312,8 @@ class SequentialQP(_InputBox):
         return Hm, True
 
     def solve(self, s0: Any, W_guess: Any = None, max_iterations: int = 50, tol: float = 1e-6,
-              armijo: float = 1e-4, min_step: float = 1.0 / 1024, reference: Any = None
-              ) -> OCPSolution:
+              armijo: float = 1e-4, min_step: float = 1.0 / 1024, reference: Any = None,
+              accept_unconverged: bool = False) -> OCPSolution:
         """Iterate SQP steps from W_guess (L, m) until the full step ‖δW‖∞ ≤ ``tol``.
 
         Parameters
@@ -252,6 +330,9 @@ class SequentialQP(_InputBox):
             J(W + αδW) ≤ J(W) + ``armijo`` · α · gᵀδW.
         reference : StageReference, optional
             Required exactly when the problem has ``reference=True``.
+        accept_unconverged : bool
+            Reaching ``max_iterations`` with every step accepted is a success (a real-time
+            iteration: a fixed number of SQP steps per sample), not a failure.
 
         Returns
         -------
@@ -283,7 +364,7 @@ class SequentialQP(_InputBox):
                 break
             lo, hi = self.lbx - W, self.ubx - W
             kkt = box_qp_residual(np.eye(Lm), g, zero_step, lo, hi)
-            if self.hessian == "exact":
+            if self.hessian == "exact" or ocp.stage_cost is not None:
                 H, conv = self._convexify(H, g, lo, hi)
                 n_conv += conv
             dW = self._qp(H, g, lo, hi)[0].copy()
@@ -318,6 +399,8 @@ class SequentialQP(_InputBox):
         else:
             status = (f"iteration limit: {max_iterations} SQP steps, last step {step:.1e} > "
                       f"tol {tol:g}")
+            if accept_unconverged:
+                ok, status = True, f"{max_iterations} SQP steps (real-time iteration; last step {step:.1e})"
         elapsed = time.perf_counter() - t0
         if S is None:
             S = self._objective(s0, W, *refs)[0].copy()

@@ -71,6 +71,21 @@ class PendulumPreset(EnvPreset):
         x_next = ca.vertcat(x[0] * ca_ - x[1] * sa_, x[1] * ca_ + x[0] * sa_, w)
         return ca.Function("pendulum_trig", [x, u], [x_next], ["x", "u"], ["x_next"])
 
+    def stage_cost(self):
+        """Pendulum-v1's own cost θ² + 0.1 θ̇² + 0.001 u² as a CasADi Function ``l(x, u)``.
+
+        θ = atan2(sin θ, cos θ) is read from the state [cos θ, sin θ, θ̇] (for a predicted state
+        off the unit circle, the angle of its (cos, sin) part), so θ² is the env's wrapped
+        angle squared. It is not convex in (cos θ, sin θ) away from upright; the MPCs using it
+        make their QPs convex (see :class:`koopctl.NonlinearMPC`'s ``stage_cost``).
+        """
+        import casadi as ca
+
+        x, u = ca.SX.sym("x", 3), ca.SX.sym("u", 1)
+        th = ca.atan2(x[1], x[0])
+        return ca.Function("pendulum_cost", [x, u], [th**2 + 0.1 * x[2]**2 + 0.001 * u[0]**2],
+                           ["x", "u"], ["l"])
+
     def reset_env(self, env, seed, start):
         if start == "reset":
             obs, _ = env.reset(seed=seed)

@@ -544,6 +544,19 @@ class EnvPreset:
         """
         return None
 
+    def stage_cost(self):
+        """The env's own per-step cost as a CasADi Function ``l(x, u) -> scalar``, or None.
+
+        A preset whose reward is a known smooth function of its state and input returns minus
+        the reward (so that lower is better) in its own coordinates, for
+        ``NonlinearMPC(stage_cost=env.stage_cost())``.
+
+        Returns
+        -------
+        casadi.Function or None
+        """
+        return None
+
     def equilibrium_input(self, data: Dataset) -> Optional[np.ndarray]:
         """The input (m,) that holds the goal, estimated from data (preset-specific).
 

@@ -372,7 +372,8 @@ class OptimalControlProblem:
             ca.Function("rti_qp_data", [s0m, Sm, Wm] + refs, [Sm] + list(out),
                         ["s0", "S_lin", "W_lin"] + names, ["S_base", "H", "g", "Gamma", "c", "J0"])
 
-    def _condense_function(self, p: int, pT: int) -> ca.Function:
+    def _condense_function(self, p: int, pT: int, stage_weights: Optional[tuple[Any, Any]] = None
+                           ) -> ca.Function:
         """The condensing of the linearised problem, on MX (whole-matrix operations).
 
         ``condense(s0, S_lin, W_lin, F, A, B, h, Jh, hT, JT) -> (H, g, Gamma, c, J0)``: with the
@@ -383,9 +384,12 @@ class OptimalControlProblem:
         Γ_Lᵀ J_TᵀPJ_T Γ_L) + 2R̄ with Y the stacked output blocks J_k Γ_k. As MX this is a few
         hundred dense matrix operations; the same algebra as a scalar SX graph had about 8e5
         instructions for N = 24, L = 30 and took 10–20 ms to evaluate (1.5 ms at N = 16).
+        ``stage_weights`` = (Q, R) replaces the problem's stage weights (zeros: the terminal
+        cost alone, for a general stage cost assembled elsewhere).
         """
         n, m, L = self.n_state, self.n_input, self.horizon
-        Q, R, P = ca.DM(self.Q), ca.DM(self.R), ca.DM(self.P)
+        Qn, Rn = (self.Q, self.R) if stage_weights is None else stage_weights
+        Q, R, P = ca.DM(Qn), ca.DM(Rn), ca.DM(self.P)
         s0 = ca.MX.sym("s0", n)
         Sb = ca.MX.sym("S_lin", n, L + 1)
         Wb = ca.MX.sym("W_lin", m, L)
@@ -417,11 +421,11 @@ class OptimalControlProblem:
         yL = hTs + ca.mtimes(JTs, c)
         ML = ca.mtimes(JTs, G)
         PM = ca.mtimes(P, ML)
-        H = 2 * ca.mtimes(ML.T, PM) + ca.DM(2 * np.kron(np.eye(L), self.R))
+        H = 2 * ca.mtimes(ML.T, PM) + ca.DM(2 * np.kron(np.eye(L), Rn))
         g = 2 * ca.mtimes(PM.T, yL) + 2 * ca.vec(ca.mtimes(R, Wb))
         if rows:
             Y = ca.vertcat(*rows)
-            Qb = ca.DM(np.kron(np.eye(L - 1), self.Q))
+            Qb = ca.DM(np.kron(np.eye(L - 1), Qn))
             QY = ca.mtimes(Qb, Y)
             H = H + 2 * ca.mtimes(Y.T, QY)
             g = g + 2 * ca.mtimes(QY.T, ca.vertcat(*y_free[1:]))
