@@ -537,8 +537,29 @@ class LinearMPC(_PlanController):
         ``compile=True`` the per-sample Functions are compiled and the estimator runs in numpy;
         ``export`` refuses an offset-free controller.
 
+    reference : array_like (n,), array_like (T, n) or callable, optional
+        What to track instead of the model's goal: a constant state, a trajectory whose row k
+        is the reference at sample k since :meth:`reset` (at least L + 1 rows; after its end
+        the last row is held), or a function of the sample count returning the state (n,).
+        The stage cost is then on x̂ − r(k + j) over the horizon (x̂ = x* + C z the predicted
+        state), the input cost on u − ū(k + j) with ū the input that holds the reference
+        (``target``), and the terminal cost on the target state of r(k + L). The QP is built
+        once with the references as inputs (only its linear term changes between samples), so
+        the ``reference`` property can be set between samples. None (default): regulate to
+        the goal, the problem exactly as without this argument.
+    target : {"hold", "equilibrium"}
+        How ū and the terminal target are computed from the model (see
+        :func:`~koopctl.controllers.model_target`): ``"hold"`` (default) the reference lifted
+        and the model's one-step input from r(k) to r(k + 1) (its feed-forward; for a constant
+        r the input that holds it), ``"equilibrium"`` the Q-closest equilibrium of the model.
+        A reference that is no equilibrium of the model (a moving trajectory, or a point the
+        learned model cannot hold) leaves a residual (``targets_``): the stage cost on x̂ − r
+        then trades it off; a model error shows as a tracking error (offset-free control
+        estimates it).
     Attributes
     ----------
+    targets_ : list of (ndarray, TargetSolution)
+        With a reference: the last sample's references r(k .. k + L) and their targets.
     ocp : OptimalControlProblem
         The formulation (in z and v).
     qp : CondensedQP or ScheduledQP
@@ -892,7 +913,8 @@ class NonlinearMPC(_PlanController):
     prediction : {None, "relift", "lifted"}
         How the horizon is predicted (see above); None chooses by the model's form.
     hessian : {None, "exact", "gauss-newton"}
-        ``"sqp"`` mode's Hessian (None: ``"exact"``); the other modes have their own (None).
+        ``"sqp"`` mode's Hessian (None: ``"exact"``), and ``"rti"``'s with a ``stage_cost``
+        (None: ``"gauss-newton"``, see ``stage_cost``); the other modes have their own (None).
     compile : bool
         Generate the per-sample Functions (lift, dynamics, line-search objective, the real-time
         iteration, or the SQP's data Function, with its QP when the plugin generates code:
@@ -921,8 +943,45 @@ class NonlinearMPC(_PlanController):
         ``compile=True`` the per-sample Functions are compiled and the estimator runs in numpy;
         ``export`` refuses an offset-free controller.
 
+    reference : array_like (n,), array_like (T, n) or callable, optional
+        What to track instead of the model's goal: a constant state, a trajectory whose row k
+        is the reference at sample k since :meth:`reset` (at least L + 1 rows; after its end
+        the last row is held), or a function of the sample count returning the state (n,).
+        The stage cost is then on x̂ − r(k + j) over the horizon (x̂ = x* + C z the predicted
+        state), the input cost on u − ū(k + j) with ū the input that holds the reference
+        (``target``), and the terminal cost on the target state of r(k + L). The QP is built
+        once with the references as inputs (only its linear term changes between samples), so
+        the ``reference`` property can be set between samples. None (default): regulate to
+        the goal, the problem exactly as without this argument.
+    target : {"hold", "equilibrium"}
+        How ū and the terminal target are computed from the model (see
+        :func:`~koopctl.controllers.model_target`): ``"hold"`` (default) the reference lifted
+        and the model's one-step input from r(k) to r(k + 1) (its feed-forward; for a constant
+        r the input that holds it), ``"equilibrium"`` the Q-closest equilibrium of the model.
+        A reference that is no equilibrium of the model (a moving trajectory, or a point the
+        learned model cannot hold) leaves a residual (``targets_``): the stage cost on x̂ − r
+        then trades it off; a model error shows as a tracking error (offset-free control
+        estimates it).
+    stage_cost : casadi.Function or callable, optional
+        ℓ(x̂, u) -> scalar replacing the quadratic stage cost, written in CasADi operations on
+        the predicted state x̂ (n, 1) and the input u (m, 1) (SX or MX in, no numpy), e.g. a
+        preset's ``env.stage_cost()``. Q and R still define the terminal weight. Solved in
+        every mode: ``"converged"`` hands ℓ to the NLP solver; ``"sqp"`` and ``"rti"`` use the
+        SQP of :class:`~koopctl.controllers.SequentialQP` with ℓ's derivatives (gradient by the
+        adjoint; Hessian ``hessian``), ``"rti"`` taking ``sqp_iterations`` (default 1) steps a
+        sample. A general ℓ has no Gauss–Newton Hessian (that needs a least-squares cost): the
+        Hessian is ℓ's own, through the linearised dynamics (``hessian="gauss-newton"``, the
+        generalised Gauss–Newton Hessian) or with the dynamics' curvature as well
+        (``"exact"``, the default for ``mode="sqp"``); either may be indefinite (θ² read
+        through atan2 is not convex in (cos θ, sin θ) away from upright) and is made positive
+        definite by the SQP's eigenvalue floor. For ``mode="rti"`` the default is
+        ``"gauss-newton"``: on the shipped bilinear DKRC pendulum model the exact Hessian
+        left θ̇ oscillating near upright (see ``studies/constrained_tracking.py``). Excludes
+        ``reference``.
     Attributes
     ----------
+    targets_ : list of (ndarray, TargetSolution)
+        With a reference: the last sample's references r(k .. k + L) and their targets.
     prediction : str
         The prediction in use.
     ocp : OptimalControlProblem
@@ -998,7 +1057,7 @@ class NonlinearMPC(_PlanController):
             sqp_iterations = _SQP_MAX_ITERATIONS if mode == "sqp" else 1
         self.sqp_iterations = check_positive_int(sqp_iterations, "sqp_iterations")
         if hessian is None:
-            hessian = "exact" if (mode == "sqp" or self._rti_sqp) else "gauss-newton"
+            hessian = "exact" if mode == "sqp" else "gauss-newton"
         if hessian not in HESSIANS:
             raise ValueError(f"hessian must be None or one of {HESSIANS}, got {hessian!r}")
         if self._rti_sqp and shooting != "single":
