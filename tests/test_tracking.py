@@ -254,3 +254,25 @@ def test_stage_cost_in_rti_mode_and_bad_input(bil):
         NonlinearMPC(model, 8, env.Q, env.R, stage_cost=lambda x, u: np.zeros(2))
     with pytest.raises(ValueError, match="single"):
         NonlinearMPC(model, 8, env.Q, env.R, stage_cost=env.stage_cost(), shooting="multiple")
+
+
+def test_compiled_controller_with_a_reference(bil, tmp_path, monkeypatch):
+    """compile=True with a reference: the compiled Functions take the references (inputs as
+    interpreted); the one-Function step is not generated, and export says so."""
+    from koopctl.controllers import codegen
+
+    if codegen.find_compiler() is None:
+        pytest.skip("no C compiler")
+    monkeypatch.setenv("KOOPCTL_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("KOOPCTL_CFLAGS", "-O0")
+    env, model = bil
+    r = np.array([np.cos(0.2), np.sin(0.2), 0.0])
+    x = np.array([np.cos(0.5), np.sin(0.5), 0.3])
+    for cls in (LinearMPC, NonlinearMPC):
+        comp = cls(model, 6, env.Q, env.R, env.action_bounds, reference=r, compile=True)
+        interp = cls(model, 6, env.Q, env.R, env.action_bounds, reference=r)
+        assert "fused sample" not in comp.compiled_parts_
+        np.testing.assert_allclose(np.array([comp(x) for _ in range(4)]),
+                                   np.array([interp(x) for _ in range(4)]), atol=1e-12)
+        with pytest.raises(NotImplementedError, match="reference"):
+            comp.export(tmp_path / cls.__name__)
