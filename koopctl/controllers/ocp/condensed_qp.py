@@ -13,7 +13,7 @@ from .qp import (_COND_PRESTABILISE, _Buffered, _box_residual_mx, _certify, _con
                  _prestabilised_answer_mx, _stat_iterations, use_calls)
 from .riccati import solve_dare
 from .solution import (REFERENCE_NAMES, OCPSolution, _InputBox, _input_guess,
-                       _refuse_state_bounds)
+                       _refuse_state_bounds, _refuse_stage_cost)
 
 if TYPE_CHECKING:  # hints only: a transcription never imports the problem at run time
     from .problem import OptimalControlProblem
@@ -110,6 +110,7 @@ class CondensedQP(_InputBox):
             raise ValueError("condensed_qp needs affine dynamics and affine cost outputs; use "
                              "real_time_iteration or multiple_shooting for a nonlinear problem")
         _refuse_state_bounds(ocp, "condensed_qp")
+        _refuse_stage_cost(ocp, "condensed_qp")
         self.ocp = ocp
         self.solver = solver
         self.kkt_tol = float(kkt_tol)

@@ -55,6 +55,21 @@ class OptimalControlProblem:
         (``ValueError`` naming the transcription) rather than ignore them.
     equilibrium : array_like, (n,), optional
         The state the default outputs and the DARE refer to; default zeros.
+    reference : bool
+        True: the cost is Σ (h(s_k) − ȳ_k)ᵀQ(h(s_k) − ȳ_k) + (w_k − w̄_k)ᵀR(w_k − w̄_k) +
+        (h_T(s_L) − ȳ_T)ᵀP(h_T(s_L) − ȳ_T) with the references given at each solve (a
+        :class:`~koopctl.controllers.reference.StageReference`, ``reference=`` of every
+        transcription's solve or step), and every transcription's Function takes them as three
+        trailing inputs ``Y_ref`` (p, L), ``W_ref`` (m, L), ``yT_ref`` (p_T, 1) (see
+        :meth:`reference_symbols`): the problem is built once and only its data change. False
+        (default): the problem and its Functions exactly as without the argument.
+    stage_cost : casadi.Function, optional
+        ℓ(y, w) -> scalar on the cost output y = h(s) (p, 1) and w (m, 1), replacing the
+        quadratic stage terms (Q, R then still define the DARE terminal weight). The problem is
+        then no QP: single and multiple shooting hand ℓ to the NLP solver, and
+        :meth:`sequential_qp` assembles its derivatives; the condensed, scheduled and
+        real-time-iteration QPs (Gauss–Newton, which needs a least-squares cost) refuse it.
+        Excludes ``reference``.
 
     Attributes
     ----------

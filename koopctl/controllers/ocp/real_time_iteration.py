@@ -9,7 +9,8 @@ import numpy as np
 
 from ..._validation import ShapeError, as_1d
 from .qp import _Buffered, _certify, _stat_iterations, box_qp_residual, use_calls
-from .solution import REFERENCE_NAMES, OCPSolution, _InputBox, _refuse_state_bounds
+from .solution import (REFERENCE_NAMES, OCPSolution, _InputBox, _refuse_state_bounds,
+                       _refuse_stage_cost)
 
 if TYPE_CHECKING:  # hints only: a transcription never imports the problem at run time
     from .problem import OptimalControlProblem
@@ -65,6 +66,7 @@ class RealTimeIteration(_InputBox):
         if shooting not in ("single", "multiple"):
             raise ValueError(f"shooting must be 'single' or 'multiple', got {shooting!r}")
         _refuse_state_bounds(ocp, "real_time_iteration")
+        _refuse_stage_cost(ocp, "real_time_iteration")
         self.ocp = ocp
         self.solver = solver
         self.kkt_tol = float(kkt_tol)

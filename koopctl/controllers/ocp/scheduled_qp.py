@@ -12,7 +12,7 @@ from .condensed_qp import _propagation, _warn_conditioning
 from .qp import (_COND_PRESTABILISE, _Buffered, _box_residual_mx, _certify, _condition,
                  _prestabilised_answer_mx, _stat_iterations, use_calls)
 from .solution import (REFERENCE_NAMES, OCPSolution, _InputBox, _input_guess,
-                       _refuse_state_bounds)
+                       _refuse_state_bounds, _refuse_stage_cost)
 
 if TYPE_CHECKING:  # hints only: a transcription never imports the problem at run time
     from .problem import OptimalControlProblem
@@ -94,6 +94,7 @@ class ScheduledQP(_InputBox):
         if prestabilise not in ("auto", True, False):
             raise ValueError(f"prestabilise must be 'auto', True or False, got {prestabilise!r}")
         _refuse_state_bounds(ocp, "scheduled_qp")
+        _refuse_stage_cost(ocp, "scheduled_qp")
         s, w = ocp._s, ocp._w
         f = ocp._f_expr
         Bs = ca.jacobian(f, w)

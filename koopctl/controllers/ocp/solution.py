@@ -131,3 +131,12 @@ def _refuse_state_bounds(ocp: "OptimalControlProblem", transcription: str) -> No
             f"{transcription} cannot impose state_bounds (only input bounds are enforced there); "
             "use multiple_shooting for a problem with state bounds, or drop state_bounds"
         )
+
+
+def _refuse_stage_cost(ocp: "OptimalControlProblem", transcription: str) -> None:
+    """Raise if ``ocp`` has a general stage cost, which ``transcription`` (a Gauss–Newton or
+    quadratic model of the cost) cannot represent."""
+    if getattr(ocp, "stage_cost", None) is not None:
+        raise ValueError(
+            f"{transcription} needs the quadratic stage cost (its Hessian is Gauss–Newton); a "
+            "general stage_cost is solved by sequential_qp, single_shooting or multiple_shooting")
