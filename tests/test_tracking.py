@@ -256,23 +256,39 @@ def test_stage_cost_in_rti_mode_and_bad_input(bil):
         NonlinearMPC(model, 8, env.Q, env.R, stage_cost=env.stage_cost(), shooting="multiple")
 
 
-def test_compiled_controller_with_a_reference(bil, tmp_path, monkeypatch):
-    """compile=True with a reference: the compiled Functions take the references (inputs as
-    interpreted); the one-Function step is not generated, and export says so."""
+def test_compiled_and_exported_controller_with_a_reference(bil, tmp_path, monkeypatch):
+    """compile=True and export with a (moving) reference: the fused sample and the exported
+    step take the stage references as inputs; inputs equal the interpreted controller's."""
     from koopctl.controllers import codegen
+    from test_codegen import _fmt, _run_export
 
     if codegen.find_compiler() is None:
         pytest.skip("no C compiler")
     monkeypatch.setenv("KOOPCTL_CACHE", str(tmp_path / "cache"))
     monkeypatch.setenv("KOOPCTL_CFLAGS", "-O0")
     env, model = bil
-    r = np.array([np.cos(0.2), np.sin(0.2), 0.0])
-    x = np.array([np.cos(0.5), np.sin(0.5), 0.3])
+    th = 0.2 * np.sin(np.arange(60) / 4.0)
+    traj = np.c_[np.cos(th), np.sin(th), np.zeros(60)]
+    step = model.to_casadi()["step"]
     for cls in (LinearMPC, NonlinearMPC):
-        comp = cls(model, 6, env.Q, env.R, env.action_bounds, reference=r, compile=True)
-        interp = cls(model, 6, env.Q, env.R, env.action_bounds, reference=r)
-        assert "fused sample" not in comp.compiled_parts_
-        np.testing.assert_allclose(np.array([comp(x) for _ in range(4)]),
-                                   np.array([interp(x) for _ in range(4)]), atol=1e-12)
-        with pytest.raises(NotImplementedError, match="reference"):
-            comp.export(tmp_path / cls.__name__)
+        interp = cls(model, 6, env.Q, env.R, env.action_bounds, reference=traj)
+        comp = cls(model, 6, env.Q, env.R, env.action_bounds, reference=traj, compile=True)
+        assert "fused sample" in comp.compiled_parts_
+        x = np.array([np.cos(0.5), np.sin(0.5), 0.3])
+        X, plans, U = [], [], []
+        for _ in range(6):
+            plans.append(None if interp.plan_ is None else interp.plan_[1].copy())
+            u = interp(x)
+            X.append(x.copy())
+            U.append(u)
+            x = np.array(step(x, u)).ravel()
+        Uc = np.array([comp(x) for x in X])
+        np.testing.assert_allclose(Uc, np.array(U), rtol=0, atol=1e-12)
+        assert comp.last_status == "compiled"
+        folder = interp.export(tmp_path / cls.__name__)
+        lines = []
+        for t in range(1, len(X)):
+            r = interp.stage_reference(t)
+            lines.append(_fmt(X[t], r.outputs, r.inputs, r.terminal, plans[t]))
+        out = _run_export(interp, folder, lines, plan_mode=True)
+        np.testing.assert_allclose(out[:, :1], np.array(U[1:]), rtol=0, atol=1e-9)

@@ -12,6 +12,7 @@ from .base import (Controller, check_model, check_on_failure, input_bounds, mode
 from .estimation import DisturbanceEstimator
 from .lqr import LQR
 from .ocp import OCPSolution, OptimalControlProblem, terminal_dare
+from .ocp.solution import REFERENCE_NAMES
 from .ocp.qp import _Buffered, use_calls
 from .protocol import SamplePart, StepPort, StepSpec
 from .reference import ReferenceSchedule, ReferenceTracker, StageReference
@@ -211,6 +212,19 @@ class _PlanController(Controller):
         horizon (stages 0 .. L), or [] without a reference."""
         return [] if self._tracker is None else list(self._tracker.last_targets)
 
+    def stage_reference(self, k: int) -> StageReference:
+        """The problem's references at sample ``k`` since :meth:`reset` (what the exported step's
+        reference inputs take; see :meth:`step_spec`).
+
+        Raises
+        ------
+        ValueError
+            The controller has no reference.
+        """
+        if self._tracker is None:
+            raise ValueError(f"{type(self).__name__} has no reference (build it with reference=)")
+        return self._tracker.stage_reference(int(k))
+
     def _next_reference(self) -> Optional[StageReference]:
         """The problem's references at this sample (None without a reference); counts the sample."""
         if self._tracker is None:
@@ -298,8 +312,9 @@ class _PlanController(Controller):
             raise ShapeError(f"S: expected ({L + 1}, {ns}) (the OCP's states), found {S.shape}")
         self._plan_W, self._plan_S = U - self._u0, S.copy()
 
-    def _sample_graph(self, x: ca.MX, Wl: ca.MX) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX]:
-        """The sample from state x and linearisation / warm-start plan Wl (m, L), in v = u − u0.
+    def _sample_graph(self, x: ca.MX, Wl: ca.MX, refs: Any = ()) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX]:
+        """The sample from state x and linearisation / warm-start plan Wl (m, L), in v = u − u0
+        (and the stage references' symbols ``refs`` with a reference).
 
         Returns (W, ok, kkt_residual, S): the new plan (m, L) and its predicted states
         (n_s, L+1) in the OCP's coordinates when ok, else Wl projected onto the bounds (the
@@ -323,14 +338,17 @@ class _PlanController(Controller):
         m, L = self.n_input, self.ocp.horizon
         x = ca.MX.sym("x", self.n_state)
         Wp = ca.MX.sym("W_prev", m, L)
+        refs = self.ocp.reference_symbols(ca.MX)
         Wsh = ca.horzcat(Wp[:, 1:], Wp[:, L - 1]) if L > 1 else Wp
-        W, ok, r, S = self._sample_graph(x, Wsh)
-        return ca.Function("mpc_sample", [x, Wp], [W, ok, r, S], ["x", "W_prev"],
+        W, ok, r, S = self._sample_graph(x, Wsh, refs)
+        return ca.Function("mpc_sample", [x, Wp] + refs, [W, ok, r, S],
+                           ["x", "W_prev"] + REFERENCE_NAMES[:len(refs)],
                            ["W", "ok", "kkt_residual", "S"])
 
     def _fused_args(self, x: np.ndarray) -> tuple:
-        """The fused sample's inputs, in its order (a controller with more inputs adds them here)."""
-        return x, self._plan_W
+        """The fused sample's inputs, in its order (a controller with more inputs adds them here):
+        x, the plan and, with a reference, this sample's stage references (counts the sample)."""
+        return (x, self._plan_W) + self.ocp.reference_args(self._next_reference())
 
     def _fused_control(self, x: np.ndarray) -> np.ndarray:
         """A sample as one call of the compiled fused sample (from the second sample after a reset on).
@@ -370,12 +388,19 @@ class _PlanController(Controller):
         shift = ca.MX.sym("shift")
         Wp = Up - u0
         Wsh = ca.horzcat(Wp[:, 1:], Wp[:, L - 1]) if L > 1 else Wp
-        Wn, ok, r, _ = self._sample_graph(x, ca.if_else(shift, Wsh, Wp))
+        refs = self.ocp.reference_symbols(ca.MX)
+        ref_names = REFERENCE_NAMES[:len(refs)]
+        Wn, ok, r, _ = self._sample_graph(x, ca.if_else(shift, Wsh, Wp), refs)
         U = Wn + u0
-        f = ca.Function(name, [x, Up, shift], [U[:, 0], U, ok, r],
-                        ["x", "U_prev", "shift"], ["u", "U", "ok", "kkt_residual"])
+        f = ca.Function(name, [x] + refs + [Up, shift], [U[:, 0], U, ok, r],
+                        ["x"] + ref_names + ["U_prev", "shift"], ["u", "U", "ok", "kkt_residual"])
+        ref_ports = tuple(StepPort(nm, "measured", descr) for nm, descr in zip(ref_names, (
+            "the cost output's reference at stages 0 .. L−1 (p, L), column k = stage k: "
+            "`ctrl.stage_reference(k).outputs.T` of the Python controller at sample k",
+            "the input references w̄ = ū − u0 (m, L): `ctrl.stage_reference(k).inputs.T`",
+            "the terminal output's reference (p_T,): `ctrl.stage_reference(k).terminal`")))
         inputs = (
-            StepPort("x", "measured", "the measured state (n,)"),
+            StepPort("x", "measured", "the measured state (n,)"),) + ref_ports + (
             StepPort("U_prev", "carried", "the previous plan, inputs u over the horizon, column k = "
                      "stage k (in C: `U_prev[k*m + j]`); u0 everywhere after a reset",
                      value=np.tile(self._u0[:, None], (1, L)), pair="U"),
@@ -753,7 +778,7 @@ class LinearMPC(_PlanController):
         use_calls(self, calls, {"lift": "_lift", "schedule rollout": "_rollout",
                                 "fused sample": "_fused"})
 
-    def _sample_graph(self, x: ca.MX, Wl: ca.MX) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX]:
+    def _sample_graph(self, x: ca.MX, Wl: ca.MX, refs: Any = ()) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX]:
         ocp = self.ocp
         L = ocp.horizon
         lo, hi = ocp.input_bounds
@@ -762,7 +787,7 @@ class LinearMPC(_PlanController):
         qp = self.qp
         qp_f = qp.sample_functions()["qp"]
         if not self.time_varying:
-            W, g, r = qp_f(z0, Wl)
+            W, g, r = qp_f(z0, Wl, *refs)
             ok = ca.logic_and(r <= qp.kkt_tol, _finite(W, g))
             Wc = _clip(W, lo, hi)
             S = qp.predict_symbolic(z0, ca.vec(Wc))
@@ -771,7 +796,7 @@ class LinearMPC(_PlanController):
                 sched = ca.repmat(z0, 1, L)
             else:
                 sched = ca.horzcat(z0, self._rollout_f(z0, Wl[:, :L - 1]))
-            W, S, _, r = qp_f(z0, sched, Wl)
+            W, S, _, r = qp_f(z0, sched, Wl, *refs)
             ok = ca.logic_and(r <= qp.kkt_tol, _finite(W, S))
             Wc = _clip(W, lo, hi)
         return ca.if_else(ok, Wc, Wfb), ok, r, S
@@ -1254,9 +1279,9 @@ class NonlinearMPC(_PlanController):
     def _tr_roles(self) -> dict[str, str]:
         """This mode's transcription parts: label -> the transcription's role."""
         tr = self.transcription
-        if self.mode == "rti":
+        if self.mode == "rti" and not self._rti_sqp:
             return {"line-search objective": "objective", f"RealTimeIteration ({tr.solver})": "qp"}
-        if self.mode == "sqp":
+        if self.mode == "sqp" or self._rti_sqp:
             return {"SQP data": "data", "line-search objective": "objective",
                     f"SequentialQP ({tr.solver})": "qp"}
         return {}
@@ -1295,11 +1320,15 @@ class NonlinearMPC(_PlanController):
 
     def _check_steppable(self) -> None:
         super()._check_steppable()
+        if self._rti_sqp:
+            raise NotImplementedError("no one-Function step for a NonlinearMPC with a stage_cost "
+                                      "yet (its SQP step convexifies the Hessian in numpy); "
+                                      "compile=True compiles the SQP's Functions")
         if self.mode != "rti" or self.shooting != "single" or self.sqp_iterations != 1:
             raise NotImplementedError("a one-Function step exists for NonlinearMPC(mode='rti', "
                                       "shooting='single', sqp_iterations=1) only")
 
-    def _sample_graph(self, x: ca.MX, Wl: ca.MX) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX]:
+    def _sample_graph(self, x: ca.MX, Wl: ca.MX, refs: Any = ()) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX]:
         self._check_steppable()
         tr, ocp = self.transcription, self.ocp
         m, L = self.n_input, ocp.horizon
@@ -1307,14 +1336,14 @@ class NonlinearMPC(_PlanController):
         Wfb = _clip(Wl, lo, hi)
         n_s = ocp.n_state
         s0 = self._lift_f(x) if self.prediction == "lifted" else x
-        S, W, H, g, dW, _, J_lin = tr.sample_functions()["qp"](s0, Wl)
+        S, W, H, g, dW, _, J_lin = tr.sample_functions()["qp"](s0, Wl, *refs)
         wl = ca.vec(Wl)
         r = _box_residual(H, g, dW, ca.DM(tr.lbx) - wl, ca.DM(tr.ubx) - wl)
         ok = ca.logic_and(r <= tr.kkt_tol, _finite(S, W, dW, g))
         if not self.line_search:
             return ca.if_else(ok, _clip(W, lo, hi), Wfb), ok, r, S
         search = tr.line_search_function()
-        res = search(s0, Wl, dW, J_lin, ca.fmin(ca.dot(g, dW), 0))
+        res = search(s0, Wl, dW, J_lin, ca.fmin(ca.dot(g, dW), 0), *refs)
         n_w, n_S = L * m, n_s * (L + 1)
         ok = ca.logic_and(ok, res[n_w + n_S] == 1)
         return (ca.if_else(ok, ca.reshape(res[:n_w], m, L), Wfb), ok, r,

@@ -195,7 +195,8 @@ class RealTimeIteration(_InputBox):
     def line_search_function(self, k: int = 0) -> ca.Function:
         """:meth:`step`'s Armijo backtracking (its defaults) as nested CasADi switches.
 
-        ``search(s0, W_lin, dW, J_lin, slope) -> [vec(W); vec(S); found]`` tries α = 2^-k, 2^-k-1,
+        ``search(s0, W_lin, dW, J_lin, slope[, Y_ref, W_ref, yT_ref]) -> [vec(W); vec(S); found]``
+        (the references with ``reference=True``) tries α = 2^-k, 2^-k-1,
         ... ≥ 1/64 (the step's ``min_step``; ``armijo`` = 1e-4): W = clip(W_lin + α dW), S its
         rollout and J its exact objective (:attr:`objective`), accepted when J is finite and
         J ≤ J_lin + armijo α slope + 1e-9 (1 + |J_lin|). Each smaller α is a branch of a switch,
@@ -212,13 +213,14 @@ class RealTimeIteration(_InputBox):
         dW = ca.MX.sym("dW", L * m)
         J_lin = ca.MX.sym("J_lin")
         slope = ca.MX.sym("slope")
-        ins = [s0, Wl, dW, J_lin, slope]
+        refs = ocp.reference_symbols(ca.MX)
+        ins = [s0, Wl, dW, J_lin, slope] + refs
         alpha = 0.5 ** k
         if alpha < min_step:
             return ca.Function(f"line_search_{k}", ins, [ca.vertcat(ca.vec(Wl), ca.DM.zeros(n_s * (L + 1)), 0)])
         Wt = ca.fmin(ca.fmax(Wl + alpha * ca.reshape(dW, m, L), ca.repmat(ca.DM(lo), 1, L)),
                      ca.repmat(ca.DM(hi), 1, L))
-        St, Jt = self.objective(s0, Wt)
+        St, Jt = self.objective(s0, Wt, *refs)
         accept = ca.logic_and(Jt - Jt == 0,
                               Jt <= J_lin + armijo * alpha * slope + 1e-9 * (1 + ca.fabs(J_lin)))
         Wts, Sts = ca.MX.sym("W_trial", m, L), ca.MX.sym("S_trial", n_s, L + 1)
