@@ -151,3 +151,16 @@ def test_long_horizon_control_quick(tmp_path):
     assert np.isfinite(df["mean_return"]).all() and (df["mean_return"] < 0).all()
     assert (df["cpu_ms_per_step"] > 0).all()
     assert (tmp_path / "closed_loop.png").stat().st_size > 10_000
+
+
+def test_constrained_tracking_reference_parts_quick(tmp_path):
+    """The tracking and stagecost parts of studies/constrained_tracking.py in seconds."""
+    run_study("constrained_tracking.py", "--quick", "--parts", "tracking", "stagecost",
+              "--out", tmp_path)
+    tr = pd.read_csv(tmp_path / "tracking_summary.csv")
+    assert set(tr["controller"]) == {"NonlinearMPC", "LinearMPC"}
+    assert np.isfinite(tr["max_rms_angle_error"]).all()
+    sc = pd.read_csv(tmp_path / "stagecost_summary.csv")
+    assert set(sc["cost"]) == {"quadratic", "env"} and len(sc) == 4
+    for name in ("tracking.png", "stagecost.png", "tracking.csv", "stagecost.csv"):
+        assert (tmp_path / name).is_file()

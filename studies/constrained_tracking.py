@@ -1,0 +1,262 @@
+"""Issue 18 on the shipped models: state constraints, reference tracking, offset-free control.
+
+    python studies/constrained_tracking.py                          # every part
+    python studies/constrained_tracking.py --parts tracking stagecost
+    python studies/constrained_tracking.py --quick                  # seconds, for the tests
+
+A thin caller of the public API: every part is one function below, registered in ``PARTS`` by
+``@part``, that runs its controllers through ``kc.evaluate`` and writes ``<part>.csv`` (one row
+per episode), ``<part>_summary.csv`` and ``<part>.png`` into ``--out``; ``run.json`` records the
+arguments, seeds and versions.
+
+- ``tracking``: Pendulum-v1 from near upright on the shipped bilinear DKRC model
+  (``models/pendulum_dkrc_bilinear``) tracking θ_r(t) = A sin(2π t / T) (``--track-amplitude``,
+  ``--track-period``; as the reference (cos θ_r, sin θ_r, θ̇_r), a callable of the sample count),
+  by ``NonlinearMPC`` and ``LinearMPC`` (the bilinear lift's scheduled QP) at their own
+  horizons (``--track-horizon``, ``--track-lmpc-horizon``), terminal weight ``"stage"``; the RMS
+  angle error after the first ``--track-skip`` seconds, per episode, on the seed sets
+  (``--seed-sets``, ``--seeds`` episodes each).
+- ``stagecost``: ``NonlinearMPC`` (L = ``--horizon``, real-time iteration) from reset with the
+  env's own cost (``env.stage_cost()``: θ² + 0.1 θ̇² + 0.001 u²) as its ``stage_cost`` beside
+  the quadratic default, episode by episode in one run (so the per-step times are side by
+  side), on ``--stagecost-seed-sets`` of ``--stagecost-seeds`` episodes.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from importlib import metadata
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import pandas as pd
+
+import koopctl as kc
+
+ROOT = Path(__file__).resolve().parents[1]
+PENDULUM_MODEL = ROOT / "models" / "pendulum_dkrc_bilinear"
+
+#: part name -> function(args) -> {table name: DataFrame}
+PARTS: dict[str, Callable[[argparse.Namespace], dict[str, pd.DataFrame]]] = {}
+
+
+def part(fn: Callable) -> Callable:
+    """Register a part under its function's name (``--parts`` chooses among them)."""
+    PARTS[fn.__name__] = fn
+    return fn
+
+
+def seed_sets(a: argparse.Namespace) -> list[tuple[str, list[int]]]:
+    return [(f"{s}-{s + a.seeds - 1}", list(range(s, s + a.seeds))) for s in a.seed_sets]
+
+
+# ----------------------------------------------------------------------------------- tracking
+def sine_reference(dt: float, amplitude: float, period: float) -> Callable[[int], np.ndarray]:
+    """r(k) = (cos θ_r, sin θ_r, θ̇_r) at t = k dt, θ_r(t) = amplitude · sin(2π t / period)."""
+    w = 2 * np.pi / period
+
+    def ref(k: int) -> np.ndarray:
+        t = k * dt
+        th = amplitude * np.sin(w * t)
+        return np.array([np.cos(th), np.sin(th), amplitude * w * np.cos(w * t)])
+
+    return ref
+
+
+def _angle_errors(states: np.ndarray, ref: Callable[[int], np.ndarray]) -> np.ndarray:
+    """θ − θ_r at every recorded state (wrapped into [−π, π))."""
+    R = np.array([ref(k) for k in range(len(states))])
+    e = np.arctan2(states[:, 1], states[:, 0]) - np.arctan2(R[:, 1], R[:, 0])
+    return (e + np.pi) % (2 * np.pi) - np.pi
+
+
+@part
+def tracking(a: argparse.Namespace) -> dict[str, pd.DataFrame]:
+    env = kc.make_env("Pendulum-v1")
+    model = kc.load(PENDULUM_MODEL)
+    ref = sine_reference(env.dt, a.track_amplitude, a.track_period)
+    skip = int(round(a.track_skip / env.dt))
+    horizons = {"NonlinearMPC": a.track_horizon, "LinearMPC": a.track_lmpc_horizon}
+    build = {
+        "NonlinearMPC": lambda: kc.NonlinearMPC(model, a.track_horizon, env.Q, env.R,
+                                                env.action_bounds, terminal="stage", reference=ref),
+        "LinearMPC": lambda: kc.LinearMPC(model, a.track_lmpc_horizon, env.Q, env.R,
+                                          env.action_bounds, terminal="stage", reference=ref),
+    }
+    from tqdm.auto import tqdm
+
+    sets = seed_sets(a)
+    bar = tqdm(total=len(build) * sum(len(s) for _, s in sets), desc="tracking",
+               disable=not a.progress)
+    rows, traces = [], {}
+    for name, make in build.items():
+        ctrl = make()
+        for label, seeds in sets:
+            for s in seeds:
+                df, tr = kc.evaluate(env, ctrl, seeds=[s], start="near_upright", steps=a.steps,
+                                     progress=False, return_trajectories=True)
+                e = _angle_errors(tr[0]["states"], ref)[skip:]
+                rows.append(dict(part="tracking", controller=name, horizon=horizons[name],
+                                 seed_set=label, **df.iloc[0].to_dict(),
+                                 rms_angle_error=float(np.sqrt(np.mean(e ** 2))),
+                                 max_angle_error=float(np.abs(e).max())))
+                if s == seeds[0] and label == sets[0][0]:
+                    traces[name] = tr[0]["states"]
+                bar.update()
+    bar.close()
+    env.close()
+    df = pd.DataFrame(rows)
+    g = df.groupby(["controller", "seed_set"], sort=False)
+    summ = g.agg(episodes=("seed", "size"), max_rms_angle_error=("rms_angle_error", "max"),
+                 mean_rms_angle_error=("rms_angle_error", "mean"),
+                 max_angle_error=("max_angle_error", "max"),
+                 solver_failures=("solver_failures", "sum"),
+                 median_step_ms=("median_solve_ms", "median")).reset_index()
+    df.to_csv(a.out / "tracking.csv", index=False)
+    summ.to_csv(a.out / "tracking_summary.csv", index=False)
+    _plot_tracking(traces, ref, env.dt, a.out / "tracking.png")
+    print(summ.round(4).to_string(index=False), flush=True)
+    return {"tracking": df, "tracking_summary": summ}
+
+
+def _plot_tracking(traces: dict, ref: Callable[[int], np.ndarray], dt: float, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 3.2))
+    T = max(len(X) for X in traces.values())
+    R = np.array([ref(k) for k in range(T)])
+    t = np.arange(T) * dt
+    ax.plot(t, np.arctan2(R[:, 1], R[:, 0]), "k--", label="θ_r")
+    for name, X in traces.items():
+        ax.plot(t[:len(X)], np.arctan2(X[:, 1], X[:, 0]), label=name)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("θ [rad]")
+    ax.set_title("Pendulum-v1, shipped bilinear DKRC model: tracking θ_r, first seed")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# ----------------------------------------------------------------------------------- stage cost
+@part
+def stagecost(a: argparse.Namespace) -> dict[str, pd.DataFrame]:
+    env = kc.make_env("Pendulum-v1")
+    model = kc.load(PENDULUM_MODEL)
+    build = {
+        "quadratic": lambda: kc.NonlinearMPC(model, a.horizon, env.Q, env.R, env.action_bounds),
+        "env": lambda: kc.NonlinearMPC(model, a.horizon, env.Q, env.R, env.action_bounds,
+                                       stage_cost=env.stage_cost()),
+    }
+    from tqdm.auto import tqdm
+
+    sets = [(f"{s}-{s + a.stagecost_seeds - 1}", list(range(s, s + a.stagecost_seeds)))
+            for s in a.stagecost_seed_sets]
+    bar = tqdm(total=sum(len(s) for _, s in sets), desc="stagecost", disable=not a.progress)
+    ctrls = {name: kc.controllers.TimedController(make()) for name, make in build.items()}
+    rows = []
+    for label, seeds in sets:
+        for s in seeds:
+            for name, ctrl in ctrls.items():  # episode by episode: the times side by side
+                n0 = len(ctrl.cpu_ms)
+                df = kc.evaluate(env, ctrl, seeds=[s], start="reset", steps=a.steps, progress=False)
+                rows.append(dict(part="stagecost", cost=name, horizon=a.horizon, seed_set=label,
+                                 **df.iloc[0].to_dict(),
+                                 median_cpu_ms=float(np.median(ctrl.cpu_ms[n0:]))))
+            bar.update()
+    bar.close()
+    env.close()
+    df = pd.DataFrame(rows)
+    g = df.groupby(["cost", "seed_set"], sort=False)
+    summ = g.agg(episodes=("seed", "size"), mean_return=("return", "mean"),
+                 success_pct=("success", lambda s: 100 * s.mean()),
+                 solver_failures=("solver_failures", "sum"),
+                 median_step_ms=("median_solve_ms", "median"),
+                 median_cpu_ms=("median_cpu_ms", "median")).reset_index()
+    df.to_csv(a.out / "stagecost.csv", index=False)
+    summ.to_csv(a.out / "stagecost_summary.csv", index=False)
+    _plot_stagecost(df, a.out / "stagecost.png")
+    print(summ.round(2).to_string(index=False), flush=True)
+    return {"stagecost": df, "stagecost_summary": summ}
+
+
+def _plot_stagecost(df: pd.DataFrame, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sets = list(dict.fromkeys(df["seed_set"]))
+    fig, axes = plt.subplots(1, len(sets), figsize=(4.5 * len(sets), 3.2), squeeze=False)
+    for ax, label in zip(axes[0], sets):
+        sub = df[df["seed_set"] == label]
+        names = list(dict.fromkeys(sub["cost"]))
+        ax.boxplot([sub[sub["cost"] == c]["return"] for c in names], showfliers=True)
+        ax.set_xticks(range(1, len(names) + 1), names)
+        ax.set_title(f"reset seeds {label}")
+        ax.set_ylabel("episode return")
+    fig.suptitle("NonlinearMPC, shipped bilinear DKRC model: stage cost")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# ----------------------------------------------------------------------------------- main
+def parse(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--parts", nargs="*", default=None, choices=sorted(PARTS),
+                   help="parts to run (default: all)")
+    p.add_argument("--out", type=Path, default=ROOT / "docs" / "figures" / "constrained_tracking")
+    p.add_argument("--quick", action="store_true", help="tiny settings (seconds, for the tests)")
+    p.add_argument("--seeds", type=int, default=20, help="episodes per seed set")
+    p.add_argument("--seed-sets", type=int, nargs="*", default=[0, 1000],
+                   help="first seed of each set")
+    p.add_argument("--horizon", type=int, default=30)
+    p.add_argument("--steps", type=int, default=None, help="steps per pendulum episode")
+    p.add_argument("--track-horizon", type=int, default=10, help="NonlinearMPC's, tracking part")
+    p.add_argument("--track-lmpc-horizon", type=int, default=5, help="LinearMPC's, tracking part")
+    p.add_argument("--track-amplitude", type=float, default=0.3, help="rad")
+    p.add_argument("--track-period", type=float, default=4.0, help="s")
+    p.add_argument("--track-skip", type=float, default=1.0, help="s left out of the RMS")
+    p.add_argument("--stagecost-seeds", type=int, default=50, help="episodes per seed set")
+    p.add_argument("--stagecost-seed-sets", type=int, nargs="*", default=[0, 1000, 100],
+                   help="first seed of each stagecost seed set")
+    p.add_argument("--no-progress", dest="progress", action="store_false")
+    a = p.parse_args(argv)
+    if a.quick:
+        a.seeds, a.seed_sets, a.steps = 1, [0, 1000], 40
+        a.stagecost_seeds, a.stagecost_seed_sets = 1, [0, 1000]
+        a.horizon, a.progress = 10, False
+    a.parts = a.parts or list(PARTS)
+    return a
+
+
+def main(argv=None) -> dict[str, pd.DataFrame]:
+    a = parse(argv)
+    a.out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    results = {}
+    for name in a.parts:
+        results.update(PARTS[name](a))
+    versions = {}
+    for pkg in ("koopctl", "casadi", "numpy", "gymnasium"):
+        try:
+            versions[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            versions[pkg] = None
+    info = dict(args={k: (str(v) if isinstance(v, Path) else v) for k, v in vars(a).items()},
+                seed_sets={label: seeds for label, seeds in seed_sets(a)}, versions=versions,
+                python=platform.python_version(), machine=platform.machine(),
+                wall_s=round(time.perf_counter() - t0, 1))
+    (a.out / f"run_{'_'.join(a.parts)}.json").write_text(json.dumps(info, indent=2, default=str))
+    return results
+
+
+if __name__ == "__main__":
+    main()
