@@ -225,7 +225,7 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--track-period", type=float, default=4.0, help="s")
     p.add_argument("--track-skip", type=float, default=1.0, help="s left out of the RMS")
     p.add_argument("--stagecost-seeds", type=int, default=50, help="episodes per seed set")
-    p.add_argument("--stagecost-seed-sets", type=int, nargs="*", default=[0, 1000, 100],
+    p.add_argument("--stagecost-seed-sets", type=int, nargs="*", default=[0, 1000],
                    help="first seed of each stagecost seed set")
     p.add_argument("--no-progress", dest="progress", action="store_false")
     a = p.parse_args(argv)
