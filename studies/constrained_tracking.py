@@ -9,7 +9,8 @@ A thin caller of the public API: every part is one function below, registered in
 per episode), ``<part>_summary.csv`` and ``<part>.png`` into ``--out``; ``run.json`` records the
 arguments, seeds and versions.
 
-- ``tracking``: Pendulum-v1 from near upright on the shipped bilinear DKRC model
+- ``tracking``: Pendulum-v1 from near upright (``--track-start``, default the preset's
+  ``"near_goal"``: |θ| ≤ 0.3 rad, |θ̇| ≤ 0.5 rad/s) on the shipped bilinear DKRC model
   (``models/pendulum_dkrc_bilinear``) tracking θ_r(t) = A sin(2π t / T) (``--track-amplitude``,
   ``--track-period``; as the reference (cos θ_r, sin θ_r, θ̇_r), a callable of the sample count),
   by ``NonlinearMPC`` and ``LinearMPC`` (the bilinear lift's scheduled QP) at their own
@@ -96,7 +97,7 @@ def tracking(a: argparse.Namespace) -> dict[str, pd.DataFrame]:
         ctrl = make()
         for label, seeds in sets:
             for s in seeds:
-                df, tr = kc.evaluate(env, ctrl, seeds=[s], start="near_upright", steps=a.steps,
+                df, tr = kc.evaluate(env, ctrl, seeds=[s], start=a.track_start, steps=a.steps,
                                      progress=False, return_trajectories=True)
                 e = _angle_errors(tr[0]["states"], ref)[skip:]
                 rows.append(dict(part="tracking", controller=name, horizon=horizons[name],
@@ -221,6 +222,8 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--steps", type=int, default=None, help="steps per pendulum episode")
     p.add_argument("--track-horizon", type=int, default=10, help="NonlinearMPC's, tracking part")
     p.add_argument("--track-lmpc-horizon", type=int, default=5, help="LinearMPC's, tracking part")
+    p.add_argument("--track-start", default="near_goal",
+                   help="start of the tracking episodes (Pendulum-v1's near_goal or near_upright)")
     p.add_argument("--track-amplitude", type=float, default=0.3, help="rad")
     p.add_argument("--track-period", type=float, default=4.0, help="s")
     p.add_argument("--track-skip", type=float, default=1.0, help="s left out of the RMS")
