@@ -168,3 +168,16 @@ def test_constrained_tracking_quick(tmp_path):
     lander = pd.read_csv(tmp_path / "lander_summary.csv")
     assert len(lander) == 8 and (tmp_path / "lander.png").stat().st_size > 10_000
     assert (tmp_path / "velocity.png").stat().st_size > 10_000
+
+
+def test_constrained_tracking_reference_parts_quick(tmp_path):
+    """The tracking and stagecost parts of studies/constrained_tracking.py in seconds."""
+    run_study("constrained_tracking.py", "--quick", "--parts", "tracking", "stagecost",
+              "--out", tmp_path)
+    tr = pd.read_csv(tmp_path / "tracking_summary.csv")
+    assert set(tr["controller"]) == {"NonlinearMPC", "LinearMPC"}
+    assert np.isfinite(tr["max_rms_angle_error"]).all()
+    sc = pd.read_csv(tmp_path / "stagecost_summary.csv")
+    assert set(sc["cost"]) == {"quadratic", "env"} and len(sc) == 4
+    for name in ("tracking.png", "stagecost.png", "tracking.csv", "stagecost.csv"):
+        assert (tmp_path / name).is_file()

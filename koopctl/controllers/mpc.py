@@ -12,10 +12,13 @@ from .base import (Controller, check_model, check_on_failure, input_bounds, mode
 from .estimation import DisturbanceEstimator
 from .lqr import LQR
 from .ocp import OCPSolution, OptimalControlProblem, terminal_dare
+from .ocp.solution import REFERENCE_NAMES
 from .ocp.qp import _Buffered, use_calls
 from .protocol import SamplePart, StepPort, StepSpec
 from .constraints import DEFAULT_SOFT, check_visible, constraint_rows
+from .reference import ReferenceSchedule, ReferenceTracker, StageReference
 from .sqp import HESSIANS
+from .target import TARGET_METHODS
 
 __all__ = ["LinearMPC", "NonlinearMPC"]
 
@@ -26,6 +29,40 @@ def _check_terminal(terminal: Any) -> Any:
     if isinstance(terminal, str) and terminal not in _TERMINALS:
         raise ValueError(f"terminal must be one of {_TERMINALS} or a matrix, got {terminal!r}")
     return terminal
+
+
+def _ref_kw(ref: Optional[StageReference]) -> dict[str, Any]:
+    """``reference=ref`` for a transcription's solve, or nothing without a reference (the call
+    stays exactly the one without references)."""
+    return {} if ref is None else {"reference": ref}
+
+
+def _stage_cost_function(stage_cost: Any, goal: np.ndarray, u0: np.ndarray) -> ca.Function:
+    """ℓ(x̂, u) (a casadi.Function or a Python function of CasADi symbols) as the problem's
+    ℓ(y, w) on the cost output y = x̂ − x* and w = u − u0 (SX, or MX if ℓ needs MX)."""
+    n, m = goal.size, u0.size
+    if not (isinstance(stage_cost, ca.Function) or callable(stage_cost)):
+        raise TypeError(f"stage_cost must be a casadi.Function or a callable ℓ(x, u) of CasADi "
+                        f"symbols returning a scalar, got {type(stage_cost).__name__}")
+    if isinstance(stage_cost, ca.Function) and (
+            stage_cost.n_in() != 2 or stage_cost.n_out() != 1 or stage_cost.size_in(0) != (n, 1)
+            or stage_cost.size_in(1) != (m, 1) or stage_cost.size_out(0) != (1, 1)):
+        raise ShapeError(f"stage_cost must map (x ({n}, 1), u ({m}, 1)) to a scalar; found "
+                         f"{stage_cost.n_in()} inputs and output {stage_cost.size_out(0) if stage_cost.n_out() else None}")
+    last = None
+    for X in (ca.SX, ca.MX):
+        y, w = X.sym("y", n), X.sym("w", m)
+        try:
+            val = stage_cost(y + ca.DM(goal), w + ca.DM(u0))
+        except Exception as exc:  # noqa: BLE001 - e.g. an MX-only Function called on SX
+            last = exc
+            continue
+        if not isinstance(val, (ca.SX, ca.MX)) or val.shape != (1, 1):
+            raise TypeError("stage_cost must return a CasADi scalar for CasADi symbols (write it "
+                            "with casadi functions: ca.atan2, ca.sin, ... not numpy); got "
+                            f"{type(val).__name__} {getattr(val, 'shape', '')}")
+        return ca.Function("stage_cost", [y, w], [val], ["y", "w"], ["l"])
+    raise TypeError(f"stage_cost could not be evaluated on CasADi symbols: {last}")
 
 
 class _PlanController(Controller):
@@ -122,8 +159,8 @@ class _PlanController(Controller):
         self.last_slack = 0.0
 
     def reset(self) -> None:
-        """Forget the plan and warm start (and the disturbance estimate); call at the start of
-        each episode."""
+        """Forget the plan and warm start (and the disturbance estimate), restart the reference's
+        sample count; call at the start of each episode."""
         self._init_status()
         self._plan_S = None
         self._plan_W = None
@@ -131,6 +168,72 @@ class _PlanController(Controller):
             self.estimator.reset()
             self._d = np.zeros(self.model.n_input_)
             self._u_last = None
+        self._k = 0
+        tracker = getattr(self, "_tracker", None)
+        if tracker is not None and tracker.schedule.kind == "callable":
+            tracker.schedule.clear()
+
+    # ------------------------------------------------------------------ references
+    def _setup_reference(self, reference: Any, prediction: str, output: str, Q: Any,
+                         target: str) -> None:
+        """The reference tracker (None without a reference) and the sample count since reset."""
+        if target not in TARGET_METHODS:
+            raise ValueError(f"target must be one of {TARGET_METHODS}, got {target!r}")
+        self._k = 0
+        self._tracker = None
+        if reference is not None:
+            Qt = np.eye(self.model.n_state_) if Q is None else Q
+            self._tracker = ReferenceTracker(reference, self.model, self.ocp, prediction, output,
+                                             Qt, target)
+
+    @property
+    def reference(self) -> Any:
+        """The reference (as given: a state (n,), a trajectory (T, n) or a callable of the sample
+        count since :meth:`reset`), or None when the controller regulates to the model's goal.
+
+        Settable between samples on a controller built with a reference (the problem's
+        Functions take it as an input: nothing is rebuilt); validated when set.
+        """
+        return None if self._tracker is None else self._tracker.schedule.value
+
+    @reference.setter
+    def reference(self, value: Any) -> None:
+        if self._tracker is None:
+            raise ValueError(
+                f"{type(self).__name__} was built without a reference, so its problem has no "
+                "reference input. Build it with reference= (e.g. reference=model.goal_, then set "
+                "the reference you want between samples)")
+        if value is None:
+            raise ValueError("reference cannot be set to None on a controller built with one; "
+                             "set it to the goal (model.goal_) to regulate")
+        self._tracker.schedule = ReferenceSchedule(value, self.model.n_state_, self.ocp.horizon)
+
+    @property
+    def targets_(self) -> list:
+        """The (reference, :class:`~koopctl.controllers.TargetSolution`) pairs of the last sample's
+        horizon (stages 0 .. L), or [] without a reference."""
+        return [] if self._tracker is None else list(self._tracker.last_targets)
+
+    def stage_reference(self, k: int) -> StageReference:
+        """The problem's references at sample ``k`` since :meth:`reset` (what the exported step's
+        reference inputs take; see :meth:`step_spec`).
+
+        Raises
+        ------
+        ValueError
+            The controller has no reference.
+        """
+        if self._tracker is None:
+            raise ValueError(f"{type(self).__name__} has no reference (build it with reference=)")
+        return self._tracker.stage_reference(int(k))
+
+    def _next_reference(self) -> Optional[StageReference]:
+        """The problem's references at this sample (None without a reference); counts the sample."""
+        if self._tracker is None:
+            return None
+        ref = self._tracker.stage_reference(self._k)
+        self._k += 1
+        return ref
 
     @property
     def plan_(self) -> Optional[tuple[np.ndarray, np.ndarray]]:
@@ -213,8 +316,9 @@ class _PlanController(Controller):
             raise ShapeError(f"S: expected ({L + 1}, {ns}) (the OCP's states), found {S.shape}")
         self._plan_W, self._plan_S = U - self._u0, S.copy()
 
-    def _sample_graph(self, x: ca.MX, Wl: ca.MX) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX]:
-        """The sample from state x and linearisation / warm-start plan Wl (m, L), in v = u − u0.
+    def _sample_graph(self, x: ca.MX, Wl: ca.MX, refs: Any = ()) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX]:
+        """The sample from state x and linearisation / warm-start plan Wl (m, L), in v = u − u0
+        (and the stage references' symbols ``refs`` with a reference).
 
         Returns (W, ok, kkt_residual, S): the new plan (m, L) and its predicted states
         (n_s, L+1) in the OCP's coordinates when ok, else Wl projected onto the bounds (the
@@ -238,14 +342,17 @@ class _PlanController(Controller):
         m, L = self.n_input, self.ocp.horizon
         x = ca.MX.sym("x", self.n_state)
         Wp = ca.MX.sym("W_prev", m, L)
+        refs = self.ocp.reference_symbols(ca.MX)
         Wsh = ca.horzcat(Wp[:, 1:], Wp[:, L - 1]) if L > 1 else Wp
-        W, ok, r, S = self._sample_graph(x, Wsh)
-        return ca.Function("mpc_sample", [x, Wp], [W, ok, r, S], ["x", "W_prev"],
+        W, ok, r, S = self._sample_graph(x, Wsh, refs)
+        return ca.Function("mpc_sample", [x, Wp] + refs, [W, ok, r, S],
+                           ["x", "W_prev"] + REFERENCE_NAMES[:len(refs)],
                            ["W", "ok", "kkt_residual", "S"])
 
     def _fused_args(self, x: np.ndarray) -> tuple:
-        """The fused sample's inputs, in its order (a controller with more inputs adds them here)."""
-        return x, self._plan_W
+        """The fused sample's inputs, in its order (a controller with more inputs adds them here):
+        x, the plan and, with a reference, this sample's stage references (counts the sample)."""
+        return (x, self._plan_W) + self.ocp.reference_args(self._next_reference())
 
     def _fused_control(self, x: np.ndarray) -> np.ndarray:
         """A sample as one call of the compiled fused sample (from the second sample after a reset on).
@@ -287,12 +394,19 @@ class _PlanController(Controller):
         shift = ca.MX.sym("shift")
         Wp = Up - u0
         Wsh = ca.horzcat(Wp[:, 1:], Wp[:, L - 1]) if L > 1 else Wp
-        Wn, ok, r, _ = self._sample_graph(x, ca.if_else(shift, Wsh, Wp))
+        refs = self.ocp.reference_symbols(ca.MX)
+        ref_names = REFERENCE_NAMES[:len(refs)]
+        Wn, ok, r, _ = self._sample_graph(x, ca.if_else(shift, Wsh, Wp), refs)
         U = Wn + u0
-        f = ca.Function(name, [x, Up, shift], [U[:, 0], U, ok, r],
-                        ["x", "U_prev", "shift"], ["u", "U", "ok", "kkt_residual"])
+        f = ca.Function(name, [x] + refs + [Up, shift], [U[:, 0], U, ok, r],
+                        ["x"] + ref_names + ["U_prev", "shift"], ["u", "U", "ok", "kkt_residual"])
+        ref_ports = tuple(StepPort(nm, "measured", descr) for nm, descr in zip(ref_names, (
+            "the cost output's reference at stages 0 .. L−1 (p, L), column k = stage k: "
+            "`ctrl.stage_reference(k).outputs.T` of the Python controller at sample k",
+            "the input references w̄ = ū − u0 (m, L): `ctrl.stage_reference(k).inputs.T`",
+            "the terminal output's reference (p_T,): `ctrl.stage_reference(k).terminal`")))
         inputs = (
-            StepPort("x", "measured", "the measured state (n,)"),
+            StepPort("x", "measured", "the measured state (n,)"),) + ref_ports + (
             StepPort("U_prev", "carried", "the previous plan, inputs u over the horizon, column k = "
                      "stage k (in C: `U_prev[k*m + j]`); u0 everywhere after a reset",
                      value=np.tile(self._u0[:, None], (1, L)), pair="U"),
@@ -508,8 +622,29 @@ class LinearMPC(_PlanController):
         plant that must satisfy the rows although the model's prediction is not exact;
         ``state_constraints_`` and :func:`koopctl.evaluate` keep the rows as given.
 
+    reference : array_like (n,), array_like (T, n) or callable, optional
+        What to track instead of the model's goal: a constant state, a trajectory whose row k
+        is the reference at sample k since :meth:`reset` (at least L + 1 rows; after its end
+        the last row is held), or a function of the sample count returning the state (n,).
+        The stage cost is then on x̂ − r(k + j) over the horizon (x̂ = x* + C z the predicted
+        state), the input cost on u − ū(k + j) with ū the input that holds the reference
+        (``target``), and the terminal cost on the target state of r(k + L). The QP is built
+        once with the references as inputs (only its linear term changes between samples), so
+        the ``reference`` property can be set between samples. None (default): regulate to
+        the goal, the problem exactly as without this argument.
+    target : {"hold", "equilibrium"}
+        How ū and the terminal target are computed from the model (see
+        :func:`~koopctl.controllers.model_target`): ``"hold"`` (default) the reference lifted
+        and the model's one-step input from r(k) to r(k + 1) (its feed-forward; for a constant
+        r the input that holds it), ``"equilibrium"`` the Q-closest equilibrium of the model.
+        A reference that is no equilibrium of the model (a moving trajectory, or a point the
+        learned model cannot hold) leaves a residual (``targets_``): the stage cost on x̂ − r
+        then trades it off; a model error shows as a tracking error (offset-free control
+        estimates it).
     Attributes
     ----------
+    targets_ : list of (ndarray, TargetSolution)
+        With a reference: the last sample's references r(k .. k + L) and their targets.
     ocp : OptimalControlProblem
         The formulation (in z and v).
     qp : CondensedQP or ScheduledQP
@@ -561,6 +696,8 @@ class LinearMPC(_PlanController):
         state_constraints: Optional[tuple[Any, Any]] = None,
         soft: Optional[float] = DEFAULT_SOFT,
         backoff: Any = 0.0,
+        reference: Any = None,
+        target: str = "hold",
     ) -> None:
         self.model = check_model(model)
         horizon = check_positive_int(horizon, "horizon")
@@ -588,10 +725,14 @@ class LinearMPC(_PlanController):
             if isinstance(terminal, str) and terminal == "stage":
                 terminal = Qlift
             ocp = OptimalControlProblem(_lifted_dynamics(self.model), horizon, Qs, Rs, cost_output=h,
-                                        terminal_weight=terminal, input_bounds=v_bounds, **con_kw)
+                                        terminal_weight=terminal, input_bounds=v_bounds,
+                                        reference=reference is not None, **con_kw)
+            ref_output = "state"
         else:
             ocp = OptimalControlProblem(_lifted_dynamics(self.model), horizon, Qlift, Rs,
-                                        terminal_weight=terminal, input_bounds=v_bounds, **con_kw)
+                                        terminal_weight=terminal, input_bounds=v_bounds,
+                                        reference=reference is not None, **con_kw)
+            ref_output = "lift"
         vb = {} if offset_free is False else {"variable_bounds": True}
         if self.time_varying:
             self.qp = ocp.scheduled_qp(solver=solver, solver_options=solver_options, kkt_tol=kkt_tol,
@@ -608,6 +749,8 @@ class LinearMPC(_PlanController):
             self._rollout = _Buffered(self._rollout_f)
         self._setup_plan(ocp, u0, on_failure)
         self._setup_offset_free(offset_free, "lifted", self.qp)
+        Qt = None if Q is None else state_weights(self.model, Q, R)[0]
+        self._setup_reference(reference, "lifted", ref_output, Qt, target)
         if compile:
             from .codegen import compile_controller
 
@@ -617,12 +760,13 @@ class LinearMPC(_PlanController):
         if self._fused is not None and self._plan_W is not None:
             return self._fused_control(x)
         z0 = self._lift(x)[0].copy() if self.estimator is None else self._observe(x)
+        ref = self._next_reference()
         if self.time_varying:
-            return self._control_ltv(z0)
+            return self._control_ltv(z0, ref)
         m, L = self.n_input, self.ocp.horizon
         prev = self._plan_W
         w_guess = np.zeros(L * m) if prev is None else np.concatenate((prev.ravel()[m:], prev[-1]))
-        w, ok, status, it, resid, _ = self.qp.solve_vec(z0, w_guess)
+        w, ok, status, it, resid, _ = self.qp.solve_vec(z0, w_guess, *self.ocp.reference_args(ref))
         self.last_iterations = it
         self.last_status = status
         self.last_kkt_residual = resid
@@ -642,7 +786,7 @@ class LinearMPC(_PlanController):
             self._plan_S = self.qp.predict(self._plan_z0, self._plan_W.ravel())
         return self._plan_S
 
-    def _control_ltv(self, z0: np.ndarray) -> np.ndarray:
+    def _control_ltv(self, z0: np.ndarray, ref: Optional[StageReference] = None) -> np.ndarray:
         """One LTV QP (more at the first sample) along the schedule of the bilinear model's B_k."""
         L = self.ocp.horizon
         shifted = self._shifted()
@@ -656,7 +800,7 @@ class LinearMPC(_PlanController):
         for i in range(n_solves):
             if i > 0:
                 sched, W_guess = self._schedule(z0, best.W), best.W
-            sol = self.qp.solve(z0, sched, W_guess)
+            sol = self.qp.solve(z0, sched, W_guess, **_ref_kw(ref))
             iters += max(sol.iterations, 0)
             if not sol.success:
                 break
@@ -708,7 +852,7 @@ class LinearMPC(_PlanController):
         use_calls(self, calls, {"lift": "_lift", "schedule rollout": "_rollout",
                                 "fused sample": "_fused"})
 
-    def _sample_graph(self, x: ca.MX, Wl: ca.MX) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX]:
+    def _sample_graph(self, x: ca.MX, Wl: ca.MX, refs: Any = ()) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX]:
         ocp = self.ocp
         L = ocp.horizon
         lo, hi = ocp.input_bounds
@@ -717,7 +861,7 @@ class LinearMPC(_PlanController):
         qp = self.qp
         qp_f = qp.sample_functions()["qp"]
         if not self.time_varying:
-            W, g, r = qp_f(z0, Wl)
+            W, g, r = qp_f(z0, Wl, *refs)
             ok = ca.logic_and(r <= qp.kkt_tol, _finite(W, g))
             Wc = _clip(W, lo, hi)
             S = qp.predict_symbolic(z0, ca.vec(Wc))
@@ -726,7 +870,7 @@ class LinearMPC(_PlanController):
                 sched = ca.repmat(z0, 1, L)
             else:
                 sched = ca.horzcat(z0, self._rollout_f(z0, Wl[:, :L - 1]))
-            W, S, _, r = qp_f(z0, sched, Wl)
+            W, S, _, r = qp_f(z0, sched, Wl, *refs)
             ok = ca.logic_and(r <= qp.kkt_tol, _finite(W, S))
             Wc = _clip(W, lo, hi)
         return ca.if_else(ok, Wc, Wfb), ok, r, S
@@ -871,7 +1015,8 @@ class NonlinearMPC(_PlanController):
     prediction : {None, "relift", "lifted"}
         How the horizon is predicted (see above); None chooses by the model's form.
     hessian : {None, "exact", "gauss-newton"}
-        ``"sqp"`` mode's Hessian (None: ``"exact"``); the other modes have their own (None).
+        ``"sqp"`` mode's Hessian (None: ``"exact"``), and ``"rti"``'s with a ``stage_cost``
+        (None: ``"gauss-newton"``, see ``stage_cost``); the other modes have their own (None).
     compile : bool
         Generate the per-sample Functions (lift, dynamics, line-search objective, the real-time
         iteration, or the SQP's data Function, with its QP when the plugin generates code:
@@ -917,8 +1062,45 @@ class NonlinearMPC(_PlanController):
         plant that must satisfy the rows although the model's prediction is not exact;
         ``state_constraints_`` and :func:`koopctl.evaluate` keep the rows as given.
 
+    reference : array_like (n,), array_like (T, n) or callable, optional
+        What to track instead of the model's goal: a constant state, a trajectory whose row k
+        is the reference at sample k since :meth:`reset` (at least L + 1 rows; after its end
+        the last row is held), or a function of the sample count returning the state (n,).
+        The stage cost is then on x̂ − r(k + j) over the horizon (x̂ = x* + C z the predicted
+        state), the input cost on u − ū(k + j) with ū the input that holds the reference
+        (``target``), and the terminal cost on the target state of r(k + L). The QP is built
+        once with the references as inputs (only its linear term changes between samples), so
+        the ``reference`` property can be set between samples. None (default): regulate to
+        the goal, the problem exactly as without this argument.
+    target : {"hold", "equilibrium"}
+        How ū and the terminal target are computed from the model (see
+        :func:`~koopctl.controllers.model_target`): ``"hold"`` (default) the reference lifted
+        and the model's one-step input from r(k) to r(k + 1) (its feed-forward; for a constant
+        r the input that holds it), ``"equilibrium"`` the Q-closest equilibrium of the model.
+        A reference that is no equilibrium of the model (a moving trajectory, or a point the
+        learned model cannot hold) leaves a residual (``targets_``): the stage cost on x̂ − r
+        then trades it off; a model error shows as a tracking error (offset-free control
+        estimates it).
+    stage_cost : casadi.Function or callable, optional
+        ℓ(x̂, u) -> scalar replacing the quadratic stage cost, written in CasADi operations on
+        the predicted state x̂ (n, 1) and the input u (m, 1) (SX or MX in, no numpy), e.g. a
+        preset's ``env.stage_cost()``. Q and R still define the terminal weight. Solved in
+        every mode: ``"converged"`` hands ℓ to the NLP solver; ``"sqp"`` and ``"rti"`` use the
+        SQP of :class:`~koopctl.controllers.SequentialQP` with ℓ's derivatives (gradient by the
+        adjoint; Hessian ``hessian``), ``"rti"`` taking ``sqp_iterations`` (default 1) steps a
+        sample. A general ℓ has no Gauss–Newton Hessian (that needs a least-squares cost): the
+        Hessian is ℓ's own, through the linearised dynamics (``hessian="gauss-newton"``, the
+        generalised Gauss–Newton Hessian) or with the dynamics' curvature as well
+        (``"exact"``, the default for ``mode="sqp"``); either may be indefinite (θ² read
+        through atan2 is not convex in (cos θ, sin θ) away from upright) and is made positive
+        definite by the SQP's eigenvalue floor. For ``mode="rti"`` the default is
+        ``"gauss-newton"``: on the shipped bilinear DKRC pendulum model the exact Hessian
+        left θ̇ oscillating near upright (see ``studies/constrained_tracking.py``). Excludes
+        ``reference``.
     Attributes
     ----------
+    targets_ : list of (ndarray, TargetSolution)
+        With a reference: the last sample's references r(k .. k + L) and their targets.
     prediction : str
         The prediction in use.
     ocp : OptimalControlProblem
@@ -973,9 +1155,17 @@ class NonlinearMPC(_PlanController):
         state_constraints: Optional[tuple[Any, Any]] = None,
         soft: Optional[float] = DEFAULT_SOFT,
         backoff: Any = 0.0,
+        reference: Any = None,
+        target: str = "hold",
+        stage_cost: Any = None,
     ) -> None:
         self.model = check_model(model)
         horizon = check_positive_int(horizon, "horizon")
+        if stage_cost is not None and reference is not None:
+            raise ValueError("stage_cost and reference exclude each other: a general stage cost "
+                             "ℓ(x̂, u) has no reference input (write the reference into ℓ), and "
+                             "the reference applies to the quadratic default")
+        self._rti_sqp = stage_cost is not None and mode == "rti"
         if prediction is None:
             prediction = "relift" if self.model.is_linear else "lifted"
         if prediction not in _PREDICTIONS:
@@ -998,7 +1188,10 @@ class NonlinearMPC(_PlanController):
             hessian = "exact" if mode == "sqp" else "gauss-newton"
         if hessian not in HESSIANS:
             raise ValueError(f"hessian must be None or one of {HESSIANS}, got {hessian!r}")
-        if mode != "sqp" and hessian != "gauss-newton":
+        if self._rti_sqp and shooting != "single":
+            raise ValueError("stage_cost in mode='rti' takes single-shooting SQP steps; use "
+                             "shooting='single' (or mode='converged' with shooting='multiple')")
+        if mode != "sqp" and hessian != "gauss-newton" and not self._rti_sqp:
             raise ValueError(f"hessian={hessian!r} needs mode='sqp' (mode={mode!r} has its own: the "
                              "real-time iteration's Gauss–Newton Hessian, the NLP solver's for "
                              "'converged')")
@@ -1014,6 +1207,8 @@ class NonlinearMPC(_PlanController):
         self.n_state, self.n_input = n, m
         self.bounds_ = input_bounds(bounds, m)
         u0, goal = self.model.u0_, self.model.goal_
+        ell = None if stage_cost is None else _stage_cost_function(stage_cost, goal, u0)
+        self.stage_cost = stage_cost
         fns = model_functions(self.model)
         self._lift_f = fns["lift"]
         self._lift = _Buffered(self._lift_f)
@@ -1042,7 +1237,8 @@ class NonlinearMPC(_PlanController):
             else:
                 term_kw = dict(terminal_weight=terminal, terminal_output=fns["lift"])
             ocp = OptimalControlProblem(f, horizon, Qs, Rs, cost_output=h, equilibrium=goal,
-                                        input_bounds=v_bounds, **term_kw, **con_kw)
+                                        input_bounds=v_bounds, reference=reference is not None,
+                                        stage_cost=ell, **term_kw, **con_kw)
         else:
             N = self.model.n_lift_
             zs = ca.SX.sym("z", N)
@@ -1057,9 +1253,11 @@ class NonlinearMPC(_PlanController):
             else:
                 term_kw = dict(terminal_weight=terminal)
             ocp = OptimalControlProblem(_lifted_dynamics(self.model), horizon, Qs, Rs,
-                                        cost_output=h, input_bounds=v_bounds, **term_kw, **con_kw)
+                                        cost_output=h, input_bounds=v_bounds,
+                                        reference=reference is not None, stage_cost=ell, **term_kw,
+                                        **con_kw)
         vb = {} if offset_free is False else {"variable_bounds": True}
-        if mode == "sqp":
+        if mode == "sqp" or self._rti_sqp:
             self.transcription = ocp.sequential_qp(solver=solver or "daqp",
                                                    solver_options=solver_options,
                                                    kkt_tol=kkt_tol, hessian=hessian, **vb)
@@ -1081,6 +1279,7 @@ class NonlinearMPC(_PlanController):
                 self._start_gain = LQR(self.model, Q, R).K_  # v = −K z
             except SolverError:  # no stabilising gain: the open-loop starts only
                 pass
+        self._setup_reference(reference, prediction, "state", Qs, target)
         if compile:
             from .codegen import compile_controller
 
@@ -1114,21 +1313,24 @@ class NonlinearMPC(_PlanController):
         return W
 
     def _solve_from(self, x: np.ndarray, W0: np.ndarray, S0: Optional[np.ndarray],
-                    max_it: int, first: bool) -> tuple[Optional[OCPSolution], OCPSolution, int]:
+                    max_it: int, first: bool, ref: Optional[StageReference] = None
+                    ) -> tuple[Optional[OCPSolution], OCPSolution, int]:
         """(accepted solution or None, last solution, iterations) from one initial plan."""
         if self.mode == "converged":
             if S0 is None:
                 S0 = self.ocp.rollout(x, W0)
-            sol = self.transcription.solve(x, S0, W0)
+            sol = self.transcription.solve(x, S0, W0, **_ref_kw(ref))
             return (sol if sol.success else None), sol, max(sol.iterations, 0)
-        if self.mode == "sqp":
-            sol = self.transcription.solve(x, W0, max_iterations=max_it, tol=self.tol)
+        if self.mode == "sqp" or self._rti_sqp:
+            kw = dict(accept_unconverged=True) if self._rti_sqp else {}
+            sol = self.transcription.solve(x, W0, max_iterations=max_it, tol=self.tol,
+                                           **_ref_kw(ref), **kw)
             return (sol if sol.success else None), sol, sol.iterations
         S, W = S0, W0
         accepted = None
         it = 0
         for it in range(1, max_it + 1):
-            sol = self.transcription.step(x, W, S, line_search=self.line_search)
+            sol = self.transcription.step(x, W, S, line_search=self.line_search, **_ref_kw(ref))
             if not sol.success:
                 break
             accepted = sol
@@ -1145,19 +1347,20 @@ class NonlinearMPC(_PlanController):
             x = self._observe(x)  # the estimate ẑ or x̂, in the OCP's state space
         elif self.prediction == "lifted":
             x = self._lift(x)[0].copy()  # the OCP's state is z
+        ref = self._next_reference()
         shifted = None
         if self._plan_W is None:
             best, last, iters = None, None, 0
             for W0 in self._first_guesses(x):
                 S0 = ocp.rollout(x, W0) if self.shooting == "multiple" else None
-                acc, last, it = self._solve_from(x, W0, S0, self.initial_iterations, True)
+                acc, last, it = self._solve_from(x, W0, S0, self.initial_iterations, True, ref)
                 iters += it
                 if acc is not None and (best is None or acc.cost < best.cost):
                     best = acc
         else:
             shifted = self._shifted()
             S0, W0 = shifted
-            best, last, iters = self._solve_from(x, W0, S0, self.sqp_iterations, False)
+            best, last, iters = self._solve_from(x, W0, S0, self.sqp_iterations, False, ref)
         self.last_iterations = int(iters)
         self.last_kkt_residual = last.kkt_residual
         if best is None:  # (an earlier successful step of the initial iterations is kept)
@@ -1184,9 +1387,9 @@ class NonlinearMPC(_PlanController):
     def _tr_roles(self) -> dict[str, str]:
         """This mode's transcription parts: label -> the transcription's role."""
         tr = self.transcription
-        if self.mode == "rti":
+        if self.mode == "rti" and not self._rti_sqp:
             return {"line-search objective": "objective", f"RealTimeIteration ({tr.solver})": "qp"}
-        if self.mode == "sqp":
+        if self.mode == "sqp" or self._rti_sqp:
             return {"SQP data": "data", "line-search objective": "objective",
                     f"SequentialQP ({tr.solver})": "qp"}
         return {}
@@ -1225,11 +1428,15 @@ class NonlinearMPC(_PlanController):
 
     def _check_steppable(self) -> None:
         super()._check_steppable()
+        if self._rti_sqp:
+            raise NotImplementedError("no one-Function step for a NonlinearMPC with a stage_cost "
+                                      "yet (its SQP step convexifies the Hessian in numpy); "
+                                      "compile=True compiles the SQP's Functions")
         if self.mode != "rti" or self.shooting != "single" or self.sqp_iterations != 1:
             raise NotImplementedError("a one-Function step exists for NonlinearMPC(mode='rti', "
                                       "shooting='single', sqp_iterations=1) only")
 
-    def _sample_graph(self, x: ca.MX, Wl: ca.MX) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX]:
+    def _sample_graph(self, x: ca.MX, Wl: ca.MX, refs: Any = ()) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX]:
         self._check_steppable()
         tr, ocp = self.transcription, self.ocp
         m, L = self.n_input, ocp.horizon
@@ -1237,7 +1444,7 @@ class NonlinearMPC(_PlanController):
         Wfb = _clip(Wl, lo, hi)
         n_s = ocp.n_state
         s0 = self._lift_f(x) if self.prediction == "lifted" else x
-        out = tr.sample_functions()["qp"](s0, Wl)
+        out = tr.sample_functions()["qp"](s0, Wl, *refs)
         S, W, H, g, dW, _, J_lin = out[:7]
         wl = ca.vec(Wl)
         slope, rho = ca.dot(g, dW), ca.MX(0)
@@ -1253,7 +1460,7 @@ class NonlinearMPC(_PlanController):
         if not self.line_search:
             return ca.if_else(ok, _clip(W, lo, hi), Wfb), ok, r, S
         search = tr.line_search_function()
-        res = search(s0, Wl, dW, J_lin, ca.fmin(slope, 0), rho)
+        res = search(s0, Wl, dW, J_lin, ca.fmin(slope, 0), *refs, rho)
         n_w, n_S = L * m, n_s * (L + 1)
         ok = ca.logic_and(ok, res[n_w + n_S] == 1)
         return (ca.if_else(ok, ca.reshape(res[:n_w], m, L), Wfb), ok, r,

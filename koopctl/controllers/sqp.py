@@ -41,7 +41,7 @@ import numpy as np
 from .._validation import as_1d, check_positive_int
 from .constraints import merit_weight
 from .ocp.qp import _Buffered, _certify, _constrained_step, box_qp_residual, use_calls
-from .ocp.solution import OCPSolution, _InputBox, _input_guess, _slack
+from .ocp.solution import REFERENCE_NAMES, OCPSolution, _InputBox, _input_guess, _slack
 
 if TYPE_CHECKING:  # hints only: the problem imports this module to build it
     from .ocp.problem import OptimalControlProblem
@@ -132,12 +132,14 @@ class SequentialQP(_InputBox):
         self._init_input_box(ocp, variable_bounds)  # (its QP takes the bounds as inputs anyway)
         s0m = ca.MX.sym("s0", n)
         Wm = ca.MX.sym("W", m, L)
+        refs = ocp.reference_symbols(ca.MX)
+        names = REFERENCE_NAMES[:len(refs)]
         Sroll = ca.horzcat(s0m, ocp.dynamics.mapaccum(L)(s0m, Wm))
-        Jroll = ocp.stage_costs()(Sroll, Wm)
+        Jroll = ocp.stage_costs()(Sroll, Wm, *refs)
         if ocp.constraints is not None:  # the merit J + soft · Σ_j max violation
             Jroll = Jroll + ocp.constraints.penalty(Sroll)
-        self.objective = ca.Function("objective", [s0m, Wm], [Sroll, Jroll],
-                                     ["s0", "W"], ["S", "cost"])
+        self.objective = ca.Function("objective", [s0m, Wm] + refs, [Sroll, Jroll],
+                                     ["s0", "W"] + names, ["S", "cost"])
         self._objective = _Buffered(self.objective)
 
     # ------------------------------------------------------------------ the data Function
@@ -155,17 +157,28 @@ class SequentialQP(_InputBox):
         Fm, Am, Bm, Hm, Jm = roll(s0m, Wm)
         Sm = ca.horzcat(s0m, Fm)
         hTm, JTm = linT(Sm[:, L])
-        H, g, Gam, _, J0 = condense(s0m, Sm, Wm, Fm, Am, Bm, Hm, Jm, hTm, JTm)
+        refs = ocp.reference_symbols(ca.MX)
+        Wc = Wm
+        if refs:  # the cost on h − ȳ, w − w̄ and h_T − ȳ_T: shifted outputs and inputs
+            Hm, Wc, hTm = Hm - refs[0], Wm - refs[1], hTm - refs[2]
+        if ocp.stage_cost is not None:  # the terminal cost here, the stage cost ℓ below
+            condense = ocp._condense_function(p, pT, (np.zeros((p, p)), np.zeros((m, m))))
+        H, g, Gam, _, J0 = condense(s0m, Sm, Wc, Fm, Am, Bm, Hm, Jm, hTm, JTm)
         con = ocp.constraints
         nu = None if con is None else ca.MX.sym("nu", con.n_rows * L)
-        if exact:
-            H = H + self._second_order(s, w, f, h, hT, Sm, Wm, Am, Hm, Jm, hTm, JTm, Gam,
-                                       None if nu is None else ca.reshape(nu, con.n_rows, L))
+        nu_k = None if nu is None else ca.reshape(nu, con.n_rows, L)
+        if ocp.stage_cost is not None:
+            dH, dg, dJ = self._general_stage(s, w, f, h, hT, Sm, Wm, Am, Bm, Hm, Jm, hTm, JTm,
+                                             Gam, exact, nu_k)
+            H, g, J0 = H + dH, g + dg, J0 + dJ
+        elif exact:
+            H = H + self._second_order(s, w, f, h, hT, Sm, Wm, Am, Hm, Jm, hTm, JTm, Gam, nu_k)
+        names = REFERENCE_NAMES[:len(refs)]
         if con is not None:  # the merit, and Γ for the state rows of the step QP
-            return ca.Function("sqp_data", [s0m, Wm, nu],
-                               [Sm, H, g, J0 + con.penalty(Sm), Gam], ["s0", "W", "nu"],
+            return ca.Function("sqp_data", [s0m, Wm] + refs + [nu],
+                               [Sm, H, g, J0 + con.penalty(Sm), Gam], ["s0", "W"] + names + ["nu"],
                                ["S", "H", "g", "cost", "Gamma"])
-        return ca.Function("sqp_data", [s0m, Wm], [Sm, H, g, J0], ["s0", "W"],
+        return ca.Function("sqp_data", [s0m, Wm] + refs, [Sm, H, g, J0], ["s0", "W"] + names,
                            ["S", "H", "g", "cost"])
 
     def _second_order(self, s, w, f, h, hT, Sm, Wm, Am, Hm, Jm, hTm, JTm, Gam, nu=None
@@ -177,7 +190,9 @@ class SequentialQP(_InputBox):
         ``nu`` (r, L) are their multipliers at stages 1..L (the previous step QP's): the
         adjoint then differentiates the Lagrangian J + Σ_k ν_kᵀ GJ s_k, whose curvature through
         the dynamics the exact Hessian of J alone misses (without it the SQP converged only
-        linearly along an active row).
+        linearly along an active row). With references, Hm and hTm are the shifted outputs
+        h − ȳ, h_T − ȳ_T (the multipliers are those of the shifted cost; the second derivatives
+        of h are unchanged).
         """
         ocp = self.ocp
         n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
@@ -231,6 +246,86 @@ class SequentialQP(_InputBox):
             MT = HTf(Sm[:, L], 2 * ca.mtimes(P, hTm))
             out = out + ca.mtimes(G_k[L].T, ca.mtimes(MT, G_k[L]))
         return 0.5 * (out + out.T)
+
+    def _general_stage(self, s, w, f, h, hT, Sm, Wm, Am, Bm, Hm, Jm, hTm, JTm, Gam, exact,
+                       nu=None):
+        """A general stage cost Σ_k ℓ(h(s_k), w_k): its (Hessian, gradient, value) in W (MX).
+
+        Gradient by the adjoint of the rollout, λ_k = J_kᵀ ∇_y ℓ_k + A_kᵀ λ_{k+1} (the terminal
+        cost's part is the condensing's). Hessian ``exact``: Σ_k D_kᵀ ∇²_{(s,w)}[ℓ(h(s), w) +
+        λ_{k+1}ᵀ f(s, w)] D_k + Γ_Lᵀ ∇²(μ_Tᵀ h_T) Γ_L with the full adjoint (stage and
+        terminal) and μ_T = 2 P h_T; otherwise the generalised Gauss–Newton Hessian Σ_k D_kᵀ
+        [J_k 0; 0 I]ᵀ ∇²_{(y,w)} ℓ_k [J_k 0; 0 I] D_k (no second derivatives of f and h). Either
+        may be indefinite (ℓ need not be convex): :meth:`solve` makes it positive definite.
+        ``nu`` (r, L): the state rows' multipliers, in the exact Hessian's adjoint as in
+        :meth:`_second_order`.
+        """
+        ocp = self.ocp
+        n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
+        Lm = L * m
+        p = h.numel()
+        X = type(s)
+        ell = ocp.stage_cost
+        ys, ws = X.sym("y", p), X.sym("w", m)
+        lv = ell(ys, ws)
+        yw = ca.vertcat(ys, ws)
+        Hyw = ca.hessian(lv, yw)[0]
+        grad = ca.Function("stage_cost_gradient", [ys, ws],
+                           [lv, ca.gradient(lv, ys), ca.gradient(lv, ws)]).map(L)
+        Lv, Gy, Gw = grad(Hm, Wm)
+        A_k, B_k, J_k = ca.horzsplit(Am, n), ca.horzsplit(Bm, m), ca.horzsplit(Jm, n)
+        G_k = [Gam[k * n:(k + 1) * n, :] for k in range(L + 1)]
+        P = ca.DM(ocp.P)
+        # the stage part of the adjoint (λ^s_L = 0) for the gradient; the full one for the Hessian
+        lam_s = [None] * (L + 1)
+        lam_s[L] = ca.MX.zeros(n, 1)
+        for k in range(L - 1, 0, -1):
+            lam_s[k] = ca.mtimes(J_k[k].T, Gy[:, k]) + ca.mtimes(A_k[k].T, lam_s[k + 1])
+        g = ca.vertcat(*[Gw[:, k] + ca.mtimes(B_k[k].T, lam_s[k + 1]) for k in range(L)])
+        J = ca.sum2(Lv)
+        if exact:
+            lam = [None] * (L + 1)
+            lam[L] = 2 * ca.mtimes(JTm.T, ca.mtimes(P, hTm))
+            GJt = None if nu is None else ca.DM(ocp.constraints.GJ.T)
+            if GJt is not None:
+                lam[L] = lam[L] + ca.mtimes(GJt, nu[:, L - 1])
+            for k in range(L - 1, 0, -1):
+                lam[k] = ca.mtimes(J_k[k].T, Gy[:, k]) + ca.mtimes(A_k[k].T, lam[k + 1])
+                if GJt is not None:
+                    lam[k] = lam[k] + ca.mtimes(GJt, nu[:, k - 1])
+            lm = X.sym("lam", n)
+            sw = ca.vertcat(s, w)
+            Hst = ca.hessian(ell(h, w) + ca.dot(lm, f), sw)[0]
+            stage = ca.Function("stage_hessian", [s, w, lm],
+                                [ca.densify(Hst[:n, :n]), ca.densify(Hst[:n, n:]),
+                                 ca.densify(Hst[n:, n:])]).map(L)
+            Mss, Msw, Mww = stage(Sm[:, :L], Wm, ca.horzcat(*lam[1:]))
+        else:
+            ys2, ws2, Jy = X.sym("y", p), X.sym("w", m), X.sym("J", p, n)
+            Hf = ca.Function("stage_ggn", [ys, ws], [Hyw])
+            Hk = Hf(ys2, ws2)
+            Hyy, Hyw_, Hww = Hk[:p, :p], Hk[:p, p:], Hk[p:, p:]
+            stage = ca.Function("stage_ggn_blocks", [ys2, ws2, Jy],
+                                [ca.densify(ca.mtimes(Jy.T, ca.mtimes(Hyy, Jy))),
+                                 ca.densify(ca.mtimes(Jy.T, Hyw_)), ca.densify(Hww)]).map(L)
+            Mss, Msw, Mww = stage(Hm, Wm, Jm)
+        Mss_k, Msw_k, Mww_k = ca.horzsplit(Mss, n), ca.horzsplit(Msw, m), ca.horzsplit(Mww, m)
+        out = ca.MX.zeros(Lm, Lm)
+        cols = []
+        for k in range(L):
+            cols.append(ca.mtimes(G_k[k].T, Msw_k[k]) if k > 0 else ca.MX.zeros(Lm, m))
+            if k > 0:
+                out = out + ca.mtimes(G_k[k].T, ca.mtimes(Mss_k[k], G_k[k]))
+        C = ca.horzcat(*cols)
+        out = out + C + C.T + ca.diagcat(*Mww_k)
+        if exact:
+            muT = X.sym("muT", hT.numel())
+            HT = ca.hessian(ca.dot(muT, hT), s)[0]
+            if HT.nnz() > 0:
+                HTf = ca.Function("terminal_hessian", [s, muT], [ca.densify(HT)])
+                MT = HTf(Sm[:, L], 2 * ca.mtimes(P, hTm))
+                out = out + ca.mtimes(G_k[L].T, ca.mtimes(MT, G_k[L]))
+        return 0.5 * (out + out.T), g, J
 
     # ------------------------------------------------------------------ solve
     @staticmethod
@@ -315,7 +410,8 @@ class SequentialQP(_InputBox):
                          for i in np.flatnonzero(nu > 0)])
 
     def solve(self, s0: Any, W_guess: Any = None, max_iterations: int = 50, tol: float = 1e-6,
-              armijo: float = 1e-4, min_step: float = 1.0 / 1024) -> OCPSolution:
+              armijo: float = 1e-4, min_step: float = 1.0 / 1024, reference: Any = None,
+              accept_unconverged: bool = False) -> OCPSolution:
         """Iterate SQP steps from W_guess (L, m) until the full step ‖δW‖∞ ≤ ``tol``.
 
         Parameters
@@ -330,6 +426,11 @@ class SequentialQP(_InputBox):
         armijo, min_step : float
             The line search: α = 1, ½, ¼, ... ≥ ``min_step`` until
             J(W + αδW) ≤ J(W) + ``armijo`` · α · gᵀδW.
+        reference : StageReference, optional
+            Required exactly when the problem has ``reference=True``.
+        accept_unconverged : bool
+            Reaching ``max_iterations`` with every step accepted is a success (a real-time
+            iteration: a fixed number of SQP steps per sample), not a failure.
 
         Returns
         -------
@@ -346,6 +447,7 @@ class SequentialQP(_InputBox):
         s0 = as_1d(s0, "s0", n)
         max_iterations = check_positive_int(max_iterations, "max_iterations")
         W = np.clip(_input_guess(W_guess, ocp), *self.input_box).ravel(order="C")
+        refs = ocp.reference_args(reference)
         Lm = self._Lm
         zero_step = np.zeros(Lm)
         constrained = ocp.constraints is not None
@@ -354,7 +456,7 @@ class SequentialQP(_InputBox):
         S = J = None
         nu = np.zeros(0 if not constrained else ocp.constraints.n_rows * L)
         for it in range(1, max_iterations + 1):
-            data = self._data(s0, W, nu) if constrained else self._data(s0, W)
+            data = self._data(s0, W, *refs, nu) if constrained else self._data(s0, W, *refs)
             S_, H_, g_, J_ = data[:4]
             S, J, g = S_.copy(), float(J_[0]), g_.copy()
             H = H_.reshape(Lm, Lm)
@@ -363,7 +465,7 @@ class SequentialQP(_InputBox):
                 break
             lo, hi = self.lbx - W, self.ubx - W
             kkt = box_qp_residual(np.eye(Lm), g, zero_step, lo, hi)
-            if self.hessian == "exact":
+            if self.hessian == "exact" or ocp.stage_cost is not None:
                 rows = self._active_rows(data[4], nu) if constrained and np.any(nu > 0) else None
                 H, conv = self._convexify(H, g, lo, hi, rows)
                 n_conv += conv
@@ -382,7 +484,7 @@ class SequentialQP(_InputBox):
             step = float(np.abs(dW).max(initial=0.0))
             if step <= tol:
                 W = np.minimum(np.maximum(W + dW, self.lbx), self.ubx)
-                St, Jt = self._objective(s0, W)
+                St, Jt = self._objective(s0, W, *refs)
                 S, J = St.copy(), float(Jt[0])
                 ok, status, alpha = True, f"converged (step {step:.1e} ≤ tol {tol:g})", 1.0
                 break
@@ -396,7 +498,7 @@ class SequentialQP(_InputBox):
             M = J - (soft - rho) * th
             while True:
                 Wt = np.minimum(np.maximum(W + alpha * dW, self.lbx), self.ubx)
-                St, Jt = self._objective(s0, Wt)
+                St, Jt = self._objective(s0, Wt, *refs)
                 Jt = float(Jt[0])
                 Mt = Jt - (soft - rho) * self._violation(St) if constrained else Jt
                 if np.isfinite(Mt) and Mt <= M + armijo * alpha * min(slope, 0.0) + 1e-12 * (1 + abs(M)):
@@ -414,9 +516,11 @@ class SequentialQP(_InputBox):
         else:
             status = (f"iteration limit: {max_iterations} SQP steps, last step {step:.1e} > "
                       f"tol {tol:g}")
+            if accept_unconverged:
+                ok, status = True, f"{max_iterations} SQP steps (real-time iteration; last step {step:.1e})"
         elapsed = time.perf_counter() - t0
         if S is None:
-            S = self._objective(s0, W)[0].copy()
+            S = self._objective(s0, W, *refs)[0].copy()
         return OCPSolution(W=W.reshape(L, m).copy(), S=S.reshape(L + 1, n).copy(),
                            cost=float("nan") if J is None else J, success=ok, status=status,
                            iterations=it, solve_time=elapsed, kkt_residual=kkt,

@@ -10,7 +10,8 @@ import numpy as np
 from ..._validation import ShapeError, as_1d
 from .qp import NLP_SOLVER_OPTIONS, QP_SOLVER_OPTIONS, _Buffered, _merge, _stat_iterations, _stat_status
 from .qp import _STAGEWISE_ONLY
-from .solution import OCPSolution, _InputBox, _check_input_bounds, _input_guess, _nlp_rows, _slack
+from .solution import (REFERENCE_NAMES, OCPSolution, _InputBox, _check_input_bounds, _input_guess,
+                       _nlp_rows, _slack)
 
 if TYPE_CHECKING:  # hints only: a transcription never imports the problem at run time
     from .problem import OptimalControlProblem
@@ -64,7 +65,8 @@ class MultipleShooting(_InputBox):
         x = ca.vertcat(*[v for k in range(L) for v in (Sv[k], Wv[k])], Sv[L])
         S = ca.horzcat(*Sv)   # states × time
         W = ca.horzcat(*Wv)   # inputs × time
-        J = ocp.stage_costs()(S, W)
+        refs = ocp.reference_symbols(X)
+        J = ocp.stage_costs()(S, W, *refs)
         gaps = ca.vertcat(*[ocp.dynamics(Sv[k], Wv[k]) - Sv[k + 1] for k in range(L)])
         n_gaps, ns = gaps.numel(), 0
         lbg, ubg = np.zeros(n_gaps), np.zeros(n_gaps)
@@ -78,6 +80,8 @@ class MultipleShooting(_InputBox):
                                  "rows here; use solver='ipopt' (or the condensed QP) for a "
                                  "problem with state constraints")
         prob = {"x": x, "f": J, "g": gaps}
+        if refs:
+            prob["p"] = ca.vertcat(*[ca.vec(r) for r in refs])
         if isinstance(solver, str) and ca.has_nlpsol(solver) and solver not in QP_SOLVER_OPTIONS:
             opts = _merge(NLP_SOLVER_OPTIONS.get(solver, {}), solver_options)
             if solver == "fatrop":
@@ -86,6 +90,10 @@ class MultipleShooting(_InputBox):
             self._solver = ca.nlpsol("ms", solver, prob, opts)
             self.kind = "nlp"
         elif isinstance(solver, str) and ca.has_conic(solver):
+            if refs:
+                raise ValueError(f"{solver}: a QP plugin in multiple_shooting takes no reference "
+                                 "(reference=True); use an NLP plugin such as 'ipopt' or the "
+                                 "condensed QP")
             if not ocp.is_linear_quadratic:
                 raise ValueError(f"{solver} is a QP plugin but the problem is not linear-quadratic; "
                                  "use an NLP plugin such as 'ipopt'")
@@ -131,6 +139,7 @@ class MultipleShooting(_InputBox):
         nx, ng = x.numel(), gaps.numel()
         lam_x0 = ca.MX.sym("lam_x0", nx)
         lam_g0 = ca.MX.sym("lam_g0", ng)
+        refs_m = ocp.reference_symbols(ca.MX)
 
         x0 = ca.vertcat(ca.vec(ca.vertcat(Sg[:, :L], Wg)), Sg[:, L], ca.DM.zeros(ns))
         lb_stage = ca.vertcat(ca.DM(slo), lo)
@@ -138,8 +147,9 @@ class MultipleShooting(_InputBox):
         lbx = ca.vertcat(s0, lo, ca.repmat(lb_stage, L - 1, 1), ca.DM(slo), ca.DM(e_lo))
         ubx = ca.vertcat(s0, hi, ca.repmat(ub_stage, L - 1, 1), ca.DM(shi), ca.DM(e_hi))
         if self.kind == "nlp":
+            kw = {"p": ca.vertcat(*[ca.vec(r) for r in refs_m])} if refs_m else {}
             sol = self._solver(x0=x0, lbx=lbx, ubx=ubx, lbg=ca.DM(lbg), ubg=ca.DM(ubg),
-                               lam_x0=lam_x0, lam_g0=lam_g0)
+                               lam_x0=lam_x0, lam_g0=lam_g0, **kw)
             cost, lam_g = sol["f"], sol["lam_g"]
         else:  # g = A x + b within [lbg, ubg]; objective ½xᵀHx + gᵀx + J(0), g = ∇J(0)
             Hn, gn, Jn, An, bn = self._qp_data
@@ -151,19 +161,23 @@ class MultipleShooting(_InputBox):
         S_out = ca.horzcat(SW[:n, :], xs[L * (n + m):L * (n + m) + n])
         W_out = SW[n:, :]
         self.function = ca.Function(
-            "multiple_shooting", [s0, Sg, Wg, lam_x0, lam_g0] + box_in,
+            "multiple_shooting", [s0, Sg, Wg, lam_x0, lam_g0] + refs_m + box_in,
             [S_out, W_out, cost, sol["lam_x"], lam_g],
-            ["s0", "S_guess", "W_guess", "lam_x0", "lam_g0"] + [b.name() for b in box_in],
+            ["s0", "S_guess", "W_guess", "lam_x0", "lam_g0"] + REFERENCE_NAMES[:len(refs_m)]
+            + [b.name() for b in box_in],
             ["S", "W", "cost", "lam_x", "lam_g"],
         )
         self._call = _Buffered(self.function)
         self._nx, self._ng = nx, ng
 
     def solve(self, s0: Any, S_guess: Any = None, W_guess: Any = None,
-              multipliers: Optional[tuple[np.ndarray, np.ndarray]] = None) -> OCPSolution:
+              multipliers: Optional[tuple[np.ndarray, np.ndarray]] = None,
+              reference: Any = None) -> OCPSolution:
         """Solve from s0 (n,) with a primal guess (S (L+1, n), W (L, m)) and optional multipliers.
 
-        Without guesses, W = 0 and S is the rollout of the dynamics from s0.
+        Without guesses, W = 0 and S is the rollout of the dynamics from s0. ``reference`` (a
+        :class:`~koopctl.controllers.reference.StageReference`) is required exactly when the
+        problem has ``reference=True``.
 
         Returns
         -------
@@ -180,8 +194,9 @@ class MultipleShooting(_InputBox):
         S_guess = S_guess.copy()
         S_guess[0] = s0
         lam_x, lam_g = (np.zeros(self._nx), np.zeros(self._ng)) if multipliers is None else multipliers
+        refs = ocp.reference_args(reference)
         t0 = time.perf_counter()
-        S, W, cost, lx, lg = self._call(s0, S_guess, W_guess, lam_x, lam_g, *self._box_args())
+        S, W, cost, lx, lg = self._call(s0, S_guess, W_guess, lam_x, lam_g, *refs, *self._box_args())
         elapsed = time.perf_counter() - t0
         stats = self._call.stats()
         W = W.reshape(L, m).copy()

@@ -9,7 +9,7 @@ import numpy as np
 
 from ..._validation import ShapeError, as_1d
 from .qp import _Buffered, _certify, _constrained_step, _stat_iterations, box_qp_residual, use_calls
-from .solution import OCPSolution, _InputBox, _slack
+from .solution import REFERENCE_NAMES, OCPSolution, _InputBox, _refuse_stage_cost, _slack
 
 if TYPE_CHECKING:  # hints only: a transcription never imports the problem at run time
     from .problem import OptimalControlProblem
@@ -73,6 +73,7 @@ class RealTimeIteration(_InputBox):
                  shooting: str = "single", variable_bounds: bool = False) -> None:
         if shooting not in ("single", "multiple"):
             raise ValueError(f"shooting must be 'single' or 'multiple', got {shooting!r}")
+        _refuse_stage_cost(ocp, "real_time_iteration")
         self.ocp = ocp
         self.solver = solver
         self.kkt_tol = float(kkt_tol)
@@ -87,6 +88,8 @@ class RealTimeIteration(_InputBox):
         Wm = ca.MX.sym("W_lin", m, L)
         box_in, lb, ub = self._box_inputs()
         ins = [s0m, Wm] if shooting == "single" else [s0m, Sm, Wm]
+        refs = ocp.reference_symbols(ca.MX)
+        ins = ins + refs
         Sl, Hm, gm, Gm, cm, J0m = data(*ins)
         ins = ins + box_in
         wv = ca.vec(Wm)
@@ -120,15 +123,16 @@ class RealTimeIteration(_InputBox):
         # the exact single-shooting objective, for the line search: (s0, W) -> (S, J) (with
         # state rows: the merit J + soft · Σ_j max violation)
         Sroll = ca.horzcat(s0m, ocp.dynamics.mapaccum(L)(s0m, Wm))
-        Jroll = ocp.stage_costs()(Sroll, Wm)
+        Jroll = ocp.stage_costs()(Sroll, Wm, *refs)
         if ocp.constraints is not None:
             Jroll = Jroll + ocp.constraints.penalty(Sroll)
-        self.objective = ca.Function("objective", [s0m, Wm], [Sroll, Jroll],
-                                     ["s0", "W"], ["S", "cost"])
+        self.objective = ca.Function("objective", [s0m, Wm] + refs, [Sroll, Jroll],
+                                     ["s0", "W"] + REFERENCE_NAMES[:len(refs)], ["S", "cost"])
         self._objective = _Buffered(self.objective)
 
     def step(self, s0: Any, W_lin: Any, S_lin: Any = None, line_search: bool = False,
-             armijo: float = 1e-4, min_step: float = 1.0 / 64) -> OCPSolution:
+             armijo: float = 1e-4, min_step: float = 1.0 / 64, reference: Any = None
+             ) -> OCPSolution:
         """One SQP step from the plan W_lin (L, m) (and S_lin (L+1, n) for multiple shooting).
 
         Parameters
@@ -141,6 +145,8 @@ class RealTimeIteration(_InputBox):
             the exact objective (a rollout) satisfies Armijo's condition
             J(α) ≤ J(0) + ``armijo`` · α · gᵀδW. Every trial point lies inside the bounds (the
             box is convex). If no α passes, the step is reported failed and the plan kept.
+        reference : StageReference, optional
+            Required exactly when the problem has ``reference=True``.
 
         Returns
         -------
@@ -166,8 +172,9 @@ class RealTimeIteration(_InputBox):
             args = (s0, S_lin, W_lin)
         else:
             args = (s0, W_lin)
+        refs = ocp.reference_args(reference)
         t0 = time.perf_counter()
-        out = self._call(*args, *self._box_args())
+        out = self._call(*args, *refs, *self._box_args())
         S, W, H, g, dW, cost, cost_lin = out[:7]
         stats = self._call.stats()
         wl = W_lin.ravel()
@@ -195,7 +202,7 @@ class RealTimeIteration(_InputBox):
             M_lin = J_lin if con is None else J_lin - (soft - rho) * v_lin
             while True:
                 Wt = np.clip(W_lin + alpha * dWm, *self.input_box)
-                St, Jt = self._objective(s0, Wt)
+                St, Jt = self._objective(s0, Wt, *refs)
                 Jt = float(Jt[0])
                 Mt = Jt if con is None else Jt - (soft - rho) * float(
                     con.violation(St.reshape(L + 1, n)).sum())
@@ -226,7 +233,8 @@ class RealTimeIteration(_InputBox):
     def line_search_function(self, k: int = 0) -> ca.Function:
         """:meth:`step`'s Armijo backtracking (its defaults) as nested CasADi switches.
 
-        ``search(s0, W_lin, dW, J_lin, slope, merit_weight) -> [vec(W); vec(S); found]`` tries α = 2^-k, 2^-k-1,
+        ``search(s0, W_lin, dW, J_lin, slope[, Y_ref, W_ref, yT_ref], merit_weight) -> [vec(W);
+        vec(S); found]`` (the references with ``reference=True``) tries α = 2^-k, 2^-k-1,
         ... ≥ 1/64 (the step's ``min_step``; ``armijo`` = 1e-4): W = clip(W_lin + α dW), S its
         rollout and J its exact objective (:attr:`objective`), accepted when J is finite and
         J ≤ J_lin + armijo α slope + 1e-9 (1 + |J_lin|). Each smaller α is a branch of a switch,
@@ -244,14 +252,15 @@ class RealTimeIteration(_InputBox):
         dW = ca.MX.sym("dW", L * m)
         J_lin = ca.MX.sym("J_lin")
         slope = ca.MX.sym("slope")
+        refs = ocp.reference_symbols(ca.MX)
         rho = ca.MX.sym("merit_weight")
-        ins = [s0, Wl, dW, J_lin, slope, rho]
+        ins = [s0, Wl, dW, J_lin, slope] + refs + [rho]
         alpha = 0.5 ** k
         if alpha < min_step:
             return ca.Function(f"line_search_{k}", ins, [ca.vertcat(ca.vec(Wl), ca.DM.zeros(n_s * (L + 1)), 0)])
         Wt = ca.fmin(ca.fmax(Wl + alpha * ca.reshape(dW, m, L), ca.repmat(ca.DM(lo), 1, L)),
                      ca.repmat(ca.DM(hi), 1, L))
-        St, Jt = self.objective(s0, Wt)
+        St, Jt = self.objective(s0, Wt, *refs)
         con = ocp.constraints
         if con is not None and con.soft:  # the merit J + ρ Σ violation (objective carries soft's)
             Jt = Jt - (con.soft - rho) * con.penalty(St) / con.soft

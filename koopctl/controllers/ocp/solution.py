@@ -13,6 +13,11 @@ if TYPE_CHECKING:  # hints only: a transcription never imports the problem at ru
     from .problem import OptimalControlProblem
 
 
+#: Names of the reference inputs appended to every transcription's Function when the problem
+#: has ``reference=True`` (see :meth:`OptimalControlProblem.reference_symbols`).
+REFERENCE_NAMES = ["Y_ref", "W_ref", "yT_ref"]
+
+
 @dataclass
 class OCPSolution:
     """The result of one solve of an :class:`OptimalControlProblem` (rows are time steps).
@@ -150,3 +155,12 @@ def _nlp_rows(ocp, x, J, S):
         J = J + con.soft * ca.sum1(e) + 0.5 * SLACK_CURVATURE * con.soft * ca.sumsqr(e)
     return (x, J, (g, np.full(L * r, -np.inf), np.tile(con.h0, L)), ns, np.zeros(ns),
             np.full(ns, np.inf))
+
+
+def _refuse_stage_cost(ocp: "OptimalControlProblem", transcription: str) -> None:
+    """Raise if ``ocp`` has a general stage cost, which ``transcription`` (a Gauss–Newton or
+    quadratic model of the cost) cannot represent."""
+    if getattr(ocp, "stage_cost", None) is not None:
+        raise ValueError(
+            f"{transcription} needs the quadratic stage cost (its Hessian is Gauss–Newton); a "
+            "general stage_cost is solved by sequential_qp, single_shooting or multiple_shooting")
