@@ -257,8 +257,9 @@ def test_stage_cost_in_rti_mode_and_bad_input(bil):
 
 
 def test_compiled_and_exported_controller_with_a_reference(bil, tmp_path, monkeypatch):
-    """compile=True and export with a (moving) reference: the fused sample and the exported
-    step take the stage references as inputs; inputs equal the interpreted controller's."""
+    """compile=True and export with a (moving) reference, and with state rows as well: the
+    fused sample and the exported step take the stage references as inputs; inputs equal the
+    interpreted controller's."""
     from koopctl.controllers import codegen
     from test_codegen import _fmt, _run_export
 
@@ -270,9 +271,11 @@ def test_compiled_and_exported_controller_with_a_reference(bil, tmp_path, monkey
     th = 0.2 * np.sin(np.arange(60) / 4.0)
     traj = np.c_[np.cos(th), np.sin(th), np.zeros(60)]
     step = model.to_casadi()["step"]
-    for cls in (LinearMPC, NonlinearMPC):
-        interp = cls(model, 6, env.Q, env.R, env.action_bounds, reference=traj)
-        comp = cls(model, 6, env.Q, env.R, env.action_bounds, reference=traj, compile=True)
+    speed = dict(state_bounds=([-np.inf, -np.inf, -0.15], [np.inf, np.inf, 0.15]))
+    runs = []
+    for i, (cls, kw) in enumerate(((LinearMPC, {}), (NonlinearMPC, {}), (NonlinearMPC, speed))):
+        interp = cls(model, 6, env.Q, env.R, env.action_bounds, reference=traj, **kw)
+        comp = cls(model, 6, env.Q, env.R, env.action_bounds, reference=traj, compile=True, **kw)
         assert "fused sample" in comp.compiled_parts_
         x = np.array([np.cos(0.5), np.sin(0.5), 0.3])
         X, plans, U = [], [], []
@@ -282,13 +285,117 @@ def test_compiled_and_exported_controller_with_a_reference(bil, tmp_path, monkey
             X.append(x.copy())
             U.append(u)
             x = np.array(step(x, u)).ravel()
+        runs.append(np.array(U))
         Uc = np.array([comp(x) for x in X])
         np.testing.assert_allclose(Uc, np.array(U), rtol=0, atol=1e-12)
         assert comp.last_status == "compiled"
-        folder = interp.export(tmp_path / cls.__name__)
+        folder = interp.export(tmp_path / f"{cls.__name__}{i}")
         lines = []
         for t in range(1, len(X)):
             r = interp.stage_reference(t)
             lines.append(_fmt(X[t], r.outputs, r.inputs, r.terminal, plans[t]))
         out = _run_export(interp, folder, lines, plan_mode=True)
         np.testing.assert_allclose(out[:, :1], np.array(U[1:]), rtol=0, atol=1e-9)
+    assert np.abs(runs[2] - runs[1]).max() > 1e-3  # the state rows changed the inputs
+
+
+# ------------------------------------------------------- references with state rows and offset-free
+_BUILD = {
+    "lmpc": lambda m, **kw: LinearMPC(m, 10, Q, R, ([-3.0], [3.0]), **kw),
+    "nmpc": lambda m, **kw: NonlinearMPC(m, 10, Q, R, ([-3.0], [3.0]), **kw),
+    "nmpc-sqp": lambda m, **kw: NonlinearMPC(m, 10, Q, R, ([-3.0], [3.0]), mode="sqp", **kw),
+}
+
+
+def _trajectory_true(ctrl, x0, steps):
+    x, X = x0.copy(), [x0.copy()]
+    for _ in range(steps):
+        u = ctrl(x)
+        x = A @ (x - SHIFT) + B @ (u - U0) + SHIFT
+        X.append(x)
+    return np.array(X), u
+
+
+@pytest.mark.parametrize("kind", sorted(_BUILD))
+def test_reference_with_a_state_bound_active_on_the_way(lin, kind):
+    """r = x* + 0.8 G (G = (I − A)⁻¹B, held by u0 + 0.8) is reached exactly while the bound
+    x₂ ≤ 0, which the unconstrained approach exceeds, holds all the way."""
+    G = np.linalg.solve(np.eye(2) - A, B)[:, 0]
+    r = SHIFT + 0.8 * G
+    x0 = SHIFT + np.array([0.5, 0.5])
+    free, _ = _trajectory_true(_BUILD[kind](lin, reference=r), x0, 150)
+    assert free[:, 1].max() > 1.0  # the bound below binds on the way
+    ctrl = _BUILD[kind](lin, reference=r, state_bounds=([-np.inf, -np.inf], [np.inf, 0.0]))
+    X, u = _trajectory_true(ctrl, x0, 150)
+    assert X[:, 1].max() <= 1e-6  # the model is exact: the plant keeps the predicted bound
+    np.testing.assert_allclose(X[-1], r, atol=1e-6)
+    np.testing.assert_allclose(u, U0 + 0.8, atol=1e-6)
+
+
+@pytest.mark.parametrize("kind", sorted(_BUILD))
+def test_reference_beyond_a_state_bound_settles_at_the_best_feasible_equilibrium(lin, kind):
+    """x₁ ≤ 5 cuts the reference r = x* + 0.8 G (x₁ = 7.4) off. The equilibria are x* + v G,
+    whose stage cost (v − 0.8)²(GᵀQG + R) falls towards v = 0.8, so the best feasible one is
+    on the bound, v = (5 − x*₁)/G₁ = 0.5: the loop settles there, with u = u0 + 0.5."""
+    G = np.linalg.solve(np.eye(2) - A, B)[:, 0]
+    r = SHIFT + 0.8 * G
+    ctrl = _BUILD[kind](lin, reference=r, state_bounds=([-np.inf, -np.inf], [5.0, np.inf]))
+    X, u = _trajectory_true(ctrl, SHIFT + np.array([0.5, 0.5]), 150)
+    v = (5.0 - SHIFT[0]) / G[0]
+    np.testing.assert_allclose(X[-1], SHIFT + v * G, atol=1e-6)
+    np.testing.assert_allclose(u, U0 + v, atol=1e-6)
+    assert X[:, 0].max() <= 5.0 + 1e-6
+
+
+A_P = np.array([[1.0, 0.1], [-0.05, 0.98]])
+B_P = np.array([[0.0], [0.1]])
+D_P = np.array([0.4])
+_BUILD_P = {
+    "lmpc": lambda m, **kw: LinearMPC(m, 10, np.diag([1.0, 0.1]), [[0.01]], (-2, 2), **kw),
+    "nmpc-relift": lambda m, **kw: NonlinearMPC(m, 10, np.diag([1.0, 0.1]), [[0.01]], (-2, 2),
+                                                prediction="relift", **kw),
+    "nmpc-lifted": lambda m, **kw: NonlinearMPC(m, 10, np.diag([1.0, 0.1]), [[0.01]], (-2, 2),
+                                                prediction="lifted", **kw),
+    "nmpc-sqp": lambda m, **kw: NonlinearMPC(m, 10, np.diag([1.0, 0.1]), [[0.01]], (-2, 2),
+                                             mode="sqp", **kw),
+}
+
+
+@pytest.fixture(scope="module")
+def plant_model():
+    """An exact model of x⁺ = A_P x + B_P u; the plant adds the input disturbance D_P."""
+    return kc.KoopmanModel(kc.Identity(), u0=[0.0]).fit(linear_dataset(A_P, B_P), goal=[0.0, 0.0])
+
+
+def _disturbed(ctrl, steps=300, x0=(0.5, -0.3)):
+    x, X = np.array(x0, float), []
+    for _ in range(steps):
+        u = ctrl(x)
+        x = A_P @ x + B_P @ (u + D_P)
+        X.append(x)
+    return np.array(X), u
+
+
+@pytest.mark.parametrize("kind", sorted(_BUILD_P))
+def test_reference_with_offset_free_and_state_bounds(plant_model, kind):
+    """The constant input disturbance d = 0.4 on an exact model: tracking r = (0.6, 0) (held
+    by v = 0.3, since (I − A_P)⁻¹B_P = (2, 0)) keeps an offset without offset_free and none
+    with it, where the applied input is v − d = −0.1 and d̂ = d; with the bound |x₂| ≤ 0.1
+    (exceeded on the way without it) as well, the same steady state and the bound holds up
+    to the transient of the estimate."""
+    r = np.array([0.6, 0.0])
+    make = _BUILD_P[kind]
+    X, _ = _disturbed(make(plant_model, reference=r))
+    assert np.abs(X[-1] - r).max() > 0.02
+    ctrl = make(plant_model, reference=r, offset_free=True)
+    X, u = _disturbed(ctrl)
+    np.testing.assert_allclose(X[-1], r, atol=1e-6)
+    np.testing.assert_allclose(u, [-0.1], atol=1e-6)
+    np.testing.assert_allclose(ctrl.disturbance_, D_P, atol=1e-6)
+    assert X[:, 1].max() > 0.15
+    ctrl = make(plant_model, reference=r, offset_free=True,
+                state_bounds=([-np.inf, -0.1], [np.inf, 0.1]))
+    X, u = _disturbed(ctrl)
+    np.testing.assert_allclose(X[-1], r, atol=1e-6)
+    np.testing.assert_allclose(u, [-0.1], atol=1e-6)
+    assert np.abs(X[:, 1]).max() <= 0.1 + 1e-4
