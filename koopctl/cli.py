@@ -415,7 +415,7 @@ def _add_learn_parser(sub) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     from .forms import FORM_REGISTRY
-    from .sweep import DICTIONARIES, SWEEP_CONTROLLERS
+    from .sweep import SWEEP_CONTROLLERS, SWEEP_DICTIONARIES
 
     p = argparse.ArgumentParser(prog="koopctl", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -444,7 +444,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--env", default="Pendulum-v1")
     t.add_argument("--episodes", type=int, default=40)
     t.add_argument("--steps", type=int, default=200)
-    t.add_argument("--dictionary", choices=list(DICTIONARIES), required=True)
+    # every sweep lift, the ones registered with koopctl.sweep.register_dictionary too, and dkrc
+    t.add_argument("--dictionary", choices=[*SWEEP_DICTIONARIES, "dkrc"], required=True)
     t.add_argument("--n-lift", type=int, default=24)
     t.add_argument("--form", choices=list(FORM_REGISTRY), default="linear",
                    help="model form: linear z+ = Az + Bv, bilinear adds the sum of v_i H_i z")

@@ -1,7 +1,8 @@
 """DKRC: learn a neural Koopman lift for control (Han, Hao and Vaidya).
 
-The only module of koopctl besides the tests that imports torch, and only inside :meth:`DKRC.fit`.
-The result is a plain :class:`~koopctl.KoopmanModel` whose dictionary is a
+This module imports torch only inside :meth:`DKRC.fit` (elsewhere only the closed-loop
+learner's DKRC warm start and the RL baselines import it, inside functions too). The result is a
+plain :class:`~koopctl.KoopmanModel` whose dictionary is a
 :class:`~koopctl.dictionaries.NeuralDictionary` (numpy weights), so it is saved, loaded,
 evaluated and turned into CasADi without torch.
 
@@ -32,43 +33,42 @@ fit :class:`~koopctl.KoopmanModel` makes at the end) or trained by gradient
 (``ab_update="gradient"``). Whatever the training mode, the returned model's A, B and C come
 from :meth:`KoopmanModel.fit`, the foundation's one regression path, with u0 the trained constant.
 
-Why the defaults (Pendulum-v1, 100 × 200 random + OU steps, 70/15/15 split, seed 0, N = 24;
-per-state test RMSE of [cos θ, sin θ, θ̇] at 10 steps, ``studies/dkrc_ablation.py``):
+Why the defaults (each is one row of the ablation in ``studies/dkrc_ablation.py``; the figures,
+with the commit and machine they were measured on, are on the docs' results page "DKRC
+training", ``docs/results/dkrc_training.md``, and in ``docs/figures/dkrc_ablation/``):
 
-- the k-step loss is what makes DKRC better than EDMD: default [0.195, 0.176, 0.416]; one-step
-  training (``horizon=1``) [0.415, 0.298, 0.869]; EDMD-RBF of the same size [0.599, 0.315, 0.902];
-- A, B from the batch least squares beat the paper's frozen-per-epoch matrices
-  ([0.336, 0.260, 0.695]) and A, B trained by gradient ([0.304, 0.267, 0.840]), and they are the
-  matrices the returned model will have;
-- the state in the lift costs nothing at 10 steps, halves the one-step error, trains faster and
+- the k-step loss is what makes DKRC predict better than EDMD of the same size; one-step
+  training (``horizon=1``) loses that;
+- A, B from the batch least squares beat both the paper's frozen-per-epoch matrices and A, B
+  trained by gradient, and they are the matrices the returned model will have;
+- the state in the lift costs nothing at 10 steps, lowers the one-step error, trains faster and
   rules out the collapse to zero features by construction;
-- the rank surrogate at ``rank_tol=1e-6`` leaves accuracy unchanged and keeps (A, B) 20× further
-  from losing a direction (smallest Arnoldi residual 1.8e-4 against 8.2e-6 without it); a
-  stronger push (``rank_tol=1e-2``, ``w_rank=1``) costs accuracy;
-- 25 epochs (early stopping, patience 6) take about 65 CPU seconds.
+- the rank surrogate at ``rank_tol=1e-6`` leaves accuracy unchanged and keeps (A, B) further
+  from losing a controllable direction (a larger smallest Arnoldi residual); a stronger push
+  (``rank_tol=1e-2``, ``w_rank=1``) costs accuracy;
+- early stopping (patience 6) ends the default training in a few dozen epochs.
 
 Control near the goal (``goal_width``, off by default): trained on the paper's random-policy
 data, the lift predicts well on that data's distribution, but a linear controller on it does not
 hold the pendulum at the top: the data sits mostly near the bottom, where the torque turns sin θ
 the other way, and the fitted C A^k B for sin θ is negative where the exact linearisation's is
-positive (``studies/local_response.py``). Weighting the final least squares towards the goal
-(``KoopmanModel(goal_width=...)``) turns that response positive but leaves it far too small,
-and the LQR success from near-upright starts jumps between 0 and 92 % as the width moves from
-0.3 to 1.5 (DMD, with the same weights, holds 98 %); weighting the training as well
-(``DKRC(goal_width=...)``) measured no better (LQR 0–5 % of 20 starts at widths 0.5 and 1.0).
-See the README's controller benchmark.
+positive (``studies/local_response.py``, ``docs/figures/local_response/``). Weighting the final
+least squares towards the goal (``KoopmanModel(goal_width=...)``) turns that response positive
+but leaves it far too small, and the LQR success from near-upright starts is erratic in the
+width, where DMD with the same weights holds; weighting the training as well
+(``DKRC(goal_width=...)``) measured no better. The numbers are on the results page
+"Controllers" (``docs/results/controllers.md``, ``studies/controller_benchmark.py``).
 
 What limits the linear form: with v entering through a constant B, a linear lift cannot
 represent the state-dependent effect of the torque on (cos θ, sin θ) (a bilinear term). On
-uncontrolled data the same trainer predicts 10 steps 30× better than EDMD; with inputs the sin θ
-error stays near 0.18. Over 50 steps the energy-dependent frequency of the swing (a finite linear
+uncontrolled data the same trainer predicts 10 steps far better than EDMD; with inputs the sin θ
+error keeps a floor. Over 50 steps the energy-dependent frequency of the swing (a finite linear
 lift has fixed frequencies) leaves every lift, neural or RBF, close to the same error.
 
-``form="bilinear"`` (same defaults; ``models/pendulum_dkrc_bilinear``) removes that floor: 10-step
-RMSE [0.019, 0.023, 0.118] on the same test split, 0.03, 0.07 and 0.13 of linear EDMD-RBF's
-(bilinear EDMD-RBF of the same size: [0.337, 0.261, 0.631]); on a second data seed
-[0.027, 0.025, 0.111], 0.04, 0.06 and 0.08 of EDMD-RBF's. Training ran all 25 epochs (best 22)
-in about 70 CPU seconds.
+``form="bilinear"`` (same defaults; ``models/pendulum_dkrc_bilinear``) removes that floor: its
+10-step error is a small fraction of linear EDMD-RBF's and of bilinear EDMD-RBF's of the same
+size, on two data seeds (``docs/results/dkrc_training.md``,
+``docs/figures/dkrc_ablation/ablation_bilinear.csv``).
 
 Long horizons (an MPC at L = 60 predicts 3 s ahead): trained with ``horizon=60`` ramped over 20
 epochs (``models/pendulum_dkrc_bilinear_long``, ``python studies/train_pendulum_dkrc.py --form
@@ -78,7 +78,8 @@ the gradient where the error is largest, the far steps. ``kstep_weighting="relat
 every step by its relative error instead. The per-epoch ``grad_norm`` and ``clipped`` in
 ``history_`` show how the gradient through the rollout behaves as the horizon ramps up.
 Measured in ``studies/dkrc_ablation.py`` (the long-horizon rows) and
-``studies/prediction_benchmark.py``; closed loop in ``studies/long_horizon_control.py``.
+``studies/prediction_benchmark.py``; closed loop in ``studies/long_horizon_control.py``
+(``docs/results/long_horizon.md``).
 """
 from __future__ import annotations
 

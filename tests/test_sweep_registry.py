@@ -94,3 +94,25 @@ def test_the_cli_offers_registered_controllers(registered, tmp_path):
                      "--episodes", "2", "--steps", "20", "--start", "near_upright",
                      "--out", str(tmp_path / "ep.csv"), "--no-progress"]) == 0
     assert len(pd.read_csv(tmp_path / "ep.csv")) == 2
+
+
+def test_the_cli_trains_a_registered_lift(registered, tmp_path):
+    from koopctl import cli
+
+    args = cli.build_parser().parse_args(["train", "--dictionary", "toy-poly2", "--out", "m"])
+    assert args.dictionary == "toy-poly2"
+    for builtin in ("dmd", "edmd-poly", "edmd-rbf", "dkrc"):   # the built-ins stay offered
+        assert cli.build_parser().parse_args(["train", "--dictionary", builtin, "--out", "m"])
+    with pytest.raises(SystemExit):                       # an unknown name is still refused
+        cli.build_parser().parse_args(["train", "--dictionary", "toy-unknown", "--out", "m"])
+    # and it trains: the saved model is the toy lift fitted by hand on the same data
+    env = kc.make_env("Pendulum-v1")
+    data = kc.collect(env, episodes=4, steps=40, seed=0)
+    data.save(tmp_path / "d.npz")
+    assert cli.main(["train", "--dictionary", "toy-poly2", "--data", str(tmp_path / "d.npz"),
+                     "--out", str(tmp_path / "m")]) == 0
+    saved = kc.load(tmp_path / "m")
+    by_hand = kc.KoopmanModel(kc.Polynomial(2)).fit(data, goal=env.goal)
+    assert saved.n_lift_ == by_hand.n_lift_ == 9
+    np.testing.assert_allclose(saved.A_, by_hand.A_, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(saved.B_, by_hand.B_, rtol=0, atol=1e-12)

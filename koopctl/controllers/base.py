@@ -261,9 +261,10 @@ def model_functions(model: KoopmanModel) -> dict[str, Any]:
 
     These are ``model.to_casadi(ca.MX)``: the same expressions as the SX ``model.to_casadi()``
     (z = Ψ(x) − Ψ(x*), x⁺ = x* + C F(z, u − u0) with F the model form's step), built on MX
-    symbols so a network's layers stay whole matrix operations: measured here, the step of a
-    4×64 tanh lift takes 34 µs on MX against 206 µs as the scalar SX graph, and its Jacobian
-    89 µs against 646 µs. They are checked against the SX Functions at the goal and at states
+    symbols so a network's layers stay whole matrix operations: the step of a neural lift and
+    its Jacobian evaluate several times faster on MX than as the scalar SX graph (time
+    ``model_functions(model)["step"]`` against ``model.to_casadi()["step"]`` on a DKRC model to
+    see it on your machine). They are checked against the SX Functions at the goal and at states
     around it; a dictionary that cannot be written on MX falls back to the SX Functions
     unchanged.
     """
