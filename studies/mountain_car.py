@@ -6,9 +6,11 @@
 ``kc.make_env("MountainCarContinuous-v0", goal=[0.45, 0], Q=diag(10, 1), R=[[0.1]])`` (no
 preset: state = observation [position, velocity], input = force in [-1, 1], dt unknown), then
 ``kc.collect`` (40 games × 200 steps, seed 0), ``kc.KoopmanModel(kc.RBF(n_centers=40,
-random_state=0)).fit(train, goal=env.goal)`` and LQR, LinearMPC(30), NonlinearMPC(30), each
+random_state=0)).fit(train, goal=env.goal)`` and LQR (its default gain and ``gain="lifted"``),
+LinearMPC(30), NonlinearMPC(30), each
 through ``kc.evaluate`` for the env's 999 steps. Reaching the flag (position ≥ 0.45) ends the
-episode with +100. Writes ``<out>/summary.csv`` and ``<out>/episodes.csv``.
+episode with +100. Writes ``<out>/summary.csv``, ``<out>/episodes.csv`` and
+``<out>/position.png`` (the car's position over time, first seed, each controller).
 """
 from __future__ import annotations
 
@@ -42,16 +44,19 @@ def main(argv=None) -> pd.DataFrame:
         train, goal=env.goal)
     print(f"{train}; model N = {model.n_lift_}, u0 = {np.round(model.u0_, 4).tolist()}, dt = {model.dt_}")
     ctrls = {"LQR": kc.LQR(model, env.Q, env.R, env.action_bounds),
+             'LQR(gain="lifted")': kc.LQR(model, env.Q, env.R, env.action_bounds, gain="lifted"),
              f"LinearMPC({horizon})": kc.LinearMPC(model, horizon, env.Q, env.R, env.action_bounds),
              f"NonlinearMPC({horizon})": kc.NonlinearMPC(model, horizon, env.Q, env.R,
                                                          env.action_bounds)}
     seeds = list(range(1000, 1000 + a.seeds))
-    rows, eps = [], []
-    zero = kc.evaluate(env, lambda x: [0.0], seeds=seeds, steps=ev_steps, progress=False)
+    rows, eps, paths = [], [], {}
+    zero, ztraj = kc.evaluate(env, lambda x: [0.0], seeds=seeds, steps=ev_steps, progress=False,
+                              return_trajectories=True)
     for name, ctrl in [("zero force", None), *ctrls.items()]:
         t0 = time.perf_counter()
-        df = zero if ctrl is None else kc.evaluate(env, ctrl, seeds=seeds, steps=ev_steps,
-                                                   progress=False)
+        df, traj = (zero, ztraj) if ctrl is None else kc.evaluate(
+            env, ctrl, seeds=seeds, steps=ev_steps, progress=False, return_trajectories=True)
+        paths[name] = np.asarray(traj[0]["states"])[:, 0]
         df.insert(0, "controller", name)
         eps.append(df)
         rows.append({"controller": name, "form": a.form, "episodes": len(df),
@@ -67,9 +72,25 @@ def main(argv=None) -> pd.DataFrame:
     summary = pd.DataFrame(rows)
     summary.to_csv(a.out / "summary.csv", index=False)
     pd.concat(eps, ignore_index=True).to_csv(a.out / "episodes.csv", index=False)
+    _plot_positions(paths, seeds[0], a.out / "position.png")
     print(summary.round(2).to_string(index=False))
     env.close()
     return summary
+
+
+def _plot_positions(paths: dict, seed: int, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    for name, x in paths.items():
+        ax.plot(x, label=name)
+    ax.axhline(0.45, color="k", ls="--", lw=0.8, label="flag (0.45)")
+    ax.set(xlabel="step", ylabel="position", title=f"MountainCarContinuous-v0, seed {seed}")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 if __name__ == "__main__":

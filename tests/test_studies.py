@@ -135,9 +135,11 @@ def test_nmpc_solvers_quick(tmp_path):
 def test_mountain_car_quick(tmp_path):
     run_study("mountain_car.py", "--quick", "--out", tmp_path)
     s = pd.read_csv(tmp_path / "summary.csv")
-    assert list(s["controller"]) == ["zero force", "LQR", "LinearMPC(5)", "NonlinearMPC(5)"]
+    assert list(s["controller"]) == ["zero force", "LQR", 'LQR(gain="lifted")', "LinearMPC(5)",
+                                     "NonlinearMPC(5)"]
     ep = pd.read_csv(tmp_path / "episodes.csv")
-    assert len(ep) == 4 and (ep["steps"] == 30).all()
+    assert len(ep) == 5 and (ep["steps"] == 30).all()
+    assert (tmp_path / "position.png").stat().st_size > 10_000
     # the zero-force row is the env's own return: -0.1 u² per step with u = 0, and no flag
     assert s["mean_return"].iloc[0] == 0.0 and s["flag_pct"].iloc[0] == 0.0
 
