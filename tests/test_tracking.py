@@ -399,3 +399,34 @@ def test_reference_with_offset_free_and_state_bounds(plant_model, kind):
     np.testing.assert_allclose(X[-1], r, atol=1e-6)
     np.testing.assert_allclose(u, [-0.1], atol=1e-6)
     assert np.abs(X[:, 1]).max() <= 0.1 + 1e-4
+
+
+@pytest.mark.parametrize("kind", ["lmpc", "nmpc", "nmpc-relift"])
+def test_offset_free_references_are_the_models_own_prediction(bil, kind):
+    """With offset_free, the stage references are the prediction model's rollout from the
+    first target's state under the target inputs (checked against ocp.rollout and the cost
+    output), so that from the target state the plan that holds it costs nothing: the first
+    input is the target input (u0 + w̄_0 − d̂, d̂ = 0 at the first sample) to solver accuracy,
+    which the references r themselves (offset_free=False) do not give on a learned lift."""
+    env, model = bil
+    th = 0.3
+    r = np.array([np.cos(th), np.sin(th), 0.0])
+    cls = LinearMPC if kind == "lmpc" else NonlinearMPC
+    kw = dict(prediction="relift") if kind == "nmpc-relift" else {}
+    # (LinearMPC: enough rescheduled QPs at the first sample for the schedule to converge)
+    it = dict(initial_iterations=30) if kind == "lmpc" else {}
+    ctrl = cls(model, 8, env.Q, env.R, env.action_bounds, reference=r, offset_free=True,
+               terminal="stage", **kw, **it)
+    u = ctrl(r)
+    sol = ctrl.targets_[0][1]
+    ref = ctrl.stage_reference(0)
+    ocp = ctrl.ocp
+    S = ocp.rollout(sol.state, ref.inputs)
+    np.testing.assert_allclose(ref.outputs, np.array([np.ravel(ocp.cost_output(s)) for s in S[:-1]]),
+                               atol=1e-10)
+    np.testing.assert_allclose(ref.terminal, np.ravel(ocp.terminal_output(S[-1])), atol=1e-10)
+    np.testing.assert_allclose(ref.inputs, np.tile(sol.input, (8, 1)), atol=1e-12)
+    assert np.abs(sol.input).max() < 1.5  # inside the bounds: the hold is the optimum
+    np.testing.assert_allclose(u, model.u0_ + sol.input, atol=1e-5)
+    plain = cls(model, 8, env.Q, env.R, env.action_bounds, reference=r, terminal="stage", **kw)
+    assert np.abs(plain(r) - u).max() > 1e-3

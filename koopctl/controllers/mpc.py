@@ -183,8 +183,10 @@ class _PlanController(Controller):
         self._tracker = None
         if reference is not None:
             Qt = np.eye(self.model.n_state_) if Q is None else Q
+            # offset-free: the references are the model's own prediction of the targets
+            # (ReferenceTracker's ``consistent``), so that holding the target costs nothing
             self._tracker = ReferenceTracker(reference, self.model, self.ocp, prediction, output,
-                                             Qt, target)
+                                             Qt, target, consistent=self.estimator is not None)
 
     @property
     def reference(self) -> Any:

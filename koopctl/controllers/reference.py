@@ -191,10 +191,21 @@ class ReferenceTracker:
         The target's weight on x̂ − r.
     method : {"hold", "equilibrium"}
         See :func:`~koopctl.controllers.model_target`.
+    consistent : bool
+        The cost output's references are the prediction model's own rollout from the first
+        stage's target state under the targets' inputs (s_0 = s_s(k), s_{j+1} = f(s_j, w̄_j):
+        the stage references h(s_j), the terminal h_T(s_L)) instead of r(k + j). A learned
+        lift is not invariant: holding a reference in the lift, the model's prediction drifts
+        away from it over the horizon even under the input that holds it for a step, so a
+        cost on x̂ − r makes the plan fight the model's own drift and the loop settles off r,
+        on the model's own plant too. With the rollout as the reference the plan that holds
+        the target costs nothing. The MPCs use it with ``offset_free``, whose input
+        disturbance estimate makes the model's holding input the plant's (without it, the
+        cost on x̂ − r compensates part of the model error and is kept).
     """
 
     def __init__(self, reference: Any, model: Any, ocp: Any, prediction: str, output: str,
-                 Q: np.ndarray, method: str) -> None:
+                 Q: np.ndarray, method: str, consistent: bool = False) -> None:
         from .target import model_target
 
         self.model, self.ocp, self.output = model, ocp, output
@@ -205,6 +216,11 @@ class ReferenceTracker:
         self._terminal_is_stage = ocp.terminal_output is ocp.cost_output
         self._hT = ocp.terminal_output
         self.last_targets: list = []
+        self.consistent = bool(consistent)
+        if self.consistent:
+            L = ocp.horizon
+            self._roll = ocp.dynamics.mapaccum(L)
+            self._h_map = ocp.cost_output.map(L)
 
     def _solve(self, r: np.ndarray, r_next: np.ndarray, prev: Any) -> Any:
         guess = None if prev is None else (prev.state, prev.input)
@@ -223,8 +239,14 @@ class ReferenceTracker:
         pairs = self.schedule.targets(k, self._solve)
         self.last_targets = pairs
         L = self.ocp.horizon
-        outputs = np.array([self._stage_output(r, sol) for r, sol in pairs[:L]])
         inputs = np.array([sol.input for _, sol in pairs[:L]])
+        if self.consistent:  # the model's own prediction of following the targets
+            s0 = np.asarray(pairs[0][1].state, dtype=float)
+            S = np.hstack([s0[:, None], np.array(self._roll(s0, inputs.T))])   # (n_s, L + 1)
+            outputs = np.array(self._h_map(S[:, :L])).T
+            terminal = np.array(self._hT(S[:, L])).ravel()
+            return StageReference(outputs, inputs, terminal)
+        outputs = np.array([self._stage_output(r, sol) for r, sol in pairs[:L]])
         rL, solL = pairs[L]
         if self._terminal_is_stage:
             terminal = self._stage_output(rL, solL)
