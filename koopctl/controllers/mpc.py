@@ -633,7 +633,12 @@ class LinearMPC(_PlanController):
         (``target``), and the terminal cost on the target state of r(k + L). The QP is built
         once with the references as inputs (only its linear term changes between samples), so
         the ``reference`` property can be set between samples. None (default): regulate to
-        the goal, the problem exactly as without this argument.
+        the goal, the problem exactly as without this argument. With ``offset_free`` the
+        stage references are the model's own prediction of following the targets from the
+        first one's state (``ReferenceTracker(consistent=True)`` in
+        ``koopctl.controllers.reference``): a learned lift drifts off a held reference over
+        the horizon, and a cost on that drift would keep the loop off r although the
+        disturbance estimate corrects the holding input.
     target : {"hold", "equilibrium"}
         How ū and the terminal target are computed from the model (see
         :func:`~koopctl.controllers.model_target`): ``"hold"`` (default) the reference lifted
@@ -1073,7 +1078,12 @@ class NonlinearMPC(_PlanController):
         (``target``), and the terminal cost on the target state of r(k + L). The QP is built
         once with the references as inputs (only its linear term changes between samples), so
         the ``reference`` property can be set between samples. None (default): regulate to
-        the goal, the problem exactly as without this argument.
+        the goal, the problem exactly as without this argument. With ``offset_free`` the
+        stage references are the model's own prediction of following the targets from the
+        first one's state (``ReferenceTracker(consistent=True)`` in
+        ``koopctl.controllers.reference``): a learned lift drifts off a held reference over
+        the horizon, and a cost on that drift would keep the loop off r although the
+        disturbance estimate corrects the holding input.
     target : {"hold", "equilibrium"}
         How ū and the terminal target are computed from the model (see
         :func:`~koopctl.controllers.model_target`): ``"hold"`` (default) the reference lifted
