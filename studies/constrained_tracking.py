@@ -34,6 +34,16 @@ episodes each).
   env's own cost (``env.stage_cost()``: θ² + 0.1 θ̇² + 0.001 u²) as its ``stage_cost`` beside
   the quadratic default, episode by episode in one run (so the per-step times are side by
   side), on ``--stagecost-seed-sets`` of ``--stagecost-seeds`` episodes.
+- ``mismatch``: the shipped bilinear DKRC model (trained at g = 10) on Pendulum-v1 at each g
+  of ``--gravities`` (10: the model's own plant; 11: a mismatch), holding the constant
+  θ_r = ``--theta-ref`` (as (cos θ_r, sin θ_r, 0)) from ``--mismatch-start`` by
+  ``NonlinearMPC`` and ``LinearMPC`` at the tracking part's horizons (terminal ``"stage"``),
+  each with and without ``offset_free=True``, without and with the measurement noise
+  ``--obs-noise`` (``kc.evaluate(obs_noise=)``, seeded by the episode's seed); the
+  steady-state error is the mean of θ − θ_r over the last ``--settle-window`` seconds. Then the
+  swing-up from hanging (goal upright, ``NonlinearMPC`` L = ``--horizon``) with the noise, with
+  and without ``offset_free``, at each g: the success rates side by side. ``--mismatch-seeds``
+  episodes per seed set.
 """
 from __future__ import annotations
 
@@ -410,6 +420,107 @@ def _plot_stagecost(df: pd.DataFrame, path: Path) -> None:
     plt.close(fig)
 
 
+# ----------------------------------------------------------------------------------- mismatch
+def _angle_error(states: np.ndarray, theta_r: float, last: int) -> tuple[float, float]:
+    """(mean θ − θ_r, RMS of θ − θ_r) over the last ``last`` states of an episode."""
+    th = np.arctan2(states[-last:, 1], states[-last:, 0])
+    return float(np.mean(th) - theta_r), float(np.sqrt(np.mean((th - theta_r) ** 2)))
+
+
+@part
+def mismatch(a: argparse.Namespace) -> dict[str, pd.DataFrame]:
+    model = kc.load(PENDULUM_MODEL)
+    th_r = a.theta_ref
+    ref = np.array([np.cos(th_r), np.sin(th_r), 0.0])
+    horizons = {"NonlinearMPC": a.track_horizon, "LinearMPC": a.track_lmpc_horizon}
+
+    def hold(kind: str, env, offset_free: bool):
+        cls = kc.NonlinearMPC if kind == "NonlinearMPC" else kc.LinearMPC
+        return kc.controllers.TimedController(cls(
+            model, horizons[kind], env.Q, env.R, env.action_bounds, terminal="stage",
+            reference=ref, offset_free=offset_free))
+
+    def swing(env, offset_free: bool):
+        return kc.controllers.TimedController(kc.NonlinearMPC(
+            model, a.horizon, env.Q, env.R, env.action_bounds, offset_free=offset_free))
+
+    cases = [("hold", kind, g, of, sigma) for g in a.gravities for kind in horizons
+             for sigma in (0.0, a.obs_noise) for of in (False, True)]
+    cases += [("swing-up", "NonlinearMPC", g, of, a.obs_noise) for g in a.gravities
+              for of in (False, True)]
+    sets = [(f"{s}-{s + a.mismatch_seeds - 1}", list(range(s, s + a.mismatch_seeds)))
+            for s in a.seed_sets]
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=len(cases) * sum(len(s) for _, s in sets), desc="mismatch",
+               disable=not a.progress)
+    rows, traces = [], {}
+    for task, kind, g, of, sigma in cases:
+        env = kc.make_env("Pendulum-v1", g=g)
+        last = max(1, int(round(a.settle_window / env.dt)))
+        ctrl = hold(kind, env, of) if task == "hold" else swing(env, of)
+        start = a.mismatch_start if task == "hold" else "hanging"
+        target = th_r if task == "hold" else 0.0
+        for label, seeds in sets:
+            for s in seeds:
+                n0 = len(ctrl.cpu_ms)
+                df, tr = kc.evaluate(env, ctrl, seeds=[s], start=start, steps=a.mismatch_steps,
+                                     progress=False, return_trajectories=True, obs_noise=sigma,
+                                     obs_seed=s)
+                row = df.iloc[0].to_dict()
+                err, rms = _angle_error(tr[0]["states"], target, last)
+                d = ctrl.disturbance_
+                rows.append(dict(part="mismatch", task=task, controller=kind,
+                                 horizon=horizons[kind] if task == "hold" else a.horizon,
+                                 gravity=g, offset_free=of, obs_noise=sigma, theta_ref=target,
+                                 seed_set=label, seed=s, ss_error=err, abs_ss_error=abs(err),
+                                 rms_error=rms, d_hat=np.nan if d is None else float(d[0]),
+                                 success=row["success"], ret=row["return"],
+                                 solver_failures=row["solver_failures"],
+                                 median_cpu_ms=float(np.median(ctrl.cpu_ms[n0:]))))
+                if s == seeds[0] and label == sets[0][0] and task == "hold" and sigma == 0.0:
+                    traces[(g, kind, of)] = tr[0]["states"]
+                bar.update()
+        env.close()
+    bar.close()
+    df = pd.DataFrame(rows)
+    keys = ["task", "controller", "gravity", "obs_noise", "offset_free", "seed_set"]
+    summ = df.groupby(keys, sort=False).agg(
+        episodes=("seed", "size"), mean_abs_ss_error=("abs_ss_error", "mean"),
+        max_abs_ss_error=("abs_ss_error", "max"), mean_ss_error=("ss_error", "mean"),
+        mean_d_hat=("d_hat", "mean"), success_pct=("success", lambda s: 100 * s.mean()),
+        mean_return=("ret", "mean"), solver_failures=("solver_failures", "sum"),
+        median_cpu_ms=("median_cpu_ms", "median")).reset_index()
+    df.to_csv(a.out / "mismatch.csv", index=False)
+    summ.to_csv(a.out / "mismatch_summary.csv", index=False)
+    _plot_mismatch(traces, a.out / "mismatch.png", 0.05, th_r)
+    print(summ.round(4).to_string(index=False), flush=True)
+    return {"mismatch": df, "mismatch_summary": summ}
+
+
+def _plot_mismatch(traces: dict, path: Path, dt: float, th_r: float) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    gs = sorted({k[0] for k in traces})
+    fig, axes = plt.subplots(1, len(gs), figsize=(5.5 * len(gs), 3.4), squeeze=False, sharey=True)
+    for ax, g in zip(axes[0], gs):
+        for (gg, kind, of), X in traces.items():
+            if gg == g:
+                ax.plot(np.arange(len(X)) * dt, np.arctan2(X[:, 1], X[:, 0]), lw=1,
+                        ls="-" if of else "--", label=f"{kind}, offset_free={of}")
+        ax.axhline(th_r, color="k", lw=0.8, ls=":")
+        ax.set_title(f"Pendulum-v1 g = {g:g}, model of g = 10, first seed", fontsize=9)
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel("θ [rad]")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 # ----------------------------------------------------------------------------------- main
 def parse(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -445,12 +556,23 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--stagecost-seeds", type=int, default=50, help="episodes per seed set")
     p.add_argument("--stagecost-seed-sets", type=int, nargs="*", default=[0, 1000],
                    help="first seed of each stagecost seed set")
+    p.add_argument("--gravities", type=float, nargs="*", default=[10.0, 11.0],
+                   help="mismatch: the env's g (the shipped model was trained at 10)")
+    p.add_argument("--theta-ref", type=float, default=0.3, help="mismatch: the held angle, rad")
+    p.add_argument("--obs-noise", type=float, default=0.01, help="mismatch: measurement noise σ")
+    p.add_argument("--settle-window", type=float, default=2.0,
+                   help="mismatch: the last seconds of an episode the steady state is read from")
+    p.add_argument("--mismatch-steps", type=int, default=200)
+    p.add_argument("--mismatch-seeds", type=int, default=10, help="episodes per seed set")
+    p.add_argument("--mismatch-start", default="near_upright",
+                   help="start of the hold episodes (Pendulum-v1's near_upright or near_goal)")
     p.add_argument("--no-progress", dest="progress", action="store_false")
     a = p.parse_args(argv)
     if a.quick:
         a.seeds, a.seed_sets, a.steps, a.lander_steps = 1, [0, 1000], 40, 60
         a.speeds, a.feasibility_horizon, a.feasibility_starts = [5.0], 30, 1
         a.stagecost_seeds, a.stagecost_seed_sets = 1, [0, 1000]
+        a.mismatch_seeds, a.mismatch_steps, a.gravities = 1, 30, [11.0]
         a.horizon, a.progress = 10, False
     a.parts = a.parts or list(PARTS)
     return a

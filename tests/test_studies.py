@@ -183,3 +183,16 @@ def test_constrained_tracking_reference_parts_quick(tmp_path):
     assert set(sc["cost"]) == {"quadratic", "env"} and len(sc) == 4
     for name in ("tracking.png", "stagecost.png", "tracking.csv", "stagecost.csv"):
         assert (tmp_path / name).is_file()
+
+
+def test_constrained_tracking_mismatch_quick(tmp_path):
+    """The mismatch part of studies/constrained_tracking.py in seconds."""
+    run_study("constrained_tracking.py", "--quick", "--parts", "mismatch", "--out", tmp_path)
+    summ = pd.read_csv(tmp_path / "mismatch_summary.csv")
+    assert set(summ["task"]) == {"hold", "swing-up"}
+    assert set(summ["offset_free"]) == {True, False}
+    assert set(summ["controller"]) == {"NonlinearMPC", "LinearMPC"}
+    ep = pd.read_csv(tmp_path / "mismatch.csv")
+    assert ep.loc[ep["offset_free"], "d_hat"].notna().all()
+    assert ep.loc[~ep["offset_free"], "d_hat"].isna().all()
+    assert (tmp_path / "mismatch.png").stat().st_size > 10_000

@@ -430,3 +430,47 @@ def test_offset_free_references_are_the_models_own_prediction(bil, kind):
     np.testing.assert_allclose(u, model.u0_ + sol.input, atol=1e-5)
     plain = cls(model, 8, env.Q, env.R, env.action_bounds, reference=r, terminal="stage", **kw)
     assert np.abs(plain(r) - u).max() > 1e-3
+
+
+def test_exported_offset_free_step_equals_the_interpreted_controller(plant_model, tmp_path,
+                                                                    monkeypatch):
+    """export of an offset-free controller (with and without a reference): the step takes the
+    filter's x̂ and d̂ (after the filter's update) as inputs, carries the effective-input plan
+    u0 + w and returns u = u0 + w_0 − d̂; on a disturbed closed loop where the box binds it
+    equals the Python controller to 1e-9."""
+    from koopctl.controllers import codegen
+    from test_codegen import _fmt, _run_export
+
+    if codegen.find_compiler() is None:
+        pytest.skip("no C compiler")
+    monkeypatch.setenv("KOOPCTL_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("KOOPCTL_CFLAGS", "-O0")
+    r = np.array([0.6, 0.0])
+    Qp, Rp, b = np.diag([1.0, 0.1]), [[0.01]], (-0.45, 0.45)
+    cases = {
+        "lmpc": lambda: LinearMPC(plant_model, 8, Qp, Rp, b, offset_free=True),
+        "lmpc-ref": lambda: LinearMPC(plant_model, 8, Qp, Rp, b, offset_free=True, reference=r),
+        "nmpc-ref": lambda: NonlinearMPC(plant_model, 8, Qp, Rp, b, offset_free=True,
+                                         reference=r, prediction="lifted"),
+    }
+    for name, make in cases.items():
+        ctrl = make()
+        x = np.array([1.5, 1.0])
+        lines, U = [], []
+        for t in range(12):
+            W_prev = None if ctrl.plan_ is None else ctrl._plan_W.copy()
+            u = ctrl(x)
+            if W_prev is not None:
+                refs = ()
+                if ctrl.reference is not None:
+                    sr = ctrl.stage_reference(t)
+                    refs = (sr.outputs, sr.inputs, sr.terminal)
+                lines.append(_fmt(ctrl.estimator.x_, *refs, ctrl.disturbance_,
+                                  W_prev + plant_model.u0_))  # (L, m): U_prev[k*m + j]
+                U.append(u)
+            x = A_P @ x + B_P @ (u + D_P)
+        assert np.min(U) <= -0.449  # the bound binds on the way
+        folder = ctrl.export(tmp_path / name)
+        out = _run_export(ctrl, folder, lines, plan_mode=True)
+        np.testing.assert_allclose(out[:, :1], np.array(U), rtol=0, atol=1e-9, err_msg=name)
+        assert np.all(out[:, 1] == 1)

@@ -318,9 +318,11 @@ class _PlanController(Controller):
             raise ShapeError(f"S: expected ({L + 1}, {ns}) (the OCP's states), found {S.shape}")
         self._plan_W, self._plan_S = U - self._u0, S.copy()
 
-    def _sample_graph(self, x: ca.MX, Wl: ca.MX, refs: Any = ()) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX]:
+    def _sample_graph(self, x: ca.MX, Wl: ca.MX, refs: Any = (), box: Any = None
+                      ) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX]:
         """The sample from state x and linearisation / warm-start plan Wl (m, L), in v = u − u0
-        (and the stage references' symbols ``refs`` with a reference).
+        (and the stage references' symbols ``refs`` with a reference; offset-free: ``box`` the
+        effective input's box (lo + d̂, hi + d̂) as MX (m, 1), the plan in w = v + d̂).
 
         Returns (W, ok, kkt_residual, S): the new plan (m, L) and its predicted states
         (n_s, L+1) in the OCP's coordinates when ok, else Wl projected onto the bounds (the
@@ -328,12 +330,20 @@ class _PlanController(Controller):
         """
         raise NotImplementedError(f"no one-Function step for {type(self).__name__}")
 
-    def _check_steppable(self) -> None:
-        """Raise NotImplementedError when the sample is not one Function."""
-        if self.estimator is not None:  # (its sample runs the estimator in Python)
-            raise NotImplementedError("no one-Function step for an offset-free MPC yet (its sample "
+    def _check_steppable(self, export: bool = False) -> None:
+        """Raise NotImplementedError when the sample is not one Function (``export``: the
+        exported step, which takes an offset-free filter's estimates as inputs)."""
+        if self.estimator is None:
+            return
+        if not export:  # (its sample runs the estimator in Python)
+            raise NotImplementedError("no fused sample for an offset-free MPC (its sample "
                                       "updates the disturbance estimate first); compile=True compiles "
                                       "its per-sample Functions, the estimator runs in numpy")
+        if self.estimator.prediction != "relift":
+            raise NotImplementedError(
+                "the exported step of an offset-free MPC takes the estimate x̂ (n,) of a filter on "
+                "the state read-out (DisturbanceEstimator(prediction='relift'), what "
+                "offset_free=True builds) and d̂; a filter in the lift is not exported")
 
     def _sample_function(self) -> ca.Function:
         """The steady-state sample in the controller's own coordinates (the fused sample).
@@ -387,8 +397,12 @@ class _PlanController(Controller):
         plan; with ``shift`` = 0 it is used as it is. ``U`` is the new plan, ``ok`` 1 when the
         answer passed the box-QP certificate (and, for the RTI, the line search found a step);
         when ``ok`` is 0, u and U are the (shifted) previous plan projected onto the bounds.
+        With a reference the stage references ``Y_ref``, ``W_ref``, ``yT_ref`` follow ``x``
+        (:meth:`stage_reference`); offset-free, ``x`` is the filter's estimate x̂, the input
+        disturbance estimate ``d`` (m,) follows (the references), the plan is in the effective
+        input u0 + w with w = v + d̂ in the box moved by d̂, and u = u0 + w_0 − d̂.
         """
-        self._check_steppable()
+        self._check_steppable(export=True)
         m, L = self.n_input, self.ocp.horizon
         x = ca.MX.sym("x", self.n_state)
         u0 = ca.repmat(ca.DM(self._u0), 1, L)
@@ -398,19 +412,37 @@ class _PlanController(Controller):
         Wsh = ca.horzcat(Wp[:, 1:], Wp[:, L - 1]) if L > 1 else Wp
         refs = self.ocp.reference_symbols(ca.MX)
         ref_names = REFERENCE_NAMES[:len(refs)]
-        Wn, ok, r, _ = self._sample_graph(x, ca.if_else(shift, Wsh, Wp), refs)
+        of = self.estimator is not None
+        d = [ca.MX.sym("d", m)] if of else []
+        # offset-free: the plan is in the effective input w = v + d̂, whose box moves with d̂
+        box = (ca.DM(self._v_box[0]) + d[0], ca.DM(self._v_box[1]) + d[0]) if of else None
+        Wl = ca.if_else(shift, Wsh, Wp)
+        Wn, ok, r, _ = self._sample_graph(x, Wl, refs, box)
         U = Wn + u0
-        f = ca.Function(name, [x] + refs + [Up, shift], [U[:, 0], U, ok, r],
-                        ["x"] + ref_names + ["U_prev", "shift"], ["u", "U", "ok", "kkt_residual"])
+        u = U[:, 0]
+        if of:  # u = u0 + w_0 − d̂, inside the bounds (as the Python controller applies it)
+            u = ca.fmin(ca.fmax(u - d[0], ca.DM(self.bounds_[0])), ca.DM(self.bounds_[1]))
+        f = ca.Function(name, [x] + refs + d + [Up, shift], [u, U, ok, r],
+                        ["x"] + ref_names + ["d"] * of + ["U_prev", "shift"],
+                        ["u", "U", "ok", "kkt_residual"])
         ref_ports = tuple(StepPort(nm, "measured", descr) for nm, descr in zip(ref_names, (
             "the cost output's reference at stages 0 .. L−1 (p, L), column k = stage k: "
             "`ctrl.stage_reference(k).outputs.T` of the Python controller at sample k",
             "the input references w̄ = ū − u0 (m, L): `ctrl.stage_reference(k).inputs.T`",
             "the terminal output's reference (p_T,): `ctrl.stage_reference(k).terminal`")))
+        d_port = (StepPort("d", "measured", "the input disturbance estimate d̂ (m,) of the "
+                           "offset-free filter after its update with this sample's measurement: "
+                           "`ctrl.disturbance_` of the Python controller"),) if of else ()
+        x_descr = ("the offset-free filter's state estimate x̂ (n,) after its update with this "
+                   "sample's measurement (`ctrl.estimator.x_`; run the filter, "
+                   "`DisturbanceEstimator.update`, before the step)") if of else \
+            "the measured state (n,)"
         inputs = (
-            StepPort("x", "measured", "the measured state (n,)"),) + ref_ports + (
+            StepPort("x", "measured", x_descr),) + ref_ports + d_port + (
             StepPort("U_prev", "carried", "the previous plan, inputs u over the horizon, column k = "
-                     "stage k (in C: `U_prev[k*m + j]`); u0 everywhere after a reset",
+                     "stage k (in C: `U_prev[k*m + j]`); u0 everywhere after a reset"
+                     + ("; offset-free: the effective inputs u0 + w, w = v + d̂ (the applied input "
+                        "is u0 + w_0 − d̂)" if of else ""),
                      value=np.tile(self._u0[:, None], (1, L)), pair="U"),
             StepPort("shift", "constant", "1: shift `U_prev` one sample forward first (every "
                      "sample); 0: use it as it is", value=np.ones(1)),
@@ -439,9 +471,11 @@ def _finite(*vs: ca.MX) -> ca.MX:
     return ca.sum1(ca.vertcat(*[ca.vec(v) for v in vs]) * 0) == 0
 
 
-def _clip(W: ca.MX, lo: np.ndarray, hi: np.ndarray) -> ca.MX:
+def _clip(W: ca.MX, lo: Any, hi: Any) -> ca.MX:
+    """W (m, L) projected onto the box lo, hi (m,) per column (arrays, or MX (m, 1))."""
     L = W.size2()
-    return ca.fmin(ca.fmax(W, ca.repmat(ca.DM(lo), 1, L)), ca.repmat(ca.DM(hi), 1, L))
+    lo, hi = (b if isinstance(b, ca.MX) else ca.DM(b) for b in (lo, hi))
+    return ca.fmin(ca.fmax(W, ca.repmat(lo, 1, L)), ca.repmat(hi, 1, L))
 
 
 def _box_residual(H, g, w, lo, hi) -> ca.MX:
@@ -605,7 +639,8 @@ class LinearMPC(_PlanController):
         without the argument, bit for bit. A model whose input does not act on the measured
         coordinates raises ValueError (the disturbance is not observable). With
         ``compile=True`` the per-sample Functions are compiled and the estimator runs in numpy;
-        ``export`` refuses an offset-free controller.
+        ``export`` (a filter on the state read-out, the default) generates the step with the
+        filter's x̂ and d̂ as inputs: run the filter before it (see :meth:`step_spec`).
     state_bounds : pair of array_like ((n,), (n,)), optional
         Bounds ``(low, high)`` on the predicted state x̂ = x* + C z at stages 1 .. L (±inf:
         no bound on that side).
@@ -859,16 +894,20 @@ class LinearMPC(_PlanController):
         use_calls(self, calls, {"lift": "_lift", "schedule rollout": "_rollout",
                                 "fused sample": "_fused"})
 
-    def _sample_graph(self, x: ca.MX, Wl: ca.MX, refs: Any = ()) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX]:
+    def _sample_graph(self, x: ca.MX, Wl: ca.MX, refs: Any = (), box: Any = None
+                      ) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX]:
         ocp = self.ocp
         L = ocp.horizon
-        lo, hi = ocp.input_bounds
+        lo, hi = ocp.input_bounds if box is None else box
         Wfb = _clip(Wl, lo, hi)
         z0 = self._lift_f(x)
         qp = self.qp
         qp_f = qp.sample_functions()["qp"]
+        box_args = () if box is None else box
+        if box is not None and self.time_varying:  # (Python: the shifted plan, in the moved box)
+            Wl = Wfb
         if not self.time_varying:
-            W, g, r = qp_f(z0, Wl, *refs)
+            W, g, r = qp_f(z0, Wl, *refs, *box_args)
             ok = ca.logic_and(r <= qp.kkt_tol, _finite(W, g))
             Wc = _clip(W, lo, hi)
             S = qp.predict_symbolic(z0, ca.vec(Wc))
@@ -877,7 +916,7 @@ class LinearMPC(_PlanController):
                 sched = ca.repmat(z0, 1, L)
             else:
                 sched = ca.horzcat(z0, self._rollout_f(z0, Wl[:, :L - 1]))
-            W, S, _, r = qp_f(z0, sched, Wl, *refs)
+            W, S, _, r = qp_f(z0, sched, Wl, *refs, *box_args)
             ok = ca.logic_and(r <= qp.kkt_tol, _finite(W, S))
             Wc = _clip(W, lo, hi)
         return ca.if_else(ok, Wc, Wfb), ok, r, S
@@ -1050,7 +1089,8 @@ class NonlinearMPC(_PlanController):
         without the argument, bit for bit. A model whose input does not act on the measured
         coordinates raises ValueError (the disturbance is not observable). With
         ``compile=True`` the per-sample Functions are compiled and the estimator runs in numpy;
-        ``export`` refuses an offset-free controller.
+        ``export`` (a filter on the state read-out, the default) generates the step with the
+        filter's x̂ and d̂ as inputs: run the filter before it (see :meth:`step_spec`).
     state_bounds : pair of array_like ((n,), (n,)), optional
         Bounds ``(low, high)`` on the predicted state x̂ = x* + C z at stages 1 .. L (±inf:
         no bound on that side).
@@ -1438,8 +1478,8 @@ class NonlinearMPC(_PlanController):
                     "generated; only the lift and the dynamics are compiled"]
         return []
 
-    def _check_steppable(self) -> None:
-        super()._check_steppable()
+    def _check_steppable(self, export: bool = False) -> None:
+        super()._check_steppable(export)
         if self._rti_sqp:
             raise NotImplementedError("no one-Function step for a NonlinearMPC with a stage_cost "
                                       "yet (its SQP step convexifies the Hessian in numpy); "
@@ -1448,20 +1488,26 @@ class NonlinearMPC(_PlanController):
             raise NotImplementedError("a one-Function step exists for NonlinearMPC(mode='rti', "
                                       "shooting='single', sqp_iterations=1) only")
 
-    def _sample_graph(self, x: ca.MX, Wl: ca.MX, refs: Any = ()) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX]:
-        self._check_steppable()
+    def _sample_graph(self, x: ca.MX, Wl: ca.MX, refs: Any = (), box: Any = None
+                      ) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX]:
+        self._check_steppable(export=box is not None)
         tr, ocp = self.transcription, self.ocp
         m, L = self.n_input, ocp.horizon
-        lo, hi = ocp.input_bounds
+        lo, hi = ocp.input_bounds if box is None else box
         Wfb = _clip(Wl, lo, hi)
+        box_args = () if box is None else box
+        if box is not None:  # (Python: the shifted plan, in the moved box)
+            Wl = Wfb
         n_s = ocp.n_state
         s0 = self._lift_f(x) if self.prediction == "lifted" else x
-        out = tr.sample_functions()["qp"](s0, Wl, *refs)
+        out = tr.sample_functions()["qp"](s0, Wl, *refs, *box_args)
         S, W, H, g, dW, _, J_lin = out[:7]
         wl = ca.vec(Wl)
         slope, rho = ca.dot(g, dW), ca.MX(0)
+        lbx, ubx = ((ca.DM(tr.lbx), ca.DM(tr.ubx)) if box is None
+                    else (ca.repmat(box[0], L, 1), ca.repmat(box[1], L, 1)))
         if ocp.constraints is None:
-            r = _box_residual(H, g, dW, ca.DM(tr.lbx) - wl, ca.DM(tr.ubx) - wl)
+            r = _box_residual(H, g, dW, lbx - wl, ubx - wl)
         else:  # state rows: RealTimeIteration.step's certificate and merit J + ρ Σ violation
             soft = ocp.constraints.soft or 0.0
             r, rho, v_lin = out[7], out[9], out[10]
@@ -1472,7 +1518,7 @@ class NonlinearMPC(_PlanController):
         if not self.line_search:
             return ca.if_else(ok, _clip(W, lo, hi), Wfb), ok, r, S
         search = tr.line_search_function()
-        res = search(s0, Wl, dW, J_lin, ca.fmin(slope, 0), *refs, rho)
+        res = search(s0, Wl, dW, J_lin, ca.fmin(slope, 0), *refs, *box_args, rho)
         n_w, n_S = L * m, n_s * (L + 1)
         ok = ca.logic_and(ok, res[n_w + n_S] == 1)
         return (ca.if_else(ok, ca.reshape(res[:n_w], m, L), Wfb), ok, r,

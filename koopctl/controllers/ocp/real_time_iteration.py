@@ -241,7 +241,10 @@ class RealTimeIteration(_InputBox):
         evaluated only when the larger one was refused (each branch is a Function of the search's
         own inputs, so nothing before the search is evaluated again). Used by the controllers'
         one-Function sample (compiled and exported steps). With state rows J is :meth:`step`'s
-        merit J + ρ Σ violation, ρ = ``merit_weight`` (an unused input without rows).
+        merit J + ρ Σ violation, ρ = ``merit_weight`` (an unused input without rows). Built
+        with ``variable_bounds=True`` the search takes the input box ``lbw``, ``ubw`` (m, 1)
+        after the references (the trials are clipped to it, as :meth:`step` clips to
+        :attr:`input_box`).
         """
         armijo, min_step = 1e-4, 1.0 / 64   # step()'s defaults
         ocp = self.ocp
@@ -253,13 +256,17 @@ class RealTimeIteration(_InputBox):
         J_lin = ca.MX.sym("J_lin")
         slope = ca.MX.sym("slope")
         refs = ocp.reference_symbols(ca.MX)
+        box = [ca.MX.sym("lbw", m), ca.MX.sym("ubw", m)] if self.variable_bounds else []
+        if box:
+            lo, hi = box
         rho = ca.MX.sym("merit_weight")
-        ins = [s0, Wl, dW, J_lin, slope] + refs + [rho]
+        ins = [s0, Wl, dW, J_lin, slope] + refs + box + [rho]
         alpha = 0.5 ** k
         if alpha < min_step:
             return ca.Function(f"line_search_{k}", ins, [ca.vertcat(ca.vec(Wl), ca.DM.zeros(n_s * (L + 1)), 0)])
-        Wt = ca.fmin(ca.fmax(Wl + alpha * ca.reshape(dW, m, L), ca.repmat(ca.DM(lo), 1, L)),
-                     ca.repmat(ca.DM(hi), 1, L))
+        lo_m, hi_m = (lo, hi) if box else (ca.DM(lo), ca.DM(hi))
+        Wt = ca.fmin(ca.fmax(Wl + alpha * ca.reshape(dW, m, L), ca.repmat(lo_m, 1, L)),
+                     ca.repmat(hi_m, 1, L))
         St, Jt = self.objective(s0, Wt, *refs)
         con = ocp.constraints
         if con is not None and con.soft:  # the merit J + ρ Σ violation (objective carries soft's)
