@@ -40,7 +40,8 @@ episodes each).
   ``NonlinearMPC`` and ``LinearMPC`` at the tracking part's horizons (terminal ``"stage"``),
   each with and without ``offset_free=True``, without and with the measurement noise
   ``--obs-noise`` (``kc.evaluate(obs_noise=)``, seeded by the episode's seed); the
-  steady-state error is the mean of θ − θ_r over the last ``--settle-window`` seconds. Then the
+  steady-state error is the mean of θ − θ_r over the last ``--settle-window`` seconds
+  (``held_pct``: episodes whose RMS error there is below 0.1 rad). Then the
   swing-up from hanging (goal upright, ``NonlinearMPC`` L = ``--horizon``) with the noise, with
   and without ``offset_free``, at each g: the success rates side by side. ``--mismatch-seeds``
   episodes per seed set.
@@ -489,6 +490,7 @@ def mismatch(a: argparse.Namespace) -> dict[str, pd.DataFrame]:
         episodes=("seed", "size"), mean_abs_ss_error=("abs_ss_error", "mean"),
         max_abs_ss_error=("abs_ss_error", "max"), mean_ss_error=("ss_error", "mean"),
         mean_d_hat=("d_hat", "mean"), success_pct=("success", lambda s: 100 * s.mean()),
+        held_pct=("rms_error", lambda s: 100 * (s < 0.1).mean()),
         mean_return=("ret", "mean"), solver_failures=("solver_failures", "sum"),
         median_cpu_ms=("median_cpu_ms", "median")).reset_index()
     df.to_csv(a.out / "mismatch.csv", index=False)
@@ -564,7 +566,7 @@ def parse(argv=None) -> argparse.Namespace:
                    help="mismatch: the last seconds of an episode the steady state is read from")
     p.add_argument("--mismatch-steps", type=int, default=200)
     p.add_argument("--mismatch-seeds", type=int, default=10, help="episodes per seed set")
-    p.add_argument("--mismatch-start", default="near_upright",
+    p.add_argument("--mismatch-start", default="near_goal",
                    help="start of the hold episodes (Pendulum-v1's near_upright or near_goal)")
     p.add_argument("--no-progress", dest="progress", action="store_false")
     a = p.parse_args(argv)
