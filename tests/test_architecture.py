@@ -142,11 +142,11 @@ ALLOWED = {
     ("dictionaries/base.py", "obj._set_arrays"),
     ("dictionaries/base.py", "obj._n_features"),
     # the rollout and the learner ask a preset for its start check and episode length: to become
-    # public preset hooks (learning.py is another helper's this session)
+    # public preset hooks (the learner's argument checks live in learning/loop.py)
     ("envs/episodes.py", "env._check_start"),
     ("envs/episodes.py", "env._episode_steps"),
-    ("learning.py", "env._check_start"),
-    ("learning.py", "env._episode_steps"),
+    ("learning/loop.py", "env._check_start"),
+    ("learning/loop.py", "env._episode_steps"),
     # the model's persistence checks that it is fitted
     ("io.py", "model._check_fitted"),
 }

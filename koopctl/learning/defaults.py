@@ -1,0 +1,89 @@
+"""The learner's defaults: the validation and evaluation seeds, the model, and the controller
+(a LinearMPC whose horizon follows the fitted model's conditioning)."""
+from __future__ import annotations
+
+import warnings
+from typing import Any, Callable
+
+from .._validation import check_positive_int
+from .common import VALIDATION_SEED0
+
+
+def default_evaluation(env) -> dict[str, list[int]]:
+    """The evaluation seeds: reset seeds 0–49, and hanging seeds 0–19 where the preset has that start.
+
+    ``"hanging"`` is the DKRC paper's swing-up start (the pendulum's); other presets get the
+    50 reset seeds only.
+    """
+    ev = {"reset": list(range(50))}
+    if "hanging" in env.starts:
+        ev["hanging"] = list(range(20))
+    return ev
+
+
+def default_validation(env, reset: int = 20, hanging: int = 10) -> dict[str, list[int]]:
+    """The validation seeds: reset seeds 5000 … 5000 + reset − 1, and as many hanging seeds
+    (``hanging`` of them) where the preset has that start.
+
+    Disjoint from :func:`default_evaluation` (0–49) and from the seeds the studies and the
+    README evaluate on (1000 onwards, below 5000), so a final evaluation there stays held out.
+
+    Parameters
+    ----------
+    env : EnvPreset
+    reset, hanging : int
+        Number of reset and hanging seeds (>= 1 reset; hanging 0 for none).
+
+    Returns
+    -------
+    dict of str -> list of int
+    """
+    reset = check_positive_int(reset, "reset")
+    hanging = check_positive_int(hanging, "hanging", minimum=0)
+    val = {"reset": list(range(VALIDATION_SEED0, VALIDATION_SEED0 + reset))}
+    if "hanging" in env.starts and hanging:
+        val["hanging"] = list(range(VALIDATION_SEED0, VALIDATION_SEED0 + hanging))
+    return val
+
+
+def _default_model():
+    from ..dictionaries import Polynomial
+    from ..model import KoopmanModel
+
+    return KoopmanModel(Polynomial(2), form="bilinear")
+
+
+_DEFAULT_HORIZONS = (30, 25, 20, 15, 10, 5)
+
+
+def _default_controller(env) -> Callable[[Any], Any]:
+    """``LinearMPC(model, L, env.Q, env.R, env.action_bounds)`` at the longest L of
+    :data:`_DEFAULT_HORIZONS` whose condensed Hessian is conditioned within
+    :data:`~koopctl.controllers.ocp.CONDITION_LIMIT`.
+
+    A lift with unstable modes makes the Hessian grow like ρ(A)^{2L}; past the limit the QP is
+    not positive definite in double precision and most solves fail (on InvertedPendulum-v5 the
+    refits' bilinear QP at L = 30 failed 67–93 % of its solves; see the issue-17 notes). The
+    horizon then shortens with the model, never per environment. A QP that is within the limit
+    only after its pre-stabilisation (``qp.prestabilised``) does not count: it solves, but on
+    those refits its long plans held the pole in fewer validation episodes than the shorter
+    horizon's (learner findings of issue 17), so the horizon keeps following the open-loop
+    conditioning.
+    """
+    from ..controllers import LinearMPC
+    from ..controllers.ocp import CONDITION_LIMIT
+    from .._validation import ConditioningWarning
+
+    def controller(model):
+        for L in _DEFAULT_HORIZONS[:-1]:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", ConditioningWarning)
+                ctrl = LinearMPC(model, L, env.Q, env.R, env.action_bounds)
+            qp = ctrl.qp
+            if qp.condition_number <= CONDITION_LIMIT and not getattr(qp, "prestabilised", False):
+                return ctrl
+        return LinearMPC(model, _DEFAULT_HORIZONS[-1], env.Q, env.R, env.action_bounds)
+
+    controller.__qualname__ = ("LinearMPC(model, L, env.Q, env.R, env.action_bounds), L the longest of "
+                               f"{_DEFAULT_HORIZONS} conditioned within 1e10 without pre-stabilisation")
+    return controller
