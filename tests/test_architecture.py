@@ -191,7 +191,14 @@ def test_no_module_reads_another_objects_underscore_attributes():
     assert not stale, f"allow-list entries no longer needed (remove them): {stale}"
 
 
-@pytest.mark.parametrize("name", ["codegen.py"])
+CODEGEN = sorted(p.name for p in (PKG / "controllers" / "codegen").glob("*.py"))
+
+
+def test_codegen_is_the_split_package():
+    assert set(CODEGEN) >= {"__init__.py", "build.py", "plugins.py", "compiled.py", "export.py"}
+
+
+@pytest.mark.parametrize("name", CODEGEN)
 def test_codegen_reads_no_underscore_attribute_at_all(name):
     """codegen works through the public protocol only: not even an allow-listed read."""
-    assert underscore_reads(PKG / "controllers" / name) == []
+    assert underscore_reads(PKG / "controllers" / "codegen" / name) == []

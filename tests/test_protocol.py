@@ -153,16 +153,46 @@ def test_set_plan_hands_a_plan_from_one_controller_to_another(linear_model, cls,
         b.set_plan(W, S[:, :-1])
 
 
+CODEGEN = sorted((ROOT / "koopctl" / "controllers" / "codegen").glob("*.py"))
+
+
+def _imported_modules(path, root=ROOT):
+    """The absolute module names ``path`` imports (``from pkg import name``: pkg.name as well)."""
+    parts = list(path.relative_to(root).with_suffix("").parts)
+    pkg = parts[:-1]                                    # the package the file lives in
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = ".".join(pkg[: len(pkg) - node.level + 1] if node.level else [])
+            mod = ".".join(x for x in (base, node.module or "") if x)
+            out.add(mod)
+            out.update(f"{mod}.{a.name}" for a in node.names)
+    return out
+
+
 def test_codegen_reaches_no_controller_internals():
-    """codegen imports no controller class, switches on no type, and uses no getattr fallbacks."""
-    src = (ROOT / "koopctl" / "controllers" / "codegen.py").read_text()
-    tree = ast.parse(src)
-    imported = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.ImportFrom):
-            imported.add((node.level, node.module or ""))
-        if isinstance(node, ast.Call) and isinstance(node.func, ast.Name):
-            assert node.func.id not in ("isinstance", "getattr", "hasattr"), ast.unparse(node)
-    controllers = {"lqr", "mpc", "oracle", "sqp", "base", "estimation"}
-    assert not any(level == 1 and mod.split(".")[0] in controllers for level, mod in imported), imported
-    assert not any(mod.startswith("koopctl") or level == 2 and mod == "" for level, mod in imported)
+    """codegen (every file of the subpackage) imports no controller class, switches on no type,
+    and uses no getattr fallbacks."""
+    assert {p.name for p in CODEGEN} >= {"__init__.py", "build.py", "plugins.py", "compiled.py", "export.py"}
+    controllers = {f"koopctl.controllers.{m}" for m in ("lqr", "mpc", "oracle", "sqp", "base", "estimation")}
+    for path in CODEGEN:
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Call) and isinstance(node.func, ast.Name):
+                assert node.func.id not in ("isinstance", "getattr", "hasattr"), (path.name, ast.unparse(node))
+            absolute = ([a.name for a in node.names] if isinstance(node, ast.Import) else
+                        [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else [])
+            assert not any(m.split(".")[0] == "koopctl" for m in absolute), (path.name, ast.unparse(node))
+        mods = _imported_modules(path)
+        assert not any(m.split(".")[:3] == c.split(".") for m in mods for c in controllers), (path.name, mods)
+        # neither the top package nor koopctl.controllers itself (which imports every controller)
+        assert not mods & {"koopctl", "koopctl.controllers"}, (path.name, mods)
+
+
+def test_the_import_reader_sees_a_controller_import(tmp_path):
+    root = tmp_path / "koopctl" / "controllers" / "codegen"
+    root.mkdir(parents=True)
+    (root / "x.py").write_text("from ..mpc import LinearMPC\nfrom .. import lqr\nfrom ...io import load\n")
+    mods = _imported_modules(root / "x.py", root=tmp_path)
+    assert {"koopctl.controllers.mpc", "koopctl.controllers.lqr", "koopctl.io"} <= mods
