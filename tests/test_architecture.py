@@ -119,21 +119,6 @@ def test_koopctl_has_no_import_circle():
 #: (file, expression) pairs allowed to read another object's underscore attribute, each for a
 #: reason; shrink it, never grow it without one.
 ALLOWED = {
-    # the problem's internals used by its own transcriptions (one subpackage; the SQP is the
-    # sixth transcription): to become public once issue 18's constraint rows have landed there
-    ("controllers/ocp/condensed_qp.py", "ocp._affine_data"),
-    ("controllers/ocp/condensed_qp.py", "ocp._qp_solver"),
-    ("controllers/ocp/scheduled_qp.py", "ocp._qp_solver"),
-    ("controllers/ocp/scheduled_qp.py", "ocp._f_expr"),
-    ("controllers/ocp/scheduled_qp.py", "ocp._s"),
-    ("controllers/ocp/scheduled_qp.py", "ocp._w"),
-    ("controllers/ocp/real_time_iteration.py", "ocp._qp_solver"),
-    ("controllers/ocp/real_time_iteration.py", "ocp._rti_data_function"),
-    ("controllers/ocp/multiple_shooting.py", "ocp._symbol"),
-    ("controllers/ocp/single_shooting.py", "ocp._symbol"),
-    ("controllers/sqp.py", "ocp._qp_solver"),
-    ("controllers/sqp.py", "ocp._condense_function"),
-    ("controllers/sqp.py", "ocp._linearisations"),
     # a factory configuring the instance it builds (the registry makes presets; from_config
     # rebuilds a dictionary of its own registry)
     ("envs/registry.py", "preset._configure"),

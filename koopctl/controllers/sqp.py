@@ -114,7 +114,7 @@ class SequentialQP(_InputBox):
         Hs, gs = ca.MX.sym("H", Lm, Lm), ca.MX.sym("g", Lm)
         lbs, ubs = ca.MX.sym("lbx", Lm), ca.MX.sym("ubx", Lm)
         if ocp.constraints is None:
-            conic = ocp._qp_solver(solver, solver_options, ca.Sparsity.dense(Lm, Lm))
+            conic = ocp.conic(solver, solver_options, ca.Sparsity.dense(Lm, Lm))
             sol = conic(h=Hs, g=gs, lbx=lbs, ubx=ubs, x0=ca.DM.zeros(Lm))
             self.qp = ca.Function("sqp_qp", [Hs, gs, lbs, ubs], [sol["x"]],
                                   ["H", "g", "lbx", "ubx"], ["dW"])
@@ -122,7 +122,7 @@ class SequentialQP(_InputBox):
             Ss, Gs = ca.MX.sym("S", n, L + 1), ca.MX.sym("Gamma", (L + 1) * n, Lm)
             step = _constrained_step(
                 ocp, Hs, gs, Gs, ca.vec(Ss), lbs, ubs, Ss,
-                lambda h_sp, a_sp: ocp._qp_solver(solver, solver_options, h_sp, a_sp))
+                lambda h_sp, a_sp: ocp.conic(solver, solver_options, h_sp, a_sp))
             self.qp = ca.Function("sqp_qp", [Hs, gs, lbs, ubs, Ss, Gs],
                                   [step["dW"], step["resid"], step["pen_qp"] - step["pen_lin"],
                                    step["lam_rows"]],
@@ -147,10 +147,10 @@ class SequentialQP(_InputBox):
         ocp = self.ocp
         n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
         p, pT = ocp.cost_output.size1_out(0), ocp.terminal_output.size1_out(0)
-        pieces = ocp._linearisations()
+        pieces = ocp.linearisations()
         s, w, f, h, hT = (pieces[k] for k in ("s", "w", "f", "h", "hT"))
         lin, linT = pieces["functions"]
-        condense = ocp._condense_function(p, pT)
+        condense = ocp.condense_function(p, pT)
         s0m = ca.MX.sym("s0", n)
         Wm = ca.MX.sym("W", m, L)
         roll = lin.mapaccum("rollout_linearisation", L, [0], [0])
@@ -162,7 +162,7 @@ class SequentialQP(_InputBox):
         if refs:  # the cost on h − ȳ, w − w̄ and h_T − ȳ_T: shifted outputs and inputs
             Hm, Wc, hTm = Hm - refs[0], Wm - refs[1], hTm - refs[2]
         if ocp.stage_cost is not None:  # the terminal cost here, the stage cost ℓ below
-            condense = ocp._condense_function(p, pT, (np.zeros((p, p)), np.zeros((m, m))))
+            condense = ocp.condense_function(p, pT, (np.zeros((p, p)), np.zeros((m, m))))
         H, g, Gam, _, J0 = condense(s0m, Sm, Wc, Fm, Am, Bm, Hm, Jm, hTm, JTm)
         con = ocp.constraints
         nu = None if con is None else ca.MX.sym("nu", con.n_rows * L)

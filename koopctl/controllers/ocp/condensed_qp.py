@@ -120,7 +120,7 @@ class CondensedQP(_InputBox):
         self.solver = solver
         self.kkt_tol = float(kkt_tol)
         n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
-        d = ocp._affine_data()
+        d = ocp.affine_data()
         A, B, f0 = d["A"], d["B"], d["f0"]
         Jh, h0, JT, hT0 = d["Jh"], d["h0"], d["JT"], d["hT0"]
         Q, R, P = ocp.Q, ocp.R, ocp.P
@@ -172,7 +172,7 @@ class CondensedQP(_InputBox):
             w, gm, resid = self._constrained(pre, s0m, Wg, Phi, Gam, cvec, solver, solver_options,
                                              lb, ub, ref_vec)
         elif pre is None:
-            self._qp = ocp._qp_solver(solver, solver_options, ca.DM(self.H).sparsity())
+            self._qp = ocp.conic(solver, solver_options, ca.DM(self.H).sparsity())
             gm = ca.mtimes(ca.DM(self.G), s0m) + ca.DM(self.g0)
             if refs:
                 gm = gm + ca.mtimes(ca.DM(self.G_ref), ref_vec)
@@ -189,7 +189,7 @@ class CondensedQP(_InputBox):
             Gref = pre[10]
             self.K_pre, self.condition_number = K, _condition(Hn)
             Md = ca.DM(Mv)
-            self._qp = ocp._qp_solver(solver, solver_options, ca.DM(Hn).sparsity(), Md.sparsity())
+            self._qp = ocp.conic(solver, solver_options, ca.DM(Hn).sparsity(), Md.sparsity())
             gm = ca.mtimes(ca.DM(Gn), s0m) + ca.DM(gn0)
             if refs:
                 self.G_ref = Gref
@@ -248,7 +248,7 @@ class CondensedQP(_InputBox):
             ubx = ca.vertcat(ca.DM.ones(Lm) * np.inf, ca.DM(aug["ube"]))
             x0 = ca.DM.zeros(Lm + aug["ns"])
         Ha, A = ca.DM(aug["h"]), ca.DM(aug["a"])
-        self._qp = ocp._qp_solver(solver, solver_options, Ha.sparsity(), A.sparsity())
+        self._qp = ocp.conic(solver, solver_options, Ha.sparsity(), A.sparsity())
         sol = self._qp(h=Ha, g=aug["g"], a=A, lba=aug["lba"], uba=aug["uba"], lbx=lbx, ubx=ubx,
                        x0=x0)
         x = sol["x"]

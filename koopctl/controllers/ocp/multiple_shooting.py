@@ -59,7 +59,7 @@ class MultipleShooting(_InputBox):
         self.solver = solver
         self.bound_tol = float(bound_tol)
         n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
-        X = ocp._symbol
+        X = ocp.symbol_type
         Sv = [X.sym(f"s_{k}", n) for k in range(L + 1)]
         Wv = [X.sym(f"w_{k}", m) for k in range(L)]
         x = ca.vertcat(*[v for k in range(L) for v in (Sv[k], Wv[k])], Sv[L])

@@ -280,8 +280,18 @@ class OptimalControlProblem:
             )
         return terminal_dare(A, B, J.T @ self.Q @ J, self.R)
 
-    def _affine_data(self) -> dict[str, np.ndarray]:
-        """Constant Jacobians and offsets of an affine problem: f = A s + B w + f0, h = Jh s + h0, h_T = JT s + hT0."""
+    def affine_data(self) -> dict[str, np.ndarray]:
+        """Constant Jacobians and offsets of an affine problem, taken at s = 0, w = 0.
+
+        For f = A s + B w + f0, h = Jh s + h0 and h_T = JT s + hT0 (what :class:`CondensedQP`
+        condenses); for a problem that is not affine they are the Jacobians at the origin.
+
+        Returns
+        -------
+        dict
+            ``f0`` (n,), ``A`` (n, n), ``B`` (n, m), ``h0`` (p,), ``Jh`` (p, n), ``hT0`` (pT,),
+            ``JT`` (pT, n).
+        """
         s, w = self._s, self._w
         h, hT = self.cost_output(s), self.terminal_output(s)
         fun = ca.Function("affine", [s, w], [self._f_expr, ca.jacobian(self._f_expr, s),
@@ -299,9 +309,9 @@ class OptimalControlProblem:
         W (m, L) (columns = time) and, with ``reference=True``, the references of
         :meth:`reference_symbols`."""
         n, m, L = self.n_state, self.n_input, self.horizon
-        S = self._symbol.sym("S", n, L + 1)
-        W = self._symbol.sym("W", m, L)
-        refs = self.reference_symbols(self._symbol)
+        S = self.symbol_type.sym("S", n, L + 1)
+        W = self.symbol_type.sym("W", m, L)
+        refs = self.reference_symbols(self.symbol_type)
         J = 0
         for k in range(L):
             y = self.cost_output(S[:, k])
@@ -361,16 +371,30 @@ class OptimalControlProblem:
         use_calls(self, calls, {"dynamics": "_f_buf"})
 
     @property
-    def _symbol(self):
-        """MX when any of the user's Functions is an MX Function (kept whole: fast matrix ops), else SX."""
+    def stage_expression(self) -> tuple[Any, Any, Any]:
+        """One stage on SX symbols, read-only: ``(s, w, f)`` with s (n, 1), w (m, 1) and
+        f = dynamics(s, w) (n, 1), built once (the transcriptions that test or differentiate
+        the dynamics symbolically use it)."""
+        return self._s, self._w, self._f_expr
+
+    @property
+    def symbol_type(self):
+        """``casadi.MX`` when any of the user's Functions is an MX Function (kept whole: fast
+        matrix operations), else ``casadi.SX``: the symbols the transcriptions build in."""
         funs = (self.dynamics, self.cost_output, self.terminal_output)
         return ca.MX if any(f.is_a("MXFunction") for f in funs) else ca.SX
 
-    def _linearisations(self) -> dict[str, Any]:
-        """One stage's symbols s, w, f(s, w), h(s), h_T(s) (in :attr:`_symbol`) and the Functions
-        ``stage_linearisation`` (s, w) -> (f, ∂f/∂s, ∂f/∂w, h, ∂h/∂s) and
-        ``terminal_linearisation`` s -> (h_T, ∂h_T/∂s), shared by the RTI and the SQP."""
-        X = self._symbol
+    def linearisations(self) -> dict[str, Any]:
+        """One stage's symbols and its linearisation Functions, shared by the RTI and the SQP.
+
+        Returns
+        -------
+        dict
+            ``s``, ``w``, ``f`` = f(s, w), ``h`` = h(s), ``hT`` = h_T(s) (in
+            :attr:`symbol_type`) and ``functions`` = (``stage_linearisation`` (s, w) -> (f,
+            ∂f/∂s, ∂f/∂w, h, ∂h/∂s), ``terminal_linearisation`` s -> (h_T, ∂h_T/∂s)).
+        """
+        X = self.symbol_type
         s, w = X.sym("s", self.n_state), X.sym("w", self.n_input)
         f = self.dynamics(s, w)
         h = self.cost_output(s)
@@ -380,21 +404,23 @@ class OptimalControlProblem:
         linT = ca.Function("terminal_linearisation", [s], [hT, ca.jacobian(hT, s)])
         return {"s": s, "w": w, "f": f, "h": h, "hT": hT, "functions": (lin, linT)}
 
-    def _rti_data_function(self, shooting: str = "single") -> ca.Function:
+    def rti_data_function(self, shooting: str = "single") -> ca.Function:
         """Condensed Gauss–Newton QP of the problem linearised along (S_lin, W_lin).
 
         With δs_0 = s0 − s̄_0 and δs_{k+1} = A_k δs_k + B_k δw_k + d_k (d_k the gap
         f(s̄_k, w̄_k) − s̄_{k+1}), δS = c + Γ δW, and the objective is ½δWᵀHδW + gᵀδW + J0.
         The stage linearisations are one Function mapped over the horizon (in the symbol type
         of the user's Functions); the condensing is a separate MX Function of them
-        (:meth:`_condense_function`).
+        (:meth:`condense_function`). ``shooting="single"``: ``(s0, W_lin[, refs]) -> (S_base,
+        H, g, Gamma, c, J0)`` along the rollout of W_lin; ``"multiple"``: ``(s0, S_lin, W_lin[,
+        refs]) -> ...`` along a given state trajectory.
         """
         n, m, L = self.n_state, self.n_input, self.horizon
         p, pT = self.cost_output.size1_out(0), self.terminal_output.size1_out(0)
-        lin, linT = self._linearisations()["functions"]
+        lin, linT = self.linearisations()["functions"]
         lin_map = lin.map(L)
 
-        condense = self._condense_function(p, pT)
+        condense = self.condense_function(p, pT)
         s0m = ca.MX.sym("s0", n)
         Sm = ca.MX.sym("S_lin", n, L + 1)
         Wm = ca.MX.sym("W_lin", m, L)
@@ -418,7 +444,7 @@ class OptimalControlProblem:
             ca.Function("rti_qp_data", [s0m, Sm, Wm] + refs, [Sm] + list(out),
                         ["s0", "S_lin", "W_lin"] + names, ["S_base", "H", "g", "Gamma", "c", "J0"])
 
-    def _condense_function(self, p: int, pT: int, stage_weights: Optional[tuple[Any, Any]] = None
+    def condense_function(self, p: int, pT: int, stage_weights: Optional[tuple[Any, Any]] = None
                            ) -> ca.Function:
         """The condensing of the linearised problem, on MX (whole-matrix operations).
 
@@ -428,8 +454,8 @@ class OptimalControlProblem:
         ½δWᵀHδW + gᵀδW + J0. Γ is built stage by stage from its non-zero blocks only
         (Γ_{k+1} = A_k Γ_k with B_k appended: L²N²m/2 multiply-adds), then H = 2(YᵀQ̄Y +
         Γ_Lᵀ J_TᵀPJ_T Γ_L) + 2R̄ with Y the stacked output blocks J_k Γ_k. As MX this is a few
-        hundred dense matrix operations; the same algebra as a scalar SX graph had about 8e5
-        instructions for N = 24, L = 30 and took 10–20 ms to evaluate (1.5 ms at N = 16).
+        hundred dense matrix operations; the same algebra as a scalar SX graph grows with
+        L²N² scalar instructions and is far slower to build and evaluate.
         ``stage_weights`` = (Q, R) replaces the problem's stage weights (zeros: the terminal
         cost alone, for a general stage cost assembled elsewhere).
         """
@@ -481,8 +507,27 @@ class OptimalControlProblem:
             "condense", [s0, Sb, Wb, Fs, As, Bs, Hs, Js, hTs, JTs],
             [H, g, ca.vertcat(*Gams), ca.vertcat(*cs), J0])
 
-    def _qp_solver(self, solver: str, solver_options: Optional[dict[str, Any]], H_sp: ca.Sparsity,
-                   A_sp: Optional[ca.Sparsity] = None):
+    def conic(self, solver: str, solver_options: Optional[dict[str, Any]], H_sp: ca.Sparsity,
+              A_sp: Optional[ca.Sparsity] = None) -> ca.Function:
+        """A CasADi QP solver (``casadi.conic``) over the problem's L·m inputs.
+
+        Parameters
+        ----------
+        solver : str
+            A dense QP plugin of :func:`~koopctl.available_qp_solvers` (not the stage-wise
+            HPIPM/FATROP).
+        solver_options : dict or None
+            Merged over the plugin's defaults in ``QP_SOLVER_OPTIONS``; ``error_on_fail``
+            defaults to False (the transcriptions certify every answer).
+        H_sp, A_sp : casadi.Sparsity
+            Sparsity of the Hessian (v, v) and of the constraint rows (r, v); no rows when
+            ``A_sp`` is None.
+
+        Raises
+        ------
+        ValueError
+            An unknown, unavailable or stage-wise plugin.
+        """
         if not isinstance(solver, str) or not ca.has_conic(solver):
             raise ValueError(f"unknown or unavailable QP plugin {solver!r}; available here: "
                              f"{', '.join(available_qp_solvers())}")

@@ -79,7 +79,7 @@ class RealTimeIteration(_InputBox):
         self.kkt_tol = float(kkt_tol)
         self.shooting = shooting
         n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
-        data = ocp._rti_data_function(shooting)
+        data = ocp.rti_data_function(shooting)
         self._data = data
         self._init_input_box(ocp, variable_bounds)
 
@@ -95,14 +95,14 @@ class RealTimeIteration(_InputBox):
         wv = ca.vec(Wm)
         extra_out, extra_names = [], []
         if ocp.constraints is None:
-            self._qp = ocp._qp_solver(solver, solver_options, ca.Sparsity.dense(L * m, L * m))
+            self._qp = ocp.conic(solver, solver_options, ca.Sparsity.dense(L * m, L * m))
             sol = self._qp(h=Hm, g=gm, lbx=lb - wv, ubx=ub - wv, x0=ca.DM.zeros(L * m))
             dW = sol["x"]
             cost_model = J0m + 0.5 * ca.bilin(Hm, dW, dW) + ca.dot(gm, dW)
         else:
             step = _constrained_step(
                 ocp, Hm, gm, Gm, ca.vec(Sl) + cm, lb - wv, ub - wv, Sl,
-                lambda h_sp, a_sp: ocp._qp_solver(solver, solver_options, h_sp, a_sp))
+                lambda h_sp, a_sp: ocp.conic(solver, solver_options, h_sp, a_sp))
             self._qp, dW, resid = step["qp"], step["dW"], step["resid"]
             pen_qp, pen_lin = step["pen_qp"], step["pen_lin"]
             cost_model = J0m + 0.5 * ca.bilin(Hm, dW, dW) + ca.dot(gm, dW) + pen_qp

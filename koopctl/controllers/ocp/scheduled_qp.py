@@ -98,8 +98,7 @@ class ScheduledQP(_InputBox):
         if prestabilise not in ("auto", True, False):
             raise ValueError(f"prestabilise must be 'auto', True or False, got {prestabilise!r}")
         _refuse_stage_cost(ocp, "scheduled_qp")
-        s, w = ocp._s, ocp._w
-        f = ocp._f_expr
+        s, w, f = ocp.stage_expression
         Bs = ca.jacobian(f, w)
         f_free = ca.substitute(f, w, ca.DM.zeros(ocp.n_input))
         h, hT = ocp.cost_output(s), ocp.terminal_output(s)
@@ -216,7 +215,7 @@ class ScheduledQP(_InputBox):
                                           lb, ub)
             cost = 0.5 * ca.bilin(Hm, wv, wv) + ca.dot(gm, wv) + cm
         elif pre is None:
-            self._qp = ocp._qp_solver(solver, solver_options, ca.Sparsity.dense(Lm, Lm))
+            self._qp = ocp.conic(solver, solver_options, ca.Sparsity.dense(Lm, Lm))
             Hm, gm, cm, Bm = data(s0m, Sm, *refs_m)
             sol = self._qp(h=Hm, g=gm, lbx=lb, ubx=ub, x0=ca.vec(Wg))
             wv = sol["x"]
@@ -224,7 +223,7 @@ class ScheduledQP(_InputBox):
             cost = 0.5 * ca.bilin(Hm, wv, wv) + ca.dot(gm, wv) + cm
         else:
             dense = ca.Sparsity.dense(Lm, Lm)
-            self._qp = ocp._qp_solver(solver, solver_options, dense, dense)
+            self._qp = ocp.conic(solver, solver_options, dense, dense)
             Hm, gm, Mm, offm, Bm = pre(s0m, Sm)
             wv, resid = _prestabilised_answer_mx(self._qp, Hm, gm, Mm, offm, lb, ub)
             cost = 0  # the objective of the rollout below (its quadratic form in w cancels)
@@ -323,7 +322,7 @@ class ScheduledQP(_InputBox):
         fc = np.concatenate([con.GJ @ c[k] for k in range(1, L + 1)])
         b = ca.DM(np.tile(con.h0, L) - fc) - ca.mtimes(ca.DM(Fc), s0m)
         aug = augment_qp(con, Hm, gm, Ar, b, L)
-        self._qp = ocp._qp_solver(solver, solver_options, aug["h"].sparsity(), aug["a"].sparsity())
+        self._qp = ocp.conic(solver, solver_options, aug["h"].sparsity(), aug["a"].sparsity())
         lbx = ca.vertcat(lb, ca.DM(aug["lbe"]))
         ubx = ca.vertcat(ub, ca.DM(aug["ube"]))
         sol = self._qp(h=aug["h"], g=aug["g"], a=aug["a"], lba=aug["lba"], uba=aug["uba"],

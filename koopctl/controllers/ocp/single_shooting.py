@@ -60,7 +60,7 @@ class SingleShooting(_InputBox):
         self.solver = solver
         self.bound_tol = float(bound_tol)
         n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
-        X = ocp._symbol
+        X = ocp.symbol_type
         Wv = X.sym("W", m, L)
         s0 = X.sym("s0", n)
         refs = ocp.reference_symbols(X)
