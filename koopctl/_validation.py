@@ -5,6 +5,7 @@ builtins so that ``except ValueError`` in user code keeps working.
 """
 from __future__ import annotations
 
+import warnings
 from typing import Any, Optional
 
 import numpy as np
@@ -30,6 +31,8 @@ __all__ = [
     "check_psd",
     "check_positive_int",
     "check_no_kwargs",
+    "renamed_kwarg",
+    "deprecated_alias",
 ]
 
 
@@ -239,3 +242,42 @@ def check_no_kwargs(kwargs: dict, where: str) -> None:
     """Raise ``TypeError`` naming unknown keyword arguments."""
     if kwargs:
         raise TypeError(f"{where} got unexpected keyword argument(s): {', '.join(sorted(kwargs))}")
+
+
+# ----------------------------------------------------------------------------------- renamed names
+def renamed_kwarg(kwargs: dict, old: str, new: str, value: Any, default: Any, where: str,
+                  stacklevel: int = 3) -> Any:
+    """The value of argument ``new``, or of its old name ``old`` (popped from ``kwargs``) with a
+    :class:`DeprecationWarning`.
+
+    ``value`` is what the caller's ``new`` holds and ``default`` its default; the old name given
+    together with a non-default ``new`` is a ``TypeError``. The old names work for one release.
+    """
+    if old not in kwargs:
+        return value
+    old_value = kwargs.pop(old)
+    if value is not default:
+        raise TypeError(f"{where}: give {new}= only ({old}= is its old name), not both")
+    warnings.warn(f"{where}: {old}= is deprecated and will be removed in the next release; "
+                  f"use {new}= (same meaning)", DeprecationWarning, stacklevel=stacklevel)
+    return old_value
+
+
+def deprecated_alias(new: str, old: str, settable: bool = False) -> property:
+    """A property ``old`` that reads (and with ``settable`` writes) attribute ``new`` with a
+    :class:`DeprecationWarning`, for names renamed in this release."""
+
+    def _warn(obj: Any) -> None:
+        warnings.warn(f"{type(obj).__name__}.{old} is deprecated and will be removed in the next "
+                      f"release; use .{new} (same meaning)", DeprecationWarning, stacklevel=3)
+
+    def fget(self: Any) -> Any:
+        _warn(self)
+        return getattr(self, new)
+
+    def fset(self: Any, value: Any) -> None:
+        _warn(self)
+        setattr(self, new, value)
+
+    return property(fget, fset if settable else None,
+                    doc=f"Deprecated name of :attr:`{new}` (warns; removed in the next release).")

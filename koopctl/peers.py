@@ -147,7 +147,7 @@ class DoMPCController(Controller):
         self.ocp = ocp
         self._map = state_map
         self._u0 = np.zeros(m) if u0 is None else as_1d(u0, "u0", m)
-        lo, hi = ocp.input_bounds
+        lo, hi = ocp.bounds
         self.bounds_ = (self._u0 + lo, self._u0 + hi)
         opts = dict(nlpsol_opts or {})
         if qp_friendly:
@@ -209,7 +209,7 @@ class DoMPCController(Controller):
         self.last_success = bool(stats.get("success", False))
         self.last_status = str(stats.get("return_status", ""))
         self.last_iterations = int(stats.get("iter_count", -1))
-        lo, hi = self.ocp.input_bounds
+        lo, hi = self.ocp.bounds
         return self._u0 + np.clip(w, lo, hi)  # IPOPT's interior point: round-off at the bounds
 
     def objective(self) -> float:

@@ -100,7 +100,7 @@ def _feasible_swing_up(env, V: float, L: int, starts: int) -> dict:
     from koopctl.controllers import OptimalControlProblem
 
     ocp = OptimalControlProblem(env.true_dynamics(), L, env.Q, env.R, equilibrium=env.goal,
-                                input_bounds=env.action_bounds, terminal_weight=1e3 * np.eye(3),
+                                bounds=env.action_bounds, terminal=1e3 * np.eye(3),
                                 state_bounds=([-np.inf, -np.inf, -V], [np.inf, np.inf, V]),
                                 soft=None)
     ms = ocp.multiple_shooting(solver_options={"ipopt": {"max_iter": 3000}})

@@ -478,7 +478,7 @@ def qp_solvers(a, env, models) -> pd.DataFrame:
     v = ca.SX.sym("v", model.n_input_)
     f = ca.Function("f", [z, v], [fns["step_lifted"](z, v + ca.DM(model.u0_))])
     ocp = kc.OptimalControlProblem(f, a.horizon, model.C_.T @ env.Q @ model.C_, env.R,
-                                   input_bounds=(b[0] - model.u0_, b[1] - model.u0_))
+                                   bounds=(b[0] - model.u0_, b[1] - model.u0_))
     lift = fns["lift"]
     sparse = () if a.quick else ("hpipm", "fatrop", "osqp", "qpoases", "daqp")
     for p in sparse:

@@ -29,8 +29,8 @@ def _dynamics(H=None):
 
 def _ocp(state_bounds=BOUND, H=None, terminal="dare", **kw):
     return OptimalControlProblem(_dynamics(H), 15, np.diag([1.0, 0.1]), [[0.01]],
-                                 input_bounds=(-5, 5), state_bounds=state_bounds,
-                                 terminal_weight=terminal, **kw)
+                                 bounds=(-5, 5), state_bounds=state_bounds,
+                                 terminal=terminal, **kw)
 
 
 def _solve(ocp, name, s0):
@@ -154,8 +154,8 @@ def test_scheduled_rows_follow_the_schedule():
     Bf = B2 + H @ S0[:, None]
     s, w = ca.SX.sym("s", 2), ca.SX.sym("w", 1)
     f = ca.Function("f", [s, w], [ca.mtimes(ca.DM(A2), s) + ca.mtimes(ca.DM(Bf), w)])
-    lin = OptimalControlProblem(f, 15, np.diag([1.0, 0.1]), [[0.01]], input_bounds=(-5, 5),
-                                state_bounds=BOUND, terminal_weight=ocp.P)
+    lin = OptimalControlProblem(f, 15, np.diag([1.0, 0.1]), [[0.01]], bounds=(-5, 5),
+                                state_bounds=BOUND, terminal=ocp.P)
     np.testing.assert_allclose(sol.W, lin.condensed_qp().solve(S0).W, atol=1e-9)
 
 

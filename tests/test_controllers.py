@@ -133,7 +133,7 @@ def test_default_qp_solver_agrees_with_a_second_solver(models, second):
     Q, R = _weights(m)
     bounds = (m.u0_ - 0.5, m.u0_ + 0.5)
     default = LinearMPC(m, HORIZON, Q, R, bounds=bounds)
-    assert default.qp.solver == "daqp"
+    assert default.transcription.solver == "daqp"
     other = LinearMPC(m, HORIZON, Q, R, bounds=bounds, solver=second)
     for x in _states(m, 10, 0.6, seed=2):
         ud, uo = default(x), other(x)
@@ -241,7 +241,7 @@ def _lq_ocp(horizon=8, bounds=(-0.4, 0.4)):
     B = np.array([[0.005], [0.1]])
     s, w = ca.SX.sym("s", 2), ca.SX.sym("w", 1)
     f = ca.Function("f", [s, w], [ca.mtimes(ca.DM(A), s) + ca.mtimes(ca.DM(B), w)])
-    return OptimalControlProblem(f, horizon, np.diag([1.0, 0.1]), [[0.01]], input_bounds=bounds)
+    return OptimalControlProblem(f, horizon, np.diag([1.0, 0.1]), [[0.01]], bounds=bounds)
 
 
 @pytest.mark.parametrize("plugin", ["hpipm", "osqp", "ipopt"])
@@ -288,7 +288,7 @@ def _double_integrator_ocp(state_bounds=None):
     B = np.array([[0.005], [0.1]])
     s, w = ca.SX.sym("s", 2), ca.SX.sym("w", 1)
     f = ca.Function("f", [s, w], [ca.mtimes(ca.DM(A), s) + ca.mtimes(ca.DM(B), w)])
-    return OptimalControlProblem(f, 15, np.diag([1.0, 0.1]), [[0.01]], input_bounds=(-5, 5),
+    return OptimalControlProblem(f, 15, np.diag([1.0, 0.1]), [[0.01]], bounds=(-5, 5),
                                  state_bounds=state_bounds)
 
 
@@ -303,7 +303,7 @@ def test_multiple_shooting_respects_state_bounds():
 
 def test_the_formulation_takes_a_true_model(env):
     f = pendulum_dynamics(env.params)
-    ocp = OptimalControlProblem(f, 10, np.diag([1.0, 0.1]), [[0.001]], input_bounds=(-2, 2))
+    ocp = OptimalControlProblem(f, 10, np.diag([1.0, 0.1]), [[0.001]], bounds=(-2, 2))
     assert not ocp.is_linear_quadratic
     with pytest.raises(ValueError, match="linear"):
         ocp.condensed_qp()
@@ -448,7 +448,7 @@ def test_the_formulation_rejects_bad_pieces():
     with pytest.raises(ValueError, match="horizon"):
         OptimalControlProblem(f, 0, np.eye(2), [[1.0]])
     with pytest.raises(ValueError, match="lower bound"):
-        OptimalControlProblem(f, 5, np.eye(2), [[1.0]], input_bounds=(1, -1))
+        OptimalControlProblem(f, 5, np.eye(2), [[1.0]], bounds=(1, -1))
     g = ca.Function("g", [s, w], [0.5 * s + w + 1])
     with pytest.raises(ValueError, match="equilibrium"):
         OptimalControlProblem(g, 5, np.eye(2), [[1.0]])
@@ -609,12 +609,12 @@ def test_scheduled_qp_equals_the_multiple_shooting_rti_at_zero_input(bilinear, e
     """Two transcriptions of the same LTV problem: the scheduled QP and the RTI linearised at w = 0."""
     m = bilinear["rbf"]
     mpc = LinearMPC(m, 15, env.Q, env.R, env.action_bounds)
-    assert mpc.time_varying and isinstance(mpc.qp, kc.controllers.ScheduledQP)
+    assert mpc.time_varying and isinstance(mpc.transcription, kc.controllers.ScheduledQP)
     rti = mpc.ocp.real_time_iteration(shooting="multiple")
     rng = np.random.default_rng(0)
     z0 = m.lift(env.reset(seed=1))
     sched = z0 + 0.2 * rng.standard_normal((15, m.n_lift_))
-    a = mpc.qp.solve(z0, sched)
+    a = mpc.transcription.solve(z0, sched)
     b = rti.step(z0, np.zeros((15, 1)), np.vstack([sched, sched[-1]]))
     assert a.success and b.success
     np.testing.assert_allclose(a.W, b.W, atol=1e-8)
@@ -681,12 +681,12 @@ def test_bad_bilinear_requests_are_refused(bilinear, env):
     with pytest.raises(ValueError, match="prediction must be None or one of"):
         NonlinearMPC(m, 5, env.Q, env.R, prediction="both")
     f = pendulum_dynamics(env.params)
-    ocp = OptimalControlProblem(f, 5, np.eye(2), np.eye(1), terminal_weight="none")
+    ocp = OptimalControlProblem(f, 5, np.eye(2), np.eye(1), terminal="none")
     with pytest.raises(ValueError, match="scheduled_qp needs dynamics"):
         ocp.scheduled_qp()
     with pytest.raises(ValueError, match="condensed_qp needs affine dynamics"):
         OptimalControlProblem(m.form_.function(), 5, np.eye(m.n_lift_), np.eye(1),
-                              terminal_weight="none").condensed_qp()
+                              terminal="none").condensed_qp()
 
 
 def test_bilinear_linear_mpc_schedules_along_the_rollout_of_the_shifted_plan(bilinear, env):
@@ -699,13 +699,13 @@ def test_bilinear_linear_mpc_schedules_along_the_rollout_of_the_shifted_plan(bil
     z2 = m.lift(x2)
     shifted = np.vstack([U[1:], U[-1:]]) - m.u0_
     seen = {}
-    orig = mpc.qp.solve
+    orig = mpc.transcription.solve
 
     def spy(s0, sched, W_guess=None):
         seen["sched"], seen["W"] = np.array(sched), np.array(W_guess)
         return orig(s0, sched, W_guess)
 
-    mpc.qp.solve = spy
+    mpc.transcription.solve = spy
     mpc(x2)
     expect = np.vstack([z2, m.form_.rollout(z2, shifted[:-1])])  # z̄_0 = z0, then the rollout
     np.testing.assert_allclose(seen["sched"], expect, atol=1e-10)

@@ -58,7 +58,7 @@ def test_default_terminal_falls_back_to_the_stage_weight(unreachable_model):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         stage = LinearMPC(m, 8, Q, R, bounds=([-1.0], [1.0]), terminal="stage")
-    np.testing.assert_array_equal(ctrl.qp.H, stage.qp.H)
+    np.testing.assert_array_equal(ctrl.transcription.H, stage.transcription.H)
     x = np.array([0.2, -0.4])
     np.testing.assert_array_equal(ctrl(x), stage(x))
     assert ctrl.last_success
@@ -108,15 +108,15 @@ def test_no_failure_warning_on_the_shipped_pendulum_models(kind, path):
     assert (df["failure_rate"] <= 0.05).all()
     assert ctrl.n_calls_ == 60
     if kind == "LinearMPC":  # well conditioned: the QP the pendulum always had (bit for bit)
-        assert getattr(ctrl.qp, "K_pre", None) is None
-        assert not getattr(ctrl.qp, "prestabilised", False)
+        assert getattr(ctrl.transcription, "K_pre", None) is None
+        assert not getattr(ctrl.transcription, "prestabilised", False)
 
 
 def _unstable_ocp(lam=2.0, horizon=30):
     s, w = ca.SX.sym("s", 1), ca.SX.sym("w", 1)
     f = ca.Function("f", [s, w], [lam * s + w])
-    return OptimalControlProblem(f, horizon, np.eye(1), 0.1 * np.eye(1), terminal_weight="stage",
-                                 input_bounds=([-1.0], [1.0]))
+    return OptimalControlProblem(f, horizon, np.eye(1), 0.1 * np.eye(1), terminal="stage",
+                                 bounds=([-1.0], [1.0]))
 
 
 def test_prestabilised_condensed_qp_solves_what_daqp_could_not():
@@ -171,7 +171,7 @@ def test_compiled_prestabilised_linear_mpc_equals_the_interpreted_one(tmp_path, 
         kw = dict(bounds=([-1.0], [1.0]), terminal="stage")
         interp = LinearMPC(m, 40, np.eye(2), [[0.1]], **kw)
         comp = LinearMPC(m, 40, np.eye(2), [[0.1]], compile=True, **kw)
-    assert interp.qp.K_pre is not None and comp.compiled_
+    assert interp.transcription.K_pre is not None and comp.compiled_
     x = np.array([0.2, -0.3])
     for _ in range(6):
         u = interp(x)
@@ -184,8 +184,8 @@ def test_compiled_prestabilised_linear_mpc_equals_the_interpreted_one(tmp_path, 
 def _bilinear_ocp(lam, b=0.1, horizon=30):
     s, w = ca.SX.sym("s", 1), ca.SX.sym("w", 1)
     f = ca.Function("f", [s, w], [lam * s + w + b * w * s])  # bilinear: B(s) = 1 + b s
-    return OptimalControlProblem(f, horizon, np.eye(1), 0.1 * np.eye(1), terminal_weight="stage",
-                                 input_bounds=([-1.0], [1.0]))
+    return OptimalControlProblem(f, horizon, np.eye(1), 0.1 * np.eye(1), terminal="stage",
+                                 bounds=([-1.0], [1.0]))
 
 
 def test_scheduled_qp_warns_when_its_hessian_is_ill_conditioned():
@@ -216,8 +216,8 @@ def test_prestabilised_scheduled_qp_solves_what_daqp_could_not():
     for s0, sbar in ((0.3, 0.0), (-0.45, 0.2), (0.05, -1.0)):
         s, w = ca.SX.sym("s", 1), ca.SX.sym("w", 1)
         f = ca.Function("f", [s, w], [2.0 * s + (1 + 0.1 * sbar) * w])
-        lti = OptimalControlProblem(f, 30, np.eye(1), 0.1 * np.eye(1), terminal_weight="stage",
-                                    input_bounds=([-1.0], [1.0]))
+        lti = OptimalControlProblem(f, 30, np.eye(1), 0.1 * np.eye(1), terminal="stage",
+                                    bounds=([-1.0], [1.0]))
         truth = lti.multiple_shooting(solver="hpipm").solve([s0])
         assert truth.success
         sched = np.full((30, 1), sbar)

@@ -206,7 +206,7 @@ def test_default_horizon_follows_the_open_loop_conditioning(env, monkeypatch):
         class MPC:
             def __init__(self, model, L, Q, R, bounds):
                 self.L = L
-                self.qp = types.SimpleNamespace(condition_number=cond(L), prestabilised=pre(L))
+                self.transcription = types.SimpleNamespace(condition_number=cond(L), prestabilised=pre(L))
         return MPC
 
     limit = kc.controllers.ocp.CONDITION_LIMIT

@@ -13,8 +13,8 @@ A, B, f0 = rng.standard_normal((3, 3)) * 0.4, rng.standard_normal((3, 2)), rng.s
 def _ocp(symbol=ca.SX, L=4):
     s, w = symbol.sym("s", 3), symbol.sym("w", 2)
     f = ca.Function("f", [s, w], [ca.DM(A) @ s + ca.DM(B) @ w + ca.DM(f0)])
-    return kc.OptimalControlProblem(f, L, np.eye(3), np.eye(2), input_bounds=(-np.ones(2), np.ones(2)),
-                                    terminal_weight=np.eye(3))
+    return kc.OptimalControlProblem(f, L, np.eye(3), np.eye(2), bounds=(-np.ones(2), np.ones(2)),
+                                    terminal=np.eye(3))
 
 
 def test_affine_data_are_the_given_matrices():

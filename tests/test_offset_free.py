@@ -85,7 +85,7 @@ def _lq(bounds, horizon=8, bilinear=False):
     if bilinear:
         rhs = rhs + w * ca.mtimes(ca.DM([[0.0, 0.0], [0.05, 0.0]]), s)
     f = ca.Function("f", [s, w], [rhs])
-    return kc.OptimalControlProblem(f, horizon, np.diag([1.0, 0.1]), [[0.01]], input_bounds=bounds)
+    return kc.OptimalControlProblem(f, horizon, np.diag([1.0, 0.1]), [[0.01]], bounds=bounds)
 
 
 _TRANSCRIPTIONS = {
@@ -118,7 +118,7 @@ def test_set_input_bounds_equals_a_problem_built_with_those_bounds(name):
     ocp = _lq((-0.4, 0.4))
     tr = _TRANSCRIPTIONS[name](ocp, True)
     before = _solve(name, tr, ocp, s0)
-    tr.set_input_bounds(*moved)
+    tr.set_bounds(*moved)
     sol = _solve(name, tr, ocp, s0)
     assert ref.success and sol.success, (ref.status, sol.status)
     tol = 1e-5 if name in ("single", "multiple") else 1e-10
@@ -129,11 +129,11 @@ def test_set_input_bounds_equals_a_problem_built_with_those_bounds(name):
     fixed = _TRANSCRIPTIONS[name](ocp, False)
     np.testing.assert_allclose(_solve(name, fixed, ocp, s0).W, before.W, atol=tol)
     with pytest.raises(ValueError, match="variable_bounds=True"):
-        fixed.set_input_bounds(*moved)
+        fixed.set_bounds(*moved)
     with pytest.raises(ValueError, match="lower bound"):
-        tr.set_input_bounds([1.0], [0.0])
+        tr.set_bounds([1.0], [0.0])
     with pytest.raises(kc.ShapeError):
-        tr.set_input_bounds([0.0, 0.0], [1.0, 1.0])
+        tr.set_bounds([0.0, 0.0], [1.0, 1.0])
 
 
 # ------------------------------------------------------------------ offset_free on the MPCs

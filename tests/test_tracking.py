@@ -32,8 +32,8 @@ def bil():
 def _lq_problem(L=6, reference=True, terminal="dare", bounds=(-0.6, 0.4)):
     z, w = ca.SX.sym("z", 2), ca.SX.sym("w", 1)
     f = ca.Function("f", [z, w], [ca.mtimes(ca.DM(A), z) + ca.mtimes(ca.DM(B), w)])
-    return OptimalControlProblem(f, L, Q, R, terminal_weight=terminal,
-                                 input_bounds=([bounds[0]], [bounds[1]]), reference=reference)
+    return OptimalControlProblem(f, L, Q, R, terminal=terminal,
+                                 bounds=([bounds[0]], [bounds[1]]), reference=reference)
 
 
 def _random_reference(L, seed=0):
@@ -181,7 +181,7 @@ def _nonlinear_problem(L=5, stage_cost=True):
     y, v = ca.SX.sym("y", 2), ca.SX.sym("v", 1)
     ell = ca.Function("l", [y, v], [ca.atan2(y[1], 1 + y[0]) ** 2 + 0.3 * y[1] ** 4
                                     + 0.1 * v[0] ** 2 + 0.05 * ca.sin(y[0]) * v[0]])
-    return OptimalControlProblem(f, L, np.eye(2), [[0.1]], terminal_weight="stage",
+    return OptimalControlProblem(f, L, np.eye(2), [[0.1]], terminal="stage",
                                  stage_cost=ell if stage_cost else None)
 
 

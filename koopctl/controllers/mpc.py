@@ -6,7 +6,7 @@ from typing import Any, Optional, Union
 import casadi as ca
 import numpy as np
 
-from .._validation import ShapeError, SolverError, check_positive_int
+from .._validation import ShapeError, SolverError, check_positive_int, deprecated_alias
 from .base import (Controller, check_model, check_on_failure, input_bounds, model_functions,
                    state_weights)
 from .estimation import DisturbanceEstimator
@@ -90,8 +90,8 @@ class _PlanController(Controller):
         self.ocp = ocp
         self._u0 = u0.copy()
         self.on_failure = check_on_failure(on_failure)
-        self._v_lo, self._v_hi = ocp.input_bounds
-        self._v_box = ocp.input_bounds
+        self._v_lo, self._v_hi = ocp.bounds
+        self._v_box = ocp.bounds
         self._init_status()
         self._plan_S: Optional[np.ndarray] = None
         self._plan_W: Optional[np.ndarray] = None
@@ -128,7 +128,7 @@ class _PlanController(Controller):
         d = est.update(x, self._u_last)
         self._d = d
         self._v_lo, self._v_hi = self._v_box[0] + d, self._v_box[1] + d
-        self._box_owner.set_input_bounds(self._v_lo, self._v_hi)
+        self._box_owner.set_bounds(self._v_lo, self._v_hi)
         if est.prediction == self._of_prediction:
             return est.s_.copy()
         if est.prediction == "relift":  # a lifted OCP starts from the lift of the estimated state
@@ -647,9 +647,10 @@ class LinearMPC(_PlanController):
         With a reference: the last sample's references r(k .. k + L) and their targets.
     ocp : OptimalControlProblem
         The formulation (in z and v).
-    qp : CondensedQP or ScheduledQP
+    transcription : CondensedQP or ScheduledQP
         Its transcription: the condensed QP (linear model) or the scheduled linear
-        time-varying QP (bilinear model).
+        time-varying QP (bilinear model); the name NonlinearMPC uses too (``qp`` is its
+        deprecated name).
     bounds_ : tuple of ndarray
         ``(low, high)`` in u.
     plan_ : tuple of ndarray or None
@@ -725,20 +726,20 @@ class LinearMPC(_PlanController):
             if isinstance(terminal, str) and terminal == "stage":
                 terminal = Qlift
             ocp = OptimalControlProblem(_lifted_dynamics(self.model), horizon, Qs, Rs, cost_output=h,
-                                        terminal_weight=terminal, input_bounds=v_bounds,
+                                        terminal=terminal, bounds=v_bounds,
                                         reference=reference is not None, **con_kw)
             ref_output = "state"
         else:
             ocp = OptimalControlProblem(_lifted_dynamics(self.model), horizon, Qlift, Rs,
-                                        terminal_weight=terminal, input_bounds=v_bounds,
+                                        terminal=terminal, bounds=v_bounds,
                                         reference=reference is not None, **con_kw)
             ref_output = "lift"
         vb = {} if offset_free is False else {"variable_bounds": True}
         if self.time_varying:
-            self.qp = ocp.scheduled_qp(solver=solver, solver_options=solver_options, kkt_tol=kkt_tol,
+            self.transcription = ocp.scheduled_qp(solver=solver, solver_options=solver_options, kkt_tol=kkt_tol,
                                        **vb)
         else:
-            self.qp = ocp.condensed_qp(solver=solver, solver_options=solver_options, kkt_tol=kkt_tol,
+            self.transcription = ocp.condensed_qp(solver=solver, solver_options=solver_options, kkt_tol=kkt_tol,
                                        **vb)
         self._lift_f = model_functions(self.model)["lift"]
         self._lift = _Buffered(self._lift_f)
@@ -748,7 +749,7 @@ class LinearMPC(_PlanController):
             self._rollout_f = step.mapaccum(horizon - 1)
             self._rollout = _Buffered(self._rollout_f)
         self._setup_plan(ocp, u0, on_failure)
-        self._setup_offset_free(offset_free, "lifted", self.qp)
+        self._setup_offset_free(offset_free, "lifted", self.transcription)
         Qt = None if Q is None else state_weights(self.model, Q, R)[0]
         self._setup_reference(reference, "lifted", ref_output, Qt, target)
         if compile:
@@ -766,24 +767,24 @@ class LinearMPC(_PlanController):
         m, L = self.n_input, self.ocp.horizon
         prev = self._plan_W
         w_guess = np.zeros(L * m) if prev is None else np.concatenate((prev.ravel()[m:], prev[-1]))
-        w, ok, status, it, resid, _ = self.qp.solve_vec(z0, w_guess, *self.ocp.reference_args(ref))
+        w, ok, status, it, resid, _ = self.transcription.solve_vec(z0, w_guess, *self.ocp.reference_args(ref))
         self.last_iterations = it
         self.last_status = status
         self.last_kkt_residual = resid
         if ok:
-            np.minimum(np.maximum(w, self.qp.lbx, out=w), self.qp.ubx, out=w)  # round-off ≤ kkt_tol
+            np.minimum(np.maximum(w, self.transcription.lbx, out=w), self.transcription.ubx, out=w)  # round-off ≤ kkt_tol
             # the predicted states are computed only when the plan is read or shifted (about
             # an eighth of a sample's time otherwise, at N = 24, L = 30)
             self._plan_W, self._plan_S, self._plan_z0 = w.reshape(L, m), None, z0
             self.last_success = True
             if self.state_constraints_ is not None:
-                self.last_slack = self.qp.slack(z0, w)
+                self.last_slack = self.transcription.slack(z0, w)
             return self._applied(self._plan_W[0])
         return self._fallback(status, self._shifted())
 
     def _states(self) -> Optional[np.ndarray]:
         if self._plan_S is None and self._plan_W is not None:  # the condensed QP's plan
-            self._plan_S = self.qp.predict(self._plan_z0, self._plan_W.ravel())
+            self._plan_S = self.transcription.predict(self._plan_z0, self._plan_W.ravel())
         return self._plan_S
 
     def _control_ltv(self, z0: np.ndarray, ref: Optional[StageReference] = None) -> np.ndarray:
@@ -800,7 +801,7 @@ class LinearMPC(_PlanController):
         for i in range(n_solves):
             if i > 0:
                 sched, W_guess = self._schedule(z0, best.W), best.W
-            sol = self.qp.solve(z0, sched, W_guess, **_ref_kw(ref))
+            sol = self.transcription.solve(z0, sched, W_guess, **_ref_kw(ref))
             iters += max(sol.iterations, 0)
             if not sol.success:
                 break
@@ -824,10 +825,10 @@ class LinearMPC(_PlanController):
     # ------------------------------------------------------------------ protocol
     @property
     def _kkt_tol(self) -> float:
-        return self.qp.kkt_tol
+        return self.transcription.kkt_tol
 
     def _qp_label(self) -> str:
-        return f"{type(self.qp).__name__} ({self.qp.solver})"
+        return f"{type(self.transcription).__name__} ({self.transcription.solver})"
 
     def sample_functions(self) -> dict[str, SamplePart]:
         """Lift, dynamics, the schedule's rollout (bilinear), the QP and the fused sample."""
@@ -835,12 +836,12 @@ class LinearMPC(_PlanController):
                  "dynamics": SamplePart(self.ocp.sample_functions()["dynamics"])}
         if self._rollout_f is not None:
             parts["schedule rollout"] = SamplePart(self._rollout_f)
-        parts[self._qp_label()] = SamplePart(self.qp.sample_functions()["qp"], self.qp.solver)
+        parts[self._qp_label()] = SamplePart(self.transcription.sample_functions()["qp"], self.transcription.solver)
         try:
             self._check_steppable()
         except NotImplementedError:
             return parts
-        parts["fused sample"] = SamplePart(self._sample_function(), self.qp.solver)
+        parts["fused sample"] = SamplePart(self._sample_function(), self.transcription.solver)
         return parts
 
     def use_compiled(self, calls: dict[str, Any]) -> None:
@@ -848,17 +849,17 @@ class LinearMPC(_PlanController):
         if "dynamics" in calls:
             self.ocp.use_compiled({"dynamics": calls.pop("dynamics")})
         if self._qp_label() in calls:
-            self.qp.use_compiled({"qp": calls.pop(self._qp_label())})
+            self.transcription.use_compiled({"qp": calls.pop(self._qp_label())})
         use_calls(self, calls, {"lift": "_lift", "schedule rollout": "_rollout",
                                 "fused sample": "_fused"})
 
     def _sample_graph(self, x: ca.MX, Wl: ca.MX, refs: Any = ()) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX]:
         ocp = self.ocp
         L = ocp.horizon
-        lo, hi = ocp.input_bounds
+        lo, hi = ocp.bounds
         Wfb = _clip(Wl, lo, hi)
         z0 = self._lift_f(x)
-        qp = self.qp
+        qp = self.transcription
         qp_f = qp.sample_functions()["qp"]
         if not self.time_varying:
             W, g, r = qp_f(z0, Wl, *refs)
@@ -875,8 +876,10 @@ class LinearMPC(_PlanController):
             Wc = _clip(W, lo, hi)
         return ca.if_else(ok, Wc, Wfb), ok, r, S
 
+    qp = deprecated_alias("transcription", "qp")
+
     def __repr__(self) -> str:
-        return f"LinearMPC({self.model!r}, horizon={self.ocp.horizon}, solver={self.qp.solver!r})"
+        return f"LinearMPC({self.model!r}, horizon={self.ocp.horizon}, solver={self.transcription.solver!r})"
 
 
 class NonlinearMPC(_PlanController):
@@ -1231,13 +1234,13 @@ class NonlinearMPC(_PlanController):
                 terminal = "stage" if dare is None else terminal  # no DARE solution: warned
             if isinstance(terminal, str) and terminal == "dare":
                 self.P_ = dare.P
-                term_kw = dict(terminal_weight=self.P_, terminal_output=fns["lift"])
+                term_kw = dict(terminal=self.P_, terminal_output=fns["lift"])
             elif isinstance(terminal, str):
-                term_kw = dict(terminal_weight=terminal)
+                term_kw = dict(terminal=terminal)
             else:
-                term_kw = dict(terminal_weight=terminal, terminal_output=fns["lift"])
+                term_kw = dict(terminal=terminal, terminal_output=fns["lift"])
             ocp = OptimalControlProblem(f, horizon, Qs, Rs, cost_output=h, equilibrium=goal,
-                                        input_bounds=v_bounds, reference=reference is not None,
+                                        bounds=v_bounds, reference=reference is not None,
                                         stage_cost=ell, **term_kw, **con_kw)
         else:
             N = self.model.n_lift_
@@ -1249,11 +1252,11 @@ class NonlinearMPC(_PlanController):
                 terminal = "stage" if dare is None else terminal  # no DARE solution: warned
             if dare is not None:
                 self.P_ = dare.P
-                term_kw = dict(terminal_weight=self.P_)
+                term_kw = dict(terminal=self.P_)
             else:
-                term_kw = dict(terminal_weight=terminal)
+                term_kw = dict(terminal=terminal)
             ocp = OptimalControlProblem(_lifted_dynamics(self.model), horizon, Qs, Rs,
-                                        cost_output=h, input_bounds=v_bounds,
+                                        cost_output=h, bounds=v_bounds,
                                         reference=reference is not None, stage_cost=ell, **term_kw,
                                         **con_kw)
         vb = {} if offset_free is False else {"variable_bounds": True}
@@ -1440,7 +1443,7 @@ class NonlinearMPC(_PlanController):
         self._check_steppable()
         tr, ocp = self.transcription, self.ocp
         m, L = self.n_input, ocp.horizon
-        lo, hi = ocp.input_bounds
+        lo, hi = ocp.bounds
         Wfb = _clip(Wl, lo, hi)
         n_s = ocp.n_state
         s0 = self._lift_f(x) if self.prediction == "lifted" else x

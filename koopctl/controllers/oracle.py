@@ -204,17 +204,17 @@ class OracleMPC(_TrueModelPlan):
             # the DARE weight of the upright linearisation, applied to the wrapped output (whose
             # Jacobian upright is I): on the raw state a plan that goes over the top the other way
             # (θ → 2π) would pay (2π)²·P₁₁ at the end
-            P = OptimalControlProblem(f, horizon, Q, R, cost_output=h, terminal_weight="dare").P
-            term_kw = dict(terminal_weight=P, terminal_output=wrapped)
+            P = OptimalControlProblem(f, horizon, Q, R, cost_output=h, terminal="dare").P
+            term_kw = dict(terminal=P, terminal_output=wrapped)
         elif isinstance(terminal, str):
-            term_kw = dict(terminal_weight=terminal)
+            term_kw = dict(terminal=terminal)
         else:
-            term_kw = dict(terminal_weight=terminal, terminal_output=wrapped)
-        ocp = OptimalControlProblem(f, horizon, Q, R, cost_output=h, input_bounds=(low, high),
+            term_kw = dict(terminal=terminal, terminal_output=wrapped)
+        ocp = OptimalControlProblem(f, horizon, Q, R, cost_output=h, bounds=(low, high),
                                     **term_kw)
         self.transcription = ocp.multiple_shooting(solver=solver, solver_options=solver_options)
         # upright LQR gain, used only inside the swing-up guesses of the first sample
-        self._K = OptimalControlProblem(f, 1, Q, R, cost_output=h, terminal_weight="dare").dare.K
+        self._K = OptimalControlProblem(f, 1, Q, R, cost_output=h, terminal="dare").dare.K
         self._setup_plan(ocp, np.zeros(1), on_failure)
 
     @staticmethod
@@ -394,11 +394,11 @@ class TrueModelMPC(_TrueModelPlan):
         v = ca.SX.sym("v", m)
         fv = ca.Function("dynamics", [x, v], [f(x, v + ca.DM(u0))], ["x", "v"], ["x_next"])
         if isinstance(terminal, str):
-            term_kw = dict(terminal_weight=terminal)
+            term_kw = dict(terminal=terminal)
         else:
-            term_kw = dict(terminal_weight=terminal)
+            term_kw = dict(terminal=terminal)
         ocp = OptimalControlProblem(fv, horizon, Q, R, equilibrium=goal,
-                                    input_bounds=(self.bounds_[0] - u0, self.bounds_[1] - u0),
+                                    bounds=(self.bounds_[0] - u0, self.bounds_[1] - u0),
                                     **term_kw)
         if shooting == "multiple":
             self.transcription = ocp.multiple_shooting(solver=solver, solver_options=solver_options)

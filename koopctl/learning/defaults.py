@@ -79,7 +79,7 @@ def _default_controller(env) -> Callable[[Any], Any]:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", ConditioningWarning)
                 ctrl = LinearMPC(model, L, env.Q, env.R, env.action_bounds)
-            qp = ctrl.qp
+            qp = ctrl.transcription
             if qp.condition_number <= CONDITION_LIMIT and not getattr(qp, "prestabilised", False):
                 return ctrl
         return LinearMPC(model, _DEFAULT_HORIZONS[-1], env.Q, env.R, env.action_bounds)

@@ -42,7 +42,7 @@ class MultipleShooting(_InputBox):
         is rejected (interior-point solvers relax bounds by about 1e-8).
     variable_bounds : bool
         Take the input box as two more inputs ``lbw``, ``ubw`` (m, 1) of the built Functions so
-        that :meth:`set_input_bounds` moves it between solves (an offset-free MPC moves it by
+        that :meth:`set_bounds` moves it between solves (an offset-free MPC moves it by
         its disturbance estimate); default False: the problem's bounds built in, as before.
 
     Attributes
@@ -128,7 +128,7 @@ class MultipleShooting(_InputBox):
             raise ValueError(f"unknown or unavailable solver plugin {solver!r}")
         self._init_input_box(ocp, variable_bounds)
         box_in = []
-        lo, hi = ca.DM(ocp.input_bounds[0]), ca.DM(ocp.input_bounds[1])
+        lo, hi = ca.DM(ocp.bounds[0]), ca.DM(ocp.bounds[1])
         if self.variable_bounds:
             box_in = [ca.MX.sym("lbw", m), ca.MX.sym("ubw", m)]
             lo, hi = box_in

@@ -7,7 +7,8 @@ from typing import Any, Optional, Union
 import casadi as ca
 import numpy as np
 
-from ..._validation import ShapeError, as_1d, as_square, check_bounds, check_positive_int, check_psd
+from ..._validation import (ShapeError, as_1d, as_square, check_bounds, check_no_kwargs, check_positive_int,
+                           check_psd, deprecated_alias, renamed_kwarg)
 from ..constraints import DEFAULT_SOFT, StateConstraints, constraint_rows
 from .condensed_qp import CondensedQP
 from .multiple_shooting import MultipleShooting
@@ -39,7 +40,7 @@ class OptimalControlProblem:
         Input weight, symmetric positive definite.
     cost_output : casadi.Function, optional
         ``h(s) -> y`` (p, 1); default ``s − equilibrium``.
-    terminal_weight : {"dare", "stage", "none"} or array_like
+    terminal : {"dare", "stage", "none"} or array_like
         ``"dare"`` (default): P solves the DARE of f linearised at (equilibrium, 0) with state
         weight JᵀQJ, J = ∂h/∂s there, and h_T(s) = s − equilibrium (the infinite-horizon
         cost-to-go of the linearisation; needs f(equilibrium, 0) = equilibrium and a differentiable
@@ -48,9 +49,9 @@ class OptimalControlProblem:
         is then None. ``"stage"``: P = Q on h_T = h (the DKRC paper's terminal term). ``"none"``: no
         terminal cost. An array: P itself, applied to ``terminal_output``.
     terminal_output : casadi.Function, optional
-        ``h_T(s) -> y_T``; default ``s − equilibrium``. Only with an array ``terminal_weight``.
-    input_bounds : pair of array_like ((m,), (m,)), optional
-        ``(w_lo, w_hi)``; infinite entries leave a side free. Default unbounded.
+        ``h_T(s) -> y_T``; default ``s − equilibrium``. Only with an array ``terminal``.
+    bounds : pair of array_like ((m,), (m,)), optional
+        ``(w_lo, w_hi)`` on the inputs; infinite entries leave a side free. Default unbounded.
     state_bounds : pair of array_like ((q,), (q,)), optional
         Bounds lo ≤ c(s_k) ≤ hi on the constraint output at stages 1 .. L (±inf: no bound).
     equilibrium : array_like, (n,), optional
@@ -79,16 +80,20 @@ class OptimalControlProblem:
         :meth:`sequential_qp` assembles its derivatives; the condensed, scheduled and
         real-time-iteration QPs (Gauss–Newton, which needs a least-squares cost) refuse it.
         Excludes ``reference``.
+    **renamed
+        The old names ``terminal_weight`` (now ``terminal``) and ``input_bounds`` (now
+        ``bounds``) still work for one release, with a :class:`DeprecationWarning`.
 
     Attributes
     ----------
     n_state, n_input, horizon : int
     Q, R, P : ndarray
-    input_bounds : tuple of ndarray
+    bounds : tuple of ndarray
+        ``(w_lo, w_hi)``, each (m,) (``input_bounds``: its deprecated name).
     constraints : StateConstraints or None
         The state rows (see :mod:`koopctl.controllers.constraints`).
     dare : DareSolution or None
-        The DARE solution when ``terminal_weight="dare"``.
+        The DARE solution when ``terminal="dare"``.
     is_linear_quadratic : bool
         f is affine in (s, w) and h, h_T are affine in s, so the problem is a QP.
 
@@ -110,9 +115,9 @@ class OptimalControlProblem:
         Q: Any,
         R: Any,
         cost_output: Optional[ca.Function] = None,
-        terminal_weight: Union[str, Any] = "dare",
+        terminal: Union[str, Any] = "dare",
         terminal_output: Optional[ca.Function] = None,
-        input_bounds: Optional[tuple[Any, Any]] = None,
+        bounds: Optional[tuple[Any, Any]] = None,
         state_bounds: Optional[tuple[Any, Any]] = None,
         equilibrium: Any = None,
         state_constraints: Optional[tuple[Any, Any]] = None,
@@ -120,7 +125,12 @@ class OptimalControlProblem:
         soft: Optional[float] = DEFAULT_SOFT,
         reference: bool = False,
         stage_cost: Optional[ca.Function] = None,
+        **renamed: Any,
     ) -> None:
+        where = "OptimalControlProblem"
+        terminal = renamed_kwarg(renamed, "terminal_weight", "terminal", terminal, "dare", where)
+        bounds = renamed_kwarg(renamed, "input_bounds", "bounds", bounds, None, where)
+        check_no_kwargs(renamed, where)
         if not isinstance(dynamics, ca.Function):
             raise TypeError(f"dynamics must be a casadi.Function, got {type(dynamics).__name__}")
         if dynamics.n_in() != 2 or dynamics.n_out() != 1:
@@ -152,29 +162,30 @@ class OptimalControlProblem:
         p = self.cost_output.size1_out(0)
         self.Q = check_psd(as_square(Q, "Q", p), "Q")
         self.R = check_psd(as_square(R, "R", m), "R", definite=True)
-        if input_bounds is None:
-            self.input_bounds = (np.full(m, -np.inf), np.full(m, np.inf))
+        if bounds is None:
+            self.bounds = (np.full(m, -np.inf), np.full(m, np.inf))
         else:
-            self.input_bounds = check_bounds(input_bounds, m, "input_bounds")
+            self.bounds = check_bounds(bounds, m, "bounds")
         self.constraints = self._state_constraints(state_bounds, state_constraints,
                                                    constraint_output, soft)
         self.state_bounds = (None if state_bounds is None else
                              check_bounds(state_bounds, self._constraint_width, "state_bounds"))
 
         self.dare: Optional[DareSolution] = None
-        if isinstance(terminal_weight, str):
+        if isinstance(terminal, str):
             if terminal_output is not None:
-                raise ValueError("terminal_output is only used with an array terminal_weight")
-            if terminal_weight not in ("dare", "stage", "none"):
+                raise ValueError("terminal_output is only used with an array terminal weight "
+                                 "(terminal=P); drop it or give P")
+            if terminal not in ("dare", "stage", "none"):
                 raise ValueError(
-                    f"terminal_weight must be 'dare', 'stage', 'none' or a matrix, got {terminal_weight!r}"
+                    f"terminal must be 'dare', 'stage', 'none' or a matrix, got {terminal!r}"
                 )
-            if terminal_weight == "dare":
+            if terminal == "dare":
                 self.dare = self._dare()
             if self.dare is not None:
                 self.terminal_output = self._output(None, "terminal_output")
                 self.P = self.dare.P
-            elif terminal_weight in ("dare", "stage"):  # "dare" without a solution: warned
+            elif terminal in ("dare", "stage"):  # "dare" without a solution: warned
                 self.terminal_output = self.cost_output
                 self.P = self.Q.copy()
             else:
@@ -183,7 +194,7 @@ class OptimalControlProblem:
         else:
             self.terminal_output = self._output(terminal_output, "terminal_output")
             pT = self.terminal_output.size1_out(0)
-            self.P = check_psd(as_square(terminal_weight, "terminal_weight", pT), "terminal_weight")
+            self.P = check_psd(as_square(terminal, "terminal", pT), "terminal")
 
         self.reference = bool(reference)
         self.stage_cost = self._check_stage_cost(stage_cost, p, m)
@@ -196,6 +207,8 @@ class OptimalControlProblem:
             and ca.is_linear(self.cost_output(s), s)
             and ca.is_linear(self.terminal_output(s), s)
         )
+
+    input_bounds = deprecated_alias("bounds", "input_bounds")
 
     # ------------------------------------------------------------------ internals
     def _state_constraints(self, state_bounds, state_constraints, constraint_output, soft
@@ -275,8 +288,8 @@ class OptimalControlProblem:
         gap = np.abs(f0.ravel() - self.equilibrium).max()
         if gap > 1e-8 * max(1.0, np.abs(self.equilibrium).max()):
             raise ValueError(
-                f"terminal_weight='dare' needs an equilibrium: f(equilibrium, 0) differs from the "
-                f"equilibrium by {gap:.3g}; give equilibrium= or an explicit terminal_weight"
+                f"terminal='dare' needs an equilibrium: f(equilibrium, 0) differs from the "
+                f"equilibrium by {gap:.3g}; give equilibrium= or an explicit terminal weight (terminal=P)"
             )
         return terminal_dare(A, B, J.T @ self.Q @ J, self.R)
 

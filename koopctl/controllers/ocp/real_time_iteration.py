@@ -56,7 +56,7 @@ class RealTimeIteration(_InputBox):
     shooting : {"single", "multiple"}
     variable_bounds : bool
         Take the input box as two more inputs ``lbw``, ``ubw`` (m, 1) of the built Functions so
-        that :meth:`set_input_bounds` moves it between solves (an offset-free MPC moves it by
+        that :meth:`set_bounds` moves it between solves (an offset-free MPC moves it by
         its disturbance estimate); default False: the problem's bounds built in, as before.
 
     Attributes
@@ -246,7 +246,7 @@ class RealTimeIteration(_InputBox):
         armijo, min_step = 1e-4, 1.0 / 64   # step()'s defaults
         ocp = self.ocp
         n_s, m, L = ocp.n_state, ocp.n_input, ocp.horizon
-        lo, hi = ocp.input_bounds
+        lo, hi = ocp.bounds
         s0 = ca.MX.sym("s0", n_s)
         Wl = ca.MX.sym("W_lin", m, L)
         dW = ca.MX.sym("dW", L * m)

@@ -220,7 +220,7 @@ def solve_dare(A: Any, B: Any, Q: Any, R: Any, max_regularization: float = 1e-6,
     )
 
 
-def terminal_dare(A: Any, B: Any, Q: Any, R: Any, owner: str = "terminal_weight='dare'"
+def terminal_dare(A: Any, B: Any, Q: Any, R: Any, owner: str = "terminal='dare'"
                   ) -> Optional[DareSolution]:
     """The default terminal weight: the DARE solution, or None for the stage weight.
 

@@ -42,7 +42,7 @@ class SingleShooting(_InputBox):
         As for :class:`MultipleShooting`.
     variable_bounds : bool
         Take the input box as two more inputs ``lbw``, ``ubw`` (m, 1) of the built Functions so
-        that :meth:`set_input_bounds` moves it between solves (an offset-free MPC moves it by
+        that :meth:`set_bounds` moves it between solves (an offset-free MPC moves it by
         its disturbance estimate); default False: the problem's bounds built in, as before.
 
     Attributes

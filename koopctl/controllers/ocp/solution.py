@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING, Any
 import casadi as ca
 import numpy as np
 
-from ..._validation import ShapeError, check_bounds
+from ..._validation import ShapeError, check_bounds, deprecated_alias
 
 if TYPE_CHECKING:  # hints only: a transcription never imports the problem at run time
     from .problem import OptimalControlProblem
@@ -78,24 +78,25 @@ def _input_guess(W_guess: Any, ocp: "OptimalControlProblem") -> np.ndarray:
 class _InputBox:
     """The input box a transcription enforces, settable between solves (per-sample bounds).
 
-    Every transcription starts with the problem's ``input_bounds``. One built with
+    Every transcription starts with the problem's ``bounds``. One built with
     ``variable_bounds=True`` takes the box as two more inputs of its CasADi Functions
     (``lbw``, ``ubw``, (m, 1) each: the same box at every stage), so that
-    :meth:`set_input_bounds` can move it between samples without rebuilding (an offset-free MPC
+    :meth:`set_bounds` can move it between samples without rebuilding (an offset-free MPC
     moves it by its disturbance estimate). Built without (the default), its Functions are
-    unchanged and :meth:`set_input_bounds` raises.
+    unchanged and :meth:`set_bounds` raises. (``set_input_bounds`` is the deprecated name of
+    :meth:`set_bounds`.)
     """
 
     def _init_input_box(self, ocp: "OptimalControlProblem", variable_bounds: bool) -> None:
         self.variable_bounds = bool(variable_bounds)
         self._box_m, self._box_L = ocp.n_input, ocp.horizon
-        self._set_box(*ocp.input_bounds)
+        self._set_box(*ocp.bounds)
 
     def _set_box(self, lo: np.ndarray, hi: np.ndarray) -> None:
         self.input_box = (np.array(lo, dtype=float), np.array(hi, dtype=float))
         self.lbx, self.ubx = np.tile(self.input_box[0], self._box_L), np.tile(self.input_box[1], self._box_L)
 
-    def set_input_bounds(self, low: Any, high: Any) -> None:
+    def set_bounds(self, low: Any, high: Any) -> None:
         """Enforce ``low ≤ w_k ≤ high`` (each (m,)) at every stage from the next solve on.
 
         Raises
@@ -108,7 +109,9 @@ class _InputBox:
         if not self.variable_bounds:
             raise ValueError(f"{type(self).__name__} was built with fixed input bounds; build it with "
                              "variable_bounds=True to set them between solves")
-        self._set_box(*check_bounds((low, high), self._box_m, "input_bounds"))
+        self._set_box(*check_bounds((low, high), self._box_m, "bounds"))
+
+    set_input_bounds = deprecated_alias("set_bounds", "set_input_bounds")
 
     def _box_inputs(self) -> tuple[list, Any, Any]:
         """(extra Function inputs, lower, upper bound of vec(W) (L·m)): symbols or constants."""
@@ -128,7 +131,7 @@ def _check_input_bounds(W: np.ndarray, ocp: "OptimalControlProblem", ok: bool, s
                         bound_tol: float, box: Any = None) -> tuple[bool, str]:
     """Reject an NLP answer whose inputs leave the box (default the problem's) by more than
     ``bound_tol`` (relative)."""
-    lo, hi = ocp.input_bounds if box is None else box
+    lo, hi = ocp.bounds if box is None else box
     excess = float(max(0.0, np.max(lo - W), np.max(W - hi)))
     scale = 1.0 + np.max(np.abs(np.r_[lo, hi][np.isfinite(np.r_[lo, hi])]), initial=0.0)
     if ok and excess > bound_tol * scale:

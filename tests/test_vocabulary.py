@@ -1,0 +1,89 @@
+"""One vocabulary: ``bounds`` for inputs, ``terminal`` for the terminal weight, ``transcription``
+for a controller's solver object. Each old name still works for one release, warns with a
+DeprecationWarning, and gives the identical object or result as the new name."""
+import warnings
+
+import casadi as ca
+import numpy as np
+import pytest
+
+import koopctl as kc
+
+A = np.array([[1.0, 0.1], [0.0, 1.0]])
+B = np.array([[0.005], [0.1]])
+
+
+def _f():
+    s, w = ca.SX.sym("s", 2), ca.SX.sym("w", 1)
+    return ca.Function("f", [s, w], [ca.DM(A) @ s + ca.DM(B) @ w])
+
+
+def _quiet(fn, *a, **kw):
+    """Call with DeprecationWarnings turned into errors: the new names never warn."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)
+        return fn(*a, **kw)
+
+
+@pytest.mark.parametrize("old,new,value", [
+    ("input_bounds", "bounds", ([-0.5], [0.7])),
+    ("terminal_weight", "terminal", np.diag([3.0, 2.0])),
+    ("terminal_weight", "terminal", "stage"),
+])
+def test_problem_old_keyword_warns_and_equals_the_new_one(old, new, value):
+    f = _f()
+    ref = _quiet(kc.OptimalControlProblem, f, 8, np.eye(2), [[0.1]], **{new: value})
+    with pytest.warns(DeprecationWarning, match=f"{old}= is deprecated.*use {new}="):
+        dep = kc.OptimalControlProblem(f, 8, np.eye(2), [[0.1]], **{old: value})
+    np.testing.assert_array_equal(dep.P, ref.P)
+    for a, b in zip(dep.bounds, ref.bounds):
+        np.testing.assert_array_equal(a, b)
+    # the same QP and the same answer
+    x0 = np.array([1.0, -0.5])
+    np.testing.assert_array_equal(dep.condensed_qp().solve(x0).W, ref.condensed_qp().solve(x0).W)
+
+
+def test_problem_refuses_both_names_and_unknown_keywords():
+    with pytest.raises(TypeError, match="give bounds= only"):
+        kc.OptimalControlProblem(_f(), 5, np.eye(2), [[0.1]], bounds=(-1, 1), input_bounds=(-1, 1))
+    with pytest.raises(TypeError, match="unexpected keyword"):
+        kc.OptimalControlProblem(_f(), 5, np.eye(2), [[0.1]], input_bound=(-1, 1))
+
+
+def test_problem_bounds_attribute_and_its_old_name():
+    ocp = _quiet(kc.OptimalControlProblem, _f(), 5, np.eye(2), [[0.1]], bounds=([-0.5], [0.7]))
+    np.testing.assert_array_equal(ocp.bounds[0], [-0.5])
+    np.testing.assert_array_equal(ocp.bounds[1], [0.7])
+    with pytest.warns(DeprecationWarning, match="input_bounds is deprecated.*use .bounds"):
+        old = ocp.input_bounds
+    assert old is ocp.bounds
+
+
+def test_transcription_set_bounds_and_its_old_name():
+    ocp = _quiet(kc.OptimalControlProblem, _f(), 6, np.eye(2), [[0.1]], bounds=(-1, 1))
+    new, dep = (ocp.condensed_qp(variable_bounds=True) for _ in range(2))
+    _quiet(new.set_bounds, [-0.2], [0.3])
+    with pytest.warns(DeprecationWarning, match="set_input_bounds is deprecated"):
+        dep.set_input_bounds([-0.2], [0.3])
+    x0 = np.array([1.0, -0.5])
+    a, b = new.solve(x0).W, dep.solve(x0).W
+    np.testing.assert_array_equal(a, b)
+    assert a.min() >= -0.2 - 1e-9 and a.max() <= 0.3 + 1e-9
+
+
+@pytest.fixture(scope="module")
+def pendulum_model():
+    env = kc.make_env("Pendulum-v1")
+    data = kc.collect(env, episodes=6, steps=40, seed=0, progress=False)
+    return env, kc.KoopmanModel(kc.Polynomial(2)).fit(data, goal=env.goal)
+
+
+def test_linear_mpc_transcription_and_its_old_name(pendulum_model):
+    env, model = pendulum_model
+    ctrl = kc.LinearMPC(model, 6, env.Q, env.R, env.action_bounds)
+    assert isinstance(_quiet(lambda: ctrl.transcription), kc.controllers.CondensedQP)
+    with pytest.warns(DeprecationWarning, match="LinearMPC.qp is deprecated.*use .transcription"):
+        old = ctrl.qp
+    assert old is ctrl.transcription
+    nmpc = kc.NonlinearMPC(model, 6, env.Q, env.R, env.action_bounds)
+    assert nmpc.transcription is not None                    # the same name on both MPCs
