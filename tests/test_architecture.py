@@ -119,21 +119,6 @@ def test_koopctl_has_no_import_circle():
 #: (file, expression) pairs allowed to read another object's underscore attribute, each for a
 #: reason; shrink it, never grow it without one.
 ALLOWED = {
-    # the problem's internals used by its own transcriptions (one subpackage; the SQP is the
-    # sixth transcription): to become public once issue 18's constraint rows have landed there
-    ("controllers/ocp/condensed_qp.py", "ocp._affine_data"),
-    ("controllers/ocp/condensed_qp.py", "ocp._qp_solver"),
-    ("controllers/ocp/scheduled_qp.py", "ocp._qp_solver"),
-    ("controllers/ocp/scheduled_qp.py", "ocp._f_expr"),
-    ("controllers/ocp/scheduled_qp.py", "ocp._s"),
-    ("controllers/ocp/scheduled_qp.py", "ocp._w"),
-    ("controllers/ocp/real_time_iteration.py", "ocp._qp_solver"),
-    ("controllers/ocp/real_time_iteration.py", "ocp._rti_data_function"),
-    ("controllers/ocp/multiple_shooting.py", "ocp._symbol"),
-    ("controllers/ocp/single_shooting.py", "ocp._symbol"),
-    ("controllers/sqp.py", "ocp._qp_solver"),
-    ("controllers/sqp.py", "ocp._condense_function"),
-    ("controllers/sqp.py", "ocp._linearisations"),
     # a factory configuring the instance it builds (the registry makes presets; from_config
     # rebuilds a dictionary of its own registry)
     ("envs/registry.py", "preset._configure"),
@@ -142,11 +127,11 @@ ALLOWED = {
     ("dictionaries/base.py", "obj._set_arrays"),
     ("dictionaries/base.py", "obj._n_features"),
     # the rollout and the learner ask a preset for its start check and episode length: to become
-    # public preset hooks (learning.py is another helper's this session)
+    # public preset hooks (the learner's argument checks live in learning/loop.py)
     ("envs/episodes.py", "env._check_start"),
     ("envs/episodes.py", "env._episode_steps"),
-    ("learning.py", "env._check_start"),
-    ("learning.py", "env._episode_steps"),
+    ("learning/loop.py", "env._check_start"),
+    ("learning/loop.py", "env._episode_steps"),
     # the model's persistence checks that it is fitted
     ("io.py", "model._check_fitted"),
 }
@@ -191,7 +176,14 @@ def test_no_module_reads_another_objects_underscore_attributes():
     assert not stale, f"allow-list entries no longer needed (remove them): {stale}"
 
 
-@pytest.mark.parametrize("name", ["codegen.py"])
+CODEGEN = sorted(p.name for p in (PKG / "controllers" / "codegen").glob("*.py"))
+
+
+def test_codegen_is_the_split_package():
+    assert set(CODEGEN) >= {"__init__.py", "build.py", "plugins.py", "compiled.py", "export.py"}
+
+
+@pytest.mark.parametrize("name", CODEGEN)
 def test_codegen_reads_no_underscore_attribute_at_all(name):
     """codegen works through the public protocol only: not even an allow-listed read."""
-    assert underscore_reads(PKG / "controllers" / name) == []
+    assert underscore_reads(PKG / "controllers" / "codegen" / name) == []

@@ -7,7 +7,8 @@ from typing import Any, Optional, Union
 import casadi as ca
 import numpy as np
 
-from ..._validation import ShapeError, as_1d, as_square, check_bounds, check_positive_int, check_psd
+from ..._validation import (ShapeError, as_1d, as_square, check_bounds, check_no_kwargs, check_positive_int,
+                           check_psd, deprecated_alias, renamed_kwarg)
 from ..constraints import DEFAULT_SOFT, StateConstraints, constraint_rows
 from .condensed_qp import CondensedQP
 from .multiple_shooting import MultipleShooting
@@ -39,7 +40,7 @@ class OptimalControlProblem:
         Input weight, symmetric positive definite.
     cost_output : casadi.Function, optional
         ``h(s) -> y`` (p, 1); default ``s − equilibrium``.
-    terminal_weight : {"dare", "stage", "none"} or array_like
+    terminal : {"dare", "stage", "none"} or array_like
         ``"dare"`` (default): P solves the DARE of f linearised at (equilibrium, 0) with state
         weight JᵀQJ, J = ∂h/∂s there, and h_T(s) = s − equilibrium (the infinite-horizon
         cost-to-go of the linearisation; needs f(equilibrium, 0) = equilibrium and a differentiable
@@ -48,9 +49,9 @@ class OptimalControlProblem:
         is then None. ``"stage"``: P = Q on h_T = h (the DKRC paper's terminal term). ``"none"``: no
         terminal cost. An array: P itself, applied to ``terminal_output``.
     terminal_output : casadi.Function, optional
-        ``h_T(s) -> y_T``; default ``s − equilibrium``. Only with an array ``terminal_weight``.
-    input_bounds : pair of array_like ((m,), (m,)), optional
-        ``(w_lo, w_hi)``; infinite entries leave a side free. Default unbounded.
+        ``h_T(s) -> y_T``; default ``s − equilibrium``. Only with an array ``terminal``.
+    bounds : pair of array_like ((m,), (m,)), optional
+        ``(w_lo, w_hi)`` on the inputs; infinite entries leave a side free. Default unbounded.
     state_bounds : pair of array_like ((q,), (q,)), optional
         Bounds lo ≤ c(s_k) ≤ hi on the constraint output at stages 1 .. L (±inf: no bound).
     equilibrium : array_like, (n,), optional
@@ -79,16 +80,20 @@ class OptimalControlProblem:
         :meth:`sequential_qp` assembles its derivatives; the condensed, scheduled and
         real-time-iteration QPs (Gauss–Newton, which needs a least-squares cost) refuse it.
         Excludes ``reference``.
+    **renamed
+        The old names ``terminal_weight`` (now ``terminal``) and ``input_bounds`` (now
+        ``bounds``) still work for one release, with a :class:`DeprecationWarning`.
 
     Attributes
     ----------
     n_state, n_input, horizon : int
     Q, R, P : ndarray
-    input_bounds : tuple of ndarray
+    bounds : tuple of ndarray
+        ``(w_lo, w_hi)``, each (m,) (``input_bounds``: its deprecated name).
     constraints : StateConstraints or None
         The state rows (see :mod:`koopctl.controllers.constraints`).
     dare : DareSolution or None
-        The DARE solution when ``terminal_weight="dare"``.
+        The DARE solution when ``terminal="dare"``.
     is_linear_quadratic : bool
         f is affine in (s, w) and h, h_T are affine in s, so the problem is a QP.
 
@@ -110,9 +115,9 @@ class OptimalControlProblem:
         Q: Any,
         R: Any,
         cost_output: Optional[ca.Function] = None,
-        terminal_weight: Union[str, Any] = "dare",
+        terminal: Union[str, Any] = "dare",
         terminal_output: Optional[ca.Function] = None,
-        input_bounds: Optional[tuple[Any, Any]] = None,
+        bounds: Optional[tuple[Any, Any]] = None,
         state_bounds: Optional[tuple[Any, Any]] = None,
         equilibrium: Any = None,
         state_constraints: Optional[tuple[Any, Any]] = None,
@@ -120,7 +125,12 @@ class OptimalControlProblem:
         soft: Optional[float] = DEFAULT_SOFT,
         reference: bool = False,
         stage_cost: Optional[ca.Function] = None,
+        **renamed: Any,
     ) -> None:
+        where = "OptimalControlProblem"
+        terminal = renamed_kwarg(renamed, "terminal_weight", "terminal", terminal, "dare", where)
+        bounds = renamed_kwarg(renamed, "input_bounds", "bounds", bounds, None, where)
+        check_no_kwargs(renamed, where)
         if not isinstance(dynamics, ca.Function):
             raise TypeError(f"dynamics must be a casadi.Function, got {type(dynamics).__name__}")
         if dynamics.n_in() != 2 or dynamics.n_out() != 1:
@@ -152,29 +162,30 @@ class OptimalControlProblem:
         p = self.cost_output.size1_out(0)
         self.Q = check_psd(as_square(Q, "Q", p), "Q")
         self.R = check_psd(as_square(R, "R", m), "R", definite=True)
-        if input_bounds is None:
-            self.input_bounds = (np.full(m, -np.inf), np.full(m, np.inf))
+        if bounds is None:
+            self.bounds = (np.full(m, -np.inf), np.full(m, np.inf))
         else:
-            self.input_bounds = check_bounds(input_bounds, m, "input_bounds")
+            self.bounds = check_bounds(bounds, m, "bounds")
         self.constraints = self._state_constraints(state_bounds, state_constraints,
                                                    constraint_output, soft)
         self.state_bounds = (None if state_bounds is None else
                              check_bounds(state_bounds, self._constraint_width, "state_bounds"))
 
         self.dare: Optional[DareSolution] = None
-        if isinstance(terminal_weight, str):
+        if isinstance(terminal, str):
             if terminal_output is not None:
-                raise ValueError("terminal_output is only used with an array terminal_weight")
-            if terminal_weight not in ("dare", "stage", "none"):
+                raise ValueError("terminal_output is only used with an array terminal weight "
+                                 "(terminal=P); drop it or give P")
+            if terminal not in ("dare", "stage", "none"):
                 raise ValueError(
-                    f"terminal_weight must be 'dare', 'stage', 'none' or a matrix, got {terminal_weight!r}"
+                    f"terminal must be 'dare', 'stage', 'none' or a matrix, got {terminal!r}"
                 )
-            if terminal_weight == "dare":
+            if terminal == "dare":
                 self.dare = self._dare()
             if self.dare is not None:
                 self.terminal_output = self._output(None, "terminal_output")
                 self.P = self.dare.P
-            elif terminal_weight in ("dare", "stage"):  # "dare" without a solution: warned
+            elif terminal in ("dare", "stage"):  # "dare" without a solution: warned
                 self.terminal_output = self.cost_output
                 self.P = self.Q.copy()
             else:
@@ -183,7 +194,7 @@ class OptimalControlProblem:
         else:
             self.terminal_output = self._output(terminal_output, "terminal_output")
             pT = self.terminal_output.size1_out(0)
-            self.P = check_psd(as_square(terminal_weight, "terminal_weight", pT), "terminal_weight")
+            self.P = check_psd(as_square(terminal, "terminal", pT), "terminal")
 
         self.reference = bool(reference)
         self.stage_cost = self._check_stage_cost(stage_cost, p, m)
@@ -196,6 +207,8 @@ class OptimalControlProblem:
             and ca.is_linear(self.cost_output(s), s)
             and ca.is_linear(self.terminal_output(s), s)
         )
+
+    input_bounds = deprecated_alias("bounds", "input_bounds")
 
     # ------------------------------------------------------------------ internals
     def _state_constraints(self, state_bounds, state_constraints, constraint_output, soft
@@ -275,13 +288,23 @@ class OptimalControlProblem:
         gap = np.abs(f0.ravel() - self.equilibrium).max()
         if gap > 1e-8 * max(1.0, np.abs(self.equilibrium).max()):
             raise ValueError(
-                f"terminal_weight='dare' needs an equilibrium: f(equilibrium, 0) differs from the "
-                f"equilibrium by {gap:.3g}; give equilibrium= or an explicit terminal_weight"
+                f"terminal='dare' needs an equilibrium: f(equilibrium, 0) differs from the "
+                f"equilibrium by {gap:.3g}; give equilibrium= or an explicit terminal weight (terminal=P)"
             )
         return terminal_dare(A, B, J.T @ self.Q @ J, self.R)
 
-    def _affine_data(self) -> dict[str, np.ndarray]:
-        """Constant Jacobians and offsets of an affine problem: f = A s + B w + f0, h = Jh s + h0, h_T = JT s + hT0."""
+    def affine_data(self) -> dict[str, np.ndarray]:
+        """Constant Jacobians and offsets of an affine problem, taken at s = 0, w = 0.
+
+        For f = A s + B w + f0, h = Jh s + h0 and h_T = JT s + hT0 (what :class:`CondensedQP`
+        condenses); for a problem that is not affine they are the Jacobians at the origin.
+
+        Returns
+        -------
+        dict
+            ``f0`` (n,), ``A`` (n, n), ``B`` (n, m), ``h0`` (p,), ``Jh`` (p, n), ``hT0`` (pT,),
+            ``JT`` (pT, n).
+        """
         s, w = self._s, self._w
         h, hT = self.cost_output(s), self.terminal_output(s)
         fun = ca.Function("affine", [s, w], [self._f_expr, ca.jacobian(self._f_expr, s),
@@ -299,9 +322,9 @@ class OptimalControlProblem:
         W (m, L) (columns = time) and, with ``reference=True``, the references of
         :meth:`reference_symbols`."""
         n, m, L = self.n_state, self.n_input, self.horizon
-        S = self._symbol.sym("S", n, L + 1)
-        W = self._symbol.sym("W", m, L)
-        refs = self.reference_symbols(self._symbol)
+        S = self.symbol_type.sym("S", n, L + 1)
+        W = self.symbol_type.sym("W", m, L)
+        refs = self.reference_symbols(self.symbol_type)
         J = 0
         for k in range(L):
             y = self.cost_output(S[:, k])
@@ -361,16 +384,30 @@ class OptimalControlProblem:
         use_calls(self, calls, {"dynamics": "_f_buf"})
 
     @property
-    def _symbol(self):
-        """MX when any of the user's Functions is an MX Function (kept whole: fast matrix ops), else SX."""
+    def stage_expression(self) -> tuple[Any, Any, Any]:
+        """One stage on SX symbols, read-only: ``(s, w, f)`` with s (n, 1), w (m, 1) and
+        f = dynamics(s, w) (n, 1), built once (the transcriptions that test or differentiate
+        the dynamics symbolically use it)."""
+        return self._s, self._w, self._f_expr
+
+    @property
+    def symbol_type(self):
+        """``casadi.MX`` when any of the user's Functions is an MX Function (kept whole: fast
+        matrix operations), else ``casadi.SX``: the symbols the transcriptions build in."""
         funs = (self.dynamics, self.cost_output, self.terminal_output)
         return ca.MX if any(f.is_a("MXFunction") for f in funs) else ca.SX
 
-    def _linearisations(self) -> dict[str, Any]:
-        """One stage's symbols s, w, f(s, w), h(s), h_T(s) (in :attr:`_symbol`) and the Functions
-        ``stage_linearisation`` (s, w) -> (f, ∂f/∂s, ∂f/∂w, h, ∂h/∂s) and
-        ``terminal_linearisation`` s -> (h_T, ∂h_T/∂s), shared by the RTI and the SQP."""
-        X = self._symbol
+    def linearisations(self) -> dict[str, Any]:
+        """One stage's symbols and its linearisation Functions, shared by the RTI and the SQP.
+
+        Returns
+        -------
+        dict
+            ``s``, ``w``, ``f`` = f(s, w), ``h`` = h(s), ``hT`` = h_T(s) (in
+            :attr:`symbol_type`) and ``functions`` = (``stage_linearisation`` (s, w) -> (f,
+            ∂f/∂s, ∂f/∂w, h, ∂h/∂s), ``terminal_linearisation`` s -> (h_T, ∂h_T/∂s)).
+        """
+        X = self.symbol_type
         s, w = X.sym("s", self.n_state), X.sym("w", self.n_input)
         f = self.dynamics(s, w)
         h = self.cost_output(s)
@@ -380,21 +417,23 @@ class OptimalControlProblem:
         linT = ca.Function("terminal_linearisation", [s], [hT, ca.jacobian(hT, s)])
         return {"s": s, "w": w, "f": f, "h": h, "hT": hT, "functions": (lin, linT)}
 
-    def _rti_data_function(self, shooting: str = "single") -> ca.Function:
+    def rti_data_function(self, shooting: str = "single") -> ca.Function:
         """Condensed Gauss–Newton QP of the problem linearised along (S_lin, W_lin).
 
         With δs_0 = s0 − s̄_0 and δs_{k+1} = A_k δs_k + B_k δw_k + d_k (d_k the gap
         f(s̄_k, w̄_k) − s̄_{k+1}), δS = c + Γ δW, and the objective is ½δWᵀHδW + gᵀδW + J0.
         The stage linearisations are one Function mapped over the horizon (in the symbol type
         of the user's Functions); the condensing is a separate MX Function of them
-        (:meth:`_condense_function`).
+        (:meth:`condense_function`). ``shooting="single"``: ``(s0, W_lin[, refs]) -> (S_base,
+        H, g, Gamma, c, J0)`` along the rollout of W_lin; ``"multiple"``: ``(s0, S_lin, W_lin[,
+        refs]) -> ...`` along a given state trajectory.
         """
         n, m, L = self.n_state, self.n_input, self.horizon
         p, pT = self.cost_output.size1_out(0), self.terminal_output.size1_out(0)
-        lin, linT = self._linearisations()["functions"]
+        lin, linT = self.linearisations()["functions"]
         lin_map = lin.map(L)
 
-        condense = self._condense_function(p, pT)
+        condense = self.condense_function(p, pT)
         s0m = ca.MX.sym("s0", n)
         Sm = ca.MX.sym("S_lin", n, L + 1)
         Wm = ca.MX.sym("W_lin", m, L)
@@ -418,7 +457,7 @@ class OptimalControlProblem:
             ca.Function("rti_qp_data", [s0m, Sm, Wm] + refs, [Sm] + list(out),
                         ["s0", "S_lin", "W_lin"] + names, ["S_base", "H", "g", "Gamma", "c", "J0"])
 
-    def _condense_function(self, p: int, pT: int, stage_weights: Optional[tuple[Any, Any]] = None
+    def condense_function(self, p: int, pT: int, stage_weights: Optional[tuple[Any, Any]] = None
                            ) -> ca.Function:
         """The condensing of the linearised problem, on MX (whole-matrix operations).
 
@@ -428,8 +467,8 @@ class OptimalControlProblem:
         ½δWᵀHδW + gᵀδW + J0. Γ is built stage by stage from its non-zero blocks only
         (Γ_{k+1} = A_k Γ_k with B_k appended: L²N²m/2 multiply-adds), then H = 2(YᵀQ̄Y +
         Γ_Lᵀ J_TᵀPJ_T Γ_L) + 2R̄ with Y the stacked output blocks J_k Γ_k. As MX this is a few
-        hundred dense matrix operations; the same algebra as a scalar SX graph had about 8e5
-        instructions for N = 24, L = 30 and took 10–20 ms to evaluate (1.5 ms at N = 16).
+        hundred dense matrix operations; the same algebra as a scalar SX graph grows with
+        L²N² scalar instructions and is far slower to build and evaluate.
         ``stage_weights`` = (Q, R) replaces the problem's stage weights (zeros: the terminal
         cost alone, for a general stage cost assembled elsewhere).
         """
@@ -481,8 +520,27 @@ class OptimalControlProblem:
             "condense", [s0, Sb, Wb, Fs, As, Bs, Hs, Js, hTs, JTs],
             [H, g, ca.vertcat(*Gams), ca.vertcat(*cs), J0])
 
-    def _qp_solver(self, solver: str, solver_options: Optional[dict[str, Any]], H_sp: ca.Sparsity,
-                   A_sp: Optional[ca.Sparsity] = None):
+    def conic(self, solver: str, solver_options: Optional[dict[str, Any]], H_sp: ca.Sparsity,
+              A_sp: Optional[ca.Sparsity] = None) -> ca.Function:
+        """A CasADi QP solver (``casadi.conic``) over the problem's L·m inputs.
+
+        Parameters
+        ----------
+        solver : str
+            A dense QP plugin of :func:`~koopctl.available_qp_solvers` (not the stage-wise
+            HPIPM/FATROP).
+        solver_options : dict or None
+            Merged over the plugin's defaults in ``QP_SOLVER_OPTIONS``; ``error_on_fail``
+            defaults to False (the transcriptions certify every answer).
+        H_sp, A_sp : casadi.Sparsity
+            Sparsity of the Hessian (v, v) and of the constraint rows (r, v); no rows when
+            ``A_sp`` is None.
+
+        Raises
+        ------
+        ValueError
+            An unknown, unavailable or stage-wise plugin.
+        """
         if not isinstance(solver, str) or not ca.has_conic(solver):
             raise ValueError(f"unknown or unavailable QP plugin {solver!r}; available here: "
                              f"{', '.join(available_qp_solvers())}")
