@@ -2,7 +2,7 @@
 
 :func:`train_rl` trains DDPG, TD3 or SAC on an :class:`~koopctl.EnvPreset` with the RL Zoo's
 published hyperparameters and returns an :class:`RLPolicy`, a controller like every other in
-koopctl: ``u = policy(state)``, the input inside ``env.action_bounds``, ``reset()``, and the
+koopctl: ``u = policy(state)``, the input inside ``env.bounds``, ``reset()``, and the
 ``last_*`` attributes :func:`koopctl.evaluate` reads.
 
 Stable-Baselines3 (and with it torch) is needed to *train* only. The trained actor network is
@@ -14,7 +14,7 @@ training wall time, training episode returns, package versions) and ``actor.npz`
 This module never imports gymnasium: the training environment is ``env_preset.make()``, and the
 observation and action maps go through the preset, so the policy sees the preset state (for the
 pendulum, the observation itself) and acts in preset input coordinates bounded by
-``env_preset.action_bounds`` (which may be narrower than the env's action space).
+``env_preset.bounds`` (which may be narrower than the env's action space).
 
 Default hyperparameters (rl-baselines3-zoo, ``hyperparams/<algo>.yml``; its benchmark reports the
 mean ± std return of the trained deterministic agent):
@@ -375,7 +375,7 @@ def _vec_env(env_preset, sb3):
     """A one-env SB3 VecEnv over ``env_preset.make()`` that speaks preset states and inputs.
 
     Observations go through ``env_preset.observe`` (also the ``terminal_observation`` SB3 uses
-    to bootstrap at time limits), actions are preset inputs in ``env_preset.action_bounds``
+    to bootstrap at time limits), actions are preset inputs in ``env_preset.bounds``
     mapped by ``env_preset.to_action`` (a stateful map, such as the lander's engine modulator, is
     restarted with each episode through ``env_preset.reset_action_map``). The Monitor records the
     training episodes' returns.
@@ -385,7 +385,7 @@ def _vec_env(env_preset, sb3):
 
     raw = DummyVecEnv([lambda: Monitor(env_preset.make())])
     Box = type(raw.action_space)
-    low, high = env_preset.action_bounds
+    low, high = env_preset.bounds
     act_space = Box(low=low.astype(np.float32), high=high.astype(np.float32), dtype=np.float32)
     n = env_preset.n_state
     obs_space = Box(low=-np.inf, high=np.inf, shape=(n,), dtype=np.float32)
@@ -557,7 +557,7 @@ def train_rl(
     seed = check_positive_int(seed, "seed", minimum=0)
     if hyperparams is not None and not isinstance(hyperparams, dict):
         raise TypeError(f"hyperparams must be a dict, got {type(hyperparams).__name__}")
-    if not (callable(getattr(env_preset, "make", None)) and hasattr(env_preset, "action_bounds")):
+    if not (callable(getattr(env_preset, "make", None)) and hasattr(env_preset, "bounds")):
         raise TypeError(f"env_preset must be an EnvPreset (koopctl.make_env), got {type(env_preset).__name__}")
     sb3 = _sb3()
     import torch
@@ -604,9 +604,9 @@ def train_rl(
         "train_episode_returns": [round(float(r), 3) for r in monitor.get_episode_rewards()],
         "versions": {**package_versions(), "stable_baselines3": sb3.__version__},
     }
-    policy = RLPolicy(layers, env_preset.action_bounds, _jsonable(meta))
+    policy = RLPolicy(layers, env_preset.bounds, _jsonable(meta))
     policy.sb3_model = model
-    policy.checkpoints = [(k, RLPolicy(ls, env_preset.action_bounds,
+    policy.checkpoints = [(k, RLPolicy(ls, env_preset.bounds,
                                        _jsonable({**meta, "env_samples": k, "checkpoint": k})))
                           for k, ls in snaps]
     return policy

@@ -319,7 +319,7 @@ def _cmd_learn(args) -> int:
 
     env = kc.make_env(args.env)
     model = _learn_model(args, env.n_state)
-    Q, R, bounds, L = env.Q, env.R, env.action_bounds, args.horizon
+    Q, R, bounds, L = env.Q, env.R, env.bounds, args.horizon
     if args.controller == "mpc" and L is None:
         controller = None  # kc.learn's default: LinearMPC at the longest well-conditioned horizon
     else:
@@ -331,7 +331,7 @@ def _cmd_learn(args) -> int:
             def controller(m):
                 return kc.NonlinearMPC(m, L, Q, R, bounds)
         controller.__qualname__ = (f"{_CTRL_CLASS[args.controller]}(model, {L}, env.Q, env.R, "
-                                   "env.action_bounds)")
+                                   "env.bounds)")
     evaluation = {"reset": list(range(args.eval_reset))} if args.eval_reset > 0 else {}
     if "hanging" in env.starts and args.eval_hanging > 0:
         evaluation["hanging"] = list(range(args.eval_hanging))

@@ -102,8 +102,8 @@ def _fit(name, form, train, val, env, a):
 def _controller(kind, model, env, a):
     kw = dict(terminal=a.terminal)
     if kind == "LinearMPC":
-        return kc.LinearMPC(model, a.horizon, env.Q, env.R, env.action_bounds, **kw)
-    return kc.NonlinearMPC(model, a.horizon, env.Q, env.R, env.action_bounds, **kw)
+        return kc.LinearMPC(model, a.horizon, env.Q, env.R, env.bounds, **kw)
+    return kc.NonlinearMPC(model, a.horizon, env.Q, env.R, env.bounds, **kw)
 
 
 def _row(label, df, t_eval, **extra):
@@ -170,7 +170,7 @@ def main(argv=None) -> pd.DataFrame:
                     env, model=kc.KoopmanModel(kc.Polynomial(2 if a.quick else 3), form="bilinear",
                                                goal_width=a.learn_goal_width),
                     controller=lambda m: kc.NonlinearMPC(
-                        m, a.horizon, env.Q, env.R, env.action_bounds, terminal=a.terminal,
+                        m, a.horizon, env.Q, env.R, env.bounds, terminal=a.terminal,
                         prediction="relift"),
                     initial_episodes=10 if a.quick else 60, iterations=a.learn_iterations,
                     episodes_per_iteration=2 if a.quick else 10, steps=40 if a.quick else 100,

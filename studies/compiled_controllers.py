@@ -69,7 +69,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def make(kind: str, model, env, a, solver: str, compile: bool):
-    Q, R, b = env.Q, env.R, env.action_bounds
+    Q, R, b = env.Q, env.R, env.bounds
     if kind == "LQR":
         return kc.LQR(model, Q, R, b, compile=compile)
     if kind == "LinearMPC":

@@ -100,13 +100,13 @@ def _feasible_swing_up(env, V: float, L: int, starts: int) -> dict:
     from koopctl.controllers import OptimalControlProblem
 
     ocp = OptimalControlProblem(env.true_dynamics(), L, env.Q, env.R, equilibrium=env.goal,
-                                bounds=env.action_bounds, terminal=1e3 * np.eye(3),
+                                bounds=env.bounds, terminal=1e3 * np.eye(3),
                                 state_bounds=([-np.inf, -np.inf, -V], [np.inf, np.inf, V]),
                                 soft=None)
     ms = ocp.multiple_shooting(solver_options={"ipopt": {"max_iter": 3000}})
     x0 = np.array([-1.0, 0.0, 0.0])
     best = np.inf
-    hi = float(env.action_bounds[1][0])
+    hi = float(env.bounds[1][0])
     for k in range(starts):  # bang-bang pumping plans of different periods as initial guesses
         period = 1.5 + 0.5 * k
         W0 = hi * np.sign(np.sin(np.arange(L) * env.dt * 2 * np.pi / period + 0.1))[:, None]
@@ -121,7 +121,7 @@ def _feasible_swing_up(env, V: float, L: int, starts: int) -> dict:
 def velocity(a: argparse.Namespace) -> dict[str, pd.DataFrame]:
     env = kc.make_env("Pendulum-v1")
     model = kc.load(PENDULUM_MODEL)
-    Q, R, b = env.Q, env.R, env.action_bounds
+    Q, R, b = env.Q, env.R, env.bounds
     build = {
         "NonlinearMPC": lambda **kw: kc.NonlinearMPC(model, a.horizon, Q, R, b, **kw),
         "LinearMPC": lambda **kw: kc.LinearMPC(model, a.horizon, Q, R, b, **kw),
@@ -211,7 +211,7 @@ def _plot_traces(traces: dict, path: Path, dt: float, ylabel: str, title: str) -
 def lander(a: argparse.Namespace) -> dict[str, pd.DataFrame]:
     env = kc.make_env("LunarLanderContinuous-v3")
     model = kc.load(LANDER_MODEL)
-    Q, R, b = env.Q, env.R, env.action_bounds
+    Q, R, b = env.Q, env.R, env.bounds
     i_th = list(env.state_names).index("theta")
     lo, hi = np.full(env.n_state, -np.inf), np.full(env.n_state, np.inf)
     lo[i_th], hi[i_th] = -a.tilt, a.tilt
@@ -285,9 +285,9 @@ def tracking(a: argparse.Namespace) -> dict[str, pd.DataFrame]:
     horizons = {"NonlinearMPC": a.track_horizon, "LinearMPC": a.track_lmpc_horizon}
     build = {
         "NonlinearMPC": lambda: kc.NonlinearMPC(model, a.track_horizon, env.Q, env.R,
-                                                env.action_bounds, terminal="stage", reference=ref),
+                                                env.bounds, terminal="stage", reference=ref),
         "LinearMPC": lambda: kc.LinearMPC(model, a.track_lmpc_horizon, env.Q, env.R,
-                                          env.action_bounds, terminal="stage", reference=ref),
+                                          env.bounds, terminal="stage", reference=ref),
     }
     from tqdm.auto import tqdm
 
@@ -353,8 +353,8 @@ def stagecost(a: argparse.Namespace) -> dict[str, pd.DataFrame]:
     env = kc.make_env("Pendulum-v1")
     model = kc.load(PENDULUM_MODEL)
     build = {
-        "quadratic": lambda: kc.NonlinearMPC(model, a.horizon, env.Q, env.R, env.action_bounds),
-        "env": lambda: kc.NonlinearMPC(model, a.horizon, env.Q, env.R, env.action_bounds,
+        "quadratic": lambda: kc.NonlinearMPC(model, a.horizon, env.Q, env.R, env.bounds),
+        "env": lambda: kc.NonlinearMPC(model, a.horizon, env.Q, env.R, env.bounds,
                                        stage_cost=env.stage_cost()),
     }
     from tqdm.auto import tqdm

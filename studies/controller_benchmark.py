@@ -184,7 +184,7 @@ def goal_weighted(model, data, a, env, name):
         m = fitted[w] = kc.KoopmanModel(model.dictionary, u0=model.u0_, goal_width=w).fit(
             data, env.goal)
         try:
-            df = kc.evaluate(env, kc.LQR(m, env.Q, env.R, bounds=env.action_bounds),
+            df = kc.evaluate(env, kc.LQR(m, env.Q, env.R, bounds=env.bounds),
                              seeds=range(1000, 1000 + a.select_seeds), start="near_upright",
                              steps=a.steps, progress=False)
             scores.append({"goal_width": w, "success_rate": float(df["success"].mean()),
@@ -212,7 +212,7 @@ class LinearReference:
                                             [u[None, :] for u in U])
         self.model = kc.KoopmanModel(kc.Identity(), u0=np.zeros(1)).fit(data, np.zeros(2))
         Q = np.diag([env.Q[1, 1], env.Q[2, 2]])  # θ² ≈ (1 − cos θ)² + sin² θ near the top
-        b = env.action_bounds
+        b = env.bounds
         self.ctrl = (kc.LQR(self.model, Q, env.R, bounds=b) if kind == "LQR" else
                      kc.LinearMPC(self.model, a.horizon, Q, env.R, bounds=b))
         self.n_lift_ = 2
@@ -228,7 +228,7 @@ class LinearReference:
 
 
 def make_controller(kind: str, model, a, env, horizon=None, **kw):
-    b = env.action_bounds
+    b = env.bounds
     L = a.horizon if horizon is None else horizon
     if kind == "LQR":
         return kc.LQR(model, env.Q, env.R, bounds=b)
@@ -425,7 +425,7 @@ def qp_solvers(a, env, models) -> pd.DataFrame:
         return pd.DataFrame()
     name = "DKRC" if "DKRC" in models else linear[0]
     model = models[name]
-    b = env.action_bounds
+    b = env.bounds
     # state sequences: closed-loop trajectories of LinearMPC (qpOASES) from reset and
     # near-upright starts; every plugin then solves them in order (warm, as in closed loop), and
     # each answer is compared with qpOASES's from a cold start at the same state

@@ -86,7 +86,7 @@ def fit_row(model, data, env):
            "n_regressors": sv.size, "unstable_A": _n_unstable(A), "unstable_A_x": _n_unstable(Ax)}
     for gain in ("lifted", "auto"):
         try:
-            c = kc.LQR(model, env.Q, env.R, bounds=env.action_bounds, gain=gain)
+            c = kc.LQR(model, env.Q, env.R, bounds=env.bounds, gain=gain)
         except kc.SolverError as exc:
             row[f"{gain}_error"] = str(exc)[:120]
             continue
@@ -121,8 +121,8 @@ def main(argv=None):
         fits.append({**key, **fit_row(model, data, env)})
         for cname in a.controllers:
             try:
-                ctrl = (kc.LQR(model, env.Q, env.R, bounds=env.action_bounds) if cname == "LQR"
-                        else kc.LinearMPC(model, a.horizon, env.Q, env.R, env.action_bounds))
+                ctrl = (kc.LQR(model, env.Q, env.R, bounds=env.bounds) if cname == "LQR"
+                        else kc.LinearMPC(model, a.horizon, env.Q, env.R, env.bounds))
             except kc.SolverError as exc:
                 episodes.append({**key, "controller": cname, "error": str(exc)[:120]})
                 continue

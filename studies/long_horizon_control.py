@@ -84,7 +84,7 @@ def main(argv=None) -> pd.DataFrame:
     for folder, name, L, terminal in jobs:
         model = kc.load(folder)
         kw = {} if terminal is None else {"terminal": terminal}
-        ctrl = CONTROLLERS[name](model, L, env.Q, env.R, env.action_bounds, **kw)
+        ctrl = CONTROLLERS[name](model, L, env.Q, env.R, env.bounds, **kw)
         for start in a.starts:
             cpu = time.process_time()
             wall = time.perf_counter()

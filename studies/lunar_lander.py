@@ -166,7 +166,7 @@ def fit_models(env, data, u0, dkrc_model, edmd: bool = True) -> dict:
 # ---------------------------------------------------------------------------------- controllers
 def koopman_controllers(env, model, nmpc: bool) -> dict:
     """LQR, LinearMPC and (with ``nmpc``) NonlinearMPC of the table; touchdown is the preset's."""
-    Q, R, bounds = env.Q, env.R, env.action_bounds
+    Q, R, bounds = env.Q, env.R, env.bounds
     out = {"lqr": kc.LQR(model, Q, R, bounds),
            "mpc": kc.LinearMPC(model, MPC_HORIZON, Q, R, bounds, solver="daqp",
                                     terminal="dare")}
@@ -258,10 +258,10 @@ def parse(argv=None):
 
 SNIPPET_CONTROLLERS = {
     # exactly what the README shows: the preset's Q, R and bounds, library defaults otherwise
-    "LQR": lambda m, env: kc.LQR(m, env.Q, env.R, env.action_bounds),
-    "LinearMPC(30)": lambda m, env: kc.LinearMPC(m, 30, env.Q, env.R, env.action_bounds),
-    "NonlinearMPC(30)": lambda m, env: kc.NonlinearMPC(m, 30, env.Q, env.R, env.action_bounds),
-    "NonlinearMPC(20)": lambda m, env: kc.NonlinearMPC(m, 20, env.Q, env.R, env.action_bounds),
+    "LQR": lambda m, env: kc.LQR(m, env.Q, env.R, env.bounds),
+    "LinearMPC(30)": lambda m, env: kc.LinearMPC(m, 30, env.Q, env.R, env.bounds),
+    "NonlinearMPC(30)": lambda m, env: kc.NonlinearMPC(m, 30, env.Q, env.R, env.bounds),
+    "NonlinearMPC(20)": lambda m, env: kc.NonlinearMPC(m, 20, env.Q, env.R, env.bounds),
 }
 
 

@@ -43,11 +43,11 @@ def main(argv=None) -> pd.DataFrame:
     model = kc.KoopmanModel(kc.RBF(n_centers=centers, random_state=0), form=a.form).fit(
         train, goal=env.goal)
     print(f"{train}; model N = {model.n_lift_}, u0 = {np.round(model.u0_, 4).tolist()}, dt = {model.dt_}")
-    ctrls = {"LQR": kc.LQR(model, env.Q, env.R, env.action_bounds),
-             'LQR(gain="lifted")': kc.LQR(model, env.Q, env.R, env.action_bounds, gain="lifted"),
-             f"LinearMPC({horizon})": kc.LinearMPC(model, horizon, env.Q, env.R, env.action_bounds),
+    ctrls = {"LQR": kc.LQR(model, env.Q, env.R, env.bounds),
+             'LQR(gain="lifted")': kc.LQR(model, env.Q, env.R, env.bounds, gain="lifted"),
+             f"LinearMPC({horizon})": kc.LinearMPC(model, horizon, env.Q, env.R, env.bounds),
              f"NonlinearMPC({horizon})": kc.NonlinearMPC(model, horizon, env.Q, env.R,
-                                                         env.action_bounds)}
+                                                         env.bounds)}
     seeds = list(range(1000, 1000 + a.seeds))
     rows, eps, paths = [], [], {}
     zero, ztraj = kc.evaluate(env, lambda x: [0.0], seeds=seeds, steps=ev_steps, progress=False,

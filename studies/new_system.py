@@ -109,7 +109,7 @@ def collect_options(env, a) -> dict[str, kc.Dataset]:
                                           start="near_goal")
         first = out["near_goal" if near else "random"]
         dmd = kc.KoopmanModel(kc.Identity()).fit(first, goal=env.goal)
-        lqr = kc.LQR(dmd, env.Q, env.R, env.action_bounds)
+        lqr = kc.LQR(dmd, env.Q, env.R, env.bounds)
         out["controller"] = kc.collect(env, transitions=a.budget, steps=a.steps, seed=a.seed + 1,
                                        start="near_goal" if near else "reset", policy=lqr,
                                        ou_sigma=a.controller_sigma)
@@ -120,10 +120,10 @@ def collect_options(env, a) -> dict[str, kc.Dataset]:
 
 def _build(name: str, model, env, horizon: int):
     if name == "LQR":
-        return kc.LQR(model, env.Q, env.R, env.action_bounds)
+        return kc.LQR(model, env.Q, env.R, env.bounds)
     if name == "LinearMPC":
-        return kc.LinearMPC(model, horizon, env.Q, env.R, env.action_bounds)
-    return kc.NonlinearMPC(model, horizon, env.Q, env.R, env.action_bounds)
+        return kc.LinearMPC(model, horizon, env.Q, env.R, env.bounds)
+    return kc.NonlinearMPC(model, horizon, env.Q, env.R, env.bounds)
 
 
 def run_grid(env, data: kc.Dataset, a):

@@ -130,7 +130,7 @@ def main(argv=None):
     jobs = [(mn, env, m, s) for mn, env, m in models for s in solvers]
     for mname, env, model, sname in tqdm(jobs, desc="model × solver"):
         t0 = time.perf_counter()
-        ctrl = kc.NonlinearMPC(model, a.horizon, env.Q, env.R, bounds=env.action_bounds,
+        ctrl = kc.NonlinearMPC(model, a.horizon, env.Q, env.R, bounds=env.bounds,
                                terminal="stage", **SOLVERS[sname])
         build_s = time.perf_counter() - t0
         timed = _Timed(ctrl)

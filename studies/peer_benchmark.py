@@ -125,7 +125,7 @@ def _models(env, a):
 
 def _controllers(env, model, a) -> list[tuple[str, str, object]]:
     """(tool, controller label, controller) rows for one model; do-mpc solves NonlinearMPC's OCP."""
-    Q, R, b, L = env.Q, env.R, env.action_bounds, a.horizon
+    Q, R, b, L = env.Q, env.R, env.bounds, a.horizon
     kw = dict(terminal="stage")
     rows = []
     compiles = (False,) if a.no_compile else (False, True)

@@ -22,7 +22,7 @@ Methods, each run by ``koopctl.evaluate`` in the real gymnasium environment on t
   collected data);
 - the bilinear DKRC model ``models/pendulum_dkrc_bilinear`` (``--dkrc-bilinear-model``; N = 24,
   z⁺ = Az + Bv + vHz) with its default controllers at ``--bilinear-horizon`` (default 30):
-  ``NonlinearMPC(model, 30, env.Q, env.R, env.action_bounds)`` and ``LinearMPC`` (the same
+  ``NonlinearMPC(model, 30, env.Q, env.R, env.bounds)`` and ``LinearMPC`` (the same
   arguments; for a bilinear model it solves the QP along the model's rollout of its last plan),
   in the rows "DKRC bilinear + ..." (``--methods mpc`` / ``nmpc``; skipped when the folder has
   no model);
@@ -325,8 +325,8 @@ def build_methods(env, tag: str, a, rl_steps: int, dkrc_path: Path, dkrc_episode
         if label == "DKRC bilinear":
             records[label]["controllers"] = (
                 f"LinearMPC and NonlinearMPC(model, {a.bilinear_horizon}, env.Q, env.R, "
-                f"env.action_bounds), their defaults")
-        Q, R, bounds = env.Q, env.R, env.action_bounds
+                f"env.bounds), their defaults")
+        Q, R, bounds = env.Q, env.R, env.bounds
         if lander:  # studies/lunar_lander.py's controllers; the preset adds the touchdown phase
             built = {"lqr": kc.LQR(model, Q, R, bounds),
                      "mpc": kc.LinearMPC(model, LANDER_MPC_HORIZON, Q, R, bounds, solver="daqp",
@@ -427,7 +427,7 @@ def learner_evaluation(seeds: list[int]) -> dict[str, list[int]]:
 
 def _learners(env, tag: str, a) -> list[tuple[str, str, object, object]]:
     """(folder name, label, unfitted model, controller factory) of every closed-loop learner."""
-    Q, R, bounds = env.Q, env.R, env.action_bounds
+    Q, R, bounds = env.Q, env.R, env.bounds
     out = []
     if tag == "lander":  # the lander table's LinearMPC and the shipped model's recipe
         recipe = kc.load(a.lander_dkrc_model).meta_
@@ -436,7 +436,7 @@ def _learners(env, tag: str, a) -> list[tuple[str, str, object, object]]:
             return kc.LinearMPC(m, LANDER_MPC_HORIZON, Q, R, bounds, solver="daqp", terminal="dare")
 
         controller.__qualname__ = (f"LinearMPC(model, {LANDER_MPC_HORIZON}, env.Q, env.R, "
-                                   f"env.action_bounds, solver='daqp', terminal='dare')")
+                                   f"env.bounds, solver='daqp', terminal='dare')")
         for name in a.lander_learners:
             for s in a.learn_seeds:
                 if name == "dmd":
@@ -454,7 +454,7 @@ def _learners(env, tag: str, a) -> list[tuple[str, str, object, object]]:
     def controller(m):
         return kc.LinearMPC(m, 30, Q, R, bounds)
 
-    controller.__qualname__ = "LinearMPC(model, 30, env.Q, env.R, env.action_bounds)"
+    controller.__qualname__ = "LinearMPC(model, 30, env.Q, env.R, env.bounds)"
     for name in a.learners:
         for s in a.learn_seeds:
             if name == "edmd":

@@ -126,7 +126,7 @@ def test_same_seed_same_policy(tiny_policy):
 
 def test_actions_inside_preset_bounds():
     pytest.importorskip("stable_baselines3")
-    env = kc.make_env("Pendulum-v1", action_bounds=(-0.5, 1.0))
+    env = kc.make_env("Pendulum-v1", bounds=(-0.5, 1.0))
     pol = train_rl(env, "td3", steps=60, seed=1, hyperparams=TINY, progress=False)
     U = pol.act(_states(2000) * np.array([1.0, 1.0, 5.0]))
     assert U.min() >= -0.5 and U.max() <= 1.0

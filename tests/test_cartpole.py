@@ -28,8 +28,8 @@ def test_cartpole_preset_values(cartpole):
     np.testing.assert_array_equal(p.goal, [0.0, 0.0, 0.0, 1.0, 0.0])
     np.testing.assert_array_equal(p.Q, np.diag([1.0, 0.1, 1.0, 1.0, 0.1]))
     np.testing.assert_array_equal(p.R, [[0.01]])
-    np.testing.assert_array_equal(p.action_bounds[0], [-1.0])
-    np.testing.assert_array_equal(p.action_bounds[1], [1.0])
+    np.testing.assert_array_equal(p.bounds[0], [-1.0])
+    np.testing.assert_array_equal(p.bounds[1], [1.0])
     assert p.dt == pytest.approx(0.1)
     assert p.params == {"g": 9.82, "m_c": 0.5, "m_p": 0.5, "l": 0.6, "force_mag": 10.0,
                         "b": 0.1, "dt": 0.1, "x_threshold": 2.4}

@@ -35,7 +35,7 @@ def pendulum():
 
 
 def _make(kind, model, env, compile, horizon=6, **kw):
-    Q, R, b = env.Q, env.R, env.action_bounds
+    Q, R, b = env.Q, env.R, env.bounds
     if kind == "LQR":
         return kc.LQR(model, Q, R, b, compile=compile)
     cls = kc.LinearMPC if kind == "LinearMPC" else kc.NonlinearMPC

@@ -204,7 +204,7 @@ SPEED_BOUNDS = ([-np.inf, -np.inf, -SPEED], [np.inf, np.inf, SPEED])
 
 
 def _mpc(kind, model, env, **kw):
-    Q, R, b = env.Q, env.R, env.action_bounds
+    Q, R, b = env.Q, env.R, env.bounds
     if kind == "LinearMPC":
         return kc.LinearMPC(model, 30, Q, R, b, **kw)
     mode = {"NonlinearMPC": "rti", "NonlinearMPC-sqp": "sqp"}[kind]
@@ -343,11 +343,11 @@ def test_compiled_and_exported_steps_carry_the_rows(_cache, poly, env, tmp_path,
     model = poly[form]
     V = ([-np.inf, -np.inf, -1.0], [np.inf, np.inf, 1.0])   # binds on the way down from x0
     cls = kc.LinearMPC if kind == "LinearMPC" else kc.NonlinearMPC
-    interp = cls(model, 6, env.Q, env.R, env.action_bounds, state_bounds=V)
-    comp = cls(model, 6, env.Q, env.R, env.action_bounds, state_bounds=V, compile=True)
+    interp = cls(model, 6, env.Q, env.R, env.bounds, state_bounds=V)
+    comp = cls(model, 6, env.Q, env.R, env.bounds, state_bounds=V, compile=True)
     x0 = np.array([np.cos(2.0), np.sin(2.0), 0.5])
     X, U, plans, slacks = _closed_loop(interp, model, x0, 20)
-    free = cls(model, 6, env.Q, env.R, env.action_bounds)
+    free = cls(model, 6, env.Q, env.R, env.bounds)
     Xf, Uf, _, _ = _closed_loop(free, model, x0, 20)
     assert np.abs(U - Uf).max() > 1e-3                             # the rows change the inputs
     comp.reset()

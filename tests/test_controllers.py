@@ -209,7 +209,7 @@ def test_nonlinear_mpc_multiple_shooting_rti_equals_linear_mpc_for_dmd(models, e
 
 def test_nonlinear_mpc_rti_and_converged_agree_on_a_nonlinear_lift(models, env):
     m = models["rbf"]
-    bounds = env.action_bounds
+    bounds = env.bounds
     rti = NonlinearMPC(m, 10, env.Q, env.R, bounds=bounds, initial_iterations=50, tol=1e-9)
     ref = NonlinearMPC(m, 10, env.Q, env.R, bounds=bounds, mode="converged")
     x = np.array([np.cos(0.3), np.sin(0.3), 0.2])
@@ -221,13 +221,13 @@ def test_nonlinear_mpc_rti_and_converged_agree_on_a_nonlinear_lift(models, env):
 
 def test_nonlinear_mpc_failure_falls_back_to_the_shifted_plan(models, env):
     m = models["rbf"]
-    good = NonlinearMPC(m, 10, env.Q, env.R, bounds=env.action_bounds)
-    bad = NonlinearMPC(m, 10, env.Q, env.R, bounds=env.action_bounds,
+    good = NonlinearMPC(m, 10, env.Q, env.R, bounds=env.bounds)
+    bad = NonlinearMPC(m, 10, env.Q, env.R, bounds=env.bounds,
                        solver_options={"daqp": {"iter_limit": 1}})
     x = env.reset(seed=4)
     u = bad(x)
     assert not bad.last_success
-    np.testing.assert_allclose(u, np.clip(m.u0_, *env.action_bounds))
+    np.testing.assert_allclose(u, np.clip(m.u0_, *env.bounds))
     good(x)
     bad._plan_S, bad._plan_W = good._plan_S.copy(), good._plan_W.copy()
     u = bad(x)
@@ -364,7 +364,7 @@ def test_oracle_rejects_an_environment_that_is_not_the_pendulum():
 # ----------------------------------------------------------------------------------- the contract
 def _controllers(models, env):
     m = models["rbf"]
-    b = env.action_bounds
+    b = env.bounds
     return {
         "LQR": lambda: LQR(m, env.Q, env.R, bounds=b),
         "LinearMPC": lambda: LinearMPC(m, HORIZON, env.Q, env.R, bounds=b),
@@ -379,7 +379,7 @@ def _controllers(models, env):
                                   "OracleMPC"])
 def test_controller_protocol(models, env, kind):
     ctrl = _controllers(models, env)[kind]()
-    low, high = env.action_bounds
+    low, high = env.bounds
     for seed in range(2):
         ctrl.reset()
         x = env.reset(seed=seed)
@@ -402,7 +402,7 @@ def test_controller_protocol(models, env, kind):
 @pytest.mark.parametrize("cls", [LQR, LinearMPC, NonlinearMPC])
 def test_bad_requests_raise_clear_errors(models, env, cls):
     m = models["dmd"]
-    Q, R, b = env.Q, env.R, env.action_bounds
+    Q, R, b = env.Q, env.R, env.bounds
     extra = {} if cls is LQR else {"horizon": 5}
 
     def make(model=m, Q=Q, R=R, bounds=b, **kw):
@@ -608,7 +608,7 @@ def test_lqr_state_gain_of_a_state_lift_is_the_lifted_gain(models):
 def test_scheduled_qp_equals_the_multiple_shooting_rti_at_zero_input(bilinear, env):
     """Two transcriptions of the same LTV problem: the scheduled QP and the RTI linearised at w = 0."""
     m = bilinear["rbf"]
-    mpc = LinearMPC(m, 15, env.Q, env.R, env.action_bounds)
+    mpc = LinearMPC(m, 15, env.Q, env.R, env.bounds)
     assert mpc.time_varying and isinstance(mpc.transcription, kc.controllers.ScheduledQP)
     rti = mpc.ocp.real_time_iteration(shooting="multiple")
     rng = np.random.default_rng(0)
@@ -647,9 +647,9 @@ def test_bilinear_linear_mpc_of_a_linear_system_equals_linear_mpc(bilinear):
 
 def test_bilinear_nonlinear_mpc_rti_iterated_equals_the_converged_nlp(bilinear, env):
     m = bilinear["rbf"]
-    rti = NonlinearMPC(m, 10, env.Q, env.R, bounds=env.action_bounds, initial_iterations=400,
+    rti = NonlinearMPC(m, 10, env.Q, env.R, bounds=env.bounds, initial_iterations=400,
                        tol=1e-10)
-    ref = NonlinearMPC(m, 10, env.Q, env.R, bounds=env.action_bounds, mode="converged")
+    ref = NonlinearMPC(m, 10, env.Q, env.R, bounds=env.bounds, mode="converged")
     assert rti.prediction == ref.prediction == "lifted"
     x = np.array([np.cos(0.4), np.sin(0.4), -0.3])
     u_rti, u_ref = rti(x), ref(x)
@@ -691,7 +691,7 @@ def test_bad_bilinear_requests_are_refused(bilinear, env):
 
 def test_bilinear_linear_mpc_schedules_along_the_rollout_of_the_shifted_plan(bilinear, env):
     m = bilinear["rbf"]
-    mpc = LinearMPC(m, 12, env.Q, env.R, env.action_bounds)
+    mpc = LinearMPC(m, 12, env.Q, env.R, env.bounds)
     x = env.reset(seed=2)
     mpc(x)
     _, U = mpc.plan_
@@ -728,7 +728,7 @@ def test_oracle_with_the_preset_cost_minimises_the_koopman_controllers_cost(env)
 
 def test_timed_controller_records_each_call(models, env):
     m = models["dmd"]
-    inner = LQR(m, env.Q, env.R, env.action_bounds)
+    inner = LQR(m, env.Q, env.R, env.bounds)
     timed = kc.controllers.TimedController(inner)
     xs = [env.reset(seed=s) for s in range(3)]
     us = [timed(x) for x in xs]

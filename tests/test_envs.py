@@ -42,8 +42,8 @@ def test_pendulum_preset_values(pendulum):
     np.testing.assert_array_equal(p.goal, [1.0, 0.0, 0.0])
     np.testing.assert_array_equal(p.Q, np.diag([1.0, 1.0, 0.1]))
     np.testing.assert_array_equal(p.R, [[0.001]])
-    np.testing.assert_array_equal(p.action_bounds[0], [-2.0])
-    np.testing.assert_array_equal(p.action_bounds[1], [2.0])
+    np.testing.assert_array_equal(p.bounds[0], [-2.0])
+    np.testing.assert_array_equal(p.bounds[1], [2.0])
     assert p.dt == pytest.approx(0.05)
     assert (p.n_state, p.n_input, p.max_episode_steps) == (3, 1, 200)
     assert p.params == {"g": 10.0, "m": 1.0, "l": 1.0, "max_speed": 8.0, "max_torque": 2.0,
@@ -139,10 +139,10 @@ def test_gym_kwargs_pass_through_and_round_trip():
 
 def test_user_weights_override_and_are_validated():
     p = make_env("Pendulum-v1", Q=[2.0, 2.0, 0.5], R=0.1, goal=[1, 0, 0],
-                 action_bounds=([-1.0], [1.0]))
+                 bounds=([-1.0], [1.0]))
     np.testing.assert_array_equal(p.Q, np.diag([2.0, 2.0, 0.5]))
     np.testing.assert_array_equal(p.R, [[0.1]])
-    np.testing.assert_array_equal(p.action_bounds[1], [1.0])
+    np.testing.assert_array_equal(p.bounds[1], [1.0])
     p.close()
     with pytest.raises(ShapeError, match=r"\(3, 3\)"):
         make_env("Pendulum-v1", Q=np.eye(4))
@@ -151,7 +151,7 @@ def test_user_weights_override_and_are_validated():
     with pytest.raises(ValueError, match="positive definite"):
         make_env("Pendulum-v1", R=0.0)
     with pytest.raises(ValueError, match="outside the action space"):
-        make_env("Pendulum-v1", action_bounds=([-3.0], [3.0]))
+        make_env("Pendulum-v1", bounds=([-3.0], [3.0]))
 
 
 # ------------------------------------------------------------------ errors and generic envs
@@ -185,7 +185,7 @@ def test_generic_box_env_needs_goal_q_r():
         make_env("MountainCarContinuous-v0", goal=[0.45, 0.0], Q=[1.0, 1.0])
     p = make_env("MountainCarContinuous-v0", goal=[0.45, 0.0], Q=[1.0, 1.0], R=[0.1])
     assert (p.n_state, p.n_input, p.dt) == (2, 1, None)
-    np.testing.assert_array_equal(p.action_bounds[0], [-1.0])
+    np.testing.assert_array_equal(p.bounds[0], [-1.0])
     ref = gym.make("MountainCarContinuous-v0")
     obs, _ = ref.reset(seed=2)
     np.testing.assert_array_equal(p.reset(seed=2), obs.astype(np.float64))
@@ -340,8 +340,8 @@ def test_lander_preset_and_state_map(lander):
     np.testing.assert_array_equal(p.goal, np.zeros(6))
     # default action map "pdm": inputs are mean engine powers, main in [0, 1], side in [-1, 1]
     assert p.action_map == "pdm"
-    np.testing.assert_array_equal(p.action_bounds[0], [0.0, -1.0])
-    np.testing.assert_array_equal(p.action_bounds[1], [1.0, 1.0])
+    np.testing.assert_array_equal(p.bounds[0], [0.0, -1.0])
+    np.testing.assert_array_equal(p.bounds[1], [1.0, 1.0])
     ref = gym.make("LunarLander-v3", continuous=True)
     obs, _ = ref.reset(seed=11)
     x = p.reset(seed=11)
@@ -368,8 +368,8 @@ def test_lander_preset_and_state_map(lander):
 def test_lander_identity_action_map():
     pytest.importorskip("Box2D")
     p = make_env("LunarLanderContinuous-v3", action_map="identity")
-    np.testing.assert_array_equal(p.action_bounds[0], [-1.0, -1.0])
-    np.testing.assert_array_equal(p.action_bounds[1], [1.0, 1.0])
+    np.testing.assert_array_equal(p.bounds[0], [-1.0, -1.0])
+    np.testing.assert_array_equal(p.bounds[1], [1.0, 1.0])
     p.reset(seed=0)
     u = np.array([0.3, -0.2])
     np.testing.assert_array_equal(p.to_action(u), u)
@@ -512,7 +512,7 @@ def test_a_user_registered_env_and_preset_run_the_whole_path(double_integrator):
 
     P = solve_discrete_are(_A, _B, env.Q, env.R)
     K = np.linalg.solve(env.R + _B.T @ P @ _B, _B.T @ P @ _A)
-    lqr = kc.LQR(model, env.Q, env.R, env.action_bounds)
+    lqr = kc.LQR(model, env.Q, env.R, env.bounds)
     df = kc.evaluate(env, lqr, seeds=[3], start="near", progress=False)
     x = env.reset(seed=3, start="near")
     ret = 0.0
@@ -522,8 +522,8 @@ def test_a_user_registered_env_and_preset_run_the_whole_path(double_integrator):
         x = _A @ x + _B @ u
     assert df["return"].iloc[0] == pytest.approx(ret, rel=1e-6)
     assert df["success"].iloc[0] and df["phase_steps"].iloc[0] == 0
-    for ctrl in (kc.LinearMPC(model, 10, env.Q, env.R, env.action_bounds),
-                 kc.NonlinearMPC(model, 10, env.Q, env.R, env.action_bounds)):
+    for ctrl in (kc.LinearMPC(model, 10, env.Q, env.R, env.bounds),
+                 kc.NonlinearMPC(model, 10, env.Q, env.R, env.bounds)):
         df = kc.evaluate(env, ctrl, seeds=[3], start="near", progress=False)
         assert df["return"].iloc[0] == pytest.approx(ret, rel=1e-3)  # the bounds do not bind here
     # the phase replaces the input where it is active
@@ -554,9 +554,9 @@ def test_generic_path_mountain_car_end_to_end():
     data = kc.collect(env, episodes=4, steps=60, seed=0)
     model = kc.KoopmanModel(kc.RBF(n_centers=10, random_state=0)).fit(data, goal=env.goal)
     assert model.dt_ is None and model.n_lift_ == 12
-    for ctrl in (kc.LQR(model, env.Q, env.R, env.action_bounds),
-                 kc.LinearMPC(model, 5, env.Q, env.R, env.action_bounds),
-                 kc.NonlinearMPC(model, 5, env.Q, env.R, env.action_bounds)):
+    for ctrl in (kc.LQR(model, env.Q, env.R, env.bounds),
+                 kc.LinearMPC(model, 5, env.Q, env.R, env.bounds),
+                 kc.NonlinearMPC(model, 5, env.Q, env.R, env.bounds)):
         df, tr = kc.evaluate(env, ctrl, seeds=[0], steps=20, progress=False,
                              return_trajectories=True)
         assert df["steps"].iloc[0] == 20 and df["bound_violations"].iloc[0] == 0

@@ -145,7 +145,7 @@ def test_a_new_preset_through_register_preset():
 def test_a_new_controller_runs_in_evaluate_with_the_riccati_gain(pendulum):
     env, data = pendulum
     model = kc.KoopmanModel(kc.Polynomial(2)).fit(data, goal=env.goal)
-    ctrl = StateLQR(model, env.Q, env.R, env.action_bounds)
+    ctrl = StateLQR(model, env.Q, env.R, env.bounds)
     A, B = model.state_linearisation()
     P = scipy.linalg.solve_discrete_are(A, B, env.Q, env.R)             # a second implementation
     K = np.linalg.solve(env.R + B.T @ P @ B, B.T @ P @ A)

@@ -103,7 +103,7 @@ def test_no_failure_warning_on_the_shipped_pendulum_models(kind, path):
     with warnings.catch_warnings():
         warnings.simplefilter("error", kc.KoopctlWarning)
         cls = LinearMPC if kind == "LinearMPC" else NonlinearMPC
-        ctrl = cls(model, 30, env.Q, env.R, bounds=env.action_bounds)
+        ctrl = cls(model, 30, env.Q, env.R, bounds=env.bounds)
         df = kc.evaluate(env, ctrl, seeds=[0, 1], steps=60, progress=False)
     assert (df["failure_rate"] <= 0.05).all()
     assert ctrl.n_calls_ == 60

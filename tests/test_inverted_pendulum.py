@@ -63,8 +63,8 @@ def test_preset_values_and_state_is_the_observation(ip):
     np.testing.assert_array_equal(ip.goal, np.zeros(4))
     np.testing.assert_allclose(ip.Q, np.diag([1.0, 25.0, 1.0, 1.0]))  # Bryson: 1/0.2² on θ
     np.testing.assert_allclose(ip.R, [[1.0 / 9.0]])
-    np.testing.assert_array_equal(ip.action_bounds[0], [-3.0])
-    np.testing.assert_array_equal(ip.action_bounds[1], [3.0])
+    np.testing.assert_array_equal(ip.bounds[0], [-3.0])
+    np.testing.assert_array_equal(ip.bounds[1], [3.0])
     ref = gym.make(IP)
     assert ip.dt == pytest.approx(ref.unwrapped.model.opt.timestep * ref.unwrapped.frame_skip)
     assert ip.max_episode_steps == 1000 and ip.state_names == ["x", "theta", "x_dot", "theta_dot"]
@@ -218,7 +218,7 @@ def test_controller_plus_noise_reproduces_and_resets(ip):
     ctrl_u = np.clip(-(a.states[0][:-1] @ K.T), -3.0, 3.0)
     assert 0.0 < np.abs(a.inputs[0] - ctrl_u).max() and np.abs(a.inputs[0] - ctrl_u).mean() < 1.0
     # a koopctl Controller is taken as ctrl(x) as well
-    lqr = kc.LQR(kc.KoopmanModel(kc.Identity()).fit(a, goal=ip.goal), ip.Q, ip.R, ip.action_bounds)
+    lqr = kc.LQR(kc.KoopmanModel(kc.Identity()).fit(a, goal=ip.goal), ip.Q, ip.R, ip.bounds)
     d = collect(ip, transitions=200, steps=100, seed=0, policy=lqr, ou_sigma=0.1)
     assert d.meta["policy"] == "controller:LQR" and d.meta["terminated_episodes"] == 0
 

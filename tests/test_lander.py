@@ -213,11 +213,11 @@ def test_rollout_applies_the_phase_and_calls_the_policy_every_step(lander):
     low = on["states"][:-1, 1] <= lander.touchdown_y
     assert 0 < low.sum() < T and [p == "touchdown" for p in on["phases"]] == low.tolist()
     np.testing.assert_array_equal(on["inputs"][low], 0.0)
-    np.testing.assert_array_equal(on["inputs"][~low], np.clip(on["raw_inputs"][~low], *lander.action_bounds))
+    np.testing.assert_array_equal(on["inputs"][~low], np.clip(on["raw_inputs"][~low], *lander.bounds))
     assert np.abs(on["raw_inputs"][low]).max() > 0  # what the pilot asked for there was replaced
     off = kc.rollout(lander, pilot, seed=0, phases=False)
     assert not any(off["phases"])
-    np.testing.assert_array_equal(off["inputs"], np.clip(off["raw_inputs"], *lander.action_bounds))
+    np.testing.assert_array_equal(off["inputs"], np.clip(off["raw_inputs"], *lander.bounds))
     # no phases for a preset built with phases=()
     bare = kc.make_env("LunarLanderContinuous-v3", phases=())
     assert bare.phases == () and "phases" not in bare.to_dict()
@@ -235,7 +235,7 @@ def _dmd(lander):
 
 def test_controllers_never_leave_the_action_space(lander):
     model = _dmd(lander)
-    Q, R, b = lander.Q, lander.R, lander.action_bounds
+    Q, R, b = lander.Q, lander.R, lander.bounds
     ctrls = {"lqr": kc.LQR(model, Q, R, b), "mpc": kc.LinearMPC(model, 30, Q, R, b),
              "heuristic": kc.envs.HeuristicPilot(lander), "random": kc.envs.RandomPilot(lander)}
     low, high = b
@@ -255,7 +255,7 @@ def test_controllers_never_leave_the_action_space(lander):
 def test_the_library_alone_lands_the_lander(lander):
     """The README snippet: shipped model, LinearMPC with the preset's weights; touchdown lands it."""
     model = kc.load(Path(__file__).resolve().parents[1] / "models" / "lander_dkrc")
-    mpc = kc.LinearMPC(model, 30, lander.Q, lander.R, lander.action_bounds)
+    mpc = kc.LinearMPC(model, 30, lander.Q, lander.R, lander.bounds)
     df = kc.evaluate(lander, mpc, seeds=[2000], progress=False)
     assert df["success"].iloc[0] and df["return"].iloc[0] > 200 and df["phase_steps"].iloc[0] > 0
     # without the touchdown phase the same controller hovers over the pad until the time limit

@@ -22,7 +22,7 @@ def env():
 
 
 def _ctrl(env):
-    return lambda m: kc.LinearMPC(m, 5, env.Q, env.R, env.action_bounds)
+    return lambda m: kc.LinearMPC(m, 5, env.Q, env.R, env.bounds)
 
 
 def _tiny(env, **kw):
@@ -90,7 +90,7 @@ def test_exploration_is_the_documented_ou_noise(result, env):
     ss = np.random.SeedSequence((3, 1, 0))
     rng = np.random.default_rng(ss)
     X, U = data.states[k], data.inputs[k]
-    low, high = env.action_bounds
+    low, high = env.bounds
     half = 0.5 * (high - low)
     eps = np.zeros(1)
     ctrl.reset()
@@ -512,7 +512,7 @@ def test_a_mostly_failing_latest_controller_hands_collection_to_the_best():
                 seen.append(m)
             k = next(i for i, o in enumerate(seen) if o is m)
             calls.append(k)
-            inner = kc.LinearMPC(m, 5, e.Q, e.R, e.action_bounds)
+            inner = kc.LinearMPC(m, 5, e.Q, e.R, e.bounds)
 
             class Ctrl:
                 last_success = not (fail_after_first and k > 0)

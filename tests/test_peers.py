@@ -83,7 +83,7 @@ def test_dompc_solves_koopctls_problem_bilinear(bilinear):
     """do-mpc on NonlinearMPC's OCP: from states near the goal (one minimum) the plans agree with
     koopctl's converged solve, and do-mpc's own objective equals koopctl's cost of its plan."""
     env, model = bilinear
-    ref = kc.NonlinearMPC(model, 6, env.Q, env.R, env.action_bounds, terminal="stage",
+    ref = kc.NonlinearMPC(model, 6, env.Q, env.R, env.bounds, terminal="stage",
                           mode="converged")
     dm = peers.DoMPCController(ref.ocp, state_map=model.to_casadi()["lift"], u0=model.u0_)
     cost = ref.ocp.stage_costs()
@@ -98,7 +98,7 @@ def test_dompc_solves_koopctls_problem_bilinear(bilinear):
         W = Ud - model.u0_
         J = float(cost(ref.ocp.rollout(z0, W).T, W.T))  # koopctl's formulation at do-mpc's plan
         assert J == pytest.approx(dm.objective(), rel=1e-9)
-        assert np.all(ud >= env.action_bounds[0]) and np.all(ud <= env.action_bounds[1])
+        assert np.all(ud >= env.bounds[0]) and np.all(ud <= env.bounds[1])
 
 
 @needs_dompc
@@ -132,14 +132,14 @@ def test_dompc_equals_linear_mpc_on_a_qp(pendulum_data):
         assert J(Ul) <= J(Ud) <= J(Ul) * (1 + 1e-6), qp  # the QP's minimum, reached by both
     with pytest.raises(ValueError, match="linear-quadratic"):
         bil = kc.KoopmanModel(kc.Polynomial(2), form="bilinear").fit(train, goal=env.goal)
-        peers.DoMPCController(kc.NonlinearMPC(bil, 5, env.Q, env.R, env.action_bounds).ocp,
+        peers.DoMPCController(kc.NonlinearMPC(bil, 5, env.Q, env.R, env.bounds).ocp,
                               qp_friendly=True)
 
 
 @needs_dompc
 def test_dompc_controller_rejects_bad_input(bilinear):
     env, model = bilinear
-    ocp = kc.NonlinearMPC(model, 4, env.Q, env.R, env.action_bounds, terminal="stage").ocp
+    ocp = kc.NonlinearMPC(model, 4, env.Q, env.R, env.bounds, terminal="stage").ocp
     with pytest.raises(TypeError, match="OptimalControlProblem"):
         peers.DoMPCController("ocp")
     with pytest.raises(kc.ShapeError, match=r"OCP's state \(24, 1\)"):

@@ -135,8 +135,8 @@ def test_set_plan_hands_a_plan_from_one_controller_to_another(linear_model, cls,
     """B.set_plan(A's plan): B's next input is A's, bit for bit (the plan is all they carry)."""
     env, models = linear_model
     model = models[form]
-    a = cls(model, 6, env.Q, env.R, env.action_bounds)
-    b = cls(model, 6, env.Q, env.R, env.action_bounds)
+    a = cls(model, 6, env.Q, env.R, env.bounds)
+    b = cls(model, 6, env.Q, env.R, env.bounds)
     x = np.array([np.cos(2.5), np.sin(2.5), 0.3])
     for _ in range(4):
         u = a(x)

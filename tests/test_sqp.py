@@ -31,7 +31,7 @@ def _s0(ctrl, x):
                                               ("bilinear", "relift")])
 def test_exact_hessian_equals_automatic_differentiation(models, env, form, prediction):
     """The structured Hessian (adjoint + stage second derivatives) is CasADi's Hessian of J(W)."""
-    ctrl = NonlinearMPC(models[form], 6, env.Q, env.R, bounds=env.action_bounds, mode="sqp",
+    ctrl = NonlinearMPC(models[form], 6, env.Q, env.R, bounds=env.bounds, mode="sqp",
                         terminal="stage", prediction=prediction)
     sq = ctrl.transcription
     assert isinstance(sq, SequentialQP) and sq.hessian == "exact"
@@ -54,7 +54,7 @@ def test_exact_hessian_equals_automatic_differentiation(models, env, form, predi
 @pytest.mark.parametrize("form", ["bilinear", "linear"])
 def test_sqp_converges_to_ipopts_answer(models, env, form):
     m = models[form]
-    kw = dict(bounds=env.action_bounds, terminal="stage")
+    kw = dict(bounds=env.bounds, terminal="stage")
     sqp = NonlinearMPC(m, 10, env.Q, env.R, mode="sqp", tol=1e-9, **kw)
     ref = NonlinearMPC(m, 10, env.Q, env.R, mode="converged",
                        solver_options={"ipopt": {"tol": 1e-12}}, **kw)
@@ -70,8 +70,8 @@ def test_sqp_converges_to_ipopts_answer(models, env, form):
 
 def test_warm_start_reduces_iterations(models, env):
     m = models["bilinear"]
-    ctrl = NonlinearMPC(m, 10, env.Q, env.R, bounds=env.action_bounds, mode="sqp", n_starts=1)
-    cold = NonlinearMPC(m, 10, env.Q, env.R, bounds=env.action_bounds, mode="sqp", n_starts=1)
+    ctrl = NonlinearMPC(m, 10, env.Q, env.R, bounds=env.bounds, mode="sqp", n_starts=1)
+    cold = NonlinearMPC(m, 10, env.Q, env.R, bounds=env.bounds, mode="sqp", n_starts=1)
     u = ctrl(X0)
     first = ctrl.last_iterations
     x1 = m.step(X0, u)
@@ -85,14 +85,14 @@ def test_warm_start_reduces_iterations(models, env):
 
 def test_iteration_limit_is_a_failure(models, env):
     m = models["bilinear"]
-    kw = dict(bounds=env.action_bounds, mode="sqp", n_starts=1, tol=1e-14)
+    kw = dict(bounds=env.bounds, mode="sqp", n_starts=1, tol=1e-14)
     ctrl = NonlinearMPC(m, 10, env.Q, env.R, initial_iterations=1, **kw)
     u = ctrl(X0)
     assert not ctrl.last_success
     assert "iteration limit" in ctrl.last_status
     assert ctrl.last_iterations == 1
     # no plan to fall back on: u0 projected onto the bounds, never the unconverged iterate
-    np.testing.assert_allclose(u, np.clip(m.u0_, *env.action_bounds))
+    np.testing.assert_allclose(u, np.clip(m.u0_, *env.bounds))
     assert ctrl.plan_ is None
     strict = NonlinearMPC(m, 10, env.Q, env.R, initial_iterations=1, on_failure="raise", **kw)
     with pytest.raises(kc.SolverError, match="iteration limit"):

@@ -57,7 +57,7 @@ def test_registered_controller_and_lift_run_in_a_sweep(tmp_path, registered):
     env = kc.make_env("Pendulum-v1")
     data = kc.collect(env, episodes=6, steps=40, seed=0)
     model = kc.KoopmanModel(kc.Polynomial(2)).fit(data, goal=env.goal)
-    ctrl = HoldGoal(model, gain=float(np.asarray(env.Q)[0, 0]), bounds=env.action_bounds)
+    ctrl = HoldGoal(model, gain=float(np.asarray(env.Q)[0, 0]), bounds=env.bounds)
     rows = ep[(ep.controller == "toy-hold") & (ep.dictionary == "toy-poly2")].sort_values("episode")
     ref = kc.evaluate(env, ctrl, seeds=rows["episode_seed"].tolist(), start="near_upright",
                       steps=20, progress=False)

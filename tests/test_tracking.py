@@ -104,8 +104,8 @@ def test_goal_reference_equals_no_reference(bil, kind):
     x = np.array([np.cos(0.4), np.sin(0.4), 0.2])
     kw = dict(prediction="relift") if kind == "nmpc-relift" else {}
     cls = LinearMPC if kind == "lmpc" else NonlinearMPC
-    a = cls(model, 10, env.Q, env.R, env.action_bounds, **kw)
-    b = cls(model, 10, env.Q, env.R, env.action_bounds, reference=env.goal, **kw)
+    a = cls(model, 10, env.Q, env.R, env.bounds, **kw)
+    b = cls(model, 10, env.Q, env.R, env.bounds, reference=env.goal, **kw)
     ua = np.array([a(x) for _ in range(3)])
     ub = np.array([b(x) for _ in range(3)])
     np.testing.assert_allclose(ub, ua, atol=1e-8)
@@ -114,7 +114,7 @@ def test_goal_reference_equals_no_reference(bil, kind):
 def test_setter_and_indexing(bil):
     env, model = bil
     L = 5
-    ctrl = NonlinearMPC(model, L, env.Q, env.R, env.action_bounds, reference=env.goal)
+    ctrl = NonlinearMPC(model, L, env.Q, env.R, env.bounds, reference=env.goal)
     transcription = ctrl.transcription
     th = 0.3 * np.sin(np.arange(40) / 5.0)
     traj = np.c_[np.cos(th), np.sin(th), np.zeros(40)]
@@ -126,7 +126,7 @@ def test_setter_and_indexing(bil):
         refs = [r for r, _ in ctrl.targets_]
         np.testing.assert_array_equal(np.array(refs), traj[k:k + L + 1])
     # against a controller built with the trajectory: the same inputs
-    other = NonlinearMPC(model, L, env.Q, env.R, env.action_bounds, reference=traj)
+    other = NonlinearMPC(model, L, env.Q, env.R, env.bounds, reference=traj)
     ctrl.reset()
     np.testing.assert_allclose(np.array([ctrl(x) for _ in range(3)]),
                                np.array([other(x) for _ in range(3)]), atol=1e-12)
@@ -150,19 +150,19 @@ def test_setter_and_indexing(bil):
 def test_bad_references(bil):
     env, model = bil
     with pytest.raises(kc.ShapeError, match=r"\(3,\)"):
-        NonlinearMPC(model, 5, env.Q, env.R, env.action_bounds, reference=np.zeros(4))
+        NonlinearMPC(model, 5, env.Q, env.R, env.bounds, reference=np.zeros(4))
     with pytest.raises(kc.ShapeError, match="horizon"):
-        LinearMPC(model, 5, env.Q, env.R, env.action_bounds, reference=np.zeros((3, 3)))
+        LinearMPC(model, 5, env.Q, env.R, env.bounds, reference=np.zeros((3, 3)))
     with pytest.raises(kc.ShapeError, match=r"\(T, 3\)"):
-        LinearMPC(model, 5, env.Q, env.R, env.action_bounds, reference=np.zeros((10, 2)))
-    ctrl = NonlinearMPC(model, 5, env.Q, env.R, env.action_bounds, reference=lambda k: np.zeros(2))
+        LinearMPC(model, 5, env.Q, env.R, env.bounds, reference=np.zeros((10, 2)))
+    ctrl = NonlinearMPC(model, 5, env.Q, env.R, env.bounds, reference=lambda k: np.zeros(2))
     with pytest.raises(kc.ShapeError, match="callable"):
         ctrl(env.goal)
-    plain = LinearMPC(model, 5, env.Q, env.R, env.action_bounds)
+    plain = LinearMPC(model, 5, env.Q, env.R, env.bounds)
     with pytest.raises(ValueError, match="built without a reference"):
         plain.reference = env.goal
     with pytest.raises(ValueError, match="target"):
-        LinearMPC(model, 5, env.Q, env.R, env.action_bounds, reference=env.goal, target="nope")
+        LinearMPC(model, 5, env.Q, env.R, env.bounds, reference=env.goal, target="nope")
     ocp = _lq_problem(4)
     qp = ocp.condensed_qp()
     with pytest.raises(ValueError, match="reference=True"):
@@ -218,8 +218,8 @@ def test_quadratic_stage_cost_equals_the_default(bil):
 
     x = np.array([np.cos(0.5), np.sin(0.5), 0.3])
     for mode in ("sqp", "converged"):
-        a = NonlinearMPC(model, 8, Qm, Rm, env.action_bounds, mode=mode, tol=1e-9)
-        b = NonlinearMPC(model, 8, Qm, Rm, env.action_bounds, mode=mode, tol=1e-9, stage_cost=quad)
+        a = NonlinearMPC(model, 8, Qm, Rm, env.bounds, mode=mode, tol=1e-9)
+        b = NonlinearMPC(model, 8, Qm, Rm, env.bounds, mode=mode, tol=1e-9, stage_cost=quad)
         np.testing.assert_allclose(b(x), a(x), atol=1e-5, err_msg=mode)
         np.testing.assert_allclose(b.plan_[1], a.plan_[1], atol=1e-4, err_msg=mode)
 
@@ -239,7 +239,7 @@ def test_pendulum_stage_cost_is_the_env_cost():
 
 def test_stage_cost_in_rti_mode_and_bad_input(bil):
     env, model = bil
-    ctrl = NonlinearMPC(model, 8, env.Q, env.R, env.action_bounds, stage_cost=env.stage_cost())
+    ctrl = NonlinearMPC(model, 8, env.Q, env.R, env.bounds, stage_cost=env.stage_cost())
     x = np.array([np.cos(2.5), np.sin(2.5), 0.0])
     for _ in range(3):
         u = ctrl(x)
@@ -274,8 +274,8 @@ def test_compiled_and_exported_controller_with_a_reference(bil, tmp_path, monkey
     speed = dict(state_bounds=([-np.inf, -np.inf, -0.15], [np.inf, np.inf, 0.15]))
     runs = []
     for i, (cls, kw) in enumerate(((LinearMPC, {}), (NonlinearMPC, {}), (NonlinearMPC, speed))):
-        interp = cls(model, 6, env.Q, env.R, env.action_bounds, reference=traj, **kw)
-        comp = cls(model, 6, env.Q, env.R, env.action_bounds, reference=traj, compile=True, **kw)
+        interp = cls(model, 6, env.Q, env.R, env.bounds, reference=traj, **kw)
+        comp = cls(model, 6, env.Q, env.R, env.bounds, reference=traj, compile=True, **kw)
         assert "fused sample" in comp.compiled_parts_
         x = np.array([np.cos(0.5), np.sin(0.5), 0.3])
         X, plans, U = [], [], []

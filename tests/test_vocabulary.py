@@ -80,10 +80,38 @@ def pendulum_model():
 
 def test_linear_mpc_transcription_and_its_old_name(pendulum_model):
     env, model = pendulum_model
-    ctrl = kc.LinearMPC(model, 6, env.Q, env.R, env.action_bounds)
+    ctrl = kc.LinearMPC(model, 6, env.Q, env.R, env.bounds)
     assert isinstance(_quiet(lambda: ctrl.transcription), kc.controllers.CondensedQP)
     with pytest.warns(DeprecationWarning, match="LinearMPC.qp is deprecated.*use .transcription"):
         old = ctrl.qp
     assert old is ctrl.transcription
-    nmpc = kc.NonlinearMPC(model, 6, env.Q, env.R, env.action_bounds)
+    nmpc = kc.NonlinearMPC(model, 6, env.Q, env.R, env.bounds)
     assert nmpc.transcription is not None                    # the same name on both MPCs
+
+
+def test_preset_bounds_and_its_old_names():
+    env = _quiet(kc.make_env, "Pendulum-v1", bounds=([-1.5], [1.0]))
+    np.testing.assert_array_equal(env.bounds[0], [-1.5])
+    np.testing.assert_array_equal(env.bounds[1], [1.0])
+    with pytest.warns(DeprecationWarning, match="action_bounds is deprecated.*use .bounds"):
+        old = env.action_bounds
+    assert old is env.bounds
+    with pytest.warns(DeprecationWarning, match="make_env: action_bounds= is deprecated"):
+        dep = kc.make_env("Pendulum-v1", action_bounds=([-1.5], [1.0]))
+    for a, b in zip(dep.bounds, env.bounds):
+        np.testing.assert_array_equal(a, b)
+    # the same data: rollout clips to the same box
+    d1 = _quiet(kc.collect, env, episodes=2, steps=20, seed=4, progress=False)
+    d2 = kc.collect(dep, episodes=2, steps=20, seed=4, progress=False)
+    for a, b in zip(d1.inputs, d2.inputs):
+        np.testing.assert_array_equal(a, b)
+    assert max(np.abs(u).max() for u in d1.inputs) <= 1.5
+    # the saved description keeps its key and rebuilds the same box without a warning
+    d = env.to_dict()
+    assert d["action_bounds"] == [[-1.5], [1.0]]
+    again = _quiet(kc.envs.EnvPreset.from_dict, d)
+    np.testing.assert_array_equal(again.bounds[0], [-1.5])
+    with pytest.raises(TypeError, match="give bounds= only"):
+        kc.make_env("Pendulum-v1", bounds=(-1, 1), action_bounds=(-1, 1))
+    for e in (env, dep, again):
+        e.close()

@@ -127,7 +127,7 @@ class OracleMPC(_TrueModelPlan):
     ----------
     env : EnvPreset
         A Pendulum-v1 preset (:func:`koopctl.make_env`); ``env.params`` gives the physics and
-        ``env.action_bounds`` the input bounds.
+        ``env.bounds`` the input bounds.
     horizon : int
         Horizon L in samples (60 = 3 s).
     solver : str
@@ -183,7 +183,7 @@ class OracleMPC(_TrueModelPlan):
         terminal = _check_terminal(terminal)
         self.env_params = dict(params)
         self.n_state, self.n_input = 3, 1
-        low, high = (np.asarray(b, dtype=float).reshape(1) for b in env.action_bounds)
+        low, high = (np.asarray(b, dtype=float).reshape(1) for b in env.bounds)
         self.bounds_ = (low, high)
         if cost not in ("env", "preset"):
             raise ValueError(f"cost must be 'env' or 'preset', got {cost!r}")
@@ -291,7 +291,7 @@ class TrueModelMPC(_TrueModelPlan):
         min Σ_{k<L} (x_k − x*)ᵀ Q (x_k − x*) + (u_k − u0)ᵀ R (u_k − u0) + terminal
         s.t. x_{k+1} = f(x_k, u_k) (``env.true_dynamics()``), u_lo ≤ u_k ≤ u_hi,
 
-    with x* = ``env.goal``, Q, R = ``env.Q``, ``env.R`` and the bounds ``env.action_bounds``
+    with x* = ``env.goal``, Q, R = ``env.Q``, ``env.R`` and the bounds ``env.bounds``
     unless given: the problem :class:`~koopctl.NonlinearMPC` (``prediction="relift"``) solves
     with a learned model, so at the same horizon and terminal term the two differ only in
     the model. Solved by an NLP plugin (IPOPT by default) in multiple shooting (or single
@@ -312,7 +312,7 @@ class TrueModelMPC(_TrueModelPlan):
     Q, R : array_like, optional
         Weights on x − x* and u − u0; default ``env.Q``, ``env.R``.
     bounds : pair of array_like ((m,), (m,)), optional
-        Input bounds; default ``env.action_bounds``.
+        Input bounds; default ``env.bounds``.
     terminal : {"stage", "none", "dare"} or array_like (n, n)
         ``"stage"`` (default): Q on x_L − x*; ``"none"``; ``"dare"``: the DARE cost-to-go of
         f linearised at (x*, u0), which fails (``SolverError``) where the linearisation has a
@@ -387,7 +387,7 @@ class TrueModelMPC(_TrueModelPlan):
         m = int(np.asarray(env.R).shape[0])
         self.n_state, self.n_input = n, m
         u0 = np.zeros(m) if u0 is None else as_1d(u0, "u0", m)
-        self.bounds_ = input_bounds(env.action_bounds if bounds is None else bounds, m)
+        self.bounds_ = input_bounds(env.bounds if bounds is None else bounds, m)
         Q = env.Q if Q is None else Q
         R = env.R if R is None else R
         x = ca.SX.sym("x", n)

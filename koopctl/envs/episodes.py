@@ -37,7 +37,7 @@ def rollout(
 ) -> dict[str, Any]:
     """Run one episode of ``policy`` in the real environment.
 
-    Each step the policy's input is checked against ``env.action_bounds`` (the excess is
+    Each step the policy's input is checked against ``env.bounds`` (the excess is
     recorded) and clipped to the bounds; then, with ``phases``, the preset's phases may replace
     it (:meth:`EnvPreset.apply_phases`: the lander's touchdown cuts the engines near the pad),
     and the result is sent to the env. The policy is called at every step either way. The
@@ -76,7 +76,7 @@ def rollout(
     if not callable(policy):
         raise TypeError(f"policy must be callable, got {type(policy).__name__}")
     T = env._episode_steps(steps)
-    low, high = env.action_bounds
+    low, high = env.bounds
     m = env.n_input
     x = env.reset(seed, start=start)
     X, U, Uraw, viol, rewards, infos, active = [x], [], [], [], [], [], []
@@ -179,7 +179,7 @@ def _policy_kind(policy: Any) -> str:
 def _episode_policy(policy, rng: np.random.Generator, env: EnvPreset, ou_theta: float,
                     ou_sigma: float, kind: Optional[str] = None) -> Callable[[np.ndarray], np.ndarray]:
     """One episode's data-collection policy: base policy plus OU noise, clipped to the bounds."""
-    low, high = env.action_bounds
+    low, high = env.bounds
     mid, half = 0.5 * (low + high), 0.5 * (high - low)
     n, m = env.n_state, env.n_input
     kind = _policy_kind(policy) if kind is None else kind
@@ -231,7 +231,7 @@ def collect(
     """Collect training data: a base policy plus Ornstein-Uhlenbeck noise, by episodes or by budget.
 
     Each episode's input is ``clip(b_t + half * ε_t, low, high)`` where ``mid`` and ``half``
-    are the centre and half-width of ``env.action_bounds``, ``b_t`` the base policy's input
+    are the centre and half-width of ``env.bounds``, ``b_t`` the base policy's input
     (``mid + half * a_t`` with ``a_t`` in [-1, 1] for the built-in policies) and ε the OU noise
     ε_{t+1} = ε_t − θ ε_t + σ ξ_t, ξ_t ~ N(0, I), ε_0 = 0 (dt = one step; stationary std
     σ / sqrt(1 − (1 − θ)²) ≈ 0.38 half-widths at the defaults).
@@ -462,7 +462,7 @@ def evaluate(
     one :class:`~koopctl.SolverFailureWarning` says so (the controller's own per-episode
     warning is folded into it).
 
-    An input outside ``env.action_bounds`` by more than 1e-9 is counted as a bound violation;
+    An input outside ``env.bounds`` by more than 1e-9 is counted as a bound violation;
     it is then clipped to the bounds before it is sent, so the env always receives a valid
     action (the recorded ``inputs`` are the clipped ones).
 

@@ -2,7 +2,7 @@
 
 Everything that makes a lifted linear model land the lander lives here, so the library alone
 lands it (``kc.evaluate(env, kc.LinearMPC(kc.load("models/lander_dkrc"), 30, env.Q, env.R,
-env.action_bounds))``):
+env.bounds))``):
 
 - **the input map** (:meth:`LanderPreset.to_action`): inputs are mean engine powers, produced
   below the engines' 50 % minimum by a sigma-delta modulator, so force and fuel are linear in u;
@@ -96,7 +96,7 @@ class LanderPreset(EnvPreset):
     :meth:`engine_power` turns env actions into the powers gymnasium applies (so a pilot
     that speaks env actions, like gymnasium's heuristic, can be fed through the map
     unchanged), :meth:`replay_actions` the inputs of an episode into the actions sent.
-    ``action_bounds`` and ``evaluate``'s bound violations are in these input coordinates.
+    ``bounds`` and ``evaluate``'s bound violations are in these input coordinates.
 
     *Dynamics are stochastic.* gymnasium's reset ignores options and pushes the lander with
     a random force (initial ẋ up to ±0.8); every engine firing moves the impulse point by a

@@ -17,7 +17,8 @@ from typing import Any, Callable, ClassVar, Mapping, Optional, Sequence, Union
 
 import numpy as np
 
-from .._validation import as_1d, as_2d, as_square, check_bounds, check_positive_int, check_psd
+from .._validation import (as_1d, as_2d, as_square, check_bounds, check_positive_int, check_psd,
+                           deprecated_alias)
 from ..data import Dataset
 from . import _gym
 
@@ -185,8 +186,9 @@ class EnvPreset:
         State weight, symmetric positive semi-definite.
     R : ndarray, (m, m)
         Input weight, symmetric positive definite.
-    action_bounds : tuple of ndarray, ((m,), (m,))
-        Finite box bounds ``(low, high)`` on the input, in preset input coordinates.
+    bounds : tuple of ndarray, ((m,), (m,))
+        Finite box bounds ``(low, high)`` on the input, in preset input coordinates
+        (``action_bounds``: its deprecated name).
     dt : float or None
         Time step of one env step in seconds; None where the env does not define one (then
         nothing in koopctl needs it: models and controllers work per step).
@@ -217,7 +219,7 @@ class EnvPreset:
         self._make_kwargs = dict(make_kwargs)
         self.options = {**type(self).options, **(options or {})}
         self.goal = self.Q = self.R = None
-        self.action_bounds: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0))
+        self.bounds: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0))
         self.dt: Optional[float] = None
         self.max_episode_steps: Optional[int] = None
         self.state_names: list[str] = []
@@ -360,7 +362,7 @@ class EnvPreset:
         -------
         ndarray, (m,), float64
             The action handed to ``env.step``. No clipping here: :func:`rollout` clips to
-            :attr:`action_bounds` before calling this.
+            :attr:`bounds` before calling this.
         """
         return as_1d(u, "u", size=self.n_input).copy()
 
@@ -368,11 +370,11 @@ class EnvPreset:
         """The input the task applies at state x for a controller input u, and the phase's name.
 
         Returns ``(u, "")`` when no phase is active; otherwise the first active phase's input,
-        clipped to :attr:`action_bounds`, and its name.
+        clipped to :attr:`bounds`, and its name.
         """
         for ph in self.phases:
             if ph.when(x):
-                low, high = self.action_bounds
+                low, high = self.bounds
                 return np.clip(ph.apply(x, u), low, high), ph.name
         return u, ""
 
@@ -461,7 +463,7 @@ class EnvPreset:
         """Apply input ``u`` (m,) for one env step.
 
         The input is passed through :meth:`to_action` unclipped (the env clips as it does);
-        :func:`rollout` is the place that enforces :attr:`action_bounds` and the phases.
+        :func:`rollout` is the place that enforces :attr:`bounds` and the phases.
 
         Returns
         -------
@@ -535,7 +537,7 @@ class EnvPreset:
 
         A preset whose environment's equations are public returns them in its own state and
         input coordinates: x (n, 1) a state as :meth:`observe` gives it, u (m, 1) an input
-        inside :attr:`action_bounds`, x_next (n, 1) the state after one env step.
+        inside :attr:`bounds`, x_next (n, 1) the state after one env step.
         :class:`koopctl.TrueModelMPC` plugs it into the one optimal control formulation.
 
         Returns
@@ -571,6 +573,8 @@ class EnvPreset:
         return None
 
     # ------------------------------------------------------------------ serialisation
+    action_bounds = deprecated_alias("bounds", "action_bounds", settable=True)
+
     def to_dict(self) -> dict[str, Any]:
         """A JSON-serialisable description (for saved-model metadata); see :meth:`from_dict`.
 
@@ -592,7 +596,8 @@ class EnvPreset:
             "goal": self.goal.tolist(),
             "Q": self.Q.tolist(),
             "R": self.R.tolist(),
-            "action_bounds": [self.action_bounds[0].tolist(), self.action_bounds[1].tolist()],
+            # the file's key keeps its name: descriptions written before the rename still load
+            "action_bounds": [self.bounds[0].tolist(), self.bounds[1].tolist()],
             "dt": self.dt,
             "max_episode_steps": self.max_episode_steps,
             "state_names": list(self.state_names),
@@ -619,7 +624,7 @@ class EnvPreset:
         options = {k: d[k] for k in d.get("options", ["action_map"]) if d.get(k) is not None}
         preset = make_env(
             d["env_id"], goal=d["goal"], Q=d["Q"], R=d["R"],
-            action_bounds=tuple(d["action_bounds"]), **options, **d.get("gym_kwargs", {}),
+            bounds=tuple(d["action_bounds"]), **options, **d.get("gym_kwargs", {}),
         )
         recorded = d.get("phases", [])
         if not recorded:
@@ -639,7 +644,7 @@ class EnvPreset:
             return int(self.max_episode_steps)
         return check_positive_int(steps, "steps")
 
-    def _configure(self, env, goal: Any, Q: Any, R: Any, action_bounds: Any,
+    def _configure(self, env, goal: Any, Q: Any, R: Any, bounds: Any,
                    phases: Optional[Sequence[Phase]]) -> None:
         """Fill the preset from a made env and make_env's arguments (called by make_env)."""
         where = f"make_env({self.env_id!r})"
@@ -663,7 +668,7 @@ class EnvPreset:
                            f"{where} Q")
         self.R = check_psd(as_square(self.default_R if R is None else R, f"{where} R", m),
                            f"{where} R", definite=True)
-        self.action_bounds = _bounds(action_bounds, self.input_space(env), m, where)
+        self.bounds = _bounds(bounds, self.input_space(env), m, where)
         if not self.state_names:
             self.state_names = [f"x{i}" for i in range(n)]
         if not self.input_names:
@@ -698,22 +703,22 @@ class EnvPreset:
             )
 
 
-def _bounds(action_bounds, space: tuple[np.ndarray, np.ndarray], m: int, where: str):
+def _bounds(bounds, space: tuple[np.ndarray, np.ndarray], m: int, where: str):
     """Finite input bounds: the user's (inside ``space``) or ``space`` itself."""
     s_low, s_high = (np.asarray(b, dtype=float).reshape(-1) for b in space)
-    user_given = action_bounds is not None
-    low, high = check_bounds(action_bounds if user_given else (s_low, s_high), m,
-                             name=f"{where} action_bounds")
+    user_given = bounds is not None
+    low, high = check_bounds(bounds if user_given else (s_low, s_high), m,
+                             name=f"{where} bounds")
     if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
         if user_given:
-            raise ValueError(f"{where}: action_bounds must be finite, got low={low}, high={high}")
+            raise ValueError(f"{where}: bounds must be finite, got low={low}, high={high}")
         raise ValueError(
             f"{where}: the action space [{s_low}, {s_high}] is unbounded; give finite "
-            "action_bounds=(low, high)"
+            "bounds=(low, high)"
         )
     if user_given and (np.any(low < s_low) or np.any(high > s_high)):
         raise ValueError(
-            f"{where}: action_bounds ({low}, {high}) reach outside the action space "
+            f"{where}: bounds ({low}, {high}) reach outside the action space "
             f"[{s_low}, {s_high}]"
         )
     return low, high

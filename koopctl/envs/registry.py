@@ -11,7 +11,7 @@ from __future__ import annotations
 import difflib
 from typing import Any, Optional, Sequence
 
-from .._validation import UnknownEnvironmentError
+from .._validation import UnknownEnvironmentError, renamed_kwarg
 from . import _gym
 from .cartpole import CartPolePreset
 from .generic import GenericPreset
@@ -86,7 +86,7 @@ def make_env(
     goal: Any = None,
     Q: Any = None,
     R: Any = None,
-    action_bounds: Optional[tuple[Any, Any]] = None,
+    bounds: Optional[tuple[Any, Any]] = None,
     phases: Optional[Sequence[Phase]] = None,
     **kwargs: Any,
 ) -> EnvPreset:
@@ -110,9 +110,10 @@ def make_env(
     R : array_like, (m, m) or (m,) diagonal, optional
         Input weight (positive definite); overrides the default. Required where the preset has
         none.
-    action_bounds : pair of array_like, ((m,), (m,)), optional
+    bounds : pair of array_like, ((m,), (m,)), optional
         Box bounds on the input; default the preset's input space (the action space; the
         lander's mean-power inputs: [0, 1] × [−1, 1]). Must be finite and inside it.
+        (``action_bounds=`` is its deprecated name: it still works, with a warning.)
     phases : sequence of Phase, optional
         Replace the preset's phases (``()``: none; the lander's default is its touchdown).
     **kwargs
@@ -138,6 +139,7 @@ def make_env(
     """
     if not isinstance(env_id, str):
         raise TypeError(f"env_id must be a str, got {type(env_id).__name__}")
+    bounds = renamed_kwarg(kwargs, "action_bounds", "bounds", bounds, None, "make_env")
     gym = _gym.gym()
     preset_class(env_id).register_gym(env_id)  # e.g. import the package that registers the id
     if env_id not in gym.registry:
@@ -159,7 +161,7 @@ def make_env(
     env = _gym.gym_make(gym_id, make_kwargs)
     try:
         _gym.check_box(env, env_id)
-        preset._configure(env, goal, Q, R, action_bounds, phases)
+        preset._configure(env, goal, Q, R, bounds, phases)
     except BaseException:
         env.close()
         raise

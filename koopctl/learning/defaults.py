@@ -57,7 +57,7 @@ _DEFAULT_HORIZONS = (30, 25, 20, 15, 10, 5)
 
 
 def _default_controller(env) -> Callable[[Any], Any]:
-    """``LinearMPC(model, L, env.Q, env.R, env.action_bounds)`` at the longest L of
+    """``LinearMPC(model, L, env.Q, env.R, env.bounds)`` at the longest L of
     :data:`_DEFAULT_HORIZONS` whose condensed Hessian is conditioned within
     :data:`~koopctl.controllers.ocp.CONDITION_LIMIT`.
 
@@ -78,12 +78,12 @@ def _default_controller(env) -> Callable[[Any], Any]:
         for L in _DEFAULT_HORIZONS[:-1]:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", ConditioningWarning)
-                ctrl = LinearMPC(model, L, env.Q, env.R, env.action_bounds)
+                ctrl = LinearMPC(model, L, env.Q, env.R, env.bounds)
             qp = ctrl.transcription
             if qp.condition_number <= CONDITION_LIMIT and not getattr(qp, "prestabilised", False):
                 return ctrl
-        return LinearMPC(model, _DEFAULT_HORIZONS[-1], env.Q, env.R, env.action_bounds)
+        return LinearMPC(model, _DEFAULT_HORIZONS[-1], env.Q, env.R, env.bounds)
 
-    controller.__qualname__ = ("LinearMPC(model, L, env.Q, env.R, env.action_bounds), L the longest of "
+    controller.__qualname__ = ("LinearMPC(model, L, env.Q, env.R, env.bounds), L the longest of "
                                f"{_DEFAULT_HORIZONS} conditioned within 1e10 without pre-stabilisation")
     return controller

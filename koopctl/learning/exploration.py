@@ -23,7 +23,7 @@ def _noisy(ctrl: Callable, env, rng, theta: float, sigma: float) -> Callable:
     """``clip(ctrl(x) + h ε, low, high)`` with OU noise ε (in half-widths h of the bounds)."""
     from .._validation import as_1d
 
-    low, high = env.action_bounds
+    low, high = env.bounds
     half = 0.5 * (high - low)
     m = env.n_input
     eps = np.zeros(m)

@@ -68,7 +68,7 @@ def learn(
         Default ``KoopmanModel(Polynomial(2), form="bilinear")``.
     controller : callable, optional
         ``controller(model) -> ctrl``, the controller built on each fitted model. Default
-        ``LinearMPC(model, L, env.Q, env.R, env.action_bounds)`` with L the longest of
+        ``LinearMPC(model, L, env.Q, env.R, env.bounds)`` with L the longest of
         30, 25, 20, 15, 10 whose QP Hessian is conditioned within
         :data:`koopctl.controllers.ocp.CONDITION_LIMIT` (else 5): a lift with unstable modes
         makes longer QPs unsolvable (``result.controller.ocp.horizon`` is the one chosen).

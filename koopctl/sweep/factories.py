@@ -118,7 +118,7 @@ def make_controller(controller: str, model, env, horizon: Optional[int] = None,
     if entry.horizon and horizon is None:
         raise ValueError(f"controller {controller!r} needs a horizon")
     return entry.build(model if entry.model else None, env, horizon if entry.horizon else None,
-                       Q, R, env.action_bounds, {"mpc_solver": mpc_solver, "nmpc_mode": nmpc_mode})
+                       Q, R, env.bounds, {"mpc_solver": mpc_solver, "nmpc_mode": nmpc_mode})
 
 
 # the built-in lifts and controllers (the libraries are imported when one is built)
