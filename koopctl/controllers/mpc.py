@@ -941,9 +941,10 @@ class NonlinearMPC(_PlanController):
       :class:`~koopctl.controllers.SingleShooting`), or multiple shooting (states × time and
       inputs × time; :class:`~koopctl.controllers.MultipleShooting`) with
       ``shooting="multiple"``, both with the exact Hessian. ``last_iterations`` is the NLP's
-      iteration count. Measured on the DKRC pendulum model (4×64 tanh lift, L = 30): single
-      shooting 0.3–0.4 s CPU and 9–11 IPOPT iterations per sample; multiple shooting about
-      0.2 s, but IPOPT declared local infeasibility at about a third of the samples.
+      iteration count. On a learned lift multiple shooting is somewhat faster per sample but
+      IPOPT often declares local infeasibility there (the state variables leave the region the
+      model was trained on); single shooting converges in a few iterations per sample
+      (times per step: ``studies/nmpc_solvers.py``, ``docs/figures/nmpc_solvers/summary.csv``).
 
     Fallback on failure (a failed QP step or NLP solve): the previous plan shifted by one
     sample; with no previous plan, u0 projected onto the bounds. ``on_failure="raise"`` raises

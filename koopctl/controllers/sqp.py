@@ -387,8 +387,8 @@ class SequentialQP(_InputBox):
 
         With the penalty weight far above the objective's scale, a full SQP step that bends
         the rows by round-off-sized amounts (the rows are linearised) fails Armijo's test on
-        the nonsmooth merit and the steps shrink to nothing (the Maratos effect; measured on
-        the DKRC pendulum with |θ̇| ≤ 4: α = 1/64 for tens of steps). So a trial is also taken
+        the nonsmooth merit and the steps shrink to nothing (the Maratos effect, seen on the
+        DKRC pendulum under a speed bound: α stuck near its floor for many samples). So a trial is also taken
         when the objective J = merit − soft·θ decreases by Armijo's amount (``decrease``:
         armijo · α · gᵀδW) while the violation θ stays within max(θ, 1e-6) · (1 + 1e-3), or
         when the violation falls by a thousandth without J rising more than the penalty saved.

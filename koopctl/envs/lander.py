@@ -87,12 +87,11 @@ class LanderPreset(EnvPreset):
     0.03 per unit of side power, per step), are then linear in u, which is what a lifted
     linear model assumes. With ``action_map="identity"`` the input is the env action itself,
     bounds the action space [−1, 1]²: the force jumps from 0 to 50 % at a0 = 0 and a linear fit
-    straddles that jump. Measured on five games of random inputs each (upright flight,
-    ``studies/lunar_lander.py``): the main engine's gain on ẏ per step is 0.045 with "pdm"
-    (true 0.048 per unit of power) and 0.027 with "identity" (true 0.024 per unit of a0,
-    plus a step of 0.024 at a0 = 0), and the hover input comes out 0.58 ("pdm", true power
-    0.556) against 0.35 ("identity", true a0 0.111): the identity map's fit puts the jump
-    into the intercept, and its controllers hold the lander above the pad.
+    straddles that jump. Fitted on random-input games (upright flight,
+    ``studies/lunar_lander.py``), the "pdm" map's main-engine gain and hover input come out
+    close to the true power's, while the identity map's fit puts the jump into the intercept
+    (a hover input far from the true one) and its controllers hold the lander above the pad
+    (``docs/results/lander.md``).
     :meth:`engine_power` turns env actions into the powers gymnasium applies (so a pilot
     that speaks env actions, like gymnasium's heuristic, can be fed through the map
     unchanged), :meth:`replay_actions` the inputs of an episode into the actions sent.

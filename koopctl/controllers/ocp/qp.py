@@ -16,10 +16,11 @@ import numpy as np
 from ..constraints import augment_qp, merit_weight, qp_residual
 
 #: Default options per QP plugin (merged under the user's ``solver_options``). Tolerances are
-#: tightened where the plugin's defaults are loose, as measured here on the condensed pendulum
-#: QPs: OSQP's 1e-3 gave box-QP residuals up to 1e-3 and PROXQP's up to 3e-2; DAQP at its default
-#: primal tolerance once returned "success" with a residual of 2.5e-6 (caught by the certificate),
-#: never with 1e-9 (same speed).
+#: tightened where the plugin's defaults are loose on the condensed pendulum QPs: at their
+#: default tolerances OSQP and PROXQP return box-QP residuals far above ``kkt_tol``, and DAQP at
+#: its default primal tolerance occasionally reports "success" with a residual the certificate
+#: rejects, never at 1e-9 (at the same speed; the plugins compared:
+#: ``docs/figures/controller_benchmark/qp_solvers.csv``).
 QP_SOLVER_OPTIONS: dict[str, dict[str, Any]] = {
     "daqp": {"daqp": {"primal_tol": 1e-9}},
     "qpoases": {"printLevel": "none", "sparse": False, "hessian_type": "posdef"},
@@ -61,7 +62,8 @@ def _merge(defaults: dict[str, Any], user: Optional[dict[str, Any]]) -> dict[str
 
 
 class _Buffered:
-    """Call a CasADi Function through its zero-copy buffer (≈1 µs overhead instead of ≈50 µs).
+    """Call a CasADi Function through its zero-copy buffer (a small fraction of the overhead of
+    an ordinary call, which converts every argument to a DM).
 
     Inputs and outputs are dense numpy vectors in CasADi's column-major order; a (rows = time)
     C-ordered array of shape (T, n) is exactly the column-major vector of the n × T matrix.
@@ -180,9 +182,10 @@ def _stat_status(stats: dict[str, Any]) -> str:
 
 
 #: Condition number of the condensed Hessian above which :class:`CondensedQP` pre-stabilises
-#: (``prestabilise="auto"``): measured on z⁺ = λz + v condensed over 30 steps, DAQP's certified
-#: answers agreed with qpOASES' to ≤ 3e-6 up to 9e9 and differed by 3e-4 at 3e11; from about
-#: 1e16 the Hessian formed in double precision is indefinite and DAQP fails every solve.
+#: (``prestabilise="auto"``): on z⁺ = λz + v condensed over 30 steps, DAQP's certified answers
+#: agree with qpOASES' closely up to about this condition number and drift apart a few orders
+#: above it; near 1/eps the Hessian formed in double precision is indefinite and DAQP fails
+#: every solve.
 CONDITION_LIMIT = 1e10
 """Condition number of a condensed QP's Hessian above which it is pre-stabilised or warned about."""
 _COND_PRESTABILISE = CONDITION_LIMIT

@@ -22,11 +22,11 @@ class SingleShooting(_InputBox):
     The NLP is min_W J(rollout(s0, W), W) subject to the input bounds only: no equality
     constraints, so every iterate is a trajectory of the model. For learned models this is the
     robust choice: with multiple shooting the state variables can leave the region the model
-    was trained on, and IPOPT then declared local infeasibility at about a third of the samples
-    on the DKRC pendulum model (L = 30); in single shooting with the exact Hessian it converged
-    in 9–11 iterations (0.3–0.4 s CPU) per sample after the first. IPOPT's limited-memory
-    Hessian (``{"ipopt": {"hessian_approximation": "limited-memory"}}``) took about 40
-    iterations for the same time and sometimes hit the iteration limit.
+    was trained on, and IPOPT then often declares local infeasibility (seen on the DKRC
+    pendulum model); in single shooting with the exact Hessian it converges in a few
+    iterations per sample after the first (``studies/nmpc_solvers.py`` times it). IPOPT's
+    limited-memory Hessian (``{"ipopt": {"hessian_approximation": "limited-memory"}}``) needs
+    several times the iterations and sometimes hits the iteration limit.
 
     State rows (``ocp.constraints``) are NLP constraints on the rollout, GJ s_k − ε ≤ h0, with
     one slack variable per row (cost soft · Σε + ½μ Σε²).
