@@ -438,12 +438,12 @@ def mismatch(a: argparse.Namespace) -> dict[str, pd.DataFrame]:
     def hold(kind: str, env, offset_free: bool):
         cls = kc.NonlinearMPC if kind == "NonlinearMPC" else kc.LinearMPC
         return kc.controllers.TimedController(cls(
-            model, horizons[kind], env.Q, env.R, env.action_bounds, terminal="stage",
+            model, horizons[kind], env.Q, env.R, env.bounds, terminal="stage",
             reference=ref, offset_free=offset_free))
 
     def swing(env, offset_free: bool):
         return kc.controllers.TimedController(kc.NonlinearMPC(
-            model, a.horizon, env.Q, env.R, env.action_bounds, offset_free=offset_free))
+            model, a.horizon, env.Q, env.R, env.bounds, offset_free=offset_free))
 
     cases = [("hold", kind, g, of, sigma) for g in a.gravities for kind in horizons
              for sigma in (0.0, a.obs_noise) for of in (False, True)]

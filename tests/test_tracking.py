@@ -415,7 +415,7 @@ def test_offset_free_references_are_the_models_own_prediction(bil, kind):
     kw = dict(prediction="relift") if kind == "nmpc-relift" else {}
     # (LinearMPC: enough rescheduled QPs at the first sample for the schedule to converge)
     it = dict(initial_iterations=30) if kind == "lmpc" else {}
-    ctrl = cls(model, 8, env.Q, env.R, env.action_bounds, reference=r, offset_free=True,
+    ctrl = cls(model, 8, env.Q, env.R, env.bounds, reference=r, offset_free=True,
                terminal="stage", **kw, **it)
     u = ctrl(r)
     sol = ctrl.targets_[0][1]
@@ -428,7 +428,7 @@ def test_offset_free_references_are_the_models_own_prediction(bil, kind):
     np.testing.assert_allclose(ref.inputs, np.tile(sol.input, (8, 1)), atol=1e-12)
     assert np.abs(sol.input).max() < 1.5  # inside the bounds: the hold is the optimum
     np.testing.assert_allclose(u, model.u0_ + sol.input, atol=1e-5)
-    plain = cls(model, 8, env.Q, env.R, env.action_bounds, reference=r, terminal="stage", **kw)
+    plain = cls(model, 8, env.Q, env.R, env.bounds, reference=r, terminal="stage", **kw)
     assert np.abs(plain(r) - u).max() > 1e-3
 
 
