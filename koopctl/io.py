@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from ._validation import ModelVersionError
+from ._validation import ModelVersionError, check_fitted
 from ._version import __version__
 
 __all__ = ["save_model", "load", "FORMAT_VERSION", "package_versions", "lock_folder"]
@@ -72,7 +72,7 @@ def save_model(model: Any, path: str | os.PathLike) -> Path:
     The folder is written beside its destination and renamed into place, so an interrupted save
     leaves no half-written model; an existing model folder at ``path`` is replaced.
     """
-    model._check_fitted()
+    check_fitted(model, "form_")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.exists() and not (path / "model.json").exists():

@@ -119,21 +119,11 @@ def test_koopctl_has_no_import_circle():
 #: (file, expression) pairs allowed to read another object's underscore attribute, each for a
 #: reason; shrink it, never grow it without one.
 ALLOWED = {
-    # a factory configuring the instance it builds (the registry makes presets; from_config
-    # rebuilds a dictionary of its own registry)
-    ("envs/registry.py", "preset._configure"),
-    ("envs/registry.py", "preset._env"),
-    ("envs/registry.py", "preset._needs_reset"),
+    # a factory configuring the instance it builds: Dictionary.from_config rebuilds an instance of
+    # its own class hierarchy and calls the subclass contract's hooks on it (``_n_features`` is
+    # what every user-written dictionary implements)
     ("dictionaries/base.py", "obj._set_arrays"),
     ("dictionaries/base.py", "obj._n_features"),
-    # the rollout and the learner ask a preset for its start check and episode length: to become
-    # public preset hooks (the learner's argument checks live in learning/loop.py)
-    ("envs/episodes.py", "env._check_start"),
-    ("envs/episodes.py", "env._episode_steps"),
-    ("learning/loop.py", "env._check_start"),
-    ("learning/loop.py", "env._episode_steps"),
-    # the model's persistence checks that it is fitted
-    ("io.py", "model._check_fitted"),
 }
 
 

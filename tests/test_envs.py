@@ -563,3 +563,15 @@ def test_generic_path_mountain_car_end_to_end():
         # the return is the env's: −0.1 u² per step (no flag reached in 20 steps)
         assert df["return"].iloc[0] == pytest.approx(-0.1 * float(np.sum(tr[0]["inputs"] ** 2)))
     env.close()
+
+
+def test_preset_start_check_and_episode_length_are_public():
+    p = make_env("Pendulum-v1")
+    assert p.episode_length(None) == 200 == p.max_episode_steps       # gymnasium's time limit
+    assert p.episode_length(17) == 17
+    with pytest.raises(ValueError):
+        p.episode_length(0)
+    p.check_start("hanging")
+    with pytest.raises(ValueError, match="unknown start 'upside'.*'reset'"):
+        p.check_start("upside")
+    p.close()

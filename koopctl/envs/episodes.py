@@ -75,7 +75,7 @@ def rollout(
     env = _check_preset(env)
     if not callable(policy):
         raise TypeError(f"policy must be callable, got {type(policy).__name__}")
-    T = env._episode_steps(steps)
+    T = env.episode_length(steps)
     low, high = env.bounds
     m = env.n_input
     x = env.reset(seed, start=start)
@@ -328,7 +328,7 @@ def collect(
         raise ValueError(f"ou_sigma must be finite and >= 0, got {ou_sigma}")
     kind = _policy_kind(policy)
     policy_name = _policy_name(policy, kind)
-    env._check_start(start)
+    env.check_start(start)
 
     from tqdm.auto import tqdm
 
@@ -533,7 +533,7 @@ def evaluate(
     env = _check_preset(env)
     if not callable(ctrl):
         raise TypeError(f"ctrl must be callable, got {type(ctrl).__name__}")
-    env._check_start(start)
+    env.check_start(start)
     seeds = [check_positive_int(s, "seed", minimum=0) for s in seeds]
     if not seeds:
         raise ValueError("evaluate needs at least one seed")

@@ -394,7 +394,7 @@ class EnvPreset:
             :meth:`sample_near_goal` from ``numpy.random.default_rng([seed, 7193])`` and sets
             the env to it.
         """
-        self._check_start(start)
+        self.check_start(start)
         if seed is not None:
             seed = check_positive_int(seed, "seed", minimum=0)
         env = self._get_env()
@@ -444,7 +444,8 @@ class EnvPreset:
         spread = as_1d(self.near_goal_spread, f"{self.env_id} near_goal_spread", size=self.n_state)
         return self.goal + spread * rng.uniform(-1.0, 1.0, size=self.n_state)
 
-    def _check_start(self, start: str) -> None:
+    def check_start(self, start: str) -> None:
+        """Raise ``ValueError`` (naming the preset's starts) unless ``start`` is one of :attr:`starts`."""
         if start not in self.starts:
             hint = ""
             if start == NEAR_GOAL:
@@ -636,17 +637,26 @@ class EnvPreset:
             warnings.warn(f"{d['env_id']}: recorded dt={d['dt']} but the environment has dt={preset.dt}")
         return preset
 
-    # ------------------------------------------------------------------ internals
-    def _episode_steps(self, steps: Optional[int]) -> int:
+    def episode_length(self, steps: Optional[int]) -> int:
+        """``steps`` checked (a positive int), or the env's time limit when None.
+
+        Raises
+        ------
+        ValueError
+            ``steps`` is None and the env has no time limit, or ``steps`` < 1.
+        """
         if steps is None:
             if self.max_episode_steps is None:
                 raise ValueError(f"{self.env_id} has no time limit; give steps=")
             return int(self.max_episode_steps)
         return check_positive_int(steps, "steps")
 
-    def _configure(self, env, goal: Any, Q: Any, R: Any, bounds: Any,
-                   phases: Optional[Sequence[Phase]]) -> None:
-        """Fill the preset from a made env and make_env's arguments (called by make_env)."""
+    # ------------------------------------------------------------------ internals
+    def configure(self, env, goal: Any, Q: Any, R: Any, bounds: Any,
+                  phases: Optional[Sequence[Phase]]) -> None:
+        """Fill the preset from a made gymnasium ``env`` and :func:`~koopctl.make_env`'s
+        arguments, and adopt ``env`` as its internal env (a :meth:`reset` is still required).
+        Called by :func:`~koopctl.make_env`, which closes ``env`` if this raises."""
         where = f"make_env({self.env_id!r})"
         self._obs_dim = int(env.observation_space.shape[0])
         m = int(env.action_space.shape[0])
@@ -683,6 +693,8 @@ class EnvPreset:
             if not callable(p.input):
                 as_1d(p.input, f"{where} phase {p.name!r} input", size=m)
         self.phases = ph
+        self._env = env  # reuse the inspected env as the internal one; reset() is still required
+        self._needs_reset = True
 
 
     def _check_goal(self, env, where: str) -> None:

@@ -161,12 +161,10 @@ def make_env(
     env = _gym.gym_make(gym_id, make_kwargs)
     try:
         _gym.check_box(env, env_id)
-        preset._configure(env, goal, Q, R, bounds, phases)
+        preset.configure(env, goal, Q, R, bounds, phases)  # adopts env as the preset's own
     except BaseException:
         env.close()
         raise
-    preset._env = env  # reuse the inspected env as the internal one; reset() is still required
-    preset._needs_reset = True
     return preset
 
 

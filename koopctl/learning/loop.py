@@ -244,9 +244,9 @@ def _plan(env, model, controller, *, initial_episodes, iterations, episodes_per_
         iterations = check_positive_int(iterations, "iterations", minimum=0)
         episodes_per_iteration = check_positive_int(episodes_per_iteration, "episodes_per_iteration")
         seed = check_positive_int(seed, "seed", minimum=0)
-        steps = env._episode_steps(steps)
-        evaluation_steps = env._episode_steps(evaluation_steps)
-        env._check_start(start)
+        steps = env.episode_length(steps)
+        evaluation_steps = env.episode_length(evaluation_steps)
+        env.check_start(start)
         if max_env_samples is not None:
             max_env_samples = check_positive_int(max_env_samples, "max_env_samples")
         if patience is not None:
@@ -318,7 +318,7 @@ def _check_seeds(env, seeds: Any, name: str, allow_empty: bool) -> dict[str, lis
     out = {}
     for k, v in seeds.items():
         try:
-            env._check_start(str(k))
+            env.check_start(str(k))
             out[str(k)] = [check_positive_int(s, f"{name} seed", minimum=0) for s in v]
         except (TypeError, ValueError) as exc:
             raise LearnError(f"{name}: {exc}") from None
