@@ -79,7 +79,8 @@ def test_docs_build_strict(tmp_path):
                          ids=lambda p: str(p.relative_to(ROOT)))
 def test_code_blocks_run(page, tmp_path):
     """Every Python block of a page runs, in order, as one script in a fresh interpreter, from a
-    scratch folder that sees the repository's ``models/`` (nothing is written into the checkout)."""
+    scratch folder that sees the repository's ``models/`` (nothing is written into the checkout),
+    without one of koopctl's deprecation warnings."""
     blocks = _python_blocks(page.read_text())
     for code in blocks:
         ast.parse(code)
@@ -87,6 +88,9 @@ def test_code_blocks_run(page, tmp_path):
     script = tmp_path / "page.py"
     script.write_text("\n\n".join(blocks))
     env = {**os.environ, "MPLBACKEND": "Agg", "PYTHONPATH": str(ROOT)}
-    res = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True,
-                         text=True, env=env, timeout=900)
+    res = subprocess.run([sys.executable, "-W", "default::DeprecationWarning", str(script)],
+                         cwd=tmp_path, capture_output=True, text=True, env=env, timeout=900)
     assert res.returncode == 0, f"{page.relative_to(ROOT)}:\n{res.stderr[-3000:]}"
+    # the docs teach the current names: none of koopctl's deprecated aliases
+    old = [line for line in res.stderr.splitlines() if "is deprecated and will be removed" in line]
+    assert not old, f"{page.relative_to(ROOT)} uses deprecated names:\n" + "\n".join(old)
