@@ -474,3 +474,27 @@ def test_exported_offset_free_step_equals_the_interpreted_controller(plant_model
         out = _run_export(ctrl, folder, lines, plan_mode=True)
         np.testing.assert_allclose(out[:, :1], np.array(U), rtol=0, atol=1e-9, err_msg=name)
         assert np.all(out[:, 1] == 1)
+
+
+@pytest.mark.parametrize("kind", ["lmpc", "nmpc"])
+def test_offset_free_holds_a_reference_on_the_heavier_pendulum(kind):
+    """Issue 18's mismatch target on one episode: the shipped bilinear DKRC model (g = 10)
+    holding θ_r = 0.3 on Pendulum-v1 at g = 11 (tracking horizons, terminal 'stage'):
+    with offset_free the mean θ − θ_r over the last 2 s is within 0.01 rad, without it not
+    (docs/figures/constrained_tracking/mismatch_summary.csv has both seed sets)."""
+    from pathlib import Path
+
+    model = kc.load(Path(__file__).resolve().parents[1] / "models" / "pendulum_dkrc_bilinear")
+    env = kc.make_env("Pendulum-v1", g=11.0)
+    r = np.array([np.cos(0.3), np.sin(0.3), 0.0])
+    cls, L = (LinearMPC, 5) if kind == "lmpc" else (NonlinearMPC, 10)
+    errors = []
+    for of in (False, True):
+        ctrl = cls(model, L, env.Q, env.R, env.bounds, terminal="stage", reference=r,
+                   offset_free=of)
+        _, tr = kc.evaluate(env, ctrl, seeds=[0], steps=200, start="near_goal", progress=False,
+                            return_trajectories=True)
+        X = tr[0]["states"][-40:]
+        errors.append(float(np.mean(np.arctan2(X[:, 1], X[:, 0])) - 0.3))
+    assert abs(errors[0]) > 0.02
+    assert abs(errors[1]) <= 0.01
