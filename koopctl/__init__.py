@@ -24,7 +24,7 @@ from .forms import FORM_REGISTRY, ModelForm
 from .envs import EnvPreset, collect, evaluate, make_env, rollout
 from .envs import Phase, register_preset  # noqa: F401  (kc.envs holds the rest of the registry)
 from .io import load
-from .learning import LearnError, LearningResult, learn
+from .learning import LearnError, LearningResult, LearnWarning, learn
 from .model import KoopmanModel
 from .sweep import SpecError, SweepSpec, load_results, run_sweep
 
@@ -35,7 +35,7 @@ __all__ = [
     "Controller", "LQR", "LinearMPC", "NonlinearMPC", "OracleMPC", "TrueModelMPC", "OptimalControlProblem",
     "available_qp_solvers",
     "EnvPreset", "make_env", "collect", "rollout", "evaluate",
-    "learn", "LearningResult", "LearnError",
+    "learn", "LearningResult", "LearnError", "LearnWarning",
     "KoopctlError", "ShapeError", "NotFittedError", "ModelVersionError", "UnknownEnvironmentError",
     "SolverError", "TrainingDivergedError", "DependencyNotInstalled",
     "KoopctlWarning", "TerminalWeightWarning", "SolverFailureWarning", "ConditioningWarning",

@@ -321,7 +321,7 @@ def _cmd_learn(args) -> int:
     model = _learn_model(args, env.n_state)
     Q, R, bounds, L = env.Q, env.R, env.bounds, args.horizon
     if args.controller == "mpc" and L is None:
-        controller = None  # kc.learn's default: LinearMPC at the longest well-conditioned horizon
+        controller = None  # kc.learn's default candidates: LinearMPC (well-conditioned L), LQR
     else:
         L = 30 if L is None else L
         if args.controller == "mpc":
@@ -352,7 +352,8 @@ def _cmd_learn(args) -> int:
     with pd.option_context("display.width", 250, "display.max_columns", 30,
                            "display.float_format", "{:.4g}".format):
         print(res.history[cols].to_string(index=False))
-    print(f"returned: iteration {res.best_iteration} (first by validation success, solver failures, val_score); stopped: {res.stop_reason} "
+    print(f"returned: iteration {res.best_iteration} (first by validation success, solver failures, val_score), "
+          f"controller {res.history['controller'].iloc[res.best_iteration]}; stopped: {res.stop_reason} "
           f"({res.stop_message})")
     print(f"wrote {args.out}/history.csv (model/ is the returned model; last_model/, data.npz, "
           "evaluations.csv, validation.csv, learning_curve.png alongside)")
@@ -374,8 +375,9 @@ def _add_learn_parser(sub) -> None:
     g.add_argument("--form", default="bilinear", help="model form (default bilinear)")
     g.add_argument("--controller", choices=list(_CTRL_CLASS), default="mpc")
     g.add_argument("--horizon", type=int, default=None,
-                   help="MPC horizon (default: mpc as kc.learn's default controller, the longest of "
-                        "30, 25, 20, 15, 10, 5 whose QP is well conditioned; nmpc 30)")
+                   help="MPC horizon (default: mpc as kc.learn's default candidates, LinearMPC at "
+                        "the longest of 30, 25, 20, 15, 10, 5 whose QP is well conditioned and LQR, "
+                        "chosen on validation for every fitted model; nmpc 30)")
     g.add_argument("--initial-episodes", type=int, default=20)
     g.add_argument("--initial-policy", choices=["random", "uniform"], default="random",
                    help="base policy of the initial episodes (kc.collect's; default random)")

@@ -6,8 +6,8 @@ import pandas as pd
 import pytest
 
 import koopctl as kc
-from koopctl.learning import (LearnError, _default_controller, _episode_seed, default_evaluation,
-                              default_validation)
+from koopctl.learning import (LearnError, _default_controller, _episode_seed, default_controllers,
+                              default_evaluation, default_validation)
 
 TIMING = ["collect_s", "fit_s", "val_s", "eval_s", "wall_s"]
 EVAL = {"reset": [0, 1], "hanging": [0]}
@@ -192,7 +192,9 @@ def test_cli_learn_without_a_horizon_uses_the_learners_default_controller(tmp_pa
     assert rc == 0
     settings = json.loads((out / "learn.json").read_text())["settings"]
     e = kc.make_env("Pendulum-v1")
-    assert settings["controller"] == _default_controller(e).__qualname__
+    assert settings["controller"] == {k: f.__qualname__ for k, f in default_controllers(e).items()}
+    assert list(settings["controller"]) == ["LinearMPC", "LQR"]
+    assert settings["controller"]["LinearMPC"] == _default_controller(e).__qualname__
     e.close()
 
 
@@ -621,3 +623,106 @@ def test_episodes_that_end_at_their_first_step_are_refused():
     with pytest.raises(ValueError, match="terminated at its first step"):
         _tiny(e)
     e.close()
+
+
+# ------------------------------------------------------------------------ candidate controllers
+def _pooled_key(df):
+    """The selection key of one candidate's validation episodes, computed here from the rows."""
+    succ = df["success"].astype(float).mean()
+    fail = df["solver_failures"].sum() / (df["steps"] - df.get("phase_steps", 0)).sum()
+    return (succ, -fail, df["return"].mean())
+
+
+def test_candidates_are_chosen_on_validation(env):
+    """Each iteration's controller is the candidate whose own validation episodes rank first;
+    checked against a direct fit and kc.evaluate of every candidate."""
+    lo, hi = env.bounds
+    cands = {"push": lambda m: (lambda x: hi.copy()),          # full input: spins the pendulum
+             "mpc": lambda m: kc.LinearMPC(m, 5, env.Q, env.R, env.bounds)}
+    res = _tiny(env, controller=cands, iterations=1)
+    h, val = res.history, res.validation
+    assert set(val["controller"]) == {"push", "mpc"}
+    for it in (0, 1):
+        keep = [k for k, i in enumerate(res.data.meta["iterations"]) if i <= it]
+        data = kc.Dataset.from_trajectories([res.data.states[k] for k in keep],
+                                            [res.data.inputs[k] for k in keep])
+        model = kc.KoopmanModel(kc.Polynomial(2), form="bilinear").fit(data, goal=env.goal)
+        keys = {}
+        for name, make in cands.items():
+            df = pd.concat([kc.evaluate(env, make(model), seeds=s, start=st, steps=30, progress=False)
+                            for st, s in VAL.items()])
+            keys[name] = _pooled_key(df)
+            mine = val[(val["iteration"] == it) & (val["controller"] == name)]
+            assert np.allclose(np.sort(mine["return"]), np.sort(df["return"]))
+        chosen = max(keys, key=lambda n: (keys[n], -list(cands).index(n)))
+        assert h["controller"].iloc[it] == chosen
+        assert h["val_score"].iloc[it] == pytest.approx(keys[chosen][2], abs=1e-9)
+    assert type(res.controller).__name__ == ("LinearMPC" if h["controller"].iloc[res.best_iteration] == "mpc"
+                                             else "function")
+
+
+def test_a_tie_goes_to_the_first_candidate_and_a_failing_build_is_skipped(env):
+    def broken(m):
+        raise ValueError("does not build")
+
+    mpc = _ctrl(env)
+    res = _tiny(env, controller={"broken": broken, "a": mpc, "b": mpc}, iterations=0)
+    assert list(res.history["controller"]) == ["a"]            # b ties with a: the first wins
+    assert set(res.validation["controller"]) == {"a", "b"}
+    with pytest.raises(LearnError, match="no candidate controller builds.*broken: ValueError"):
+        _tiny(env, controller={"broken": broken, "broken2": broken}, iterations=0)
+    with pytest.raises(ValueError, match="does not build"):   # a single controller: its own error
+        _tiny(env, controller=broken, iterations=0)
+    with pytest.raises(LearnError, match="non-empty mapping"):
+        _tiny(env, controller={})
+
+
+def test_improved_column_and_warnings_of_a_run_that_never_improves():
+    from koopctl.learning import MOSTLY_FAILING, _best, _diagnose
+    import types
+
+    def row(it, succ, score):
+        return {"iteration": it, "val_success": succ, "val_failure_rate": 0.0, "val_score": score,
+                "controller": "LQR"}
+
+    plan = types.SimpleNamespace(env=types.SimpleNamespace(env_id="Toy-v0"))
+    rows = [row(0, 0.9, -100.0), row(1, 0.8, -50.0), row(2, 0.9, -100.0)]   # a tie: not improved
+    assert _best(rows) == 0
+    notes = _diagnose(plan, types.SimpleNamespace(rows=rows))
+    assert len(notes) == 1 and "no closed-loop iteration ranked above iteration 0" in notes[0]
+    rows = [row(0, 0.1, -100.0), row(1, 0.2, -120.0)]
+    notes = _diagnose(plan, types.SimpleNamespace(rows=rows))
+    assert len(notes) == 1 and "succeeded in 20% of the validation episodes" in notes[0]
+    assert 0.2 < MOSTLY_FAILING
+    assert _diagnose(plan, types.SimpleNamespace(rows=[row(0, 1.0, -1.0), row(1, 1.0, 0.0)])) == []
+    # iteration 0 already succeeded on every validation episode: nothing to warn about
+    assert _diagnose(plan, types.SimpleNamespace(rows=[row(0, 1.0, 1000.0), row(1, 1.0, 1000.0)])) == []
+    nan = [row(0, float("nan"), -99.9), row(1, float("nan"), -99.8)]
+    notes = _diagnose(plan, types.SimpleNamespace(rows=nan))
+    assert len(notes) == 1 and "no success test" in notes[0] and "register_preset" in notes[0]
+
+
+def test_a_preset_without_success_test_warns_and_records_it(tmp_path):
+    env = kc.make_env("MountainCarContinuous-v0", goal=[0.45, 0.0], Q=[10.0, 1.0], R=[0.1])
+    with pytest.warns(kc.LearnWarning, match="no success test"):
+        res = kc.learn(env, kc.KoopmanModel(kc.Identity()), initial_episodes=2, iterations=1,
+                       episodes_per_iteration=1, steps=30, seed=0, evaluation={},
+                       validation={"reset": [5000]}, evaluation_steps=30, progress=False,
+                       out=tmp_path / "mc")
+    h = res.history
+    assert h["val_success"].isna().all()
+    # improved: whether the row ranks above every earlier one (here by val_score alone)
+    assert list(h["improved"]) == [True, bool(h["val_score"].iloc[1] > h["val_score"].iloc[0])]
+    assert any("no success test" in n for n in res.warnings)
+    import json
+    run = json.loads((tmp_path / "mc" / "learn.json").read_text())["runs"][-1]
+    assert run["warnings"] == res.warnings
+    assert list(pd.read_csv(tmp_path / "mc" / "history.csv")["improved"]) == list(h["improved"])
+    env.close()
+
+
+def test_a_first_fit_too_small_for_the_model_names_the_learners_settings(env):
+    with pytest.raises(LearnError, match=r"20 transitions.*initial_episodes=1, steps=20.*too few "
+                                         r"samples.*raise initial_episodes or steps"):
+        kc.learn(env, kc.KoopmanModel(kc.Polynomial(4), form="bilinear"), initial_episodes=1,
+                 steps=20, progress=False, evaluation={}, validation={"reset": [5000]})

@@ -27,6 +27,17 @@ in that choice, so the evaluation columns of the returned iteration are an unbia
 what it does: validation and evaluation seeds must be disjoint, and training episodes never
 draw either.
 
+**Which controller, on each model.** ``controller=`` may name several candidates,
+``{name: controller(model)}`` (default :func:`default_controllers`: the LinearMPC of the
+conditioning rule, then the LQR). Every candidate that builds on an iteration's model runs the
+validation episodes; the first to rank highest by the same three keys is that iteration's
+controller (history column ``controller``; ``validation.csv`` holds every candidate's
+episodes, with a ``controller`` column), and the iteration's keys, evaluation, hand-over and
+return are its. The horizon and the controller are thus measured on each fitted model rather
+than set by a rule: a lift can be well conditioned at a long horizon yet predict badly over it
+(its plans fall) while its goal linearisation holds (the inverted-pendulum notes of issue 17).
+A single callable is one candidate (the run is as before).
+
 **Which controller collects.** Each iteration's training episodes are run by the latest
 iteration's controller, unless that one *mostly fails* on validation (success rate below
 :data:`MOSTLY_FAILING`, or more than that share of its solves failed) and the best iteration's
@@ -35,6 +46,15 @@ does not: then the best iteration's controller collects (``collected_with`` in t
 states, with saturated inputs; refitting on them does not repair the model, while the best
 controller's noisy episodes reach the task's region again. The model is still refitted on all
 the data every iteration.
+
+**When the result cannot be trusted** a :class:`LearnWarning` says so at the end of the run,
+naming remedies (the messages are also in :attr:`LearningResult.warnings` and in the folder's
+``learn.json`` run record): no closed-loop iteration ranked above iteration 0, the fit on the
+random phase's data (the history's ``improved`` column is False after row 0), unless that one
+already succeeded on every validation episode; the returned
+controller succeeded in fewer than :data:`MOSTLY_FAILING` of the validation episodes; the preset
+has no success test (``val_success`` NaN: the choice rests on the return alone, which cannot
+tell a controller that does the task from one that does not).
 
 **Why it stopped** (``LearningResult.stop_reason``, and ``stop_reason`` in the folder's
 ``learn.json``): ``"iterations"`` (all ``iterations`` done), ``"max_env_samples"`` (the
@@ -111,18 +131,21 @@ from .common import (  # noqa: F401
     VALIDATION_SEED0,
     LearnError,
     LearningResult,
+    LearnWarning,
 )
 from .defaults import (  # noqa: F401
     _DEFAULT_HORIZONS,
     _default_controller,
     _default_model,
+    _lqr_controller,
+    default_controllers,
     default_evaluation,
     default_validation,
 )
 from .exploration import _collect, _episode_seed, _fill_target, _noisy, _short_message  # noqa: F401
 from .figures import plot_learning_curves
 from .fitting import _describe_controller, _describe_model, _fit, _is_dkrc  # noqa: F401
-from .loop import _check_seeds, learn  # noqa: F401
+from .loop import _check_controllers, _check_seeds, _diagnose, learn  # noqa: F401
 from .selection import _behaviour, _best, _episodes, _failing, _key, _pooled, _stop  # noqa: F401
 from .store import (  # noqa: F401
     _ADDED_SETTINGS,
@@ -137,5 +160,5 @@ from .store import (  # noqa: F401
     _versions,
 )
 
-__all__ = ["learn", "LearningResult", "LearnError", "default_evaluation",
-           "default_validation", "plot_learning_curves", "HISTORY_COLUMNS", "STOP_REASONS"]
+__all__ = ["learn", "LearningResult", "LearnError", "LearnWarning", "default_controllers",
+           "default_evaluation", "default_validation", "plot_learning_curves", "HISTORY_COLUMNS", "STOP_REASONS"]

@@ -1,18 +1,19 @@
 """The learner's error type, result, history columns and constants, shared by its modules."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
 
-from .._validation import KoopctlError
+from .._validation import KoopctlError, KoopctlWarning
 from ..data import Dataset
 
 #: History columns before the per-start ``return_<start>``, ``std_<start>``, ``success_<start>``
 #: (evaluation) and ``val_return_<start>``, ``val_success_<start>`` (validation).
 HISTORY_COLUMNS = ["iteration", "episodes", "env_samples", "fit_samples", "new_samples", "train_return",
                    "collect_s", "fit_s", "val_s", "eval_s", "wall_s", "n_lift", "solver_failures",
-                   "val_score", "val_success", "val_failure_rate", "collected_with"]
+                   "val_score", "val_success", "val_failure_rate", "collected_with", "controller",
+                   "improved"]
 
 #: A controller "mostly fails" on validation below this success rate or above this solver-failure
 #: rate; the next iteration then collects with the best iteration's controller (module notes).
@@ -26,7 +27,15 @@ VALIDATION_SEED0 = 5000
 
 
 class LearnError(KoopctlError, ValueError):
-    """Arguments or an output folder that :func:`learn` cannot run with; raised before any work."""
+    """Arguments or an output folder that :func:`learn` cannot run with; raised before any work
+    (or at the first fit, when its data is too small for the model)."""
+
+
+class LearnWarning(KoopctlWarning):
+    """A learning run whose result cannot be trusted to do the task: no closed-loop iteration
+    ranked above the random phase's fit, the returned controller mostly fails on validation, or
+    the preset has no success test (the choice then rests on the return alone). The messages
+    are also in :attr:`LearningResult.warnings` and the folder's ``learn.json``."""
 
 
 @dataclass
@@ -51,7 +60,10 @@ class LearningResult:
         validation episodes), ``val_success`` (their success rate, NaN without a success
         test), ``val_failure_rate`` (their solver-failure rate), the three selection keys;
         ``collected_with`` (the iteration whose controller ran this iteration's training
-        episodes, −1 for the random ones), per evaluation start ``return_<start>``
+        episodes, −1 for the random ones), ``controller`` (the name of the candidate controller
+        chosen on this iteration's model: the one that ranks first on validation),
+        ``improved`` (whether the iteration ranks above every earlier one, iteration 0 always
+        True), per evaluation start ``return_<start>``
         (mean), ``std_<start>``, ``success_<start>`` (rate), and per validation start
         ``val_return_<start>``, ``val_success_<start>``.
     evaluations : pandas.DataFrame
@@ -68,9 +80,12 @@ class LearningResult:
     stop_message : str
         The same in a sentence, with the numbers.
     validation : pandas.DataFrame
-        :func:`koopctl.evaluate`'s rows of the validation episodes, with ``iteration``.
+        :func:`koopctl.evaluate`'s rows of the validation episodes, with ``iteration`` (and
+        ``controller``, the candidate that ran them, when there is more than one candidate).
     last_model : KoopmanModel
         The model of the last iteration (the one the loop would go on from).
+    warnings : list of str
+        The :class:`LearnWarning` messages of the run (empty when none was raised).
     """
 
     model: Any
@@ -84,3 +99,4 @@ class LearningResult:
     stop_message: str = ""
     validation: Any = None
     last_model: Any = None
+    warnings: list = field(default_factory=list)

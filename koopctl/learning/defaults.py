@@ -87,3 +87,40 @@ def _default_controller(env) -> Callable[[Any], Any]:
     controller.__qualname__ = ("LinearMPC(model, L, env.Q, env.R, env.bounds), L the longest of "
                                f"{_DEFAULT_HORIZONS} conditioned within 1e10 without pre-stabilisation")
     return controller
+
+
+def _lqr_controller(env) -> Callable[[Any], Any]:
+    """``LQR(model, env.Q, env.R, env.bounds)``."""
+    from ..controllers import LQR
+
+    def controller(model):
+        return LQR(model, env.Q, env.R, env.bounds)
+
+    controller.__qualname__ = "LQR(model, env.Q, env.R, env.bounds)"
+    return controller
+
+
+def default_controllers(env) -> dict[str, Callable[[Any], Any]]:
+    """The candidate controllers :func:`~koopctl.learning.learn` validates on every fitted
+    model when no ``controller`` is given, in order of preference (a tie goes to the first).
+
+    ``"LinearMPC"``: ``LinearMPC(model, L, env.Q, env.R, env.bounds)`` at the longest L
+    of 30, 25, 20, 15, 10 whose condensed QP is conditioned within
+    :data:`koopctl.controllers.ocp.CONDITION_LIMIT` (else 5). It plans through the model's
+    multi-step predictions, so it reaches states far from the goal (the pendulum's swing-up).
+    ``"LQR"``: ``LQR(model, env.Q, env.R, env.bounds)``, the model's step linearised at
+    the goal, which needs the model right near the goal only. A lift that predicts one step
+    well but drifts over several (a polynomial lift fitted on short episodes that end in falls)
+    can hold a pole with the LQR and fail with every horizon of the MPC; which of the two a
+    fitted model serves is measured on the validation episodes, never assumed per environment.
+
+    Parameters
+    ----------
+    env : EnvPreset
+
+    Returns
+    -------
+    dict of str -> callable
+        ``name -> controller(model)``.
+    """
+    return {"LinearMPC": _default_controller(env), "LQR": _lqr_controller(env)}

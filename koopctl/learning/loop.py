@@ -14,13 +14,13 @@ from typing import Any, Callable, Mapping, Optional, Sequence, Union
 
 import numpy as np
 
-from .._validation import check_positive_int
-from .common import HISTORY_COLUMNS, LearnError, LearningResult
-from .defaults import _default_controller, _default_model, default_evaluation, default_validation
+from .._validation import KoopctlError, ShapeError, check_positive_int
+from .common import HISTORY_COLUMNS, MOSTLY_FAILING, LearnError, LearningResult, LearnWarning
+from .defaults import _default_model, default_controllers, default_evaluation, default_validation
 from .exploration import _collect, _fill_target, _short_message
 from .figures import plot_learning_curves
 from .fitting import _describe_controller, _describe_model, _fit, _is_dkrc
-from .selection import _behaviour, _best, _episodes, _pooled, _stop
+from .selection import _behaviour, _best, _episodes, _key, _pooled, _stop
 from .store import _FORMAT, _check_settings, _commit, _dataset, _Folder, _resume, _versions
 
 
@@ -66,12 +66,15 @@ def learn(
         trains on all the data and stops early on it). "All the data" is
         ``env.prepare_data`` of it, with the preset's u0 where it has one (module notes).
         Default ``KoopmanModel(Polynomial(2), form="bilinear")``.
-    controller : callable, optional
-        ``controller(model) -> ctrl``, the controller built on each fitted model. Default
-        ``LinearMPC(model, L, env.Q, env.R, env.bounds)`` with L the longest of
-        30, 25, 20, 15, 10 whose QP Hessian is conditioned within
-        :data:`koopctl.controllers.ocp.CONDITION_LIMIT` (else 5): a lift with unstable modes
-        makes longer QPs unsolvable (``result.controller.ocp.horizon`` is the one chosen).
+    controller : callable or mapping of str -> callable, optional
+        ``controller(model) -> ctrl``, the controller built on each fitted model; or several
+        candidates, ``{name: controller}``, in order of preference: every one that builds is
+        validated on each fitted model, and the first to rank highest on the validation keys
+        is that iteration's controller (history column ``controller``; it collects, and it is
+        returned with its model). A candidate that fails to build on a model is skipped there.
+        Default :func:`~koopctl.learning.default_controllers`: ``LinearMPC`` at the longest
+        horizon of 30, 25, 20, 15, 10 whose QP Hessian is conditioned within
+        :data:`koopctl.controllers.ocp.CONDITION_LIMIT` (else 5), then ``LQR``.
     initial_episodes : int
         Episodes of the random actor (with OU noise) before the first fit, all run in full;
         with ``fill``, topped up to ``min(initial_episodes, episodes_per_iteration) * steps``
@@ -141,13 +144,21 @@ def learn(
     -------
     LearningResult
         ``model`` and ``controller`` of the best iteration on validation, ``best_iteration``,
-        ``stop_reason``, the full ``history``.
+        ``stop_reason``, the full ``history``, ``warnings``.
+
+    Warns
+    -----
+    LearnWarning
+        When no closed-loop iteration ranked above the random phase's fit (iteration 0), when
+        the returned controller mostly fails on validation (success below
+        :data:`~koopctl.learning.MOSTLY_FAILING`), or when the preset has no success test (the
+        choice then rests on the return alone); each message names its remedies.
 
     Raises
     ------
     LearnError
         Bad arguments, validation seeds shared with the evaluation, an output folder written
-        with other settings or in use.
+        with other settings or in use; a first fit with fewer transitions than the model needs.
     ValueError
         An env whose training episodes all terminate at their first step (nothing to learn).
     """
@@ -163,15 +174,18 @@ def learn(
     try:
         state, meta = _start(plan, folder)
         stop = _iterate(plan, state, folder, progress)
+        notes = _diagnose(plan, state)
         if folder is not None:
             meta["runs"][-1].update({"finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
                                      "stop_reason": stop[0], "stop_message": stop[1],
-                                     "best_iteration": _best(state.rows)})
+                                     "best_iteration": _best(state.rows), "warnings": notes})
             folder.write_meta(meta)
     finally:
         if folder is not None:
             folder.close()
-    return _result(plan, state, stop, folder, figure)
+    for note in notes:
+        warnings.warn(note, LearnWarning, stacklevel=2)
+    return _result(plan, state, stop, folder, figure, notes)
 
 
 # ---------------------------------------------------------------------------------- the steps
@@ -181,7 +195,7 @@ class _Plan:
 
     env: Any
     template: Any                 # the KoopmanModel template or the DKRC trainer as given
-    make_ctrl: Callable[[Any], Any]
+    controllers: dict             # name -> controller(model), the candidates in preference order
     trainer: Any                  # the warm-starting copy of a DKRC trainer, else None
     initial_episodes: int
     episodes_per_iteration: int
@@ -236,9 +250,7 @@ def _plan(env, model, controller, *, initial_episodes, iterations, episodes_per_
     if not (isinstance(template, KoopmanModel) or _is_dkrc(template)):
         raise LearnError(f"model must be an unfitted koopctl.KoopmanModel or koopctl.DKRC, got "
                          f"{type(template).__name__}")
-    make_ctrl = _default_controller(env) if controller is None else controller
-    if not callable(make_ctrl):
-        raise LearnError(f"controller must be callable as controller(model), got {type(make_ctrl).__name__}")
+    controllers = _check_controllers(default_controllers(env) if controller is None else controller)
     try:
         initial_episodes = check_positive_int(initial_episodes, "initial_episodes")
         iterations = check_positive_int(iterations, "iterations", minimum=0)
@@ -285,7 +297,9 @@ def _plan(env, model, controller, *, initial_episodes, iterations, episodes_per_
                              "from evaluation=")
     settings = {
         "env": env.to_dict(), "model": _describe_model(template),
-        "controller": _describe_controller(make_ctrl), "initial_episodes": initial_episodes,
+        "controller": (_describe_controller(controller) if callable(controller) else
+                       {k: _describe_controller(f) for k, f in controllers.items()}),
+        "initial_episodes": initial_episodes,
         "episodes_per_iteration": episodes_per_iteration, "steps": steps, "seed": seed,
         "start": start, "ou_theta": float(ou_theta), "ou_sigma": float(ou_sigma),
         "initial_ou_theta": float(initial_ou_theta), "initial_ou_sigma": float(initial_ou_sigma),
@@ -298,7 +312,7 @@ def _plan(env, model, controller, *, initial_episodes, iterations, episodes_per_
         trainer.warm_start = True
         trainer.progress = False
     return _Plan(
-        env=env, template=template, make_ctrl=make_ctrl, trainer=trainer,
+        env=env, template=template, controllers=controllers, trainer=trainer,
         initial_episodes=initial_episodes, episodes_per_iteration=episodes_per_iteration,
         steps=steps, seed=seed, start=start,
         noise=((float(initial_ou_theta), float(initial_ou_sigma)), (float(ou_theta), float(ou_sigma))),
@@ -308,6 +322,26 @@ def _plan(env, model, controller, *, initial_episodes, iterations, episodes_per_
         settings=settings,
         stopping={"iterations": iterations, "max_env_samples": max_env_samples,
                   "time_limit": time_limit, "patience": patience})
+
+
+#: the name of a single ``controller=`` callable in the history's ``controller`` column
+_SINGLE = "controller"
+
+
+def _check_controllers(controller: Any) -> dict:
+    """``controller=`` as ``{name: controller(model)}``: one callable, or a non-empty mapping."""
+    if callable(controller):
+        return {_SINGLE: controller}
+    if not isinstance(controller, Mapping) or not controller:
+        raise LearnError("controller must be callable as controller(model), or a non-empty mapping "
+                         f"of name -> controller(model), got {type(controller).__name__}")
+    for name, f in controller.items():
+        if not isinstance(name, str) or not name:
+            raise LearnError(f"controller names must be non-empty str, got {name!r}")
+        if not callable(f):
+            raise LearnError(f"controller {name!r} must be callable as controller(model), got "
+                             f"{type(f).__name__}")
+    return dict(controller)
 
 
 def _check_seeds(env, seeds: Any, name: str, allow_empty: bool) -> dict[str, list[int]]:
@@ -387,11 +421,9 @@ def _iteration(plan: _Plan, state: _State):
     behaviour, new, rets = _collect_step(plan, state, it)
     data = state.dataset(plan)
     t1 = time.perf_counter()
-    state.fitted, fit_data = _fit(plan.template, plan.trainer, data, plan.env)
+    state.fitted, fit_data = _fit_step(plan, data, it)
     t2 = time.perf_counter()
-    ctrl = plan.make_ctrl(state.fitted)
-    row_val, frames_val, fails_val = _episodes(plan.env, ctrl, plan.validation,
-                                               plan.evaluation_steps, it, "val_")
+    name, ctrl, row_val, frames_val, fails_val, frames_all = _choose(plan, state.fitted, it)
     t3 = time.perf_counter()
     row_ev, frames, fails = _episodes(plan.env, ctrl, plan.evaluation, plan.evaluation_steps, it, "")
     t4 = time.perf_counter()
@@ -403,14 +435,63 @@ def _iteration(plan: _Plan, state: _State):
            "eval_s": round(t4 - t3, 3), "wall_s": round(wall0 + (t4 - t0), 3),
            "n_lift": int(state.fitted.n_lift_), "solver_failures": fails + fails_val,
            "val_score": score, "val_success": success,
-           "val_failure_rate": failure_rate, "collected_with": behaviour,
-           **row_ev, **row_val}
+           "val_failure_rate": failure_rate, "collected_with": behaviour, "controller": name,
+           "improved": True, **row_ev, **row_val}
     state.rows.append(row)
     state.evals += frames
-    state.vals += frames_val
+    state.vals += frames_all
     if _best(state.rows) == it:
         state.best_model = state.fitted
+    else:
+        row["improved"] = False
     return data, row_ev
+
+
+def _fit_step(plan: _Plan, data, it: int):
+    """The iteration's fit; a first fit on too few transitions for the model is a LearnError
+    naming the learner's settings that give more (a later one cannot be: data only grows)."""
+    try:
+        return _fit(plan.template, plan.trainer, data, plan.env)
+    except ShapeError as exc:
+        if it != 0 or "too few samples" not in str(exc):
+            raise
+        raise LearnError(
+            f"the first fit on {plan.env.env_id} has {data.n_transitions} transitions from "
+            f"{data.n_trajectories} random episodes (initial_episodes={plan.initial_episodes}, "
+            f"steps={plan.steps}{', fill=True' if plan.fill else ', fill=False'}), too few for "
+            f"the model: {exc} In kc.learn: raise initial_episodes or steps (with fill=True the "
+            f"random phase is topped up to min(initial_episodes, episodes_per_iteration) × steps "
+            f"transitions), or pass a smaller model") from None
+
+
+def _choose(plan: _Plan, model, it: int):
+    """Build every candidate controller on ``model``, validate each, and return the first to
+    rank highest: (name, controller, its row columns, its frames, its solver failures, the
+    frames of every candidate). A candidate that fails to build is skipped (when there are
+    others); the history's keys are the chosen one's."""
+    many = len(plan.controllers) > 1
+    best, frames_all, errors = None, [], []
+    for name, make in plan.controllers.items():
+        try:
+            ctrl = make(model)
+        except (KoopctlError, ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
+            if not many:
+                raise
+            errors.append(f"{name}: {type(exc).__name__}: {exc}")
+            continue
+        row_val, frames_val, fails_val = _episodes(plan.env, ctrl, plan.validation,
+                                                   plan.evaluation_steps, it, "val_")
+        if many:
+            frames_val = [f.assign(controller=name) for f in frames_val]
+        frames_all += frames_val
+        score, success, failure_rate = _pooled(frames_val)
+        key = _key({"val_success": success, "val_failure_rate": failure_rate, "val_score": score})
+        if best is None or key > best[0]:
+            best = (key, name, ctrl, row_val, frames_val, fails_val)
+    if best is None:
+        raise LearnError(f"no candidate controller builds on iteration {it}'s model: "
+                         + "; ".join(errors) + "; give controller= candidates that build on it")
+    return (*best[1:], frames_all)
 
 
 def _collect_step(plan: _Plan, state: _State, it: int) -> tuple[int, int, list]:
@@ -419,8 +500,10 @@ def _collect_step(plan: _Plan, state: _State, it: int) -> tuple[int, int, list]:
     from ..envs.episodes import ShortEpisodesWarning
 
     behaviour = -1 if it == 0 else _behaviour(state.rows)
-    ctrl = (None if it == 0 else
-            plan.make_ctrl(state.fitted if behaviour == state.rows[-1]["iteration"] else state.best_model))
+    ctrl = None
+    if it > 0:
+        model = state.fitted if behaviour == state.rows[-1]["iteration"] else state.best_model
+        ctrl = _controller_of(plan, state.rows[behaviour])(model)
     n_ep = plan.initial_episodes if it == 0 else plan.episodes_per_iteration
     th, sg = plan.noise[0] if it == 0 else plan.noise[1]
     have = int(sum(u.shape[0] for u in state.U))
@@ -441,8 +524,48 @@ def _collect_step(plan: _Plan, state: _State, it: int) -> tuple[int, int, list]:
     return behaviour, new, rets
 
 
+def _controller_of(plan: _Plan, row: Mapping) -> Callable[[Any], Any]:
+    """The candidate chosen on the iteration of ``row`` (older rows without the column: the first)."""
+    name = row.get("controller")
+    if not isinstance(name, str) or name not in plan.controllers:
+        name = next(iter(plan.controllers))
+    return plan.controllers[name]
+
+
+def _diagnose(plan: _Plan, state: _State) -> list[str]:
+    """The LearnWarning messages of a finished run (see :class:`LearnWarning`)."""
+    rows, env = state.rows, plan.env
+    best = _best(rows)
+    b = rows[best]
+    notes = []
+    success = float(b.get("val_success", math.nan))
+    if not math.isfinite(success):
+        notes.append(
+            f"kc.learn on {env.env_id}: the preset has no success test, so the returned iteration "
+            f"({best}, val_score {float(b['val_score']):.4g}) was chosen on the return alone and "
+            "nothing checks that any controller does the task; give the preset one: a subclass "
+            "of kc.EnvPreset with success(states, infos) -> (bool, steps or None), registered "
+            "with kc.envs.register_preset(env_id, cls) (its docstring shows one for "
+            "MountainCarContinuous-v0)")
+    if len(rows) > 1 and best == 0 and not success == 1.0:  # (all held from the start: no alarm)
+        notes.append(
+            f"kc.learn on {env.env_id}: no closed-loop iteration ranked above iteration 0 (the "
+            f"fit on the random phase's data) in {len(rows) - 1} iterations, so the closed loop "
+            "added nothing the validation can see; try more exploration (ou_sigma), training "
+            "episodes that start near the goal (start='near_goal' where the preset offers it), "
+            "another model (a smaller or linear lift) or controller, or more initial_episodes")
+    if math.isfinite(success) and success < MOSTLY_FAILING:
+        notes.append(
+            f"kc.learn on {env.env_id}: the returned controller (iteration {best}, "
+            f"{b.get('controller', _SINGLE)}) succeeded in {success:.0%} of the validation "
+            "episodes; it mostly fails. Try other controllers (controller={name: factory}: "
+            "candidates chosen on validation), another model, more iterations or data, or "
+            "training episodes that start near the goal (start='near_goal')")
+    return notes
+
+
 def _result(plan: _Plan, state: _State, stop: tuple[str, str], folder: Optional[_Folder],
-            figure: bool) -> LearningResult:
+            figure: bool, notes: list) -> LearningResult:
     """The LearningResult of the best iteration (and the learning curve in ``folder``)."""
     import pandas as pd
 
@@ -456,7 +579,9 @@ def _result(plan: _Plan, state: _State, stop: tuple[str, str], folder: Optional[
     if folder is not None and figure and plan.evaluation:
         plot_learning_curves({"learner": history}, folder.out / "learning_curve.png",
                              starts=list(plan.evaluation), title=f"Closed-loop learning on {plan.env.env_id}")
-    return LearningResult(state.best_model, data, history, evaluations, plan.make_ctrl(state.best_model),
-                          None if folder is None else folder.out, best_iteration=_best(state.rows),
+    best = _best(state.rows)
+    return LearningResult(state.best_model, data, history, evaluations,
+                          _controller_of(plan, state.rows[best])(state.best_model),
+                          None if folder is None else folder.out, best_iteration=best,
                           stop_reason=reason, stop_message=message, validation=validation_rows,
-                          last_model=state.fitted)
+                          last_model=state.fitted, warnings=list(notes))
