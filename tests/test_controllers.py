@@ -151,6 +151,20 @@ def test_box_qp_residual_certifies_the_exact_answer():
     assert box_qp_residual(H, g, np.array([0.9, -1.0]), lo, hi) > 1e-3
 
 
+def test_block_diagonal_is_the_kronecker_product_without_its_zeros():
+    from koopctl.controllers.ocp.qp import block_diagonal
+
+    Q = np.array([[2.0, 0.3, 0.0], [0.3, 1.0, 0.0], [0.0, 0.0, 0.1]])
+    D = block_diagonal(Q, 4)
+    np.testing.assert_array_equal(np.array(D), np.kron(np.eye(4), Q))
+    assert D.nnz() == 4 * np.count_nonzero(Q)  # only the blocks' non-zeros are stored
+    assert block_diagonal(Q, 0).shape == (0, 0)
+    # a product with it is the dense Kronecker product's, bit for bit
+    Y = np.random.default_rng(0).normal(size=(12, 5))
+    np.testing.assert_array_equal(np.array(ca.mtimes(D, ca.DM(Y))),
+                                  np.array(ca.mtimes(ca.DM(np.kron(np.eye(4), Q)), ca.DM(Y))))
+
+
 def test_linear_mpc_solver_failure_uses_the_documented_fallback(models):
     m = models["lin"]
     Q, R = _weights(m)

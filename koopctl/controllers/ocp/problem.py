@@ -12,7 +12,8 @@ from ..._validation import (ShapeError, as_1d, as_square, check_bounds, check_no
 from ..constraints import DEFAULT_SOFT, StateConstraints, constraint_rows
 from .condensed_qp import CondensedQP
 from .multiple_shooting import MultipleShooting
-from .qp import QP_SOLVER_OPTIONS, _STAGEWISE_ONLY, _Buffered, _merge, available_qp_solvers, use_calls
+from .qp import (QP_SOLVER_OPTIONS, _STAGEWISE_ONLY, _Buffered, _merge, available_qp_solvers,
+                 block_diagonal, use_calls)
 from .real_time_iteration import RealTimeIteration
 from .riccati import DareSolution, terminal_dare
 from .scheduled_qp import ScheduledQP
@@ -510,7 +511,7 @@ class OptimalControlProblem:
         g = 2 * ca.mtimes(PM.T, yL) + 2 * ca.vec(ca.mtimes(R, Wb))
         if rows:
             Y = ca.vertcat(*rows)
-            Qb = ca.DM(np.kron(np.eye(L - 1), Qn))
+            Qb = block_diagonal(Qn, L - 1)
             QY = ca.mtimes(Qb, Y)
             H = H + 2 * ca.mtimes(Y.T, QY)
             g = g + 2 * ca.mtimes(QY.T, ca.vertcat(*y_free[1:]))

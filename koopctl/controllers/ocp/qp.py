@@ -112,6 +112,21 @@ def use_calls(owner: Any, calls: dict[str, Any], attributes: dict[str, str]) -> 
         setattr(owner, attributes[role], call)
 
 
+def block_diagonal(M: Any, k: int) -> ca.DM:
+    """k copies of the matrix M (r, c) on the diagonal, as a sparse DM (k·r, k·c).
+
+    The condensed QPs weight the stacked stage outputs by I_k ⊗ Q. As a dense DM (what
+    ``ca.DM(np.kron(np.eye(k), Q))`` gives: numpy's zeros become stored entries) every product
+    with it costs (k·r)² per column where the block structure needs r² · k, and at L = 60 that
+    product was the larger part of the condensing; the values are the same (only exact zeros are
+    left out of the sums).
+    """
+    block = ca.sparsify(ca.DM(np.atleast_2d(np.asarray(M, dtype=float))))
+    if k <= 0:
+        return ca.DM(0, 0)
+    return ca.diagcat(*([block] * int(k)))
+
+
 def box_qp_residual(H: np.ndarray, g: np.ndarray, w: np.ndarray, lo: np.ndarray,
                     hi: np.ndarray) -> float:
     """Scaled optimality residual of w for min ½wᵀHw + gᵀw s.t. lo ≤ w ≤ hi (H positive definite).

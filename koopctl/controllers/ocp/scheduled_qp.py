@@ -10,7 +10,7 @@ import numpy as np
 from ..._validation import ShapeError, as_1d
 from .condensed_qp import _propagation, _warn_conditioning
 from .qp import (_COND_PRESTABILISE, _Buffered, _box_residual_mx, _certify, _condition,
-                 _prestabilised_answer_mx, _stat_iterations, use_calls)
+                 _prestabilised_answer_mx, _stat_iterations, block_diagonal, use_calls)
 from ..constraints import augment_qp, qp_residual
 from .solution import REFERENCE_NAMES, OCPSolution, _InputBox, _input_guess, _refuse_stage_cost, _slack
 
@@ -170,7 +170,7 @@ class ScheduledQP(_InputBox):
             if L > 1:
                 y_free = y_free - ca.vec(Yr[:, 1:])
             yT_free = yT_free - yTr
-        Qb = ca.DM(np.kron(np.eye(L - 1), Q)) if L > 1 else ca.DM(0, 0)
+        Qb = block_diagonal(Q, L - 1)
         QY = ca.mtimes(Qb, Y)
         PYT = ca.mtimes(ca.DM(P), YT)
         H = 2 * (ca.mtimes(Y.T, QY) + ca.mtimes(YT.T, PYT)) + ca.DM(2 * np.kron(np.eye(L), R))
