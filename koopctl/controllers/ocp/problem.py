@@ -469,7 +469,10 @@ class OptimalControlProblem:
         (Γ_{k+1} = A_k Γ_k with B_k appended: L²N²m/2 multiply-adds), then H = 2(YᵀQ̄Y +
         Γ_Lᵀ J_TᵀPJ_T Γ_L) + 2R̄ with Y the stacked output blocks J_k Γ_k. As MX this is a few
         hundred dense matrix operations; the same algebra as a scalar SX graph grows with
-        L²N² scalar instructions and is far slower to build and evaluate.
+        L²N² scalar instructions and is far slower to build and evaluate. The zero blocks of Γ
+        and Y above the diagonal are structural (``ca.MX(r, c)``, not ``MX.zeros``, which stores
+        its zeros) and Q̄ = I ⊗ Q is a sparse block diagonal: every product then skips them,
+        with the same values (only exact zeros are left out of the sums).
         ``stage_weights`` = (Q, R) replaces the problem's stage weights (zeros: the terminal
         cost alone, for a general stage cost assembled elsewhere).
         """
@@ -492,18 +495,18 @@ class OptimalControlProblem:
         J_k = ca.horzsplit(Js, n)
         c = s0 - Sb[:, 0]
         G = None  # the non-zero column blocks of Γ_k, n × (k m)
-        cs, Gams, rows, y_free = [c], [ca.MX.zeros(n, Lm)], [], []
+        cs, Gams, rows, y_free = [c], [ca.MX(n, Lm)], [], []
         J0 = 0
         for k in range(L):
             yk = Hs[:, k] + ca.mtimes(J_k[k], c)
             y_free.append(yk)
             J0 = J0 + ca.bilin(Q, yk, yk) + ca.bilin(R, Wb[:, k], Wb[:, k])
             if k > 0:
-                rows.append(ca.horzcat(ca.mtimes(J_k[k], G), ca.MX.zeros(p, (L - k) * m)))
+                rows.append(ca.horzcat(ca.mtimes(J_k[k], G), ca.MX(p, (L - k) * m)))
             c = ca.mtimes(A_k[k], c) + Fs[:, k] - Sb[:, k + 1]
             G = B_k[k] if G is None else ca.horzcat(ca.mtimes(A_k[k], G), B_k[k])
             cs.append(c)
-            Gams.append(ca.horzcat(G, ca.MX.zeros(n, (L - k - 1) * m)) if k < L - 1 else G)
+            Gams.append(ca.horzcat(G, ca.MX(n, (L - k - 1) * m)) if k < L - 1 else G)
         yL = hTs + ca.mtimes(JTs, c)
         ML = ca.mtimes(JTs, G)
         PM = ca.mtimes(P, ML)
