@@ -155,6 +155,18 @@ def test_long_horizon_control_quick(tmp_path):
     assert (tmp_path / "closed_loop.png").stat().st_size > 10_000
 
 
+def test_nmpc_horizon_speed_quick(tmp_path):
+    run_study("nmpc_horizon_speed.py", "--quick", "--out", tmp_path)
+    s = pd.read_csv(tmp_path / "summary.csv")
+    assert list(s["horizon"]) == [5, 10] and not s["compiled"].any()
+    assert (s["median_cpu_ms"] > 0).all() and np.isfinite(s["mean_return"]).all()
+    steps = pd.read_csv(tmp_path / "steps.csv")
+    assert len(steps) == 2 * 12                              # --quick: 1 episode of 12 steps per L
+    parts = pd.read_csv(tmp_path / "parts.csv")
+    assert (parts[["rti_function_ms", "objective_ms"]] > 0).all().all()
+    assert (tmp_path / "nmpc_horizon_speed.png").stat().st_size > 10_000
+
+
 def test_constrained_tracking_quick(tmp_path):
     run_study("constrained_tracking.py", "--quick", "--out", tmp_path, "--parts", "velocity",
               "lander")
