@@ -54,6 +54,8 @@ def main(argv=None) -> int:
     p.add_argument("--long", action="store_true",
                    help="train for long horizons (the LONG settings: the 60-step loss the "
                         "NonlinearMPC at L = 60 needs); default folder name gets a _long suffix")
+    p.add_argument("--kstep-weighting", choices=["uniform", "relative"], default=None,
+                   help="DKRC's kstep_weighting (default: the trainer's, 'uniform')")
     p.add_argument("--quick", action="store_true", help="tiny data and training (smoke test)")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
@@ -72,6 +74,8 @@ def main(argv=None) -> int:
         kw["form"] = args.form
     if args.long:
         kw.update(LONG)
+    if args.kstep_weighting is not None:
+        kw["kstep_weighting"] = args.kstep_weighting
     if args.quick:
         kw.update(n_lift=10, hidden=(16, 16, 16, 16), epochs=2, horizon=5, horizon_ramp=2)
     trainer = DKRC(**kw)
