@@ -103,7 +103,7 @@ def main(argv=None) -> pd.DataFrame:
     for L in a.horizons:
         for compiled in ([False] if a.no_compile else [False, True]):
             t0 = time.perf_counter()
-            ctrl = kc.NonlinearMPC(model, L, env.Q, env.R, env.action_bounds, compile=compiled)
+            ctrl = kc.NonlinearMPC(model, L, env.Q, env.R, env.bounds, compile=compiled)
             builds[L, compiled] = (ctrl, time.perf_counter() - t0)
     rows, returns = [], {}
     timed = {k: _Timed(c, keep_states=not k[1]) for k, (c, _) in builds.items()}
