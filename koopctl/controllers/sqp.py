@@ -176,7 +176,7 @@ class SequentialQP(_InputBox):
         names = REFERENCE_NAMES[:len(refs)]
         if con is not None:  # the merit, and Γ for the state rows of the step QP
             return ca.Function("sqp_data", [s0m, Wm] + refs + [nu],
-                               [Sm, H, g, J0 + con.penalty(Sm), Gam], ["s0", "W"] + names + ["nu"],
+                               [Sm, H, g, J0 + con.penalty(Sm), ca.densify(Gam)], ["s0", "W"] + names + ["nu"],
                                ["S", "H", "g", "cost", "Gamma"])
         return ca.Function("sqp_data", [s0m, Wm] + refs, [Sm, H, g, J0], ["s0", "W"] + names,
                            ["S", "H", "g", "cost"])
