@@ -46,7 +46,8 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
-from ._validation import DependencyNotInstalled, as_1d, check_positive_int
+from ._validation import (DependencyNotInstalled, as_1d, check_no_kwargs, check_positive_int,
+                          deprecated_alias, renamed_kwarg)
 from ._version import __version__
 from .io import _jsonable, write_folder
 
@@ -211,7 +212,9 @@ class RLPolicy:
     algo : str
         ``"ddpg"``, ``"td3"`` or ``"sac"``.
     n_state, n_input : int
-    action_bounds : tuple of ndarray, ((m,), (m,))
+    bounds_ : tuple of ndarray, ((m,), (m,))
+        ``(low, high)`` of the input, as on every koopctl controller (``action_bounds``: its
+        deprecated name).
     meta : dict
         Training record: ``algo``, ``env`` (the preset's ``to_dict``), ``steps`` (asked for),
         ``env_samples`` (environment transitions used), ``train_time_s`` (wall time of
@@ -228,11 +231,15 @@ class RLPolicy:
         Wall time of the last call, seconds.
     """
 
-    def __init__(self, layers: list[dict[str, Any]], action_bounds: tuple[Any, Any],
-                 meta: dict[str, Any]) -> None:
+    def __init__(self, layers: list[dict[str, Any]], bounds: tuple[Any, Any] = None,
+                 meta: dict[str, Any] = None, **renamed: Any) -> None:
+        bounds = renamed_kwarg(renamed, "action_bounds", "bounds", bounds, None, "RLPolicy")
+        check_no_kwargs(renamed, "RLPolicy")
+        if bounds is None or meta is None:
+            raise TypeError("RLPolicy needs the input bounds (bounds=(low, high)) and meta")
         self._layers = layers
-        low, high = (np.asarray(b, dtype=np.float64).reshape(-1) for b in action_bounds)
-        self.action_bounds = (low, high)
+        low, high = (np.asarray(b, dtype=np.float64).reshape(-1) for b in bounds)
+        self.bounds_ = (low, high)
         self.meta = dict(meta)
         self.algo = str(self.meta.get("algo", "?"))
         first = next(l for l in layers if l["type"] == "linear")
@@ -240,10 +247,12 @@ class RLPolicy:
         self.n_state = int(first["weight"].shape[1])
         self.n_input = int(last["weight"].shape[0])
         if low.shape != (self.n_input,) or high.shape != (self.n_input,):
-            raise ValueError(f"action_bounds must be two ({self.n_input},) vectors")
+            raise ValueError(f"bounds must be two ({self.n_input},) vectors")
         self.sb3_model = None
         self.checkpoints: list = []  # (environment steps, RLPolicy) from train_rl(checkpoints=...)
         self.reset()
+
+    action_bounds = deprecated_alias("bounds_", "action_bounds")
 
     def __repr__(self) -> str:
         return (f"RLPolicy({self.algo!r}, n_state={self.n_state}, n_input={self.n_input}, "
@@ -277,13 +286,13 @@ class RLPolicy:
         return h
 
     def act(self, X: Any) -> np.ndarray:
-        """Inputs for states in rows, inside :attr:`action_bounds`; (T, n) -> (T, m)."""
-        low, high = self.action_bounds
+        """Inputs for states in rows, inside :attr:`bounds_`; (T, n) -> (T, m)."""
+        low, high = self.bounds_
         a = self.actor(X)
         return np.clip(low + 0.5 * (a + 1.0) * (high - low), low, high)
 
     def __call__(self, x: Any) -> np.ndarray:
-        """The input for state ``x`` (n,); returns (m,) inside :attr:`action_bounds`."""
+        """The input for state ``x`` (n,); returns (m,) inside :attr:`bounds_`."""
         t0 = time.perf_counter()
         x = as_1d(x, "state", size=self.n_state)
         u = self.act(x[None, :])[0]
@@ -319,7 +328,7 @@ class RLPolicy:
             "class": "RLPolicy",
             "n_state": self.n_state,
             "n_input": self.n_input,
-            "action_bounds": [self.action_bounds[0].tolist(), self.action_bounds[1].tolist()],
+            "action_bounds": [self.bounds_[0].tolist(), self.bounds_[1].tolist()],  # file key kept
             "layers": spec,
             **{k: v for k, v in self.meta.items() if k not in ("layers", "action_bounds")},
         }

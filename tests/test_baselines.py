@@ -130,7 +130,7 @@ def test_actions_inside_preset_bounds():
     pol = train_rl(env, "td3", steps=60, seed=1, hyperparams=TINY, progress=False)
     U = pol.act(_states(2000) * np.array([1.0, 1.0, 5.0]))
     assert U.min() >= -0.5 and U.max() <= 1.0
-    np.testing.assert_array_equal(pol.action_bounds[0], [-0.5])
+    np.testing.assert_array_equal(pol.bounds_[0], [-0.5])
     df = kc.evaluate(env, pol, seeds=[0, 1], progress=False, steps=50)
     assert (df["bound_violations"] == 0).all() and (df["solver_failures"] == 0).all()
 

@@ -115,3 +115,22 @@ def test_preset_bounds_and_its_old_names():
         kc.make_env("Pendulum-v1", bounds=(-1, 1), action_bounds=(-1, 1))
     for e in (env, dep, again):
         e.close()
+
+
+def test_rl_policy_bounds_and_its_old_names():
+    from koopctl.baselines import RLPolicy
+
+    layers = [{"type": "linear", "weight": np.array([[2.0, 0.0, -1.0]]), "bias": np.zeros(1)},
+              {"type": "tanh"}]
+    box = (np.array([-0.3]), np.array([1.7]))
+    new = _quiet(RLPolicy, layers, bounds=box, meta={"algo": "ddpg"})
+    with pytest.warns(DeprecationWarning, match="RLPolicy: action_bounds= is deprecated"):
+        dep = RLPolicy(layers, action_bounds=box, meta={"algo": "ddpg"})
+    X = np.array([[1.0, 0.0, 0.0], [-0.2, 0.5, 0.3]])
+    np.testing.assert_array_equal(dep.act(X), new.act(X))
+    # the closed form: u = low + (tanh(W x) + 1)(high − low)/2 (the actor runs at float32 precision)
+    np.testing.assert_allclose(new.act(X).ravel(), -0.3 + (np.tanh(X @ [2.0, 0.0, -1.0]) + 1.0),
+                               rtol=0, atol=1e-6)
+    with pytest.warns(DeprecationWarning, match="RLPolicy.action_bounds is deprecated.*use .bounds_"):
+        assert new.action_bounds is new.bounds_
+    assert _quiet(RLPolicy, layers, box, {"algo": "ddpg"}).bounds_[1][0] == 1.7   # positional
