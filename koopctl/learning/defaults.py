@@ -62,10 +62,10 @@ def _default_controller(env) -> Callable[[Any], Any]:
     :data:`~koopctl.controllers.ocp.CONDITION_LIMIT`.
 
     A lift with unstable modes makes the Hessian grow like ρ(A)^{2L}; past the limit the QP is
-    not positive definite in double precision and most solves fail (on InvertedPendulum-v5 the
-    refits' bilinear QP at L = 30 failed 67–93 % of its solves; see the issue-17 notes). The
+    not positive definite in double precision and most solves fail (seen on the
+    InvertedPendulum-v5 refits' bilinear QP at L = 30; ``docs/results/learning.md``). The
     horizon then shortens with the model, never per environment. A QP that is within the limit
-    only after its pre-stabilisation (``qp.prestabilised``) does not count: it solves, but on
+    only after its pre-stabilisation (``transcription.prestabilised``) does not count: it solves, but on
     those refits its long plans held the pole in fewer validation episodes than the shorter
     horizon's (learner findings of issue 17), so the horizon keeps following the open-loop
     conditioning.
