@@ -118,13 +118,7 @@ def test_koopctl_has_no_import_circle():
 # ----------------------------------------------------------------------------------- underscores
 #: (file, expression) pairs allowed to read another object's underscore attribute, each for a
 #: reason; shrink it, never grow it without one.
-ALLOWED = {
-    # a factory configuring the instance it builds: Dictionary.from_config rebuilds an instance of
-    # its own class hierarchy and calls the subclass contract's hooks on it (``_n_features`` is
-    # what every user-written dictionary implements)
-    ("dictionaries/base.py", "obj._set_arrays"),
-    ("dictionaries/base.py", "obj._n_features"),
-}
+ALLOWED: set = set()   # empty: every entry became a public method or property (session 6)
 
 
 def underscore_reads(path: Path) -> list[tuple[int, str]]:

@@ -129,3 +129,14 @@ def test_rbf_bad_parameters(X):
         kc.RBF(n_centers=500).fit(X)
     with pytest.raises(ValueError, match="n_centers"):
         kc.RBF(n_centers=0).fit(X)
+
+
+def test_restore_rebuilds_the_fitted_lift_and_checks_its_width():
+    import koopctl as kc
+
+    X = np.random.default_rng(0).standard_normal((50, 3))
+    fitted = kc.RBF(n_centers=7, random_state=0).fit(X)
+    again = kc.RBF(n_centers=7, random_state=1).restore(3, fitted.get_arrays(), fitted.n_lift_)
+    np.testing.assert_array_equal(again.transform(X), fitted.transform(X))
+    with pytest.raises(ValueError, match="lift width 99"):
+        kc.RBF(n_centers=7).restore(3, fitted.get_arrays(), 99)

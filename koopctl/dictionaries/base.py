@@ -158,6 +158,24 @@ class Dictionary:
             "n_lift": int(self.n_lift_) if self.is_fitted else None,
         }
 
+    def restore(self, n_features_in: int, arrays: dict[str, np.ndarray], n_lift: int) -> "Dictionary":
+        """Make this new dictionary the saved, fitted one: its input width, the learned arrays
+        of :meth:`get_arrays` and its lift width, checked against each other; returns self.
+
+        Raises
+        ------
+        ValueError
+            The arrays give another lift width than ``n_lift``.
+        """
+        self.n_features_in_ = int(n_features_in)
+        self._set_arrays(arrays)
+        self.n_lift_ = int(n_lift)
+        expected = (self.n_features_in_ if self.include_state else 0) + self._n_features()
+        if expected != self.n_lift_:
+            raise ValueError(f"saved {type(self).__name__} has lift width {self.n_lift_}, its "
+                             f"arrays give {expected}")
+        return self
+
     def __repr__(self) -> str:
         args = ", ".join(f"{k}={v!r}" for k, v in self.get_params().items())
         return f"{type(self).__name__}({args})"
@@ -171,10 +189,4 @@ def dictionary_from_config(config: dict[str, Any], arrays: dict[str, np.ndarray]
             f"unknown dictionary class {cls_name!r}; known: {', '.join(sorted(DICTIONARY_REGISTRY))}"
         )
     obj = DICTIONARY_REGISTRY[cls_name](**config["params"])
-    obj.n_features_in_ = int(config["n_features_in"])
-    obj._set_arrays(arrays)
-    obj.n_lift_ = int(config["n_lift"])
-    expected = (obj.n_features_in_ if obj.include_state else 0) + obj._n_features()
-    if expected != obj.n_lift_:
-        raise ValueError(f"saved {cls_name} has lift width {obj.n_lift_}, its arrays give {expected}")
-    return obj
+    return obj.restore(config["n_features_in"], arrays, config["n_lift"])
