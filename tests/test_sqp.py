@@ -123,3 +123,34 @@ def test_sqp_options_are_validated(models, env):
     ctrl = NonlinearMPC(m, 5, env.Q, env.R, mode="sqp")
     assert ctrl.sqp_iterations > 1 and ctrl.hessian == "exact"
     assert NonlinearMPC(m, 5, env.Q, env.R).sqp_iterations == 1   # rti unchanged
+
+
+@pytest.mark.parametrize("case", ["input only", "state and cross"])
+def test_exact_hessian_of_each_stage_block_alone(case):
+    """Dynamics whose stage Hessian has only some blocks: the input–input block alone
+    (s⁺ = A s + B sin w) and the state–state and cross blocks without the input one
+    (s⁺ = A s + B w + 0.1 w s₁ e₂ + 0.05 sin(s₁) e₁): the SQP's Hessian is CasADi's Hessian
+    of J(W) either way (the stage Hessian Function carries only the blocks that are not
+    structurally zero)."""
+    s, w = ca.SX.sym("s", 2), ca.SX.sym("w", 1)
+    A, B = ca.DM([[1.0, 0.1], [-0.2, 0.95]]), ca.DM([[0.0], [0.1]])
+    if case == "input only":
+        f = ca.mtimes(A, s) + B * ca.sin(w)
+    else:
+        f = ca.mtimes(A, s) + B * w + ca.vertcat(0.05 * ca.sin(s[0]), 0.1 * w * s[0])
+    L = 5
+    ocp = kc.OptimalControlProblem(ca.Function("f", [s, w], [f]), L, np.diag([1.0, 0.3]), [[0.1]],
+                                   terminal="stage", bounds=([-2.0], [2.0]))
+    sq = SequentialQP(ocp)
+    s0 = np.array([0.7, -0.4])
+    W = np.random.default_rng(1).uniform(-1.5, 1.5, (1, L))
+    _, H, g, J = (np.array(v) for v in sq.function(s0, W))
+    Wsym = ca.MX.sym("W", 1, L)
+    _, Jsym = sq.objective(ca.DM(s0), Wsym)
+    Href, gref = ca.hessian(Jsym, ca.vec(Wsym))
+    Hr, gr = (np.array(v) for v in ca.Function("ref", [Wsym], [Href, gref])(W))
+    scale = np.abs(Hr).max()
+    np.testing.assert_allclose(g.ravel(), gr.ravel(), atol=1e-10 * np.abs(gr).max())
+    np.testing.assert_allclose(H, Hr, atol=1e-10 * scale)
+    _, Hgn, _, _ = (np.array(v) for v in SequentialQP(ocp, hessian="gauss-newton").function(s0, W))
+    assert np.abs(Hgn - Hr).max() > 1e-4 * scale

@@ -209,8 +209,11 @@ class SequentialQP(_InputBox):
         use_T = HT.nnz() > 0
         if not (use_ss or use_sw or use_ww or use_T):
             return ca.MX.zeros(Lm, Lm)
+        # only the blocks used: a structurally zero block's densified (n × n per stage) zeros
+        # would still be computed and copied at every call
+        used = [b for b, u in ((Hss, use_ss), (Hsw, use_sw), (Hww, use_ww)) if u]
         stage = ca.Function("stage_hessian", [s, w, lam, mu],
-                            [ca.densify(Hss), ca.densify(Hsw), ca.densify(Hww)]).map(L)
+                            [ca.densify(b) for b in used]).map(L) if used else None
         Q, P = ca.DM(ocp.Q), ca.DM(ocp.P)
         A_k = ca.horzsplit(Am, n)
         J_k = ca.horzsplit(Jm, n)
@@ -226,8 +229,10 @@ class SequentialQP(_InputBox):
                 lams[k] = lams[k] + ca.mtimes(GJt, nu[:, k - 1])
         Lam = ca.horzcat(*lams[1:])            # λ_1 .. λ_L: the multiplier of stage k is λ_{k+1}
         Mu = 2 * ca.mtimes(Q, Hm)
-        Mss, Msw, Mww = stage(Sm[:, :L], Wm, Lam, Mu)
-        Mss_k, Msw_k, Mww_k = ca.horzsplit(Mss, n), ca.horzsplit(Msw, m), ca.horzsplit(Mww, m)
+        blocks = iter(stage.call([Sm[:, :L], Wm, Lam, Mu]) if used else [])
+        Mss_k = ca.horzsplit(next(blocks), n) if use_ss else None
+        Msw_k = ca.horzsplit(next(blocks), m) if use_sw else None
+        Mww_k = ca.horzsplit(next(blocks), m) if use_ww else None
         G_k = [Gam[k * n:(k + 1) * n, :] for k in range(L + 1)]  # Γ_k = ∂s_k/∂W, n × Lm
         out = ca.MX.zeros(Lm, Lm)
         cols = []
