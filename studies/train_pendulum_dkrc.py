@@ -9,6 +9,8 @@ and saves the model (with the exact command, seed, data and scores in its metada
     python studies/train_pendulum_dkrc.py --form bilinear # writes models/pendulum_dkrc_bilinear
     python studies/train_pendulum_dkrc.py --form bilinear --long
                                   # writes models/pendulum_dkrc_bilinear_long (the lift for L = 60)
+    python studies/train_pendulum_dkrc.py --form bilinear --long --kstep-weighting relative --out DIR
+                                  # the same with each step weighted by its relative error
     python studies/train_pendulum_dkrc.py --quick --out /tmp/dkrc_smoke
 """
 from __future__ import annotations
