@@ -68,16 +68,15 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import time
-from importlib import metadata
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 import koopctl as kc
+from koopctl.io import package_versions
 
 ROOT = Path(__file__).resolve().parents[1]
 STARTS = ("reset", "hanging", "near_upright")
@@ -549,14 +548,15 @@ def figure(s: pd.DataFrame, out: Path) -> Path:
     return path
 
 
-def _versions() -> dict[str, str]:
-    out = {"python": platform.python_version()}
-    for pkg in ("koopctl", "numpy", "scipy", "casadi", "gymnasium", "control", "pandas"):
-        try:
-            out[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            out[pkg] = getattr(kc, "__version__", "?") if pkg == "koopctl" else "missing"
-    return out
+def _source_commit() -> str | None:
+    """The git commit of the koopctl source that ran (None outside a git checkout)."""
+    import subprocess
+    try:
+        out = subprocess.run(["git", "-C", str(Path(kc.__file__).parent), "rev-parse", "HEAD"],
+                             capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None
 
 
 def main(argv=None) -> int:
@@ -583,7 +583,8 @@ def main(argv=None) -> int:
                        "meta": {kk: vv for kk, vv in m.meta_.items() if kk in ("seed", "episodes", "steps")}}
                    for k, m in models.items()},
         "goal_width_selection": SELECTION,
-        "versions": _versions(),
+        "versions": package_versions(),
+        "commit": _source_commit(),
         "cpu_count": os.cpu_count(),
         "loadavg_start": load0,
         "loadavg_end": os.getloadavg(),

@@ -499,6 +499,12 @@ def test_controller_benchmark_study_runs_quick(tmp_path):
     for f in ("episodes.csv", "targets.csv", "qp_solvers.csv", "controller_benchmark.png",
               "run.json"):
         assert (tmp_path / f).exists(), f
+    import json
+    import subprocess
+    run = json.loads((tmp_path / "run.json").read_text())
+    head = subprocess.run(["git", "-C", str(study.parent), "rev-parse", "HEAD"],
+                          capture_output=True, text=True).stdout.strip() or None
+    assert run["commit"] == head and run["versions"]["koopctl"] == kc.__version__
 
 
 # ----------------------------------------------------------------------------------- bilinear models
