@@ -27,7 +27,7 @@ counts.
 
 Beyond the paper (all parameters; the defaults are what measured best on Pendulum-v1, see
 ``studies/dkrc_ablation.py``): the state in the lift (``include_state``), a k-step prediction loss
-with a horizon ramped up over the first epochs (``horizon``, ``horizon_ramp``, ``w_kstep``), and
+with a horizon ramped up over the first epochs (``kstep_horizon``, ``kstep_ramp``, ``w_kstep``), and
 A, B taken from a differentiable least-squares fit on each batch (``ab_update="lstsq"``, the same
 fit :class:`~koopctl.KoopmanModel` makes at the end) or trained by gradient
 (``ab_update="gradient"``). Whatever the training mode, the returned model's A, B and C come
@@ -38,7 +38,7 @@ with the commit and machine they were measured on, are on the docs' results page
 training", ``docs/results/dkrc_training.md``, and in ``docs/figures/dkrc_ablation/``):
 
 - the k-step loss is what makes DKRC predict better than EDMD of the same size; one-step
-  training (``horizon=1``) loses that;
+  training (``kstep_horizon=1``) loses that;
 - A, B from the batch least squares beat both the paper's frozen-per-epoch matrices and A, B
   trained by gradient, and they are the matrices the returned model will have;
 - the state in the lift costs nothing at 10 steps, lowers the one-step error, trains faster and
@@ -70,7 +70,7 @@ lift has fixed frequencies) leaves every lift, neural or RBF, close to the same 
 size, on two data seeds (``docs/results/dkrc_training.md``,
 ``docs/figures/dkrc_ablation/ablation_bilinear.csv``).
 
-Long horizons (an MPC at L = 60 predicts 3 s ahead): trained with ``horizon=60`` ramped over 20
+Long horizons (an MPC at L = 60 predicts 3 s ahead): trained with ``kstep_horizon=60`` ramped over 20
 epochs (``models/pendulum_dkrc_bilinear_long``, ``python studies/train_pendulum_dkrc.py --form
 bilinear --long``) the bilinear lift predicts 50 and 60 steps markedly better than the default
 20-step training, at the price of a larger 1- and 10-step error: the mean over steps 1..h puts
@@ -96,6 +96,8 @@ from ._validation import (
     TrainingDivergedError,
     as_1d,
     check_positive_int,
+    deprecated_alias,
+    renamed_kwarg,
 )
 from .data import Dataset
 from .dictionaries.neural import NeuralDictionary
@@ -147,11 +149,13 @@ class DKRC:
     lr : float
         Adam learning rate.
     batch_size : int
-        Trajectory windows per gradient step (each window has ``horizon + 1`` states).
-    horizon : int
-        Largest prediction horizon H of the k-step loss (1 = one-step training only).
-    horizon_ramp : int
-        Epochs over which the horizon grows linearly from 1 to H.
+        Trajectory windows per gradient step (each window has ``kstep_horizon + 1`` states).
+    kstep_horizon : int
+        Largest prediction horizon H of the k-step loss (1 = one-step training only); named
+        apart from the controllers' ``horizon`` L. ``horizon=`` is its deprecated old name.
+    kstep_ramp : int
+        Epochs over which the k-step horizon grows linearly from 1 to H (``horizon_ramp=``,
+        deprecated).
     ab_update : {"lstsq", "paper", "gradient"}
         Where the A, B of the controlled and k-step residuals come from: a differentiable
         least-squares fit on each batch; the paper's matrices frozen within an epoch and
@@ -240,8 +244,8 @@ class DKRC:
         epochs: int = 25,
         lr: float = 1e-3,
         batch_size: int = 128,
-        horizon: int = 20,
-        horizon_ramp: int = 10,
+        kstep_horizon: int = 20,
+        kstep_ramp: int = 10,
         ab_update: str = "lstsq",
         ab_blend: float = 0.5,
         w_linearity: float = 0.1,
@@ -265,7 +269,12 @@ class DKRC:
         progress: bool = True,
         form: str = "linear",
         warm_start: bool = False,
+        **renamed: Any,
     ) -> None:
+        kstep_horizon = renamed_kwarg(renamed, "horizon", "kstep_horizon", kstep_horizon, 20, "DKRC")
+        kstep_ramp = renamed_kwarg(renamed, "horizon_ramp", "kstep_ramp", kstep_ramp, 10, "DKRC")
+        if renamed:
+            raise TypeError(f"DKRC() got unexpected keyword argument(s) {', '.join(sorted(renamed))}")
         self.n_lift = n_lift
         self.hidden = hidden
         self.activation = activation
@@ -273,8 +282,8 @@ class DKRC:
         self.epochs = epochs
         self.lr = lr
         self.batch_size = batch_size
-        self.horizon = horizon
-        self.horizon_ramp = horizon_ramp
+        self.kstep_horizon = kstep_horizon
+        self.kstep_ramp = kstep_ramp
         self.ab_update = ab_update
         self.ab_blend = ab_blend
         self.w_linearity = w_linearity
@@ -303,7 +312,7 @@ class DKRC:
         """Constructor arguments (JSON-serialisable), as stored in a trained model's metadata."""
         p = {k: getattr(self, k) for k in (
             "n_lift", "hidden", "activation", "include_state", "epochs", "lr", "batch_size",
-            "horizon", "horizon_ramp", "ab_update", "ab_blend", "w_linearity", "w_residual",
+            "kstep_horizon", "kstep_ramp", "ab_update", "ab_blend", "w_linearity", "w_residual",
             "w_kstep", "w_state", "w_l1", "w_rank", "rank_tol", "goal_width", "weight_floor",
             "ridge", "grad_clip", "patience", "time_limit", "random_state", "device", "dtype", "num_threads", "form",
             "warm_start")}
@@ -313,6 +322,17 @@ class DKRC:
         if self.kstep_weighting != "uniform":
             p["kstep_weighting"] = self.kstep_weighting
         return p
+
+    #: the constructor arguments renamed in this release: old name -> new name
+    RENAMED = {"horizon": "kstep_horizon", "horizon_ramp": "kstep_ramp"}
+    horizon = deprecated_alias("kstep_horizon", "horizon", settable=True)
+    horizon_ramp = deprecated_alias("kstep_ramp", "horizon_ramp", settable=True)
+
+    @classmethod
+    def from_params(cls, params: dict[str, Any]) -> "DKRC":
+        """A trainer from recorded constructor arguments (a model's ``meta_["dkrc_params"]``),
+        those recorded under the old names (``horizon``, ``horizon_ramp``) included, silently."""
+        return cls(**{cls.RENAMED.get(k, k): v for k, v in dict(params).items()})
 
     def __repr__(self) -> str:
         return "DKRC(" + ", ".join(f"{k}={v!r}" for k, v in self.get_params().items()) + ")"
@@ -360,8 +380,8 @@ class DKRC:
             raise ValueError(f"dtype must be 'float64' or 'float32', got {self.dtype!r}")
         check_positive_int(self.epochs, "epochs")
         check_positive_int(self.batch_size, "batch_size")
-        H = check_positive_int(self.horizon, "horizon")
-        check_positive_int(self.horizon_ramp, "horizon_ramp")
+        H = check_positive_int(self.kstep_horizon, "kstep_horizon")
+        check_positive_int(self.kstep_ramp, "kstep_ramp")
         check_positive_int(self.patience, "patience")
         check_positive_int(self.random_state, "random_state", minimum=0)
         if not self.lr > 0:
@@ -376,9 +396,9 @@ class DKRC:
                 raise ValueError(f"{w} must be >= 0, got {getattr(self, w)}")
         longest = max(u.shape[0] for u in train.inputs)
         if H > longest:
-            raise ShapeError(f"horizon={H} exceeds the longest training trajectory ({longest} steps)")
+            raise ShapeError(f"kstep_horizon={H} exceeds the longest training trajectory ({longest} steps)")
         if val is not None and max(u.shape[0] for u in val.inputs) < H:
-            raise ShapeError(f"horizon={H} exceeds the longest validation trajectory")
+            raise ShapeError(f"kstep_horizon={H} exceeds the longest validation trajectory")
         return n, m, N, H, hidden, goal
 
     # ------------------------------------------------------------------ fit
@@ -389,7 +409,7 @@ class DKRC:
         Parameters
         ----------
         train : Dataset
-            Training trajectories; windows of ``horizon + 1`` consecutive states are drawn from
+            Training trajectories; windows of ``kstep_horizon + 1`` consecutive states are drawn from
             them.
         val : Dataset, optional
             Validation trajectories for early stopping (the training set when omitted).
@@ -530,7 +550,7 @@ class DKRC:
             bar = tqdm(total=self.epochs, desc="DKRC", unit="epoch")
         try:
             for epoch in range(self.epochs):
-                h = min(H, 1 + (epoch * (H - 1)) // max(1, self.horizon_ramp))
+                h = min(H, 1 + (epoch * (H - 1)) // max(1, self.kstep_ramp))
                 order = rng.permutation(n_win)
                 sums: dict[str, float] = {}
                 n_batches = 0

@@ -40,10 +40,10 @@ CONFIGS = {
     "paper L1 weight (w_linearity=1)": {"w_linearity": 1.0},
     "paper L2 norms (w_l1=1)": {"w_l1": 1.0},
     "no state in lift": {"include_state": False},
-    "no k-step loss (horizon=1)": {"horizon": 1},
+    "no k-step loss (horizon=1)": {"kstep_horizon": 1},
     "A,B by gradient": {"ab_update": "gradient"},
     "A,B frozen per epoch (paper)": {"ab_update": "paper"},
-    "paper algorithm": {"ab_update": "paper", "include_state": False, "horizon": 1,
+    "paper algorithm": {"ab_update": "paper", "include_state": False, "kstep_horizon": 1,
                         "w_kstep": 0.0, "w_state": 0.0, "w_rank": 0.0, "w_linearity": 1.0,
                         "w_l1": 1.0},
 }
@@ -51,13 +51,13 @@ CONFIGS = {
 #: L = 60 — the loss horizon and its ramp, the lift size, the weighting of far steps, and (data
 #: changes, keys starting with "_") the length of the training trajectories
 LONG_CONFIGS = {
-    "horizon 40": {"horizon": 40, "horizon_ramp": 15, "epochs": 35},
-    "horizon 60": {"horizon": 60, "horizon_ramp": 20, "epochs": 40},
-    "horizon 60, no ramp": {"horizon": 60, "horizon_ramp": 1, "epochs": 40},
-    "horizon 60, relative step weights": {"horizon": 60, "horizon_ramp": 20, "epochs": 40,
+    "horizon 40": {"kstep_horizon": 40, "kstep_ramp": 15, "epochs": 35},
+    "horizon 60": {"kstep_horizon": 60, "kstep_ramp": 20, "epochs": 40},
+    "horizon 60, no ramp": {"kstep_horizon": 60, "kstep_ramp": 1, "epochs": 40},
+    "horizon 60, relative step weights": {"kstep_horizon": 60, "kstep_ramp": 20, "epochs": 40,
                                           "kstep_weighting": "relative"},
-    "horizon 60, N=32": {"horizon": 60, "horizon_ramp": 20, "epochs": 40, "n_lift": 32},
-    "horizon 60, 100-step trajectories": {"horizon": 60, "horizon_ramp": 20, "epochs": 40,
+    "horizon 60, N=32": {"kstep_horizon": 60, "kstep_ramp": 20, "epochs": 40, "n_lift": 32},
+    "horizon 60, 100-step trajectories": {"kstep_horizon": 60, "kstep_ramp": 20, "epochs": 40,
                                           "_steps": 100},
 }
 CONFIGS.update(LONG_CONFIGS)
@@ -82,7 +82,7 @@ def main(argv=None) -> int:
     train, val, test = data.split((0.7, 0.15, 0.15), seed=args.seed)
     base = dict(random_state=args.seed, num_threads=1, progress=False, time_limit=args.time_limit)
     if args.quick:
-        base.update(n_lift=10, hidden=(16, 16), epochs=2, horizon=5, horizon_ramp=2, time_limit=None)
+        base.update(n_lift=10, hidden=(16, 16), epochs=2, kstep_horizon=5, kstep_ramp=2, time_limit=None)
     horizons = tuple(h for h in HORIZONS if h <= min(u.shape[0] for u in test.inputs))
 
     out = Path(args.out)
@@ -95,11 +95,11 @@ def main(argv=None) -> int:
             kw = {**base, **{k: v for k, v in change.items() if not k.startswith("_")}}
             if form != "linear":
                 kw["form"] = form
-            if change.get("horizon") == 1:
-                kw["horizon_ramp"] = 1
+            if change.get("kstep_horizon") == 1:
+                kw["kstep_ramp"] = 1
             if args.quick:  # the long rows cut to the tiny data and budget
-                kw.update(horizon=min(kw.get("horizon", 5), 5), epochs=2,
-                          horizon_ramp=min(kw.get("horizon_ramp", 2), 2),
+                kw.update(kstep_horizon=min(kw.get("kstep_horizon", 5), 5), epochs=2,
+                          kstep_ramp=min(kw.get("kstep_ramp", 2), 2),
                           n_lift=min(kw.get("n_lift", 10), 12))
             tr, va = train, val
             if "_steps" in change:  # the same transitions, in shorter trajectories

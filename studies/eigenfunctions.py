@@ -74,7 +74,7 @@ def main(argv=None) -> int:
     episodes, steps = (10, 60) if args.quick else (100, 200)
     kw = dict(random_state=args.seed, num_threads=1, progress=False)
     if args.quick:
-        kw.update(n_lift=10, hidden=(16, 16), epochs=2, horizon=5, horizon_ramp=2)
+        kw.update(n_lift=10, hidden=(16, 16), epochs=2, kstep_horizon=5, kstep_ramp=2)
     datasets = {
         "uncontrolled (u = 0)": koopctl.collect(env, episodes=episodes, steps=steps, seed=args.seed,
                                                 policy=_zero_policy, ou_sigma=0.0),

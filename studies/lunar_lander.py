@@ -105,7 +105,7 @@ COLLECT = {"steps": 1000, "seed": 0, "policy": "uniform", "ou_theta": 0.15, "ou_
 RIDGE = 1e-2
 DKRC_PARAMS = {
     "n_lift": 8, "hidden": [64, 64, 64, 64], "activation": "tanh", "include_state": True,
-    "epochs": 60, "lr": 1e-3, "batch_size": 64, "horizon": 20, "horizon_ramp": 10,
+    "epochs": 60, "lr": 1e-3, "batch_size": 64, "kstep_horizon": 20, "kstep_ramp": 10,
     "ab_update": "lstsq", "w_linearity": 0.1, "w_residual": 1.0, "w_kstep": 1.0, "w_state": 1.0,
     "w_l1": 0.0, "w_rank": 0.1, "ridge": RIDGE, "grad_clip": 1.0, "patience": 10,
     "random_state": 0, "num_threads": 1, "progress": False,
@@ -251,7 +251,7 @@ def parse(argv=None):
     if a.quick:
         a.train, a.load = True, None
         a.games, a.seeds, a.curve_seeds, a.steps = 3, 1, 1, 40
-        a.dkrc_params.update(hidden=[8, 8], epochs=2, horizon=5, horizon_ramp=1, patience=1)
+        a.dkrc_params.update(hidden=[8, 8], epochs=2, kstep_horizon=5, kstep_ramp=1, patience=1)
         a.curve_games, a.curve_pairs = 3, (None,)
     return a
 

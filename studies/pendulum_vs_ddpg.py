@@ -243,8 +243,8 @@ def train_lander_dkrc(env, a, games: int):
     raw = kc.collect(env, episodes=games, **recipe["collect"])
     data = env.prepare_data(raw)
     u0 = env.equilibrium_input(data)
-    params = dict(recipe["dkrc_params"], random_state=a.seed, num_threads=a.threads,
-                  progress=not a.no_progress)
+    params = dict(kc.DKRC.from_params(recipe["dkrc_params"]).get_params(), random_state=a.seed,
+                  num_threads=a.threads, progress=not a.no_progress)
     if a.dkrc_epochs is not None:
         params["epochs"] = a.dkrc_epochs
 
@@ -442,7 +442,8 @@ def _learners(env, tag: str, a) -> list[tuple[str, str, object, object]]:
                 if name == "dmd":
                     model, label = kc.KoopmanModel(kc.Identity(), ridge=recipe["ridge"]), "DMD"
                 else:
-                    kw = {k: v for k, v in recipe["dkrc_params"].items()
+                    kw = {k: v for k, v in
+                          kc.DKRC.from_params(recipe["dkrc_params"]).get_params().items()
                           if k not in ("random_state", "num_threads", "progress")}
                     kw.update(random_state=s, num_threads=a.threads)
                     if a.dkrc_epochs is not None:

@@ -94,7 +94,7 @@ def main(argv=None) -> pd.DataFrame:
             continue
         shipped = kc.load(folder)
         if shipped.form in a.forms:
-            params = dict(shipped.meta_["dkrc_params"])
+            params = kc.DKRC.from_params(shipped.meta_["dkrc_params"]).get_params()
             jobs.append((f"DKRC-{Path(folder).name.rsplit('_', 1)[-1]}", shipped.form, Path(folder), params))
     for stem, form, folder, params in jobs:
         t = time.perf_counter()
@@ -110,7 +110,7 @@ def main(argv=None) -> pd.DataFrame:
             if a.dkrc_epochs is not None:
                 kw["epochs"] = a.dkrc_epochs
             if a.quick and params is not None:  # the extra model's horizon cut to the tiny data
-                kw.update(horizon=min(kw["horizon"], 10), horizon_ramp=2)
+                kw.update(kstep_horizon=min(kw["kstep_horizon"], 10), kstep_ramp=2)
             m = kc.DKRC(**kw).fit(train, val, goal=env.goal)
         m.fit_seconds = time.perf_counter() - t
         label = _label(f"{stem} (N={m.n_lift_})", form)

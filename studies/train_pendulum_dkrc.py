@@ -39,7 +39,7 @@ HORIZONS = (1, 10, 50)
 #: ``--long``: the trainer settings of the long-horizon model (the 60-step loss ramped up over 20
 #: epochs: its 50-step error is what NonlinearMPC at L = 60 needs; studies/dkrc_ablation.py's
 #: row "horizon 60"), and its report horizons
-LONG = {"horizon": 60, "horizon_ramp": 20, "epochs": 40}
+LONG = {"kstep_horizon": 60, "kstep_ramp": 20, "epochs": 40}
 LONG_HORIZONS = (1, 10, 30, 50, 60)
 
 
@@ -79,7 +79,7 @@ def main(argv=None) -> int:
     if args.kstep_weighting is not None:
         kw["kstep_weighting"] = args.kstep_weighting
     if args.quick:
-        kw.update(n_lift=10, hidden=(16, 16, 16, 16), epochs=2, horizon=5, horizon_ramp=2)
+        kw.update(n_lift=10, hidden=(16, 16, 16, 16), epochs=2, kstep_horizon=5, kstep_ramp=2)
     trainer = DKRC(**kw)
     t0 = time.perf_counter()
     model = trainer.fit(train, val, goal=env.goal, meta={"command": command, "study": "train_pendulum_dkrc"})

@@ -42,7 +42,7 @@ def pendulum_data():
 
 
 def _tiny(**kw):
-    base = dict(n_lift=8, hidden=(16, 16), epochs=3, horizon=4, horizon_ramp=2, batch_size=32,
+    base = dict(n_lift=8, hidden=(16, 16), epochs=3, kstep_horizon=4, kstep_ramp=2, batch_size=32,
                 progress=False, random_state=0)
     base.update(kw)
     return DKRC(**base)
@@ -220,7 +220,7 @@ def test_goal_weighted_training_uses_the_model_weights(pendulum_data):
         _tiny(goal_width=0.0).fit(train, val, goal=env.goal)
 
 
-@pytest.mark.parametrize("kw", [dict(ab_update="paper", horizon=1, w_kstep=0, w_state=0),
+@pytest.mark.parametrize("kw", [dict(ab_update="paper", kstep_horizon=1, w_kstep=0, w_state=0),
                                 dict(ab_update="gradient"),
                                 dict(include_state=False, dtype="float32", w_rank=0.0)])
 def test_other_modes_train(pendulum_data, kw):
@@ -344,14 +344,14 @@ def test_lift_too_large_for_data_raises(pendulum_data):
     env, train, val = pendulum_data
     small = train.head(30)
     with pytest.raises(ShapeError, match="too few samples"):
-        _tiny(n_lift=40, horizon=2).fit(small, val, goal=env.goal)
+        _tiny(n_lift=40, kstep_horizon=2).fit(small, val, goal=env.goal)
     with pytest.raises(ValueError, match="n_lift=3 leaves no learned features"):
         _tiny(n_lift=3).fit(train, val, goal=env.goal)
 
 
 def test_divergent_run_raises_and_writes_nothing(pendulum_data, tmp_path):
     env, train, val = pendulum_data
-    trainer = _tiny(lr=1e3, ab_update="gradient", grad_clip=None, horizon=30, horizon_ramp=1,
+    trainer = _tiny(lr=1e3, ab_update="gradient", grad_clip=None, kstep_horizon=30, kstep_ramp=1,
                     dtype="float32", epochs=5)
     with pytest.raises(TrainingDivergedError, match="diverged"):
         trainer.fit(train, val, goal=env.goal)
@@ -418,7 +418,7 @@ def test_saved_model_works_without_torch(tiny_model, tmp_path, pendulum_data):
         # training, and only training, needs torch
         data = koopctl.Dataset.from_trajectories([x0 + 0.1 * np.arange(16)[:, None]], [U[:15]])
         try:
-            koopctl.DKRC(n_lift=5, horizon=2).fit(data, goal=x0)
+            koopctl.DKRC(n_lift=5, kstep_horizon=2).fit(data, goal=x0)
         except koopctl.DependencyNotInstalled as exc:
             assert "pip install" in str(exc) and "koopctl[torch]" in str(exc)
             print("ok-hint")

@@ -227,7 +227,7 @@ def test_default_horizon_follows_the_open_loop_conditioning(env, monkeypatch):
 def test_dkrc_warm_start_continues_from_the_previous_weights(env):
     torch = pytest.importorskip("torch")
     data = kc.collect(env, episodes=3, steps=30, seed=0)
-    kw = dict(n_lift=6, hidden=(8,), epochs=2, horizon=3, horizon_ramp=1, batch_size=16,
+    kw = dict(n_lift=6, hidden=(8,), epochs=2, kstep_horizon=3, kstep_ramp=1, batch_size=16,
               random_state=0, progress=False, num_threads=1, form="bilinear")
     tr = kc.DKRC(warm_start=True, **kw)
     tr.fit(data, goal=env.goal)
@@ -250,7 +250,7 @@ def test_dkrc_warm_start_continues_from_the_previous_weights(env):
 @pytest.mark.slow
 def test_learn_with_dkrc_resumes(env, tmp_path):
     pytest.importorskip("torch")
-    kw = dict(model=kc.DKRC(n_lift=6, hidden=(8,), epochs=2, horizon=3, horizon_ramp=1,
+    kw = dict(model=kc.DKRC(n_lift=6, hidden=(8,), epochs=2, kstep_horizon=3, kstep_ramp=1,
                             batch_size=16, num_threads=1, form="bilinear"), figure=False)
     full = _tiny(env, iterations=2, out=tmp_path / "a", **kw)
     _tiny(env, iterations=1, out=tmp_path / "b", **kw)
@@ -316,7 +316,7 @@ def test_dkrc_with_a_preset_u0_keeps_it(env):
     pytest.importorskip("torch")
     e = kc.make_env("Pendulum-v1")
     e.equilibrium_input = lambda d: np.array([0.1])
-    res = _tiny(e, model=kc.DKRC(n_lift=6, hidden=(8,), epochs=2, horizon=3, horizon_ramp=1,
+    res = _tiny(e, model=kc.DKRC(n_lift=6, hidden=(8,), epochs=2, kstep_horizon=3, kstep_ramp=1,
                                  batch_size=16, num_threads=1, form="bilinear"), iterations=1)
     np.testing.assert_array_equal(res.model.u0_, [0.1])
     assert res.model.meta_["u0_source"].startswith("env.equilibrium_input")

@@ -134,3 +134,36 @@ def test_rl_policy_bounds_and_its_old_names():
     with pytest.warns(DeprecationWarning, match="RLPolicy.action_bounds is deprecated.*use .bounds_"):
         assert new.action_bounds is new.bounds_
     assert _quiet(RLPolicy, layers, box, {"algo": "ddpg"}).bounds_[1][0] == 1.7   # positional
+
+
+def test_dkrc_kstep_horizon_and_its_old_names():
+    """DKRC's loss horizon is ``kstep_horizon`` / ``kstep_ramp`` (apart from a controller's
+    horizon); ``horizon=`` / ``horizon_ramp=`` warn and set the same, recorded metadata under the
+    old names rebuilds silently, and a kc.learn folder described with them still matches."""
+    pytest.importorskip("torch")
+    from koopctl.learning.fitting import _describe_model
+    from koopctl.learning.store import _renamed_model
+
+    new = _quiet(kc.DKRC, n_lift=6, kstep_horizon=7, kstep_ramp=3)
+    with pytest.warns(DeprecationWarning, match="DKRC: horizon= is deprecated.*use kstep_horizon="):
+        dep = kc.DKRC(n_lift=6, horizon=7, horizon_ramp=3)
+    assert dep.get_params() == new.get_params()
+    assert new.get_params()["kstep_horizon"] == 7 and "horizon" not in new.get_params()
+    with pytest.warns(DeprecationWarning, match="DKRC.horizon is deprecated"):
+        assert new.horizon == 7
+    with pytest.raises(TypeError, match="give kstep_horizon= only"):
+        kc.DKRC(kstep_horizon=5, horizon=7)
+    with pytest.raises(TypeError, match="unexpected keyword argument.*horizn"):
+        kc.DKRC(horizn=5)
+    old = {**{k: v for k, v in new.get_params().items() if k not in ("kstep_horizon", "kstep_ramp")},
+           "horizon": 7, "horizon_ramp": 3}
+    assert _quiet(kc.DKRC.from_params, old).get_params() == new.get_params()
+    # a folder written before the rename: its description in the old names, sorted as written
+    import json
+    p = new.get_params()
+    p.pop("num_threads", None)
+    written = "DKRC(" + json.dumps({("horizon" if k == "kstep_horizon" else "horizon_ramp"
+                                      if k == "kstep_ramp" else k): v for k, v in p.items()},
+                                     sort_keys=True) + ")"
+    assert written != _describe_model(new) and _renamed_model(written) == _describe_model(new)
+    assert _renamed_model("KoopmanModel(Polynomial(2))") == "KoopmanModel(Polynomial(2))"

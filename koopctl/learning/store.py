@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
+from typing import Any
 
 from ..data import Dataset
 from .common import LearnError
@@ -61,6 +62,7 @@ def _check_settings(old: dict, new: dict, out: Path) -> None:
         raise LearnError(f"{out} was written by an older learner (folder format {fmt}, without "
                          f"validation episodes); it cannot be resumed: use a new output folder")
     old = {**_ADDED_SETTINGS, **old}
+    old["model"] = _renamed_model(old.get("model"))
     new = json.loads(json.dumps(new, default=str))
     diff = [k for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
     if diff:
@@ -68,6 +70,18 @@ def _check_settings(old: dict, new: dict, out: Path) -> None:
         raise LearnError(f"{out} holds a run with {k}={old.get(k)!r}, this one has {k}={new.get(k)!r} "
                          f"(differing settings: {', '.join(diff)}); resume only with the same "
                          f"settings, or use a new output folder")
+
+
+def _renamed_model(described: Any) -> Any:
+    """A DKRC description written before its arguments' renames (``DKRC.RENAMED``), in the new
+    names, so that such a folder still resumes."""
+    if not (isinstance(described, str) and described.startswith("DKRC({")):
+        return described
+    from ..dkrc import DKRC
+
+    params = json.loads(described[len("DKRC("):-1])
+    return "DKRC(" + json.dumps({DKRC.RENAMED.get(k, k): v for k, v in params.items()},
+                                sort_keys=True) + ")"
 
 
 def _csv_bytes(df) -> bytes:
