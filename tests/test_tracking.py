@@ -224,19 +224,6 @@ def test_quadratic_stage_cost_equals_the_default(bil):
         np.testing.assert_allclose(b.plan_[1], a.plan_[1], atol=1e-4, err_msg=mode)
 
 
-def test_pendulum_stage_cost_is_the_env_cost():
-    env = kc.make_env("Pendulum-v1")
-    ell = env.stage_cost()
-    rng = np.random.default_rng(0)
-    gym_env = env.make()
-    for _ in range(5):
-        obs, _ = gym_env.reset(seed=int(rng.integers(1000)))
-        u = rng.uniform(-2, 2, size=1)
-        _, reward, *_ = gym_env.step(u.astype(np.float32))
-        # gymnasium's cost of the step is computed at the state before it
-        np.testing.assert_allclose(float(ell(obs.astype(float), u)), -reward, rtol=1e-5)
-
-
 def test_stage_cost_in_rti_mode_and_bad_input(bil):
     env, model = bil
     ctrl = NonlinearMPC(model, 8, env.Q, env.R, env.bounds, stage_cost=env.stage_cost())

@@ -535,6 +535,98 @@ _SQP_MAX_ITERATIONS = 50  # mode="sqp": default most SQP steps a sample
 _PREDICTIONS = ("relift", "lifted")
 
 
+#: parameter paragraphs LinearMPC and NonlinearMPC share (filled into both docstrings below)
+_SHARED_DOC = {
+    'offset_free': """\
+    offset_free : bool or DisturbanceEstimator
+        Offset-free control under model mismatch: estimate a constant input disturbance d
+        from the measured states with a Kalman filter on the model augmented with it
+        (:class:`~koopctl.controllers.DisturbanceEstimator`, whose parameters are the noise
+        covariances; why an input disturbance is in its module notes), predict with it and aim
+        at the input that cancels it. Every sample the estimate is updated with the measured
+        x and the input applied since, the prediction starts from the filter's estimate (the
+        lift of x̂ for a prediction in the lift), its inputs are the effective inputs
+        w = v + d̂ (model, cost and target unchanged), the input box moves to
+        [u_min − u0 + d̂, u_max − u0 + d̂], and u = u0 + w_0 − d̂ is applied (inside the
+        bounds). ``True``: ``DisturbanceEstimator(model, prediction="relift")``, the extended
+        Kalman filter on the state read-out (its noise covariances in state units; on the
+        shipped DKRC pendulum model its estimate and the closed loop were as good as the
+        filter on the 24-wide lift, with a filter of the state's size: see
+        ``studies/constrained_tracking.py --parts mismatch``); pass an estimator of your own
+        to choose the covariances or the filter's space. False (default): the controller as
+        without the argument, bit for bit. A model whose input does not act on the measured
+        coordinates raises ValueError (the disturbance is not observable). With
+        ``compile=True`` the per-sample Functions are compiled and the estimator runs in numpy;
+        ``export`` (a filter on the state read-out, the default) generates the step with the
+        filter's x̂ and d̂ as inputs: run the filter before it (see :meth:`step_spec`).
+""",
+    'state_bounds': """\
+    state_bounds : pair of array_like ((n,), (n,)), optional
+        Bounds ``(low, high)`` on the predicted state x̂ = x* + C z at stages 1 .. L (±inf:
+        no bound on that side).
+""",
+    'state_constraints': """\
+    state_constraints : pair (array_like (r, n), array_like (r,)), optional
+        General rows ``(G, h)`` meaning G x̂ ≤ h at stages 1 .. L (with ``state_bounds``: one
+        set of rows).
+""",
+    'soft': """\
+    soft : float or None
+        The rows are hard, imposed with an exact L1 penalty of weight ``soft`` on one slack per
+        row (:mod:`koopctl.controllers.constraints`): while the constrained problem is feasible
+        and ``soft`` exceeds the sum of the multipliers the slack is zero and the answer is
+        the hard-constrained one, and a disturbed state the model cannot bring back inside
+        still gets an answer (the least violation) instead of a failed QP. ``last_slack`` is
+        the slack the accepted plan uses. None: no slack (an infeasible QP is a failed solve).
+""",
+    'backoff': """\
+    backoff : float or array_like (r,)
+        Tightening of each row on the prediction, G x̂ ≤ h − backoff (≥ 0; default 0), for a
+        plant that must satisfy the rows although the model's prediction is not exact;
+        ``state_constraints_`` and :func:`koopctl.evaluate` keep the rows as given.
+
+""",
+    'reference': """\
+    reference : array_like (n,), array_like (T, n) or callable, optional
+        What to track instead of the model's goal: a constant state, a trajectory whose row k
+        is the reference at sample k since :meth:`reset` (at least L + 1 rows; after its end
+        the last row is held), or a function of the sample count returning the state (n,).
+        The stage cost is then on x̂ − r(k + j) over the horizon (x̂ = x* + C z the predicted
+        state), the input cost on u − ū(k + j) with ū the input that holds the reference
+        (``target``), and the terminal cost on the target state of r(k + L). The QP is built
+        once with the references as inputs (only its linear term changes between samples), so
+        the ``reference`` property can be set between samples. None (default): regulate to
+        the goal, the problem exactly as without this argument. With ``offset_free`` the
+        stage references are the model's own prediction of following the targets from the
+        first one's state (``ReferenceTracker(consistent=True)`` in
+        ``koopctl.controllers.reference``): a learned lift drifts off a held reference over
+        the horizon, and a cost on that drift would keep the loop off r although the
+        disturbance estimate corrects the holding input.
+""",
+    'target': """\
+    target : {"hold", "equilibrium"}
+        How ū and the terminal target are computed from the model (see
+        :func:`~koopctl.controllers.model_target`): ``"hold"`` (default) the reference lifted
+        and the model's one-step input from r(k) to r(k + 1) (its feed-forward; for a constant
+        r the input that holds it), ``"equilibrium"`` the Q-closest equilibrium of the model.
+        A reference that is no equilibrium of the model (a moving trajectory, or a point the
+        learned model cannot hold) leaves a residual (``targets_``): the stage cost on x̂ − r
+        then trades it off; a model error shows as a tracking error (offset-free control
+        estimates it).
+""",
+}
+
+
+def _shared_doc(cls):
+    """Fill the ``%(name)s`` lines of a class docstring with :data:`_SHARED_DOC`'s paragraphs."""
+    doc = cls.__doc__
+    for name, text in _SHARED_DOC.items():
+        doc = doc.replace(f"    %({name})s\n", text)
+    cls.__doc__ = doc
+    return cls
+
+
+@_shared_doc
 class LinearMPC(_PlanController):
     """Linear MPC in the lift: one box-constrained QP per sample, solved through CasADi's ``conic``.
 
@@ -620,69 +712,13 @@ class LinearMPC(_PlanController):
         them with the system compiler and call the compiled libraries (cached on disk; see
         :mod:`koopctl.controllers.codegen`). Without a compiler, or for a plugin CasADi cannot
         generate, a warning says so and that part runs interpreted (``compiled_`` False).
-    offset_free : bool or DisturbanceEstimator
-        Offset-free control under model mismatch: estimate a constant input disturbance d
-        from the measured states with a Kalman filter on the model augmented with it
-        (:class:`~koopctl.controllers.DisturbanceEstimator`, whose parameters are the noise
-        covariances; why an input disturbance is in its module notes), predict with it and aim
-        at the input that cancels it. Every sample the estimate is updated with the measured
-        x and the input applied since, the prediction starts from the filter's estimate (the
-        lift of x̂ for a prediction in the lift), its inputs are the effective inputs
-        w = v + d̂ (model, cost and target unchanged), the input box moves to
-        [u_min − u0 + d̂, u_max − u0 + d̂], and u = u0 + w_0 − d̂ is applied (inside the
-        bounds). ``True``: ``DisturbanceEstimator(model, prediction="relift")``, the extended
-        Kalman filter on the state read-out (its noise covariances in state units; on the
-        shipped DKRC pendulum model its estimate and the closed loop were as good as the
-        filter on the 24-wide lift, with a filter of the state's size: see
-        ``studies/constrained_tracking.py --parts mismatch``); pass an estimator of your own
-        to choose the covariances or the filter's space. False (default): the controller as
-        without the argument, bit for bit. A model whose input does not act on the measured
-        coordinates raises ValueError (the disturbance is not observable). With
-        ``compile=True`` the per-sample Functions are compiled and the estimator runs in numpy;
-        ``export`` (a filter on the state read-out, the default) generates the step with the
-        filter's x̂ and d̂ as inputs: run the filter before it (see :meth:`step_spec`).
-    state_bounds : pair of array_like ((n,), (n,)), optional
-        Bounds ``(low, high)`` on the predicted state x̂ = x* + C z at stages 1 .. L (±inf:
-        no bound on that side).
-    state_constraints : pair (array_like (r, n), array_like (r,)), optional
-        General rows ``(G, h)`` meaning G x̂ ≤ h at stages 1 .. L (with ``state_bounds``: one
-        set of rows).
-    soft : float or None
-        The rows are hard, imposed with an exact L1 penalty of weight ``soft`` on one slack per
-        row (:mod:`koopctl.controllers.constraints`): while the constrained problem is feasible
-        and ``soft`` exceeds the sum of the multipliers the slack is zero and the answer is
-        the hard-constrained one, and a disturbed state the model cannot bring back inside
-        still gets an answer (the least violation) instead of a failed QP. ``last_slack`` is
-        the slack the accepted plan uses. None: no slack (an infeasible QP is a failed solve).
-    backoff : float or array_like (r,)
-        Tightening of each row on the prediction, G x̂ ≤ h − backoff (≥ 0; default 0), for a
-        plant that must satisfy the rows although the model's prediction is not exact;
-        ``state_constraints_`` and :func:`koopctl.evaluate` keep the rows as given.
-
-    reference : array_like (n,), array_like (T, n) or callable, optional
-        What to track instead of the model's goal: a constant state, a trajectory whose row k
-        is the reference at sample k since :meth:`reset` (at least L + 1 rows; after its end
-        the last row is held), or a function of the sample count returning the state (n,).
-        The stage cost is then on x̂ − r(k + j) over the horizon (x̂ = x* + C z the predicted
-        state), the input cost on u − ū(k + j) with ū the input that holds the reference
-        (``target``), and the terminal cost on the target state of r(k + L). The QP is built
-        once with the references as inputs (only its linear term changes between samples), so
-        the ``reference`` property can be set between samples. None (default): regulate to
-        the goal, the problem exactly as without this argument. With ``offset_free`` the
-        stage references are the model's own prediction of following the targets from the
-        first one's state (``ReferenceTracker(consistent=True)`` in
-        ``koopctl.controllers.reference``): a learned lift drifts off a held reference over
-        the horizon, and a cost on that drift would keep the loop off r although the
-        disturbance estimate corrects the holding input.
-    target : {"hold", "equilibrium"}
-        How ū and the terminal target are computed from the model (see
-        :func:`~koopctl.controllers.model_target`): ``"hold"`` (default) the reference lifted
-        and the model's one-step input from r(k) to r(k + 1) (its feed-forward; for a constant
-        r the input that holds it), ``"equilibrium"`` the Q-closest equilibrium of the model.
-        A reference that is no equilibrium of the model (a moving trajectory, or a point the
-        learned model cannot hold) leaves a residual (``targets_``): the stage cost on x̂ − r
-        then trades it off; a model error shows as a tracking error (offset-free control
-        estimates it).
+    %(offset_free)s
+    %(state_bounds)s
+    %(state_constraints)s
+    %(soft)s
+    %(backoff)s
+    %(reference)s
+    %(target)s
     Attributes
     ----------
     targets_ : list of (ndarray, TargetSolution)
@@ -928,6 +964,7 @@ class LinearMPC(_PlanController):
         return f"LinearMPC({self.model!r}, horizon={self.ocp.horizon}, solver={self.transcription.solver!r})"
 
 
+@_shared_doc
 class NonlinearMPC(_PlanController):
     """Nonlinear MPC with the model's own nonlinear step, in one of two predictions.
 
@@ -1074,69 +1111,13 @@ class NonlinearMPC(_PlanController):
         them with the system compiler and call the compiled libraries (cached on disk; see
         :mod:`koopctl.controllers.codegen`). Without a compiler, or for a plugin CasADi cannot
         generate, a warning says so and that part runs interpreted (``compiled_`` False).
-    offset_free : bool or DisturbanceEstimator
-        Offset-free control under model mismatch: estimate a constant input disturbance d
-        from the measured states with a Kalman filter on the model augmented with it
-        (:class:`~koopctl.controllers.DisturbanceEstimator`, whose parameters are the noise
-        covariances; why an input disturbance is in its module notes), predict with it and aim
-        at the input that cancels it. Every sample the estimate is updated with the measured
-        x and the input applied since, the prediction starts from the filter's estimate (the
-        lift of x̂ for a prediction in the lift), its inputs are the effective inputs
-        w = v + d̂ (model, cost and target unchanged), the input box moves to
-        [u_min − u0 + d̂, u_max − u0 + d̂], and u = u0 + w_0 − d̂ is applied (inside the
-        bounds). ``True``: ``DisturbanceEstimator(model, prediction="relift")``, the extended
-        Kalman filter on the state read-out (its noise covariances in state units; on the
-        shipped DKRC pendulum model its estimate and the closed loop were as good as the
-        filter on the 24-wide lift, with a filter of the state's size: see
-        ``studies/constrained_tracking.py --parts mismatch``); pass an estimator of your own
-        to choose the covariances or the filter's space. False (default): the controller as
-        without the argument, bit for bit. A model whose input does not act on the measured
-        coordinates raises ValueError (the disturbance is not observable). With
-        ``compile=True`` the per-sample Functions are compiled and the estimator runs in numpy;
-        ``export`` (a filter on the state read-out, the default) generates the step with the
-        filter's x̂ and d̂ as inputs: run the filter before it (see :meth:`step_spec`).
-    state_bounds : pair of array_like ((n,), (n,)), optional
-        Bounds ``(low, high)`` on the predicted state x̂ = x* + C z at stages 1 .. L (±inf:
-        no bound on that side).
-    state_constraints : pair (array_like (r, n), array_like (r,)), optional
-        General rows ``(G, h)`` meaning G x̂ ≤ h at stages 1 .. L (with ``state_bounds``: one
-        set of rows).
-    soft : float or None
-        The rows are hard, imposed with an exact L1 penalty of weight ``soft`` on one slack per
-        row (:mod:`koopctl.controllers.constraints`): while the constrained problem is feasible
-        and ``soft`` exceeds the sum of the multipliers the slack is zero and the answer is
-        the hard-constrained one, and a disturbed state the model cannot bring back inside
-        still gets an answer (the least violation) instead of a failed QP. ``last_slack`` is
-        the slack the accepted plan uses. None: no slack (an infeasible QP is a failed solve).
-    backoff : float or array_like (r,)
-        Tightening of each row on the prediction, G x̂ ≤ h − backoff (≥ 0; default 0), for a
-        plant that must satisfy the rows although the model's prediction is not exact;
-        ``state_constraints_`` and :func:`koopctl.evaluate` keep the rows as given.
-
-    reference : array_like (n,), array_like (T, n) or callable, optional
-        What to track instead of the model's goal: a constant state, a trajectory whose row k
-        is the reference at sample k since :meth:`reset` (at least L + 1 rows; after its end
-        the last row is held), or a function of the sample count returning the state (n,).
-        The stage cost is then on x̂ − r(k + j) over the horizon (x̂ = x* + C z the predicted
-        state), the input cost on u − ū(k + j) with ū the input that holds the reference
-        (``target``), and the terminal cost on the target state of r(k + L). The QP is built
-        once with the references as inputs (only its linear term changes between samples), so
-        the ``reference`` property can be set between samples. None (default): regulate to
-        the goal, the problem exactly as without this argument. With ``offset_free`` the
-        stage references are the model's own prediction of following the targets from the
-        first one's state (``ReferenceTracker(consistent=True)`` in
-        ``koopctl.controllers.reference``): a learned lift drifts off a held reference over
-        the horizon, and a cost on that drift would keep the loop off r although the
-        disturbance estimate corrects the holding input.
-    target : {"hold", "equilibrium"}
-        How ū and the terminal target are computed from the model (see
-        :func:`~koopctl.controllers.model_target`): ``"hold"`` (default) the reference lifted
-        and the model's one-step input from r(k) to r(k + 1) (its feed-forward; for a constant
-        r the input that holds it), ``"equilibrium"`` the Q-closest equilibrium of the model.
-        A reference that is no equilibrium of the model (a moving trajectory, or a point the
-        learned model cannot hold) leaves a residual (``targets_``): the stage cost on x̂ − r
-        then trades it off; a model error shows as a tracking error (offset-free control
-        estimates it).
+    %(offset_free)s
+    %(state_bounds)s
+    %(state_constraints)s
+    %(soft)s
+    %(backoff)s
+    %(reference)s
+    %(target)s
     stage_cost : casadi.Function or callable, optional
         ℓ(x̂, u) -> scalar replacing the quadratic stage cost, written in CasADi operations on
         the predicted state x̂ (n, 1) and the input u (m, 1) (SX or MX in, no numpy), e.g. a

@@ -218,15 +218,8 @@ class SequentialQP(_InputBox):
         A_k = ca.horzsplit(Am, n)
         J_k = ca.horzsplit(Jm, n)
         # the adjoint of the rollout: λ_L = 2 J_Tᵀ P h_T, λ_k = 2 J_kᵀ Q h_k + A_kᵀ λ_{k+1}
-        lams = [None] * (L + 1)
-        lams[L] = 2 * ca.mtimes(JTm.T, ca.mtimes(P, hTm))
-        GJt = None if nu is None else ca.DM(ocp.constraints.GJ.T)
-        if GJt is not None:
-            lams[L] = lams[L] + ca.mtimes(GJt, nu[:, L - 1])
-        for k in range(L - 1, 0, -1):
-            lams[k] = 2 * ca.mtimes(J_k[k].T, ca.mtimes(Q, Hm[:, k])) + ca.mtimes(A_k[k].T, lams[k + 1])
-            if GJt is not None:
-                lams[k] = lams[k] + ca.mtimes(GJt, nu[:, k - 1])
+        lams = self._adjoint(A_k, JTm, P, hTm, nu,
+                             lambda k: 2 * ca.mtimes(J_k[k].T, ca.mtimes(Q, Hm[:, k])))
         Lam = ca.horzcat(*lams[1:])            # λ_1 .. λ_L: the multiplier of stage k is λ_{k+1}
         Mu = 2 * ca.mtimes(Q, Hm)
         blocks = iter(stage.call([Sm[:, :L], Wm, Lam, Mu]) if used else [])
@@ -251,6 +244,21 @@ class SequentialQP(_InputBox):
             MT = HTf(Sm[:, L], 2 * ca.mtimes(P, hTm))
             out = out + ca.mtimes(G_k[L].T, ca.mtimes(MT, G_k[L]))
         return 0.5 * (out + out.T)
+
+    def _adjoint(self, A_k, JTm, P, hTm, nu, stage_term) -> list:
+        """The rollout's adjoint λ_1 .. λ_L (index 0 unused): λ_L = 2 J_Tᵀ P h_T, λ_k =
+        ``stage_term(k)`` + A_kᵀ λ_{k+1}, plus the state rows' multipliers GJᵀ ν when given."""
+        L = self.ocp.horizon
+        lam = [None] * (L + 1)
+        lam[L] = 2 * ca.mtimes(JTm.T, ca.mtimes(P, hTm))
+        GJt = None if nu is None else ca.DM(self.ocp.constraints.GJ.T)
+        if GJt is not None:
+            lam[L] = lam[L] + ca.mtimes(GJt, nu[:, L - 1])
+        for k in range(L - 1, 0, -1):
+            lam[k] = stage_term(k) + ca.mtimes(A_k[k].T, lam[k + 1])
+            if GJt is not None:
+                lam[k] = lam[k] + ca.mtimes(GJt, nu[:, k - 1])
+        return lam
 
     def _general_stage(self, s, w, f, h, hT, Sm, Wm, Am, Bm, Hm, Jm, hTm, JTm, Gam, exact,
                        nu=None):
@@ -289,15 +297,7 @@ class SequentialQP(_InputBox):
         g = ca.vertcat(*[Gw[:, k] + ca.mtimes(B_k[k].T, lam_s[k + 1]) for k in range(L)])
         J = ca.sum2(Lv)
         if exact:
-            lam = [None] * (L + 1)
-            lam[L] = 2 * ca.mtimes(JTm.T, ca.mtimes(P, hTm))
-            GJt = None if nu is None else ca.DM(ocp.constraints.GJ.T)
-            if GJt is not None:
-                lam[L] = lam[L] + ca.mtimes(GJt, nu[:, L - 1])
-            for k in range(L - 1, 0, -1):
-                lam[k] = ca.mtimes(J_k[k].T, Gy[:, k]) + ca.mtimes(A_k[k].T, lam[k + 1])
-                if GJt is not None:
-                    lam[k] = lam[k] + ca.mtimes(GJt, nu[:, k - 1])
+            lam = self._adjoint(A_k, JTm, P, hTm, nu, lambda k: ca.mtimes(J_k[k].T, Gy[:, k]))
             lm = X.sym("lam", n)
             sw = ca.vertcat(s, w)
             Hst = ca.hessian(ell(h, w) + ca.dot(lm, f), sw)[0]
