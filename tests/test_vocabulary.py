@@ -145,8 +145,11 @@ def test_dkrc_kstep_horizon_and_its_old_names():
     from koopctl.learning.store import _renamed_model
 
     new = _quiet(kc.DKRC, n_lift=6, kstep_horizon=7, kstep_ramp=3)
-    with pytest.warns(DeprecationWarning, match="DKRC: horizon= is deprecated.*use kstep_horizon="):
+    with pytest.warns(DeprecationWarning) as caught:
         dep = kc.DKRC(n_lift=6, horizon=7, horizon_ramp=3)
+    said = [str(w.message) for w in caught]
+    assert any("DKRC: horizon= is deprecated" in m and "use kstep_horizon=" in m for m in said)
+    assert any("DKRC: horizon_ramp= is deprecated" in m and "use kstep_ramp=" in m for m in said)
     assert dep.get_params() == new.get_params()
     assert new.get_params()["kstep_horizon"] == 7 and "horizon" not in new.get_params()
     with pytest.warns(DeprecationWarning, match="DKRC.horizon is deprecated"):
