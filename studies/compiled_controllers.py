@@ -34,13 +34,13 @@ import platform
 import subprocess
 import tempfile
 import time
-from importlib import metadata
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 import koopctl as kc
+from koopctl.io import package_versions
 from koopctl.controllers import codegen
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -173,12 +173,7 @@ def run(a: argparse.Namespace) -> dict[str, pd.DataFrame]:
         plug = pd.DataFrame([dict(plugin=p, **r) for p, r in codegen.qp_codegen_support().items()])
         plug.to_csv(a.out / "qp_plugins.csv", index=False)
         out["plugins"] = plug
-    versions = {}
-    for pkg in ("koopctl", "casadi", "numpy", "gymnasium"):
-        try:
-            versions[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            versions[pkg] = None
+    versions = package_versions()
     run_info = dict(args={k: str(v) for k, v in vars(a).items()}, seeds=seeds, versions=versions,
                     compiler=codegen.find_compiler(), flags=list(codegen._flags()),
                     cache=str(codegen.cache_dir()), python=platform.python_version(),

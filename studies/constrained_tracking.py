@@ -52,7 +52,6 @@ import argparse
 import json
 import platform
 import time
-from importlib import metadata
 from pathlib import Path
 from typing import Callable
 
@@ -60,6 +59,7 @@ import numpy as np
 import pandas as pd
 
 import koopctl as kc
+from koopctl.io import package_versions
 
 ROOT = Path(__file__).resolve().parents[1]
 PENDULUM_MODEL = ROOT / "models" / "pendulum_dkrc_bilinear"
@@ -587,12 +587,7 @@ def main(argv=None) -> dict[str, pd.DataFrame]:
     results = {}
     for name in a.parts:
         results.update(PARTS[name](a))
-    versions = {}
-    for pkg in ("koopctl", "casadi", "numpy", "gymnasium"):
-        try:
-            versions[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            versions[pkg] = None
+    versions = package_versions()
     info = dict(args={k: (str(v) if isinstance(v, Path) else v) for k, v in vars(a).items()},
                 seed_sets={label: seeds for label, seeds in seed_sets(a)}, versions=versions,
                 python=platform.python_version(), machine=platform.machine(),
