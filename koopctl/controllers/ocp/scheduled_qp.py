@@ -18,6 +18,26 @@ if TYPE_CHECKING:  # hints only: a transcription never imports the problem at ru
     from .problem import OptimalControlProblem
 
 
+def _markov_rows(blocks: list, Bk: ca.MX, m: int) -> ca.MX:
+    """The block lower-triangular matrix of rows M_q B_j at block (k, j) for j < k, q = k − 1 − j
+    (k = 1 .. K, K = len(blocks)), picked out of the one product [M_0; ..; M_{K−1}] Bk, Bk the
+    (n, L m) schedule's input matrices side by side; the blocks j ≥ k are zeros."""
+    K, p = len(blocks), blocks[0].shape[0]
+    Lm = Bk.shape[1]
+    MB = ca.mtimes(ca.DM(np.vstack(blocks)), Bk)                # K p × L m
+    rows = K * p
+    idx = np.full((rows, Lm), rows * Lm, dtype=np.int64)        # default: an appended zero
+    for k in range(1, K + 1):
+        for j in range(k):
+            q = k - 1 - j
+            for r in range(p):
+                for cc in range(m):
+                    # column-major position of MB[q p + r, j m + cc]
+                    idx[(k - 1) * p + r, j * m + cc] = (j * m + cc) * rows + q * p + r
+    flat = ca.vertcat(ca.vec(MB), ca.MX.zeros(1, 1))
+    return ca.reshape(flat[idx.ravel(order="F").tolist()], rows, Lm)
+
+
 class ScheduledQP(_InputBox):
     """The linear time-varying QP of input-affine dynamics with a linear drift, along a schedule.
 
@@ -118,7 +138,6 @@ class ScheduledQP(_InputBox):
         A, f0, Jh, h0, JT, hT0, B0 = (np.array(v) for v in consts(zero_n))
         f0, h0, hT0 = f0.ravel(), h0.ravel(), hT0.ravel()
         Q, R, P = ocp.Q, ocp.R, ocp.P
-        p, pT = Jh.shape[0], JT.shape[0]
         # free response c_k (w = 0 from s0 = 0) and the powers of A
         Apow = [np.eye(n)]
         for _ in range(L):
@@ -137,20 +156,7 @@ class ScheduledQP(_InputBox):
         # outputs y_k = Jh s_k + h0 (k = 1..L−1) and y_L = JT s_L + hT0, s_k = A^k s0 + c_k + Σ Γ_kj w_j;
         # every Markov block Jh A^q B_j at once, then Y_kj = (Jh A^(k−1−j)) B_j picked out of it
         if L > 1:
-            Mstack = np.vstack([Jh @ Apow[q] for q in range(L - 1)])  # (L−1) p × n
-            MB = ca.mtimes(ca.DM(Mstack), Bk)                        # (L−1) p × L m
-            rows_mb = (L - 1) * p
-            zero = rows_mb * Lm  # index of an appended zero
-            idx = np.full(((L - 1) * p, Lm), zero, dtype=np.int64)
-            for k in range(1, L):
-                for j in range(k):
-                    q = k - 1 - j
-                    for r in range(p):
-                        for cc in range(m):
-                            # column-major position of MB[q p + r, j m + cc]
-                            idx[(k - 1) * p + r, j * m + cc] = (j * m + cc) * rows_mb + q * p + r
-            flat = ca.vertcat(ca.vec(MB), ca.MX.zeros(1, 1))
-            Y = ca.reshape(flat[idx.ravel(order="F").tolist()], (L - 1) * p, Lm)
+            Y = _markov_rows([Jh @ Apow[q] for q in range(L - 1)], Bk, m)
         else:
             Y = ca.MX(0, Lm)
         GL = ca.horzcat(*[ca.mtimes(ca.DM(Apow[L - 1 - j]), Bk[:, j * m:(j + 1) * m]) for j in range(L)])
@@ -305,19 +311,8 @@ class ScheduledQP(_InputBox):
         ocp = self.ocp
         con = ocp.constraints
         n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
-        r, Lm = con.n_rows, L * m
-        Mstack = np.vstack([con.GJ @ Apow[q] for q in range(L)])   # L r × n
-        MB = ca.mtimes(ca.DM(Mstack), Bm)                          # L r × L m
-        rows = L * r
-        idx = np.full((rows, Lm), rows * Lm, dtype=np.int64)      # default: an appended zero
-        for k in range(1, L + 1):
-            for j in range(k):
-                q = k - 1 - j
-                for rr in range(r):
-                    for cc in range(m):
-                        idx[(k - 1) * r + rr, j * m + cc] = (j * m + cc) * rows + q * r + rr
-        flat = ca.vertcat(ca.vec(MB), ca.MX.zeros(1, 1))
-        Ar = ca.reshape(flat[idx.ravel(order="F").tolist()], rows, Lm)
+        Lm = L * m
+        Ar = _markov_rows([con.GJ @ Apow[q] for q in range(L)], Bm, m)
         Fc = np.vstack([con.GJ @ Apow[k] for k in range(1, L + 1)])
         fc = np.concatenate([con.GJ @ c[k] for k in range(1, L + 1)])
         b = ca.DM(np.tile(con.h0, L) - fc) - ca.mtimes(ca.DM(Fc), s0m)
