@@ -51,6 +51,16 @@ def _settings(Q: Any, R: Any, p: int, m: int, max_iterations: Any, tol: Any
     return Q, R, check_positive_int(max_iterations, "max_iterations"), float(tol)
 
 
+def _disturbance(disturbance: Any, nd: int, what: str, absent: str) -> np.ndarray:
+    """The disturbance (nd,) a target problem is solved for, checked against its width;
+    ``absent`` says why ``what`` takes none and how to build one that does."""
+    if nd == 0 and disturbance is not None:
+        raise ValueError(f"{what} {absent}; drop disturbance=")
+    if nd and disturbance is None:
+        raise ValueError(f"{what} needs disturbance= ({nd},) (zeros for none)")
+    return np.zeros(0) if nd == 0 else as_1d(disturbance, "disturbance", nd)
+
+
 @dataclass
 class TargetSolution:
     """A steady-state target (see :class:`SteadyStateTarget`).
@@ -181,12 +191,8 @@ class SteadyStateTarget:
         """
         ns, m, p, nd = self.n_state, self.n_input, self.n_output, self.n_disturbance
         r = as_1d(reference, "reference", p)
-        if nd == 0 and disturbance is not None:
-            raise ValueError("this target problem has no disturbance input (build it with "
-                             "dynamics (s, w, d) or output (s, d) to use one); drop disturbance=")
-        if nd and disturbance is None:
-            raise ValueError(f"this target problem needs disturbance= ({nd},) (zeros for none)")
-        d = np.zeros(0) if nd == 0 else as_1d(disturbance, "disturbance", nd)
+        d = _disturbance(disturbance, nd, "this target problem", "has no disturbance input "
+                         "(build it with dynamics (s, w, d) or output (s, d) to use one)")
         if guess is None:
             s, w = np.zeros(ns), np.zeros(m)
         else:
@@ -278,12 +284,8 @@ class HoldTarget:
         n, m, nd = self.n_output, self.n_input, self.n_disturbance
         r = as_1d(reference, "reference", n)
         r_next = r if next_reference is None else as_1d(next_reference, "next_reference", n)
-        if nd == 0 and disturbance is not None:
-            raise ValueError("this target has no disturbance (model_target(..., disturbance="
-                             "'input' or 'output') has one); drop disturbance=")
-        if nd and disturbance is None:
-            raise ValueError(f"this target needs disturbance= ({nd},) (zeros for none)")
-        d = np.zeros(0) if nd == 0 else as_1d(disturbance, "disturbance", nd)
+        d = _disturbance(disturbance, nd, "this target", "has no disturbance "
+                         "(model_target(..., disturbance='input' or 'output') has one)")
         xs = r - d if self.disturbance == "output" else r
         shift = r_next - r  # the step's target: x̂⁺ = x_s + (r⁺ − r)
         w = np.zeros(m) if guess is None else as_1d(guess[1], "guess input", m).copy()
