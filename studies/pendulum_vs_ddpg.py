@@ -395,7 +395,9 @@ def run(env, tag: str, out: Path, a, rl_steps: int, seeds: list[int], starts: li
     summary.to_csv(out / "summary.csv", index=False)
     if episodes:
         pd.concat(episodes, ignore_index=True).to_csv(out / "episodes.csv", index=False)
-    if tag == "pendulum":
+    else:  # only learners (--methods learn): they append to a fresh file, not to an old run's
+        (out / "episodes.csv").unlink(missing_ok=True)
+    if tag == "pendulum" and methods:
         rl = [m["method"] for m in methods if m["family"] == "rl"]
         dk = [m["method"] for m in methods if m["family"] == "dkrc"]
         for start in starts:

@@ -257,3 +257,15 @@ def test_pendulum_vs_ddpg_quick_lander_only(tmp_path):
     assert {"mean_return", "std_return", "success_rate", "env_samples", "train_samples",
             "train_time_s"} <= set(s.columns)
     assert len(pd.read_csv(tmp_path / "lander" / "episodes.csv")) == len(s)  # --quick: one seed
+
+
+@pytest.mark.slow
+def test_pendulum_vs_ddpg_quick_learners_only(tmp_path):
+    # an old run's episodes in the folder are not mixed into the learners' (the file is new)
+    (tmp_path / "episodes.csv").write_text("method,return\nstale,0\n")
+    run_study("--quick", "--no-progress", "--methods", "learn", "--out", tmp_path)
+    s = pd.read_csv(tmp_path / "summary.csv")
+    assert s["method"].str.contains("closed loop").all() and set(s["start"]) == {"reset", "hanging"}
+    ep = pd.read_csv(tmp_path / "episodes.csv")
+    assert "stale" not in set(ep["method"]) and len(ep) == 2 * len(s)
+    assert (tmp_path / "learning_curves.png").is_file()

@@ -200,3 +200,11 @@ def test_bad_forms_are_refused(tmp_path, lin2):
     np.savez(path / "arrays.npz", **arrays)
     with pytest.raises(ValueError, match=r"H expected \(1, 2, 2\)"):
         kc.load(path)
+
+
+@pytest.mark.parametrize("name", FORMS)
+def test_a_form_without_features_or_inputs_names_the_remedy(name):
+    with pytest.raises(ValueError, match="at least one function.*check the dictionary"):
+        make_form(name, 0, 1)
+    with pytest.raises(ValueError, match="at least one input.*Box action space"):
+        make_form(name, 3, 0)

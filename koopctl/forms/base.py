@@ -51,8 +51,13 @@ class ModelForm:
         FORM_REGISTRY[cls.name] = cls
 
     def __init__(self, n_lift: int, n_input: int) -> None:
-        if int(n_lift) < 1 or int(n_input) < 1:
-            raise ValueError(f"a model form needs n_lift >= 1 and n_input >= 1, got {n_lift}, {n_input}")
+        if int(n_lift) < 1:
+            raise ValueError(f"a model form needs a lift of at least one function, got n_lift = {n_lift}; "
+                             "check the dictionary (its n_features on the data's state width)")
+        if int(n_input) < 1:
+            raise ValueError(f"a model form needs at least one input, got n_input = {n_input}; koopctl "
+                             "models controlled systems: pass the inputs U with shape (k, m), m >= 1 "
+                             "(an environment needs a Box action space)")
         self.n_lift, self.n_input = int(n_lift), int(n_input)
         self.params_: Optional[dict[str, np.ndarray]] = None
         self._functions: dict[str, ca.Function] = {}
