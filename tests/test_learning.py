@@ -1,6 +1,8 @@
 """kc.learn: the closed-loop learner (collect with the controller, refit, evaluate, repeat)."""
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -726,3 +728,35 @@ def test_a_first_fit_too_small_for_the_model_names_the_learners_settings(env):
                                          r"samples.*raise initial_episodes or steps"):
         kc.learn(env, kc.KoopmanModel(kc.Polynomial(4), form="bilinear"), initial_episodes=1,
                  steps=20, progress=False, evaluation={}, validation={"reset": [5000]})
+
+
+def test_a_candidate_that_fails_to_build_is_recorded(env, tmp_path):
+    first = []
+
+    def flaky(m):   # builds on iteration 0's model only (again when that one collects)
+        first.append(first[0] if first else m)
+        if m is not first[0]:
+            raise ValueError("no gain; try terminal='stage'")
+        return _ctrl(env)(m)
+
+    with pytest.warns(kc.LearnWarning, match="failed to build and were skipped.*flaky on "
+                      "iteration\\(s\\) 1 \\(first: ValueError: no gain; try terminal='stage'\\)"):
+        res = _tiny(env, controller={"flaky": flaky, "lqr": _ctrl(env)}, iterations=1,
+                    out=tmp_path / "run")
+    errors = list(res.history["build_errors"])
+    assert errors[0] == ""
+    assert json.loads(errors[1]) == {"flaky": "ValueError: no gain; try terminal='stage'"}
+    assert list(res.history["controller"])[1:] == ["lqr"]
+    assert any("flaky on iteration(s) 1 (first" in n for n in res.warnings)
+    # the folder's history has the column
+    on_disk = pd.read_csv(tmp_path / "run" / "history.csv", keep_default_na=False)
+    assert list(on_disk["build_errors"]) == errors
+
+
+def test_build_failures_are_gathered_per_candidate():
+    from koopctl.learning.loop import _build_failures
+
+    rows = [{"iteration": 0, "build_errors": ""}, {"iteration": 1, "build_errors": float("nan")},
+            {"iteration": 2, "build_errors": json.dumps({"a": "E: x; y", "b": "F: z"})},
+            {"iteration": 3, "build_errors": json.dumps({"a": "E: later"})}, {"iteration": 4}]
+    assert _build_failures(rows) == {"a": ([2, 3], "E: x; y"), "b": ([2], "F: z")}

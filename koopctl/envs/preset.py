@@ -151,6 +151,10 @@ class EnvPreset:
     near_goal_spread : array_like (n,) or None
         Half-widths of the box around the goal that ``"near_goal"`` draws from, in state
         units; with :meth:`sample_near_goal` to draw differently (on a manifold).
+    set_near_goal(env, rng) -> obs
+        The ``"near_goal"`` start itself: default ``set_env_state(env, sample_near_goal(rng))``;
+        overridden where the state is drawn in the env's own coordinates (the generic preset on
+        a gymnasium MuJoCo env draws qpos and qvel, :class:`~koopctl.envs.generic.GenericPreset`).
     state_bounds(env) -> (low, high) or None
         Bounds of the states the observation space allows, used to reject a goal outside
         them; default the observation space's bounds when the state map is the identity,
@@ -390,9 +394,8 @@ class EnvPreset:
         start : str
             One of :attr:`starts`; ``"reset"`` is gymnasium's own reset. ``"near_goal"``,
             offered by every preset that implements :meth:`set_env_state` (and not handled by
-            its own :meth:`reset_env`), resets the env, draws a state with
-            :meth:`sample_near_goal` from ``numpy.random.default_rng([seed, 7193])`` and sets
-            the env to it.
+            its own :meth:`reset_env`), resets the env and sets it near the goal with
+            :meth:`set_near_goal`, drawing from ``numpy.random.default_rng([seed, 7193])``.
         """
         self.check_start(start)
         if seed is not None:
@@ -401,7 +404,7 @@ class EnvPreset:
         if start == NEAR_GOAL and NEAR_GOAL not in type(self).starts:
             self.reset_env(env, seed, "reset")
             rng = np.random.default_rng(None if seed is None else [seed, _NEAR_GOAL_STREAM])
-            obs = self.set_env_state(env, self.sample_near_goal(rng))
+            obs = self.set_near_goal(env, rng)
         else:
             obs = self.reset_env(env, seed, start)
         self._needs_reset = False
@@ -423,6 +426,15 @@ class EnvPreset:
             f"{self.env_id}: the {self.kind} preset cannot set the env's state; implement "
             "set_env_state(env, x) in the preset to get the 'near_goal' start"
         )
+
+    def set_near_goal(self, env, rng: np.random.Generator):
+        """Put the reset gymnasium ``env`` in a state near the goal; return its observation.
+
+        The generic ``"near_goal"`` start: ``set_env_state(env, sample_near_goal(rng))`` here.
+        A preset that draws in the env's own coordinates overrides this instead (the generic
+        preset on a MuJoCo env: qpos and qvel around the reset pose).
+        """
+        return self.set_env_state(env, self.sample_near_goal(rng))
 
     def sample_near_goal(self, rng: np.random.Generator) -> np.ndarray:
         """A state (n,) near the goal: ``goal + near_goal_spread * U(-1, 1)`` per entry.
@@ -604,9 +616,12 @@ class EnvPreset:
             "state_names": list(self.state_names),
             "input_names": list(self.input_names),
         }
-        d.update(self.options)  # e.g. the lander's "action_map", at the top level as before
-        if self.options:
-            d["options"] = sorted(self.options)
+        # e.g. the lander's "action_map", at the top level as before; an option left at None
+        # is not recorded (from_dict passes only the recorded ones, and None is the default)
+        options = {k: v for k, v in self.options.items() if v is not None}
+        d.update(options)
+        if options:
+            d["options"] = sorted(options)
         if self.phases:
             d["phases"] = [ph.name for ph in self.phases]
         return d

@@ -117,7 +117,10 @@ def make_env(
     phases : sequence of Phase, optional
         Replace the preset's phases (``()``: none; the lander's default is its touchdown).
     **kwargs
-        The preset's options (``action_map="pdm"|"identity"`` for the lander), the rest passed
+        The preset's options (``action_map="pdm"|"identity"`` for the lander; for the generic
+        preset ``success=`` a success test, ``"survived"``, ``"module:function"`` or an
+        importable function, and ``near_goal_spread=`` the width of its ``"near_goal"`` start
+        on a MuJoCo env, in qpos / qvel coordinates: :class:`~koopctl.envs.generic.GenericPreset`), the rest passed
         to ``gymnasium.make`` (``g=9.81`` for the pendulum, ``gravity=-5.0`` or
         ``enable_wind=True`` for the lander, ``max_episode_steps=500``). Unknown ones raise, and
         an option of another preset raises naming that preset.
@@ -150,10 +153,12 @@ def make_env(
     where = f"make_env({env_id!r})"
     options = {k: kwargs.pop(k) for k in list(kwargs) if k in cls.options}
     for key in kwargs:  # an option of another preset would otherwise reach gymnasium
-        owners = sorted({c.__name__ for c in _PRESETS.values() if key in c.options} - {cls.__name__})
+        owners = sorted({c.__name__ for c in (*_PRESETS.values(), GenericPreset)
+                         if key in c.options and not issubclass(cls, c)})
         if owners:
             raise ValueError(f"{where}: {key!r} is an option of {', '.join(owners)}, not of "
-                             f"{cls.__name__} (the preset of {env_id!r})")
+                             f"{cls.__name__} (the preset of {env_id!r}); a registered preset "
+                             "sets that through its own hooks: subclass it to change them")
     gym_kwargs = dict(kwargs)
     options = {**cls.options, **options}
     gym_id, make_kwargs = cls.gym_target(env_id, gym_kwargs, options)

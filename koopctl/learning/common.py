@@ -13,7 +13,7 @@ from ..data import Dataset
 HISTORY_COLUMNS = ["iteration", "episodes", "env_samples", "fit_samples", "new_samples", "train_return",
                    "collect_s", "fit_s", "val_s", "eval_s", "wall_s", "n_lift", "solver_failures",
                    "val_score", "val_success", "val_failure_rate", "collected_with", "controller",
-                   "improved"]
+                   "improved", "build_errors"]
 
 #: A controller "mostly fails" on validation below this success rate or above this solver-failure
 #: rate; the next iteration then collects with the best iteration's controller (module notes).
@@ -33,8 +33,9 @@ class LearnError(KoopctlError, ValueError):
 
 class LearnWarning(KoopctlWarning):
     """A learning run whose result cannot be trusted to do the task: no closed-loop iteration
-    ranked above the random phase's fit, the returned controller mostly fails on validation, or
-    the preset has no success test (the choice then rests on the return alone). The messages
+    ranked above the random phase's fit, the returned controller mostly fails on validation,
+    the preset has no success test (the choice then rests on the return alone), or candidate
+    controllers failed to build on some iteration's model (and were skipped). The messages
     are also in :attr:`LearningResult.warnings` and the folder's ``learn.json``."""
 
 
@@ -63,7 +64,9 @@ class LearningResult:
         episodes, −1 for the random ones), ``controller`` (the name of the candidate controller
         chosen on this iteration's model: the one that ranks first on validation),
         ``improved`` (whether the iteration ranks above every earlier one, iteration 0 always
-        True), per evaluation start ``return_<start>``
+        True), ``build_errors`` (the candidates that failed to build on this iteration's model
+        and were skipped, as JSON ``{name: "ErrorType: message"}``; empty when all built), per
+        evaluation start ``return_<start>``
         (mean), ``std_<start>``, ``success_<start>`` (rate), and per validation start
         ``val_return_<start>``, ``val_success_<start>``.
     evaluations : pandas.DataFrame

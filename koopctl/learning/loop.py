@@ -4,6 +4,7 @@ the best iteration. The rules each step applies are in the package notes (:mod:`
 from __future__ import annotations
 
 import copy
+import json
 import math
 import os
 import time
@@ -71,7 +72,8 @@ def learn(
         candidates, ``{name: controller}``, in order of preference: every one that builds is
         validated on each fitted model, and the first to rank highest on the validation keys
         is that iteration's controller (history column ``controller``; it collects, and it is
-        returned with its model). A candidate that fails to build on a model is skipped there.
+        returned with its model). A candidate that fails to build on a model is skipped
+        there, its error recorded (history column ``build_errors``, a LearnWarning at the end).
         Default :func:`~koopctl.learning.default_controllers`: ``LinearMPC`` at the longest
         horizon of 30, 25, 20, 15, 10 whose QP Hessian is conditioned within
         :data:`koopctl.controllers.ocp.CONDITION_LIMIT` (else 5), then ``LQR``.
@@ -151,8 +153,10 @@ def learn(
     LearnWarning
         When no closed-loop iteration ranked above the random phase's fit (iteration 0), when
         the returned controller mostly fails on validation (success below
-        :data:`~koopctl.learning.MOSTLY_FAILING`), or when the preset has no success test (the
-        choice then rests on the return alone); each message names its remedies.
+        :data:`~koopctl.learning.MOSTLY_FAILING`), when the preset has no success test (the
+        choice then rests on the return alone: ``kc.make_env(..., success=...)`` gives the
+        generic preset one), or when candidate controllers failed to build on some iteration's
+        model (history column ``build_errors``); each message names its remedies.
 
     Raises
     ------
@@ -423,7 +427,7 @@ def _iteration(plan: _Plan, state: _State):
     t1 = time.perf_counter()
     state.fitted, fit_data = _fit_step(plan, data, it)
     t2 = time.perf_counter()
-    name, ctrl, row_val, frames_val, fails_val, frames_all = _choose(plan, state.fitted, it)
+    name, ctrl, row_val, frames_val, fails_val, frames_all, errors = _choose(plan, state.fitted, it)
     t3 = time.perf_counter()
     row_ev, frames, fails = _episodes(plan.env, ctrl, plan.evaluation, plan.evaluation_steps, it, "")
     t4 = time.perf_counter()
@@ -436,7 +440,8 @@ def _iteration(plan: _Plan, state: _State):
            "n_lift": int(state.fitted.n_lift_), "solver_failures": fails + fails_val,
            "val_score": score, "val_success": success,
            "val_failure_rate": failure_rate, "collected_with": behaviour, "controller": name,
-           "improved": True, **row_ev, **row_val}
+           "improved": True, "build_errors": json.dumps(errors) if errors else "",
+           **row_ev, **row_val}
     state.rows.append(row)
     state.evals += frames
     state.vals += frames_all
@@ -467,17 +472,19 @@ def _fit_step(plan: _Plan, data, it: int):
 def _choose(plan: _Plan, model, it: int):
     """Build every candidate controller on ``model``, validate each, and return the first to
     rank highest: (name, controller, its row columns, its frames, its solver failures, the
-    frames of every candidate). A candidate that fails to build is skipped (when there are
-    others); the history's keys are the chosen one's."""
+    frames of every candidate, the build errors). A candidate that fails to build is skipped
+    (when there are others) and its error recorded, ``{name: "Type: message"}`` (as JSON in
+    the history's ``build_errors``; a LearnWarning at the end); the history's keys are the
+    chosen one's."""
     many = len(plan.controllers) > 1
-    best, frames_all, errors = None, [], []
+    best, frames_all, errors = None, [], {}
     for name, make in plan.controllers.items():
         try:
             ctrl = make(model)
         except (KoopctlError, ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
             if not many:
                 raise
-            errors.append(f"{name}: {type(exc).__name__}: {exc}")
+            errors[name] = " ".join(f"{type(exc).__name__}: {exc}".split())
             continue
         row_val, frames_val, fails_val = _episodes(plan.env, ctrl, plan.validation,
                                                    plan.evaluation_steps, it, "val_")
@@ -490,8 +497,9 @@ def _choose(plan: _Plan, model, it: int):
             best = (key, name, ctrl, row_val, frames_val, fails_val)
     if best is None:
         raise LearnError(f"no candidate controller builds on iteration {it}'s model: "
-                         + "; ".join(errors) + "; give controller= candidates that build on it")
-    return (*best[1:], frames_all)
+                         + "; ".join(f"{k}: {v}" for k, v in errors.items())
+                         + "; give controller= candidates that build on it")
+    return (*best[1:], frames_all, errors)
 
 
 def _collect_step(plan: _Plan, state: _State, it: int) -> tuple[int, int, list]:
@@ -543,10 +551,11 @@ def _diagnose(plan: _Plan, state: _State) -> list[str]:
         notes.append(
             f"kc.learn on {env.env_id}: the preset has no success test, so the returned iteration "
             f"({best}, val_score {float(b['val_score']):.4g}) was chosen on the return alone and "
-            "nothing checks that any controller does the task; give the preset one: a subclass "
-            "of kc.EnvPreset with success(states, infos) -> (bool, steps or None), registered "
-            "with kc.envs.register_preset(env_id, cls) (its docstring shows one for "
-            "MountainCarContinuous-v0)")
+            "nothing checks that any controller does the task; give the preset one: "
+            "kc.make_env(env_id, ..., success='survived') (the episode lasts the env's time "
+            "limit) or success='module:function' (an importable success(states, infos) -> "
+            "(bool, steps or None)) for the generic preset, or a subclass of kc.EnvPreset with "
+            "that success method, registered with kc.envs.register_preset(env_id, cls)")
     if len(rows) > 1 and best == 0 and not success == 1.0:  # (all held from the start: no alarm)
         notes.append(
             f"kc.learn on {env.env_id}: no closed-loop iteration ranked above iteration 0 (the "
@@ -554,6 +563,15 @@ def _diagnose(plan: _Plan, state: _State) -> list[str]:
             "added nothing the validation can see; try more exploration (ou_sigma), training "
             "episodes that start near the goal (start='near_goal' where the preset offers it), "
             "another model (a smaller or linear lift) or controller, or more initial_episodes")
+    failed = _build_failures(rows)
+    if failed:
+        notes.append(
+            f"kc.learn on {env.env_id}: candidate controllers failed to build and were skipped "
+            "(history column build_errors): "
+            + "; ".join(f"{name} on iteration(s) {', '.join(map(str, its))} (first: {text})"
+                        for name, (its, text) in failed.items())
+            + ". Fix or drop the candidate (controller={name: factory}), or check the model "
+            "it failed on")
     if math.isfinite(success) and success < MOSTLY_FAILING:
         notes.append(
             f"kc.learn on {env.env_id}: the returned controller (iteration {best}, "
@@ -562,6 +580,21 @@ def _diagnose(plan: _Plan, state: _State) -> list[str]:
             "candidates chosen on validation), another model, more iterations or data, or "
             "training episodes that start near the goal (start='near_goal')")
     return notes
+
+
+def _build_failures(rows) -> dict:
+    """``{candidate: ([iterations], first error text)}`` from the history's ``build_errors``."""
+    out: dict = {}
+    for r in rows:
+        text = r.get("build_errors")
+        if not isinstance(text, str) or not text:  # none, or a resumed row written before the column
+            continue
+        for name, err in json.loads(text).items():
+            if name in out:
+                out[name][0].append(int(r["iteration"]))
+            else:
+                out[name] = ([int(r["iteration"])], err)
+    return out
 
 
 def _result(plan: _Plan, state: _State, stop: tuple[str, str], folder: Optional[_Folder],
