@@ -135,6 +135,9 @@ def _resume(out: Path, trainer):
     if history.empty:
         return [], [], [], [], [], [], [], None, None
     rows = history.to_dict("records")
+    for r in rows:  # "" reads back as NaN; folders written before the column have none
+        if not isinstance(r.get("build_errors"), str):
+            r["build_errors"] = ""
     last = rows[-1]
     if not (out / "data.npz").exists():
         raise LearnError(f"{out}: history.csv has iterations but data.npz is missing; use a new "
