@@ -211,3 +211,59 @@ def test_generic_description_without_options_is_unchanged():
     assert "options" not in d and "success" not in d and "near_goal_spread" not in d
     assert EnvPreset.from_dict(d).to_dict() == d
     json.dumps(_idp(success="survived", near_goal_spread=0.05).to_dict())
+
+
+# ------------------------------------------------------------------ state_indices=
+def test_state_indices_select_observation_entries():
+    keep = [0, 1, 2, 5, 6, 7]
+    full = _idp()
+    env = make_env(IDP, state_indices=keep, goal=np.zeros(6), Q=np.eye(6), R=np.eye(1))
+    assert env.n_state == 6 and env.state_names == ["x0", "x1", "x2", "x5", "x6", "x7"]
+    for s in range(3):   # the state is the full observation's entries, for both starts
+        for start in ("reset", "near_goal"):
+            np.testing.assert_array_equal(env.reset(seed=s, start=start),
+                                          full.reset(seed=s, start=start)[keep])
+    y, yf = env.step([0.3])[0], full.step([0.3])[0]
+    np.testing.assert_array_equal(y, yf[keep])
+    d = env.to_dict()
+    assert d["state_indices"] == keep and EnvPreset.from_dict(d).to_dict() == d
+    with pytest.raises(ValueError, match="distinct indices into the observation of width 9"):
+        make_env(IDP, state_indices=[0, 9], goal=np.zeros(2), Q=np.eye(2), R=np.eye(1))
+    with pytest.raises(ValueError, match="distinct"):
+        make_env(IDP, state_indices=[1, 1], goal=np.zeros(2), Q=np.eye(2), R=np.eye(1))
+    with pytest.raises(TypeError, match="sequence of int"):
+        make_env(IDP, state_indices=[0.5], goal=np.zeros(1), Q=np.eye(1), R=np.eye(1))
+    with pytest.raises(ShapeError):   # goal in the selected coordinates
+        make_env(IDP, state_indices=keep, goal=np.zeros(9), Q=np.eye(6), R=np.eye(1))
+    # MountainCar's observation space is bounded: the goal check uses the selected entries' bounds
+    with pytest.raises(ValueError, match="outside the observation space"):
+        make_env(CAR, state_indices=[1], goal=[0.5], Q=[[1.0]], R=[[1.0]])   # |velocity| <= 0.07
+
+
+def test_state_indices_on_qpos_qvel_use_the_pose_route():
+    # a selection is not [qpos, qvel]: near_goal draws around the reset pose, set_env_state is off
+    env = make_env(IP_ALIAS, state_indices=[1, 3], goal=[0.0, 0.0], Q=np.eye(2), R=np.eye(1))
+    assert not env.can_set_state and "near_goal" in env.starts
+    full = make_env(IP_ALIAS, goal=[0, 0, 0, 0], Q=np.eye(4), R=np.eye(1))
+    np.testing.assert_allclose(env.reset(seed=5, start="near_goal"),
+                               full.reset(seed=5, start="near_goal")[[1, 3]], rtol=0, atol=1e-15)
+
+
+# ------------------------------------------------------------------ collect(amplitude=)
+def test_collect_amplitude_scales_the_builtin_policies():
+    car = make_env(CAR, goal=[0.45, 0.0], Q=np.eye(2), R=[[1.0]])
+    for policy in ("random", "uniform"):
+        full = kc.collect(car, episodes=2, steps=40, seed=1, policy=policy, ou_sigma=0.0)
+        tenth = kc.collect(car, episodes=2, steps=40, seed=1, policy=policy, ou_sigma=0.0,
+                           amplitude=0.1)
+        assert tenth.meta["amplitude"] == 0.1 and full.meta["amplitude"] == 1.0
+        # the first input of an episode depends only on the reset state and the draw: a tenth
+        # of the full one (mid = 0 on MountainCar's [-1, 1])
+        for a, b in zip(full.inputs, tenth.inputs):
+            np.testing.assert_allclose(b[0], 0.1 * a[0], rtol=1e-12, atol=0)
+        assert np.abs(np.concatenate(tenth.inputs)).max() <= 0.1
+    for bad in (0.0, 1.5, -0.1):
+        with pytest.raises(ValueError, match="amplitude must be in \\(0, 1\\]"):
+            kc.collect(car, episodes=1, steps=5, amplitude=bad)
+    with pytest.raises(kc.LearnError, match="initial_amplitude must be in"):
+        kc.learn(car, initial_amplitude=2.0)

@@ -177,20 +177,23 @@ def _policy_kind(policy: Any) -> str:
 
 
 def _episode_policy(policy, rng: np.random.Generator, env: EnvPreset, ou_theta: float,
-                    ou_sigma: float, kind: Optional[str] = None) -> Callable[[np.ndarray], np.ndarray]:
-    """One episode's data-collection policy: base policy plus OU noise, clipped to the bounds."""
+                    ou_sigma: float, kind: Optional[str] = None,
+                    amplitude: float = 1.0) -> Callable[[np.ndarray], np.ndarray]:
+    """One episode's data-collection policy: base policy plus OU noise, clipped to the bounds.
+    The built-in policies span ``mid ± amplitude * half``; the noise is in half-widths."""
     low, high = env.bounds
     mid, half = 0.5 * (low + high), 0.5 * (high - low)
+    reach = amplitude * half
     n, m = env.n_state, env.n_input
     kind = _policy_kind(policy) if kind is None else kind
     if kind == "random":
         actor = _random_actor(rng, n, m)
 
         def base(x):
-            return mid + half * actor(x)
+            return mid + reach * actor(x)
     elif kind == "uniform":
         def base(x):
-            return mid + half * rng.uniform(-1.0, 1.0, size=m)
+            return mid + reach * rng.uniform(-1.0, 1.0, size=m)
     elif kind == "controller":
         def base(x):
             return as_1d(policy(x), "controller output", size=m)
@@ -207,6 +210,18 @@ def _episode_policy(policy, rng: np.random.Generator, env: EnvPreset, ou_theta: 
         return np.clip(u, low, high)
 
     return pol
+
+
+def check_amplitude(amplitude: Any) -> float:
+    """The built-in policies' reach, a float in (0, 1] (ValueError naming the range otherwise)."""
+    try:
+        a = float(amplitude)
+    except (TypeError, ValueError):
+        raise TypeError(f"amplitude must be a number in (0, 1], got {amplitude!r}") from None
+    if not (0.0 < a <= 1.0):
+        raise ValueError(f"amplitude must be in (0, 1] (a fraction of the bounds' half-width), "
+                         f"got {amplitude!r}")
+    return a
 
 
 def _policy_name(policy: Any, kind: str) -> str:
@@ -227,6 +242,7 @@ def collect(
     start: str = "reset",
     progress: bool = False,
     transitions: Optional[int] = None,
+    amplitude: float = 1.0,
 ) -> Dataset:
     """Collect training data: a base policy plus Ornstein-Uhlenbeck noise, by episodes or by budget.
 
@@ -295,6 +311,14 @@ def collect(
         Show a tqdm progress bar (over episodes, or over transitions with a budget).
     transitions : int, optional
         The transition budget: collect episodes until exactly this many transitions.
+    amplitude : float
+        Reach of the built-in policies (``"random"``, ``"uniform"``), in (0, 1]: their inputs
+        span ``mid ± amplitude * half`` (default 1, the whole bounds); the OU noise is still
+        ``ou_sigma`` half-widths. For a system whose full input throws the state out of the
+        region where it is nearly linear within a step (InvertedDoublePendulum-v5: the full
+        push changes the poles' rates by several rad/s in one step), data at a fraction of the
+        bounds describe the goal's neighbourhood that a stabilising controller works in. Not
+        applied to a controller or a callable policy.
 
     Returns
     -------
@@ -328,6 +352,7 @@ def collect(
         raise ValueError(f"ou_sigma must be finite and >= 0, got {ou_sigma}")
     kind = _policy_kind(policy)
     policy_name = _policy_name(policy, kind)
+    amplitude = check_amplitude(amplitude)
     env.check_start(start)
 
     from tqdm.auto import tqdm
@@ -340,7 +365,8 @@ def collect(
     while (len(S) < episodes) if budget is None else (n_trans < budget):
         child = seq.spawn(1)[0]  # successive spawns give the children of spawn(episodes), in order
         env_seed = int(child.generate_state(1, dtype=np.uint32)[0])
-        pol = _episode_policy(policy, np.random.default_rng(child), env, ou_theta, ou_sigma, kind)
+        pol = _episode_policy(policy, np.random.default_rng(child), env, ou_theta, ou_sigma, kind,
+                              amplitude)
         if kind == "controller" and callable(getattr(policy, "reset", None)):
             policy.reset()
         T = steps if budget is None else min(steps, budget - n_trans)
@@ -369,6 +395,7 @@ def collect(
         "ou_sigma": ou_sigma,
         "start": start,
         "episodes": len(S),
+        "amplitude": amplitude,
         "steps": steps,
         "transitions": budget,
         "state_names": list(env.state_names),

@@ -5,10 +5,11 @@ State = observation, input = action, bounds = the action space (or the caller's,
 ``dt`` (or CartPole's ``tau``) where it has one, else None: MountainCarContinuous-v0, for one,
 has no time step, and nothing in koopctl needs one (models and controllers work per step).
 
-Two options of :func:`koopctl.make_env` give a generic preset what a registered preset writes as
-hooks: ``success=`` a success test (by name, so the preset still describes itself as JSON;
-:mod:`koopctl.envs.success`) and, on a gymnasium MuJoCo env, the ``"near_goal"`` start, with
-``near_goal_spread=`` its width (:class:`GenericPreset`). No phases.
+Options of :func:`koopctl.make_env` give a generic preset what a registered preset writes as
+hooks: ``state_indices=`` the observation entries that form the state, ``success=`` a success
+test (by name, so the preset still describes itself as JSON; :mod:`koopctl.envs.success`) and,
+on a gymnasium MuJoCo env, the ``"near_goal"`` start, with ``near_goal_spread=`` its width
+(:class:`GenericPreset`). No phases.
 """
 from __future__ import annotations
 
@@ -37,6 +38,15 @@ class GenericPreset(EnvPreset):
 
     Notes
     -----
+    **State entries** (``make_env(..., state_indices=[...])``): the state is the observation's
+    entries at these indices, in that order (goal, Q, the goal check and the near-goal check
+    are in those coordinates; state names ``x<index>``); default the whole observation. For
+    observations with entries that are not a state of the dynamics (a contact or constraint
+    force) or that vary only to second order near the goal where another entry varies to first
+    order (cos θ beside sin θ at an upright θ = 0): a linear least-squares fit gives such
+    entries spurious unstable modes, and an LQR on the model then puts huge gains on them (seen
+    on InvertedDoublePendulum-v5, whose observation holds cos θ1, cos θ2 and a constraint force).
+
     **Success test** (``make_env(..., success=...)``): ``"survived"`` (the episode lasted the
     env's time limit, ``max_episode_steps``: the task of MuJoCo's +1-per-step-alive envs), an
     importable ``"module:function"`` name, or such a function itself, called as
@@ -72,8 +82,9 @@ class GenericPreset(EnvPreset):
     """
 
     kind = "generic"
-    options = {"near_goal_spread": None, "success": None}
+    options = {"near_goal_spread": None, "success": None, "state_indices": None}
     _mujoco: Optional[MujocoState] = None
+    _indices: Optional[tuple[int, ...]] = None
     _success = None
     #: (qpos centre, qvel centre, spread (nq + nv,)) of the near-goal box, once configured
     _near_goal: Optional[tuple[np.ndarray, np.ndarray, np.ndarray]] = None
@@ -81,9 +92,13 @@ class GenericPreset(EnvPreset):
     _no_near_goal = ""
 
     def setup(self, env) -> None:
-        """Read dt; check and record the success test; detect a MuJoCo state to set."""
+        """Read dt; check the state indices and the success test; detect a MuJoCo state to set."""
         super().setup(env)
         where = f"make_env({self.env_id!r})"
+        self._indices = _indices(self.options.get("state_indices"), self._obs_dim, where)
+        if self._indices is not None:
+            self.options = {**self.options, "state_indices": list(self._indices)}
+            self.state_names = [f"x{i}" for i in self._indices]
         name = success_name(self.options.get("success"), where)
         if name == "survived" and self.max_episode_steps is None:
             raise ValueError(f"{where}: success='survived' needs the env's time limit, which it "
@@ -125,7 +140,7 @@ class GenericPreset(EnvPreset):
                 raise ValueError(f"{where}: near_goal_spread must be finite and >= 0, got {given!r}")
             self.options = {**self.options, "near_goal_spread":
                             float(arr) if arr.ndim == 0 else spread.tolist()}
-        identity = mj.obs_is_state and type(self).state_map is EnvPreset.state_map
+        identity = mj.obs_is_state and self._state_is_observation()
         if identity:
             centre = self.goal.copy()
         else:
@@ -149,13 +164,29 @@ class GenericPreset(EnvPreset):
         if NEAR_GOAL not in self.starts:
             self.starts = tuple(self.starts) + (NEAR_GOAL,)
 
+    # ------------------------------------------------------------------ state
+    def _state_is_observation(self) -> bool:
+        return self._indices is None and type(self).state_map is GenericPreset.state_map
+
+    def state_map(self, O: np.ndarray) -> np.ndarray:
+        """Observations (T, obs_dim) to states: the entries ``state_indices``, else all of them."""
+        return O.copy() if self._indices is None else O[:, list(self._indices)]
+
+    def state_bounds(self, env) -> Optional[tuple[np.ndarray, np.ndarray]]:
+        """The observation space's bounds of the state entries (None under a subclass's map)."""
+        if type(self).state_map is not GenericPreset.state_map:
+            return None
+        space = env.observation_space
+        low, high = (np.asarray(b, dtype=float).reshape(-1) for b in (space.low, space.high))
+        idx = slice(None) if self._indices is None else list(self._indices)
+        return low[idx], high[idx]
+
     # ------------------------------------------------------------------ near_goal
     @property
     def can_set_state(self) -> bool:
         """Whether :meth:`set_env_state` sets any state: a MuJoCo env observed as [qpos, qvel]."""
         mj = self._mujoco
-        return bool(mj is not None and mj.obs_is_state
-                    and type(self).state_map is EnvPreset.state_map)
+        return bool(mj is not None and mj.obs_is_state and self._state_is_observation())
 
     def set_env_state(self, env, x: Any) -> np.ndarray:
         """Set the MuJoCo state to x = [qpos, qvel] (n,) and return the observation (n,).
@@ -210,3 +241,22 @@ class GenericPreset(EnvPreset):
                             "return (success: bool, steps_to_success: int or None)")
         ok, steps = out
         return bool(ok), (None if steps is None else int(steps))
+
+
+def _indices(given: Any, obs_dim: int, where: str) -> Optional[tuple[int, ...]]:
+    """``state_indices`` checked: distinct observation indices in [0, obs_dim), or None."""
+    if given is None:
+        return None
+    try:
+        idx = [int(i) for i in given]
+        ok = all(float(i) == j for i, j in zip(given, idx))
+    except (TypeError, ValueError):
+        ok = False
+    if not ok or not idx:
+        raise TypeError(f"{where}: state_indices must be a non-empty sequence of int observation "
+                        f"indices, got {given!r}")
+    bad = [i for i in idx if not 0 <= i < obs_dim]
+    if bad or len(set(idx)) != len(idx):
+        raise ValueError(f"{where}: state_indices {idx} must be distinct indices into the "
+                         f"observation of width {obs_dim} (0 to {obs_dim - 1})")
+    return tuple(idx)

@@ -118,9 +118,10 @@ def make_env(
         Replace the preset's phases (``()``: none; the lander's default is its touchdown).
     **kwargs
         The preset's options (``action_map="pdm"|"identity"`` for the lander; for the generic
-        preset ``success=`` a success test, ``"survived"``, ``"module:function"`` or an
-        importable function, and ``near_goal_spread=`` the width of its ``"near_goal"`` start
-        on a MuJoCo env, in qpos / qvel coordinates: :class:`~koopctl.envs.generic.GenericPreset`), the rest passed
+        preset ``state_indices=`` the observation entries that form the state, ``success=`` a
+        success test (``"survived"``, ``"module:function"`` or an importable function) and
+        ``near_goal_spread=`` the width of its ``"near_goal"`` start on a MuJoCo env, in qpos /
+        qvel coordinates: :class:`~koopctl.envs.generic.GenericPreset`), the rest passed
         to ``gymnasium.make`` (``g=9.81`` for the pendulum, ``gravity=-5.0`` or
         ``enable_wind=True`` for the lander, ``max_episode_steps=500``). Unknown ones raise, and
         an option of another preset raises naming that preset.

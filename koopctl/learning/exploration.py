@@ -39,7 +39,7 @@ def _noisy(ctrl: Callable, env, rng, theta: float, sigma: float) -> Callable:
 
 def _collect(env, ctrl, iteration: int, episodes: int, steps: int, seed: int, start: str,
              forbidden: frozenset, theta: float, sigma: float, initial_policy: str = "random",
-             target: Optional[int] = None, budget: Optional[int] = None):
+             target: Optional[int] = None, budget: Optional[int] = None, amplitude: float = 1.0):
     """Training episodes of one iteration: (states, inputs, env seeds, returns, terminated).
 
     ``episodes`` episodes, then (``target``, the fill) more episodes until ``target``
@@ -57,7 +57,7 @@ def _collect(env, ctrl, iteration: int, episodes: int, steps: int, seed: int, st
         env_seed, rng = _episode_seed(seed, iteration, k, forbidden)
         k += 1
         if ctrl is None:  # the initial episodes: kc.collect's random actor and OU noise
-            pol = _episode_policy(initial_policy, rng, env, theta, sigma)
+            pol = _episode_policy(initial_policy, rng, env, theta, sigma, amplitude=amplitude)
         else:
             if callable(getattr(ctrl, "reset", None)):
                 ctrl.reset()

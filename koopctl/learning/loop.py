@@ -40,6 +40,7 @@ def learn(
     initial_ou_theta: float = 0.15,
     initial_ou_sigma: float = 0.2,
     initial_policy: str = "random",
+    initial_amplitude: float = 1.0,
     evaluation: Optional[Mapping[str, Sequence[int]]] = None,
     evaluation_steps: Optional[int] = None,
     validation: Optional[Mapping[str, Sequence[int]]] = None,
@@ -105,6 +106,11 @@ def learn(
     initial_policy : {"random", "uniform"}
         The initial episodes' base policy, as in :func:`koopctl.collect`: an untrained random
         actor (default) or uniform random inputs (the lander recipe's).
+    initial_amplitude : float
+        Reach of the initial episodes' base policy in (0, 1], as ``amplitude`` in
+        :func:`koopctl.collect`: inputs span ``mid ± initial_amplitude * half`` of the bounds
+        (default 1, all of them). A fraction keeps the random phase's data near the goal on a
+        system that one full push throws far from it (with ``start="near_goal"``).
     evaluation : mapping of start -> seeds, optional
         Evaluation episodes after every fit, run without noise by :func:`koopctl.evaluate`;
         default :func:`default_evaluation` (pendulum: reset seeds 0–49 and hanging 0–19);
@@ -170,7 +176,8 @@ def learn(
                  episodes_per_iteration=episodes_per_iteration, steps=steps, seed=seed, start=start,
                  ou_theta=ou_theta, ou_sigma=ou_sigma, initial_ou_theta=initial_ou_theta,
                  initial_ou_sigma=initial_ou_sigma, initial_policy=initial_policy,
-                 evaluation=evaluation, evaluation_steps=evaluation_steps, validation=validation,
+                 initial_amplitude=initial_amplitude, evaluation=evaluation,
+                 evaluation_steps=evaluation_steps, validation=validation,
                  max_env_samples=max_env_samples, time_limit=time_limit, patience=patience, fill=fill)
     folder = None if out is None else _Folder(Path(out))
     if folder is not None:
@@ -208,6 +215,7 @@ class _Plan:
     start: str
     noise: tuple                  # ((θ, σ) of the random phase, (θ, σ) of the iterations)
     initial_policy: str
+    initial_amplitude: float
     evaluation: dict
     validation: dict
     evaluation_steps: int
@@ -243,8 +251,8 @@ class _State:
 
 def _plan(env, model, controller, *, initial_episodes, iterations, episodes_per_iteration, steps,
           seed, start, ou_theta, ou_sigma, initial_ou_theta, initial_ou_sigma, initial_policy,
-          evaluation, evaluation_steps, validation, max_env_samples, time_limit, patience,
-          fill) -> _Plan:
+          initial_amplitude, evaluation, evaluation_steps, validation, max_env_samples, time_limit,
+          patience, fill) -> _Plan:
     """Check every argument (raising :class:`LearnError` before any work) into a :class:`_Plan`."""
     from ..envs.episodes import _check_preset
     from ..model import KoopmanModel
@@ -288,6 +296,12 @@ def _plan(env, model, controller, *, initial_episodes, iterations, episodes_per_
             raise LearnError(f"{name} must be finite and >= 0, got {v}")
     if initial_policy not in ("random", "uniform"):
         raise LearnError(f"initial_policy must be 'random' or 'uniform', got {initial_policy!r}")
+    from ..envs.episodes import check_amplitude
+
+    try:
+        initial_amplitude = check_amplitude(initial_amplitude)
+    except (TypeError, ValueError) as exc:
+        raise LearnError(f"initial_{exc}") from None
     ev = _check_seeds(env, default_evaluation(env) if evaluation is None else evaluation,
                       "evaluation", allow_empty=True)
     val = _check_seeds(env, default_validation(env) if validation is None else validation,
@@ -307,7 +321,8 @@ def _plan(env, model, controller, *, initial_episodes, iterations, episodes_per_
         "episodes_per_iteration": episodes_per_iteration, "steps": steps, "seed": seed,
         "start": start, "ou_theta": float(ou_theta), "ou_sigma": float(ou_sigma),
         "initial_ou_theta": float(initial_ou_theta), "initial_ou_sigma": float(initial_ou_sigma),
-        "initial_policy": initial_policy, "evaluation": ev, "evaluation_steps": evaluation_steps,
+        "initial_policy": initial_policy, "initial_amplitude": initial_amplitude,
+        "evaluation": ev, "evaluation_steps": evaluation_steps,
         "validation": val, "fill": fill,
     }
     trainer = None
@@ -320,7 +335,8 @@ def _plan(env, model, controller, *, initial_episodes, iterations, episodes_per_
         initial_episodes=initial_episodes, episodes_per_iteration=episodes_per_iteration,
         steps=steps, seed=seed, start=start,
         noise=((float(initial_ou_theta), float(initial_ou_sigma)), (float(ou_theta), float(ou_sigma))),
-        initial_policy=initial_policy, evaluation=ev, validation=val,
+        initial_policy=initial_policy, initial_amplitude=initial_amplitude, evaluation=ev,
+        validation=val,
         evaluation_steps=evaluation_steps, fill=fill,
         forbidden=frozenset(ev.get(start, ())) | frozenset(val.get(start, ())),
         settings=settings,
@@ -520,7 +536,7 @@ def _collect_step(plan: _Plan, state: _State, it: int) -> tuple[int, int, list]:
     s_, u_, seeds_, rets, term = _collect(plan.env, ctrl, it, n_ep, plan.steps, plan.seed, plan.start,
                                           plan.forbidden, th, sg, plan.initial_policy,
                                           _fill_target(plan.fill, n_ep, plan.episodes_per_iteration,
-                                                       plan.steps), left)
+                                                       plan.steps), left, plan.initial_amplitude)
     new = int(sum(u.shape[0] for u in u_))
     short = _short_message(plan.env, it, [u.shape[0] for u in u_], term, plan.steps, n_ep, plan.fill)
     if short is not None:  # stacklevel: the caller of learn (learn → _iterate → _iteration → here)

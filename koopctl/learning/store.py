@@ -50,7 +50,8 @@ class _Folder:
 
 
 #: settings added after a folder format was first written, with the value older folders ran with
-_ADDED_SETTINGS = {"initial_policy": "random", "validation": None, "fill": False}
+_ADDED_SETTINGS = {"initial_policy": "random", "validation": None, "fill": False,
+                   "initial_amplitude": 1.0}
 
 
 def _check_settings(old: dict, new: dict, out: Path) -> None:
