@@ -267,3 +267,22 @@ def test_collect_amplitude_scales_the_builtin_policies():
             kc.collect(car, episodes=1, steps=5, amplitude=bad)
     with pytest.raises(kc.LearnError, match="initial_amplitude must be in"):
         kc.learn(car, initial_amplitude=2.0)
+
+
+@pytest.mark.slow
+def test_double_pendulum_recipe_holds():
+    """The guide's two-stage recipe on InvertedDoublePendulum-v5 through the generic preset."""
+    env = make_env(IDP, state_indices=[0, 1, 2, 5, 6, 7], goal=np.zeros(6), Q=np.eye(6),
+                   R=np.eye(1), success="survived")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", kc.envs.ShortEpisodesWarning)
+        first = kc.collect(env, transitions=4000, steps=50, start="near_goal", seed=0,
+                           amplitude=0.1, ou_sigma=0.02)
+        lqr0 = kc.LQR(kc.KoopmanModel(kc.Identity(), goal_width=0.5).fit(first, goal=env.goal),
+                      env.Q, env.R, env.bounds)
+        data = kc.collect(env, transitions=4000, steps=200, start="near_goal", seed=1,
+                          policy=lqr0, ou_sigma=0.1)
+    lqr = kc.LQR(kc.KoopmanModel(kc.Identity(), goal_width=0.5).fit(data, goal=env.goal),
+                 env.Q, env.R, env.bounds)
+    df = kc.evaluate(env, lqr, seeds=range(1000, 1003), progress=False)
+    assert df["success"].all() and (df["steps"] == 1000).all()

@@ -458,6 +458,8 @@ def _short_episodes_message(env: EnvPreset, lengths: list, term: list, steps: in
         f"{size}. The data covers only the first steps after each reset: start near the goal "
         "(start='near_goal' where the preset offers it), collect with a stabilising controller "
         "plus noise (policy=ctrl, e.g. an LQR on a DMD model of this data)"
+        + (", or smaller random inputs (amplitude=0.1: a full push may throw the state out of "
+           "the goal's neighbourhood in one step)" if kind in ("random", "uniform") else "")
     )
 
 

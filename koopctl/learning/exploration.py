@@ -101,4 +101,6 @@ def _short_message(env, it: int, lengths: list, term: list, steps: int, episodes
     return (f"learn on {env.env_id}, iteration {it}: {n_ended} of {len(lengths)} training "
             f"episodes terminated early, after {mean:.1f} steps on average of steps={steps}; "
             f"{size}. The data covers only the first steps after each reset; the closed-loop "
-            "iterations, or start='near_goal' where the preset offers it, reach further")
+            "iterations, or start='near_goal' where the preset offers it, reach further"
+            + ("; smaller random inputs (initial_amplitude=0.1) keep the random phase nearer the "
+               "goal" if it == 0 else ""))

@@ -593,8 +593,11 @@ def _diagnose(plan: _Plan, state: _State) -> list[str]:
             f"kc.learn on {env.env_id}: the returned controller (iteration {best}, "
             f"{b.get('controller', _SINGLE)}) succeeded in {success:.0%} of the validation "
             "episodes; it mostly fails. Try other controllers (controller={name: factory}: "
-            "candidates chosen on validation), another model, more iterations or data, or "
-            "training episodes that start near the goal (start='near_goal')")
+            "candidates chosen on validation), another model (a goal-weighted fit, goal_width=), "
+            "more iterations or data, training episodes that start near the goal "
+            "(start='near_goal') with smaller random inputs (initial_amplitude=0.1), or a state "
+            "without observation entries that are no state of the dynamics "
+            "(kc.make_env(..., state_indices=...) for the generic preset)")
     return notes
 
 
