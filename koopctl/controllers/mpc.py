@@ -524,9 +524,30 @@ def _koopman_weights(model, Q, R, Q_lift):
     return Qs, Ql, 0.5 * (Qlift + Qlift.T), Rs
 
 
-def _lifted_dynamics(model) -> ca.Function:
-    """The model form's step in OCP coordinates, (z, v) -> z_next, on SX (z goal-shifted, v = u − u0)."""
-    return model.form_.function("dynamics")
+def _lifted_dynamics(model, symbol: Any = ca.SX) -> ca.Function:
+    """The model form's step in OCP coordinates, (z, v) -> z_next, on SX (z goal-shifted, v = u − u0)
+    or on MX (``symbol=ca.MX``: the product with the form's parameter matrix one dense node)."""
+    return model.form_.function("dynamics", symbol)
+
+
+def _lifted_linearisation(model) -> dict[str, ca.Function]:
+    """The real-time iteration's dynamics on MX and their linearisation: the form's step
+    z⁺ = Wᵀ g(z, v) (:meth:`~koopctl.forms.base.ModelForm.casadi_step`, W its stacked parameters),
+    so ∂z⁺/∂z = Wᵀ ∂g/∂z and ∂z⁺/∂v = Wᵀ ∂g/∂v with the regressors' sparse Jacobians: dense
+    products instead of the SX Jacobian's scalar instructions, the same sums in the same order
+    (the values bit for bit). ``{}`` for a form that defines its step otherwise."""
+    from ..forms.base import ModelForm
+
+    form = model.form_
+    if type(form).casadi_step is not ModelForm.casadi_step:
+        return {}
+    z, v = ca.MX.sym("z", form.n_lift), ca.MX.sym("v", form.n_input)
+    Wt = ca.DM(form.stack().T)
+    g = ca.vertcat(*form.regressor_blocks(z, v))
+    lin = ca.Function("dynamics_linearisation", [z, v],
+                      [ca.mtimes(Wt, g), ca.mtimes(Wt, ca.jacobian(g, z)),
+                       ca.mtimes(Wt, ca.jacobian(g, v))], ["z", "v"], ["z_next", "dz", "dv"])
+    return {"dynamics": _lifted_dynamics(model, ca.MX), "linearisation": lin}
 
 
 _SCHEDULES = ("plan", "frozen")
@@ -1289,10 +1310,14 @@ class NonlinearMPC(_PlanController):
                 term_kw = dict(terminal=self.P_)
             else:
                 term_kw = dict(terminal=terminal)
-            ocp = OptimalControlProblem(_lifted_dynamics(self.model), horizon, Qs, Rs,
+            # the real-time iteration linearises and rolls out in MX dense products (the
+            # same values; the other modes keep the SX step their NLP and SQP derive from)
+            fast = _lifted_linearisation(self.model) if mode == "rti" and not self._rti_sqp else {}
+            dyn = fast.pop("dynamics", None) or _lifted_dynamics(self.model)
+            ocp = OptimalControlProblem(dyn, horizon, Qs, Rs,
                                         cost_output=h, bounds=v_bounds,
                                         reference=reference is not None, stage_cost=ell, **term_kw,
-                                        **con_kw)
+                                        **con_kw, **fast)
         vb = {} if offset_free is False else {"variable_bounds": True}
         if mode == "sqp" or self._rti_sqp:
             self.transcription = ocp.sequential_qp(solver=solver or "daqp",

@@ -74,6 +74,15 @@ class OptimalControlProblem:
         trailing inputs ``Y_ref`` (p, L), ``W_ref`` (m, L), ``yT_ref`` (p_T, 1) (see
         :meth:`reference_symbols`): the problem is built once and only its data change. False
         (default): the problem and its Functions exactly as without the argument.
+    linearisation : casadi.Function, optional
+        ``(s, w) -> (f, ∂f/∂s, ∂f/∂w)`` with shapes (n, 1), (n, n), (n, m): the dynamics and
+        their Jacobians written out, used by the stage linearisations of the real-time iteration
+        and the SQP (:meth:`linearisations`) instead of ``casadi.jacobian`` of ``dynamics``. A
+        step known to be f = Wᵀ g(s, w) with a constant W has ∂f/∂s = Wᵀ ∂g/∂s: as MX dense
+        products that is a fraction of the scalar instructions CasADi's SX Jacobian of the
+        same expression evaluates (see ``studies/nmpc_horizon_speed.py``). It is checked
+        against ``dynamics`` and its Jacobian at the equilibrium and at one more point.
+        Default: the Jacobians of ``dynamics``.
     stage_cost : casadi.Function, optional
         ℓ(y, w) -> scalar on the cost output y = h(s) (p, 1) and w (m, 1), replacing the
         quadratic stage terms (Q, R then still define the DARE terminal weight). The problem is
@@ -126,6 +135,7 @@ class OptimalControlProblem:
         soft: Optional[float] = DEFAULT_SOFT,
         reference: bool = False,
         stage_cost: Optional[ca.Function] = None,
+        linearisation: Optional[ca.Function] = None,
         **renamed: Any,
     ) -> None:
         where = "OptimalControlProblem"
@@ -159,6 +169,7 @@ class OptimalControlProblem:
         except RuntimeError as exc:
             raise TypeError(f"dynamics must evaluate on SX symbols: {exc}") from None
         self._s, self._w = s, w
+        self.linearisation = self._check_linearisation(linearisation)
         self.cost_output = self._output(cost_output, "cost_output")
         p = self.cost_output.size1_out(0)
         self.Q = check_psd(as_square(Q, "Q", p), "Q")
@@ -225,6 +236,35 @@ class OptimalControlProblem:
         if rows is None:
             return None
         return StateConstraints.from_output(out, rows[0], rows[1], soft)
+
+    def _check_linearisation(self, fun: Optional[ca.Function]) -> Optional[ca.Function]:
+        """``linearisation`` checked: its shapes, and its values against the dynamics and their
+        Jacobian at the equilibrium and at one fixed point off it (inputs 0.5, states + 0.25)."""
+        if fun is None:
+            return None
+        n, m = self.n_state, self.n_input
+        if not isinstance(fun, ca.Function):
+            raise TypeError(f"linearisation must be a casadi.Function (s, w) -> (f, ∂f/∂s, ∂f/∂w), "
+                            f"got {type(fun).__name__}")
+        want_in, want_out = [(n, 1), (m, 1)], [(n, 1), (n, n), (n, m)]
+        got_in = [fun.size_in(i) for i in range(fun.n_in())]
+        got_out = [fun.size_out(i) for i in range(fun.n_out())]
+        if got_in != want_in or got_out != want_out:
+            raise ShapeError(f"linearisation must map (s {want_in[0]}, w {want_in[1]}) -> (f, ∂f/∂s, "
+                             f"∂f/∂w) of shapes {want_out}; found {got_in} -> {got_out}")
+        s, w, f = self._s, self._w, self._f_expr
+        ref = ca.Function("dynamics_jacobian", [s, w], [f, ca.jacobian(f, s), ca.jacobian(f, w)])
+        eq = self.equilibrium
+        for s0, w0 in ((eq, np.zeros(m)), (eq + 0.25, np.full(m, 0.5))):
+            for name, a, b in zip(("f", "∂f/∂s", "∂f/∂w"), fun(s0, w0), ref(s0, w0)):
+                a, b = np.array(a), np.array(b)
+                gap = np.where(np.isnan(a) & np.isnan(b), 0.0, np.abs(a - b))
+                err = float(np.max(gap, initial=0.0))
+                if not err <= 1e-9 * (1.0 + float(np.max(np.abs(b), initial=0.0))):
+                    raise ValueError(f"linearisation: its {name} differs from the dynamics' by {err:.3g} "
+                                     f"at s = {np.round(s0, 3).tolist()}, w = {w0.tolist()}; give the "
+                                     "Jacobians of the same dynamics (or leave linearisation=None)")
+        return fun
 
     @staticmethod
     def _check_stage_cost(fun: Optional[ca.Function], p: int, m: int) -> Optional[ca.Function]:
@@ -395,8 +435,8 @@ class OptimalControlProblem:
     def symbol_type(self):
         """``casadi.MX`` when any of the user's Functions is an MX Function (kept whole: fast
         matrix operations), else ``casadi.SX``: the symbols the transcriptions build in."""
-        funs = (self.dynamics, self.cost_output, self.terminal_output)
-        return ca.MX if any(f.is_a("MXFunction") for f in funs) else ca.SX
+        funs = (self.dynamics, self.cost_output, self.terminal_output, self.linearisation)
+        return ca.MX if any(f is not None and f.is_a("MXFunction") for f in funs) else ca.SX
 
     def linearisations(self) -> dict[str, Any]:
         """One stage's symbols and its linearisation Functions, shared by the RTI and the SQP.
@@ -406,19 +446,23 @@ class OptimalControlProblem:
         dict
             ``s``, ``w``, ``f`` = f(s, w), ``h`` = h(s), ``hT`` = h_T(s) (in
             :attr:`symbol_type`) and ``functions`` = (``stage_linearisation`` (s, w) -> (f,
-            ∂f/∂s, ∂f/∂w, h, ∂h/∂s), ``terminal_linearisation`` s -> (h_T, ∂h_T/∂s)).
+            ∂f/∂s, ∂f/∂w, h, ∂h/∂s), ``terminal_linearisation`` s -> (h_T, ∂h_T/∂s)). With a
+            ``linearisation`` Function, f and its Jacobians are its outputs.
         """
         X = self.symbol_type
         s, w = X.sym("s", self.n_state), X.sym("w", self.n_input)
-        f = self.dynamics(s, w)
+        if self.linearisation is None:
+            f = self.dynamics(s, w)
+            fs, fw = ca.jacobian(f, s), ca.jacobian(f, w)
+        else:
+            f, fs, fw = self.linearisation(s, w)
         h = self.cost_output(s)
         hT = self.terminal_output(s)
-        lin = ca.Function("stage_linearisation", [s, w],
-                          [f, ca.jacobian(f, s), ca.jacobian(f, w), h, ca.jacobian(h, s)])
+        lin = ca.Function("stage_linearisation", [s, w], [f, fs, fw, h, ca.jacobian(h, s)])
         linT = ca.Function("terminal_linearisation", [s], [hT, ca.jacobian(hT, s)])
         return {"s": s, "w": w, "f": f, "h": h, "hT": hT, "functions": (lin, linT)}
 
-    def rti_data_function(self, shooting: str = "single") -> ca.Function:
+    def rti_data_function(self, shooting: str = "single", gamma: str = "matrix") -> ca.Function:
         """Condensed Gauss–Newton QP of the problem linearised along (S_lin, W_lin).
 
         With δs_0 = s0 − s̄_0 and δs_{k+1} = A_k δs_k + B_k δw_k + d_k (d_k the gap
@@ -427,14 +471,14 @@ class OptimalControlProblem:
         of the user's Functions); the condensing is a separate MX Function of them
         (:meth:`condense_function`). ``shooting="single"``: ``(s0, W_lin[, refs]) -> (S_base,
         H, g, Gamma, c, J0)`` along the rollout of W_lin; ``"multiple"``: ``(s0, S_lin, W_lin[,
-        refs]) -> ...`` along a given state trajectory.
+        refs]) -> ...`` along a given state trajectory. ``gamma`` as in :meth:`condense_function`.
         """
         n, m, L = self.n_state, self.n_input, self.horizon
         p, pT = self.cost_output.size1_out(0), self.terminal_output.size1_out(0)
         lin, linT = self.linearisations()["functions"]
         lin_map = lin.map(L)
 
-        condense = self.condense_function(p, pT)
+        condense = self.condense_function(p, pT, gamma=gamma)
         s0m = ca.MX.sym("s0", n)
         Sm = ca.MX.sym("S_lin", n, L + 1)
         Wm = ca.MX.sym("W_lin", m, L)
@@ -458,8 +502,8 @@ class OptimalControlProblem:
             ca.Function("rti_qp_data", [s0m, Sm, Wm] + refs, [Sm] + list(out),
                         ["s0", "S_lin", "W_lin"] + names, ["S_base", "H", "g", "Gamma", "c", "J0"])
 
-    def condense_function(self, p: int, pT: int, stage_weights: Optional[tuple[Any, Any]] = None
-                           ) -> ca.Function:
+    def condense_function(self, p: int, pT: int, stage_weights: Optional[tuple[Any, Any]] = None,
+                          gamma: str = "matrix") -> ca.Function:
         """The condensing of the linearised problem, on MX (whole-matrix operations).
 
         ``condense(s0, S_lin, W_lin, F, A, B, h, Jh, hT, JT) -> (H, g, Gamma, c, J0)``: with the
@@ -475,7 +519,15 @@ class OptimalControlProblem:
         with the same values (only exact zeros are left out of the sums).
         ``stage_weights`` = (Q, R) replaces the problem's stage weights (zeros: the terminal
         cost alone, for a general stage cost assembled elsewhere).
+
+        ``gamma="matrix"`` (default): Gamma is Γ ((L+1)·n, L·m), block lower triangular.
+        ``gamma="blocks"``: Gamma is its non-zero blocks side by side, [Γ_1, ..., Γ_L]
+        (n, m·L(L+1)/2) with Γ_k = ∂s_k/∂(w_0, ..., w_{k−1}) (n, k·m): a copy of the same
+        numbers without the interleaving of a block lower triangular matrix, for a caller that
+        only needs Γ δW (:func:`~koopctl.controllers.ocp.qp.gamma_blocks_times`, bit for bit Γ δW).
         """
+        if gamma not in ("matrix", "blocks"):
+            raise ValueError(f"gamma must be 'matrix' or 'blocks', got {gamma!r}")
         n, m, L = self.n_state, self.n_input, self.horizon
         Qn, Rn = (self.Q, self.R) if stage_weights is None else stage_weights
         Q, R, P = ca.DM(Qn), ca.DM(Rn), ca.DM(self.P)
@@ -495,7 +547,7 @@ class OptimalControlProblem:
         J_k = ca.horzsplit(Js, n)
         c = s0 - Sb[:, 0]
         G = None  # the non-zero column blocks of Γ_k, n × (k m)
-        cs, Gams, rows, y_free = [c], [ca.MX(n, Lm)], [], []
+        cs, Gams, rows, y_free, blocks = [c], [ca.MX(n, Lm)], [], [], []
         J0 = 0
         for k in range(L):
             yk = Hs[:, k] + ca.mtimes(J_k[k], c)
@@ -505,6 +557,7 @@ class OptimalControlProblem:
                 rows.append(ca.horzcat(ca.mtimes(J_k[k], G), ca.MX(p, (L - k) * m)))
             c = ca.mtimes(A_k[k], c) + Fs[:, k] - Sb[:, k + 1]
             G = B_k[k] if G is None else ca.horzcat(ca.mtimes(A_k[k], G), B_k[k])
+            blocks.append(G)
             cs.append(c)
             Gams.append(ca.horzcat(G, ca.MX(n, (L - k - 1) * m)) if k < L - 1 else G)
         yL = hTs + ca.mtimes(JTs, c)
@@ -520,9 +573,10 @@ class OptimalControlProblem:
             g = g + 2 * ca.mtimes(QY.T, ca.vertcat(*y_free[1:]))
         J0 = J0 + ca.bilin(P, yL, yL)
         H = 0.5 * (H + H.T)
+        Gam = ca.vertcat(*Gams) if gamma == "matrix" else ca.horzcat(*blocks)
         return ca.Function(
             "condense", [s0, Sb, Wb, Fs, As, Bs, Hs, Js, hTs, JTs],
-            [H, g, ca.vertcat(*Gams), ca.vertcat(*cs), J0])
+            [H, g, Gam, ca.vertcat(*cs), J0])
 
     def conic(self, solver: str, solver_options: Optional[dict[str, Any]], H_sp: ca.Sparsity,
               A_sp: Optional[ca.Sparsity] = None) -> ca.Function:
@@ -600,3 +654,4 @@ class OptimalControlProblem:
     def __repr__(self) -> str:
         return (f"OptimalControlProblem(n_state={self.n_state}, n_input={self.n_input}, "
                 f"horizon={self.horizon}, linear_quadratic={self.is_linear_quadratic})")
+

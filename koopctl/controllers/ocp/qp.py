@@ -246,3 +246,17 @@ def _constrained_step(ocp, H, g, Gam, S_base, lbx, ubx, S_lin, make_qp):
     row_sums = ca.sum2(ca.reshape(sol["lam_a"], con.n_rows, L))
     return {"dW": x[:Lm], "resid": resid, "pen_qp": pen_qp, "pen_lin": con.penalty(S_lin),
             "lam_rows": sol["lam_a"], "rho": merit_weight(con.soft, row_sums), "qp": qp}
+
+
+def gamma_blocks_times(blocks: Any, dW: Any, n: int, m: int, L: int) -> Any:
+    """Γ δW ((L+1)·n, 1) from the blocks [Γ_1, ..., Γ_L] of ``condense_function(gamma="blocks")``.
+
+    Row block k is Γ_k δW[:k·m] (row block 0 is a structural zero): the same products summed
+    in the same order as the block lower triangular Γ times δW, so the values are bit for bit
+    those of ``mtimes(Gamma, dW)``.
+    """
+    out, col = [ca.MX(n, 1)], 0
+    for k in range(1, L + 1):
+        out.append(ca.mtimes(blocks[:, col:col + k * m], dW[:k * m]))
+        col += k * m
+    return ca.vertcat(*out)

@@ -8,7 +8,8 @@ import casadi as ca
 import numpy as np
 
 from ..._validation import ShapeError, as_1d
-from .qp import _Buffered, _certify, _constrained_step, _stat_iterations, box_qp_residual, use_calls
+from .qp import (_Buffered, _certify, _constrained_step, _stat_iterations, box_qp_residual,
+                 gamma_blocks_times, use_calls)
 from .solution import REFERENCE_NAMES, OCPSolution, _InputBox, _refuse_stage_cost, _slack
 
 if TYPE_CHECKING:  # hints only: a transcription never imports the problem at run time
@@ -79,7 +80,10 @@ class RealTimeIteration(_InputBox):
         self.kkt_tol = float(kkt_tol)
         self.shooting = shooting
         n, m, L = ocp.n_state, ocp.n_input, ocp.horizon
-        data = ocp.rti_data_function(shooting)
+        # without state rows only Γ δW is needed: Γ as its blocks (the same numbers, no
+        # interleaved copy of the block lower triangular matrix)
+        gamma = "matrix" if ocp.constraints is not None else "blocks"
+        data = ocp.rti_data_function(shooting, gamma=gamma)
         self._data = data
         self._init_input_box(ocp, variable_bounds)
 
@@ -110,7 +114,7 @@ class RealTimeIteration(_InputBox):
             v_lin = pen_lin / ocp.constraints.soft if ocp.constraints.soft else ca.MX(0)
             extra_out = [resid, pen_qp - pen_lin, step["rho"], v_lin]
             extra_names = ["kkt_residual", "penalty_change", "merit_weight", "violation_lin"]
-        dS = cm + ca.mtimes(Gm, dW)
+        dS = cm + (ca.mtimes(Gm, dW) if gamma == "matrix" else gamma_blocks_times(Gm, dW, n, m, L))
         S_new = Sl + ca.reshape(dS, n, L + 1)
         W_new = Wm + ca.reshape(dW, m, L)
         self.function = ca.Function(
