@@ -14,13 +14,16 @@ initial plans iterated) is reported apart from the warm calls.
 
 Where an interpreted warm call's time goes: at every ``--every``-th state of the interpreted
 episodes the real-time iteration's Functions are timed on their own from the plan the call
-started from (the linearisation, condensing and QP in one Function, ``transcription.function``;
-one line-search trial, ``transcription.objective``); the rest of the call is Python.
+started from (the linearisation, condensing and QP in one Function, ``transcription.function``,
+and of it the stage linearisations along the rollout alone, the mapped
+``ocp.linearisations()`` Function; one line-search trial, ``transcription.objective``); the rest
+of the call is Python.
 
 Writes into ``--out``: ``steps.csv`` (one row per call), ``summary.csv`` (per horizon and build:
 median, p90 and first-call CPU ms, mean return; with the compiled build the speed-up of the
 medians), ``parts.csv`` (per horizon: median ms of each part), ``nmpc_horizon_speed.png`` (median
-ms against L) and ``run.json`` (arguments, versions, load average before and after).
+ms against L) and ``run.json`` (arguments, the koopctl commit, versions, load average before and
+after).
 """
 from __future__ import annotations
 
@@ -85,6 +88,17 @@ class _Timed:
         return u
 
 
+def _source_commit():
+    """The git commit of the koopctl source that ran (None outside a git checkout)."""
+    import subprocess
+    try:
+        out = subprocess.run(["git", "-C", str(Path(kc.__file__).parent), "rev-parse", "HEAD"],
+                             capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None
+
+
 def _median_ms(f, repeats: int = 5) -> float:
     ts = []
     for _ in range(repeats):
@@ -129,13 +143,16 @@ def main(argv=None) -> pd.DataFrame:
         if compiled:
             continue
         tr = ctrl.transcription
-        qp, objective = [], []
+        lin = ctrl.ocp.linearisations()["functions"][0].mapaccum("rollout_linearisation", L, [0], [0])
+        qp, objective, linearise = [], [], []
         for x, z, W in timed[L, False].starts[:: a.every]:
             Wt = np.ascontiguousarray(W.T)
             qp.append(_median_ms(lambda: tr.function(z, Wt)))
+            linearise.append(_median_ms(lambda: lin(z, Wt)))
             objective.append(_median_ms(lambda: tr.objective(z, Wt)))
         call = summary[-1]["median_cpu_ms"]
         parts.append({"horizon": L, "call_ms": call, "rti_function_ms": float(np.median(qp)),
+                      "of_it_linearisation_ms": float(np.median(linearise)),
                       "objective_ms": float(np.median(objective)),
                       "python_and_rest_ms": call - float(np.median(qp)) - float(np.median(objective))})
     summary = pd.DataFrame(summary)
@@ -151,7 +168,8 @@ def main(argv=None) -> pd.DataFrame:
     parts.to_csv(a.out / "parts.csv", index=False)
     _figure(summary, a.out / "nmpc_horizon_speed.png")
     (a.out / "run.json").write_text(json.dumps(
-        {"args": {k: str(v) for k, v in vars(a).items()}, "versions": kc.io.package_versions(),
+        {"args": {k: str(v) for k, v in vars(a).items()}, "commit": _source_commit(),
+         "versions": kc.io.package_versions(),
          "loadavg_before": load_before, "loadavg_after": os.getloadavg()}, indent=2))
     with pd.option_context("display.width", 160, "display.float_format", "{:.3g}".format):
         print(summary.to_string(index=False))

@@ -85,6 +85,23 @@ def test_compile_function_is_cached_by_source(tmp_path):
     assert not list(tmp_path.glob("*.c"))                  # sources are not left behind
 
 
+@needs_cc
+@pytest.mark.parametrize("shape", [(24, 24, 9), (3, 24, 4), (5, 2, 3), (1, 7, 1), (6, 6, 13)])
+def test_dense_product_kernel_is_bitwise_casadis(tmp_path, shape):
+    """The patched dense product (axpy order, four columns of z per pass, and the remainder
+    columns) sums every z[j] in CasADi's order: compiled z = x y + z0 equals the interpreted one
+    bit for bit, and the generated source carries the patch."""
+    r, k, c = shape
+    x, y, z0 = ca.MX.sym("x", r, k), ca.MX.sym("y", k, c), ca.MX.sym("z", r, c)
+    f = ca.Function("dense_mac", [x, y, z0], [ca.mac(x, y, z0)])
+    src, _ = codegen.generate_source(f)
+    assert "four" in src and "casadi_mtimes_dense" in src
+    g = codegen.compile_function(f, cache=tmp_path)
+    rng = np.random.default_rng(sum(shape))
+    args = [rng.standard_normal(a) for a in ((r, k), (k, c), (r, c))]
+    assert np.array_equal(np.array(g(*args)), np.array(f(*args)))
+
+
 def test_no_compiler_warns_and_runs_interpreted(pendulum, monkeypatch):
     env, models = pendulum
     monkeypatch.setenv("PATH", "")

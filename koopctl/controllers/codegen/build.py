@@ -33,7 +33,10 @@ DEFAULT_FLAGS: tuple[str, ...] = ("-O3", "-march=native", "-ffp-contract=off")
 # loop over a row of x with stride nrow_x, a dependent chain of adds that no compiler vectorises
 # without reassociating. Swapped for the axpy order (innermost loop down a column of x): every
 # z[j] receives the same products in the same order, so results are bitwise identical, and the
-# loop vectorises (the speed-up is measured by studies/compiled_controllers.py).
+# loop vectorises (the speed-up is measured by studies/compiled_controllers.py). Four columns of
+# z at a time share each load of a column of x (the condensing's Γ_{k+1} = A_k Γ_k products at
+# long horizons; studies/nmpc_horizon_speed.py); each z[j] still sums the same products in the
+# same order.
 _MTIMES_OLD = """  } else {
     for (i=0; i<ncol_y; ++i) {
       for (j=0; j<nrow_x; ++j) {
@@ -44,8 +47,22 @@ _MTIMES_OLD = """  } else {
     }
   }"""
 _MTIMES_NEW = """  } else {
-    /* koopctl: axpy loop order (same products, same order per z[j]; vectorises) */
-    for (i=0; i<ncol_y; ++i) {
+    /* koopctl: axpy loop order (same products, same order per z[j]; vectorises), four
+       columns of z per pass over x */
+    for (i=0; i+4<=ncol_y; i+=4) {
+      casadi_real *z0 = z + i*nrow_x, *z1 = z0 + nrow_x, *z2 = z1 + nrow_x, *z3 = z2 + nrow_x;
+      const casadi_real *y0 = y + i*ncol_x, *y1 = y0 + ncol_x, *y2 = y1 + ncol_x,
+                        *y3 = y2 + ncol_x;
+      for (k=0; k<ncol_x; ++k) {
+        const casadi_real* xk = x + k*nrow_x;
+        casadi_real a0 = y0[k], a1 = y1[k], a2 = y2[k], a3 = y3[k];
+        for (j=0; j<nrow_x; ++j) {
+          casadi_real xv = xk[j];
+          z0[j] += xv * a0; z1[j] += xv * a1; z2[j] += xv * a2; z3[j] += xv * a3;
+        }
+      }
+    }
+    for (; i<ncol_y; ++i) {
       casadi_real* zi = z + i*nrow_x;
       for (k=0; k<ncol_x; ++k) {
         const casadi_real* xk = x + k*nrow_x;
