@@ -760,3 +760,13 @@ def test_build_failures_are_gathered_per_candidate():
             {"iteration": 2, "build_errors": json.dumps({"a": "E: x; y", "b": "F: z"})},
             {"iteration": 3, "build_errors": json.dumps({"a": "E: later"})}, {"iteration": 4}]
     assert _build_failures(rows) == {"a": ([2, 3], "E: x; y"), "b": ([2], "F: z")}
+
+
+def test_the_no_success_warning_names_the_generic_route():
+    from koopctl.learning import _diagnose
+    import types
+
+    rows = [{"iteration": 0, "val_success": float("nan"), "val_failure_rate": 0.0, "val_score": 1.0}]
+    plan = types.SimpleNamespace(env=types.SimpleNamespace(env_id="Toy-v0"))
+    (note,) = _diagnose(plan, types.SimpleNamespace(rows=rows))
+    assert "success='survived'" in note and "success='module:function'" in note
