@@ -252,3 +252,44 @@ def test_prestabilised_scheduled_qp_equals_the_plain_one_where_both_work():
         K = Bk[k] * Pn * 1.05 / (0.1 + Bk[k] ** 2 * Pn)
         Pn = 1.0 + 0.1 * K ** 2 + (1.05 - Bk[k] * K) ** 2 * Pn
     np.testing.assert_allclose(H, np.diag(diag), rtol=1e-10, atol=1e-10)
+
+
+class _Scripted(kc.controllers.base.Controller):
+    """A controller whose calls fail with the given statuses (None: a success)."""
+
+    n_state, n_input = 1, 1
+
+    def __init__(self, script):
+        self.script = list(script)
+        self._init_status()
+
+    def _control(self, x):
+        status = self.script[self.n_calls_]
+        self.last_success = status is None
+        self.last_status = "converged (step 1.0e-07 ≤ tol 1e-06)" if status is None else status
+        return np.zeros(1)
+
+
+def test_failure_warning_names_the_failed_statuses_not_the_last_one():
+    """Two failure kinds early, then successes: the warning (raised on a successful call, whose
+    status is "converged") counts the failed statuses, those differing only in numbers together."""
+    n = kc.controllers.base.FAILURE_WARN_MIN_CALLS
+    script = (["iteration limit: 50 SQP steps, last step 2.0e-03 > tol 1e-06",
+               "iteration limit: 50 SQP steps, last step 7.5e-02 > tol 1e-06",
+               "QP step 3 failed: SOLVER_RET_UNKNOWN"] + [None] * (n - 3))
+    ctrl = _Scripted(script)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", kc.SolverFailureWarning)
+        for _ in range(n - 1):
+            ctrl(np.zeros(1))
+    with pytest.warns(kc.SolverFailureWarning) as rec:
+        ctrl(np.zeros(1))
+    msg = str(rec[0].message)
+    assert ctrl.last_success and "converged" in ctrl.last_status
+    assert "3 of 20 solves since reset failed" in msg
+    assert "converged" not in msg
+    assert "'iteration limit: 50 SQP steps, last step 2.0e-03 > tol 1e-06' ×2" in msg
+    assert "'QP step 3 failed: SOLVER_RET_UNKNOWN' ×1" in msg
+    assert ctrl.failure_statuses_ == {script[0]: 1, script[1]: 1, script[2]: 1}
+    ctrl.reset()
+    assert ctrl.failure_statuses_ == {}

@@ -154,3 +154,84 @@ def test_exact_hessian_of_each_stage_block_alone(case):
     np.testing.assert_allclose(H, Hr, atol=1e-10 * scale)
     _, Hgn, _, _ = (np.array(v) for v in SequentialQP(ocp, hessian="gauss-newton").function(s0, W))
     assert np.abs(Hgn - Hr).max() > 1e-4 * scale
+
+
+class _Bumped:
+    """The line-search objective with its cost raised by ``rel`` · (1 + |J|): round-off-like
+    noise of that size between the data Function's J and the objective's."""
+
+    def __init__(self, f, rel):
+        self.f, self.rel = f, rel
+
+    def __call__(self, *args):
+        S, J = self.f(*args)
+        return S, J + self.rel * (1 + np.abs(J))
+
+    def stats(self):
+        return self.f.stats()
+
+
+@pytest.mark.parametrize("rel, converged", [(3e-11, True), (1e-7, False)])
+def test_a_step_the_cost_cannot_resolve_is_converged(models, env, rel, converged):
+    """Near the minimum a full step just above ``tol`` promises less decrease than the cost's
+    round-off: every line-search trial then fails Armijo's test. Within round-off (rel ≤ 1e-10)
+    and with the KKT residual within ``kkt_tol`` that is convergence, within that step of the
+    noise-free answer; noise above it stays a "no descent" failure."""
+    ctrl = NonlinearMPC(models["bilinear"], 10, env.Q, env.R, bounds=env.bounds, mode="sqp",
+                        terminal="stage")
+    sq = ctrl.transcription
+    s0 = _s0(ctrl, np.array([np.cos(0.3), np.sin(0.3), 0.2]))   # near the top: inputs inside
+    clean = sq.solve(s0, None, tol=1e-8)
+    assert np.sum(np.abs(clean.W) < 1.9) >= 5
+    assert clean.success and clean.status.startswith("converged (step"), clean.status
+    sq._objective = _Bumped(sq._objective, rel)
+    sol = sq.solve(s0, None, tol=1e-8)
+    assert sol.success is converged, sol.status
+    if converged:
+        assert "round-off" in sol.status
+        assert sol.kkt_residual <= sq.kkt_tol
+        # within the refused step of the noise-free answer
+        np.testing.assert_allclose(sol.W, clean.W, atol=2 * sol.extra["step_norm"])
+    else:
+        assert "no descent" in sol.status
+
+
+def test_sqp_equals_the_closed_form_box_lq_solution():
+    """A linear model with a quadratic cost: J(W) is the quadratic ½ Wᵀ(2(ΓᵀQ̄Γ + R̄))W + … of the
+    batch (condensed) form built here in numpy; the SQP's plan and cost equal the box-QP minimiser
+    found by scipy's L-BFGS-B on that quadratic, with some inputs at their bounds."""
+    import scipy.optimize
+
+    A = np.array([[1.0, 0.1], [-0.3, 1.05]])
+    B = np.array([[0.0], [0.12]])
+    Q, R, P = np.diag([1.0, 0.5]), np.array([[0.05]]), np.diag([3.0, 2.0])
+    L, lo, hi = 8, -0.8, 0.8
+    s, w = ca.SX.sym("s", 2), ca.SX.sym("w", 1)
+    f = ca.Function("f", [s, w], [ca.mtimes(ca.DM(A), s) + ca.mtimes(ca.DM(B), w)])
+    ocp = kc.OptimalControlProblem(f, L, Q, R, terminal=P, bounds=([lo], [hi]))
+    s0 = np.array([2.0, -1.0])
+    Phi = np.vstack([np.linalg.matrix_power(A, k) for k in range(L + 1)])
+    Gam = np.zeros((2 * (L + 1), L))
+    for k in range(1, L + 1):
+        for j in range(k):
+            Gam[2 * k:2 * k + 2, j] = (np.linalg.matrix_power(A, k - 1 - j) @ B).ravel()
+    Qbar = np.kron(np.eye(L + 1), Q)
+    Qbar[-2:, -2:] = P
+    c = Phi @ s0
+
+    def J(W):
+        S = c + Gam @ W
+        return S @ Qbar @ S + R[0, 0] * W @ W
+
+    def dJ(W):
+        return 2 * Gam.T @ Qbar @ (c + Gam @ W) + 2 * R[0, 0] * W
+
+    ref = scipy.optimize.minimize(J, np.zeros(L), jac=dJ, method="L-BFGS-B",
+                                  bounds=[(lo, hi)] * L, options={"ftol": 1e-15, "gtol": 1e-12})
+    assert np.sum(np.isclose(np.abs(ref.x), hi)) >= 2   # bounds active: not a linear solve
+    sol = SequentialQP(ocp).solve(s0, None, tol=1e-10)
+    assert sol.success, sol.status
+    assert sol.iterations <= 3   # one Newton step on a quadratic, then a zero step
+    np.testing.assert_allclose(sol.W.ravel(), ref.x, atol=1e-6)
+    assert sol.cost == pytest.approx(J(ref.x), rel=1e-9)
+    np.testing.assert_allclose(sol.S.ravel(), c + Gam @ sol.W.ravel(), atol=1e-10)

@@ -1,8 +1,10 @@
 """The controller protocol shared by every koopctl controller, and the checks they share."""
 from __future__ import annotations
 
+import re
 import time
 import warnings
+from collections import Counter
 from typing import Any, Optional
 
 import numpy as np
@@ -22,6 +24,20 @@ _ON_FAILURE = ("fallback", "raise")
 FAILURE_WARN_RATE = 0.05
 #: Calls since reset before a controller judges its own failure rate.
 FAILURE_WARN_MIN_CALLS = 20
+
+
+def _status_summary(counts: dict[str, int], top: int = 3) -> str:
+    """The most frequent statuses as ``'status' ×count``, statuses that differ only in their
+    numbers (an iteration, a step size) counted together under the first one seen."""
+    groups: dict[str, list] = {}
+    for status, k in counts.items():
+        key = re.sub(r"[-+]?\d[\d.]*(e[-+]?\d+)?", "#", status)
+        groups.setdefault(key, [status, 0])[1] += k
+    ranked = sorted(groups.values(), key=lambda sk: -sk[1])
+    text = ", ".join(f"{s!r} ×{k}" for s, k in ranked[:top])
+    if len(ranked) > top:
+        text += f" and {len(ranked) - top} other statuses ({sum(k for _, k in ranked[top:])} calls)"
+    return text
 
 
 class Controller:
@@ -54,6 +70,9 @@ class Controller:
         fallback input was applied.
     failure_rate_ : float
         ``n_failures_ / n_calls_`` (0 before the first call).
+    failure_statuses_ : dict of str to int
+        The ``last_status`` of each failed call since the last reset, with how many calls
+        ended with it (the warning names these, not the status of the call that raised it).
     compiled_ : bool
         The per-step work runs as compiled C (``compile=True``).
     """
@@ -73,6 +92,7 @@ class Controller:
         self.n_calls_ = 0
         self.n_failures_ = 0
         self._failure_warned = False
+        self._failures_by_status: Counter = Counter()
 
     @property
     def failure_rate_(self) -> float:
@@ -80,18 +100,27 @@ class Controller:
         n = getattr(self, "n_calls_", 0)
         return self.n_failures_ / n if n else 0.0
 
+    @property
+    def failure_statuses_(self) -> dict[str, int]:
+        """Status -> number of the failed calls since the last reset that ended with it."""
+        return dict(getattr(self, "_failures_by_status", {}))
+
     def _count(self) -> None:
         """Count the call just made and warn once per reset when too many have failed."""
         self.n_calls_ = getattr(self, "n_calls_", 0) + 1
         if not self.last_success:
             self.n_failures_ = getattr(self, "n_failures_", 0) + 1
+            if not hasattr(self, "_failures_by_status"):
+                self._failures_by_status = Counter()
+            self._failures_by_status[str(self.last_status)] += 1
         if (not getattr(self, "_failure_warned", False) and self.n_calls_ >= FAILURE_WARN_MIN_CALLS
                 and self.n_failures_ > FAILURE_WARN_RATE * self.n_calls_):
             self._failure_warned = True
             warnings.warn(
                 f"{type(self).__name__}: {self.n_failures_} of {self.n_calls_} solves since reset "
                 f"failed ({100 * self.failure_rate_:.0f} %), and the fallback input was applied "
-                f"each time (last status: {self.last_status}). Remedies: read last_status; a "
+                f"each time (statuses of the failed solves: {_status_summary(self.failure_statuses_)}). "
+                "Remedies: read failure_statuses_ and last_status; a "
                 "shorter horizon or a better-conditioned model (unstable lifted modes make the "
                 "condensed QP ill-conditioned over a long horizon), another solver=..., or "
                 "on_failure='raise' to stop at the first failure",

@@ -26,7 +26,9 @@ time. The exact Hessian can be indefinite away from a minimum (and along the bou
 it is then made positive definite (see ``hessian``), so every QP is convex and every step a
 descent direction.
 
-Convergence: the full QP step ‖δW‖∞ is at most ``tol`` (in input units). A solve that
+Convergence: the full QP step ‖δW‖∞ is at most ``tol`` (in input units), or, near a minimum,
+a step whose every line-search trial changes the merit only by round-off (relative 1e-10) at
+an iterate whose KKT residual is within ``kkt_tol`` (the cost cannot resolve it). A solve that
 reaches ``max_iterations`` first, whose QP fails, or whose line search finds no decrease is
 reported as failed (``success`` False, the reason in ``status``) with the last iterate.
 """
@@ -47,6 +49,9 @@ if TYPE_CHECKING:  # hints only: the problem imports this module to build it
     from .ocp.problem import OptimalControlProblem
 
 __all__ = ["SequentialQP", "HESSIANS"]
+
+#: Relative size of the cost's round-off below which a line search cannot tell two inputs apart
+_ROUND_OFF = 1e-10
 
 #: Hessians of :class:`SequentialQP`: ``"exact"`` (the exact Hessian of J, eigenvalues floored
 #: where it is not positive definite) and ``"gauss-newton"`` (the real-time iteration's).
@@ -381,6 +386,25 @@ class SequentialQP(_InputBox):
             Hm[np.ix_(free, free)] = (V * np.maximum(np.abs(lam), floor)) @ V.T
         return Hm, True
 
+    @staticmethod
+    def _round_off_converged(kkt: float, kkt_tol: float, g: np.ndarray, H: np.ndarray,
+                             dW: np.ndarray, M: float, dpen: float, rho: float, soft: float
+                             ) -> bool:
+        """A step the line search rejected only because J cannot resolve it: converged.
+
+        Near a minimum the full step can be a little above ``tol`` while the decrease it
+        promises is below the round-off of the cost (the SQP then ended as "no descent" at a
+        converged iterate). It counts as converged when the iterate's KKT residual (the scaled
+        projected gradient, as reported) is at most ``kkt_tol``, the decrease the step's QP
+        model predicts, −(gᵀδW + ½ δWᵀHδW) (plus the state rows' linearised penalty change),
+        is at most ``_ROUND_OFF`` · (1 + |M|), and every trial's merit was within that of M
+        (the caller checks the trials).
+        """
+        pred = -(float(g @ dW) + 0.5 * float(dW @ (H @ dW)))
+        if soft:
+            pred -= rho * dpen / soft
+        return kkt <= kkt_tol and pred <= _ROUND_OFF * (1 + abs(M))
+
     def _violation(self, S: np.ndarray) -> float:
         """Σ_j of each state row's largest violation by the rollout S (buffer of (n, L+1))."""
         ocp = self.ocp
@@ -417,7 +441,8 @@ class SequentialQP(_InputBox):
     def solve(self, s0: Any, W_guess: Any = None, max_iterations: int = 50, tol: float = 1e-6,
               armijo: float = 1e-4, min_step: float = 1.0 / 1024, reference: Any = None,
               accept_unconverged: bool = False) -> OCPSolution:
-        """Iterate SQP steps from W_guess (L, m) until the full step ‖δW‖∞ ≤ ``tol``.
+        """Iterate SQP steps from W_guess (L, m) until the full step ‖δW‖∞ ≤ ``tol`` (or the
+        cost cannot resolve the step at a KKT residual within ``kkt_tol``: see the module).
 
         Parameters
         ----------
@@ -501,11 +526,13 @@ class SequentialQP(_InputBox):
             rho = merit_weight(ocp.constraints.soft, nu.reshape(L, -1).sum(axis=0)) if constrained else 0.0
             slope = float(g @ dW) + (rho * dpen / soft if soft else 0.0)
             M = J - (soft - rho) * th
+            flat = True   # every trial's merit within round-off of M (see _round_off_converged)
             while True:
                 Wt = np.minimum(np.maximum(W + alpha * dW, self.lbx), self.ubx)
                 St, Jt = self._objective(s0, Wt, *refs)
                 Jt = float(Jt[0])
                 Mt = Jt - (soft - rho) * self._violation(St) if constrained else Jt
+                flat = flat and bool(abs(Mt - M) <= _ROUND_OFF * (1 + abs(M)))
                 if np.isfinite(Mt) and Mt <= M + armijo * alpha * min(slope, 0.0) + 1e-12 * (1 + abs(M)):
                     break
                 if constrained and np.isfinite(Jt) and self._filter_accepts(
@@ -515,7 +542,13 @@ class SequentialQP(_InputBox):
                 if alpha < min_step:
                     break
             if alpha < min_step:
-                status = f"no descent along the QP step {it} (α < {min_step:g}, step {step:.1e})"
+                if flat and self._round_off_converged(kkt, self.kkt_tol, g, H, dW, M, dpen, rho,
+                                                          soft):
+                    ok, alpha = True, 0.0
+                    status = (f"converged (step {step:.1e}: the merit changes only by round-off "
+                              f"along it)")
+                else:
+                    status = f"no descent along the QP step {it} (α < {min_step:g}, step {step:.1e})"
                 break
             W, S, J = Wt, St.copy(), Jt
         else:
