@@ -25,7 +25,16 @@ and its iterations (QP steps for the SQPs, NLP iterations for IPOPT and sqpmetho
 the first sample of every episode (several initial plans, no warm start) is reported apart from
 the warm samples. Writes into ``--out``: ``steps.csv`` (one row per step), ``summary.csv``
 (model × solver: median and p95 CPU ms of the warm samples, first-sample ms, median / p95 / max
-iterations, success rate, mean return, build seconds), ``nmpc_solvers.png`` and ``run.json``.
+iterations, success rate, mean return over the complete episodes, the failed steps' statuses
+with their counts, build seconds), ``nmpc_solvers.png`` and ``run.json`` (arguments, commit,
+versions, load).
+
+Caps, for models where a solver takes minutes a step (IPOPT on a poorly fitted cart-pole
+lift): ``--ipopt-max-iter`` / ``--ipopt-max-cpu`` set IPOPT's ``max_iter`` / ``max_cpu_time``
+for the ipopt rows (a capped solve is a failure, its fallback applied; the row's ``ipopt_cap``
+names the cap), and ``--row-time-cap`` stops a row's episodes after that many wall seconds
+(``capped``, ``steps_run`` and ``complete_episodes`` say how far it got; a cut episode has no
+return).
 """
 from __future__ import annotations
 
@@ -34,12 +43,14 @@ import json
 import os
 import platform
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 import koopctl as kc
+from koopctl.io import package_versions
 
 IPOPT_WARM = {"ipopt": {"warm_start_init_point": "yes", "mu_init": 1e-4,
                         "warm_start_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6}}
@@ -54,16 +65,30 @@ SOLVERS = {
 }
 
 
-class _Timed:
-    """A controller wrapper that records every call's thread CPU time, wall time and status."""
+class _OutOfTime(Exception):
+    """The row's time budget (``--row-time-cap``) is spent: the episode stops here."""
 
-    def __init__(self, ctrl):
-        self.ctrl, self.rows = ctrl, []
+
+class _Timed:
+    """A controller wrapper that records every call's thread CPU time, wall time and status,
+    and stops the row (raises :class:`_OutOfTime` before a call) once ``budget`` wall seconds
+    have passed since ``start()``."""
+
+    def __init__(self, ctrl, budget=None):
+        self.ctrl, self.rows, self.budget, self.t0 = ctrl, [], budget, time.perf_counter()
+
+    def start(self):
+        self.t0 = time.perf_counter()
+
+    def out_of_time(self):
+        return self.budget is not None and time.perf_counter() - self.t0 > self.budget
 
     def reset(self):
         self.ctrl.reset()
 
     def __call__(self, x):
+        if self.out_of_time():
+            raise _OutOfTime
         c0, w0 = time.thread_time(), time.perf_counter()
         u = self.ctrl(x)
         self.rows.append(dict(cpu_ms=1e3 * (time.thread_time() - c0),
@@ -76,14 +101,16 @@ class _Timed:
 def _models(a):
     """(name, env, model) of every benchmark model."""
     out = []
-    pend = kc.make_env("Pendulum-v1")
-    data = kc.collect(pend, episodes=a.data_episodes, steps=200 if not a.quick else 60, seed=a.seed)
-    if a.dkrc_bilinear and Path(a.dkrc_bilinear).exists():
-        m = kc.load(a.dkrc_bilinear)
-        out.append((f"pendulum DKRC bilinear (N={m.n_lift_})", pend, m))
-    for form in ("linear", "bilinear"):
-        m = kc.KoopmanModel(kc.RBF(a.centres, random_state=a.seed), form=form).fit(data, pend.goal)
-        out.append((f"pendulum RBF{a.centres} {form} (N={m.n_lift_})", pend, m))
+    if not a.skip_pendulum:
+        pend = kc.make_env("Pendulum-v1")
+        data = kc.collect(pend, episodes=a.data_episodes, steps=200 if not a.quick else 60,
+                          seed=a.seed)
+        if a.dkrc_bilinear and Path(a.dkrc_bilinear).exists():
+            m = kc.load(a.dkrc_bilinear)
+            out.append((f"pendulum DKRC bilinear (N={m.n_lift_})", pend, m))
+        for form in ("linear", "bilinear"):
+            m = kc.KoopmanModel(kc.RBF(a.centres, random_state=a.seed), form=form).fit(data, pend.goal)
+            out.append((f"pendulum RBF{a.centres} {form} (N={m.n_lift_})", pend, m))
     if not a.skip_cartpole:
         try:
             cp = kc.make_env("CartPoleSwingUp-v0")
@@ -112,6 +139,13 @@ def main(argv=None):
     p.add_argument("--compile", action="store_true", help="add the 'sqp compiled' rows")
     p.add_argument("--dkrc-bilinear", default="models/pendulum_dkrc_bilinear")
     p.add_argument("--skip-cartpole", action="store_true")
+    p.add_argument("--skip-pendulum", action="store_true", help="the cart-pole rows only")
+    p.add_argument("--ipopt-max-iter", type=int, default=None,
+                   help="IPOPT's max_iter for the ipopt rows (default: IPOPT's own, 3000)")
+    p.add_argument("--ipopt-max-cpu", type=float, default=None,
+                   help="IPOPT's max_cpu_time in seconds a solve for the ipopt rows")
+    p.add_argument("--row-time-cap", type=float, default=None,
+                   help="wall seconds per model × solver row; the row's episodes stop there")
     a = p.parse_args(argv)
     if a.quick:
         a.horizon, a.centres, a.episodes, a.steps, a.data_episodes = 8, 8, 1, 4, 6
@@ -128,22 +162,34 @@ def main(argv=None):
             return x
     models = _models(a)
     jobs = [(mn, env, m, s) for mn, env, m in models for s in solvers]
+    cap = _ipopt_cap(a)
     for mname, env, model, sname in tqdm(jobs, desc="model × solver"):
         t0 = time.perf_counter()
+        kw = dict(SOLVERS[sname])
+        if cap and sname.startswith("ipopt"):
+            opts = kw.get("solver_options", {})
+            kw["solver_options"] = {**opts, "ipopt": {**opts.get("ipopt", {}), **cap}}
         ctrl = kc.NonlinearMPC(model, a.horizon, env.Q, env.R, bounds=env.bounds,
-                               terminal="stage", **SOLVERS[sname])
+                               terminal="stage", **kw)
         build_s = time.perf_counter() - t0
-        timed = _Timed(ctrl)
-        returns = []
+        timed = _Timed(ctrl, a.row_time_cap)
+        timed.start()
+        returns, capped = [], False
         for seed in seeds:
             timed.reset()
             start = len(timed.rows)
-            ep = kc.rollout(env, timed, seed=seed, steps=a.steps)
-            returns.append(float(np.sum(ep["rewards"])))
+            try:
+                ep = kc.rollout(env, timed, seed=seed, steps=a.steps)
+                returns.append(float(np.sum(ep["rewards"])))
+            except _OutOfTime:  # the row's budget is spent: this episode is cut, no return
+                capped = True
             for t, r in enumerate(timed.rows[start:]):
                 rows.append(dict(model=mname, solver=sname, seed=seed, t=t, **r))
+            if capped:
+                break
         df = pd.DataFrame([r for r in rows if r["model"] == mname and r["solver"] == sname])
         warm = df[df.t > 0] if (df.t > 0).any() else df
+        fails = Counter(df.status[~df.success.astype(bool)])
         summary.append(dict(
             model=mname, solver=sname, horizon=a.horizon,
             median_cpu_ms=warm.cpu_ms.median(), p95_cpu_ms=warm.cpu_ms.quantile(0.95),
@@ -151,7 +197,12 @@ def main(argv=None):
             first_cpu_ms=df[df.t == 0].cpu_ms.median(),
             median_iterations=warm.iterations.median(), p95_iterations=warm.iterations.quantile(0.95),
             max_iterations=int(warm.iterations.max()), success_rate=float(df.success.mean()),
-            mean_return=float(np.mean(returns)), episodes=len(seeds), steps=a.steps,
+            mean_return=float(np.mean(returns)) if returns else float("nan"),
+            episodes=len(seeds), steps=a.steps, steps_run=len(df),
+            complete_episodes=len(returns), capped=capped,
+            ipopt_cap=(", ".join(f"{k}={v:g}" for k, v in cap.items())
+                       if cap and sname.startswith("ipopt") else ""),
+            failure_statuses="; ".join(f"{k} ×{v}" for k, v in fails.most_common()),
             build_s=build_s, compiled=bool(getattr(ctrl, "compiled_", False))))
         # written after every row, so an interrupted run keeps what it measured
         pd.DataFrame(rows).to_csv(out / "steps.csv", index=False)
@@ -159,13 +210,35 @@ def main(argv=None):
     s = pd.DataFrame(summary)
     with pd.option_context("display.width", 200, "display.max_columns", 20):
         print(s[["model", "solver", "median_cpu_ms", "p95_cpu_ms", "first_cpu_ms", "median_iterations",
-                 "p95_iterations", "success_rate", "mean_return"]].round(2).to_string(index=False))
+                 "p95_iterations", "success_rate", "mean_return", "steps_run"]].round(2).to_string(index=False))
     _plot(pd.DataFrame(rows), out / "nmpc_solvers.png", a.horizon)
     meta = dict(args=vars(a), seeds=seeds, solvers=solvers, koopctl=kc.__version__,
                 platform=platform.platform(), load_average=os.getloadavg(),
-                ipopt_warm_options=IPOPT_WARM)
+                ipopt_warm_options=IPOPT_WARM, ipopt_cap=cap, commit=_commit(),
+                versions=package_versions())
     (out / "run.json").write_text(json.dumps(meta, indent=2, default=str))
     return s
+
+
+def _commit():
+    """The git commit of the checkout this study runs from (None outside git)."""
+    import subprocess
+
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                              cwd=Path(__file__).resolve().parent, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+
+
+def _ipopt_cap(a):
+    """IPOPT options that cap a solve (``--ipopt-max-iter``, ``--ipopt-max-cpu``), or {}."""
+    cap = {}
+    if a.ipopt_max_iter is not None:
+        cap["max_iter"] = int(a.ipopt_max_iter)
+    if a.ipopt_max_cpu is not None:
+        cap["max_cpu_time"] = float(a.ipopt_max_cpu)
+    return cap
 
 
 def _plot(df, path, horizon):
