@@ -71,8 +71,8 @@ class _OutOfTime(Exception):
 
 class _Timed:
     """A controller wrapper that records every call's thread CPU time, wall time and status,
-    and stops the row (raises :class:`_OutOfTime` before a call) once ``budget`` wall seconds
-    have passed since ``start()``."""
+    and stops the row (raises :class:`_OutOfTime` before a call after the first) once
+    ``budget`` wall seconds have passed since ``start()``."""
 
     def __init__(self, ctrl, budget=None):
         self.ctrl, self.rows, self.budget, self.t0 = ctrl, [], budget, time.perf_counter()
@@ -87,7 +87,7 @@ class _Timed:
         self.ctrl.reset()
 
     def __call__(self, x):
-        if self.out_of_time():
+        if self.rows and self.out_of_time():   # (every row makes at least one call)
             raise _OutOfTime
         c0, w0 = time.thread_time(), time.perf_counter()
         u = self.ctrl(x)
@@ -161,6 +161,9 @@ def main(argv=None):
         def tqdm(x, **_):
             return x
     models = _models(a)
+    if not models:
+        p.error("no model to run: --skip-pendulum with the cart-pole skipped (--skip-cartpole, "
+                "--quick, or its package not installed)")
     jobs = [(mn, env, m, s) for mn, env, m in models for s in solvers]
     cap = _ipopt_cap(a)
     for mname, env, model, sname in tqdm(jobs, desc="model × solver"):

@@ -132,6 +132,23 @@ def test_nmpc_solvers_quick(tmp_path):
     assert (tmp_path / "nmpc_solvers.png").stat().st_size > 10_000
 
 
+def test_nmpc_solvers_caps(tmp_path):
+    """IPOPT capped at 2 iterations fails every step (named as such); a row time cap of 0 s
+    stops the row after its first call (no complete episode, so no return)."""
+    with pytest.raises(SystemExit):   # --quick skips the cart-pole: no model left
+        run_study("nmpc_solvers.py", "--quick", "--out", tmp_path / "none", "--skip-pendulum")
+    run_study("nmpc_solvers.py", "--quick", "--out", tmp_path / "ipopt", "--solvers", "ipopt",
+              "--ipopt-max-iter", "2")
+    s = pd.read_csv(tmp_path / "ipopt" / "summary.csv")
+    assert (s["ipopt_cap"] == "max_iter=2").all() and (s["success_rate"] == 0).all()
+    assert s["failure_statuses"].str.fullmatch("Maximum_Iterations_Exceeded ×4").all()
+    run_study("nmpc_solvers.py", "--quick", "--out", tmp_path / "cap", "--solvers", "rti",
+              "--row-time-cap", "0")
+    s = pd.read_csv(tmp_path / "cap" / "summary.csv")
+    assert s["capped"].all() and (s["steps_run"] == 1).all() and (s["complete_episodes"] == 0).all()
+    assert s["mean_return"].isna().all()
+
+
 def test_mountain_car_quick(tmp_path):
     run_study("mountain_car.py", "--quick", "--out", tmp_path)
     s = pd.read_csv(tmp_path / "summary.csv")
