@@ -26,7 +26,7 @@ the first sample of every episode (several initial plans, no warm start) is repo
 the warm samples. Writes into ``--out``: ``steps.csv`` (one row per step), ``summary.csv``
 (model × solver: median and p95 CPU ms of the warm samples, first-sample ms, median / p95 / max
 iterations, success rate, mean return over the complete episodes, the failed steps' statuses
-with their counts, build seconds), ``nmpc_solvers.png`` and ``run.json`` (arguments, commit,
+with their counts (statuses differing only in numbers counted together), build seconds), ``nmpc_solvers.png`` and ``run.json`` (arguments, commit,
 versions, load).
 
 Caps, for models where a solver takes minutes a step (IPOPT on a poorly fitted cart-pole
@@ -42,6 +42,7 @@ import argparse
 import json
 import os
 import platform
+import re
 import time
 from collections import Counter
 from pathlib import Path
@@ -192,7 +193,7 @@ def main(argv=None):
                 break
         df = pd.DataFrame([r for r in rows if r["model"] == mname and r["solver"] == sname])
         warm = df[df.t > 0] if (df.t > 0).any() else df
-        fails = Counter(df.status[~df.success.astype(bool)])
+        fails = _status_counts(df.status[~df.success.astype(bool)])
         summary.append(dict(
             model=mname, solver=sname, horizon=a.horizon,
             median_cpu_ms=warm.cpu_ms.median(), p95_cpu_ms=warm.cpu_ms.quantile(0.95),
@@ -221,6 +222,16 @@ def main(argv=None):
                 versions=package_versions())
     (out / "run.json").write_text(json.dumps(meta, indent=2, default=str))
     return s
+
+
+def _status_counts(statuses):
+    """Counter of statuses, those that differ only in their numbers (an iteration, a step size)
+    counted together as the first one seen."""
+    first, counts = {}, Counter()
+    for st in statuses:
+        key = re.sub(r"\d[\d.]*(e[-+]?\d+)?", "#", str(st))
+        counts[first.setdefault(key, st)] += 1
+    return counts
 
 
 def _commit():
