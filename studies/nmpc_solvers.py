@@ -166,7 +166,7 @@ def main(argv=None):
         p.error("no model to run: --skip-pendulum with the cart-pole skipped (--skip-cartpole, "
                 "--quick, or its package not installed)")
     jobs = [(mn, env, m, s) for mn, env, m in models for s in solvers]
-    cap = _ipopt_cap(a)
+    cap, commit = _ipopt_cap(a), _commit()   # (the commit when the run starts)
     for mname, env, model, sname in tqdm(jobs, desc="model × solver"):
         t0 = time.perf_counter()
         kw = dict(SOLVERS[sname])
@@ -218,7 +218,7 @@ def main(argv=None):
     _plot(pd.DataFrame(rows), out / "nmpc_solvers.png", a.horizon)
     meta = dict(args=vars(a), seeds=seeds, solvers=solvers, koopctl=kc.__version__,
                 platform=platform.platform(), load_average=os.getloadavg(),
-                ipopt_warm_options=IPOPT_WARM, ipopt_cap=cap, commit=_commit(),
+                ipopt_warm_options=IPOPT_WARM, ipopt_cap=cap, commit=commit,
                 versions=package_versions())
     (out / "run.json").write_text(json.dumps(meta, indent=2, default=str))
     return s
