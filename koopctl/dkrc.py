@@ -75,8 +75,9 @@ epochs (``models/pendulum_dkrc_bilinear_long``, ``python studies/train_pendulum_
 bilinear --long``) the bilinear lift predicts 50 and 60 steps markedly better than the default
 20-step training, at the price of a larger 1- and 10-step error: the mean over steps 1..h puts
 the gradient where the error is largest, the far steps. ``kstep_weighting="relative"`` weighs
-every step by its relative error instead. The per-epoch ``grad_norm`` and ``clipped`` in
-``history_`` show how the gradient through the rollout behaves as the horizon ramps up.
+every step by its relative error instead, and a number in [0, 1] blends the two gradients. The
+per-epoch ``grad_norm`` and ``clipped`` in ``history_`` show how the gradient through the rollout
+behaves as the horizon ramps up.
 Measured in ``studies/dkrc_ablation.py`` (the long-horizon rows) and
 ``studies/prediction_benchmark.py``; closed loop in ``studies/long_horizon_control.py``
 (``docs/results/long_horizon.md``).
@@ -166,13 +167,15 @@ class DKRC:
     w_linearity, w_residual, w_kstep : float
         Weights of the autonomous linearity residual (K = z⁺ z†), the controlled one-step
         residual and the k-step residual (mean over steps 1..h of the lifted rollout error).
-    kstep_weighting : {"uniform", "relative"}
+    kstep_weighting : {"uniform", "relative"} or float
         How the steps of the k-step (and state) loss share the gradient: ``"uniform"`` (default)
         the plain mean over steps 1..h, where the far steps' larger errors dominate;
         ``"relative"`` each step's error divided by its own detached batch value (times the
         mean's, so the loss value is the same): every horizon counts by its relative error, the
-        gradient of ē · mean_k log e_k. Measured for long horizons in
-        ``studies/dkrc_ablation.py``.
+        gradient of ē · mean_k log e_k. A number ``a`` in [0, 1] blends the two,
+        (1 − a) · uniform + a · relative (the same loss value, 0 the uniform and 1 the relative
+        gradient): the near steps gain weight without the far ones losing all of theirs.
+        Measured for long horizons in ``studies/dkrc_ablation.py``.
     w_l1 : float
         Weight of ‖A‖₁ + ‖B‖₁ (mean absolute entries of the batch's least-squares A, B).
     w_rank : float
@@ -319,8 +322,9 @@ class DKRC:
         p["hidden"] = [int(h) for h in p["hidden"]]
         # parameters added later appear only when set, so the metadata of models (and the
         # identity of kc.learn folders) trained before them stays the same
-        if self.kstep_weighting != "uniform":
-            p["kstep_weighting"] = self.kstep_weighting
+        if not (isinstance(self.kstep_weighting, str) and self.kstep_weighting == "uniform"):
+            w = self.kstep_weighting
+            p["kstep_weighting"] = w if isinstance(w, str) else float(w)
         return p
 
     #: the constructor arguments renamed in this release: old name -> new name
@@ -371,9 +375,7 @@ class DKRC:
         hidden = [check_positive_int(h, "hidden width") for h in self.hidden]
         if self.activation not in _ACTIVATIONS:
             raise ValueError(f"activation must be one of {_ACTIVATIONS}, got {self.activation!r}")
-        if self.kstep_weighting not in _KSTEP_WEIGHTINGS:
-            raise ValueError(f"kstep_weighting must be one of {_KSTEP_WEIGHTINGS}, got "
-                             f"{self.kstep_weighting!r}")
+        self._relative_share()  # raises on a bad kstep_weighting
         if self.ab_update not in _AB_MODES:
             raise ValueError(f"ab_update must be one of {_AB_MODES}, got {self.ab_update!r}")
         if self.dtype not in ("float64", "float32"):
@@ -730,12 +732,9 @@ class DKRC:
             acc_x = acc_x + ex[-1]
         terms["kstep"] = acc_z / h
         terms["state"] = acc_x / h
-        if self.kstep_weighting == "relative":
-            # each step's error divided by its own (detached) size, times the mean's: the same
-            # value as the uniform mean, but every horizon moves the lift by its relative error
-            kz, kx = self._relative_mean(ez), self._relative_mean(ex)
-        else:
-            kz, kx = terms["kstep"], terms["state"]
+        share = self._relative_share()
+        kz = self._step_mean(ez, terms["kstep"], share)
+        kx = self._step_mean(ex, terms["state"], share)
         l1 = [Pk.abs().mean() for Pk in P_ls.values()]
         terms["l1"] = l1[0]
         for x in l1[1:]:
@@ -747,6 +746,37 @@ class DKRC:
                               + self.w_l1 * terms["l1"]
                               + self.w_rank * terms["rank_surrogate"])
         return terms
+
+    def _relative_share(self) -> float:
+        """The share a of the relative step weighting in the k-step loss: 0 for "uniform", 1 for
+        "relative", else the number given (checked to lie in [0, 1])."""
+        w = self.kstep_weighting
+        if isinstance(w, str):
+            if w not in _KSTEP_WEIGHTINGS:
+                raise ValueError(f"kstep_weighting must be one of {_KSTEP_WEIGHTINGS} or a number "
+                                 f"in [0, 1] (the relative weighting's share), got {w!r}")
+            return 0.0 if w == "uniform" else 1.0
+        if isinstance(w, (bool, np.bool_)) or not isinstance(w, (int, float, np.integer, np.floating)):
+            raise TypeError(f"kstep_weighting must be 'uniform', 'relative' or a number in [0, 1], "
+                            f"got {type(w).__name__}")
+        if not 0.0 <= float(w) <= 1.0:
+            raise ValueError(f"kstep_weighting={w} is outside [0, 1]: give the relative "
+                             f"weighting's share (0 = 'uniform', 1 = 'relative')")
+        return float(w)
+
+    @classmethod
+    def _step_mean(cls, errors, mean, share):
+        """The k-step loss term from the per-step errors and their plain ``mean``: the mean
+        itself (share 0, uniform), :meth:`_relative_mean` (share 1), else
+        (1 − share) · mean + share · relative mean — always the mean's value, the gradient
+        blended."""
+        if share == 0.0:
+            return mean
+        if share == 1.0:
+            # each step's error divided by its own (detached) size, times the mean's: the same
+            # value as the uniform mean, but every horizon moves the lift by its relative error
+            return cls._relative_mean(errors)
+        return (1.0 - share) * mean + share * cls._relative_mean(errors)
 
     @staticmethod
     def _relative_mean(errors):

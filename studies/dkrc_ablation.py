@@ -10,6 +10,8 @@ prediction RMSE on the test trajectories at 1, 10 and 50 steps, the controllabil
     python studies/dkrc_ablation.py --out results/dkrc_ablation          # ~30 min (both forms)
     python studies/dkrc_ablation.py --forms bilinear --only default "no k-step loss (horizon=1)"
     python studies/dkrc_ablation.py --quick --out /tmp/ablation_smoke     # seconds
+    python studies/dkrc_ablation.py --forms bilinear --only "horizon 60, step weights 1/2 relative" \
+        --save-models results/ablation_models   # keep the model for studies/long_horizon_control.py
 """
 from __future__ import annotations
 
@@ -56,6 +58,12 @@ LONG_CONFIGS = {
     "horizon 60, no ramp": {"kstep_horizon": 60, "kstep_ramp": 1, "epochs": 40},
     "horizon 60, relative step weights": {"kstep_horizon": 60, "kstep_ramp": 20, "epochs": 40,
                                           "kstep_weighting": "relative"},
+    "horizon 60, relative step weights, 50 epochs": {"kstep_horizon": 60, "kstep_ramp": 20,
+                                                     "epochs": 50, "kstep_weighting": "relative"},
+    "horizon 60, step weights 1/2 relative": {"kstep_horizon": 60, "kstep_ramp": 20, "epochs": 40,
+                                              "kstep_weighting": 0.5},
+    "horizon 60, step weights 3/4 relative": {"kstep_horizon": 60, "kstep_ramp": 20, "epochs": 40,
+                                              "kstep_weighting": 0.75},
     "horizon 60, N=32": {"kstep_horizon": 60, "kstep_ramp": 20, "epochs": 40, "n_lift": 32},
     "horizon 60, 100-step trajectories": {"kstep_horizon": 60, "kstep_ramp": 20, "epochs": 40,
                                           "_steps": 100},
@@ -73,6 +81,10 @@ def main(argv=None) -> int:
     p.add_argument("--only", nargs="*", help="run only these configuration names")
     p.add_argument("--forms", nargs="+", choices=sorted(koopctl.FORM_REGISTRY),
                    default=["linear", "bilinear"], help="model forms (default linear bilinear)")
+    p.add_argument("--save-models", type=Path, default=None,
+                   help="also save every trained model to this folder (one subfolder per "
+                        "configuration and form), e.g. for studies/long_horizon_control.py --models")
+    p.add_argument("--progress", action="store_true", help="show each training's epoch bar (tqdm)")
     p.add_argument("--quick", action="store_true", help="tiny data and training (smoke test)")
     args = p.parse_args(argv)
 
@@ -80,7 +92,7 @@ def main(argv=None) -> int:
     episodes, steps = (10, 60) if args.quick else (100, 200)
     data = koopctl.collect(env, episodes=episodes, steps=steps, seed=args.seed)
     train, val, test = data.split((0.7, 0.15, 0.15), seed=args.seed)
-    base = dict(random_state=args.seed, num_threads=1, progress=False, time_limit=args.time_limit)
+    base = dict(random_state=args.seed, num_threads=1, progress=args.progress, time_limit=args.time_limit)
     if args.quick:
         base.update(n_lift=10, hidden=(16, 16), epochs=2, kstep_horizon=5, kstep_ramp=2, time_limit=None)
     horizons = tuple(h for h in HORIZONS if h <= min(u.shape[0] for u in test.inputs))
@@ -108,6 +120,8 @@ def main(argv=None) -> int:
             t0 = time.perf_counter()
             model = trainer.fit(tr, va, goal=env.goal)
             N = model.n_lift_
+            if args.save_models is not None:
+                model.save(args.save_models / _slug(f"{name} {form}"))
             rows.append(_row(name, model, test, horizons, time.perf_counter() - t0,
                              len(trainer.history_), change, trainer.train_cpu_time_))
             print(_fmt(rows[-1], horizons), flush=True)
@@ -124,6 +138,12 @@ def main(argv=None) -> int:
         w.writerows(rows)
     print(f"wrote {out / 'ablation.csv'}")
     return 0
+
+
+def _slug(text):
+    """A folder name for a configuration: letters, digits and '-' ('horizon 60, N=32 bilinear'
+    -> 'horizon-60-N-32-bilinear')."""
+    return "-".join("".join(c if c.isalnum() else " " for c in text).split())
 
 
 def _chunks(data, steps):

@@ -11,6 +11,7 @@ and saves the model (with the exact command, seed, data and scores in its metada
                                   # writes models/pendulum_dkrc_bilinear_long (the lift for L = 60)
     python studies/train_pendulum_dkrc.py --form bilinear --long --kstep-weighting relative --out DIR
                                   # the same with each step weighted by its relative error
+                                  # (a number in [0, 1]: that share of it, blended with uniform)
     python studies/train_pendulum_dkrc.py --quick --out /tmp/dkrc_smoke
 """
 from __future__ import annotations
@@ -56,8 +57,9 @@ def main(argv=None) -> int:
     p.add_argument("--long", action="store_true",
                    help="train for long horizons (the LONG settings: the 60-step loss the "
                         "NonlinearMPC at L = 60 needs); default folder name gets a _long suffix")
-    p.add_argument("--kstep-weighting", choices=["uniform", "relative"], default=None,
-                   help="DKRC's kstep_weighting (default: the trainer's, 'uniform')")
+    p.add_argument("--kstep-weighting", type=_weighting, default=None,
+                   help="DKRC's kstep_weighting: 'uniform', 'relative' or the relative weighting's "
+                        "share in [0, 1] (default: the --long settings', else the trainer's)")
     p.add_argument("--quick", action="store_true", help="tiny data and training (smoke test)")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
@@ -126,6 +128,17 @@ def main(argv=None) -> int:
         print(f"  {references[0][0]} / {references[1][0]} at h={h}: " + ", ".join(
             f"{d[f'rmse_{s}'] / e[f'rmse_{s}']:.2f}" for s in ("cos", "sin", "thetadot")))
     return 0
+
+
+def _weighting(text):
+    """--kstep-weighting: a name, or a number (the relative weighting's share)."""
+    if text in ("uniform", "relative"):
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected 'uniform', 'relative' or a number in [0, 1], got {text!r}") from None
 
 
 if __name__ == "__main__":

@@ -194,6 +194,41 @@ def test_relative_step_weights_value_and_gradient():
         _tiny(kstep_weighting="far").fit(*_two_steps())
 
 
+def test_blended_step_weights_value_and_gradient():
+    # a number a in kstep_weighting blends the gradients: value the plain mean, gradient
+    # (1 - a) * d(mean) + a * d(ē · mean_k log e_k), both computed here by autograd
+    theta = torch.tensor([0.3, -1.2, 2.0], dtype=torch.float64, requires_grad=True)
+    a = torch.tensor([[1.0, 0.5, 0.1], [0.2, 3.0, -1.0], [4.0, 0.0, 2.5]], dtype=torch.float64)
+
+    def errors():
+        return [((a[k] * theta).sum() ** 2) for k in range(3)]
+
+    e = errors()
+    (g_uni,) = torch.autograd.grad(sum(e) / 3, theta)
+    e = errors()
+    (g_log,) = torch.autograd.grad((sum(x.detach() for x in e) / 3) * sum(torch.log(x) for x in e) / 3,
+                                   theta)
+    for share in (0.25, 0.5):
+        e = errors()
+        out = DKRC._step_mean(e, sum(e) / 3, share)
+        assert float(out) == pytest.approx(float(sum(e) / 3), rel=1e-9)
+        (g,) = torch.autograd.grad(out, theta)
+        np.testing.assert_allclose(g.numpy(), ((1 - share) * g_uni + share * g_log).numpy(), rtol=1e-8)
+    # the ends are the two named weightings, exactly
+    e = errors()
+    mean = sum(e) / 3
+    assert DKRC._step_mean(e, mean, 0.0) is mean
+    assert float(DKRC._step_mean(e, mean, 1.0)) == float(DKRC._relative_mean(e))
+    assert DKRC(kstep_weighting="relative")._relative_share() == 1.0
+    assert DKRC()._relative_share() == 0.0
+    assert DKRC(kstep_weighting=0.3).get_params()["kstep_weighting"] == 0.3
+    assert "kstep_weighting" not in DKRC().get_params()
+    with pytest.raises(ValueError, match=r"outside \[0, 1\]"):
+        _tiny(kstep_weighting=1.5).fit(*_two_steps())
+    with pytest.raises(TypeError, match="kstep_weighting"):
+        _tiny(kstep_weighting=[0.5]).fit(*_two_steps())
+
+
 def _two_steps():
     env = koopctl.make_env("Pendulum-v1")
     d = koopctl.collect(env, episodes=2, steps=10, seed=0)
