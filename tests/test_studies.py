@@ -80,6 +80,20 @@ def test_new_system_quick(tmp_path):
     assert (tmp_path / "summary.png").stat().st_size > 5_000
 
 
+def test_inverted_double_pendulum_quick(tmp_path):
+    pytest.importorskip("mujoco")
+    run_study("inverted_double_pendulum.py", "recipe", "--quick", "--out", tmp_path)
+    df = pd.read_csv(tmp_path / "recipe_idx_0.csv")
+    assert {"case", "set", "mean_steps", "min_steps", "success", "failure_rate"} <= set(df.columns)
+    assert set(df["set"]) == {"A", "B"}
+    # the first stage's LQR does not hold; the second stage's goal-weighted DMD + LQR does
+    first = df[df.case.str.startswith("LQR on DMD")]
+    assert (first["mean_steps"] < 1000).all()
+    held = df[df.case == "DMD gw=0.5 linear LQR"]
+    assert len(held) == 2 and (held["min_steps"] == 1000).all() and (held["success"] == 1).all()
+    assert (tmp_path / "recipe_idx_0.png").stat().st_size > 5_000
+
+
 def test_cartpole_swingup_quick(tmp_path):
     pytest.importorskip("gymnasium_cartpole_swingup")
     run_study("cartpole_swingup.py", "--quick", "--out", tmp_path, "--seed-offset", 7)
