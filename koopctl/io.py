@@ -15,7 +15,7 @@ import numpy as np
 from ._validation import ModelVersionError, check_fitted
 from ._version import __version__
 
-__all__ = ["save_model", "load", "FORMAT_VERSION", "package_versions", "lock_folder"]
+__all__ = ["save_model", "load", "FORMAT_VERSION", "package_versions", "source_commit", "lock_folder"]
 
 #: Bumped whenever the folder layout or the meaning of a stored array changes. Format 2 (koopctl
 #: 0.3) stores the model form and its parameters as ``form/<name>``; format 1 (linear models
@@ -36,6 +36,21 @@ def package_versions() -> dict[str, str]:
         except metadata.PackageNotFoundError:
             pass
     return out
+
+
+def source_commit() -> str | None:
+    """The git commit of the koopctl source that runs (None outside a git checkout).
+
+    Studies record it beside :func:`package_versions`, so a CSV names the code that measured it.
+    """
+    import subprocess
+
+    try:
+        out = subprocess.run(["git", "-C", str(Path(__file__).resolve().parent), "rev-parse", "HEAD"],
+                             capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() if out.returncode == 0 and out.stdout.strip() else None
 
 
 def _jsonable(obj: Any) -> Any:

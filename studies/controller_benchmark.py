@@ -548,17 +548,6 @@ def figure(s: pd.DataFrame, out: Path) -> Path:
     return path
 
 
-def _source_commit() -> str | None:
-    """The git commit of the koopctl source that ran (None outside a git checkout)."""
-    import subprocess
-    try:
-        out = subprocess.run(["git", "-C", str(Path(kc.__file__).parent), "rev-parse", "HEAD"],
-                             capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return out.stdout.strip() or None
-
-
 def main(argv=None) -> int:
     a = parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
@@ -584,7 +573,7 @@ def main(argv=None) -> int:
                    for k, m in models.items()},
         "goal_width_selection": SELECTION,
         "versions": package_versions(),
-        "commit": _source_commit(),
+        "commit": kc.io.source_commit(),
         "cpu_count": os.cpu_count(),
         "loadavg_start": load0,
         "loadavg_end": os.getloadavg(),

@@ -88,17 +88,6 @@ class _Timed:
         return u
 
 
-def _source_commit():
-    """The git commit of the koopctl source that ran (None outside a git checkout)."""
-    import subprocess
-    try:
-        out = subprocess.run(["git", "-C", str(Path(kc.__file__).parent), "rev-parse", "HEAD"],
-                             capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return out.stdout.strip() or None
-
-
 def _median_ms(f, repeats: int = 5) -> float:
     ts = []
     for _ in range(repeats):
@@ -168,7 +157,7 @@ def main(argv=None) -> pd.DataFrame:
     parts.to_csv(a.out / "parts.csv", index=False)
     _figure(summary, a.out / "nmpc_horizon_speed.png")
     (a.out / "run.json").write_text(json.dumps(
-        {"args": {k: str(v) for k, v in vars(a).items()}, "commit": _source_commit(),
+        {"args": {k: str(v) for k, v in vars(a).items()}, "commit": kc.io.source_commit(),
          "versions": kc.io.package_versions(),
          "loadavg_before": load_before, "loadavg_after": os.getloadavg()}, indent=2))
     with pd.option_context("display.width", 160, "display.float_format", "{:.3g}".format):

@@ -51,7 +51,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -373,14 +372,6 @@ def run_learning(env, a) -> pd.DataFrame:
 
 
 # ---------------------------------------------------------------------------------------- main
-def _commit() -> str:
-    try:
-        return subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True,
-                              text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def main(argv=None) -> dict:
     a = parse_args(argv)
     env = kc.make_env("Pendulum-v1")
@@ -391,7 +382,7 @@ def main(argv=None) -> dict:
             load0, t0, c0 = os.getloadavg(), time.perf_counter(), time.process_time()
             out[part] = fn(env, a)
             run = {"part": part, "args": {k: str(v) for k, v in vars(a).items()},
-                   "commit": _commit(), "peers": peers.peer_versions(),
+                   "commit": (kc.io.source_commit() or "unknown"), "peers": peers.peer_versions(),
                    "versions": kc.io.package_versions(),
                    "wall_s": round(time.perf_counter() - t0, 1),
                    "process_cpu_s": round(time.process_time() - c0, 1),

@@ -255,3 +255,15 @@ def test_a_dataset_too_small_for_the_lift_names_the_remedy(lin2):
     from koopctl.regression import fit_form
     with pytest.raises(kc.ShapeError, match=r"3 transitions .* \(need at least 4 transitions\)"):
         fit_form(make_form("linear", 2, 1), np.zeros((3, 2)), np.zeros((3, 1)), np.zeros((3, 2)))
+
+
+def test_source_commit_is_the_checkout_s_head():
+    import subprocess
+    from pathlib import Path
+
+    root = Path(kc.__file__).resolve().parent
+    head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True)
+    if head.returncode != 0:
+        assert kc.io.source_commit() is None  # an installed copy outside git
+    else:
+        assert kc.io.source_commit() == head.stdout.strip() and len(head.stdout.strip()) == 40
