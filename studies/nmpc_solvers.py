@@ -166,7 +166,7 @@ def main(argv=None):
         p.error("no model to run: --skip-pendulum with the cart-pole skipped (--skip-cartpole, "
                 "--quick, or its package not installed)")
     jobs = [(mn, env, m, s) for mn, env, m in models for s in solvers]
-    cap, commit = _ipopt_cap(a), _commit()   # (the commit when the run starts)
+    cap, commit = _ipopt_cap(a), kc.io.source_commit()   # (the commit when the run starts)
     for mname, env, model, sname in tqdm(jobs, desc="model × solver"):
         t0 = time.perf_counter()
         kw = dict(SOLVERS[sname])
@@ -232,17 +232,6 @@ def _status_counts(statuses):
         key = re.sub(r"\d[\d.]*(e[-+]?\d+)?", "#", str(st))
         counts[first.setdefault(key, st)] += 1
     return counts
-
-
-def _commit():
-    """The git commit of the checkout this study runs from (None outside git)."""
-    import subprocess
-
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).resolve().parent, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return None
 
 
 def _ipopt_cap(a):
