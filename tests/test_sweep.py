@@ -744,3 +744,18 @@ def test_a_results_folder_has_one_writer(tmp_path):
         lock_folder(tmp_path, SpecError, "sweep")
     first.close()
     lock_folder(tmp_path, SpecError, "sweep").close()  # released: the next writer may open it
+
+
+def test_near_goal_start_is_checked_on_the_env_not_the_preset_class(tmp_path):
+    from koopctl.envs import preset_class
+
+    # the pendulum's near_goal start comes from its instance (set_env_state), not its class
+    spec = SweepSpec(env_id="Pendulum-v1", dictionaries=["dmd"], starts=["near_goal", "hanging"])
+    assert spec.starts == ("near_goal", "hanging")
+    assert "near_goal" not in preset_class("Pendulum-v1").starts
+    with pytest.raises(SpecError, match="unknown start 'neargoal'.*did you mean 'near_goal'"):
+        SweepSpec(env_id="Pendulum-v1", dictionaries=["dmd"], starts=["neargoal"])
+    pytest.importorskip("Box2D")
+    lander = SweepSpec(env_id="LunarLanderContinuous-v3", dictionaries=["dmd"], starts=["near_goal"])
+    with pytest.raises(SpecError, match=r"starts \['near_goal'\] are not defined for LunarLander"):
+        run_sweep(lander, out=tmp_path)

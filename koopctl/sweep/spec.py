@@ -125,11 +125,16 @@ class SweepSpec:
         if not isinstance(self.env_id, str) or not self.env_id:
             raise SpecError(f"env_id must be a gymnasium id string, got {self.env_id!r}")
         from ..envs import preset_class
+        from ..envs.preset import NEAR_GOAL
         from ..forms import FORM_REGISTRY
+
+        # "near_goal" depends on the preset instance (whether it can set the env's state, e.g.
+        # a generic preset on a MuJoCo env): allowed here, checked on the env by run_sweep
+        starts = tuple(dict.fromkeys(preset_class(self.env_id).starts + (NEAR_GOAL,)))
 
         for name, allowed in (("dictionaries", _dictionary_names()), ("forms", tuple(FORM_REGISTRY)),
                               ("controllers", tuple(SWEEP_CONTROLLERS)),
-                              ("starts", preset_class(self.env_id).starts)):
+                              ("starts", starts)):
             for v in getattr(self, name):
                 if v not in allowed:
                     where = (f" of {self.env_id}" if name == "starts" else
