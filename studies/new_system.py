@@ -3,9 +3,16 @@
     python studies/new_system.py                                # InvertedPendulum-v5, 20 seeds
     python studies/new_system.py --env Pendulum-v1 --start near_upright
     python studies/new_system.py --quick                        # seconds, for the tests
+    python studies/new_system.py --env MountainCarContinuous-v0 \
+        --env-kwargs '{"goal": [0.45, 0], "Q": [10, 1], "R": [0.1]}'   # no preset: the generic one
+    python studies/new_system.py --env InvertedDoublePendulum-v5 --amplitude 0.1 --goal-width 0.5 \
+        --env-kwargs '{"state_indices": [0, 1, 2, 5, 6, 7], "goal": [0, 0, 0, 0, 0, 0],
+                       "Q": [1, 1, 1, 1, 1, 1], "R": [1], "success": "survived"}'
 
 What a user with a preset (``kc.make_env(env_id)``, their own registered one included) does
-first, measured on any env id whose preset has default weights:
+first, measured on any env id whose preset has default weights, or on any Box env through the
+generic preset with ``--env-kwargs`` (the JSON of :func:`koopctl.make_env`'s keywords: ``goal``,
+``Q``, ``R``, ``state_indices``, ``success``, ...):
 
 1. **Data options** (``exploration.csv``), each a transition budget of ``--budget`` with
    ``kc.collect(..., transitions=...)``, episodes of at most ``--steps`` steps:
@@ -62,9 +69,15 @@ def _seeds(text: str) -> list[int]:
 def parse(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--env", default="InvertedPendulum-v5", help="gymnasium id with a preset")
+    p.add_argument("--env-kwargs", type=json.loads, default={},
+                   help="JSON object of make_env keywords (goal, Q, R, ... for the generic preset)")
     p.add_argument("--out", default="results/new_system")
     p.add_argument("--budget", type=int, default=4000, help="transitions per data option")
     p.add_argument("--steps", type=int, default=200, help="steps per collected episode at most")
+    p.add_argument("--amplitude", type=float, default=1.0,
+                   help="the random data's reach, a fraction of the input bounds (kc.collect)")
+    p.add_argument("--goal-width", type=float, default=None,
+                   help="goal weighting of every fit (KoopmanModel(goal_width=)); default none")
     p.add_argument("--controller-sigma", type=float, default=0.1,
                    help="OU noise of the controller data, in half-widths of the bounds")
     p.add_argument("--data", default="recommended",
@@ -103,12 +116,13 @@ def collect_options(env, a) -> dict[str, kc.Dataset]:
     near = "near_goal" in env.starts
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", kc.envs.ShortEpisodesWarning)  # recorded in the CSV
-        out = {"random": kc.collect(env, transitions=a.budget, steps=a.steps, seed=a.seed)}
+        out = {"random": kc.collect(env, transitions=a.budget, steps=a.steps, seed=a.seed,
+                                    amplitude=a.amplitude)}
         if near:
             out["near_goal"] = kc.collect(env, transitions=a.budget, steps=a.steps, seed=a.seed,
-                                          start="near_goal")
+                                          start="near_goal", amplitude=a.amplitude)
         first = out["near_goal" if near else "random"]
-        dmd = kc.KoopmanModel(kc.Identity()).fit(first, goal=env.goal)
+        dmd = kc.KoopmanModel(kc.Identity(), goal_width=a.goal_width).fit(first, goal=env.goal)
         lqr = kc.LQR(dmd, env.Q, env.R, env.bounds)
         out["controller"] = kc.collect(env, transitions=a.budget, steps=a.steps, seed=a.seed + 1,
                                        start="near_goal" if near else "reset", policy=lqr,
@@ -138,7 +152,8 @@ def run_grid(env, data: kc.Dataset, a):
         base = {"model": mname, "form": form, "controller": cname}
         try:
             if key not in models:
-                models[key] = kc.KoopmanModel(MODELS[mname](), form=form).fit(data, goal=env.goal)
+                models[key] = kc.KoopmanModel(MODELS[mname](), form=form,
+                                                goal_width=a.goal_width).fit(data, goal=env.goal)
             model = models[key]
             t0 = time.perf_counter()
             with warnings.catch_warnings(record=True) as caught:
@@ -206,7 +221,7 @@ def main(argv=None) -> None:
     a = parse(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    env = kc.make_env(a.env)
+    env = kc.make_env(a.env, **a.env_kwargs)
     t0 = time.time()
     options = collect_options(env, a)
     pd.DataFrame([_describe(k, d) for k, d in options.items()]).to_csv(
@@ -220,7 +235,8 @@ def main(argv=None) -> None:
     plot(summary, out / "summary.png",
          f"{a.env}: success over seeds {a.seeds} ({a.data} data, {options[a.data].n_transitions} "
          f"transitions, L = {a.horizon})")
-    run = {"args": vars(a), "versions": {"koopctl": kc.__version__}, "wall_s": time.time() - t0}
+    run = {"args": vars(a), "env": env.to_dict(), "versions": kc.io.package_versions(),
+           "commit": kc.io.source_commit(), "wall_s": time.time() - t0}
     (out / "run.json").write_text(json.dumps(run, indent=2))
     print(summary.to_string(index=False))
 

@@ -80,6 +80,20 @@ def test_new_system_quick(tmp_path):
     assert (tmp_path / "summary.png").stat().st_size > 5_000
 
 
+def test_new_system_quick_generic_preset(tmp_path):
+    import json
+
+    kwargs = {"goal": [0.45, 0.0], "Q": [10.0, 1.0], "R": [0.1]}
+    run_study("new_system.py", "--quick", "--env", "MountainCarContinuous-v0", "--env-kwargs",
+              json.dumps(kwargs), "--amplitude", "0.5", "--goal-width", "1.0", "--out", tmp_path)
+    ex = pd.read_csv(tmp_path / "exploration.csv").set_index("data")
+    assert "near_goal" not in ex.index and ex.loc["random", "transitions"] == 300  # no state setter
+    s = pd.read_csv(tmp_path / "summary.csv")
+    assert set(s["controller"]) == {"LQR", "LinearMPC", "NonlinearMPC"}
+    run = json.loads((tmp_path / "run.json").read_text())
+    assert run["env"]["goal"] == [0.45, 0.0] and run["args"]["goal_width"] == 1.0
+
+
 def test_inverted_double_pendulum_quick(tmp_path):
     pytest.importorskip("mujoco")
     run_study("inverted_double_pendulum.py", "recipe", "--quick", "--out", tmp_path)
