@@ -65,11 +65,15 @@ def write(rows, path: Path) -> None:
     ok = df.dropna(subset=["mean_steps"]) if "mean_steps" in df else df.iloc[:0]
     if len(ok):
         tab = ok.pivot_table(index="case", columns="set", values="mean_steps", sort=False)
-        ax = tab.plot.barh(figsize=(8, 0.4 * len(tab) + 1.5))
+        tab = tab.rename(columns={"A": "seeds 1000–1019", "B": "seeds 2000–2019"}).iloc[::-1]
+        ax = tab.plot.barh(figsize=(11, 0.35 * len(tab) + 1.6), width=0.8)
         ax.set_xscale("log")
+        ax.set_xlim(1, 2000)
         ax.axvline(1000, color="k", lw=0.8, ls="--")
-        ax.set_xlabel("mean steps alive (1000 = the episode's end)")
-        ax.set_title("InvertedDoublePendulum-v5, generic preset")
+        ax.set_xlabel("mean steps alive from reset (1000: the episode's end, held)")
+        ax.set_ylabel("")
+        ax.set_title(f"InvertedDoublePendulum-v5 through the generic preset: {path.stem}")
+        ax.legend(loc="lower right")
         plt.tight_layout()
         plt.savefig(path.with_suffix(".png"), dpi=110)
         plt.close("all")
