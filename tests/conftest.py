@@ -5,6 +5,20 @@ import pytest
 import koopctl as kc
 
 
+def assert_one_step_matches_raw_mujoco(env, gym_id, x, u, atol=1e-12):
+    """One step of the preset ``env`` from its current state ``x = [qpos, qvel]`` equals a raw
+    gymnasium env ``gym_id`` set to the same qpos, qvel and stepped with the same input."""
+    import gymnasium as gym
+
+    y = env.step(u)[0]
+    ref = gym.make(gym_id)
+    ref.reset(seed=0)
+    nq = ref.unwrapped.model.nq
+    ref.unwrapped.set_state(np.asarray(x[:nq]), np.asarray(x[nq:]))
+    np.testing.assert_allclose(y, ref.step(np.asarray(u, dtype=float))[0], rtol=0, atol=atol)
+    ref.close()
+
+
 def linear_dataset(A, B, n_traj=6, T=40, seed=0, u0=None, x_shift=None):
     """Noise-free trajectories of x⁺ = A (x − s) + B (u − u0) + s with random inputs."""
     rng = np.random.default_rng(seed)

@@ -9,6 +9,7 @@ import koopctl as kc
 from koopctl import ShapeError
 from koopctl.envs import EnvPreset, make_env
 from koopctl.envs.generic import NEAR_GOAL_SPREAD, GenericPreset
+from conftest import assert_one_step_matches_raw_mujoco
 
 gym = pytest.importorskip("gymnasium")
 pytest.importorskip("mujoco")
@@ -57,12 +58,7 @@ def test_near_goal_when_the_observation_is_qpos_qvel():
     # the state set is the state observed, and the env is in it: one step matches a raw env set
     # to the same qpos, qvel
     x = env.reset(seed=7, start="near_goal")
-    y = env.step([0.5])[0]
-    ref = gym.make(IP_ALIAS)
-    ref.reset(seed=0)
-    ref.unwrapped.set_state(x[:2], x[2:])
-    np.testing.assert_allclose(y, ref.step(np.array([0.5]))[0], rtol=0, atol=1e-12)
-    ref.close()
+    assert_one_step_matches_raw_mujoco(env, IP_ALIAS, x, [0.5])
     env.reset(seed=0)
     target = np.array([0.05, -0.02, 0.3, -0.1])
     np.testing.assert_array_equal(env.set_env_state(env.make(), target), target)

@@ -12,6 +12,7 @@ pytest.importorskip("mujoco")
 import koopctl as kc  # noqa: E402
 from koopctl._validation import DependencyNotInstalled  # noqa: E402
 from koopctl.envs import ShortEpisodesWarning, collect, make_env  # noqa: E402
+from conftest import assert_one_step_matches_raw_mujoco
 
 IP = "InvertedPendulum-v5"
 
@@ -113,12 +114,7 @@ def test_near_goal_start_is_near_the_goal_and_really_set(ip):
     np.testing.assert_array_equal(ip.reset(seed=7, start="near_goal"), X[7])
     # the env is in that state: one step matches the raw env set to the same qpos, qvel
     x = ip.reset(seed=7, start="near_goal")
-    y = ip.step([0.5])[0]
-    ref = gym.make(IP)
-    ref.reset(seed=0)
-    ref.unwrapped.set_state(x[:2], x[2:])
-    np.testing.assert_allclose(y, ref.step(np.array([0.5]))[0], rtol=0, atol=1e-12)
-    ref.close()
+    assert_one_step_matches_raw_mujoco(ip, IP, x, [0.5])
 
 
 def test_pendulum_near_goal_start(pendulum):
