@@ -770,3 +770,18 @@ def test_the_no_success_warning_names_the_generic_route():
     plan = types.SimpleNamespace(env=types.SimpleNamespace(env_id="Toy-v0"))
     (note,) = _diagnose(plan, types.SimpleNamespace(rows=rows))
     assert "success='survived'" in note and "success='module:function'" in note
+
+
+def test_the_default_model_is_the_documented_unweighted_fit(env):
+    """learn's default model is ``KoopmanModel(Polynomial(2), form="bilinear")`` (its docstring),
+    fitted without goal weights: the last fit equals a direct unweighted fit on all the data, and
+    differs from the goal-weighted one (so a goal-weighted default would fail here)."""
+    res = _tiny(env, model=None)
+    assert res.last_model.goal_width is None and res.last_model.fit_info_["goal_width"] is None
+    assert res.last_model.form == "bilinear" and isinstance(res.last_model.dictionary_, kc.Polynomial)
+    assert res.last_model.dictionary_.degree == 2 and res.last_model.dictionary_.standardize is False
+    direct = kc.KoopmanModel(kc.Polynomial(2), form="bilinear").fit(res.data, goal=env.goal)
+    for a in ("A_", "B_", "H_", "C_", "u0_"):
+        np.testing.assert_array_equal(getattr(res.last_model, a), getattr(direct, a))
+    weighted = kc.KoopmanModel(kc.Polynomial(2), form="bilinear", goal_width=0.5).fit(res.data, goal=env.goal)
+    assert not np.allclose(res.last_model.B_, weighted.B_)

@@ -47,6 +47,15 @@ def default_validation(env, reset: int = 20, hanging: int = 10) -> dict[str, lis
 
 
 def _default_model():
+    """``KoopmanModel(Polynomial(2), form="bilinear")``, fitted unweighted (no ``goal_width``).
+
+    Not goal-weighted on purpose: the default LinearMPC swings the pendulum up by planning
+    through the model far from the goal, which a goal-weighted fit gives up. With
+    ``goal_width`` 0.5, 1 or 2 (in units of the data's spread) as the default, the Pendulum-v1
+    learner (seeds 7, 0-3) scored no better from reset and held fewer hanging starts, though
+    InvertedDoublePendulum-v5 needs such a fit (learngw findings of issue 17); a system that
+    needs it passes ``model=KoopmanModel(..., goal_width=...)``.
+    """
     from ..dictionaries import Polynomial
     from ..model import KoopmanModel
 
