@@ -639,11 +639,9 @@ _SHARED_DOC = {
 
 
 def _shared_doc(cls):
-    """Fill the ``%(name)s`` lines of a class docstring with :data:`_SHARED_DOC`'s paragraphs."""
-    doc = cls.__doc__
-    for name, text in _SHARED_DOC.items():
-        doc = doc.replace(f"    %({name})s\n", text)
-    cls.__doc__ = doc
+    """Fill the ``%(shared)s`` line of a class docstring with :data:`_SHARED_DOC`'s paragraphs,
+    in their order."""
+    cls.__doc__ = cls.__doc__.replace("    %(shared)s\n", "".join(_SHARED_DOC.values()))
     return cls
 
 
@@ -733,13 +731,7 @@ class LinearMPC(_PlanController):
         them with the system compiler and call the compiled libraries (cached on disk; see
         :mod:`koopctl.controllers.codegen`). Without a compiler, or for a plugin CasADi cannot
         generate, a warning says so and that part runs interpreted (``compiled_`` False).
-    %(offset_free)s
-    %(state_bounds)s
-    %(state_constraints)s
-    %(soft)s
-    %(backoff)s
-    %(reference)s
-    %(target)s
+    %(shared)s
     Attributes
     ----------
     targets_ : list of (ndarray, TargetSolution)
@@ -1132,13 +1124,7 @@ class NonlinearMPC(_PlanController):
         them with the system compiler and call the compiled libraries (cached on disk; see
         :mod:`koopctl.controllers.codegen`). Without a compiler, or for a plugin CasADi cannot
         generate, a warning says so and that part runs interpreted (``compiled_`` False).
-    %(offset_free)s
-    %(state_bounds)s
-    %(state_constraints)s
-    %(soft)s
-    %(backoff)s
-    %(reference)s
-    %(target)s
+    %(shared)s
     stage_cost : casadi.Function or callable, optional
         ℓ(x̂, u) -> scalar replacing the quadratic stage cost, written in CasADi operations on
         the predicted state x̂ (n, 1) and the input u (m, 1) (SX or MX in, no numpy), e.g. a
