@@ -42,15 +42,14 @@ import argparse
 import json
 import os
 import platform
-import re
 import time
-from collections import Counter
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 import koopctl as kc
+from koopctl.controllers.base import group_statuses
 from koopctl.io import package_versions
 
 IPOPT_WARM = {"ipopt": {"warm_start_init_point": "yes", "mu_init": 1e-4,
@@ -193,7 +192,7 @@ def main(argv=None):
                 break
         df = pd.DataFrame([r for r in rows if r["model"] == mname and r["solver"] == sname])
         warm = df[df.t > 0] if (df.t > 0).any() else df
-        fails = _status_counts(df.status[~df.success.astype(bool)])
+        fails = group_statuses(df.status[~df.success.astype(bool)])
         summary.append(dict(
             model=mname, solver=sname, horizon=a.horizon,
             median_cpu_ms=warm.cpu_ms.median(), p95_cpu_ms=warm.cpu_ms.quantile(0.95),
@@ -222,16 +221,6 @@ def main(argv=None):
                 versions=package_versions())
     (out / "run.json").write_text(json.dumps(meta, indent=2, default=str))
     return s
-
-
-def _status_counts(statuses):
-    """Counter of statuses, those that differ only in their numbers (an iteration, a step size)
-    counted together as the first one seen."""
-    first, counts = {}, Counter()
-    for st in statuses:
-        key = re.sub(r"\d[\d.]*(e[-+]?\d+)?", "#", str(st))
-        counts[first.setdefault(key, st)] += 1
-    return counts
 
 
 def _ipopt_cap(a):

@@ -293,3 +293,14 @@ def test_failure_warning_names_the_failed_statuses_not_the_last_one():
     assert ctrl.failure_statuses_ == {script[0]: 1, script[1]: 1, script[2]: 1}
     ctrl.reset()
     assert ctrl.failure_statuses_ == {}
+
+
+def test_group_statuses_counts_statuses_that_differ_only_in_numbers_together():
+    from koopctl.controllers.base import group_statuses
+
+    seq = ["step 2.0e-03 > tol", "QP failed", "step 7.5e-02 > tol", "step -1 > tol", 3, "QP failed"]
+    got = group_statuses(seq)
+    assert list(got.items()) == [("step 2.0e-03 > tol", 3), ("QP failed", 2), ("3", 1)]
+    # a mapping of counts groups the same way as the sequence it counts
+    assert group_statuses({"step 1 > tol": 2, "step 5e-3 > tol": 4, "QP failed": 1}) == \
+        {"step 1 > tol": 6, "QP failed": 1}

@@ -5,7 +5,7 @@ import re
 import time
 import warnings
 from collections import Counter
-from typing import Any, Optional
+from typing import Any, Iterable, Mapping, Optional, Union
 
 import numpy as np
 
@@ -13,7 +13,7 @@ from .._validation import (ShapeError, SolverFailureWarning, as_1d, as_square, c
                            check_fitted, check_psd)
 from ..model import KoopmanModel
 
-__all__ = ["Controller", "TimedController", "FAILURE_WARN_RATE", "FAILURE_WARN_MIN_CALLS"]
+__all__ = ["Controller", "TimedController", "FAILURE_WARN_RATE", "FAILURE_WARN_MIN_CALLS", "group_statuses"]
 
 _ON_FAILURE = ("fallback", "raise")
 
@@ -26,14 +26,31 @@ FAILURE_WARN_RATE = 0.05
 FAILURE_WARN_MIN_CALLS = 20
 
 
+def group_statuses(statuses: Union[Iterable[Any], Mapping[Any, int]]) -> Counter:
+    """Solver statuses counted, those that differ only in their numbers (an iteration, a step
+    size) counted together under the first one seen.
+
+    Parameters
+    ----------
+    statuses : iterable of status, or mapping status -> count
+
+    Returns
+    -------
+    collections.Counter
+        First-seen status (str) -> count, in first-seen order.
+    """
+    items = statuses.items() if isinstance(statuses, Mapping) else ((s, 1) for s in statuses)
+    first: dict[str, str] = {}
+    counts: Counter = Counter()
+    for status, k in items:
+        status = str(status)
+        counts[first.setdefault(re.sub(r"[-+]?\d[\d.]*(e[-+]?\d+)?", "#", status), status)] += k
+    return counts
+
+
 def _status_summary(counts: dict[str, int], top: int = 3) -> str:
-    """The most frequent statuses as ``'status' ×count``, statuses that differ only in their
-    numbers (an iteration, a step size) counted together under the first one seen."""
-    groups: dict[str, list] = {}
-    for status, k in counts.items():
-        key = re.sub(r"[-+]?\d[\d.]*(e[-+]?\d+)?", "#", status)
-        groups.setdefault(key, [status, 0])[1] += k
-    ranked = sorted(groups.values(), key=lambda sk: -sk[1])
+    """The most frequent statuses as ``'status' ×count`` (:func:`group_statuses`)."""
+    ranked = sorted(group_statuses(counts).items(), key=lambda sk: -sk[1])
     text = ", ".join(f"{s!r} ×{k}" for s, k in ranked[:top])
     if len(ranked) > top:
         text += f" and {len(ranked) - top} other statuses ({sum(k for _, k in ranked[top:])} calls)"
