@@ -35,8 +35,12 @@ def test_rti_closed_loop_is_the_sx_paths_bit_for_bit(monkeypatch, kw):
         np.testing.assert_array_equal(_loop(fast, env, seed, 25), _loop(slow, env, seed, 25))
 
 
-def test_other_modes_keep_the_sx_step():
+def test_converged_mode_keeps_the_sx_step():
+    """IPOPT differentiates the step itself: mode="converged" keeps the SX step (mode="sqp"
+    uses the MX path with the form's curvature: tests/test_sqp_curvature.py)."""
     env = kc.make_env("Pendulum-v1")
     model = kc.load("models/pendulum_dkrc_bilinear")
-    ctrl = kc.NonlinearMPC(model, 5, env.Q, env.R, env.bounds, mode="sqp")
+    ctrl = kc.NonlinearMPC(model, 5, env.Q, env.R, env.bounds, mode="converged")
     assert ctrl.ocp.linearisation is None and not ctrl.ocp.dynamics.is_a("MXFunction")
+    sqp = kc.NonlinearMPC(model, 5, env.Q, env.R, env.bounds, mode="sqp")
+    assert sqp.ocp.linearisation is not None and sqp.ocp.curvature is not None

@@ -531,23 +531,18 @@ def _lifted_dynamics(model, symbol: Any = ca.SX) -> ca.Function:
 
 
 def _lifted_linearisation(model) -> dict[str, ca.Function]:
-    """The real-time iteration's dynamics on MX and their linearisation: the form's step
-    z⁺ = Wᵀ g(z, v) (:meth:`~koopctl.forms.base.ModelForm.casadi_step`, W its stacked parameters),
-    so ∂z⁺/∂z = Wᵀ ∂g/∂z and ∂z⁺/∂v = Wᵀ ∂g/∂v with the regressors' sparse Jacobians: dense
-    products instead of the SX Jacobian's scalar instructions, the same sums in the same order
-    (the values bit for bit). ``{}`` for a form that defines its step otherwise."""
-    from ..forms.base import ModelForm
-
+    """The dynamics on MX, their linearisation and their curvature, for the real-time iteration
+    and the SQP: the form's step z⁺ = Wᵀ g(z, v) (:meth:`~koopctl.forms.base.ModelForm.casadi_step`,
+    W its stacked parameters), ∂z⁺/∂z = Wᵀ ∂g/∂z and ∂z⁺/∂v = Wᵀ ∂g/∂v with the regressors' sparse
+    Jacobians (dense products instead of the SX Jacobian's scalar instructions, the same sums in
+    the same order: the values bit for bit), and ∇² λᵀz⁺ = ∇² (Wλ)ᵀ g
+    (:meth:`~koopctl.forms.base.ModelForm.curvature_function`). ``{}`` for a form that defines
+    its step otherwise."""
     form = model.form_
-    if type(form).casadi_step is not ModelForm.casadi_step:
+    lin, curv = form.linearisation_function(), form.curvature_function()
+    if lin is None or curv is None:
         return {}
-    z, v = ca.MX.sym("z", form.n_lift), ca.MX.sym("v", form.n_input)
-    Wt = ca.DM(form.stack().T)
-    g = ca.vertcat(*form.regressor_blocks(z, v))
-    lin = ca.Function("dynamics_linearisation", [z, v],
-                      [ca.mtimes(Wt, g), ca.mtimes(Wt, ca.jacobian(g, z)),
-                       ca.mtimes(Wt, ca.jacobian(g, v))], ["z", "v"], ["z_next", "dz", "dv"])
-    return {"dynamics": _lifted_dynamics(model, ca.MX), "linearisation": lin}
+    return {"dynamics": _lifted_dynamics(model, ca.MX), "linearisation": lin, "curvature": curv}
 
 
 _SCHEDULES = ("plan", "frozen")
@@ -1296,9 +1291,12 @@ class NonlinearMPC(_PlanController):
                 term_kw = dict(terminal=self.P_)
             else:
                 term_kw = dict(terminal=terminal)
-            # the real-time iteration linearises and rolls out in MX dense products (the
-            # same values; the other modes keep the SX step their NLP and SQP derive from)
-            fast = _lifted_linearisation(self.model) if mode == "rti" and not self._rti_sqp else {}
+            # the real-time iteration and the SQP linearise and roll out in MX dense products
+            # (the same values), the SQP's exact Hessian from the form's curvature; "converged"
+            # keeps the SX step its NLP solver differentiates
+            fast = _lifted_linearisation(self.model) if mode in ("rti", "sqp") else {}
+            if hessian == "gauss-newton":
+                fast.pop("curvature", None)   # (no second derivatives needed)
             dyn = fast.pop("dynamics", None) or _lifted_dynamics(self.model)
             ocp = OptimalControlProblem(dyn, horizon, Qs, Rs,
                                         cost_output=h, bounds=v_bounds,

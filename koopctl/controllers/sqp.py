@@ -58,6 +58,12 @@ _ROUND_OFF = 1e-10
 HESSIANS = ("exact", "gauss-newton")
 
 
+def _embed(Hs: Any, m: int) -> Any:
+    """An (n, n) Hessian in the states as the (n + m, n + m) one in (s, w), zeros kept structural."""
+    n = Hs.size1()
+    return ca.blockcat([[Hs, type(Hs)(n, m)], [type(Hs)(m, n), type(Hs)(m, m)]])
+
+
 class SequentialQP(_InputBox):
     """Condensed SQP with the exact Hessian, iterated to convergence from a warm start.
 
@@ -155,7 +161,7 @@ class SequentialQP(_InputBox):
         pieces = ocp.linearisations()
         s, w, f, h, hT = (pieces[k] for k in ("s", "w", "f", "h", "hT"))
         lin, linT = pieces["functions"]
-        condense = ocp.condense_function(p, pT)
+        condense = ocp.condense_function(p, pT, gamma="blocks")
         s0m = ca.MX.sym("s0", n)
         Wm = ca.MX.sym("W", m, L)
         roll = lin.mapaccum("rollout_linearisation", L, [0], [0])
@@ -167,8 +173,12 @@ class SequentialQP(_InputBox):
         if refs:  # the cost on h − ȳ, w − w̄ and h_T − ȳ_T: shifted outputs and inputs
             Hm, Wc, hTm = Hm - refs[0], Wm - refs[1], hTm - refs[2]
         if ocp.stage_cost is not None:  # the terminal cost here, the stage cost ℓ below
-            condense = ocp.condense_function(p, pT, (np.zeros((p, p)), np.zeros((m, m))))
-        H, g, Gam, _, J0 = condense(s0m, Sm, Wc, Fm, Am, Bm, Hm, Jm, hTm, JTm)
+            condense = ocp.condense_function(p, pT, (np.zeros((p, p)), np.zeros((m, m))),
+                                             gamma="blocks")
+        H, g, Gblk, _, J0 = condense(s0m, Sm, Wc, Fm, Am, Bm, Hm, Jm, hTm, JTm)
+        # Γ_k = ∂s_k/∂(w_0 .. w_{k−1}) (n, k·m), k = 0 .. L: the non-zero blocks of Γ
+        Gam = [ca.MX(n, 0)] + [Gblk[:, m * k * (k - 1) // 2: m * k * (k + 1) // 2]
+                               for k in range(1, L + 1)]
         con = ocp.constraints
         nu = None if con is None else ca.MX.sym("nu", con.n_rows * L)
         nu_k = None if nu is None else ca.reshape(nu, con.n_rows, L)
@@ -180,8 +190,9 @@ class SequentialQP(_InputBox):
             H = H + self._second_order(s, w, f, h, hT, Sm, Wm, Am, Hm, Jm, hTm, JTm, Gam, nu_k)
         names = REFERENCE_NAMES[:len(refs)]
         if con is not None:  # the merit, and Γ for the state rows of the step QP
+            Gmat = ca.vertcat(*[ca.horzcat(G, ca.MX(n, (L - k) * m)) for k, G in enumerate(Gam)])
             return ca.Function("sqp_data", [s0m, Wm] + refs + [nu],
-                               [Sm, H, g, J0 + con.penalty(Sm), ca.densify(Gam)], ["s0", "W"] + names + ["nu"],
+                               [Sm, H, g, J0 + con.penalty(Sm), ca.densify(Gmat)], ["s0", "W"] + names + ["nu"],
                                ["S", "H", "g", "cost", "Gamma"])
         return ca.Function("sqp_data", [s0m, Wm] + refs, [Sm, H, g, J0], ["s0", "W"] + names,
                            ["S", "H", "g", "cost"])
@@ -206,7 +217,10 @@ class SequentialQP(_InputBox):
         X = type(s)
         lam, mu = X.sym("lam", n), X.sym("mu", p)
         sw = ca.vertcat(s, w)
-        Hst = ca.hessian(ca.dot(lam, f) + ca.dot(mu, h), sw)[0]
+        if ocp.curvature is None:
+            Hst = ca.hessian(ca.dot(lam, f) + ca.dot(mu, h), sw)[0]
+        else:  # the dynamics' curvature given (its structural zeros kept), the outputs' here
+            Hst = ocp.curvature(s, w, lam) + _embed(ca.hessian(ca.dot(mu, h), s)[0], m)
         Hss, Hsw, Hww = Hst[:n, :n], Hst[:n, n:], Hst[n:, n:]
         muT = X.sym("muT", pT)
         HT = ca.hessian(ca.dot(muT, hT), s)[0]
@@ -231,23 +245,37 @@ class SequentialQP(_InputBox):
         Mss_k = ca.horzsplit(next(blocks), n) if use_ss else None
         Msw_k = ca.horzsplit(next(blocks), m) if use_sw else None
         Mww_k = ca.horzsplit(next(blocks), m) if use_ww else None
-        G_k = [Gam[k * n:(k + 1) * n, :] for k in range(L + 1)]  # Γ_k = ∂s_k/∂W, n × Lm
-        out = ca.MX.zeros(Lm, Lm)
-        cols = []
-        for k in range(L):
-            # cross terms Γ_kᵀ M_sw,k e_kᵀ (+ transpose); Γ_0 = 0
-            cols.append(ca.mtimes(G_k[k].T, Msw_k[k]) if (use_sw and k > 0) else ca.MX.zeros(Lm, m))
-            if use_ss and k > 0:
-                out = out + ca.mtimes(G_k[k].T, ca.mtimes(Mss_k[k], G_k[k]))
-        if use_sw:
-            C = ca.horzcat(*cols)
-            out = out + C + C.T
-        if use_ww:
-            out = out + ca.diagcat(*Mww_k)
+        MT = None
         if use_T:
             HTf = ca.Function("terminal_hessian", [s, muT], [ca.densify(HT)])
             MT = HTf(Sm[:, L], 2 * ca.mtimes(P, hTm))
-            out = out + ca.mtimes(G_k[L].T, ca.mtimes(MT, G_k[L]))
+        return self._assemble(Gam, Mss_k, Msw_k, Mww_k, MT)
+
+    def _assemble(self, Gam, Mss_k, Msw_k, Mww_k, MT) -> ca.MX:
+        """½(X + Xᵀ), X = Σ_k D_kᵀ [M_ss,k M_sw,k; · M_ww,k] D_k + Γ_Lᵀ M_T Γ_L (Lm × Lm).
+
+        ``Gam`` [Γ_0, ..., Γ_L], Γ_k (n, k·m) the non-zero block of ∂s_k/∂W; the M lists the
+        stage blocks (None: structurally zero, skipped). The cross terms Γ_kᵀ M_sw,k fill
+        column block k above the diagonal block: built as the rows M_sw,kᵀ Γ_k (m, k·m), so
+        that no Γ_k is transposed.
+        """
+        m, L = self.ocp.n_input, self.ocp.horizon
+        Lm = L * m
+        out = ca.MX.zeros(Lm, Lm)
+        if Mss_k is not None:
+            for k in range(1, L):
+                Gk = Gam[k]
+                blk = ca.mtimes(Gk.T, ca.mtimes(Mss_k[k], Gk))
+                out = out + ca.diagcat(blk, ca.MX((L - k) * m, (L - k) * m))
+        if Msw_k is not None:
+            rows = [ca.MX(m, Lm)] + [ca.horzcat(ca.mtimes(Msw_k[k].T, Gam[k]), ca.MX(m, (L - k) * m))
+                                     for k in range(1, L)]
+            R = ca.vertcat(*rows)          # Rᵀ: the columns Γ_kᵀ M_sw,k
+            out = out + R.T + R
+        if Mww_k is not None:
+            out = out + ca.diagcat(*Mww_k)
+        if MT is not None:
+            out = out + ca.mtimes(Gam[L].T, ca.mtimes(MT, Gam[L]))
         return 0.5 * (out + out.T)
 
     def _adjoint(self, A_k, JTm, P, hTm, nu, stage_term) -> list:
@@ -292,7 +320,6 @@ class SequentialQP(_InputBox):
                            [lv, ca.gradient(lv, ys), ca.gradient(lv, ws)]).map(L)
         Lv, Gy, Gw = grad(Hm, Wm)
         A_k, B_k, J_k = ca.horzsplit(Am, n), ca.horzsplit(Bm, m), ca.horzsplit(Jm, n)
-        G_k = [Gam[k * n:(k + 1) * n, :] for k in range(L + 1)]
         P = ca.DM(ocp.P)
         # the stage part of the adjoint (λ^s_L = 0) for the gradient; the full one for the Hessian
         lam_s = [None] * (L + 1)
@@ -305,7 +332,10 @@ class SequentialQP(_InputBox):
             lam = self._adjoint(A_k, JTm, P, hTm, nu, lambda k: ca.mtimes(J_k[k].T, Gy[:, k]))
             lm = X.sym("lam", n)
             sw = ca.vertcat(s, w)
-            Hst = ca.hessian(ell(h, w) + ca.dot(lm, f), sw)[0]
+            if ocp.curvature is None:
+                Hst = ca.hessian(ell(h, w) + ca.dot(lm, f), sw)[0]
+            else:  # as in _second_order
+                Hst = ca.hessian(ell(h, w), sw)[0] + ocp.curvature(s, w, lm)
             stage = ca.Function("stage_hessian", [s, w, lm],
                                 [ca.densify(Hst[:n, :n]), ca.densify(Hst[:n, n:]),
                                  ca.densify(Hst[n:, n:])]).map(L)
@@ -320,22 +350,14 @@ class SequentialQP(_InputBox):
                                  ca.densify(ca.mtimes(Jy.T, Hyw_)), ca.densify(Hww)]).map(L)
             Mss, Msw, Mww = stage(Hm, Wm, Jm)
         Mss_k, Msw_k, Mww_k = ca.horzsplit(Mss, n), ca.horzsplit(Msw, m), ca.horzsplit(Mww, m)
-        out = ca.MX.zeros(Lm, Lm)
-        cols = []
-        for k in range(L):
-            cols.append(ca.mtimes(G_k[k].T, Msw_k[k]) if k > 0 else ca.MX.zeros(Lm, m))
-            if k > 0:
-                out = out + ca.mtimes(G_k[k].T, ca.mtimes(Mss_k[k], G_k[k]))
-        C = ca.horzcat(*cols)
-        out = out + C + C.T + ca.diagcat(*Mww_k)
+        MT = None
         if exact:
             muT = X.sym("muT", hT.numel())
             HT = ca.hessian(ca.dot(muT, hT), s)[0]
             if HT.nnz() > 0:
                 HTf = ca.Function("terminal_hessian", [s, muT], [ca.densify(HT)])
                 MT = HTf(Sm[:, L], 2 * ca.mtimes(P, hTm))
-                out = out + ca.mtimes(G_k[L].T, ca.mtimes(MT, G_k[L]))
-        return 0.5 * (out + out.T), g, J
+        return self._assemble(Gam, Mss_k, Msw_k, Mww_k, MT), g, J
 
     # ------------------------------------------------------------------ solve
     @staticmethod

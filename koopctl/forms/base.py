@@ -172,6 +172,60 @@ class ModelForm:
                 ["z", "v"], ["z_next", "dz", "dv"])
         return self._functions["jac"]
 
+    def _default_step(self) -> bool:
+        """Whether the step is the base class's Wᵀ g(z, v) (a subclass may write its own)."""
+        return type(self).casadi_step is ModelForm.casadi_step
+
+    def linearisation_function(self) -> Optional[ca.Function]:
+        """``lin(z, v) -> (z_next, ∂z⁺/∂z (N, N), ∂z⁺/∂v (N, m))`` on MX, built once.
+
+        The step z⁺ = Wᵀ g(z, v) and its Jacobians Wᵀ ∂g/∂z, Wᵀ ∂g/∂v as dense products of the
+        constant Wᵀ with the regressors' sparse Jacobians: the same sums in the same order as
+        CasADi's SX Jacobian of the step (the values bit for bit), in a fraction of the scalar
+        instructions (see ``studies/nmpc_horizon_speed.py``). None for a form that writes its own
+        :meth:`casadi_step` (differentiate :meth:`function` instead).
+        """
+        if not self._default_step():
+            return None
+        if "lin/MX" not in self._functions:
+            z, v = ca.MX.sym("z", self.n_lift), ca.MX.sym("v", self.n_input)
+            Wt = ca.DM(self.stack().T)
+            g = ca.vertcat(*self.regressor_blocks(z, v))
+            self._functions["lin/MX"] = ca.Function(
+                "dynamics_linearisation", [z, v],
+                [ca.mtimes(Wt, g), ca.mtimes(Wt, ca.jacobian(g, z)), ca.mtimes(Wt, ca.jacobian(g, v))],
+                ["z", "v"], ["z_next", "dz", "dv"])
+        return self._functions["lin/MX"]
+
+    def curvature_function(self) -> Optional[ca.Function]:
+        """``curv(z, v, lam) -> ∇²_{(z,v)} λᵀz⁺ ((N + m), (N + m))`` on MX, built once.
+
+        The second derivative of λᵀ Wᵀ g(z, v) = (Wλ)ᵀ g(z, v): one dense product Wλ and the
+        regressors' own second derivatives, whose structural zeros the output keeps (a linear
+        form has no non-zero, a bilinear one only the z–v cross block, ∂²/∂z∂vᵢ = Hᵢᵀλ; the
+        values are those of ``casadi.hessian`` of λᵀ :meth:`function` bit for bit). This is what
+        a Newton method on the lifted dynamics needs (the exact Hessian of
+        :class:`~koopctl.controllers.sqp.SequentialQP`) without CasADi's generic second
+        derivative of the step, whose dense product hides that structure. None for a form that
+        writes its own :meth:`casadi_step`.
+        """
+        if not self._default_step():
+            return None
+        if "curv/MX" not in self._functions:
+            N, m = self.n_lift, self.n_input
+            zs, vs = ca.SX.sym("z", N), ca.SX.sym("v", m)
+            mus = ca.SX.sym("mu", self.n_regressors)
+            g = ca.vertcat(*self.regressor_blocks(zs, vs))
+            hg = ca.Function("regressor_curvature", [zs, vs, mus],
+                             [ca.hessian(ca.dot(mus, g), ca.vertcat(zs, vs))[0]])
+            z, v, lam = ca.MX.sym("z", N), ca.MX.sym("v", m), ca.MX.sym("lam", N)
+            # Wλ summed from the last multiplier to the first: the order of CasADi's reverse
+            # mode on the SX step, so the values are casadi.hessian's of it bit for bit
+            mu = ca.mtimes(ca.DM(self.stack()[:, ::-1].copy()), lam[::-1])
+            self._functions["curv/MX"] = ca.Function("dynamics_curvature", [z, v, lam],
+                                                     [hg(z, v, mu)], ["z", "v", "lam"], ["hess"])
+        return self._functions["curv/MX"]
+
     # ------------------------------------------------------------------ numpy, derived
     def step(self, Z: np.ndarray, V: np.ndarray) -> np.ndarray:
         """Rows z⁺ (k, N) for rows Z (k, N), V (k, m), evaluated through :meth:`function`."""

@@ -83,6 +83,16 @@ class OptimalControlProblem:
         same expression evaluates (see ``studies/nmpc_horizon_speed.py``). It is checked
         against ``dynamics`` and its Jacobian at the equilibrium and at one more point.
         Default: the Jacobians of ``dynamics``.
+    curvature : casadi.Function, optional
+        ``(s, w, λ) -> ∇²_{(s,w)} λᵀf(s, w)`` ((n + m), (n + m)), λ (n, 1): the second
+        derivative of the dynamics along a multiplier, for the exact Hessian of
+        :meth:`sequential_qp` instead of ``casadi.hessian`` of λᵀ ``dynamics``. Its structural
+        zeros are skipped (a bilinear step's curvature is only its state–input cross block),
+        so it should keep them; for f = Wᵀ g(s, w) it is the Hessian of (Wλ)ᵀ g, one dense
+        product and the regressors' second derivatives
+        (:meth:`~koopctl.forms.ModelForm.curvature_function`). It is checked against the
+        Hessian of λᵀ ``dynamics`` at the same two points as ``linearisation``. Default: that
+        Hessian.
     stage_cost : casadi.Function, optional
         ℓ(y, w) -> scalar on the cost output y = h(s) (p, 1) and w (m, 1), replacing the
         quadratic stage terms (Q, R then still define the DARE terminal weight). The problem is
@@ -136,6 +146,7 @@ class OptimalControlProblem:
         reference: bool = False,
         stage_cost: Optional[ca.Function] = None,
         linearisation: Optional[ca.Function] = None,
+        curvature: Optional[ca.Function] = None,
         **renamed: Any,
     ) -> None:
         where = "OptimalControlProblem"
@@ -170,6 +181,7 @@ class OptimalControlProblem:
             raise TypeError(f"dynamics must evaluate on SX symbols: {exc}") from None
         self._s, self._w = s, w
         self.linearisation = self._check_linearisation(linearisation)
+        self.curvature = self._check_curvature(curvature)
         self.cost_output = self._output(cost_output, "cost_output")
         p = self.cost_output.size1_out(0)
         self.Q = check_psd(as_square(Q, "Q", p), "Q")
@@ -254,8 +266,7 @@ class OptimalControlProblem:
                              f"∂f/∂w) of shapes {want_out}; found {got_in} -> {got_out}")
         s, w, f = self._s, self._w, self._f_expr
         ref = ca.Function("dynamics_jacobian", [s, w], [f, ca.jacobian(f, s), ca.jacobian(f, w)])
-        eq = self.equilibrium
-        for s0, w0 in ((eq, np.zeros(m)), (eq + 0.25, np.full(m, 0.5))):
+        for s0, w0 in self._check_points():
             for name, a, b in zip(("f", "∂f/∂s", "∂f/∂w"), fun(s0, w0), ref(s0, w0)):
                 a, b = np.array(a), np.array(b)
                 gap = np.where(np.isnan(a) & np.isnan(b), 0.0, np.abs(a - b))
@@ -264,6 +275,40 @@ class OptimalControlProblem:
                     raise ValueError(f"linearisation: its {name} differs from the dynamics' by {err:.3g} "
                                      f"at s = {np.round(s0, 3).tolist()}, w = {w0.tolist()}; give the "
                                      "Jacobians of the same dynamics (or leave linearisation=None)")
+        return fun
+
+    def _check_points(self) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+        """The two points (s, w) a given linearisation or curvature is checked at."""
+        eq, m = self.equilibrium, self.n_input
+        return ((eq, np.zeros(m)), (eq + 0.25, np.full(m, 0.5)))
+
+    def _check_curvature(self, fun: Optional[ca.Function]) -> Optional[ca.Function]:
+        """``curvature`` checked: its shapes, and its values against the Hessian of λᵀf at the
+        points of :meth:`_check_linearisation`, with λ = (1, −½, ⅓, ...)."""
+        if fun is None:
+            return None
+        n, m = self.n_state, self.n_input
+        if not isinstance(fun, ca.Function):
+            raise TypeError(f"curvature must be a casadi.Function (s, w, λ) -> ∇²_(s,w) λᵀf, got "
+                            f"{type(fun).__name__}")
+        want_in, want_out = [(n, 1), (m, 1), (n, 1)], [(n + m, n + m)]
+        got_in = [fun.size_in(i) for i in range(fun.n_in())]
+        got_out = [fun.size_out(i) for i in range(fun.n_out())]
+        if got_in != want_in or got_out != want_out:
+            raise ShapeError(f"curvature must map (s {want_in[0]}, w {want_in[1]}, λ {want_in[2]}) -> "
+                             f"the Hessian {want_out[0]}; found {got_in} -> {got_out}")
+        s, w, f = self._s, self._w, self._f_expr
+        lam = ca.SX.sym("lam", n)
+        ref = ca.Function("dynamics_hessian", [s, w, lam],
+                          [ca.hessian(ca.dot(lam, f), ca.vertcat(s, w))[0]])
+        lam0 = np.array([(-1.0) ** i / (i + 1) for i in range(n)])
+        for s0, w0 in self._check_points():
+            a, b = np.array(fun(s0, w0, lam0)), np.array(ref(s0, w0, lam0))
+            err = float(np.max(np.abs(a - b), initial=0.0))
+            if not err <= 1e-9 * (1.0 + float(np.max(np.abs(b), initial=0.0))):
+                raise ValueError(f"curvature differs from the Hessian of λᵀ dynamics by {err:.3g} at "
+                                 f"s = {np.round(s0, 3).tolist()}, w = {w0.tolist()}; give the second "
+                                 "derivative of the same dynamics (or leave curvature=None)")
         return fun
 
     @staticmethod
@@ -435,7 +480,8 @@ class OptimalControlProblem:
     def symbol_type(self):
         """``casadi.MX`` when any of the user's Functions is an MX Function (kept whole: fast
         matrix operations), else ``casadi.SX``: the symbols the transcriptions build in."""
-        funs = (self.dynamics, self.cost_output, self.terminal_output, self.linearisation)
+        funs = (self.dynamics, self.cost_output, self.terminal_output, self.linearisation,
+                self.curvature)
         return ca.MX if any(f is not None and f.is_a("MXFunction") for f in funs) else ca.SX
 
     def linearisations(self) -> dict[str, Any]:
