@@ -12,9 +12,48 @@ from .ocp.qp import _Buffered, use_calls
 from .ocp.riccati import solve_dare
 from .protocol import SamplePart, StepPort, StepSpec
 
-__all__ = ["LQR"]
+__all__ = ["LQR", "lifted_gain_misses_state"]
 
 _GAINS = ("auto", "lifted", "state")
+
+
+def _n_unstable(M: np.ndarray) -> int:
+    return int(np.sum(np.abs(np.linalg.eigvals(M)) > 1.0))
+
+
+def lifted_gain_misses_state(A: np.ndarray, B: np.ndarray, C: np.ndarray, J: np.ndarray,
+                             K: np.ndarray) -> Optional[tuple[float, int, int]]:
+    """Whether a lifted gain is spent on lifted modes that the state does not have.
+
+    The test of :class:`LQR`'s ``gain="auto"`` (see *Which gain* there), shared with the MPCs'
+    default terminal weight: the lifted feedback v = −K z leaves the model's state closed loop
+    at the goal, A_x − B_x K J_Ψ with A_x = C A J_Ψ and B_x = C B, unstable, while the lifted
+    A has more eigenvalues outside the unit circle than A_x.
+
+    Parameters
+    ----------
+    A : ndarray, (N, N)
+    B : ndarray, (N, m)
+        The lifted step's Jacobians at the goal.
+    C : ndarray, (n, N)
+        The read-out.
+    J : ndarray, (N, n)
+        The lift's Jacobian J_Ψ at the goal.
+    K : ndarray, (m, N)
+        The lifted gain.
+
+    Returns
+    -------
+    tuple (float, int, int) or None
+        None when the gain passes; otherwise (the state closed loop's spectral radius, the
+        number of unstable eigenvalues of A, that of A_x).
+    """
+    Ax, Bx = C @ A @ J, C @ B
+    rho_state = float(np.max(np.abs(np.linalg.eigvals(Ax - Bx @ K @ J))))
+    n_lift, n_state = _n_unstable(A), _n_unstable(Ax)
+    if rho_state >= 1.0 and n_lift > n_state:
+        return rho_state, n_lift, n_state
+    return None
 
 
 class LQR(Controller):
@@ -52,7 +91,9 @@ class LQR(Controller):
     leaves, and A_x is arbitrary along it: there the state gain and the state spectral radius
     describe that direction too, and the lifted gain is usually the better one; and a lifted
     gain that holds the state despite a marginal extra lifted mode (``|λ| ≈ 1``) is kept
-    (``studies/lift_scaling.py`` measures both gains).
+    (``studies/lift_scaling.py`` measures both gains). The MPCs' default terminal weight
+    applies the same test (:func:`lifted_gain_misses_state`) and takes the stage weight where
+    this LQR takes its state gain.
 
     With ``bounds`` the input is **saturated**: the unconstrained LQR input is clipped into
     the box. That is LQR's usual saturation, not a constrained solve; for an input that is
@@ -131,9 +172,7 @@ class LQR(Controller):
                     raise
                 error = exc
         if gain == "auto" and dare is not None and Ql is None:
-            n_unstable = lambda M: int(np.sum(np.abs(np.linalg.eigvals(M)) > 1.0))  # noqa: E731
-            rho_state = np.max(np.abs(np.linalg.eigvals(Ax - Bx @ dare.K @ J)))
-            if rho_state >= 1.0 and n_unstable(A) > n_unstable(Ax):
+            if lifted_gain_misses_state(A, B, C, J, dare.K) is not None:
                 dare = None
         if dare is None:
             CL = np.linalg.pinv(C @ J) @ C  # C_L J_Ψ = I (C J invertible): the state deviation from z

@@ -3,15 +3,18 @@ from __future__ import annotations
 
 from typing import Any, Optional, Union
 
+import warnings
+
 import casadi as ca
 import numpy as np
 
-from .._validation import ShapeError, SolverError, check_positive_int, deprecated_alias
+from .._validation import (ShapeError, SolverError, TerminalWeightWarning, check_positive_int,
+                           deprecated_alias)
 from .base import (Controller, check_model, check_on_failure, input_bounds, model_functions,
                    state_weights)
 from .estimation import DisturbanceEstimator
-from .lqr import LQR
-from .ocp import OCPSolution, OptimalControlProblem, terminal_dare
+from .lqr import LQR, lifted_gain_misses_state
+from .ocp import OCPSolution, OptimalControlProblem, solve_dare, terminal_dare
 from .ocp.solution import REFERENCE_NAMES
 from .ocp.qp import _Buffered, use_calls
 from .protocol import SamplePart, StepPort, StepSpec
@@ -29,6 +32,38 @@ def _check_terminal(terminal: Any) -> Any:
     if isinstance(terminal, str) and terminal not in _TERMINALS:
         raise ValueError(f"terminal must be one of {_TERMINALS} or a matrix, got {terminal!r}")
     return terminal
+
+
+def _dare_misses_state(model: Any, dare: Any, owner: str) -> bool:
+    """Whether the default terminal weight (``terminal="dare"``) of an MPC on ``model`` gives
+    up the lifted DARE solution ``dare`` for the stage weight; warns
+    (:class:`~koopctl.TerminalWeightWarning`) when it does.
+
+    It does when the DARE's gain fails :class:`LQR`'s test
+    (:func:`~koopctl.controllers.lqr.lifted_gain_misses_state`): it leaves the model's state
+    closed loop unstable while the lifted A has unstable modes that the state linearisation
+    does not have. Such a P is dominated by those modes (fitted modes the input reaches only
+    weakly; its largest eigenvalue is then orders of magnitude above the stage weight's), so
+    the plan is spent on steering them and the condensed QP inherits their scale; LQR takes
+    its state gain there, and the MPCs the stage weight, as when the DARE has no stabilising
+    solution at all (``studies/new_system.py`` measures both on InvertedPendulum-v5, EDMD-RBF
+    bilinear: ``docs/figures/new_system/``).
+    """
+    A, B = model.equilibrium_linearisation()
+    miss = lifted_gain_misses_state(A, B, model.C_, model.lift_jacobian(), dare.K)
+    if miss is None:
+        return False
+    rho, n_lift, n_state = miss
+    warnings.warn(
+        f"{owner}: the DARE's gain leaves the model's state closed loop at the goal unstable "
+        f"(spectral radius {rho:.3g} of A_x − B_x K J_Ψ) and A has {n_lift} eigenvalues with "
+        f"|λ| > 1 where the state linearisation A_x has {n_state}: its weight (largest "
+        f"eigenvalue {np.linalg.eigvalsh(0.5 * (dare.P + dare.P.T)).max():.3g}) is spent on "
+        "lifted modes the state does not have. The terminal weight falls back to the stage "
+        "weight (terminal='stage'); pass terminal='stage' to choose it without this warning, "
+        "a matrix for another, or refit the model so that these modes are stable",
+        TerminalWeightWarning, stacklevel=3)
+    return True
 
 
 def _ref_kw(ref: Optional[StageReference]) -> dict[str, Any]:
@@ -708,7 +743,11 @@ class LinearMPC(_PlanController):
         matrix in the lift. When the DARE has no stabilising solution (unstable lifted modes
         the input cannot reach), the default falls back to ``"stage"`` with a
         :class:`~koopctl.TerminalWeightWarning` (see
-        :func:`~koopctl.controllers.terminal_dare`).
+        :func:`~koopctl.controllers.terminal_dare`); so it does when the DARE's gain leaves
+        the model's state closed loop unstable while the lifted A has unstable modes the state
+        linearisation does not have (:class:`LQR`'s test for its state gain, see
+        :func:`~koopctl.controllers.lqr.lifted_gain_misses_state`): such a P is dominated by
+        those modes.
     Q_lift : array_like, (N, N), optional
         A weight given directly in the lift instead of Q.
     on_failure : {"fallback", "raise"}
@@ -794,6 +833,14 @@ class LinearMPC(_PlanController):
         self.initial_iterations = check_positive_int(initial_iterations, "initial_iterations")
         _, _, Qlift, Rs = _koopman_weights(self.model, Q, R, Q_lift)
         terminal = _check_terminal(terminal)
+        if isinstance(terminal, str) and terminal == "dare":
+            try:  # no stabilising solution: the problem falls back and warns, as before
+                dare = solve_dare(*self.model.equilibrium_linearisation(), Qlift, Rs)
+            except SolverError:
+                dare = None
+            if dare is not None and _dare_misses_state(self.model, dare,
+                                                       "LinearMPC(terminal='dare')"):
+                terminal = "stage"  # warned; an accepted DARE is solved again by the problem
         m, N = self.model.n_input_, self.model.n_lift_
         self.n_state, self.n_input = self.model.n_state_, m
         self.bounds_ = input_bounds(bounds, m)
@@ -1072,7 +1119,9 @@ class NonlinearMPC(_PlanController):
         ``|λ| > 1`` gives P huge eigenvalues that then dominate the objective (the shipped
         linear DKRC pendulum model does better with ``"stage"``), while the DKRC lander lands
         with ``"dare"`` and not with ``"stage"`` (``studies/lunar_lander.py``). When
-        the DARE has no stabilising solution the default falls back to ``"stage"`` with a
+        the DARE has no stabilising solution, or its gain fails :class:`LQR`'s test (the
+        model's state closed loop unstable under it while the lifted A has unstable modes the
+        state linearisation does not have), the default falls back to ``"stage"`` with a
         :class:`~koopctl.TerminalWeightWarning`.
     sqp_iterations : int, optional
         SQP steps per sample in ``"rti"`` mode (default 1: the real-time iteration); the most
@@ -1147,7 +1196,8 @@ class NonlinearMPC(_PlanController):
     transcription : RealTimeIteration, SequentialQP, SingleShooting or MultipleShooting
     P_ : ndarray, (N, N) or None
         The lifted DARE solution (``terminal="dare"``; None when it had no stabilising
-        solution and the stage weight was used instead, with a
+        solution, or one whose gain fails the test above, and the stage weight was used
+        instead, with a
         :class:`~koopctl.TerminalWeightWarning`).
     bounds_ : tuple of ndarray
     plan_ : tuple of ndarray or None
@@ -1267,7 +1317,10 @@ class NonlinearMPC(_PlanController):
             h = ca.Function("state_error", [xs], [xs - ca.DM(goal)], ["x"], ["e"])
             if isinstance(terminal, str) and terminal == "dare":
                 dare = terminal_dare(A, B, Qlift, Rs, "NonlinearMPC(terminal='dare')")
-                terminal = "stage" if dare is None else terminal  # no DARE solution: warned
+                if dare is not None and _dare_misses_state(self.model, dare,
+                                                           "NonlinearMPC(terminal='dare')"):
+                    dare = None
+                terminal = "stage" if dare is None else terminal  # none, or one for the extra modes: warned
             if isinstance(terminal, str) and terminal == "dare":
                 self.P_ = dare.P
                 term_kw = dict(terminal=self.P_, terminal_output=fns["lift"])
@@ -1285,7 +1338,10 @@ class NonlinearMPC(_PlanController):
             dare = None
             if isinstance(terminal, str) and terminal == "dare":
                 dare = terminal_dare(A, B, Qlift, Rs, "NonlinearMPC(terminal='dare')")
-                terminal = "stage" if dare is None else terminal  # no DARE solution: warned
+                if dare is not None and _dare_misses_state(self.model, dare,
+                                                           "NonlinearMPC(terminal='dare')"):
+                    dare = None
+                terminal = "stage" if dare is None else terminal  # none, or one for the extra modes: warned
             if dare is not None:
                 self.P_ = dare.P
                 term_kw = dict(terminal=self.P_)
