@@ -73,6 +73,7 @@ def _pair(monkeypatch, model, env, **kw):
         mp.setattr(mpc, "_lifted_linearisation", lambda model: {})
         slow = kc.NonlinearMPC(model, 8, env.Q, env.R, env.bounds, mode="sqp", terminal="stage", **kw)
     assert fast.ocp.curvature is not None and slow.ocp.curvature is None
+    assert fast.ocp.trajectory_linearisation is not None
     assert not slow.ocp.dynamics.is_a("MXFunction")
     return fast, slow
 
@@ -117,3 +118,38 @@ def test_closed_loop_is_the_sx_paths_bit_for_bit(monkeypatch, env):
         its.append(fast.last_iterations)
         x = env.step(np.clip(u1, *env.bounds))[0]
     assert max(its) > 3
+
+
+@pytest.mark.parametrize("m", [1, 2])
+def test_bilinear_trajectory_linearisation_is_the_stage_jacobians(m):
+    """A_k = A + Σ v_i H_i and B_k = B + [H_i z_k] for all stages at once: the stage Jacobians
+    Wᵀ∂g mapped over the trajectory, bit for bit, and the closed forms to round-off."""
+    rng = np.random.default_rng(8 + m)
+    N, L = 6, 5
+    P = {"A": rng.standard_normal((N, N)), "B": rng.standard_normal((N, m)),
+         "H": rng.standard_normal((m, N, N))}
+    f = kc.forms.BilinearForm(N, m).set_params(P)
+    Z, V = rng.standard_normal((N, L)), rng.standard_normal((m, L))
+    A, B = (np.array(x) for x in f.trajectory_linearisation_function(L)(Z, V))
+    _, A2, B2 = f.linearisation_function().map(L)(Z, V)
+    np.testing.assert_array_equal(A, np.array(A2))
+    np.testing.assert_array_equal(B, np.array(B2))
+    for k in range(L):
+        Ak = P["A"] + sum(V[i, k] * P["H"][i] for i in range(m))
+        Bk = P["B"] + np.stack([P["H"][i] @ Z[:, k] for i in range(m)], axis=1)
+        np.testing.assert_allclose(A[:, k * N:(k + 1) * N], Ak, rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(B[:, k * m:(k + 1) * m], Bk, rtol=1e-13, atol=1e-13)
+    # the problem checks a given one against the dynamics
+    kw = dict(bounds=(-np.ones(m), np.ones(m)), terminal="stage")
+    good = f.trajectory_linearisation_function(L)
+    ocp = kc.OptimalControlProblem(f.function(), L, np.eye(N), np.eye(m),
+                                   trajectory_linearisation=good, **kw)
+    assert ocp.trajectory_linearisation is good
+    Zs, Vs = ca.MX.sym("Z", N, L), ca.MX.sym("V", m, L)
+    a, b = good(Zs, Vs)
+    bad = ca.Function("bad", [Zs, Vs], [a, 1.001 * b])
+    with pytest.raises(ValueError, match="∂f/∂w differs"):
+        kc.OptimalControlProblem(f.function(), L, np.eye(N), np.eye(m), trajectory_linearisation=bad, **kw)
+    with pytest.raises(kc.ShapeError):
+        kc.OptimalControlProblem(f.function(), L + 1, np.eye(N), np.eye(m),
+                                 trajectory_linearisation=good, **kw)

@@ -571,13 +571,15 @@ def _lifted_linearisation(model) -> dict[str, ca.Function]:
     W its stacked parameters), ∂z⁺/∂z = Wᵀ ∂g/∂z and ∂z⁺/∂v = Wᵀ ∂g/∂v with the regressors' sparse
     Jacobians (dense products instead of the SX Jacobian's scalar instructions, the same sums in
     the same order: the values bit for bit), and ∇² λᵀz⁺ = ∇² (Wλ)ᵀ g
-    (:meth:`~koopctl.forms.base.ModelForm.curvature_function`). ``{}`` for a form that defines
-    its step otherwise."""
+    (:meth:`~koopctl.forms.base.ModelForm.curvature_function`); ``trajectory_linearisation`` is
+    the form's builder of the Jacobians along a whole rollout (called with the horizon; the
+    SQP's). ``{}`` for a form that defines its step otherwise."""
     form = model.form_
     lin, curv = form.linearisation_function(), form.curvature_function()
     if lin is None or curv is None:
         return {}
-    return {"dynamics": _lifted_dynamics(model, ca.MX), "linearisation": lin, "curvature": curv}
+    return {"dynamics": _lifted_dynamics(model, ca.MX), "linearisation": lin, "curvature": curv,
+            "trajectory_linearisation": form.trajectory_linearisation_function}
 
 
 _SCHEDULES = ("plan", "frozen")
@@ -1353,6 +1355,9 @@ class NonlinearMPC(_PlanController):
             fast = _lifted_linearisation(self.model) if mode in ("rti", "sqp") else {}
             if hessian == "gauss-newton":
                 fast.pop("curvature", None)   # (no second derivatives needed)
+            trajectory = fast.pop("trajectory_linearisation", None)
+            if trajectory is not None and (mode == "sqp" or self._rti_sqp):   # (the SQP's)
+                fast["trajectory_linearisation"] = trajectory(horizon)
             dyn = fast.pop("dynamics", None) or _lifted_dynamics(self.model)
             ocp = OptimalControlProblem(dyn, horizon, Qs, Rs,
                                         cost_output=h, bounds=v_bounds,

@@ -58,6 +58,13 @@ _ROUND_OFF = 1e-10
 HESSIANS = ("exact", "gauss-newton")
 
 
+def _projected_gradient(g: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
+    """:func:`~koopctl.controllers.box_qp_residual` of the step QP at δW = 0 with the identity
+    for H (the scaled projected gradient), without forming the identity: the same number."""
+    r = np.minimum(np.maximum(-g, lo), hi)
+    return float(np.abs(r).max(initial=0.0) / (1.0 + np.abs(g).max(initial=0.0)))
+
+
 def _embed(Hs: Any, m: int) -> Any:
     """An (n, n) Hessian in the states as the (n + m, n + m) one in (s, w), zeros kept structural."""
     n = Hs.size1()
@@ -164,9 +171,16 @@ class SequentialQP(_InputBox):
         condense = ocp.condense_function(p, pT, gamma="blocks")
         s0m = ca.MX.sym("s0", n)
         Wm = ca.MX.sym("W", m, L)
-        roll = lin.mapaccum("rollout_linearisation", L, [0], [0])
-        Fm, Am, Bm, Hm, Jm = roll(s0m, Wm)
-        Sm = ca.horzcat(s0m, Fm)
+        if ocp.trajectory_linearisation is None:
+            roll = lin.mapaccum("rollout_linearisation", L, [0], [0])
+            Fm, Am, Bm, Hm, Jm = roll(s0m, Wm)
+            Sm = ca.horzcat(s0m, Fm)
+        else:  # the rollout, then the Jacobians of the whole of it and the outputs' per stage
+            Fm = ocp.dynamics.mapaccum(L)(s0m, Wm)
+            Sm = ca.horzcat(s0m, Fm)
+            Am, Bm = ocp.trajectory_linearisation(Sm[:, :L], Wm)
+            out = ca.Function("output_linearisation", [s], [h, ca.jacobian(h, s)])
+            Hm, Jm = out.map(L)(Sm[:, :L])
         hTm, JTm = linT(Sm[:, L])
         refs = ocp.reference_symbols(ca.MX)
         Wc = Wm
@@ -288,7 +302,8 @@ class SequentialQP(_InputBox):
         if GJt is not None:
             lam[L] = lam[L] + ca.mtimes(GJt, nu[:, L - 1])
         for k in range(L - 1, 0, -1):
-            lam[k] = stage_term(k) + ca.mtimes(A_k[k].T, lam[k + 1])
+            # A_kᵀλ as (λᵀA_k)ᵀ: the same products in the same order, without a copy of A_kᵀ
+            lam[k] = stage_term(k) + ca.mtimes(lam[k + 1].T, A_k[k]).T
             if GJt is not None:
                 lam[k] = lam[k] + ca.mtimes(GJt, nu[:, k - 1])
         return lam
@@ -402,6 +417,10 @@ class SequentialQP(_InputBox):
                     continue
                 Hm[np.ix_(free, free)] = Ht
                 return Hm, True
+        if free.all():  # (no bound holds: the whole Hessian, without fancy-index copies)
+            lam, V = np.linalg.eigh(H)
+            floor = 1e-8 * max(1.0, float(np.abs(lam).max()))
+            return (V * np.maximum(np.abs(lam), floor)) @ V.T, True
         if free.any():
             lam, V = np.linalg.eigh(H[np.ix_(free, free)])
             floor = 1e-8 * max(1.0, float(np.abs(lam).max()))
@@ -501,7 +520,6 @@ class SequentialQP(_InputBox):
         W = np.clip(_input_guess(W_guess, ocp), *self.input_box).ravel(order="C")
         refs = ocp.reference_args(reference)
         Lm = self._Lm
-        zero_step = np.zeros(Lm)
         constrained = ocp.constraints is not None
         t0 = time.perf_counter()
         ok, status, kkt, step, alpha, n_conv, it = False, "", float("nan"), float("inf"), 1.0, 0, 0
@@ -516,7 +534,7 @@ class SequentialQP(_InputBox):
                 status = "non-finite rollout, gradient or Hessian"
                 break
             lo, hi = self.lbx - W, self.ubx - W
-            kkt = box_qp_residual(np.eye(Lm), g, zero_step, lo, hi)
+            kkt = _projected_gradient(g, lo, hi)
             if self.hessian == "exact" or ocp.stage_cost is not None:
                 rows = self._active_rows(data[4], nu) if constrained and np.any(nu > 0) else None
                 H, conv = self._convexify(H, g, lo, hi, rows)

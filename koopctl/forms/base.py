@@ -197,6 +197,33 @@ class ModelForm:
                 ["z", "v"], ["z_next", "dz", "dv"])
         return self._functions["lin/MX"]
 
+    def trajectory_linearisation_function(self, L: int) -> Optional[ca.Function]:
+        """``lin_L(Z (N, L), V (m, L)) -> (A_all (N, N·L), B_all (N, m·L))`` on MX, built once per L.
+
+        The Jacobians ∂z⁺/∂z and ∂z⁺/∂v at every stage (z_k, v_k) of a trajectory, side by
+        side (stage k's in columns k·N .. and k·m ..): what a condensing over the horizon takes.
+        This default maps :meth:`linearisation_function` over the stages; a form whose
+        Jacobians are cheaper written out overrides :meth:`_trajectory_jacobians` (the bilinear
+        form: A + Σᵢ vᵢ Hᵢ elementwise per stage instead of a sparse product). None for a form
+        that writes its own :meth:`casadi_step`.
+        """
+        lin = self.linearisation_function()
+        if lin is None:
+            return None
+        L = int(L)
+        key = f"linL/{L}"
+        if key not in self._functions:
+            Z, V = ca.MX.sym("Z", self.n_lift, L), ca.MX.sym("V", self.n_input, L)
+            A, B = self._trajectory_jacobians(Z, V, lin)
+            self._functions[key] = ca.Function("trajectory_linearisation", [Z, V], [A, B],
+                                               ["Z", "V"], ["A", "B"])
+        return self._functions[key]
+
+    def _trajectory_jacobians(self, Z: ca.MX, V: ca.MX, lin: ca.Function) -> tuple[ca.MX, ca.MX]:
+        """(A_all, B_all) of :meth:`trajectory_linearisation_function`: the stage Jacobians mapped."""
+        _, A, B = lin.map(Z.size2())(Z, V)
+        return A, B
+
     def curvature_function(self) -> Optional[ca.Function]:
         """``curv(z, v, lam) -> ∇²_{(z,v)} λᵀz⁺ ((N + m), (N + m))`` on MX, built once.
 
@@ -214,14 +241,19 @@ class ModelForm:
         if "curv/MX" not in self._functions:
             N, m = self.n_lift, self.n_input
             zs, vs = ca.SX.sym("z", N), ca.SX.sym("v", m)
-            mus = ca.SX.sym("mu", self.n_regressors)
             g = ca.vertcat(*self.regressor_blocks(zs, vs))
+            zv = ca.vertcat(zs, vs)
+            # the regressors with a second derivative (a bilinear form's v ⊗ z; none of a
+            # linear one's): only their rows of Wλ are needed
+            curved = [r for r in range(g.numel()) if ca.hessian(g[r], zv)[0].nnz() > 0]
+            mus = ca.SX.sym("mu", len(curved))
             hg = ca.Function("regressor_curvature", [zs, vs, mus],
-                             [ca.hessian(ca.dot(mus, g), ca.vertcat(zs, vs))[0]])
+                             [ca.hessian(ca.dot(mus, g[curved]), zv)[0]])
             z, v, lam = ca.MX.sym("z", N), ca.MX.sym("v", m), ca.MX.sym("lam", N)
             # Wλ summed from the last multiplier to the first: the order of CasADi's reverse
             # mode on the SX step, so the values are casadi.hessian's of it bit for bit
-            mu = ca.mtimes(ca.DM(self.stack()[:, ::-1].copy()), lam[::-1])
+            Wc = self.stack()[curved, ::-1].copy()
+            mu = ca.mtimes(ca.DM(Wc), lam[::-1]) if curved else ca.MX(0, 1)
             self._functions["curv/MX"] = ca.Function("dynamics_curvature", [z, v, lam],
                                                      [hg(z, v, mu)], ["z", "v", "lam"], ["hess"])
         return self._functions["curv/MX"]

@@ -9,6 +9,7 @@ from __future__ import annotations
 from typing import Any
 
 import casadi as ca
+import numpy as np
 
 from .base import ModelForm
 
@@ -29,3 +30,25 @@ class BilinearForm(ModelForm):
     def param_layout(self) -> list[tuple[str, tuple[int, ...]]]:
         N, m = self.n_lift, self.n_input
         return [("A", (N, N)), ("B", (N, m)), ("H", (m, N, N))]
+
+    def _trajectory_jacobians(self, Z: ca.MX, V: ca.MX, lin: ca.Function) -> tuple[ca.MX, ca.MX]:
+        """A_k = A + Σᵢ v_{k,i} Hᵢ for every stage as elementwise operations (side by side), and
+        B_k = B + [H₁z_k, …] as m products [B_i Hᵢ] [1; Z]: the products and sums of the stage
+        Jacobians Wᵀ ∂g (:meth:`~koopctl.forms.ModelForm.linearisation_function`) in the same
+        order, so the same values bit for bit, without a product per stage."""
+        N, m, L = self.n_lift, self.n_input, Z.size2()
+        P = self._params()
+        Ad, Hd = ca.DM(P["A"]), [ca.DM(Hi) for Hi in P["H"]]
+        stages = []
+        for k in range(L):
+            Ak = Ad
+            for i in range(m):
+                Ak = Ak + V[i, k] * Hd[i]
+            stages.append(Ak)
+        A = ca.horzcat(*stages)
+        ZZ = ca.vertcat(ca.DM.ones(1, L), Z)
+        cols = [ca.mtimes(ca.DM(np.hstack([P["B"][:, i:i + 1], P["H"][i]])), ZZ) for i in range(m)]
+        if m == 1:
+            return A, cols[0]
+        B = ca.horzcat(*[cols[i][:, k] for k in range(L) for i in range(m)])
+        return A, B

@@ -83,6 +83,14 @@ class OptimalControlProblem:
         same expression evaluates (see ``studies/nmpc_horizon_speed.py``). It is checked
         against ``dynamics`` and its Jacobian at the equilibrium and at one more point.
         Default: the Jacobians of ``dynamics``.
+    trajectory_linearisation : casadi.Function, optional
+        ``(S (n, L), W (m, L)) -> (A_all (n, n·L), B_all (n, m·L))``: ∂f/∂s and ∂f/∂w at every
+        stage of a trajectory side by side, for the SQP (:meth:`sequential_qp`), which then
+        rolls out ``dynamics`` and takes the Jacobians of the whole rollout in one call instead
+        of a linearisation per stage (a bilinear step's A + Σᵢ wᵢ Hᵢ elementwise:
+        :meth:`~koopctl.forms.ModelForm.trajectory_linearisation_function`).
+        Checked against the stage Jacobians along a fixed trajectory. Default: the stage
+        linearisation, per stage.
     curvature : casadi.Function, optional
         ``(s, w, λ) -> ∇²_{(s,w)} λᵀf(s, w)`` ((n + m), (n + m)), λ (n, 1): the second
         derivative of the dynamics along a multiplier, for the exact Hessian of
@@ -147,6 +155,7 @@ class OptimalControlProblem:
         stage_cost: Optional[ca.Function] = None,
         linearisation: Optional[ca.Function] = None,
         curvature: Optional[ca.Function] = None,
+        trajectory_linearisation: Optional[ca.Function] = None,
         **renamed: Any,
     ) -> None:
         where = "OptimalControlProblem"
@@ -182,6 +191,7 @@ class OptimalControlProblem:
         self._s, self._w = s, w
         self.linearisation = self._check_linearisation(linearisation)
         self.curvature = self._check_curvature(curvature)
+        self.trajectory_linearisation = self._check_trajectory_linearisation(trajectory_linearisation)
         self.cost_output = self._output(cost_output, "cost_output")
         p = self.cost_output.size1_out(0)
         self.Q = check_psd(as_square(Q, "Q", p), "Q")
@@ -309,6 +319,39 @@ class OptimalControlProblem:
                 raise ValueError(f"curvature differs from the Hessian of λᵀ dynamics by {err:.3g} at "
                                  f"s = {np.round(s0, 3).tolist()}, w = {w0.tolist()}; give the second "
                                  "derivative of the same dynamics (or leave curvature=None)")
+        return fun
+
+    def _check_trajectory_linearisation(self, fun: Optional[ca.Function]) -> Optional[ca.Function]:
+        """``trajectory_linearisation`` checked: its shapes, and its values against the stage
+        Jacobians (``linearisation``'s or CasADi's) along the trajectory s_k = equilibrium +
+        0.25 sin(k + i), w_k = 0.5 cos(k + i) (entry i)."""
+        if fun is None:
+            return None
+        n, m, L = self.n_state, self.n_input, self.horizon
+        if not isinstance(fun, ca.Function):
+            raise TypeError(f"trajectory_linearisation must be a casadi.Function (S, W) -> (A_all, "
+                            f"B_all), got {type(fun).__name__}")
+        want_in, want_out = [(n, L), (m, L)], [(n, n * L), (n, m * L)]
+        got_in = [fun.size_in(i) for i in range(fun.n_in())]
+        got_out = [fun.size_out(i) for i in range(fun.n_out())]
+        if got_in != want_in or got_out != want_out:
+            raise ShapeError(f"trajectory_linearisation must map (S {want_in[0]}, W {want_in[1]}) -> "
+                             f"(A_all, B_all) of shapes {want_out} (the horizon's stages side by "
+                             f"side); found {got_in} -> {got_out}")
+        s, w, f = self._s, self._w, self._f_expr
+        stage = self.linearisation or ca.Function("dynamics_jacobian", [s, w],
+                                                  [f, ca.jacobian(f, s), ca.jacobian(f, w)])
+        k = np.arange(L)[None, :]
+        S = self.equilibrium[:, None] + 0.25 * np.sin(k + np.arange(n)[:, None])
+        W = 0.5 * np.cos(k + np.arange(m)[:, None])
+        ref = stage.map(L)(S, W)[1:]
+        for name, a, b in zip(("∂f/∂s", "∂f/∂w"), fun(S, W), ref):
+            a, b = np.array(a), np.array(b)
+            err = float(np.max(np.abs(a - b), initial=0.0))
+            if not err <= 1e-9 * (1.0 + float(np.max(np.abs(b), initial=0.0))):
+                raise ValueError(f"trajectory_linearisation: its {name} differs from the stage "
+                                 f"Jacobians by {err:.3g} along a test trajectory; give the Jacobians "
+                                 "of the same dynamics (or leave trajectory_linearisation=None)")
         return fun
 
     @staticmethod
@@ -481,7 +524,7 @@ class OptimalControlProblem:
         """``casadi.MX`` when any of the user's Functions is an MX Function (kept whole: fast
         matrix operations), else ``casadi.SX``: the symbols the transcriptions build in."""
         funs = (self.dynamics, self.cost_output, self.terminal_output, self.linearisation,
-                self.curvature)
+                self.curvature, self.trajectory_linearisation)
         return ca.MX if any(f is not None and f.is_a("MXFunction") for f in funs) else ca.SX
 
     def linearisations(self) -> dict[str, Any]:
