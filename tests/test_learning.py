@@ -785,3 +785,66 @@ def test_the_default_model_is_the_documented_unweighted_fit(env):
         np.testing.assert_array_equal(getattr(res.last_model, a), getattr(direct, a))
     weighted = kc.KoopmanModel(kc.Polynomial(2), form="bilinear", goal_width=0.5).fit(res.data, goal=env.goal)
     assert not np.allclose(res.last_model.B_, weighted.B_)
+
+
+# ------------------------------------------------------------------------ candidate models
+def _fit_upto(env, data, it, template):
+    keep = [k for k, i in enumerate(data.meta["iterations"]) if i <= it]
+    part = kc.Dataset.from_trajectories([data.states[k] for k in keep], [data.inputs[k] for k in keep])
+    return kc.KoopmanModel(template.dictionary, ridge=template.ridge, goal_width=template.goal_width,
+                           form=template.form).fit(part, goal=env.goal)
+
+
+def test_model_candidates_are_chosen_with_the_controllers_on_validation(env, tmp_path):
+    """Every (model, controller) pair is validated; each iteration keeps the first pair to rank
+    highest by the selection key, computed here from direct fits and kc.evaluate; the returned
+    model is the chosen fit of the best iteration, and a resumed run gives the same rows."""
+    models = {"weighted": kc.KoopmanModel(kc.Polynomial(2), form="bilinear", goal_width=0.5),
+              "plain": kc.KoopmanModel(kc.Polynomial(2), form="bilinear")}
+    cands = {"mpc": _ctrl(env), "lqr": lambda m: kc.LQR(m, env.Q, env.R, env.bounds)}
+    res = _tiny(env, model=models, controller=cands, iterations=1, out=tmp_path / "run")
+    h, val = res.history, res.validation
+    assert set(zip(val["model"], val["controller"])) == {(m, c) for m in models for c in cands}
+    for it in (0, 1):
+        keys = {}
+        for mname, template in models.items():
+            fitted = _fit_upto(env, res.data, it, template)
+            for cname, make in cands.items():
+                df = pd.concat([kc.evaluate(env, make(fitted), seeds=s, start=st, steps=30,
+                                            progress=False) for st, s in VAL.items()])
+                keys[(mname, cname)] = _pooled_key(df)
+                mine = val[(val["iteration"] == it) & (val["model"] == mname) & (val["controller"] == cname)]
+                assert np.allclose(np.sort(mine["return"]), np.sort(df["return"]))
+        order = list(keys)
+        chosen = max(order, key=lambda k: (keys[k], -order.index(k)))
+        assert (h["model"].iloc[it], h["controller"].iloc[it]) == chosen
+        assert h["val_score"].iloc[it] == pytest.approx(keys[chosen][2], abs=1e-9)
+    best = res.best_iteration
+    direct = _fit_upto(env, res.data, best, models[h["model"].iloc[best]])
+    np.testing.assert_allclose(res.model.B_, direct.B_, rtol=1e-9, atol=1e-12)
+    last = _fit_upto(env, res.data, 1, models[h["model"].iloc[1]])
+    np.testing.assert_allclose(res.last_model.B_, last.B_, rtol=1e-9, atol=1e-12)
+    # the two candidates are different fits (a test of the choice must be able to fail)
+    assert not np.allclose(_fit_upto(env, res.data, 1, models["weighted"]).B_,
+                           _fit_upto(env, res.data, 1, models["plain"]).B_)
+    # resume: a larger iterations extends the run with the rows an uninterrupted run gives
+    longer = _tiny(env, model=models, controller=cands, iterations=2, out=tmp_path / "run")
+    whole = _tiny(env, model=models, controller=cands, iterations=2)
+    cols = [c for c in whole.history if c not in TIMING]
+    pd.testing.assert_frame_equal(longer.history[cols], whole.history[cols])
+
+
+def test_model_candidates_are_checked_and_a_failing_fit_is_skipped(env):
+    with pytest.raises(LearnError, match="non-empty mapping"):
+        _tiny(env, model={})
+    with pytest.raises(LearnError, match="learned alone"):
+        _tiny(env, model={"a": kc.DKRC(n_lift=4)})
+    with pytest.raises(LearnError, match="model 'a' must be an unfitted koopctl.KoopmanModel"):
+        _tiny(env, model={"a": "poly"})
+    # Polynomial(6) of 3 states has 83 features, more than the 80 transitions of iteration 0
+    big = kc.KoopmanModel(kc.Polynomial(6), form="bilinear")
+    res = _tiny(env, model={"big": big, "plain": kc.KoopmanModel(kc.Polynomial(2), form="bilinear")},
+                iterations=0)
+    assert list(res.history["model"]) == ["plain"]
+    assert "big" in json.loads(res.history["build_errors"].iloc[0])
+    assert list(_tiny(env, iterations=0).history["model"]) == ["model"]   # a single template

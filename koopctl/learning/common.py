@@ -13,7 +13,7 @@ from ..data import Dataset
 HISTORY_COLUMNS = ["iteration", "episodes", "env_samples", "fit_samples", "new_samples", "train_return",
                    "collect_s", "fit_s", "val_s", "eval_s", "wall_s", "n_lift", "solver_failures",
                    "val_score", "val_success", "val_failure_rate", "collected_with", "controller",
-                   "improved", "build_errors"]
+                   "model", "improved", "build_errors"]
 
 #: A controller "mostly fails" on validation below this success rate or above this solver-failure
 #: rate; the next iteration then collects with the best iteration's controller (module notes).
@@ -46,7 +46,8 @@ class LearningResult:
     Attributes
     ----------
     model : KoopmanModel
-        The model of the best iteration on the validation episodes (:attr:`best_iteration`).
+        The model of the best iteration on the validation episodes (:attr:`best_iteration`):
+        with several model candidates, the one chosen on that iteration (history ``model``).
     data : Dataset
         Every training transition, in the order collected (``episode_ids`` count from 0;
         ``meta["env_seeds"]``, ``meta["iterations"]`` give each episode's env seed and iteration).
@@ -62,10 +63,12 @@ class LearningResult:
         test), ``val_failure_rate`` (their solver-failure rate), the three selection keys;
         ``collected_with`` (the iteration whose controller ran this iteration's training
         episodes, −1 for the random ones), ``controller`` (the name of the candidate controller
-        chosen on this iteration's model: the one that ranks first on validation),
+        chosen on this iteration's model: the one that ranks first on validation), ``model``
+        (the name of the model candidate chosen with it, ``"model"`` for a single template),
         ``improved`` (whether the iteration ranks above every earlier one, iteration 0 always
-        True), ``build_errors`` (the candidates that failed to build on this iteration's model
-        and were skipped, as JSON ``{name: "ErrorType: message"}``; empty when all built), per
+        True), ``build_errors`` (the candidates that failed to build on this iteration's model,
+        or model candidates that failed to fit, and were skipped, as JSON
+        ``{name: "ErrorType: message"}``; empty when all built), per
         evaluation start ``return_<start>``
         (mean), ``std_<start>``, ``success_<start>`` (rate), and per validation start
         ``val_return_<start>``, ``val_success_<start>``.
@@ -84,9 +87,11 @@ class LearningResult:
         The same in a sentence, with the numbers.
     validation : pandas.DataFrame
         :func:`koopctl.evaluate`'s rows of the validation episodes, with ``iteration`` (and
-        ``controller``, the candidate that ran them, when there is more than one candidate).
+        ``controller``, the candidate that ran them, when there is more than one candidate, and
+        ``model``, when there is more than one model candidate).
     last_model : KoopmanModel
-        The model of the last iteration (the one the loop would go on from).
+        The model of the last iteration (the one the loop would go on from; with several model
+        candidates, the one chosen there).
     warnings : list of str
         The :class:`LearnWarning` messages of the run (empty when none was raised).
     """

@@ -205,7 +205,8 @@ class _Plan:
     """:func:`learn`'s arguments, checked, and what follows from them (read by every step)."""
 
     env: Any
-    template: Any                 # the KoopmanModel template or the DKRC trainer as given
+    template: Any                 # the (first) KoopmanModel template or the DKRC trainer as given
+    models: dict                  # name -> template, the model candidates in preference order
     controllers: dict             # name -> controller(model), the candidates in preference order
     trainer: Any                  # the warm-starting copy of a DKRC trainer, else None
     initial_episodes: int
@@ -255,13 +256,10 @@ def _plan(env, model, controller, *, initial_episodes, iterations, episodes_per_
           patience, fill) -> _Plan:
     """Check every argument (raising :class:`LearnError` before any work) into a :class:`_Plan`."""
     from ..envs.episodes import _check_preset
-    from ..model import KoopmanModel
 
     env = _check_preset(env)
-    template = _default_model() if model is None else model
-    if not (isinstance(template, KoopmanModel) or _is_dkrc(template)):
-        raise LearnError(f"model must be an unfitted koopctl.KoopmanModel or koopctl.DKRC, got "
-                         f"{type(template).__name__}")
+    models = _check_models(_default_model() if model is None else model)
+    template = next(iter(models.values()))
     controllers = _check_controllers(default_controllers(env) if controller is None else controller)
     try:
         initial_episodes = check_positive_int(initial_episodes, "initial_episodes")
@@ -314,7 +312,9 @@ def _plan(env, model, controller, *, initial_episodes, iterations, episodes_per_
                              "chosen on the evaluation episodes; pass validation= seeds disjoint "
                              "from evaluation=")
     settings = {
-        "env": env.to_dict(), "model": _describe_model(template),
+        "env": env.to_dict(),
+        "model": (_describe_model(template) if _SINGLE_MODEL in models else
+                  {k: _describe_model(m) for k, m in models.items()}),
         "controller": (_describe_controller(controller) if callable(controller) else
                        {k: _describe_controller(f) for k, f in controllers.items()}),
         "initial_episodes": initial_episodes,
@@ -331,7 +331,7 @@ def _plan(env, model, controller, *, initial_episodes, iterations, episodes_per_
         trainer.warm_start = True
         trainer.progress = False
     return _Plan(
-        env=env, template=template, controllers=controllers, trainer=trainer,
+        env=env, template=template, models=models, controllers=controllers, trainer=trainer,
         initial_episodes=initial_episodes, episodes_per_iteration=episodes_per_iteration,
         steps=steps, seed=seed, start=start,
         noise=((float(initial_ou_theta), float(initial_ou_sigma)), (float(ou_theta), float(ou_sigma))),
@@ -362,6 +362,45 @@ def _check_controllers(controller: Any) -> dict:
             raise LearnError(f"controller {name!r} must be callable as controller(model), got "
                              f"{type(f).__name__}")
     return dict(controller)
+
+
+#: the name of a single ``model=`` template in the history's ``model`` column
+_SINGLE_MODEL = "model"
+
+
+def _check_models(model: Any) -> dict:
+    """``model=`` as ``{name: template}``: one unfitted KoopmanModel or DKRC, or a non-empty
+    mapping of KoopmanModel templates (a DKRC trainer warm-starts from its own previous fit,
+    so it is learned alone)."""
+    from ..model import KoopmanModel
+
+    if isinstance(model, KoopmanModel) or _is_dkrc(model):
+        return {_SINGLE_MODEL: model}
+    if not isinstance(model, Mapping):
+        raise LearnError(f"model must be an unfitted koopctl.KoopmanModel or koopctl.DKRC, or a "
+                         f"mapping of name -> KoopmanModel, got {type(model).__name__}")
+    if not model:
+        raise LearnError("model must be a non-empty mapping of name -> KoopmanModel; give one "
+                         "template, or leave model=None for the default")
+    for name, m in model.items():
+        if not isinstance(name, str) or not name:
+            raise LearnError(f"model names must be non-empty str, got {name!r}")
+        if _is_dkrc(m):
+            raise LearnError(f"model {name!r} is a DKRC trainer: it warm-starts from its own "
+                             "previous fit, so it is learned alone; pass it as model=DKRC(...), "
+                             "not among model candidates")
+        if not isinstance(m, KoopmanModel):
+            raise LearnError(f"model {name!r} must be an unfitted koopctl.KoopmanModel, got "
+                             f"{type(m).__name__}")
+    return dict(model)
+
+
+def _template_of(plan: _Plan, row: Mapping) -> Any:
+    """The model candidate chosen on the iteration of ``row`` (older rows without the column: the first)."""
+    name = row.get("model")
+    if not isinstance(name, str) or name not in plan.models:
+        return plan.template
+    return plan.models[name]
 
 
 def _check_seeds(env, seeds: Any, name: str, allow_empty: bool) -> dict[str, list[int]]:
@@ -395,11 +434,12 @@ def _start(plan: _Plan, folder: Optional[_Folder]) -> tuple[_State, dict]:
     (state.rows, state.evals, state.vals, state.S, state.U, state.env_seeds, state.ep_iter,
      state.fitted, state.best_model) = _resume(folder.out, plan.trainer)
     if state.rows and state.fitted is None:  # a KoopmanModel template: refit on the data (deterministic)
-        state.fitted, _ = _fit(plan.template, None, state.dataset(plan), plan.env)
+        state.fitted, _ = _fit(_template_of(plan, state.rows[-1]), None, state.dataset(plan), plan.env)
         b = _best(state.rows)
         keep = [k for k, i in enumerate(state.ep_iter) if i <= b]
         state.best_model = (state.fitted if b == state.rows[-1]["iteration"] else
-                            _fit(plan.template, None, state.dataset(plan, keep), plan.env)[0])
+                            _fit(_template_of(plan, state.rows[b]), None, state.dataset(plan, keep),
+                                 plan.env)[0])
     run = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"),
            "resumed_after": len(state.rows) - 1 if state.rows else None, **plan.stopping}
     meta = {"format": _FORMAT, "settings": plan.settings,
@@ -441,9 +481,11 @@ def _iteration(plan: _Plan, state: _State):
     behaviour, new, rets = _collect_step(plan, state, it)
     data = state.dataset(plan)
     t1 = time.perf_counter()
-    state.fitted, fit_data = _fit_step(plan, data, it)
+    fits, fit_data, errors = _fit_step(plan, data, it)
     t2 = time.perf_counter()
-    name, ctrl, row_val, frames_val, fails_val, frames_all, errors = _choose(plan, state.fitted, it)
+    (mname, state.fitted, name, ctrl, row_val, frames_val, fails_val, frames_all,
+     build_errors) = _choose(plan, fits, it)
+    errors.update(build_errors)
     t3 = time.perf_counter()
     row_ev, frames, fails = _episodes(plan.env, ctrl, plan.evaluation, plan.evaluation_steps, it, "")
     t4 = time.perf_counter()
@@ -456,7 +498,7 @@ def _iteration(plan: _Plan, state: _State):
            "n_lift": int(state.fitted.n_lift_), "solver_failures": fails + fails_val,
            "val_score": score, "val_success": success,
            "val_failure_rate": failure_rate, "collected_with": behaviour, "controller": name,
-           "improved": True, "build_errors": json.dumps(errors) if errors else "",
+           "model": mname, "improved": True, "build_errors": json.dumps(errors) if errors else "",
            **row_ev, **row_val}
     state.rows.append(row)
     state.evals += frames
@@ -469,50 +511,69 @@ def _iteration(plan: _Plan, state: _State):
 
 
 def _fit_step(plan: _Plan, data, it: int):
-    """The iteration's fit; a first fit on too few transitions for the model is a LearnError
-    naming the learner's settings that give more (a later one cannot be: data only grows)."""
-    try:
-        return _fit(plan.template, plan.trainer, data, plan.env)
-    except ShapeError as exc:
-        if it != 0 or "too few samples" not in str(exc):
-            raise
-        raise LearnError(
-            f"the first fit on {plan.env.env_id} has {data.n_transitions} transitions from "
-            f"{data.n_trajectories} random episodes (initial_episodes={plan.initial_episodes}, "
-            f"steps={plan.steps}{', fill=True' if plan.fill else ', fill=False'}), too few for "
-            f"the model: {exc} In kc.learn: raise initial_episodes or steps (with fill=True the "
-            f"random phase is topped up to min(initial_episodes, episodes_per_iteration) × steps "
-            f"transitions), or pass a smaller model") from None
-
-
-def _choose(plan: _Plan, model, it: int):
-    """Build every candidate controller on ``model``, validate each, and return the first to
-    rank highest: (name, controller, its row columns, its frames, its solver failures, the
-    frames of every candidate, the build errors). A candidate that fails to build is skipped
-    (when there are others) and its error recorded, ``{name: "Type: message"}`` (as JSON in
-    the history's ``build_errors``; a LearnWarning at the end); the history's keys are the
-    chosen one's."""
-    many = len(plan.controllers) > 1
-    best, frames_all, errors = None, [], {}
-    for name, make in plan.controllers.items():
+    """The iteration's fits, one per model candidate: (``{name: fitted}``, the data fitted on,
+    ``{name: "Type: message"}`` of the candidates that failed to fit and were skipped). A first
+    fit on too few transitions for every candidate is a LearnError naming the learner's
+    settings that give more (a later one cannot be: data only grows)."""
+    fits, errors, fit_data, first = {}, {}, None, None
+    for name, template in plan.models.items():
         try:
-            ctrl = make(model)
+            fits[name], fit_data = _fit(template, plan.trainer, data, plan.env)
         except (KoopctlError, ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
-            if not many:
-                raise
+            if len(plan.models) == 1:
+                first = exc
+                break
+            first = exc if first is None else first
             errors[name] = " ".join(f"{type(exc).__name__}: {exc}".split())
-            continue
-        row_val, frames_val, fails_val = _episodes(plan.env, ctrl, plan.validation,
-                                                   plan.evaluation_steps, it, "val_")
-        if many:
-            frames_val = [f.assign(controller=name) for f in frames_val]
-        frames_all += frames_val
-        score, success, failure_rate = _pooled(frames_val)
-        key = _key({"val_success": success, "val_failure_rate": failure_rate, "val_score": score})
-        if best is None or key > best[0]:
-            best = (key, name, ctrl, row_val, frames_val, fails_val)
+    if fits:
+        return fits, fit_data, errors
+    if it != 0 or not isinstance(first, ShapeError) or "too few samples" not in str(first):
+        raise first
+    raise LearnError(
+        f"the first fit on {plan.env.env_id} has {data.n_transitions} transitions from "
+        f"{data.n_trajectories} random episodes (initial_episodes={plan.initial_episodes}, "
+        f"steps={plan.steps}{', fill=True' if plan.fill else ', fill=False'}), too few for "
+        f"the model: {first} In kc.learn: raise initial_episodes or steps (with fill=True the "
+        f"random phase is topped up to min(initial_episodes, episodes_per_iteration) × steps "
+        f"transitions), or pass a smaller model") from None
+
+
+def _choose(plan: _Plan, fits: Mapping[str, Any], it: int):
+    """Build every candidate controller on every fitted model candidate, validate each pair,
+    and return the first pair to rank highest: (model name, model, controller name, controller,
+    its row columns, its frames, its solver failures, the frames of every pair, the build
+    errors). Pairs run in order, models outer, so a tie goes to the first model, then the
+    first controller. A controller that fails to build is skipped (when there are other pairs)
+    and its error recorded, ``{name: "Type: message"}`` (``"model/controller"`` with several
+    model candidates; as JSON in the history's ``build_errors``, a LearnWarning at the end);
+    the history's keys are the chosen pair's."""
+    many_models = len(plan.models) > 1
+    many = len(plan.controllers) > 1 or len(fits) > 1
+    best, frames_all, errors = None, [], {}
+    for mname, model in fits.items():
+        for name, make in plan.controllers.items():
+            label = f"{mname}/{name}" if many_models else name
+            try:
+                ctrl = make(model)
+            except (KoopctlError, ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
+                if not many:
+                    raise
+                errors[label] = " ".join(f"{type(exc).__name__}: {exc}".split())
+                continue
+            row_val, frames_val, fails_val = _episodes(plan.env, ctrl, plan.validation,
+                                                       plan.evaluation_steps, it, "val_")
+            if len(plan.controllers) > 1:
+                frames_val = [f.assign(controller=name) for f in frames_val]
+            if many_models:
+                frames_val = [f.assign(model=mname) for f in frames_val]
+            frames_all += frames_val
+            score, success, failure_rate = _pooled(frames_val)
+            key = _key({"val_success": success, "val_failure_rate": failure_rate, "val_score": score})
+            if best is None or key > best[0]:
+                best = (key, mname, model, name, ctrl, row_val, frames_val, fails_val)
     if best is None:
-        raise LearnError(f"no candidate controller builds on iteration {it}'s model: "
+        raise LearnError(f"no candidate controller builds on iteration {it}'s model"
+                         f"{'s' if many_models else ''}: "
                          + "; ".join(f"{k}: {v}" for k, v in errors.items())
                          + "; give controller= candidates that build on it")
     return (*best[1:], frames_all, errors)
@@ -583,7 +644,7 @@ def _diagnose(plan: _Plan, state: _State) -> list[str]:
     if failed:
         notes.append(
             f"kc.learn on {env.env_id}: candidate controllers failed to build and were skipped "
-            "(history column build_errors): "
+            "(model candidates that failed to fit, too; history column build_errors): "
             + "; ".join(f"{name} on iteration(s) {', '.join(map(str, its))} (first: {text})"
                         for name, (its, text) in failed.items())
             + ". Fix or drop the candidate (controller={name: factory}), or check the model "
