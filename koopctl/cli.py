@@ -383,8 +383,8 @@ def _add_learn_parser(sub) -> None:
                    help="base policy of the initial episodes (kc.collect's; default random)")
     g.add_argument("--ridge", type=float, default=None,
                    help="ridge of the least squares (default: the model's, 0 for DMD/EDMD)")
-    g.add_argument("--iterations", type=int, default=4)
-    g.add_argument("--episodes-per-iteration", type=int, default=10)
+    g.add_argument("--iterations", type=int, default=8)
+    g.add_argument("--episodes-per-iteration", type=int, default=5)
     g.add_argument("--steps", type=int, default=100, help="steps per training episode (default 100)")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--start", default="reset", help="start of the training episodes")

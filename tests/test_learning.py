@@ -848,3 +848,18 @@ def test_model_candidates_are_checked_and_a_failing_fit_is_skipped(env):
     assert list(res.history["model"]) == ["plain"]
     assert "big" in json.loads(res.history["build_errors"].iloc[0])
     assert list(_tiny(env, iterations=0).history["model"]) == ["model"]   # a single template
+
+
+def test_the_cli_schedule_defaults_are_learn_s():
+    """``koopctl learn`` and ``kc.learn`` share their schedule defaults (20 random episodes, then
+    8 iterations of 5 episodes of 100 steps: 6000 transitions), read from both sources."""
+    import inspect
+
+    from koopctl.cli import build_parser
+
+    args = build_parser().parse_args(["learn", "--env", "Pendulum-v1"])
+    sig = inspect.signature(kc.learn).parameters
+    for name in ("initial_episodes", "iterations", "episodes_per_iteration", "steps"):
+        assert getattr(args, name) == sig[name].default, name
+    assert (sig["initial_episodes"].default + sig["iterations"].default
+            * sig["episodes_per_iteration"].default) * sig["steps"].default == 6000

@@ -38,6 +38,16 @@ than set by a rule: a lift can be well conditioned at a long horizon yet predict
 (its plans fall) while its goal linearisation holds (the inverted-pendulum notes of issue 17).
 A single callable is one candidate (the run is as before).
 
+**Which model, on each iteration.** ``model=`` may also name several KoopmanModel templates,
+``{name: template}`` (an unweighted and a goal-weighted fit, two dictionaries): each is fitted on
+all the data every iteration, and every (model, controller) pair runs the validation episodes;
+the first pair to rank highest (models outer, controllers inner) is the iteration's (history
+columns ``model`` and ``controller``), the same way a controller is chosen on one model. Which
+fit serves a system is then measured rather than set for it (a goal-weighted fit that a hold
+task needs costs a swing-up task its multi-step predictions far from the goal; the learngw
+notes of issue 17). A DKRC trainer, which warm-starts from its own previous fit, is learned
+alone.
+
 **Which controller collects.** Each iteration's training episodes are run by the latest
 iteration's controller, unless that one *mostly fails* on validation (success rate below
 :data:`MOSTLY_FAILING`, or more than that share of its solves failed) and the best iteration's

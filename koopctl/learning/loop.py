@@ -30,8 +30,8 @@ def learn(
     model: Any = None,
     controller: Optional[Callable[[Any], Any]] = None,
     initial_episodes: int = 20,
-    iterations: int = 4,
-    episodes_per_iteration: int = 10,
+    iterations: int = 8,
+    episodes_per_iteration: int = 5,
     steps: Optional[int] = 100,
     seed: int = 0,
     start: str = "reset",
@@ -61,12 +61,18 @@ def learn(
     ----------
     env : EnvPreset
         From :func:`koopctl.make_env`.
-    model : KoopmanModel or DKRC, optional
+    model : KoopmanModel, DKRC or mapping of str -> KoopmanModel, optional
         The model to learn, unfitted: a :class:`~koopctl.KoopmanModel` template (a fresh copy is
         fitted on all the data every iteration) or a :class:`~koopctl.DKRC` trainer (a copy with
         ``warm_start=True`` is refitted every iteration, starting from its previous weights; it
         trains on all the data and stops early on it). "All the data" is
         ``env.prepare_data`` of it, with the preset's u0 where it has one (module notes).
+        Or several KoopmanModel candidates, ``{name: template}``, in order of preference (e.g.
+        an unweighted and a goal-weighted fit): each is fitted every iteration, every candidate
+        controller is validated on each fit, and the first (model, controller) pair to rank
+        highest is that iteration's (history columns ``model`` and ``controller``); a candidate
+        that fails to fit is skipped there (``build_errors``). Each candidate costs one more
+        validation per controller candidate and iteration.
         Default ``KoopmanModel(Polynomial(2), form="bilinear")``.
     controller : callable or mapping of str -> callable, optional
         ``controller(model) -> ctrl``, the controller built on each fitted model; or several
@@ -87,10 +93,14 @@ def learn(
         run does, it may stop earlier (``max_env_samples``, ``time_limit``, ``patience``).
     episodes_per_iteration : int
         Training episodes of the noisy controller per iteration (with ``fill``: topped up to
-        ``episodes_per_iteration * steps`` transitions when they end early).
+        ``episodes_per_iteration * steps`` transitions when they end early). The default
+        schedule spends its budget in many small iterations (8 of 5 episodes rather than 4 of
+        10, the same transitions): every iteration is a validated candidate, and on the
+        pendulum the learned models' quality varies from refit to refit more than it grows
+        with the data, so more candidates find a better one (``docs/results/learning.md``).
     steps : int or None
         Steps per training episode (default 100; None: the env's time limit). The defaults,
-        20 random episodes and 4 iterations of 10 controller episodes of 100 steps, are 6000
+        20 random episodes and 8 iterations of 5 controller episodes of 100 steps, are 6000
         transitions in all. Why 100 and not the pendulum's 200: ``docs/figures/learning``
         and the README's "Learning in closed loop".
     seed : int
