@@ -119,6 +119,42 @@ def _weighted_nmse(E, var, w):
     return (((E**2) / var).mean(dim=1) * w).mean()
 
 
+def _step_nmse(torch, E, var, w):
+    """:func:`_weighted_nmse` of every step at once: E (h, b, k) -> (h,), the same numbers
+    (each reduction runs over the same contiguous elements in the same order)."""
+    return ((_div_by_var(torch)(E**2, var).mean(dim=2) * w).contiguous()).mean(dim=1)
+
+
+_DIV_BY_VAR = None
+
+
+def _div_by_var(torch):
+    """E2 (h, b, k) / var (k,), differentiable; the gradient for var adds the steps' parts
+    (each autograd's own formula for a division, summed over the batch) one at a time, last
+    step first, the order autograd adds them when every step divides on its own."""
+    global _DIV_BY_VAR
+    if _DIV_BY_VAR is None:
+        class DivByVar(torch.autograd.Function):
+            @staticmethod
+            def forward(ctx, E2, var):
+                ctx.save_for_backward(E2, var)
+                return E2 / var
+
+            @staticmethod
+            def backward(ctx, g):
+                E2, var = ctx.saved_tensors
+                gE = g / var if ctx.needs_input_grad[0] else None
+                gv = None
+                if ctx.needs_input_grad[1]:
+                    for k in reversed(range(E2.shape[0])):
+                        r = (-g[k] * ((E2[k] / var) / var)).sum(0)
+                        gv = r if gv is None else gv + r
+                return gE, gv
+
+        _DIV_BY_VAR = DivByVar.apply
+    return _DIV_BY_VAR
+
+
 def _torch_cat(torch):
     """Column concatenation of torch blocks, for :meth:`ModelForm.regressors`."""
     return lambda blocks: torch.cat(list(blocks), dim=1)
@@ -715,21 +751,17 @@ class DKRC:
         var_x = Ex.reshape(-1, n).var(dim=0) + _EPS
         if self.include_state:
             def read(z):
-                return z[:, :n]
+                return z[..., :n]
         else:
             C = self._lstsq(torch, Z.reshape(-1, N), Ex.reshape(-1, n))  # (N, n)
 
             def read(z):
                 return z @ C
-        z = Z[:, 0]
+        ez, ex = self._rollout_errors(torch, Z, V, Ex, P, read, var, var_x, wts, h)
         acc_z = acc_x = 0.0
-        ez, ex = [], []
         for k in range(h):
-            z = self._step(z, V[:, k], P)
-            ez.append(_weighted_nmse(z - Z[:, k + 1], var, wts))
-            ex.append(_weighted_nmse(read(z) - Ex[:, k + 1], var_x, wts))
-            acc_z = acc_z + ez[-1]
-            acc_x = acc_x + ex[-1]
+            acc_z = acc_z + ez[k]
+            acc_x = acc_x + ex[k]
         terms["kstep"] = acc_z / h
         terms["state"] = acc_x / h
         share = self._relative_share()
@@ -746,6 +778,36 @@ class DKRC:
                               + self.w_l1 * terms["l1"]
                               + self.w_rank * terms["rank_surrogate"])
         return terms
+
+    def _rollout_errors(self, torch, Z, V, Ex, P, read, var, var_x, wts, h):
+        """The k-step errors of a batch: lists ez, ex of h scalars, step k's lifted and state
+        error (:func:`_weighted_nmse`) of the rollout from each window's first lifted state.
+
+        Z (b, h + 1, N) and V (b, h, m) are the lifted windows and inputs, Ex (b, h + 1, n) the
+        states less the goal, P the form's named parameters, ``read`` the state read-out of z.
+        The rollout runs step by step; the errors of all steps are formed at once on the stacked
+        (h, b, ·) tensors, a few tensor operations instead of a dozen a step (most of a
+        long-horizon batch's time besides the network). The numbers are those of forming the
+        errors step by step, and so is the order in which autograd adds up every gradient, which
+        decides the round-off: each state enters the errors through a view made right after it,
+        so its gradient through the next step still arrives before its errors'; every step
+        still takes its own view of the parameters (the rank surrogate's gradient reaches A and
+        B first and the steps' are added to it one by one); and var's gradient adds the steps'
+        parts last step first (:func:`_div_by_var`). ``tests/test_dkrc.py`` trains both ways
+        and compares the models bit for bit.
+        """
+        Zk, Vk = Z.unbind(1), V.unbind(1)
+        z = Zk[0]
+        zs, xs = [], []
+        for k in range(h):
+            z = self._step(z, Vk[k], P)
+            zs.append(z.view_as(z))
+            xs.append(read(z))
+        Tz = torch.stack(Zk[1: h + 1])
+        Tx = Ex[:, 1: h + 1].transpose(0, 1).contiguous()
+        ez = _step_nmse(torch, torch.stack(zs) - Tz, var, wts).unbind(0)
+        ex = _step_nmse(torch, torch.stack(xs) - Tx, var_x, wts).unbind(0)
+        return list(ez), list(ex)
 
     def _relative_share(self) -> float:
         """The share a of the relative step weighting in the k-step loss: 0 for "uniform", 1 for

@@ -229,6 +229,72 @@ def test_blended_step_weights_value_and_gradient():
         _tiny(kstep_weighting=[0.5]).fit(*_two_steps())
 
 
+class _PerStepDKRC(DKRC):
+    """The k-step errors as the trainer computed them before they were batched over the steps:
+    one rollout step, one error of each kind, in turn (a second implementation)."""
+
+    def _rollout_errors(self, torch, Z, V, Ex, P, read, var, var_x, wts, h):
+        from koopctl.dkrc import _weighted_nmse
+
+        z = Z[:, 0]
+        ez, ex = [], []
+        for k in range(h):
+            z = self._step(z, V[:, k], P)
+            ez.append(_weighted_nmse(z - Z[:, k + 1], var, wts))
+            ex.append(_weighted_nmse(read(z) - Ex[:, k + 1], var_x, wts))
+        return ez, ex
+
+
+def _two_input_data():
+    # a lightly damped oscillator with two inputs, one of them bilinear in the state
+    rng = np.random.default_rng(5)
+    xs, us = [], []
+    for _ in range(6):
+        x = rng.uniform(-1, 1, 3)
+        X, U = [x], rng.uniform(-1, 1, (30, 2))
+        for u in U:
+            x = np.array([0.98 * x[0] + 0.1 * x[1], -0.1 * x[0] + 0.97 * x[1] + 0.1 * u[0] * x[2],
+                          0.9 * x[2] + 0.05 * u[1]])
+            X.append(x)
+        xs.append(np.array(X))
+        us.append(U)
+    d = koopctl.Dataset.from_trajectories(xs, us)
+    train, val = d.split((0.67, 0.33), seed=0)
+    return train, val, np.zeros(3)
+
+
+@pytest.mark.parametrize("kw, two_inputs", [
+    (dict(), False),
+    (dict(form="bilinear", kstep_weighting="relative"), True),
+    (dict(form="bilinear", kstep_weighting=0.5, include_state=False), False),
+    (dict(kstep_weighting="relative", goal_width=1.0, ab_update="paper"), False),
+    (dict(form="bilinear", ab_update="gradient", w_l1=0.1, rank_tol=0.5, w_rank=1.0), True),
+])
+def test_batched_step_errors_train_bit_for_bit_as_step_by_step(pendulum_data, kw, two_inputs):
+    # the k-step errors of all steps are formed in one batch (fewer, larger tensor operations);
+    # the gradient then still sums every contribution in the order the step-by-step graph does,
+    # so the trained models are identical to the last bit (rank_tol=0.5 keeps the rank
+    # surrogate's gradient active, which reaches A and B alongside the rollout's)
+    if two_inputs:
+        train, val, goal = _two_input_data()
+    else:
+        env, train, val = pendulum_data
+        goal = env.goal
+    base = dict(n_lift=8, hidden=(16, 16), epochs=2, kstep_horizon=6, kstep_ramp=1, batch_size=32,
+                progress=False, random_state=0)
+    base.update(kw)
+    fast, ref = DKRC(**base), _PerStepDKRC(**base)
+    m_fast, m_ref = fast.fit(train, val, goal=goal), ref.fit(train, val, goal=goal)
+    for name in ("A_", "B_", "C_", "u0_") + (("H_",) if m_ref.form == "bilinear" else ()):
+        np.testing.assert_array_equal(getattr(m_fast, name), getattr(m_ref, name))
+    for key, arr in m_ref.dictionary.get_arrays().items():
+        np.testing.assert_array_equal(m_fast.dictionary.get_arrays()[key], arr)
+    for a, b in zip(fast.history_, ref.history_):
+        assert {k: v for k, v in a.items() if k != "time"} == {k: v for k, v in b.items() if k != "time"}
+    if kw.get("rank_tol") == 0.5:
+        assert max(r["rank_surrogate"] for r in ref.history_) > 0
+
+
 def _two_steps():
     env = koopctl.make_env("Pendulum-v1")
     d = koopctl.collect(env, episodes=2, steps=10, seed=0)
