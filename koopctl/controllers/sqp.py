@@ -270,8 +270,9 @@ class SequentialQP(_InputBox):
 
         ``Gam`` [Γ_0, ..., Γ_L], Γ_k (n, k·m) the non-zero block of ∂s_k/∂W; the M lists the
         stage blocks (None: structurally zero, skipped). The cross terms Γ_kᵀ M_sw,k fill
-        column block k above the diagonal block: built as the rows M_sw,kᵀ Γ_k (m, k·m), so
-        that no Γ_k is transposed.
+        column block k above the diagonal block. (Products as Γ_kᵀ M and A_kᵀ λ, not as the
+        row products Mᵀ Γ_k, λᵀ A_k: the same sums bit for bit, but a product with a single row
+        does not vectorise in the compiled kernel and took several times longer.)
         """
         m, L = self.ocp.n_input, self.ocp.horizon
         Lm = L * m
@@ -282,10 +283,10 @@ class SequentialQP(_InputBox):
                 blk = ca.mtimes(Gk.T, ca.mtimes(Mss_k[k], Gk))
                 out = out + ca.diagcat(blk, ca.MX((L - k) * m, (L - k) * m))
         if Msw_k is not None:
-            rows = [ca.MX(m, Lm)] + [ca.horzcat(ca.mtimes(Msw_k[k].T, Gam[k]), ca.MX(m, (L - k) * m))
+            cols = [ca.MX(Lm, m)] + [ca.vertcat(ca.mtimes(Gam[k].T, Msw_k[k]), ca.MX((L - k) * m, m))
                                      for k in range(1, L)]
-            R = ca.vertcat(*rows)          # Rᵀ: the columns Γ_kᵀ M_sw,k
-            out = out + R.T + R
+            C = ca.horzcat(*cols)
+            out = out + C + C.T
         if Mww_k is not None:
             out = out + ca.diagcat(*Mww_k)
         if MT is not None:
@@ -302,8 +303,7 @@ class SequentialQP(_InputBox):
         if GJt is not None:
             lam[L] = lam[L] + ca.mtimes(GJt, nu[:, L - 1])
         for k in range(L - 1, 0, -1):
-            # A_kᵀλ as (λᵀA_k)ᵀ: the same products in the same order, without a copy of A_kᵀ
-            lam[k] = stage_term(k) + ca.mtimes(lam[k + 1].T, A_k[k]).T
+            lam[k] = stage_term(k) + ca.mtimes(A_k[k].T, lam[k + 1])
             if GJt is not None:
                 lam[k] = lam[k] + ca.mtimes(GJt, nu[:, k - 1])
         return lam
