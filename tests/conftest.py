@@ -49,3 +49,32 @@ def pendulum_data():
     env = kc.make_env("Pendulum-v1")
     data = kc.collect(env, episodes=40, steps=200, seed=0)
     return env, data.split((0.7, 0.15, 0.15), seed=0)
+
+
+def unstable_quadratic_system():
+    """x⁺ = A x + B u + (0, 0.1 x₀²) with an unstable mode (1.05): known f, A, B and 60 short
+    random episodes of it; returns (A, B, f, data)."""
+    A = np.array([[1.05, 0.1], [0.0, 0.95]])
+    B = np.array([[0.0], [0.3]])
+
+    def f(x, u):
+        return A @ x + B @ u + np.array([0.0, 0.1 * x[0] ** 2])
+
+    rng = np.random.default_rng(0)
+    S, U = [], []
+    for _ in range(60):
+        x = rng.uniform(-1, 1, 2)
+        xs, us = [x], rng.normal(size=(8, 1))
+        for u in us:
+            x = f(x, u)
+            xs.append(x)
+        S.append(np.array(xs))
+        U.append(us)
+    return A, B, f, kc.Dataset.from_trajectories(S, U)
+
+
+def rbf12_pendulum_models(env):
+    """RBF(12) EDMD on 12 Pendulum-v1 episodes, both forms: the SQP tests' small lifted models."""
+    data = kc.collect(env, episodes=12, steps=100, seed=0)
+    return {form: kc.KoopmanModel(kc.RBF(n_centers=12, random_state=0), form=form).fit(data, env.goal)
+            for form in ("linear", "bilinear")}

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import koopctl as kc
-from conftest import linear_dataset
+from conftest import linear_dataset, unstable_quadratic_system
 from koopctl.controllers import (
     LQR,
     LinearMPC,
@@ -533,27 +533,6 @@ def test_bilinear_lqr_is_the_riccati_gain_of_the_goal_linearisation(bilinear):
     np.testing.assert_allclose(ctrl.K_, K, rtol=1e-8, atol=1e-10)
 
 
-def _unstable_quadratic_system():
-    """x⁺ = A x + B u + (0, 0.1 x₀²) with an unstable mode (1.05): known f, A, B; short episodes."""
-    A = np.array([[1.05, 0.1], [0.0, 0.95]])
-    B = np.array([[0.0], [0.3]])
-
-    def f(x, u):
-        return A @ x + B @ u + np.array([0.0, 0.1 * x[0] ** 2])
-
-    rng = np.random.default_rng(0)
-    S, U = [], []
-    for _ in range(60):
-        x = rng.uniform(-1, 1, 2)
-        xs, us = [x], rng.normal(size=(8, 1))
-        for u in us:
-            x = f(x, u)
-            xs.append(x)
-        S.append(np.array(xs))
-        U.append(us)
-    return A, B, f, kc.Dataset.from_trajectories(S, U)
-
-
 def _closed_loop_jacobian(step, ctrl, n, h=1e-6):
     """Central finite differences at 0 of x ↦ step(x, ctrl(x))."""
     J = np.zeros((n, n))
@@ -573,7 +552,7 @@ def test_lqr_state_gain_holds_where_the_lifted_gain_tips_over(form):
     """A cubic lift of an unstable system has unstable lifted modes the state does not have
     (products of the unstable mode); the lifted DARE's gain is stable in z, not in x. The
     default picks the gain of the model's linearisation through the lift, which is."""
-    A, B, f, data = _unstable_quadratic_system()
+    A, B, f, data = unstable_quadratic_system()
     Q, R = np.eye(2), np.eye(1)
     m = kc.KoopmanModel(kc.Polynomial(3, standardize=True), form=form).fit(data, np.zeros(2))
     lifted = LQR(m, Q, R, gain="lifted")

@@ -7,6 +7,8 @@ import pytest
 import koopctl as kc
 from koopctl.controllers import NonlinearMPC, SequentialQP
 
+from conftest import rbf12_pendulum_models
+
 
 @pytest.fixture(scope="module")
 def env():
@@ -15,9 +17,7 @@ def env():
 
 @pytest.fixture(scope="module")
 def models(env):
-    data = kc.collect(env, episodes=12, steps=100, seed=0)
-    return {form: kc.KoopmanModel(kc.RBF(n_centers=12, random_state=0), form=form).fit(data, env.goal)
-            for form in ("linear", "bilinear")}
+    return rbf12_pendulum_models(env)
 
 
 X0 = np.array([np.cos(2.5), np.sin(2.5), 0.5])

@@ -8,6 +8,8 @@ import pytest
 import koopctl as kc
 import koopctl.controllers.mpc as mpc
 
+from conftest import rbf12_pendulum_models
+
 
 @pytest.fixture(scope="module")
 def env():
@@ -16,9 +18,7 @@ def env():
 
 @pytest.fixture(scope="module")
 def models(env):
-    data = kc.collect(env, episodes=12, steps=100, seed=0)
-    return {form: kc.KoopmanModel(kc.RBF(n_centers=12, random_state=0), form=form).fit(data, env.goal)
-            for form in ("linear", "bilinear")}
+    return rbf12_pendulum_models(env)
 
 
 @pytest.mark.parametrize("form", ["linear", "bilinear"])

@@ -12,26 +12,7 @@ import scipy.linalg
 import koopctl as kc
 from koopctl.controllers.lqr import lifted_gain_misses_state
 
-
-def _unstable_quadratic_system():
-    """x⁺ = A x + B u + (0, 0.1 x₀²), an unstable mode (1.05); short random episodes."""
-    A = np.array([[1.05, 0.1], [0.0, 0.95]])
-    B = np.array([[0.0], [0.3]])
-
-    def f(x, u):
-        return A @ x + B @ u + np.array([0.0, 0.1 * x[0] ** 2])
-
-    rng = np.random.default_rng(0)
-    S, U = [], []
-    for _ in range(60):
-        x = rng.uniform(-1, 1, 2)
-        xs, us = [x], rng.normal(size=(8, 1))
-        for u in us:
-            x = f(x, u)
-            xs.append(x)
-        S.append(np.array(xs))
-        U.append(us)
-    return f, kc.Dataset.from_trajectories(S, U)
+from conftest import unstable_quadratic_system
 
 
 def _rho(M):
@@ -57,7 +38,7 @@ def _model_closed_loop_jacobian(model, K, h=1e-6):
 
 @pytest.fixture(scope="module", params=["linear", "bilinear"])
 def cubic(request):
-    f, data = _unstable_quadratic_system()
+    _, _, f, data = unstable_quadratic_system()
     m = kc.KoopmanModel(kc.Polynomial(3, standardize=True), form=request.param).fit(data, np.zeros(2))
     return f, m
 
@@ -116,7 +97,7 @@ def test_default_terminal_falls_back_to_the_stage_weight(cubic, mpc):
 def test_an_accepted_dare_is_kept(cubic):
     """A model whose lifted gain holds its state (DMD of the same data): the DARE stays, no
     warning, P_ equals python-control's."""
-    _, data = _unstable_quadratic_system()
+    _, _, _, data = unstable_quadratic_system()
     m = kc.KoopmanModel(kc.Identity(), form=cubic[1].form).fit(data, np.zeros(2))
     Q, R = np.eye(2), np.eye(1)
     with warnings.catch_warnings():
