@@ -265,26 +265,15 @@ class OptimalControlProblem:
         if fun is None:
             return None
         n, m = self.n_state, self.n_input
-        if not isinstance(fun, ca.Function):
-            raise TypeError(f"linearisation must be a casadi.Function (s, w) -> (f, ∂f/∂s, ∂f/∂w), "
-                            f"got {type(fun).__name__}")
-        want_in, want_out = [(n, 1), (m, 1)], [(n, 1), (n, n), (n, m)]
-        got_in = [fun.size_in(i) for i in range(fun.n_in())]
-        got_out = [fun.size_out(i) for i in range(fun.n_out())]
-        if got_in != want_in or got_out != want_out:
-            raise ShapeError(f"linearisation must map (s {want_in[0]}, w {want_in[1]}) -> (f, ∂f/∂s, "
-                             f"∂f/∂w) of shapes {want_out}; found {got_in} -> {got_out}")
+        _check_signature(fun, "linearisation", "(s, w) -> (f, ∂f/∂s, ∂f/∂w)",
+                         [(n, 1), (m, 1)], [(n, 1), (n, n), (n, m)])
         s, w, f = self._s, self._w, self._f_expr
         ref = ca.Function("dynamics_jacobian", [s, w], [f, ca.jacobian(f, s), ca.jacobian(f, w)])
         for s0, w0 in self._check_points():
             for name, a, b in zip(("f", "∂f/∂s", "∂f/∂w"), fun(s0, w0), ref(s0, w0)):
-                a, b = np.array(a), np.array(b)
-                gap = np.where(np.isnan(a) & np.isnan(b), 0.0, np.abs(a - b))
-                err = float(np.max(gap, initial=0.0))
-                if not err <= 1e-9 * (1.0 + float(np.max(np.abs(b), initial=0.0))):
-                    raise ValueError(f"linearisation: its {name} differs from the dynamics' by {err:.3g} "
-                                     f"at s = {np.round(s0, 3).tolist()}, w = {w0.tolist()}; give the "
-                                     "Jacobians of the same dynamics (or leave linearisation=None)")
+                _check_close(f"linearisation: its {name} differs from the dynamics'", a, b,
+                             f"at s = {np.round(s0, 3).tolist()}, w = {w0.tolist()}",
+                             "give the Jacobians of the same dynamics (or leave linearisation=None)")
         return fun
 
     def _check_points(self) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
@@ -298,27 +287,17 @@ class OptimalControlProblem:
         if fun is None:
             return None
         n, m = self.n_state, self.n_input
-        if not isinstance(fun, ca.Function):
-            raise TypeError(f"curvature must be a casadi.Function (s, w, λ) -> ∇²_(s,w) λᵀf, got "
-                            f"{type(fun).__name__}")
-        want_in, want_out = [(n, 1), (m, 1), (n, 1)], [(n + m, n + m)]
-        got_in = [fun.size_in(i) for i in range(fun.n_in())]
-        got_out = [fun.size_out(i) for i in range(fun.n_out())]
-        if got_in != want_in or got_out != want_out:
-            raise ShapeError(f"curvature must map (s {want_in[0]}, w {want_in[1]}, λ {want_in[2]}) -> "
-                             f"the Hessian {want_out[0]}; found {got_in} -> {got_out}")
+        _check_signature(fun, "curvature", "(s, w, λ) -> ∇²_(s,w) λᵀf",
+                         [(n, 1), (m, 1), (n, 1)], [(n + m, n + m)])
         s, w, f = self._s, self._w, self._f_expr
         lam = ca.SX.sym("lam", n)
         ref = ca.Function("dynamics_hessian", [s, w, lam],
                           [ca.hessian(ca.dot(lam, f), ca.vertcat(s, w))[0]])
         lam0 = np.array([(-1.0) ** i / (i + 1) for i in range(n)])
         for s0, w0 in self._check_points():
-            a, b = np.array(fun(s0, w0, lam0)), np.array(ref(s0, w0, lam0))
-            err = float(np.max(np.abs(a - b), initial=0.0))
-            if not err <= 1e-9 * (1.0 + float(np.max(np.abs(b), initial=0.0))):
-                raise ValueError(f"curvature differs from the Hessian of λᵀ dynamics by {err:.3g} at "
-                                 f"s = {np.round(s0, 3).tolist()}, w = {w0.tolist()}; give the second "
-                                 "derivative of the same dynamics (or leave curvature=None)")
+            _check_close("curvature differs from the Hessian of λᵀ dynamics", fun(s0, w0, lam0),
+                         ref(s0, w0, lam0), f"at s = {np.round(s0, 3).tolist()}, w = {w0.tolist()}",
+                         "give the second derivative of the same dynamics (or leave curvature=None)")
         return fun
 
     def _check_trajectory_linearisation(self, fun: Optional[ca.Function]) -> Optional[ca.Function]:
@@ -328,16 +307,9 @@ class OptimalControlProblem:
         if fun is None:
             return None
         n, m, L = self.n_state, self.n_input, self.horizon
-        if not isinstance(fun, ca.Function):
-            raise TypeError(f"trajectory_linearisation must be a casadi.Function (S, W) -> (A_all, "
-                            f"B_all), got {type(fun).__name__}")
-        want_in, want_out = [(n, L), (m, L)], [(n, n * L), (n, m * L)]
-        got_in = [fun.size_in(i) for i in range(fun.n_in())]
-        got_out = [fun.size_out(i) for i in range(fun.n_out())]
-        if got_in != want_in or got_out != want_out:
-            raise ShapeError(f"trajectory_linearisation must map (S {want_in[0]}, W {want_in[1]}) -> "
-                             f"(A_all, B_all) of shapes {want_out} (the horizon's stages side by "
-                             f"side); found {got_in} -> {got_out}")
+        _check_signature(fun, "trajectory_linearisation",
+                         "(S, W) -> (A_all, B_all), the horizon's stages side by side",
+                         [(n, L), (m, L)], [(n, n * L), (n, m * L)])
         s, w, f = self._s, self._w, self._f_expr
         stage = self.linearisation or ca.Function("dynamics_jacobian", [s, w],
                                                   [f, ca.jacobian(f, s), ca.jacobian(f, w)])
@@ -346,12 +318,9 @@ class OptimalControlProblem:
         W = 0.5 * np.cos(k + np.arange(m)[:, None])
         ref = stage.map(L)(S, W)[1:]
         for name, a, b in zip(("∂f/∂s", "∂f/∂w"), fun(S, W), ref):
-            a, b = np.array(a), np.array(b)
-            err = float(np.max(np.abs(a - b), initial=0.0))
-            if not err <= 1e-9 * (1.0 + float(np.max(np.abs(b), initial=0.0))):
-                raise ValueError(f"trajectory_linearisation: its {name} differs from the stage "
-                                 f"Jacobians by {err:.3g} along a test trajectory; give the Jacobians "
-                                 "of the same dynamics (or leave trajectory_linearisation=None)")
+            _check_close(f"trajectory_linearisation: its {name} differs from the stage Jacobians",
+                         a, b, "along a test trajectory", "give the Jacobians of the same dynamics "
+                         "(or leave trajectory_linearisation=None)")
         return fun
 
     @staticmethod
@@ -744,3 +713,23 @@ class OptimalControlProblem:
         return (f"OptimalControlProblem(n_state={self.n_state}, n_input={self.n_input}, "
                 f"horizon={self.horizon}, linear_quadratic={self.is_linear_quadratic})")
 
+def _check_signature(fun: Any, name: str, signature: str, want_in: list, want_out: list) -> None:
+    """A given Function's type and its inputs' and outputs' shapes, or a TypeError / ShapeError
+    naming ``name`` and the ``signature`` it must have."""
+    if not isinstance(fun, ca.Function):
+        raise TypeError(f"{name} must be a casadi.Function {signature}, got {type(fun).__name__}")
+    got_in = [fun.size_in(i) for i in range(fun.n_in())]
+    got_out = [fun.size_out(i) for i in range(fun.n_out())]
+    if got_in != want_in or got_out != want_out:
+        raise ShapeError(f"{name} must be {signature}, inputs of shapes {want_in} and outputs of "
+                         f"shapes {want_out}; found {got_in} -> {got_out}")
+
+
+def _check_close(what: str, a: Any, b: Any, where: str, remedy: str) -> None:
+    """``a`` equal to the reference ``b`` within 1e-9 relative to b's largest entry (NaN where both
+    are NaN counts as equal), or a ValueError "<what> by <gap> <where>; <remedy>"."""
+    a, b = np.array(a), np.array(b)
+    gap = np.where(np.isnan(a) & np.isnan(b), 0.0, np.abs(a - b))
+    err = float(np.max(gap, initial=0.0))
+    if not err <= 1e-9 * (1.0 + float(np.max(np.abs(b), initial=0.0))):
+        raise ValueError(f"{what} by {err:.3g} {where}; {remedy}")
