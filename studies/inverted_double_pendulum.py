@@ -6,10 +6,10 @@
         the guide's two stages: small random inputs from near_goal, DMD (goal_width 0.5) + LQR;
         that LQR plus noise collects; DMD / Poly2 x goal_width 0.5 / none x linear / bilinear x
         LQR / LinearMPC(30)
-    python studies/inverted_double_pendulum.py learn [--seed 0] [--tuned | --amp | --polygw] [--full]
+    python studies/inverted_double_pendulum.py learn [--seed 0] [--tuned | --amp | --polygw [--goal-width W]] [--full]
         kc.learn with start="near_goal" (--tuned: initial_amplitude 0.1 and a DMD goal_width 0.5
         model; --amp: initial_amplitude 0.1 only; --polygw: the default lift and form with
-        goal_width 0.5 + initial_amplitude 0.1; --full: all nine observation entries as the state)
+        goal_width --goal-width (0.5) + initial_amplitude 0.1; --full: all nine observation entries as the state)
 
 Evaluation from reset on seeds 1000-1019 (set A) and 2000-2019 (set B); writes
 ``recipe_<idx|full>_<data seed>.csv`` or ``learn_<variant>_<seed>.csv`` (+ ``_history.csv``) and a
@@ -129,7 +129,7 @@ def learn(args):
     elif args.amp:
         kw = dict(initial_amplitude=0.1)
     elif args.polygw:
-        kw = dict(model=kc.KoopmanModel(kc.Polynomial(2), form="bilinear", goal_width=0.5),
+        kw = dict(model=kc.KoopmanModel(kc.Polynomial(2), form="bilinear", goal_width=args.goal_width),
                   initial_amplitude=0.1)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", kc.TerminalWeightWarning)
@@ -141,11 +141,12 @@ def learn(args):
     for n in res.warnings:
         print("WARN", n[:400])
     name = ("tuned" if args.tuned else "amp0.1" if args.amp else
-            "poly2-bilinear-gw0.5+amp0.1" if args.polygw else "defaults")
+            f"poly2-bilinear-gw{args.goal_width:g}+amp0.1" if args.polygw else "defaults")
     label = (f"learn {name} seed {args.seed} (it {res.best_iteration},"
              f" {h['controller'].iloc[res.best_iteration]}, {int(h['env_samples'].iloc[res.best_iteration])} samples)")
     score(env, res.controller, label, rows)
-    tag = ("tuned" if args.tuned else "amp" if args.amp else "polygw" if args.polygw else "default") + ("_full" if args.full else "")
+    polygw = "polygw" + ("" if args.goal_width == 0.5 else f"_w{args.goal_width:g}")
+    tag = ("tuned" if args.tuned else "amp" if args.amp else polygw if args.polygw else "default") + ("_full" if args.full else "")
     write(rows, args.out / f"learn_{tag}_{args.seed}.csv")
     h.to_csv(args.out / f"learn_{tag}_{args.seed}_history.csv", index=False)
 
@@ -159,7 +160,8 @@ if __name__ == "__main__":
     p.add_argument("--tuned", action="store_true", help="DMD goal_width 0.5 model, initial_amplitude 0.1")
     p.add_argument("--amp", action="store_true", help="defaults + initial_amplitude 0.1")
     p.add_argument("--polygw", action="store_true",
-                   help="the default lift and form with goal_width 0.5, + initial_amplitude 0.1")
+                   help="the default lift and form with goal_width --goal-width, + initial_amplitude 0.1")
+    p.add_argument("--goal-width", type=float, default=0.5, help="--polygw's goal_width (default 0.5)")
     p.add_argument("--full", action="store_true", help="the whole 9-entry observation as the state")
     p.add_argument("--out", type=Path, default=OUT, help="folder for the CSVs and figures")
     p.add_argument("--quick", action="store_true",
