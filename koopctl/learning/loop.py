@@ -405,12 +405,13 @@ def _check_models(model: Any) -> dict:
     return dict(model)
 
 
-def _template_of(plan: _Plan, row: Mapping) -> Any:
-    """The model candidate chosen on the iteration of ``row`` (older rows without the column: the first)."""
-    name = row.get("model")
-    if not isinstance(name, str) or name not in plan.models:
-        return plan.template
-    return plan.models[name]
+def _chosen(candidates: Mapping[str, Any], row: Mapping, column: str) -> Any:
+    """The candidate named in ``row[column]`` (the history's ``model`` or ``controller``; older
+    rows without the column: the first)."""
+    name = row.get(column)
+    if not isinstance(name, str) or name not in candidates:
+        name = next(iter(candidates))
+    return candidates[name]
 
 
 def _check_seeds(env, seeds: Any, name: str, allow_empty: bool) -> dict[str, list[int]]:
@@ -444,11 +445,11 @@ def _start(plan: _Plan, folder: Optional[_Folder]) -> tuple[_State, dict]:
     (state.rows, state.evals, state.vals, state.S, state.U, state.env_seeds, state.ep_iter,
      state.fitted, state.best_model) = _resume(folder.out, plan.trainer)
     if state.rows and state.fitted is None:  # a KoopmanModel template: refit on the data (deterministic)
-        state.fitted, _ = _fit(_template_of(plan, state.rows[-1]), None, state.dataset(plan), plan.env)
+        state.fitted, _ = _fit(_chosen(plan.models, state.rows[-1], "model"), None, state.dataset(plan), plan.env)
         b = _best(state.rows)
         keep = [k for k, i in enumerate(state.ep_iter) if i <= b]
         state.best_model = (state.fitted if b == state.rows[-1]["iteration"] else
-                            _fit(_template_of(plan, state.rows[b]), None, state.dataset(plan, keep),
+                            _fit(_chosen(plan.models, state.rows[b], "model"), None, state.dataset(plan, keep),
                                  plan.env)[0])
     run = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"),
            "resumed_after": len(state.rows) - 1 if state.rows else None, **plan.stopping}
@@ -598,7 +599,7 @@ def _collect_step(plan: _Plan, state: _State, it: int) -> tuple[int, int, list]:
     ctrl = None
     if it > 0:
         model = state.fitted if behaviour == state.rows[-1]["iteration"] else state.best_model
-        ctrl = _controller_of(plan, state.rows[behaviour])(model)
+        ctrl = _chosen(plan.controllers, state.rows[behaviour], "controller")(model)
     n_ep = plan.initial_episodes if it == 0 else plan.episodes_per_iteration
     th, sg = plan.noise[0] if it == 0 else plan.noise[1]
     have = int(sum(u.shape[0] for u in state.U))
@@ -617,14 +618,6 @@ def _collect_step(plan: _Plan, state: _State, it: int) -> tuple[int, int, list]:
     state.env_seeds += seeds_
     state.ep_iter += [it] * len(s_)
     return behaviour, new, rets
-
-
-def _controller_of(plan: _Plan, row: Mapping) -> Callable[[Any], Any]:
-    """The candidate chosen on the iteration of ``row`` (older rows without the column: the first)."""
-    name = row.get("controller")
-    if not isinstance(name, str) or name not in plan.controllers:
-        name = next(iter(plan.controllers))
-    return plan.controllers[name]
 
 
 def _diagnose(plan: _Plan, state: _State) -> list[str]:
@@ -704,7 +697,7 @@ def _result(plan: _Plan, state: _State, stop: tuple[str, str], folder: Optional[
                              starts=list(plan.evaluation), title=f"Closed-loop learning on {plan.env.env_id}")
     best = _best(state.rows)
     return LearningResult(state.best_model, data, history, evaluations,
-                          _controller_of(plan, state.rows[best])(state.best_model),
+                          _chosen(plan.controllers, state.rows[best], "controller")(state.best_model),
                           None if folder is None else folder.out, best_iteration=best,
                           stop_reason=reason, stop_message=message, validation=validation_rows,
                           last_model=state.fitted, warnings=list(notes))
