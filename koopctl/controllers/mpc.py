@@ -34,7 +34,7 @@ def _check_terminal(terminal: Any) -> Any:
     return terminal
 
 
-def _dare_misses_state(model: Any, dare: Any, owner: str) -> bool:
+def _dare_misses_state(model: Any, dare: Any, owner: str, stacklevel: int = 3) -> bool:
     """Whether the default terminal weight (``terminal="dare"``) of an MPC on ``model`` gives
     up the lifted DARE solution ``dare`` for the stage weight; warns
     (:class:`~koopctl.TerminalWeightWarning`) when it does.
@@ -62,8 +62,18 @@ def _dare_misses_state(model: Any, dare: Any, owner: str) -> bool:
         "lifted modes the state does not have. The terminal weight falls back to the stage "
         "weight (terminal='stage'); pass terminal='stage' to choose it without this warning, "
         "a matrix for another, or refit the model so that these modes are stable",
-        TerminalWeightWarning, stacklevel=3)
+        TerminalWeightWarning, stacklevel=stacklevel)
     return True
+
+
+def _terminal_dare_for_state(model: Any, A: np.ndarray, B: np.ndarray, Q: np.ndarray,
+                             R: np.ndarray, owner: str) -> Any:
+    """:func:`~koopctl.controllers.terminal_dare` of (A, B, Q, R), or None (warned) when it has
+    no stabilising solution or its gain fails :func:`_dare_misses_state`."""
+    dare = terminal_dare(A, B, Q, R, owner)
+    if dare is not None and _dare_misses_state(model, dare, owner, stacklevel=4):
+        return None
+    return dare
 
 
 def _ref_kw(ref: Optional[StageReference]) -> dict[str, Any]:
@@ -1318,10 +1328,8 @@ class NonlinearMPC(_PlanController):
             xs = ca.SX.sym("x", n)
             h = ca.Function("state_error", [xs], [xs - ca.DM(goal)], ["x"], ["e"])
             if isinstance(terminal, str) and terminal == "dare":
-                dare = terminal_dare(A, B, Qlift, Rs, "NonlinearMPC(terminal='dare')")
-                if dare is not None and _dare_misses_state(self.model, dare,
-                                                           "NonlinearMPC(terminal='dare')"):
-                    dare = None
+                dare = _terminal_dare_for_state(self.model, A, B, Qlift, Rs,
+                                                "NonlinearMPC(terminal='dare')")
                 terminal = "stage" if dare is None else terminal  # none, or one for the extra modes: warned
             if isinstance(terminal, str) and terminal == "dare":
                 self.P_ = dare.P
@@ -1339,10 +1347,8 @@ class NonlinearMPC(_PlanController):
             h = ca.Function("state_error", [zs], [ca.mtimes(ca.DM(self.model.C_), zs)], ["z"], ["e"])
             dare = None
             if isinstance(terminal, str) and terminal == "dare":
-                dare = terminal_dare(A, B, Qlift, Rs, "NonlinearMPC(terminal='dare')")
-                if dare is not None and _dare_misses_state(self.model, dare,
-                                                           "NonlinearMPC(terminal='dare')"):
-                    dare = None
+                dare = _terminal_dare_for_state(self.model, A, B, Qlift, Rs,
+                                                "NonlinearMPC(terminal='dare')")
                 terminal = "stage" if dare is None else terminal  # none, or one for the extra modes: warned
             if dare is not None:
                 self.P_ = dare.P
