@@ -417,14 +417,11 @@ class SequentialQP(_InputBox):
                     continue
                 Hm[np.ix_(free, free)] = Ht
                 return Hm, True
-        if free.all():  # (no bound holds: the whole Hessian, without fancy-index copies)
-            lam, V = np.linalg.eigh(H)
+        if free.any():  # (no bound holds: the whole Hessian as a view, no fancy-index copy)
+            block = np.s_[:, :] if free.all() else np.ix_(free, free)
+            lam, V = np.linalg.eigh(H[block])
             floor = 1e-8 * max(1.0, float(np.abs(lam).max()))
-            return (V * np.maximum(np.abs(lam), floor)) @ V.T, True
-        if free.any():
-            lam, V = np.linalg.eigh(H[np.ix_(free, free)])
-            floor = 1e-8 * max(1.0, float(np.abs(lam).max()))
-            Hm[np.ix_(free, free)] = (V * np.maximum(np.abs(lam), floor)) @ V.T
+            Hm[block] = (V * np.maximum(np.abs(lam), floor)) @ V.T
         return Hm, True
 
     @staticmethod
